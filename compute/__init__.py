@@ -1,0 +1,29 @@
+"""The compute engine: plain Python, numpy and pyopencl, no ``bpy``.
+
+Data flows one way: scene file or dict -> ``Scene`` -> device buffers ->
+kernels -> numpy arrays -> EXR files. ``render`` imports pyopencl only
+when called, so the scene model can be used where OpenCL is missing.
+"""
+
+from .errors import DeviceError, OutputError, SceneError, XrayError
+from .scene import Material, MeshObject, Scene, load_scene
+
+
+def render(scene, device=None, outputs=("line_integral",), **options):
+    """Project every view of ``scene``; see ``compute.render.render``."""
+    from .render import render as _render
+
+    return _render(scene, device=device, outputs=outputs, **options)
+
+
+__all__ = [
+    "DeviceError",
+    "Material",
+    "MeshObject",
+    "OutputError",
+    "Scene",
+    "SceneError",
+    "XrayError",
+    "load_scene",
+    "render",
+]

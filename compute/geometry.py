@@ -1,0 +1,120 @@
+"""Projection geometry: 3x4 matrices, circular trajectories, rays.
+
+Convention (pinned by tests/test_geometry.py):
+
+* A 3x4 matrix ``P`` maps world points ``(x, y, z, 1)`` in millimetres to
+  ``(u*w, v*w, w)``; ``w > 0`` in front of the source.
+* Pixel column ``i``, row ``j`` of a ``W x H`` detector has its centre at
+  ``u = i, v = j`` (0-based); row 0 is the first row of every output array.
+* The source is the null vector of ``P``.
+* The ray of pixel ``(u, v)`` leaves the source along ``M^-1 (u, v, 1)`` with
+  ``M = P[:, :3]``; path lengths are true Euclidean lengths along it.
+
+Circular trajectory: the rotation axis is the world z axis (Blender's up).
+At angle 0 the source sits at ``(0, -sid, 0)`` and looks along +y (Blender's
+front view); the detector's u axis (columns) is +x and its v axis (rows) is
+-z, so row 0 is the top of the image seen from the source. Positive angles
+turn source and detector counter-clockwise about +z (right-hand rule).
+The principal point is the detector centre ``((W-1)/2, (H-1)/2)`` plus
+``principal_point_offset`` in pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Geometry:
+    """Every view's projection matrix plus the detector it images onto."""
+
+    matrices: np.ndarray  # (views, 3, 4) float64
+    detector: tuple[int, int]  # (W, H) pixels
+    pixel_size: tuple[float, float]  # (du, dv) mm
+    times: np.ndarray = None  # (views,) scene time of each view
+    angles: np.ndarray | None = None  # (views,) degrees, circular trajectories only
+    description: dict = field(default_factory=dict)  # the geometry as given, for metadata
+
+    def __post_init__(self):
+        self.matrices = np.asarray(self.matrices, dtype=np.float64).reshape(-1, 3, 4)
+        if self.times is None:
+            self.times = np.zeros(len(self.matrices))
+        self.times = np.asarray(self.times, dtype=np.float64)
+
+    @property
+    def views(self) -> int:
+        return len(self.matrices)
+
+    @property
+    def width(self) -> int:
+        return int(self.detector[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.detector[1])
+
+
+def circular_matrices(
+    sid: float,
+    sdd: float,
+    detector: tuple[int, int],
+    pixel_size: tuple[float, float],
+    angles_deg: np.ndarray,
+    principal_point_offset: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """Projection matrices of a circular source-detector trajectory about +z."""
+    width, height = detector
+    du, dv = pixel_size
+    u0 = (width - 1) / 2.0 + principal_point_offset[0]
+    v0 = (height - 1) / 2.0 + principal_point_offset[1]
+    intrinsics = np.array([[sdd / du, 0.0, u0], [0.0, sdd / dv, v0], [0.0, 0.0, 1.0]])
+    matrices = []
+    for angle in np.radians(np.asarray(angles_deg, dtype=np.float64)):
+        c, s = np.cos(angle), np.sin(angle)
+        source = np.array([sid * s, -sid * c, 0.0])
+        e_u = np.array([c, s, 0.0])
+        e_v = np.array([0.0, 0.0, -1.0])
+        e_w = np.array([-s, c, 0.0])  # from the source towards the isocentre
+        rotation = np.stack([e_u, e_v, e_w])
+        extrinsics = np.hstack([rotation, (-rotation @ source)[:, None]])
+        matrices.append(intrinsics @ extrinsics)
+    return np.array(matrices).reshape(-1, 3, 4)
+
+
+def circular_angles(views: int, start_angle: float = 0.0, arc: float = 360.0) -> np.ndarray:
+    """View angles in degrees: ``views`` steps over ``arc`` from ``start_angle``.
+
+    A full circle does not repeat its first view; a shorter arc includes both ends.
+    """
+    if views == 1:
+        return np.array([float(start_angle)])
+    if np.isclose(abs(arc) % 360.0, 0.0) and arc != 0:
+        step = arc / views
+    else:
+        step = arc / (views - 1)
+    return start_angle + step * np.arange(views)
+
+
+def source_position(matrix: np.ndarray) -> np.ndarray:
+    """The source: the null vector of ``P``, dehomogenised, in mm."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return -np.linalg.solve(m[:, :3], m[:, 3])
+
+
+def orientation_sign(matrix: np.ndarray) -> float:
+    """+1 if ``M = P[:, :3]`` keeps handedness, else -1.
+
+    Screen-space winding of a triangle seen from the source flips with it.
+    """
+    return float(np.sign(np.linalg.det(np.asarray(matrix, dtype=np.float64)[:, :3])))
+
+
+def ray_directions(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Unit ray directions (H, W, 3) through every pixel centre, float64."""
+    m_inv = np.linalg.inv(np.asarray(matrix, dtype=np.float64)[:, :3])
+    j, i = np.mgrid[0:height, 0:width]
+    pixels = np.stack([i, j, np.ones_like(i)], axis=-1).astype(np.float64)
+    d = pixels @ m_inv.T
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
