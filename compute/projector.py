@@ -1,0 +1,419 @@
+"""The append-buffer projector: scene meshes in, per-view line integrals out.
+
+Per view, on the device: project the vertices (kernels/project.cl), draw
+every triangle into a per-pixel linked list of crossings
+(kernels/rasterize.cl), then sort and resolve each pixel's list into path
+lengths (kernels/resolve.cl). Views go in batches: the host enqueues a whole
+batch, then reads back its images and four counters per view in one go. The
+counters prove that nothing was dropped: a view whose append buffer or
+scratch pool overflowed is re-run with more room, or in detector tiles when
+the room needed exceeds the memory budget. A result never silently lacks
+crossings.
+"""
+
+from __future__ import annotations
+
+import logging
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .device import build_program, choose_device
+from .errors import DeviceError, SceneError
+from .geometry import orientation_sign, source_position
+
+log = logging.getLogger(__name__)
+
+FRAGMENT_BYTES = 12  # struct Fragment in kernels/fragments.h
+VIEW_PARAMS = 32  # doubles per view, kernels/project.cl
+COUNTERS_PER_VIEW = 4
+COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(4)
+NULL_NODE = 0xFFFFFFFF
+STRATEGIES = ("local", "global")
+KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
+
+
+@dataclass
+class PackedMeshes:
+    """All objects of one scene time, concatenated for the device."""
+
+    vertices: np.ndarray  # (N, 4) float32, relative to the local origin
+    triangles: np.ndarray  # (M, 4) uint32: three corners and the object index
+    vertex_object: np.ndarray  # (N,) object index of each vertex, for messages
+
+
+@dataclass
+class ViewStats:
+    fragments: int = 0
+    scratch_words: int = 0
+    unpaired_pixels: int = 0
+    tiles: int = 1
+    reruns: int = 0
+
+
+@dataclass
+class RenderStats:
+    views: list[ViewStats] = field(default_factory=list)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def unpaired_pixels(self) -> int:
+        return sum(v.unpaired_pixels for v in self.views)
+
+
+def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Per object (material index, rank); mu per material; material names.
+
+    Ranks are unique: higher priority wins, among equals the object listed
+    first. The resolve kernel compares ranks only.
+    """
+    materials = scene.material_names()
+    index = {name: k for k, name in enumerate(materials)}
+    order = sorted(range(len(scene.objects)), key=lambda k: (-scene.objects[k].priority, k))
+    rank = np.empty(len(scene.objects), dtype=np.uint32)
+    rank[order] = np.arange(len(order), 0, -1, dtype=np.uint32)
+    table = np.array([[index[o.material], rank[k]] for k, o in enumerate(scene.objects)], dtype=np.uint32)
+    mu = np.array([scene.materials[m].mu for m in materials], dtype=np.float32)
+    return table.reshape(-1, 2), mu, materials
+
+
+def local_origin(scene) -> np.ndarray:
+    """Centre of the scene's bounding box at its first view time (float64).
+
+    Vertices are stored relative to it in float32, so distant scenes keep
+    their digits.
+    """
+    t = float(scene.geometry.times[0]) if scene.geometry.views else 0.0
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for obj in scene.objects:
+        vertices, _ = obj.mesh_at(t)
+        lo = np.minimum(lo, vertices.min(axis=0))
+        hi = np.maximum(hi, vertices.max(axis=0))
+    return (lo + hi) / 2.0
+
+
+def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
+    vertex_blocks, triangle_blocks, owner = [], [], []
+    offset = 0
+    for k, obj in enumerate(scene.objects):
+        vertices, triangles = obj.mesh_at(time)
+        vertex_blocks.append(vertices - origin)
+        tri = np.empty((len(triangles), 4), dtype=np.uint32)
+        tri[:, :3] = triangles + offset
+        tri[:, 3] = k
+        triangle_blocks.append(tri)
+        owner.append(np.full(len(vertices), k, dtype=np.int32))
+        offset += len(vertices)
+    if offset >= 2**32 - 1:
+        raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 32-bit indices")
+    vertices = np.zeros((offset, 4), dtype=np.float32)
+    vertices[:, :3] = np.concatenate(vertex_blocks)
+    return PackedMeshes(vertices, np.concatenate(triangle_blocks), np.concatenate(owner))
+
+
+def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The VIEW_PARAMS doubles of one view, relative to the local origin."""
+    p = np.asarray(matrix, dtype=np.float64)
+    shifted = p.copy()
+    shifted[:, 3] = p[:, :3] @ origin + p[:, 3]
+    params = np.zeros(VIEW_PARAMS, dtype=np.float64)
+    params[0:12] = shifted.ravel()
+    params[12:21] = np.linalg.inv(p[:, :3]).ravel()
+    params[21:24] = source_position(p) - origin
+    params[24] = orientation_sign(p)
+    return params
+
+
+def row_bands(height: int, count: int) -> list[tuple[int, int]]:
+    """Split rows into ``count`` bands of nearly equal height: (y0, rows)."""
+    edges = np.linspace(0, height, count + 1).round().astype(int)
+    return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+class Projector:
+    """Holds the context, compiled programs and reusable device buffers."""
+
+    def __init__(
+        self,
+        device=None,
+        strategy: str = "local",
+        batch_views: int = 8,
+        private_capacity: int = 64,
+        memory_budget_mb: int | None = None,
+        initial_fragments_per_pixel: float = 8.0,
+        profile: bool = False,
+    ):
+        import pyopencl as cl
+
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, not {strategy!r}")
+        self.cl = cl
+        self.device = device if isinstance(device, cl.Device) else choose_device(device)
+        self.context = cl.Context([self.device])
+        props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
+        self.queue = cl.CommandQueue(self.context, properties=props)
+        self.profile = profile
+        self.strategy = strategy
+        self.batch_views = max(1, int(batch_views))
+        self.private_capacity = int(private_capacity)
+        self.program = build_program(self.context, KERNEL_FILES, (f"-DPRIVATE_CAPACITY={self.private_capacity}",))
+        self.kernels = {
+            name: getattr(self.program, name)
+            for name in ("project_vertices", "rasterize_global", "rasterize_local", "resolve")
+        }
+        max_alloc = self.device.max_mem_alloc_size
+        budget = memory_budget_mb * 2**20 if memory_budget_mb else min(max_alloc, self.device.global_mem_size // 4)
+        self.node_budget = int(min(budget, max_alloc) // FRAGMENT_BYTES)
+        self.fragments_per_pixel = float(initial_fragments_per_pixel)
+        self.group_size = 64
+        self._buffers: dict[str, tuple[int, object]] = {}
+        self.stats = RenderStats()
+        self._i0 = 1.0
+        self._events = []
+
+    # -- device memory -------------------------------------------------
+
+    def _buffer(self, name: str, nbytes: int):
+        """A device buffer of at least ``nbytes``, reused across views and runs."""
+        nbytes = max(int(nbytes), 16)
+        have = self._buffers.get(name)
+        if have is None or have[0] < nbytes:
+            self._buffers[name] = (nbytes, self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, nbytes))
+        return self._buffers[name][1]
+
+    def _upload(self, name: str, array: np.ndarray):
+        array = np.ascontiguousarray(array)
+        buf = self._buffer(name, array.nbytes)
+        self.cl.enqueue_copy(self.queue, buf, array, is_blocking=False)
+        return buf
+
+    def _timed(self, stage: str, event):
+        if self.profile:
+            self._events.append((stage, event))
+
+    # -- rendering ------------------------------------------------------
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None) -> dict[str, np.ndarray]:
+        """Project ``views`` (default all) of ``scene``; float32 arrays (views, H, W)."""
+        geometry = scene.geometry
+        views = list(range(geometry.views)) if views is None else [int(v) for v in views]
+        for v in views:
+            if not 0 <= v < geometry.views:
+                raise SceneError(f"{scene.source}: view {v} does not exist (the scene has {geometry.views})")
+        width, height = geometry.width, geometry.height
+        objects, mu, materials = object_table(scene)
+        want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
+        want_intensity = "intensity" in outputs
+        unknown = [o for o in outputs if o not in ("line_integral", "intensity") and not o.startswith("path_length")]
+        if unknown:
+            raise SceneError(f"unknown output {unknown[0]!r} (known: line_integral, intensity, path_length)")
+
+        origin = local_origin(scene)
+        self.stats = RenderStats(views=[ViewStats() for _ in views])
+        self._events = []
+        line = np.empty((len(views), height, width), dtype=np.float32)
+        inten = np.empty_like(line) if want_intensity else None
+        paths = np.empty((len(views), len(materials), height, width), dtype=np.float32) if want_paths else None
+
+        objects_buf = self._upload("objects", objects)
+        mu_buf = self._upload("mu", mu)
+        static = all(o.is_static for o in scene.objects)
+        packed_key, packed = None, None
+        self._i0 = float(scene.i0)
+        done = 0
+        for start in range(0, len(views), self.batch_views):
+            batch = views[start : start + self.batch_views]
+            times = [float(geometry.times[v]) for v in batch]
+            # Views of one batch share one upload of the meshes only if they share a time.
+            groups = [[k for k in range(len(batch)) if times[k] == t] for t in dict.fromkeys(times)]
+            params = np.stack([view_parameters(geometry.matrices[v], origin) for v in batch])
+            for group in groups:
+                t = times[group[0]]
+                key = None if static else t  # a static scene is packed and uploaded once
+                if packed is None or packed_key != key:
+                    packed, packed_key = pack_meshes(scene, t, origin), key
+                    self._upload("vertices", packed.vertices)
+                    self._upload("triangles", packed.triangles)
+                self._render_group(
+                    scene, packed, params[group], [batch[k] for k in group], objects_buf, mu_buf,
+                    len(materials), want_intensity, want_paths, width, height,
+                    line, inten, paths, [start + k for k in group],
+                )
+                done += len(group)
+                if progress is not None:
+                    progress(done, len(views))
+        results = {"line_integral": line}
+        if want_intensity:
+            results["intensity"] = inten
+        if want_paths:
+            for m, name in enumerate(materials):
+                results[f"path_length.{name}"] = paths[:, m]
+        self._collect_profile()
+        if self.stats.unpaired_pixels:
+            log.warning(
+                "%s: %d pixels had unpaired entries/exits (is the source inside an object?)",
+                scene.source, self.stats.unpaired_pixels,
+            )
+        return results
+
+    def _render_group(self, scene, packed, params, views, objects_buf, mu_buf, n_materials,
+                      want_intensity, want_paths, width, height, line, inten, paths, slots):
+        """Render views that share one packed mesh; re-run any that overflowed."""
+        cl = self.cl
+        n = len(views)
+        pixels = width * height
+        params_buf = self._upload("params", params)
+        counters = np.zeros((n, COUNTERS_PER_VIEW), dtype=np.uint32)
+        counters_buf = self._upload("counters", counters)
+        line_buf = self._buffer("line", n * pixels * 4)
+        inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
+        paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
+        capacity = int(min(self.node_budget, max(2**16, self.fragments_per_pixel * pixels)))
+        scratch_words = int(max(2**16, pixels // 4))
+        tiles = {k: [(0, height)] for k in range(n)}
+        pending = list(range(n))
+        while pending:
+            nodes = self._buffer("nodes", capacity * FRAGMENT_BYTES)
+            scratch = self._buffer("scratch", scratch_words * 8)
+            for k in pending:
+                cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 16)
+                ev = self.kernels["project_vertices"](
+                    self.queue, (_round_up(len(packed.vertices), 64),), None,
+                    self._buffer("vertices", 0), np.uint32(len(packed.vertices)), params_buf, np.uint32(k),
+                    self._buffer("screen", len(packed.vertices) * 16),
+                )
+                self._timed("project", ev)
+                for y0, rows in tiles[k]:
+                    self._draw_tile(packed, params_buf, k, 0, y0, width, rows, width, pixels, nodes, capacity,
+                                    objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf,
+                                    inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1)
+            cl.enqueue_copy(self.queue, counters, counters_buf)
+            retry = []
+            for k in pending:
+                stat = self.stats.views[slots[k]]
+                tail, scratch_used = int(counters[k, COUNTER_TAIL]), int(counters[k, COUNTER_SCRATCH])
+                if counters[k, COUNTER_STRADDLING]:
+                    raise SceneError(self._straddling_message(scene, packed, params[k], views[k]))
+                stat.fragments, stat.scratch_words = tail, scratch_used
+                stat.unpaired_pixels = int(counters[k, COUNTER_UNPAIRED])
+                stat.tiles = len(tiles[k])
+                if len(tiles[k]) > 1:
+                    continue  # tiled views are checked tile by tile in _draw_tile
+                if tail > capacity or scratch_used > scratch_words:
+                    stat.reruns += 1
+                    retry.append(k)
+                    capacity, scratch_words, tiles[k] = self._grow(tail, capacity, scratch_used,
+                                                                    scratch_words, height, tiles[k])
+            pending = retry
+        self.fragments_per_pixel = max(self.fragments_per_pixel, max(s.fragments for s in
+                                       (self.stats.views[i] for i in slots)) * 1.25 / pixels)
+        idx = np.array(slots)
+        out = np.empty((n, height, width), dtype=np.float32)
+        cl.enqueue_copy(self.queue, out, line_buf)
+        line[idx] = out
+        if want_intensity:
+            cl.enqueue_copy(self.queue, out, inten_buf)
+            inten[idx] = out
+        if want_paths:
+            out_paths = np.empty((n, n_materials, height, width), dtype=np.float32)
+            cl.enqueue_copy(self.queue, out_paths, paths_buf)
+            paths[idx] = out_paths
+
+    def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
+        """New capacities after an overflow; bands of rows if the budget is too small."""
+        if scratch_used > scratch_words:
+            scratch_words = int(scratch_used * 1.25) + 1024
+            if scratch_words * 8 > self.node_budget * FRAGMENT_BYTES:
+                raise DeviceError(
+                    f"a single view needs {scratch_words * 8 / 2**20:.0f} MiB of sort scratch for its longest "
+                    f"pixel lists, over the memory budget; lower the scene complexity or raise the budget"
+                )
+        if tail > capacity:
+            wanted = int(tail * 1.1) + 1024
+            if wanted <= self.node_budget:
+                capacity = wanted
+            else:
+                capacity = self.node_budget
+                tiles = row_bands(height, min(height, int(np.ceil(wanted / self.node_budget)) + 1))
+        return capacity, scratch_words, tiles
+
+    def _draw_tile(self, packed, params_buf, k, x0, y0, tw, th, width, pixels, nodes, capacity,
+                   objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf, inten_buf,
+                   paths_buf, scratch, scratch_words, counters_buf, checked):
+        """Rasterize and resolve one tile of view slot ``k``.
+
+        A view drawn in several tiles resets its tail before each tile and is
+        checked after it, splitting the tile further when it still overflows.
+        """
+        cl = self.cl
+        band = [(y0, th)]
+        while band:
+            ty0, rows = band.pop(0)
+            if checked:
+                cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
+            heads = self._buffer("heads", tw * rows * 4)
+            cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
+            kernel = self.kernels["rasterize_" + self.strategy]
+            n_tri = len(packed.triangles)
+            ev = kernel(
+                self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
+                self._buffer("triangles", 0), np.uint32(n_tri), self._buffer("vertices", 0),
+                self._buffer("screen", 0), params_buf, np.uint32(k),
+                np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows),
+                nodes, np.uint32(capacity), heads, counters_buf,
+            )
+            self._timed("rasterize", ev)
+            if checked:
+                used = np.zeros(2, dtype=np.uint32)
+                cl.enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
+                if used[0] > capacity and rows > 1:
+                    half = rows // 2
+                    band[:0] = [(ty0, half), (ty0 + half, rows - half)]
+                    continue
+                if used[0] > capacity:
+                    raise DeviceError(
+                        f"one detector row needs {int(used[0])} fragments, more than the memory budget allows "
+                        f"({capacity}); raise the budget"
+                    )
+            ev = self.kernels["resolve"](
+                self.queue, (_round_up(tw, 16), _round_up(rows, 4)), (16, 4),
+                nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),
+                np.uint32(pixels), np.uint32(k), objects_buf, mu_buf, np.uint32(n_materials),
+                np.float32(self._i0), line_buf, inten_buf, np.int32(want_intensity), paths_buf,
+                np.int32(want_paths), scratch, np.uint32(scratch_words), counters_buf,
+            )
+            self._timed("resolve", ev)
+            if checked:
+                used = np.zeros(2, dtype=np.uint32)
+                cl.enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
+                if used[1] > scratch_words:
+                    raise DeviceError(
+                        f"the sort scratch pool ({scratch_words} words) is too small for a tiled view "
+                        f"needing {int(used[1])}; raise the memory budget"
+                    )
+
+    def _straddling_message(self, scene, packed, params, view) -> str:
+        p = params[:12].reshape(3, 4)
+        w = packed.vertices[:, :3].astype(np.float64) @ p[2, :3] + p[2, 3]
+        behind = w <= 0
+        tri = packed.triangles
+        mixed = behind[tri[:, :3]].any(axis=1) & ~behind[tri[:, :3]].all(axis=1)
+        names = sorted({scene.objects[int(o)].name for o in tri[mixed, 3]})
+        return (
+            f"{scene.source}: view {view}: object(s) {', '.join(map(repr, names))} reach behind the source "
+            f"(they cross the plane through the source parallel to the detector); move them in front of the source"
+        )
+
+    def _collect_profile(self):
+        if not self.profile:
+            return
+        for stage, ev in self._events:
+            ev.wait()
+            self.stats.stage_ms.setdefault(stage, []).append((ev.profile.end - ev.profile.start) * 1e-6)
+        self._events = []
+
+
+def _round_up(n: int, m: int) -> int:
+    return max(m, (int(n) + m - 1) // m * m)

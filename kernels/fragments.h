@@ -1,0 +1,38 @@
+/* Shared definitions of the append buffer, included before every stage.
+ *
+ * A fragment is one crossing of a pixel's ray with a triangle. Fragments of
+ * one pixel form a singly linked list threaded through one big node array:
+ * the per-pixel head holds the newest node, each node the index of the one
+ * before it. NULL_NODE ends a list; it is not a valid index, so node 0 is a
+ * real fragment (the original implementation used 0 as its null and lost the
+ * first fragment of every view).
+ */
+
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+
+/* The inclusion test's results must not depend on how the compiler fuses
+ * multiply-adds: two triangles sharing an edge evaluate the same expression
+ * and must get bit-identical values. */
+#pragma OPENCL FP_CONTRACT OFF
+
+#define NULL_NODE 0xffffffffu
+
+/* Bit 31 of a fragment's tag marks an exit, bits 0..30 hold the object index.
+ * Entries sort before exits of equal depth, so a zero-length grazing hit
+ * opens and closes its object at once. */
+#define EXIT_BIT 0x80000000u
+#define OBJECT_MASK 0x7fffffffu
+
+typedef struct {
+    float depth;  /* mm along the ray, measured from the foot of the local origin */
+    uint tag;     /* object index | EXIT_BIT */
+    uint next;    /* previous node of the same pixel, or NULL_NODE */
+} Fragment;
+
+/* Per-view counters, read back once per batch so the host can tell that
+ * nothing was dropped. */
+#define COUNTER_TAIL 0          /* fragments requested; > capacity means overflow */
+#define COUNTER_SCRATCH 1       /* scratch words requested by long pixel lists */
+#define COUNTER_UNPAIRED 2      /* pixels whose entries and exits did not pair up */
+#define COUNTER_STRADDLING 3    /* triangles crossing the plane through the source */
+#define COUNTERS_PER_VIEW 4

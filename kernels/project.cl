@@ -1,0 +1,38 @@
+/* Stage 1: project every vertex onto the detector.
+ *
+ * Screen coordinates are kept in double: the inclusion test evaluates edge
+ * functions on them, and a pixel centre close to a silhouette edge turns a
+ * tiny coordinate error into a visible chord error. Projecting once per
+ * vertex (not once per triangle corner) gives triangles that share a vertex
+ * bit-identical corners, which the watertight rule below relies on.
+ *
+ * View parameters (one block of VIEW_PARAMS doubles per view):
+ *   [0..11]  P relative to the local origin, row-major 3x4
+ *   [12..20] M^-1, row-major 3x3 (ray directions)
+ *   [21..23] the source relative to the local origin
+ *   [24]     sign(det M): turns screen winding into entry/exit
+ */
+
+#define VIEW_PARAMS 32
+
+__kernel void project_vertices(__global const float4 *vertices, uint vertex_count,
+                               __constant double *params, uint view,
+                               __global double2 *screen)
+{
+    uint k = get_global_id(0);
+    if (k >= vertex_count)
+        return;
+    __constant double *p = params + view * VIEW_PARAMS;
+    double4 x = convert_double4(vertices[k]);
+    x.w = 1.0;
+    double w = p[8] * x.x + p[9] * x.y + p[10] * x.z + p[11];
+    if (!(w > 0.0)) {
+        /* Behind (or on) the plane through the source: no ray reaches it.
+         * NaN marks it so the rasterizer can cull or report the triangle. */
+        screen[k] = (double2)(NAN, NAN);
+        return;
+    }
+    double u = (p[0] * x.x + p[1] * x.y + p[2] * x.z + p[3]) / w;
+    double v = (p[4] * x.x + p[5] * x.y + p[6] * x.z + p[7]) / w;
+    screen[k] = (double2)(u, v);
+}

@@ -1,0 +1,204 @@
+/* Stage 2: draw every triangle into the append buffer.
+ *
+ * One work-item per triangle visits the pixel centres inside the triangle's
+ * bounding box (clipped to the current tile) and appends a fragment for each
+ * centre inside it.
+ *
+ * Watertight inclusion, no epsilon: each edge function is evaluated with its
+ * two end points in a canonical (lexicographic) order, so the two triangles
+ * sharing an edge compute the very same double and see it with opposite
+ * signs. A centre exactly on an edge (value 0) goes to the triangle whose
+ * interior lies towards +x (then +y): the same as nudging every ray by an
+ * infinitesimal step in that direction, which a closed mesh crosses an even
+ * number of times with alternating entry and exit. Hence no centre is
+ * counted twice or missed, and zero-area triangles (which the nudged ray never
+ * crosses) are skipped without breaking the pairing.
+ *
+ * Depth: an exact ray-plane intersection per pixel in float32, relative to
+ * the local origin and measured from the foot of that origin on the ray, so
+ * the numbers stay near the object size (not the 800 mm source distance)
+ * and keep their digits. Linear interpolation of depth in screen space would
+ * be wrong under perspective.
+ */
+
+typedef struct {
+    double2 a, b, c;     /* screen corners */
+    double orient;       /* +1 or -1: winding on screen */
+    int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
+    float3 A, B, C;      /* corners relative to the local origin (mm) */
+    float3 n;            /* (B-A) x (C-A) */
+    uint tag;            /* object | EXIT_BIT */
+} Triangle;
+
+/* Edge function of a->b at p, evaluated with the end points in canonical order
+ * and returned for the a->b direction. */
+inline double edge_value(double2 a, double2 b, double px, double py)
+{
+    bool swap = (a.x > b.x) || (a.x == b.x && a.y > b.y);
+    double2 p0 = swap ? b : a;
+    double2 p1 = swap ? a : b;
+    double e = (p1.x - p0.x) * (py - p0.y) - (p1.y - p0.y) * (px - p0.x);
+    return swap ? -e : e;
+}
+
+inline bool inside_edge(double2 a, double2 b, double orient, double px, double py)
+{
+    double side = edge_value(a, b, px, py) * orient;
+    if (side != 0.0)
+        return side > 0.0;
+    /* Tie: interior normal of this edge, pointing into the triangle. */
+    double nx = -(b.y - a.y) * orient;
+    double ny = (b.x - a.x) * orient;
+    return nx > 0.0 || (nx == 0.0 && ny > 0.0);
+}
+
+inline bool covers(const Triangle *t, int i, int j)
+{
+    double px = (double)i, py = (double)j;
+    return inside_edge(t->a, t->b, t->orient, px, py) &&
+           inside_edge(t->b, t->c, t->orient, px, py) &&
+           inside_edge(t->c, t->a, t->orient, px, py);
+}
+
+/* Returns false if the triangle draws nothing in this tile. */
+inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
+                           __global const float4 *vertices, __global const double2 *screen,
+                           __constant double *view_params, int x0, int y0, int tw, int th,
+                           __global uint *counters)
+{
+    uint4 tri = triangles[index];
+    t->a = screen[tri.x];
+    t->b = screen[tri.y];
+    t->c = screen[tri.z];
+    int behind = isnan(t->a.x) + isnan(t->b.x) + isnan(t->c.x);
+    if (behind) {
+        /* Entirely behind the source: no ray reaches it. Partly behind: its
+         * projection is unbounded; the host reports the object. */
+        if (behind < 3 && x0 == 0 && y0 == 0)
+            atomic_inc(&counters[COUNTER_STRADDLING]);
+        return false;
+    }
+    double lo_x = fmin(t->a.x, fmin(t->b.x, t->c.x)), hi_x = fmax(t->a.x, fmax(t->b.x, t->c.x));
+    double lo_y = fmin(t->a.y, fmin(t->b.y, t->c.y)), hi_y = fmax(t->a.y, fmax(t->b.y, t->c.y));
+    /* Clip in double before converting: far-away corners would overflow int. */
+    t->i0 = (int)ceil(fmax(lo_x, (double)x0));
+    t->i1 = (int)floor(fmin(hi_x, (double)(x0 + tw - 1)));
+    t->j0 = (int)ceil(fmax(lo_y, (double)y0));
+    t->j1 = (int)floor(fmin(hi_y, (double)(y0 + th - 1)));
+    if (t->i0 > t->i1 || t->j0 > t->j1)
+        return false;
+    /* Winding from the same canonical edge function the inclusion test uses. */
+    double area = edge_value(t->a, t->b, t->c.x, t->c.y);
+    if (area == 0.0)
+        return false;
+    t->orient = area > 0.0 ? 1.0 : -1.0;
+    t->A = vertices[tri.x].xyz;
+    t->B = vertices[tri.y].xyz;
+    t->C = vertices[tri.z].xyz;
+    t->n = cross(t->B - t->A, t->C - t->A);
+    /* Seen from the source, an outward face whose winding agrees with
+     * sign(det M) is left by the ray (derivation in docs/projector.md). */
+    double handed = view_params[24];
+    t->tag = tri.w | ((t->orient * handed > 0.0) ? EXIT_BIT : 0u);
+    return true;
+}
+
+/* Distance of the crossing of pixel (i, j)'s ray with the triangle's plane. */
+inline float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
+{
+    double dx = p[12] * i + p[13] * j + p[14];
+    double dy = p[15] * i + p[16] * j + p[17];
+    double dz = p[18] * i + p[19] * j + p[20];
+    double inv = rsqrt(dx * dx + dy * dy + dz * dz);
+    double3 d = (double3)(dx * inv, dy * inv, dz * inv);
+    double3 c = (double3)(p[21], p[22], p[23]);
+    double3 foot = c - dot(c, d) * d;  /* closest point of the ray to the local origin */
+    float3 df = convert_float3(d);
+    float3 f = convert_float3(foot);
+    float3 ra = t->A - f, rb = t->B - f, rc = t->C - f;
+    float s = dot(t->n, ra) / dot(t->n, df);
+    /* The true crossing lies inside the triangle: its depth is bounded by the
+     * corners' depths. Clamping keeps grazing triangles (n.d near 0) sane. */
+    float da = dot(ra, df), db = dot(rb, df), dc = dot(rc, df);
+    float lo = fmin(da, fmin(db, dc)), hi = fmax(da, fmax(db, dc));
+    return isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi);
+}
+
+inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,
+                           uint capacity, uint pixel, float depth, uint tag)
+{
+    if (index >= capacity)
+        return; /* counted in the tail; the host re-runs the view with more room */
+    uint previous = atomic_xchg(&heads[pixel], index);
+    Fragment f = {depth, tag, previous};
+    nodes[index] = f;
+}
+
+/* Global strategy: one atomic increment of the tail per fragment. */
+__kernel void rasterize_global(__global const uint4 *triangles, uint triangle_count,
+                               __global const float4 *vertices, __global const double2 *screen,
+                               __constant double *params, uint view,
+                               int x0, int y0, int tw, int th,
+                               __global Fragment *nodes, uint capacity,
+                               __global uint *heads, __global uint *counters_all)
+{
+    uint index = get_global_id(0);
+    if (index >= triangle_count)
+        return;
+    __constant double *p = params + view * VIEW_PARAMS;
+    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
+    Triangle t;
+    if (!setup_triangle(&t, index, triangles, vertices, screen, p, x0, y0, tw, th, counters))
+        return;
+    for (int j = t.j0; j <= t.j1; ++j)
+        for (int i = t.i0; i <= t.i1; ++i)
+            if (covers(&t, i, j)) {
+                uint slot = atomic_inc(&counters[COUNTER_TAIL]);
+                store_fragment(nodes, heads, slot, capacity, (uint)((j - y0) * tw + (i - x0)),
+                               fragment_depth(&t, p, i, j), t.tag);
+            }
+}
+
+/* Local strategy: the work-group counts its fragments first, reserves one
+ * chunk of the append buffer with a single global atomic, then writes. This
+ * trades a second inclusion pass for far fewer global atomics on the tail;
+ * nothing is staged in local memory, so no triangle is too large for it. */
+__kernel void rasterize_local(__global const uint4 *triangles, uint triangle_count,
+                              __global const float4 *vertices, __global const double2 *screen,
+                              __constant double *params, uint view,
+                              int x0, int y0, int tw, int th,
+                              __global Fragment *nodes, uint capacity,
+                              __global uint *heads, __global uint *counters_all)
+{
+    __local uint group_count;
+    __local uint group_base;
+    uint index = get_global_id(0);
+    __constant double *p = params + view * VIEW_PARAMS;
+    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
+    if (get_local_id(0) == 0)
+        group_count = 0;
+    barrier(CLK_LOCAL_MEM_FENCE);
+
+    Triangle t;
+    bool draws = index < triangle_count &&
+                 setup_triangle(&t, index, triangles, vertices, screen, p, x0, y0, tw, th, counters);
+    uint mine = 0;
+    if (draws)
+        for (int j = t.j0; j <= t.j1; ++j)
+            for (int i = t.i0; i <= t.i1; ++i)
+                mine += covers(&t, i, j);
+    uint offset = mine ? atomic_add(&group_count, mine) : 0;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (get_local_id(0) == 0)
+        group_base = group_count ? atomic_add(&counters[COUNTER_TAIL], group_count) : 0;
+    barrier(CLK_LOCAL_MEM_FENCE);
+
+    if (!mine)
+        return;
+    uint slot = group_base + offset;
+    for (int j = t.j0; j <= t.j1; ++j)
+        for (int i = t.i0; i <= t.i1; ++i)
+            if (covers(&t, i, j))
+                store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
+                               fragment_depth(&t, p, i, j), t.tag);
+}

@@ -1,0 +1,71 @@
+/* Sorting and walking one pixel's fragment list; included twice by
+ * resolve.cl, once for lists held in private memory (the common, short case)
+ * and once for long lists moved to global scratch memory. SPACE and
+ * WITH_SPACE(name) are defined by the includer. */
+
+/* Shell sort: in place, no extra memory, fast for the short, nearly random
+ * lists of a pixel, and still fine for thousands of entries. */
+inline void WITH_SPACE(sort_keys)(SPACE ulong *keys, uint n)
+{
+    const uint gaps[] = {1750, 701, 301, 132, 57, 23, 10, 4, 1};
+    for (uint g = 0; g < sizeof(gaps) / sizeof(gaps[0]); ++g) {
+        uint gap = gaps[g];
+        for (uint i = gap; i < n; ++i) {
+            ulong key = keys[i];
+            uint j = i;
+            while (j >= gap && keys[j - gap] > key) {
+                keys[j] = keys[j - gap];
+                j -= gap;
+            }
+            keys[j] = key;
+        }
+    }
+}
+
+/* Walk the sorted crossings with an inside count per object and give every
+ * segment to the highest-ranked object containing it. `active` has room for
+ * n entries (object, count): a list of n crossings touches at most n objects.
+ * Returns the sum of mu * length; adds per-material lengths to `paths`. */
+inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, uint n,
+                                       __global const uint2 *objects, __constant float *mu,
+                                       __global float *paths, uint material_stride,
+                                       uint pixel, int want_paths, bool *unpaired)
+{
+    uint n_active = 0;
+    float integral = 0.0f;
+    float previous = 0.0f;
+    for (uint k = 0; k < n; ++k) {
+        float depth = key_depth(keys[k]);
+        uint tag = (uint)keys[k];
+        if (k > 0 && depth > previous) {
+            uint owner = NO_OWNER, owner_rank = 0;
+            for (uint a = 0; a < n_active; ++a) {
+                uint rank = objects[active[a].x].y;
+                if ((int)active[a].y > 0 && (owner == NO_OWNER || rank > owner_rank)) {
+                    owner = active[a].x;
+                    owner_rank = rank;
+                }
+            }
+            if (owner != NO_OWNER) {
+                float length = depth - previous;
+                uint material = objects[owner].x;
+                integral += mu[material] * length;
+                if (want_paths)
+                    paths[material * material_stride + pixel] += length;
+            }
+        }
+        uint object = tag & OBJECT_MASK;
+        int step = (tag & EXIT_BIT) ? -1 : 1;
+        uint a = 0;
+        while (a < n_active && active[a].x != object)
+            ++a;
+        if (a == n_active)
+            active[n_active++] = (uint2)(object, 0u);
+        active[a].y = (uint)((int)active[a].y + step);
+        previous = depth;
+    }
+    for (uint a = 0; a < n_active; ++a)
+        if (active[a].y != 0u)
+            *unpaired = true;
+    return integral;
+}
