@@ -141,8 +141,9 @@ class Projector:
         strategy: str = "local",
         batch_views: int = 8,
         private_capacity: int = 64,
-        memory_budget_mb: int | None = None,
+        max_fragments: int | None = None,
         initial_fragments_per_pixel: float = 8.0,
+        min_fragments: int = 2**16,
         profile: bool = False,
     ):
         import pyopencl as cl
@@ -163,10 +164,12 @@ class Projector:
             name: getattr(self.program, name)
             for name in ("project_vertices", "rasterize_global", "rasterize_local", "resolve")
         }
-        max_alloc = self.device.max_mem_alloc_size
-        budget = memory_budget_mb * 2**20 if memory_budget_mb else min(max_alloc, self.device.global_mem_size // 4)
-        self.node_budget = int(min(budget, max_alloc) // FRAGMENT_BYTES)
+        # The append buffer may take a quarter of the device memory (and no
+        # more than one allocation allows); views needing more are tiled.
+        device_limit = min(self.device.max_mem_alloc_size, self.device.global_mem_size // 4) // FRAGMENT_BYTES
+        self.node_budget = int(min(max_fragments, device_limit) if max_fragments else device_limit)
         self.fragments_per_pixel = float(initial_fragments_per_pixel)
+        self.min_fragments = int(min_fragments)
         self.group_size = 64
         self._buffers: dict[str, tuple[int, object]] = {}
         self.stats = RenderStats()
@@ -270,8 +273,8 @@ class Projector:
         line_buf = self._buffer("line", n * pixels * 4)
         inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
         paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
-        capacity = int(min(self.node_budget, max(2**16, self.fragments_per_pixel * pixels)))
-        scratch_words = int(max(2**16, pixels // 4))
+        capacity = int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * pixels)))
+        scratch_words = int(max(self.min_fragments, pixels // 4))
         tiles = {k: [(0, height)] for k in range(n)}
         pending = list(range(n))
         while pending:
@@ -290,6 +293,7 @@ class Projector:
                                     objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf,
                                     inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1)
             cl.enqueue_copy(self.queue, counters, counters_buf)
+            drawn_with = (capacity, scratch_words)
             retry = []
             for k in pending:
                 stat = self.stats.views[slots[k]]
@@ -301,11 +305,11 @@ class Projector:
                 stat.tiles = len(tiles[k])
                 if len(tiles[k]) > 1:
                     continue  # tiled views are checked tile by tile in _draw_tile
-                if tail > capacity or scratch_used > scratch_words:
+                if tail > drawn_with[0] or scratch_used > drawn_with[1]:
                     stat.reruns += 1
                     retry.append(k)
-                    capacity, scratch_words, tiles[k] = self._grow(tail, capacity, scratch_used,
-                                                                    scratch_words, height, tiles[k])
+                    capacity, scratch_words, tiles[k] = self._grow(tail, max(capacity, drawn_with[0]), scratch_used,
+                                                                    max(scratch_words, drawn_with[1]), height, tiles[k])
             pending = retry
         self.fragments_per_pixel = max(self.fragments_per_pixel, max(s.fragments for s in
                                        (self.stats.views[i] for i in slots)) * 1.25 / pixels)
