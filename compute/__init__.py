@@ -10,8 +10,8 @@ from .scene import Material, MeshObject, Scene, load_scene
 
 
 def render(scene, device=None, outputs=("line_integral",), **options):
-    """Project every view of ``scene``; see ``compute.render.render``."""
-    from .render import render as _render
+    """Project every view of ``scene``; see ``compute.rendering.render``."""
+    from .rendering import render as _render
 
     return _render(scene, device=device, outputs=outputs, **options)
 

@@ -145,6 +145,7 @@ class Projector:
         initial_fragments_per_pixel: float = 8.0,
         min_fragments: int = 2**16,
         profile: bool = False,
+        depth_precision: str = "double",
     ):
         import pyopencl as cl
 
@@ -159,7 +160,12 @@ class Projector:
         self.strategy = strategy
         self.batch_views = max(1, int(batch_views))
         self.private_capacity = int(private_capacity)
-        self.program = build_program(self.context, KERNEL_FILES, (f"-DPRIVATE_CAPACITY={self.private_capacity}",))
+        if depth_precision not in ("float", "double"):
+            raise ValueError(f"depth_precision must be 'float' or 'double', not {depth_precision!r}")
+        options = [f"-DPRIVATE_CAPACITY={self.private_capacity}"]
+        if depth_precision == "double":
+            options.append("-DDEPTH_DOUBLE")
+        self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)
             for name in ("project_vertices", "rasterize_global", "rasterize_local", "resolve")
@@ -185,6 +191,11 @@ class Projector:
         if have is None or have[0] < nbytes:
             self._buffers[name] = (nbytes, self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, nbytes))
         return self._buffers[name][1]
+
+    @property
+    def device_bytes(self) -> int:
+        """Bytes of device memory the projector holds now (its peak so far)."""
+        return sum(size for size, _ in self._buffers.values())
 
     def _upload(self, name: str, array: np.ndarray):
         array = np.ascontiguousarray(array)

@@ -26,7 +26,6 @@ typedef struct {
     double orient;       /* +1 or -1: winding on screen */
     int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
     float3 A, B, C;      /* corners relative to the local origin (mm) */
-    float3 n;            /* (B-A) x (C-A) */
     uint tag;            /* object | EXIT_BIT */
 } Triangle;
 
@@ -95,7 +94,6 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     t->A = vertices[tri.x].xyz;
     t->B = vertices[tri.y].xyz;
     t->C = vertices[tri.z].xyz;
-    t->n = cross(t->B - t->A, t->C - t->A);
     /* Seen from the source, an outward face whose winding agrees with
      * sign(det M) is left by the ray (derivation in docs/projector.md). */
     double handed = view_params[24];
@@ -103,7 +101,20 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     return true;
 }
 
-/* Distance of the crossing of pixel (i, j)'s ray with the triangle's plane. */
+/* Distance of the crossing of pixel (i, j)'s ray with the triangle's plane.
+ * depth_t is float by default; -DDEPTH_DOUBLE computes it in double, which
+ * matters for grazing triangles, where n.d is small and the quotient
+ * magnifies rounding in n and in the ray. */
+#ifdef DEPTH_DOUBLE
+typedef double depth_t;
+typedef double3 depth3_t;
+#define convert_depth3 convert_double3
+#else
+typedef float depth_t;
+typedef float3 depth3_t;
+#define convert_depth3 convert_float3
+#endif
+
 inline float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
 {
     double dx = p[12] * i + p[13] * j + p[14];
@@ -113,15 +124,16 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
     double3 d = (double3)(dx * inv, dy * inv, dz * inv);
     double3 c = (double3)(p[21], p[22], p[23]);
     double3 foot = c - dot(c, d) * d;  /* closest point of the ray to the local origin */
-    float3 df = convert_float3(d);
-    float3 f = convert_float3(foot);
-    float3 ra = t->A - f, rb = t->B - f, rc = t->C - f;
-    float s = dot(t->n, ra) / dot(t->n, df);
+    depth3_t df = convert_depth3(d);
+    depth3_t f = convert_depth3(foot);
+    depth3_t ra = convert_depth3(t->A) - f, rb = convert_depth3(t->B) - f, rc = convert_depth3(t->C) - f;
+    depth3_t n = cross(rb - ra, rc - ra);
+    depth_t s = dot(n, ra) / dot(n, df);
     /* The true crossing lies inside the triangle: its depth is bounded by the
      * corners' depths. Clamping keeps grazing triangles (n.d near 0) sane. */
-    float da = dot(ra, df), db = dot(rb, df), dc = dot(rc, df);
-    float lo = fmin(da, fmin(db, dc)), hi = fmax(da, fmax(db, dc));
-    return isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi);
+    depth_t da = dot(ra, df), db = dot(rb, df), dc = dot(rc, df);
+    depth_t lo = fmin(da, fmin(db, dc)), hi = fmax(da, fmax(db, dc));
+    return (float)(isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi));
 }
 
 inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,

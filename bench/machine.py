@@ -1,0 +1,45 @@
+"""Machine and device facts recorded beside every benchmark result."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info(device=None) -> dict:
+    import numpy
+    import pyopencl
+
+    info = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "host_cpu": cpu_model(),
+        "host_cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "pyopencl": pyopencl.VERSION_TEXT,
+    }
+    if device is not None:
+        info.update(
+            device=device.name.strip(),
+            device_platform=device.platform.name.strip(),
+            device_driver=device.driver_version,
+            device_compute_units=device.max_compute_units,
+            device_memory_mb=device.global_mem_size // 2**20,
+        )
+    return info
+
+
+def slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]

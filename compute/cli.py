@@ -1,0 +1,284 @@
+"""The command line: ``python -m xray_projector {devices,render} ...``.
+
+Every error a user can cause (``XrayError``) is printed as one line,
+``xray_projector: error: <message>``, without a traceback. Exit codes:
+0 success, 1 the work could not be done (no OpenCL device, output not
+writable, rendering failed), 2 bad input (arguments or scene file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from .errors import DeviceError, SceneError, XrayError
+
+PROG = "xray_projector"
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+OUTPUT_KINDS = ("line_integral", "intensity", "path_length")
+INSTALL_HINT = (
+    "no OpenCL platform found. Install either a GPU driver that provides an OpenCL ICD "
+    "(NVIDIA, AMD ROCm or Intel compute runtime; it registers itself in /etc/OpenCL/vendors), "
+    "or a CPU implementation: pip install pocl-binary-distribution"
+)
+
+
+class UsageError(XrayError):
+    """A command-line argument is malformed (exit code 2)."""
+
+
+def _software_version() -> str:
+    try:
+        from .. import __version__
+    except ImportError:
+        return "unknown"
+    return __version__
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Simulate x-ray projections of a scene file with OpenCL.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {_software_version()}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print more detail on stderr")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.required = True
+
+    devices = commands.add_parser("devices", help="list OpenCL platforms and devices")
+    devices.set_defaults(handler=_cmd_devices)
+
+    render = commands.add_parser(
+        "render",
+        help="render the views of a scene file into EXR files",
+        description="Render SCENE.json into DIR: view_NNNN.exr per view, preview_NNNN.png, geometry.json.",
+    )
+    render.add_argument("scene", metavar="SCENE.json", help="scene file (docs/scene-format.md)")
+    render.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    render.add_argument(
+        "--device",
+        metavar="SPEC",
+        default=None,
+        help="OpenCL device: 'platform:device' indices (see the devices command) or part of its name; "
+        "default: $XRAY_PROJECTOR_DEVICE or the first GPU",
+    )
+    render.add_argument(
+        "--views", metavar="A:B", default=None, help="render views A to B-1 (Python slice, e.g. 0:4, 5, 3:, :2, 0:8:2)"
+    )
+    render.add_argument("--strategy", choices=("local", "global"), default="local", help="work distribution on the device")
+    render.add_argument(
+        "--outputs",
+        metavar="LIST",
+        default="line_integral",
+        help=f"comma-separated outputs among {', '.join(OUTPUT_KINDS)} (default: line_integral)",
+    )
+    render.add_argument("--overwrite", action="store_true", help="replace existing files in DIR")
+    render.add_argument("--no-preview", action="store_true", help="do not write PNG previews")
+    render.set_defaults(handler=_cmd_render)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed usage and its message ("xray_projector: error: ...")
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format=f"{PROG}: %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return args.handler(args)
+    except (SceneError, UsageError) as exc:
+        return _fail(exc, EXIT_BAD_INPUT)
+    except XrayError as exc:
+        return _fail(exc, EXIT_FAILURE)
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _fail(exc: Exception, code: int) -> int:
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
+    return code
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def _device_fields(entry) -> tuple[str, ...]:
+    """(spec, platform, device, type, fp64, memory) of one ``list_devices`` entry."""
+    if isinstance(entry, dict):
+        get = entry.get
+    elif isinstance(entry, (tuple, list)) and not hasattr(entry, "_fields"):
+        platform, device, kind, spec = (list(entry) + [""] * 4)[:4]
+        return str(spec), str(platform), str(device), str(kind), "", ""
+    else:
+        def get(key, default=None):
+            return getattr(entry, key, default)
+    fp64 = get("fp64")
+    memory = get("memory_mb")
+    return (
+        str(get("spec", "")),
+        str(get("platform", "")),
+        str(get("name", "")),
+        str(get("kind", "")),
+        "" if fp64 is None else ("yes" if fp64 else "no"),
+        "" if memory is None else f"{memory} MiB",
+    )
+
+
+def _cmd_devices(args) -> int:
+    from .device import list_devices
+
+    try:
+        entries = list(list_devices())
+    except DeviceError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        if "pocl" not in str(exc):
+            print(f"{PROG}: {INSTALL_HINT}", file=sys.stderr)
+        return EXIT_FAILURE
+    if not entries:
+        print(f"{PROG}: error: {INSTALL_HINT}", file=sys.stderr)
+        return EXIT_FAILURE
+    rows = [_device_fields(e) for e in entries]
+    header = ("SPEC", "PLATFORM", "DEVICE", "TYPE", "FP64", "MEMORY")
+    widths = [max(len(r[k]) for r in rows + [header]) for k in range(len(header))]
+    for row in [header] + rows:
+        print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())
+    print("\nChoose one with --device SPEC (or part of its name) or the environment variable XRAY_PROJECTOR_DEVICE.", file=sys.stderr)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- render
+
+
+def parse_views(text: str | None, count: int) -> list[int]:
+    """Scene view indices selected by ``--views`` (a Python slice or one index)."""
+    if text is None:
+        return list(range(count))
+    parts = text.split(":")
+    try:
+        numbers = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise UsageError(f"--views {text!r}: expected A:B, A:B:STEP or one index, with integers") from None
+    if len(numbers) == 1:
+        index = numbers[0]
+        if index is None:
+            raise UsageError("--views is empty")
+        if not -count <= index < count:
+            raise UsageError(f"--views {text}: the scene has views 0 to {count - 1}")
+        return [index % count]
+    if len(numbers) > 3:
+        raise UsageError(f"--views {text!r}: expected A:B or A:B:STEP")
+    if len(numbers) == 3 and numbers[2] == 0:
+        raise UsageError(f"--views {text!r}: the step must not be 0")
+    for n in numbers[:2]:
+        if n is not None and not -count <= n <= count:
+            raise UsageError(f"--views {text}: the scene has views 0 to {count - 1}")
+    views = list(range(count))[slice(*numbers)]
+    if not views:
+        raise UsageError(f"--views {text} selects no view (the scene has views 0 to {count - 1})")
+    return views
+
+
+def parse_outputs(text: str) -> tuple[str, ...]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise UsageError("--outputs is empty")
+    unknown = [n for n in names if n not in OUTPUT_KINDS]
+    if unknown:
+        raise UsageError(f"--outputs: unknown output {unknown[0]!r} (known: {', '.join(OUTPUT_KINDS)})")
+    return tuple(dict.fromkeys(names))
+
+
+class Progress:
+    """Progress lines on stderr, at most a few per second (carriage returns on a terminal)."""
+
+    def __init__(self, what: str, stream=None, interval: float = 0.5):
+        self.what = what
+        self.stream = stream or sys.stderr
+        self.interval = interval
+        self.last = 0.0
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.open_line = False
+
+    def __call__(self, *args, **kwargs) -> None:
+        """Accepts ``(done, total[, message])`` or ``(fraction[, message])``."""
+        numbers = [a for a in args if isinstance(a, (int, float)) and not isinstance(a, bool)]
+        message = next((a for a in args if isinstance(a, str)), kwargs.get("message", ""))
+        if len(numbers) >= 2 and numbers[1]:
+            done, total = numbers[0], numbers[1]
+            text = f"{self.what} {done}/{total}"
+            finished = done >= total
+        elif numbers:
+            text = f"{self.what} {100.0 * numbers[0]:.0f}%"
+            finished = numbers[0] >= 1.0
+        else:
+            text, finished = self.what, False
+        if message:
+            text += f" ({message})"
+        now = time.monotonic()
+        if not finished and now - self.last < self.interval:
+            return
+        self.last = now
+        if self.tty:
+            self.stream.write(f"\r{PROG}: {text}\033[K")
+            self.open_line = not finished
+            if finished:
+                self.stream.write("\n")
+        else:
+            self.stream.write(f"{PROG}: {text}\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.open_line:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.open_line = False
+
+
+def _cmd_render(args) -> int:
+    from .output import check_output_targets, output_names, write_results
+    from .scene import load_scene
+
+    outputs = parse_outputs(args.outputs)
+    scene = load_scene(args.scene)
+    views = parse_views(args.views, scene.geometry.views)
+    previews = not args.no_preview
+    # Check the output folder before the (long) render, without creating it yet.
+    check_output_targets(args.out, output_names(views, previews), overwrite=args.overwrite)
+
+    from .device import choose_device
+    from .rendering import render
+
+    device = choose_device(args.device)
+    log = logging.getLogger(PROG)
+    log.info("device: %s", device)
+    print(
+        f"{PROG}: rendering {len(views)} view(s) of {args.scene} "
+        f"({scene.geometry.width}x{scene.geometry.height} pixels, {len(scene.objects)} object(s))",
+        file=sys.stderr,
+    )
+    started = time.monotonic()
+    progress = Progress("rendering view")
+    try:
+        results = render(scene, device=device, outputs=outputs, views=views, strategy=args.strategy, progress=progress)
+    finally:
+        progress.close()
+    print(f"{PROG}: rendered in {time.monotonic() - started:.1f} s", file=sys.stderr)
+    writing = Progress("writing file")
+    try:
+        paths = write_results(args.out, scene, results, views, overwrite=args.overwrite, previews=previews, progress=writing)
+    finally:
+        writing.close()
+    print(f"{PROG}: wrote {len(paths)} file(s) to {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,575 @@
+"""Writing results: one OpenEXR file per view, PNG previews, a geometry sidecar.
+
+Layout written by ``write_results`` into the output folder::
+
+    view_0000.exr      every rendered array of view 0 as a float32 channel
+    preview_0000.png   an 8-bit grayscale preview of view 0's line integral
+    geometry.json      every view's matrix, detector and source, for reconstruction
+
+File numbers are the scene's view indices, so rendering views 4:8 writes
+``view_0004.exr`` ... ``view_0007.exr``.
+
+Every file is written atomically: it is first written to a temporary file in
+the same folder and then renamed, so a reader never sees half a file and an
+interrupted run leaves no partial output. ``write_results`` checks every
+target before it writes anything and stages every file before it renames
+the first one into place.
+
+EXR header attributes (besides OpenEXR's own) written for each view:
+
+``projection_matrix``
+    The 3x4 matrix, row-major, as a string of 12 numbers that round-trip
+    exactly as float64. (OpenEXR 3.5's Python binding stores a list of floats
+    as a float32 ``floatvector`` and a Python float as a float32 ``float``,
+    which would round matrix entries of ~1e6 to a few digits, so the string is
+    the exact form; ``read_exr`` turns it back into a (3, 4) array.)
+``view`` (int), ``angle`` (float, degrees, circular trajectories only), ``time`` (float),
+``pixel_size`` (v2f, mm), ``i0`` (float), ``units``, ``conventions``, ``software``, ``scene``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OutputError
+from .geometry import source_position
+
+UNITS = "line_integral: dimensionless (sum mu*L); intensity: same units as i0; path_length: mm"
+CONVENTIONS = (
+    "P maps world (x, y, z, 1) in mm to (u*w, v*w, w), w > 0 in front of the source; "
+    "pixel column i, row j has its centre at u = i, v = j; row 0 is the first scanline"
+)
+GEOMETRY_FORMAT = "xray-projector-geometry"
+GEOMETRY_VERSION = 1
+PREVIEW_ORDER = ("line_integral", "intensity")  # which array a preview shows, first found wins
+
+
+def _software() -> str:
+    try:
+        from .. import __version__
+    except ImportError:  # compute/ used on its own
+        __version__ = "unknown"
+    return f"xray_projector {__version__}"
+
+
+# --------------------------------------------------------------------------- atomic files
+
+
+def _temp_path(path: Path) -> Path:
+    """A fresh temporary file beside ``path``, created empty with the usual permissions."""
+    for _ in range(100):
+        candidate = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            # 0o666 filtered by the umask: the final file gets normal permissions.
+            fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputError(f"cannot write in folder {path.parent}: {exc.strerror or exc}") from None
+        os.close(fd)
+        return candidate
+    raise OutputError(f"cannot create a temporary file in {path.parent}")
+
+
+def _remove_quietly(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+def _stage(path: Path, writer) -> Path:
+    """Run ``writer(temp_path)`` on a temporary file beside ``path``; return the temporary path."""
+    temp = _temp_path(path)
+    try:
+        writer(temp)
+    except OutputError:
+        _remove_quietly(temp)
+        raise
+    except OSError as exc:
+        _remove_quietly(temp)
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:  # how the OpenEXR binding reports I/O and attribute problems
+        _remove_quietly(temp)
+        raise OutputError(f"cannot write {path}: {exc}") from None
+    except BaseException:
+        _remove_quietly(temp)
+        raise
+    return temp
+
+
+def _commit(temp: Path, path: Path, overwrite: bool) -> None:
+    """Move a staged file into place; without ``overwrite`` an existing file is an error."""
+    try:
+        if overwrite:
+            if path.is_dir():
+                raise OutputError(f"cannot write {path}: a folder of that name exists")
+            os.replace(temp, path)
+            return
+        try:
+            # A hard link fails if the target exists: no window in which it could be clobbered.
+            os.link(temp, path)
+        except FileExistsError:
+            raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)") from None
+        except OSError:
+            # Filesystems without hard links: check, then rename.
+            if path.exists():
+                raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)") from None
+            os.replace(temp, path)
+            return
+        os.unlink(temp)
+    except OutputError:
+        _remove_quietly(temp)
+        raise
+    except OSError as exc:
+        _remove_quietly(temp)
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _atomic_write(path, writer, overwrite: bool) -> Path:
+    path = Path(path)
+    if not overwrite and path.exists():
+        raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)")
+    _commit(_stage(path, writer), path, overwrite)
+    return path
+
+
+def _bytes_writer(data: bytes):
+    def write(temp: Path) -> None:
+        with open(temp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    return write
+
+
+# --------------------------------------------------------------------------- EXR
+
+
+def _exr_value(key: str, value):
+    """A header value in a form OpenEXR 3.5's Python binding stores (and reads back)."""
+    if isinstance(value, (bool, np.bool_)):
+        return int(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    if isinstance(value, str):
+        return value
+    array = np.asarray(value)
+    if array.shape == (3, 4):
+        return matrix_to_string(array)
+    if array.shape == (4, 4):
+        return np.ascontiguousarray(array, dtype=np.float64)  # stored as M44d
+    if array.ndim == 1 and array.dtype.kind in "iuf" and len(array) in (2, 3):
+        if array.dtype.kind in "iu":
+            return np.ascontiguousarray(array, dtype=np.int32)  # v2i / v3i
+        return np.ascontiguousarray(array, dtype=np.float64)  # v2d / v3d
+    if array.ndim == 1 and array.dtype.kind in "iuf":
+        return [float(x) for x in array]  # floatvector (float32)
+    if array.ndim == 1 and all(isinstance(x, str) for x in value):
+        return list(value)
+    raise OutputError(f"EXR header attribute {key!r}: cannot store a value of type {type(value).__name__}")
+
+
+def matrix_to_string(matrix) -> str:
+    """A 3x4 matrix as 12 row-major numbers that parse back to the same float64 values."""
+    values = np.asarray(matrix, dtype=np.float64).reshape(12)
+    return " ".join(repr(float(x)) for x in values)
+
+
+def matrix_from_string(text: str) -> np.ndarray:
+    return np.array([float(x) for x in text.split()], dtype=np.float64).reshape(3, 4)
+
+
+def _exr_writer(channels: dict, header: dict):
+    if not channels:
+        raise OutputError("an EXR file needs at least one channel")
+    arrays = {}
+    shape = None
+    for name, array in channels.items():
+        array = np.ascontiguousarray(array, dtype=np.float32)  # non-contiguous arrays crash OpenEXR
+        if array.ndim != 2:
+            raise OutputError(f"EXR channel {name!r} must be 2-D (H, W), found shape {array.shape}")
+        if shape is not None and array.shape != shape:
+            raise OutputError(f"EXR channel {name!r} has shape {array.shape}, others {shape}")
+        shape = array.shape
+        arrays[str(name)] = array
+    attributes = {key: _exr_value(key, value) for key, value in header.items() if value is not None}
+
+    def write(temp: Path) -> None:
+        import OpenEXR
+
+        attributes["compression"] = OpenEXR.ZIP_COMPRESSION
+        attributes["type"] = OpenEXR.scanlineimage
+        OpenEXR.File(attributes, arrays).write(str(temp))
+
+    return write
+
+
+def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Path:
+    """Write one single-part, float32, ZIP-compressed EXR file atomically.
+
+    ``channels`` maps channel names to (H, W) arrays; ``header`` maps attribute
+    names to int, float, str, 3x4 matrices (stored as exact strings), 4x4
+    matrices, 2-/3-vectors or lists of numbers; ``None`` values are left out.
+    """
+    return _atomic_write(path, _exr_writer(channels, header), overwrite)
+
+
+def read_exr(path) -> tuple[dict, dict]:
+    """Read an EXR file: ({channel: (H, W) float32 array}, header dict).
+
+    ``projection_matrix`` is returned as a (3, 4) float64 array.
+    """
+    import OpenEXR
+
+    try:
+        exr = OpenEXR.File(str(path), separate_channels=True)
+    except Exception as exc:
+        raise OutputError(f"cannot read EXR file {path}: {exc}") from None
+    header = dict(exr.header())
+    channels = {name: np.array(channel.pixels) for name, channel in exr.channels().items()}
+    if isinstance(header.get("projection_matrix"), str):
+        header["projection_matrix"] = matrix_from_string(header["projection_matrix"])
+    return channels, header
+
+
+# --------------------------------------------------------------------------- PNG
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def robust_window(image, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
+    """Display window from percentiles of the finite values; never empty."""
+    values = np.asarray(image, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(x) for x in np.percentile(values, [low_percentile, high_percentile]))
+    if not hi > lo:
+        lo, hi = float(values.min()), float(values.max())
+    if not hi > lo:
+        hi = lo + 1.0
+    return lo, hi
+
+
+def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
+    """Encode ``image`` (H, W) as a grayscale PNG, windowed linearly to [lo, hi].
+
+    Values at or below ``lo`` are black, at or above ``hi`` white, NaN black.
+    Row 0 of ``image`` is the top row of the picture.
+    """
+    if bits not in (8, 16):
+        raise ValueError("bits must be 8 or 16")
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 2 or image.size == 0:
+        raise OutputError(f"a PNG preview needs a non-empty 2-D image, found shape {image.shape}")
+    auto_lo, auto_hi = robust_window(image) if lo is None or hi is None else (lo, hi)
+    lo = auto_lo if lo is None else float(lo)
+    hi = auto_hi if hi is None else float(hi)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise OutputError(f"PNG window must be finite, found [{lo}, {hi}]")
+    if hi == lo:
+        hi = lo + 1.0
+    top = (1 << bits) - 1
+    scaled = np.clip((image - lo) / (hi - lo), 0.0, 1.0)
+    scaled = np.where(np.isfinite(scaled), scaled, 0.0)
+    levels = np.rint(scaled * top).astype(">u2" if bits == 16 else np.uint8)
+    height, width = levels.shape
+    rows = levels.view(np.uint8).reshape(height, width * (bits // 8))
+    # Filter type 2 ("Up"): each byte minus the byte above it, which compresses smooth images well.
+    filtered = rows.copy()
+    filtered[1:] = rows[1:] - rows[:-1]  # uint8 arithmetic wraps modulo 256, as PNG wants
+    raw = np.hstack([np.full((height, 1), 2, dtype=np.uint8), filtered])
+    header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # grayscale, no interlace
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", header)
+        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 6))
+        + _png_chunk(b"IEND", b"")
+    )
+
+
+def write_png_preview(path, image, lo=None, hi=None, bits: int = 8, overwrite: bool = False) -> Path:
+    """Write a grayscale PNG of ``image`` windowed to [lo, hi] (default: robust min/max)."""
+    return _atomic_write(path, _bytes_writer(png_bytes(image, lo, hi, bits)), overwrite)
+
+
+# --------------------------------------------------------------------------- geometry sidecar
+
+GEOMETRY_CONVENTIONS = {
+    "units": "millimetres for positions and lengths, degrees for angles, scene time units for times",
+    "matrix": (
+        "3x4 projection matrix P, row-major: P @ (x, y, z, 1) = (u*w, v*w, w) with world "
+        "coordinates in mm; w > 0 in front of the source"
+    ),
+    "pixels": (
+        "pixel column i, row j of a W x H detector has its centre at u = i, v = j (0-based); "
+        "row 0 is the first row of every output array and the top row of the PNG previews"
+    ),
+    "source": "the null vector of P (source_position), in mm",
+    "rays": "the ray of pixel (u, v) leaves the source along inverse(P[:, :3]) @ (u, v, 1)",
+    "detector_vectors": (
+        "detector_center is the centre of the detector, ((W-1)/2, (H-1)/2) in pixels, "
+        "u_step and v_step the world vectors from one pixel centre to the next along a row "
+        "(column index i + 1) and along a column (row index j + 1); the detector plane is "
+        "placed so that |u_step| equals pixel_size[0] (the same form as ASTRA's cone_vec)"
+    ),
+    "circular": (
+        "rotation about the world z axis; at angle 0 the source is at (0, -sid, 0) looking "
+        "along +y, detector u axis +x, v axis -z; positive angles turn counter-clockwise about +z"
+    ),
+}
+
+
+def detector_vectors(matrix, detector, pixel_size) -> dict:
+    """Source, detector centre and pixel step vectors of one view, recovered from its matrix."""
+    m = np.asarray(matrix, dtype=np.float64)[:, :3]
+    source = source_position(matrix)
+    scale = np.linalg.norm(m[2])
+    m_inv = np.linalg.inv(m / scale)  # w is now the depth along the detector normal, in mm
+    width, height = detector
+    du, dv = pixel_size
+    distance = du / np.linalg.norm(m_inv[:, 0])  # source-to-detector-plane distance
+    u_step = distance * m_inv[:, 0]
+    v_step = distance * m_inv[:, 1]
+    centre = source + distance * (m_inv @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0]))
+    return {
+        "source_position": source,
+        "detector_center": centre,
+        "u_step": u_step,
+        "v_step": v_step,
+        "source_detector_distance": float(distance),
+        "v_step_matches_pixel_size": bool(np.isclose(np.linalg.norm(v_step), dv, rtol=1e-6)),
+    }
+
+
+def geometry_document(geometry, views=None, files=None, extra: dict | None = None) -> dict:
+    """The geometry sidecar as a JSON-ready dict."""
+    views = list(range(geometry.views)) if views is None else [int(v) for v in views]
+    detector = [geometry.width, geometry.height]
+    pixel_size = [float(geometry.pixel_size[0]), float(geometry.pixel_size[1])]
+    listed = []
+    for position, index in enumerate(views):
+        matrix = geometry.matrices[index]
+        vectors = detector_vectors(matrix, detector, pixel_size)
+        entry = {
+            "index": index,
+            "matrix": [[float(x) for x in row] for row in matrix],
+            "angle": None if geometry.angles is None else float(geometry.angles[index]),
+            "time": float(geometry.times[index]),
+        }
+        for key, value in vectors.items():
+            entry[key] = [float(x) for x in value] if isinstance(value, np.ndarray) else value
+        if files is not None:
+            entry["file"] = files[position]
+        listed.append(entry)
+    trajectory = {k: v for k, v in geometry.description.items() if k not in ("matrices", "times")}
+    document = {
+        "format": GEOMETRY_FORMAT,
+        "version": GEOMETRY_VERSION,
+        "software": _software(),
+        "conventions": GEOMETRY_CONVENTIONS,
+        "detector": detector,
+        "pixel_size": pixel_size,
+        "trajectory": _jsonable(trajectory),
+        "views": listed,
+    }
+    if extra:
+        document.update(_jsonable(extra))
+    return document
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _json_bytes(document: dict) -> bytes:
+    return (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8")
+
+
+def write_geometry_sidecar(path, scene_geometry, views=None, overwrite: bool = False, files=None, extra=None) -> Path:
+    """Write ``geometry.json``: every listed view's matrix, detector, angle, time and source.
+
+    ``views`` lists scene view indices (default: all). The conventions are
+    written into the file itself under ``conventions``.
+    """
+    document = geometry_document(scene_geometry, views, files, extra)
+    return _atomic_write(path, _bytes_writer(_json_bytes(document)), overwrite)
+
+
+# --------------------------------------------------------------------------- a whole render
+
+
+def output_names(views, previews: bool = True) -> list[str]:
+    """File names ``write_results`` writes for these view indices, in writing order."""
+    names = [f"view_{v:04d}.exr" for v in views]
+    if previews:
+        names += [f"preview_{v:04d}.png" for v in views]
+    names.append("geometry.json")
+    return names
+
+
+def check_output_targets(out_dir, names, overwrite: bool = False, create: bool = False) -> Path:
+    """Check, before anything is written, that the files ``names`` can be written in ``out_dir``.
+
+    Raises ``OutputError`` if a target exists (unless ``overwrite``), if a
+    target is a folder, or if the folder (or, when it does not exist yet, the
+    nearest existing folder above it) is not writable. With ``create`` the
+    folder is made. Returns the folder as a ``Path``.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"output folder {out_dir} exists and is not a folder")
+    if out_dir.is_dir():
+        existing = [name for name in names if (out_dir / name).exists() or (out_dir / name).is_symlink()]
+        folders = [name for name in existing if (out_dir / name).is_dir()]
+        if folders:
+            raise OutputError(f"cannot write {out_dir / folders[0]}: a folder of that name exists")
+        if existing and not overwrite:
+            more = f" and {len(existing) - 1} more" if len(existing) > 1 else ""
+            raise OutputError(
+                f"{out_dir / existing[0]} already exists{more}; nothing was written "
+                f"(use --overwrite to replace the files)"
+            )
+        _probe_writable(out_dir, out_dir)
+        return out_dir
+    # The folder does not exist: the nearest existing ancestor must be a writable folder.
+    ancestor = out_dir.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputError(f"cannot create output folder {out_dir}: {ancestor} is not a folder")
+    _probe_writable(ancestor, out_dir)
+    if create:
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create output folder {out_dir}: {exc.strerror or exc}") from None
+        _probe_writable(out_dir, out_dir)
+    return out_dir
+
+
+def _probe_writable(folder: Path, out_dir: Path) -> None:
+    """Create and remove a file in ``folder``: the only reliable writability test (root, ACLs, read-only mounts)."""
+    probe = folder / f".xray_projector_probe_{secrets.token_hex(4)}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        what = f"output folder {out_dir}" if folder == out_dir else f"folder {folder} (to create output folder {out_dir})"
+        raise OutputError(f"cannot write in {what}: {exc.strerror or exc}; nothing was written") from None
+    os.close(fd)
+    _remove_quietly(probe)
+
+
+def _results_per_view(results: dict, count: int) -> dict[str, np.ndarray]:
+    if not results:
+        raise OutputError("there are no results to write")
+    arrays = {}
+    shape = None
+    for name, array in results.items():
+        array = np.asarray(array)
+        if array.ndim == 2 and count == 1:
+            array = array[None]
+        if array.ndim != 3 or array.shape[0] != count:
+            raise OutputError(f"result {name!r} has shape {array.shape}; expected ({count}, H, W)")
+        if shape is not None and array.shape != shape:
+            raise OutputError(f"result {name!r} has shape {array.shape}, others {shape}")
+        shape = array.shape
+        arrays[name] = array
+    return arrays
+
+
+def view_header(scene, index: int) -> dict:
+    """The EXR header attributes of view ``index`` of ``scene``."""
+    geometry = scene.geometry
+    return {
+        "projection_matrix": geometry.matrices[index],
+        "view": int(index),
+        "angle": None if geometry.angles is None else float(geometry.angles[index]),
+        "time": float(geometry.times[index]),
+        "pixel_size": np.array(geometry.pixel_size, dtype=np.float64),
+        "i0": float(getattr(scene, "i0", 1.0)),
+        "units": UNITS,
+        "conventions": CONVENTIONS,
+        "software": _software(),
+        "scene": str(getattr(scene, "source", "")),
+    }
+
+
+def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = False, previews: bool = True, progress=None) -> list[Path]:
+    """Write one EXR per view, PNG previews and ``geometry.json`` into ``out_dir``.
+
+    ``results`` maps output names to (len(views), H, W) arrays as returned by
+    ``render``; ``views`` lists the scene view index of each (default: all
+    views). Nothing is written unless every target can be: existing files are
+    an error unless ``overwrite``. ``progress(done, total, message)`` is
+    called after each file. Returns the written paths.
+    """
+    views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
+    for v in views:
+        if not 0 <= v < scene.geometry.views:
+            raise OutputError(f"view {v} is not in the scene (it has {scene.geometry.views} views)")
+    arrays = _results_per_view(results, len(views))
+    names = output_names(views, previews)
+    out_dir = check_output_targets(out_dir, names, overwrite, create=True)
+    total = len(names)
+    staged: list[tuple[Path, Path]] = []
+
+    def stage(name: str, writer) -> None:
+        path = out_dir / name
+        staged.append((_stage(path, writer), path))
+        if progress is not None:
+            progress(len(staged), total, f"wrote {name}")
+
+    try:
+        for position, index in enumerate(views):
+            channels = {name: array[position] for name, array in arrays.items()}
+            stage(f"view_{index:04d}.exr", _exr_writer(channels, view_header(scene, index)))
+        if previews:
+            shown = next((name for name in PREVIEW_ORDER if name in arrays), next(iter(arrays)))
+            lo, hi = robust_window(arrays[shown])  # one window for all views, so they compare
+            for position, index in enumerate(views):
+                data = png_bytes(arrays[shown][position], lo, hi)
+                stage(f"preview_{index:04d}.png", _bytes_writer(data))
+        extra = {
+            "channels": list(arrays),
+            "i0": float(getattr(scene, "i0", 1.0)),
+            "scene": str(getattr(scene, "source", "")),
+        }
+        document = geometry_document(scene.geometry, views, [f"view_{v:04d}.exr" for v in views], extra)
+        stage("geometry.json", _bytes_writer(_json_bytes(document)))
+    except BaseException:
+        for temp, _ in staged:
+            _remove_quietly(temp)
+        raise
+    written = []
+    for k, (temp, path) in enumerate(staged):
+        try:
+            _commit(temp, path, overwrite)
+        except OutputError:
+            for later, _ in staged[k + 1 :]:
+                _remove_quietly(later)
+            raise
+        written.append(path)
+    return written
