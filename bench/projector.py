@@ -82,6 +82,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--device", default=None)
     parser.add_argument("--strategies", default="local,global")
+    parser.add_argument("--depths", default="double,float", help="depth precisions to run")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -94,8 +95,9 @@ def main(argv=None):
 
     rows = []
     device = None
-    for strategy in args.strategies.split(","):
-        projector = Projector(device=args.device, strategy=strategy, profile=True)
+    configs = [(s, d) for d in args.depths.split(",") for s in args.strategies.split(",")]
+    for strategy, depth in configs:
+        projector = Projector(device=args.device, strategy=strategy, profile=True, depth_precision=depth)
         device = projector.device
         out = projector.render(scene, views=[0], outputs=("line_integral", "path_length"))
         fragments = projector.stats.views[0].fragments
@@ -110,6 +112,7 @@ def main(argv=None):
                 "triangles": triangles,
                 "detector": [scene.geometry.width, scene.geometry.height],
                 "strategy": strategy,
+                "depth_precision": depth,
                 "device_ms_per_view": dev_ms,
                 "stage_ms": stage_ms,
                 "wall_ms_per_view": wall_ms,
@@ -130,9 +133,9 @@ def main(argv=None):
     os.replace(tmp, path)
 
     print(f"device: {device.name.strip()} ({device.platform.name.strip()}); {triangles} triangles; reference {ref_seconds:.1f} s")
-    print(f"{'strategy':8} {'device ms':>10} {'wall ms':>9} {'max err mm':>11} {'mean err mm':>12} {'memory MB':>10}")
+    print(f"{'strategy':8} {'depth':6} {'device ms':>10} {'wall ms':>9} {'max err mm':>11} {'mean err mm':>12} {'memory MB':>10}")
     for r in rows:
-        print(f"{r['strategy']:8} {r['device_ms_per_view']:10.3f} {r['wall_ms_per_view']:9.2f} "
+        print(f"{r['strategy']:8} {r['depth_precision']:6} {r['device_ms_per_view']:10.3f} {r['wall_ms_per_view']:9.2f} "
               f"{r['path_length_max_mm']:11.2e} {r['path_length_mean_mm']:12.2e} {r['peak_device_memory_mb']:10.1f}")
     print(f"wrote {path}")
 

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Run on the GPU machine: install the carried wheels, list devices, run the
+# projector tests on the GPU and the benchmarks. Results go to $OUT.
+set -uo pipefail
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .devwhl/*.whl || exit 1
+export PYTHONPATH=/tmp/site:/tmp/pkg
+mkdir -p /tmp/pkg && ln -sfn "$PWD" /tmp/pkg/xray_projector
+export PYTHONUNBUFFERED=1
+out="${OUT:-/tmp/out}"; mkdir -p "$out"
+python3 -m xray_projector devices 2>&1 | tee "$out/devices.txt"
+for step in "$@"; do
+  case "$step" in
+    tests) python3 -m pytest -q -p no:cacheprovider tests/test_projector.py 2>&1 | tee "$out/tests.txt" ;;
+    projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee "$out/projector.txt" ;;
+    *) python3 $step 2>&1 | tee -a "$out/extra.txt" ;;
+  esac
+done

@@ -1,0 +1,413 @@
+"""Float64 numpy reference ray caster: the CPU gold standard.
+
+``reference_view`` casts the pixel rays of one view through every object of
+the scene (at the view's time) and returns the same quantities as
+``compute.render`` in float64: ``line_integral`` (sum of mu * L) and
+``path_length.<material>`` in mm. It is slow and simple on purpose; tests
+compare the OpenCL engine against it.
+
+Method, per view:
+
+1. Every ray leaves the source ``S`` (null vector of ``P``) along
+   ``d = M^-1 (i, j, 1)``; distances use ``d / |d|``.
+2. Ray/triangle candidates are culled by the triangle's bounding box on the
+   detector (triangles with a vertex at or behind the source plane are
+   tested against every ray). Culling is conservative; the test below decides.
+3. Hit test (watertight). With vertex offsets ``a = V - S`` rounded once per
+   vertex, the line through ``S`` along ``d`` crosses triangle ``(a, b, c)``
+   iff the three edge determinants ``det[d, a, b]``, ``det[d, b, c]``,
+   ``det[d, c, a]`` have one sign. Each sign is computed exactly: a float
+   evaluation with a forward error bound, and an exact rational evaluation
+   where the bound does not decide. An exact zero is broken by symbolic
+   perturbation of the direction, ``d + e*x + e^2*y + e^3*z``, i.e. by the
+   signs of the components of ``a x b``. The determinant of an edge seen from
+   the other triangle is the exact negative, so a ray through an edge or a
+   vertex of a closed mesh is counted once, consistently: every ray behaves
+   like a generic ray infinitesimally close to it.
+4. The common sign says entry (outward normal faces the source) or exit;
+   the distance comes from the triangle's plane; hits at ``t <= 0`` are
+   behind the source and dropped.
+5. Per ray, hits are sorted by distance (entries before exits at equal
+   distance) and walked with a per-object inside count; each segment goes to
+   the inside object of highest ``priority`` (ties: the object listed first).
+
+``unpaired`` counts the rays where some object's inside count did not return
+to 0, or went negative over more than a rounding-sized gap (an exit and an
+entry at one point, e.g. a ray through a silhouette edge, may be computed in
+either order): an open mesh or a source inside an object. Such rays are
+unreliable and tests assert the count is 0. A source inside an object is not
+supported. Rays lying exactly in the plane of a face that contains the
+source (measure zero) are resolved by the same perturbation, so they belong
+to exactly one of two solids sharing that face.
+
+Cost: about 2 s for a 640x480 view of a 460,000-triangle mesh on one core.
+"""
+
+from __future__ import annotations
+
+import operator
+from fractions import Fraction
+
+import numpy as np
+
+from .geometry import source_position
+
+__all__ = ["reference_render", "reference_view"]
+
+# |float(det) - det| <= _FILTER * sum_i |d_i| (|a_j b_k| + |a_k b_j|); the true
+# forward error bound is about 6 * 2**-53 = 6.7e-16, this leaves a wide margin.
+_FILTER = 1e-14
+_PAIR_BUDGET = 1 << 19  # ray-triangle candidate pairs held at once
+_WALK_BUDGET = 1 << 22  # hits x objects in the inside-count walk at once
+_CULL_MARGIN = 1e-6  # pixels added around every projected bounding box
+_COINCIDENT = 1e-9  # relative distance under which two hits count as one point
+
+
+def reference_view(scene, view_index: int, pixels=None) -> dict:
+    """Reference projection of one view.
+
+    ``pixels``: None for the whole detector, outputs of shape (H, W); or an
+    (n, 2) integer array of (column i, row j), outputs of shape (n,) in that
+    order. Returns float64 ``line_integral`` (sum of mu * L), ``intensity``
+    (``i0 * exp(-line_integral)``) and ``path_length.<material>`` (mm) for
+    every material used, plus ``unpaired`` (int: rays with an unbalanced
+    inside count) and ``unpaired_pixels`` ((k, 2) int64 (i, j) of those rays).
+    """
+    geometry = scene.geometry
+    index = operator.index(view_index)
+    if not -geometry.views <= index < geometry.views:
+        raise IndexError(f"view {view_index} out of range: the scene has {geometry.views} views")
+    index %= geometry.views
+    width, height = geometry.width, geometry.height
+    if pixels is None:
+        jj, ii = np.mgrid[0:height, 0:width]
+        requested = np.stack([ii.ravel(), jj.ravel()], axis=1).astype(np.int64)
+        shape = (height, width)
+    else:
+        requested = _check_pixels(pixels, width, height)
+        shape = (len(requested),)
+
+    matrix = geometry.matrices[index]
+    time = float(geometry.times[index])
+    rays, inverse = np.unique(requested, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    traced = _trace(scene, matrix, time, rays, width, height)
+
+    line_integral = traced["line_integral"][inverse].reshape(shape)
+    result = {"line_integral": line_integral, "intensity": scene.i0 * np.exp(-line_integral)}
+    for name in scene.material_names():
+        result[f"path_length.{name}"] = traced["path_length"][name][inverse].reshape(shape)
+    bad = traced["unpaired"]
+    result["unpaired"] = int(bad.sum())
+    result["unpaired_pixels"] = rays[bad]
+    return result
+
+
+def reference_render(scene, views=None, pixels=None) -> dict:
+    """``reference_view`` for several views (all when None), outputs stacked.
+
+    Arrays have shape (views, H, W), or (views, n) with ``pixels``;
+    ``unpaired`` is an int64 array with one count per view.
+    """
+    if views is None:
+        views = range(scene.geometry.views)
+    views = list(views)
+    if not views:
+        raise ValueError("reference_render needs at least one view")
+    per_view = [reference_view(scene, k, pixels) for k in views]
+    result = {}
+    for key in per_view[0]:
+        if key == "unpaired_pixels":
+            continue
+        if key == "unpaired":
+            result[key] = np.array([r[key] for r in per_view], dtype=np.int64)
+        else:
+            result[key] = np.stack([r[key] for r in per_view])
+    return result
+
+
+def _check_pixels(pixels, width: int, height: int) -> np.ndarray:
+    array = np.asarray(pixels)
+    if array.ndim != 2 or array.shape[1] != 2:
+        raise ValueError(f"pixels must be an (n, 2) array of (i, j), found shape {array.shape}")
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        if not np.all(array == np.round(array)):
+            raise ValueError("pixels must hold integer (i, j) indices")
+    array = array.astype(np.int64)
+    if array.size and (
+        array[:, 0].min() < 0 or array[:, 0].max() >= width or array[:, 1].min() < 0 or array[:, 1].max() >= height
+    ):
+        raise ValueError(f"pixels must lie on the {width}x{height} detector")
+    return array
+
+
+# --------------------------------------------------------------------------- tracing
+
+
+def _trace(scene, matrix, time, rays, width, height) -> dict:
+    """Hits of every object along the rays (unique (i, j) pixels), then the walk."""
+    n_rays = len(rays)
+    names = scene.material_names()
+    if n_rays == 0:
+        empty = np.zeros(0)
+        return {"line_integral": empty, "path_length": {n: empty for n in names}, "unpaired": np.zeros(0, bool)}
+    source = source_position(matrix)
+    m_inv = np.linalg.inv(matrix[:, :3])
+    homogeneous = np.column_stack([rays.astype(np.float64), np.ones(n_rays)])
+    d_raw = homogeneous @ m_inv.T  # predicates use these: one rounding per ray
+    d_unit = d_raw / np.linalg.norm(d_raw, axis=1, keepdims=True)
+    # ray index of every requested pixel, over the requested pixels' bounding rectangle
+    i0, j0 = rays.min(axis=0)
+    i1, j1 = rays.max(axis=0)
+    ray_map = np.full((j1 - j0 + 1, i1 - i0 + 1), -1, dtype=np.int64)
+    ray_map[rays[:, 1] - j0, rays[:, 0] - i0] = np.arange(n_rays)
+    grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1)
+
+    hit_ray, hit_t, hit_obj, hit_delta = [], [], [], []
+    for k, obj in enumerate(scene.objects):
+        vertices, triangles = obj.mesh_at(time)
+        vertices = np.asarray(vertices, dtype=np.float64)
+        triangles = np.asarray(triangles, dtype=np.int64)
+        ray, t, delta = _mesh_hits(vertices, triangles, source, matrix, grid)
+        hit_ray.append(ray)
+        hit_t.append(t)
+        hit_delta.append(delta)
+        hit_obj.append(np.full(len(ray), k, dtype=np.int64))
+
+    material_index = {name: m for m, name in enumerate(names)}
+    obj_material = np.array([material_index[o.material] for o in scene.objects], dtype=np.int64)
+    mu = np.array([scene.materials[name].mu for name in names], dtype=np.float64)
+    priority = [int(o.priority) for o in scene.objects]
+    line, paths, unpaired = _walk(
+        n_rays,
+        np.concatenate(hit_ray),
+        np.concatenate(hit_t),
+        np.concatenate(hit_obj),
+        np.concatenate(hit_delta),
+        priority,
+        obj_material,
+        mu,
+    )
+    return {
+        "line_integral": line,
+        "path_length": {name: paths[m] for m, name in enumerate(names)},
+        "unpaired": unpaired,
+    }
+
+
+class _RayGrid:
+    def __init__(self, d_raw, d_unit, ray_map, i0, j0, i1, j1):
+        self.d_raw = d_raw
+        self.d_unit = d_unit
+        self.ray_map = ray_map
+        self.i0, self.j0, self.i1, self.j1 = int(i0), int(j0), int(i1), int(j1)
+        self.count = len(d_raw)
+
+
+def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
+    """(ray index, distance, +1 entry / -1 exit) of every ray crossing of one mesh."""
+    offsets = vertices - source  # rounded once per vertex: shared by all its triangles
+    corners = [offsets[triangles[:, k]] for k in range(3)]
+    edge_normals = np.stack([np.cross(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)  # (M,3,3)
+    edge_bounds = np.stack([_cross_magnitude(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)
+    normal = np.cross(corners[1] - corners[0], corners[2] - corners[0])
+    plane = np.einsum("ij,ij->i", corners[0], normal)  # t * (d . normal) at the hit
+    reach = np.sqrt(np.max([np.einsum("ij,ij->i", c, c) for c in corners], axis=0))
+
+    # candidate rays per triangle: projected bounding box, or every ray
+    h = offsets @ matrix[:, :3].T  # = P (V, 1)
+    w = h[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = h[:, 0] / w
+        v = h[:, 1] / w
+    tri_w = w[triangles]
+    front = np.all(tri_w > 0, axis=1)
+    tri_u, tri_v = u[triangles], v[triangles]
+    front &= np.all(np.isfinite(tri_u), axis=1) & np.all(np.isfinite(tri_v), axis=1)
+    rows = grid.j1 - grid.j0 + 1
+    cols = grid.i1 - grid.i0 + 1
+    lo_i = np.zeros(len(triangles), np.int64)
+    lo_j = np.zeros(len(triangles), np.int64)
+    n_i = np.full(len(triangles), cols, np.int64)
+    n_j = np.full(len(triangles), rows, np.int64)
+    if front.any():
+        fu, fv = tri_u[front], tri_v[front]
+        umin, umax = fu.min(axis=1), fu.max(axis=1)
+        vmin, vmax = fv.min(axis=1), fv.max(axis=1)
+        mu_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(umin), np.abs(umax)) * 1e-3)
+        mv_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(vmin), np.abs(vmax)) * 1e-3)
+        a_i = np.ceil(np.clip(umin - mu_, grid.i0 - 1, grid.i1 + 1)).astype(np.int64)
+        b_i = np.floor(np.clip(umax + mu_, grid.i0 - 1, grid.i1 + 1)).astype(np.int64)
+        a_j = np.ceil(np.clip(vmin - mv_, grid.j0 - 1, grid.j1 + 1)).astype(np.int64)
+        b_j = np.floor(np.clip(vmax + mv_, grid.j0 - 1, grid.j1 + 1)).astype(np.int64)
+        a_i, b_i = np.maximum(a_i, grid.i0), np.minimum(b_i, grid.i1)
+        a_j, b_j = np.maximum(a_j, grid.j0), np.minimum(b_j, grid.j1)
+        lo_i[front] = a_i - grid.i0
+        lo_j[front] = a_j - grid.j0
+        n_i[front] = np.maximum(b_i - a_i + 1, 0)
+        n_j[front] = np.maximum(b_j - a_j + 1, 0)
+    # every point of a pixel ray at t > 0 has w > 0: a triangle with no corner there is never hit
+    behind = np.all(tri_w <= 0, axis=1)
+    n_i[behind] = 0
+    n_j[n_i == 0] = 0
+    counts = n_i * n_j
+    active = np.flatnonzero(counts)
+    out_ray, out_t, out_delta = [], [], []
+    if active.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    cumulative = np.cumsum(counts[active])
+    start = 0
+    done = 0
+    while start < active.size:
+        stop = int(np.searchsorted(cumulative, done + _PAIR_BUDGET, side="right"))
+        stop = max(stop, start + 1)
+        group = active[start:stop]
+        c = counts[group]
+        total = int(c.sum())
+        tri = np.repeat(group, c)
+        local = np.arange(total) - np.repeat(np.cumsum(c) - c, c)
+        ni = n_i[tri]
+        cell_i = lo_i[tri] + local % ni
+        cell_j = lo_j[tri] + local // ni
+        ray = grid.ray_map[cell_j, cell_i]
+        keep = ray >= 0
+        tri, ray = tri[keep], ray[keep]
+        if tri.size:
+            r, t, dl = _test_pairs(
+                tri, ray, grid, triangles, offsets, edge_normals, edge_bounds, normal, plane, reach
+            )
+            out_ray.append(r)
+            out_t.append(t)
+            out_delta.append(dl)
+        done = int(cumulative[stop - 1])
+        start = stop
+    if not out_ray:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    return np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_delta)
+
+
+def _cross_magnitude(a, b):
+    """Componentwise |a_j b_k| + |a_k b_j|: bounds the rounding of a x b."""
+    aa, bb = np.abs(a), np.abs(b)
+    return np.stack(
+        [
+            aa[:, 1] * bb[:, 2] + aa[:, 2] * bb[:, 1],
+            aa[:, 2] * bb[:, 0] + aa[:, 0] * bb[:, 2],
+            aa[:, 0] * bb[:, 1] + aa[:, 1] * bb[:, 0],
+        ],
+        axis=1,
+    )
+
+
+def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_bounds, normal, plane, reach):
+    d = grid.d_raw[ray]
+    d_abs = np.abs(d)
+    signs = np.empty((len(tri), 3), dtype=np.int8)
+    unsure = np.zeros((len(tri), 3), dtype=bool)
+    for k in range(3):
+        value = np.einsum("ij,ij->i", d, edge_normals[tri, k])
+        bound = _FILTER * np.einsum("ij,ij->i", d_abs, edge_bounds[tri, k])
+        sure = np.abs(value) > bound
+        signs[:, k] = np.where(sure, np.sign(value), 0)
+        unsure[:, k] = ~sure
+    positive = (signs > 0).any(axis=1)
+    negative = (signs < 0).any(axis=1)
+    # only pairs whose decided signs agree can be hits; settle their undecided edges exactly
+    open_pairs = np.flatnonzero(~(positive & negative) & unsure.any(axis=1))
+    for p in open_pairs:
+        for k in np.flatnonzero(unsure[p]):
+            a = offsets[triangles[tri[p], k]]
+            b = offsets[triangles[tri[p], (k + 1) % 3]]
+            signs[p, k] = _exact_edge_sign(grid.d_raw[ray[p]], a, b)
+    hit = (signs[:, 0] != 0) & (signs[:, 0] == signs[:, 1]) & (signs[:, 1] == signs[:, 2])
+    tri, ray, sigma = tri[hit], ray[hit], signs[hit, 0].astype(np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = plane[tri] / np.einsum("ij,ij->i", grid.d_unit[ray], normal[tri])
+    front = np.isfinite(t) & (t > 0)
+    t = np.minimum(t[front], reach[tri[front]])  # a hit lies on the triangle: no farther than its farthest corner
+    # all signs positive: d . normal > 0, the ray leaves through the triangle
+    return ray[front], t, -sigma[front]
+
+
+def _exact_edge_sign(d, a, b) -> int:
+    """Exact sign of det[d, a, b], ties broken by perturbing d to d + e x + e^2 y + e^3 z."""
+    dx, dy, dz = (Fraction(float(x)) for x in d)
+    ax, ay, az = (Fraction(float(x)) for x in a)
+    bx, by, bz = (Fraction(float(x)) for x in b)
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    for value in (dx * cx + dy * cy + dz * cz, cx, cy, cz):
+        if value > 0:
+            return 1
+        if value < 0:
+            return -1
+    return 0  # a x b = 0: the edge points at the source; the triangle is seen edge-on
+
+
+# --------------------------------------------------------------------------- walk
+
+
+def _walk(n_rays, ray, t, obj, delta, priority, obj_material, mu):
+    """Segment lengths per material and mu*L per ray from the sorted hits."""
+    n_obj = len(priority)
+    n_mat = len(mu)
+    line = np.zeros(n_rays)
+    paths = np.zeros((n_mat, n_rays))
+    unpaired = np.zeros(n_rays, dtype=bool)
+    if ray.size == 0:
+        return line, paths, unpaired
+    by_rank = sorted(range(n_obj), key=lambda k: (-priority[k], k))
+    rank = np.empty(n_obj, dtype=np.int64)
+    rank[by_rank] = np.arange(n_obj)
+    by_rank = np.array(by_rank, dtype=np.int64)
+
+    order = np.lexsort((-delta, t, ray))  # by ray, then distance; entries first at ties
+    ray, t, obj, delta = ray[order], t[order], obj[order], delta[order]
+    per_chunk = max(1, _WALK_BUDGET // max(n_obj, 1))
+    start = 0
+    total = len(ray)
+    while start < total:
+        stop = min(start + per_chunk, total)
+        if stop < total:
+            cut = int(np.searchsorted(ray, ray[stop], side="left"))  # do not split a ray
+            stop = cut if cut > start else int(np.searchsorted(ray, ray[start], side="right"))
+        _walk_chunk(
+            ray[start:stop], t[start:stop], obj[start:stop], delta[start:stop],
+            n_obj, rank, by_rank, obj_material, mu, line, paths, unpaired,
+        )
+        start = stop
+    return line, paths, unpaired
+
+
+def _walk_chunk(ray, t, obj, delta, n_obj, rank, by_rank, obj_material, mu, line, paths, unpaired):
+    m = len(ray)
+    steps = np.zeros((m, n_obj), dtype=np.int64)
+    steps[np.arange(m), obj] = delta
+    inside = np.cumsum(steps, axis=0)
+    first = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]])
+    group = np.cumsum(np.r_[True, ray[1:] != ray[:-1]]) - 1
+    base = np.zeros((len(first), n_obj), dtype=np.int64)
+    base[1:] = inside[first[1:] - 1]
+    inside -= base[group]  # inside counts after each hit, restarted per ray
+    last = np.r_[first[1:] - 1, m - 1]
+    # A negative count is an error unless it lasts no longer than rounding can
+    # reorder an exit and an entry at one point (a ray through a silhouette edge).
+    same_ray = np.r_[ray[1:] == ray[:-1], False]
+    gap = np.where(same_ray, np.r_[t[1:] - t[:-1], 0.0], np.inf)
+    lasting = (inside.min(axis=1) < 0) & (gap > _COINCIDENT * (1.0 + np.abs(t)))
+    negative = np.logical_or.reduceat(lasting, first)
+    unbalanced = (inside[last] != 0).any(axis=1)
+    unpaired[ray[first[negative | unbalanced]]] = True
+
+    owner_rank = np.where(inside > 0, rank[None, :], n_obj).min(axis=1)
+    seg = np.flatnonzero(same_ray[:-1] & (owner_rank[:-1] < n_obj))
+    if seg.size == 0:
+        return
+    length = t[seg + 1] - t[seg]
+    material = obj_material[by_rank[owner_rank[seg]]]
+    seg_ray = ray[seg]
+    n_rays = len(line)
+    line += np.bincount(seg_ray, weights=mu[material] * length, minlength=n_rays)
+    flat = np.bincount(material * n_rays + seg_ray, weights=length, minlength=len(mu) * n_rays)
+    paths += flat.reshape(len(mu), n_rays)
