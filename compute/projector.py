@@ -38,7 +38,7 @@ KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
 class PackedMeshes:
     """All objects of one scene time, concatenated for the device."""
 
-    vertices: np.ndarray  # (N, 4) float32, relative to the local origin
+    vertices: np.ndarray  # (N, 4) float64, relative to the local origin
     triangles: np.ndarray  # (M, 4) uint32: three corners and the object index
     vertex_object: np.ndarray  # (N,) object index of each vertex, for messages
 
@@ -81,8 +81,8 @@ def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
 def local_origin(scene) -> np.ndarray:
     """Centre of the scene's bounding box at its first view time (float64).
 
-    Vertices are stored relative to it in float32, so distant scenes keep
-    their digits.
+    Vertices and depths are taken relative to it, so distant scenes keep
+    their digits in float32 depth mode too.
     """
     t = float(scene.geometry.times[0]) if scene.geometry.views else 0.0
     lo = np.full(3, np.inf)
@@ -108,7 +108,7 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
         offset += len(vertices)
     if offset >= 2**32 - 1:
         raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 32-bit indices")
-    vertices = np.zeros((offset, 4), dtype=np.float32)
+    vertices = np.zeros((offset, 4), dtype=np.float64)
     vertices[:, :3] = np.concatenate(vertex_blocks)
     return PackedMeshes(vertices, np.concatenate(triangle_blocks), np.concatenate(owner))
 

@@ -15,7 +15,7 @@
 
 #define VIEW_PARAMS 32
 
-__kernel void project_vertices(__global const float4 *vertices, uint vertex_count,
+__kernel void project_vertices(__global const double4 *vertices, uint vertex_count,
                                __constant double *params, uint view,
                                __global double2 *screen)
 {
@@ -23,7 +23,7 @@ __kernel void project_vertices(__global const float4 *vertices, uint vertex_coun
     if (k >= vertex_count)
         return;
     __constant double *p = params + view * VIEW_PARAMS;
-    double4 x = convert_double4(vertices[k]);
+    double4 x = vertices[k];
     x.w = 1.0;
     double w = p[8] * x.x + p[9] * x.y + p[10] * x.z + p[11];
     if (!(w > 0.0)) {

@@ -14,7 +14,7 @@
  * counted twice or missed, and zero-area triangles (which the nudged ray never
  * crosses) are skipped without breaking the pairing.
  *
- * Depth: an exact ray-plane intersection per pixel in float32, relative to
+ * Depth: an exact ray-plane intersection per pixel, relative to
  * the local origin and measured from the foot of that origin on the ray, so
  * the numbers stay near the object size (not the 800 mm source distance)
  * and keep their digits. Linear interpolation of depth in screen space would
@@ -25,7 +25,7 @@ typedef struct {
     double2 a, b, c;     /* screen corners */
     double orient;       /* +1 or -1: winding on screen */
     int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
-    float3 A, B, C;      /* corners relative to the local origin (mm) */
+    double3 A, B, C;     /* corners relative to the local origin (mm) */
     uint tag;            /* object | EXIT_BIT */
 } Triangle;
 
@@ -61,7 +61,7 @@ inline bool covers(const Triangle *t, int i, int j)
 
 /* Returns false if the triangle draws nothing in this tile. */
 inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
-                           __global const float4 *vertices, __global const double2 *screen,
+                           __global const double4 *vertices, __global const double2 *screen,
                            __constant double *view_params, int x0, int y0, int tw, int th,
                            __global uint *counters)
 {
@@ -148,7 +148,7 @@ inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
 
 /* Global strategy: one atomic increment of the tail per fragment. */
 __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_count,
-                               __global const float4 *vertices, __global const double2 *screen,
+                               __global const double4 *vertices, __global const double2 *screen,
                                __constant double *params, uint view,
                                int x0, int y0, int tw, int th,
                                __global Fragment *nodes, uint capacity,
@@ -176,7 +176,7 @@ __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_co
  * trades a second inclusion pass for far fewer global atomics on the tail;
  * nothing is staged in local memory, so no triangle is too large for it. */
 __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_count,
-                              __global const float4 *vertices, __global const double2 *screen,
+                              __global const double4 *vertices, __global const double2 *screen,
                               __constant double *params, uint view,
                               int x0, int y0, int tw, int th,
                               __global Fragment *nodes, uint capacity,
