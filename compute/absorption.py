@@ -1,0 +1,549 @@
+"""Absorption and detector model: path lengths -> counts -> line integrals (docs/physics.md).
+
+Per pixel, with ``L_m`` the path length (mm) through material ``m``, ``mu_mb``
+its attenuation (1/mm) in energy bin ``b`` and ``f_b`` the spectrum's photon
+fraction, the photons reaching the detector are (Lambert-Beer)
+
+    lambda_b = n0 * f_b * exp(-sum_m mu_mb L_m).
+
+Detector channels respond with weights ``R_cb`` per incident photon:
+energy-integrating ``R_b = E_b eta_b / E_flat`` (signal in photon
+equivalents of the flat field's mean detected energy ``E_flat``, so the flat
+field reads ``n0 * sum_b eta_b f_b`` counts), photon-counting ``R_cb = eta_b``
+for the bins inside threshold window ``c``. ``eta`` is the quantum efficiency.
+
+The order of operations is fixed: expected counts -> Poisson noise ->
+detector blur (point-spread kernel) -> Gaussian electronic noise -> flat-field
+normalisation and log: ``line_integral = -ln(counts / flat)``,
+``intensity = i0 * counts / flat``.
+
+Noise is drawn from a counter-based generator (Philox4x32-10 keyed by the
+seed; counter = (pixel, view, stream/channel, 0)), so every pixel of every
+view has its own reproducible draw, independent of how views are batched.
+kernels/absorption.cl draws the same numbers on an OpenCL device.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+
+ENERGY_INTEGRATING = "energy_integrating"
+PHOTON_COUNTING = "photon_counting"
+
+# Poisson sampling: inversion below this mean, normal approximation above.
+POISSON_INVERSION_MAX = 32.0
+
+STREAM_COUNTS, STREAM_FLAT, STREAM_ELECTRONIC, STREAM_FLAT_ELECTRONIC = 0, 1, 2, 3
+
+
+# --------------------------------------------------------------------------- detector
+
+
+@dataclass
+class Detector:
+    """Detector response.
+
+    kind: ``"energy_integrating"`` or ``"photon_counting"``.
+    efficiency: quantum efficiency eta(E): ``None`` (1), a number, rows
+        ``[[keV, eta], ...]`` (linear interpolation, clamped at the ends), or a
+        callable of an energy array.
+    thresholds_keV: photon counting only: window ``c`` counts photons with
+        ``thresholds[c] <= E < thresholds[c+1]``, the last window is open above.
+        A bin belongs to the window of its representative energy.
+    psf_sigma_px: Gaussian point-spread function, standard deviation in pixels.
+    psf_kernel: an explicit 2-D kernel (odd sizes), normalised to sum 1; wins
+        over ``psf_sigma_px``.
+    electronic_noise: standard deviation of additive Gaussian noise, in counts
+        (photon equivalents).
+    """
+
+    kind: str = ENERGY_INTEGRATING
+    efficiency: object = None
+    thresholds_keV: tuple = ()
+    psf_sigma_px: float = 0.0
+    psf_kernel: np.ndarray | None = None
+    electronic_noise: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in (ENERGY_INTEGRATING, PHOTON_COUNTING):
+            raise SceneError(f"detector: field 'kind' must be {ENERGY_INTEGRATING!r} or {PHOTON_COUNTING!r}, found {self.kind!r}")
+        thresholds = tuple(float(t) for t in self.thresholds_keV)
+        if self.kind == PHOTON_COUNTING:
+            if not thresholds:
+                raise SceneError("detector: a photon-counting detector needs at least one threshold in 'thresholds_keV'")
+            if any(t < 0 or not math.isfinite(t) for t in thresholds) or any(b <= a for a, b in zip(thresholds, thresholds[1:])):
+                raise SceneError(f"detector: 'thresholds_keV' must be increasing, non-negative energies, found {list(thresholds)}")
+        elif thresholds:
+            raise SceneError("detector: 'thresholds_keV' applies to photon-counting detectors only")
+        self.thresholds_keV = thresholds
+        if not (math.isfinite(self.psf_sigma_px) and self.psf_sigma_px >= 0):
+            raise SceneError(f"detector: 'psf_sigma_px' must be a non-negative number, found {self.psf_sigma_px!r}")
+        if not (math.isfinite(self.electronic_noise) and self.electronic_noise >= 0):
+            raise SceneError(f"detector: 'electronic_noise' must be a non-negative number, found {self.electronic_noise!r}")
+        if self.psf_kernel is not None:
+            kernel = np.asarray(self.psf_kernel, dtype=np.float64)
+            if kernel.ndim != 2 or kernel.shape[0] % 2 == 0 or kernel.shape[1] % 2 == 0:
+                raise SceneError(f"detector: 'psf_kernel' must be a 2-D array of odd sizes, found shape {kernel.shape}")
+            if not np.all(np.isfinite(kernel)) or kernel.sum() <= 0:
+                raise SceneError("detector: 'psf_kernel' must be finite with a positive sum")
+            self.psf_kernel = kernel / kernel.sum()
+        if isinstance(self.efficiency, (list, tuple)):
+            table = np.asarray(self.efficiency, dtype=np.float64)
+            if table.ndim != 2 or table.shape[1] != 2 or len(table) == 0:
+                raise SceneError("detector: 'efficiency' rows must be [keV, eta] pairs")
+            table = table[np.argsort(table[:, 0])]
+            if np.any(table[:, 1] < 0) or np.any(table[:, 1] > 1):
+                raise SceneError("detector: 'efficiency' values must lie in [0, 1]")
+            self.efficiency = table
+        elif isinstance(self.efficiency, (int, float)) and not isinstance(self.efficiency, bool):
+            if not 0 < self.efficiency <= 1:
+                raise SceneError(f"detector: 'efficiency' must lie in (0, 1], found {self.efficiency}")
+
+    @property
+    def channels(self) -> int:
+        return len(self.thresholds_keV) if self.kind == PHOTON_COUNTING else 1
+
+    def eta(self, energies_keV) -> np.ndarray:
+        energies = np.asarray(energies_keV, dtype=np.float64)
+        eff = self.efficiency
+        if eff is None:
+            return np.ones_like(energies)
+        if isinstance(eff, np.ndarray):
+            return np.interp(energies, eff[:, 0], eff[:, 1])
+        if callable(eff):
+            values = np.asarray(eff(energies), dtype=np.float64) * np.ones_like(energies)
+            if np.any(values < 0) or np.any(values > 1) or not np.all(np.isfinite(values)):
+                raise SceneError("detector: the efficiency function must return values in [0, 1]")
+            return values
+        return np.full(energies.shape, float(eff))
+
+    def response(self, spectrum) -> tuple[np.ndarray, np.ndarray]:
+        """(R, Q), each (channels, bins): mean and variance weight per incident photon."""
+        energies = spectrum.energies_keV
+        eta = self.eta(energies)
+        if self.kind == ENERGY_INTEGRATING:
+            detected = float(np.dot(spectrum.fractions, eta))
+            if detected <= 0:
+                raise SceneError("detector: the efficiency is zero over the whole spectrum")
+            e_flat = float(np.dot(spectrum.fractions, eta * energies)) / detected
+            r = (energies * eta / e_flat)[None, :]
+            q = (energies**2 * eta / e_flat**2)[None, :]
+            return r, q
+        edges = list(self.thresholds_keV) + [np.inf]
+        window = np.stack([(energies >= lo) & (energies < hi) for lo, hi in zip(edges[:-1], edges[1:])]).astype(np.float64)
+        r = window * eta[None, :]
+        return r, r.copy()
+
+
+def detector_from_spec(spec) -> Detector:
+    """A ``Detector`` from a scene's ``detector`` object (same field names)."""
+    if spec is None:
+        return Detector()
+    if not isinstance(spec, dict):
+        raise SceneError(f"detector must be an object, found {spec!r}")
+    known = {"kind", "efficiency", "thresholds_keV", "psf_sigma_px", "psf_kernel", "electronic_noise"}
+    unknown = sorted(set(spec) - known)
+    if unknown:
+        raise SceneError(f"detector: unknown field(s) {', '.join(map(repr, unknown))} (known: {', '.join(sorted(known))})")
+    for key in ("psf_sigma_px", "electronic_noise"):
+        value = spec.get(key, 0.0)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"detector: field {key!r} must be a number, found {value!r}")
+    return Detector(
+        kind=spec.get("kind", ENERGY_INTEGRATING),
+        efficiency=spec.get("efficiency"),
+        thresholds_keV=tuple(spec.get("thresholds_keV", ())),
+        psf_sigma_px=float(spec.get("psf_sigma_px", 0.0)),
+        psf_kernel=None if spec.get("psf_kernel") is None else np.asarray(spec["psf_kernel"], dtype=np.float64),
+        electronic_noise=float(spec.get("electronic_noise", 0.0)),
+    )
+
+
+def layer_efficiency(material, thickness_mm: float):
+    """eta(E) = 1 - exp(-mu(E) t) of a converter layer (e.g. CsI), a callable for ``Detector``."""
+    if not (thickness_mm > 0):
+        raise SceneError(f"detector: converter thickness must be positive (mm), found {thickness_mm!r}")
+    return lambda energies: 1.0 - np.exp(-material.mu(energies) * thickness_mm)
+
+
+# --------------------------------------------------------------------------- Lambert-Beer
+
+
+def _check_inputs(path_lengths, attenuation, spectrum):
+    lengths = np.asarray(path_lengths)
+    if lengths.ndim == 2:
+        lengths = lengths[None]
+    if lengths.ndim != 3:
+        raise SceneError(f"path lengths must have shape (materials, H, W), found {lengths.shape}")
+    mu = np.asarray(attenuation, dtype=np.float64)
+    if mu.ndim == 1:
+        mu = mu[:, None]
+    if mu.shape != (lengths.shape[0], spectrum.bins):
+        raise SceneError(
+            f"attenuation table has shape {mu.shape}, expected (materials, energy bins) = ({lengths.shape[0]}, {spectrum.bins})"
+        )
+    return lengths, mu
+
+
+def bin_transmission(path_lengths, attenuation) -> np.ndarray:
+    """exp(-sum_m mu_mb L_m): transmission per energy bin, (bins, H, W) float64."""
+    lengths = np.asarray(path_lengths, dtype=np.float64)
+    mu = np.asarray(attenuation, dtype=np.float64)
+    return np.exp(-np.tensordot(mu, lengths, axes=(0, 0)))
+
+
+def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0):
+    """(mean, variance) of every channel, each (channels, H, W) float64, before noise and blur."""
+    detector = detector or Detector()
+    lengths, mu = _check_inputs(path_lengths, attenuation, spectrum)
+    r, q = detector.response(spectrum)
+    fractions = spectrum.fractions
+    shape = lengths.shape[1:]
+    mean = np.zeros((detector.channels, *shape))
+    var = np.zeros((detector.channels, *shape))
+    lengths64 = lengths.astype(np.float64, copy=False)
+    for b in range(spectrum.bins):
+        if fractions[b] == 0 or not np.any(r[:, b]):
+            continue
+        line = np.tensordot(mu[:, b], lengths64, axes=(0, 0)) if mu.shape[0] else np.zeros(shape)
+        photons = fractions[b] * np.exp(-line)
+        for c in range(detector.channels):
+            if r[c, b]:
+                mean[c] += r[c, b] * photons
+                var[c] += q[c, b] * photons
+    n0 = np.asarray(n0, dtype=np.float64)
+    return mean * n0, var * n0
+
+
+def flat_signal(spectrum, detector=None) -> np.ndarray:
+    """Expected flat-field counts per incident photon, one per channel."""
+    detector = detector or Detector()
+    r, _ = detector.response(spectrum)
+    return r @ spectrum.fractions
+
+
+def absorb(
+    path_lengths,
+    attenuation,
+    spectrum,
+    detector: Detector | None = None,
+    n0=None,
+    seed: int = 0,
+    view: int = 0,
+    i0: float = 1.0,
+    flat_frames: int | None = None,
+    min_counts: float = 0.5,
+    queue=None,
+) -> dict:
+    """Detector images of one view from its path lengths.
+
+    path_lengths: (materials, H, W) mm, rows in the order of ``attenuation``.
+    attenuation: (materials, bins) 1/mm at ``spectrum.energies_keV``
+        (``compute.materials.attenuation_table``).
+    n0: photons per pixel of the unattenuated beam (number or (H, W) array),
+        summed over the spectrum, before the detector efficiency. ``None``:
+        noise-free, no electronic noise, counts relative to ``n0 = 1``.
+    seed, view: key and counter of the noise generator.
+    flat_frames: ``None``: normalise by the noise-free flat field; ``k``: by the
+        mean of ``k`` simulated noisy flat frames.
+    min_counts: with noise, counts below this (in photon equivalents) are
+        raised to it before the log, so no pixel gives an infinite line integral.
+    queue: a pyopencl command queue: draw the noise there (kernels/absorption.cl,
+        the same Poisson draws; normals agree to about 1e-15); ``None``: numpy.
+
+    Returns float64 arrays, (H, W) for an energy-integrating detector and
+    (channels, H, W) for a photon-counting one: ``line_integral``,
+    ``intensity``, ``counts`` (after noise and blur), ``expected_counts``
+    (noise-free, blurred) and ``flat``.
+    """
+    detector = detector or Detector()
+    noisy = n0 is not None
+    if queue is None:
+        draw_poisson, draw_normal = compound_poisson, normal
+    else:
+        def draw_poisson(m, v, seed_, view_, stream_):
+            return compound_poisson_opencl(m, v, seed_, view_, stream_, queue)
+
+        def draw_normal(shape_, channels_, seed_, view_, stream_):
+            return normal_opencl(shape_, channels_, seed_, view_, stream_, queue)
+    mean, var = expected_signal(path_lengths, attenuation, spectrum, detector, 1.0 if n0 is None else n0)
+    shape = mean.shape[1:]
+    per_photon_flat = flat_signal(spectrum, detector)
+    n0_map = np.broadcast_to(np.asarray(1.0 if n0 is None else n0, dtype=np.float64), shape)
+    if noisy and (np.any(n0_map < 0) or not np.all(np.isfinite(n0_map))):
+        raise SceneError(f"n0 (photons per pixel) must be finite and non-negative, found {n0!r}")
+    flat_mean = per_photon_flat[:, None, None] * n0_map[None]
+    expected = blur(mean, detector)
+    if noisy:
+        counts = draw_poisson(mean, var, seed, view, STREAM_COUNTS)
+        counts = blur(counts, detector)
+        if detector.electronic_noise > 0:
+            counts = counts + detector.electronic_noise * draw_normal(shape, detector.channels, seed, view, STREAM_ELECTRONIC)
+    else:
+        counts = expected
+    if noisy and flat_frames:
+        k = int(flat_frames)
+        flat_var = (detector.response(spectrum)[1] @ spectrum.fractions)[:, None, None] * n0_map[None]
+        flat = draw_poisson(flat_mean * k, flat_var * k, seed, view, STREAM_FLAT) / k
+        flat = blur(flat, detector)
+        if detector.electronic_noise > 0:
+            flat = flat + detector.electronic_noise / math.sqrt(k) * draw_normal(shape, detector.channels, seed, view, STREAM_FLAT_ELECTRONIC)
+    else:
+        flat = blur(flat_mean, detector)
+    floor = min_counts if noisy else 1e-300
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.maximum(counts, floor) / np.maximum(flat, floor)
+    out = {
+        "line_integral": -np.log(ratio),
+        "intensity": i0 * counts / np.where(flat > 0, flat, np.inf),
+        "counts": counts,
+        "expected_counts": expected,
+        "flat": flat,
+    }
+    if detector.kind == ENERGY_INTEGRATING:
+        out = {k: v[0] for k, v in out.items()}
+    return out
+
+
+def stack_path_lengths(outputs: dict, names) -> np.ndarray:
+    """(views, materials, H, W) from ``render``'s ``path_length.<material>`` arrays, in ``names`` order."""
+    missing = [n for n in names if f"path_length.{n}" not in outputs]
+    if missing:
+        raise SceneError(f"path lengths missing for material(s) {', '.join(map(repr, missing))}")
+    return np.stack([np.asarray(outputs[f"path_length.{n}"]) for n in names], axis=1)
+
+
+def absorb_views(path_lengths, attenuation, spectrum, detector=None, n0=None, seed=0, first_view=0, **options) -> dict:
+    """``absorb`` for a stack (views, materials, H, W); view ``k`` uses counter ``first_view + k``."""
+    stack = np.asarray(path_lengths)
+    if stack.ndim != 4:
+        raise SceneError(f"path lengths must have shape (views, materials, H, W), found {stack.shape}")
+    results = [absorb(stack[k], attenuation, spectrum, detector, n0, seed, first_view + k, **options) for k in range(len(stack))]
+    return {key: np.stack([r[key] for r in results]) for key in results[0]}
+
+
+def effective_mu(material, spectrum, detector=None, thickness_mm: float = 200.0) -> float:
+    """mu (1/mm) a polychromatic measurement assigns to ``thickness_mm`` of ``material``:
+    -ln(signal/flat) / thickness, noise-free. Equals mu(E) for one energy bin."""
+    mu = np.atleast_2d(material.mu(spectrum.energies_keV))
+    lengths = np.full((1, 1, 1), float(thickness_mm))
+    mean, _ = expected_signal(lengths, mu, spectrum, detector or Detector())
+    flat = flat_signal(spectrum, detector or Detector())
+    return float(-np.log(mean[0, 0, 0] / flat[0]) / thickness_mm)
+
+
+# --------------------------------------------------------------------------- blur
+
+
+def _gaussian_kernel(sigma: float) -> np.ndarray:
+    radius = max(1, int(math.ceil(3.5 * sigma)))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def _convolve_axis(image: np.ndarray, kernel: np.ndarray, axis: int) -> np.ndarray:
+    radius = len(kernel) // 2
+    pad = [(0, 0)] * image.ndim
+    pad[axis] = (radius, radius)
+    padded = np.pad(image, pad, mode="edge")
+    out = np.zeros_like(image, dtype=np.float64)
+    n = image.shape[axis]
+    for t, weight in enumerate(kernel):
+        out += weight * np.take(padded, np.arange(t, t + n), axis=axis)
+    return out
+
+
+def blur(image: np.ndarray, detector: Detector) -> np.ndarray:
+    """The detector's point-spread function applied over the last two axes (edge padding)."""
+    if detector.psf_kernel is not None:
+        kernel = detector.psf_kernel
+        ry, rx = kernel.shape[0] // 2, kernel.shape[1] // 2
+        pad = [(0, 0)] * (image.ndim - 2) + [(ry, ry), (rx, rx)]
+        padded = np.pad(image, pad, mode="edge")
+        h, w = image.shape[-2:]
+        out = np.zeros(image.shape, dtype=np.float64)
+        for dy in range(kernel.shape[0]):
+            for dx in range(kernel.shape[1]):
+                if kernel[dy, dx]:
+                    out += kernel[dy, dx] * padded[..., dy:dy + h, dx:dx + w]
+        return out
+    if detector.psf_sigma_px > 0:
+        k = _gaussian_kernel(detector.psf_sigma_px)
+        return _convolve_axis(_convolve_axis(image, k, image.ndim - 1), k, image.ndim - 2)
+    return np.asarray(image, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- counter-based noise
+
+_M0, _M1 = np.uint64(0xD2511F53), np.uint64(0xCD9E8D57)
+_W0, _W1 = np.uint64(0x9E3779B9), np.uint64(0xBB67AE85)
+_MASK = np.uint64(0xFFFFFFFF)
+_S32 = np.uint64(32)
+
+
+def philox4x32(counter, key, rounds: int = 10):
+    """Philox4x32 (Salmon et al., SC'11) on arrays: counter = 4 arrays, key = 2 words (uint32 values)."""
+    c0, c1, c2, c3 = (np.asarray(c, dtype=np.uint64) & _MASK for c in counter)
+    c0, c1, c2, c3 = np.broadcast_arrays(c0, c1, c2, c3)
+    k0, k1 = np.uint64(int(key[0]) & 0xFFFFFFFF), np.uint64(int(key[1]) & 0xFFFFFFFF)
+    for r in range(rounds):
+        if r:
+            k0 = (k0 + _W0) & _MASK
+            k1 = (k1 + _W1) & _MASK
+        p0 = _M0 * c0
+        p1 = _M1 * c2
+        c0, c1, c2, c3 = ((p1 >> _S32) ^ c1 ^ k0), (p1 & _MASK), ((p0 >> _S32) ^ c3 ^ k1), (p0 & _MASK)
+    return c0, c1, c2, c3
+
+
+def _key(seed: int) -> tuple[int, int]:
+    seed = int(seed)
+    if seed < 0:
+        raise SceneError(f"the noise seed must be a non-negative integer, found {seed}")
+    return seed & 0xFFFFFFFF, (seed >> 32) & 0xFFFFFFFF
+
+
+def uniforms(shape, channels: int, seed: int, view: int, stream: int):
+    """Two independent uniforms in (0, 1) per (channel, pixel): arrays of shape (channels, *shape)."""
+    n = int(np.prod(shape))
+    pixel = np.arange(n, dtype=np.uint64)[None, :]
+    channel = np.arange(channels, dtype=np.uint64)[:, None]
+    word2 = (np.uint64(stream) << np.uint64(16)) | channel
+    x0, x1, x2, x3 = philox4x32((pixel, np.uint64(view), word2, np.uint64(0)), _key(seed))
+    scale = 1.0 / 9007199254740992.0  # 2**-53
+    u1 = (((x0 >> np.uint64(5)) * np.uint64(67108864) + (x1 >> np.uint64(6))).astype(np.float64) + 0.5) * scale
+    u2 = (((x2 >> np.uint64(5)) * np.uint64(67108864) + (x3 >> np.uint64(6))).astype(np.float64) + 0.5) * scale
+    return u1.reshape(channels, *shape), u2.reshape(channels, *shape)
+
+
+def normal(shape, channels: int, seed: int, view: int, stream: int) -> np.ndarray:
+    """Standard normal draws (Box-Muller), (channels, *shape)."""
+    u1, u2 = uniforms(shape, channels, seed, view, stream)
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
+def poisson_from_uniforms(lam, u1, u2, threshold: float = POISSON_INVERSION_MAX) -> np.ndarray:
+    """Poisson draws of mean ``lam`` from two uniforms each.
+
+    Below ``threshold``: inversion of the CDF with ``u1`` (exact). Above: a
+    normal approximation with continuity correction and the Cornish-Fisher
+    skewness term, ``floor(lam + sqrt(lam) z + (z^2 - 1)/6 + 1/2)``, z from
+    Box-Muller of (u1, u2).
+    """
+    lam = np.asarray(lam, dtype=np.float64)
+    out = np.zeros(lam.shape)
+    small = (lam > 0) & (lam < threshold)
+    if np.any(small):
+        ls, us = lam[small], u1[small]
+        p = np.exp(-ls)
+        cdf = p.copy()
+        k = np.zeros(ls.shape)
+        active = np.nonzero(us > cdf)[0]
+        while active.size:
+            k[active] += 1.0
+            p[active] *= ls[active] / k[active]
+            cdf[active] += p[active]
+            # stop where the CDF no longer grows (u within rounding of 1)
+            keep = (us[active] > cdf[active]) & (p[active] > 1e-300) & (k[active] < ls[active] + 60.0)
+            active = active[keep]
+        out[small] = k
+    large = lam >= threshold
+    if np.any(large):
+        ll = lam[large]
+        z = np.sqrt(-2.0 * np.log(u1[large])) * np.cos(2.0 * np.pi * u2[large])
+        out[large] = np.maximum(np.floor(ll + np.sqrt(ll) * z + (z * z - 1.0) / 6.0 + 0.5), 0.0)
+    return out
+
+
+def poisson(lam, seed: int, view: int, stream: int = STREAM_COUNTS) -> np.ndarray:
+    """Reproducible Poisson draws for an array ``lam`` of shape (channels, H, W)."""
+    lam = np.asarray(lam, dtype=np.float64)
+    u1, u2 = uniforms(lam.shape[1:], lam.shape[0], seed, view, stream)
+    return poisson_from_uniforms(lam, u1, u2)
+
+
+def compound_poisson(mean, var, seed: int, view: int, stream: int) -> np.ndarray:
+    """Noisy signal with the given mean and variance: ``s * Poisson(mean / s)``, ``s = var / mean``.
+
+    Exact for photon counting (s = 1) and for one energy bin; for an
+    energy-integrating detector it matches the first two moments of the
+    compound Poisson sum over energy bins.
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(mean > 0, np.asarray(var, dtype=np.float64) / mean, 1.0)
+    scale = np.where(scale > 0, scale, 1.0)
+    return scale * poisson(mean / scale, seed, view, stream)
+
+
+# --------------------------------------------------------------------------- OpenCL noise (kernels/absorption.cl)
+
+NOISE_KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "absorption.cl"
+_NOISE_PROGRAMS: dict = {}
+
+
+def _noise_program(context):
+    import pyopencl as cl
+
+    from .errors import DeviceError
+
+    key = context.int_ptr
+    if key not in _NOISE_PROGRAMS:
+        if not all("cl_khr_fp64" in d.extensions for d in context.devices):
+            raise DeviceError("the OpenCL noise kernels need double precision (cl_khr_fp64)")
+        try:
+            program = cl.Program(context, NOISE_KERNEL_FILE.read_text(encoding="utf-8")).build()
+        except cl.Error as exc:
+            raise DeviceError(f"cannot build {NOISE_KERNEL_FILE.name}: {exc}") from None
+        _NOISE_PROGRAMS[key] = (cl.Kernel(program, "compound_poisson"), cl.Kernel(program, "normal"))
+    return _NOISE_PROGRAMS[key]
+
+
+def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREAM_COUNTS, queue=None) -> np.ndarray:
+    """``compound_poisson`` on an OpenCL device: the same draws (float64, (channels, H, W))."""
+    import pyopencl as cl
+
+    from .fdk import default_queue
+
+    queue = queue or default_queue()
+    mean = np.ascontiguousarray(mean, dtype=np.float64)
+    var = np.ascontiguousarray(np.broadcast_to(var, mean.shape), dtype=np.float64)
+    channels, pixels = mean.shape[0], int(np.prod(mean.shape[1:]))
+    kernel, _ = _noise_program(queue.context)
+    lo, hi = _key(seed)
+    mf = cl.mem_flags
+    m_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mean)
+    v_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=var)
+    out = np.empty_like(mean)
+    o_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, out.nbytes)
+    kernel(queue, (pixels, channels), None, o_buf, m_buf, v_buf, np.uint32(pixels), np.uint32(channels),
+           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), np.float64(POISSON_INVERSION_MAX))
+    cl.enqueue_copy(queue, out, o_buf)
+    queue.finish()
+    return out
+
+
+def normal_opencl(shape, channels: int, seed: int, view: int, stream: int, queue=None) -> np.ndarray:
+    """``normal`` on an OpenCL device: the same draws, (channels, *shape)."""
+    import pyopencl as cl
+
+    from .fdk import default_queue
+
+    queue = queue or default_queue()
+    pixels = int(np.prod(shape))
+    _, kernel = _noise_program(queue.context)
+    lo, hi = _key(seed)
+    out = np.empty((channels, pixels), dtype=np.float64)
+    o_buf = cl.Buffer(queue.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
+    kernel(queue, (pixels, channels), None, o_buf, np.uint32(pixels), np.uint32(channels),
+           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream))
+    cl.enqueue_copy(queue, out, o_buf)
+    queue.finish()
+    return out.reshape(channels, *shape)

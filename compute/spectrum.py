@@ -1,0 +1,223 @@
+"""X-ray spectra: monochromatic energies and binned polychromatic spectra.
+
+A ``Spectrum`` is a list of energy bins: a representative energy (keV) and a
+photon number per bin. Only the relative photon numbers matter to the
+absorption model (``compute.absorption``); the photons per pixel of an
+unattenuated beam are a separate number, ``n0``.
+
+Polychromatic spectra come from a user CSV file of ``keV, photons`` rows (any
+tube model or measurement, e.g. exported from SpekPy or TASMIP), rebinned to a
+user bin width. A built-in tube model is not provided (see docs/physics.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+
+log = logging.getLogger(__name__)
+
+RECOMMENDED_MAX_BIN_KEV = 2.0
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """Energy bins: ``energies_keV`` (B,) and relative ``photons`` (B,), both float64.
+
+    ``edges_keV`` are the bin edges after rebinning: (B+1,) when the kept bins
+    are contiguous, else (B, 2) lower/upper pairs (empty bins are dropped);
+    ``None`` for a monochromatic beam or samples used as given.
+    """
+
+    energies_keV: np.ndarray
+    photons: np.ndarray
+    edges_keV: np.ndarray | None = None
+    source: str = ""
+
+    def __post_init__(self):
+        energies = np.atleast_1d(np.asarray(self.energies_keV, dtype=np.float64))
+        photons = np.atleast_1d(np.asarray(self.photons, dtype=np.float64))
+        label = self.source or "spectrum"
+        if energies.ndim != 1 or energies.shape != photons.shape or energies.size == 0:
+            raise SceneError(f"{label}: needs matching, non-empty lists of energies and photons, found {energies.shape} and {photons.shape}")
+        if not (np.all(np.isfinite(energies)) and np.all(np.isfinite(photons))):
+            raise SceneError(f"{label}: energies and photons must be finite")
+        if energies.min() <= 0:
+            raise SceneError(f"{label}: energies must be positive (keV), found {energies.min()}")
+        if photons.min() < 0:
+            raise SceneError(f"{label}: photon numbers must not be negative, found {photons.min()}")
+        if photons.sum() <= 0:
+            raise SceneError(f"{label}: the spectrum holds no photons (all photon numbers are zero)")
+        object.__setattr__(self, "energies_keV", energies)
+        object.__setattr__(self, "photons", photons)
+
+    @classmethod
+    def monochromatic(cls, energy_keV: float) -> "Spectrum":
+        energy = float(energy_keV)
+        if not math.isfinite(energy) or energy <= 0:
+            raise SceneError(f"spectrum: the energy must be positive (keV), found {energy_keV!r}")
+        return cls(np.array([energy]), np.array([1.0]), source=f"monochromatic {energy:g} keV")
+
+    @property
+    def bins(self) -> int:
+        return int(self.energies_keV.size)
+
+    @property
+    def fractions(self) -> np.ndarray:
+        """Photon fraction per bin, summing to 1."""
+        return self.photons / self.photons.sum()
+
+    @property
+    def mean_energy(self) -> float:
+        return float(np.dot(self.fractions, self.energies_keV))
+
+    @property
+    def is_monochromatic(self) -> bool:
+        return self.bins == 1
+
+
+def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = None, source: str = "spectrum") -> Spectrum:
+    """A spectrum from samples, rebinned to ``bin_width_keV`` (None: used as given).
+
+    Sample ``i`` stands for the photons in the interval between the midpoints
+    to its neighbours (the end samples get half a spacing on their outer
+    side); they are spread uniformly over that interval and summed into bins
+    of ``bin_width_keV`` aligned to multiples of the width. Each output bin's
+    energy is the photon-weighted mean energy of what fell into it; empty bins
+    are dropped, so the total photon number is kept exactly.
+    """
+    energies = np.atleast_1d(np.asarray(energies_keV, dtype=np.float64))
+    counts = np.atleast_1d(np.asarray(photons, dtype=np.float64))
+    raw = Spectrum(energies, counts, source=source)  # checks
+    order = np.argsort(raw.energies_keV, kind="stable")
+    energies, counts = raw.energies_keV[order], raw.photons[order]
+    if np.any(np.diff(energies) <= 0):
+        dup = energies[1:][np.diff(energies) <= 0][0]
+        raise SceneError(f"{source}: energy {dup:g} keV appears twice")
+    if bin_width_keV is None:
+        keep = counts > 0
+        return Spectrum(energies[keep], counts[keep], source=source)
+    width = float(bin_width_keV)
+    if not math.isfinite(width) or width <= 0:
+        raise SceneError(f"{source}: the bin width must be positive (keV), found {bin_width_keV!r}")
+    if width > RECOMMENDED_MAX_BIN_KEV:
+        log.warning("%s: bin width %g keV is above the recommended %g keV; polychromatic projections lose accuracy "
+                    "(about 3e-4 in a line integral at 5 keV bins)", source, width, RECOMMENDED_MAX_BIN_KEV)
+    if energies.size == 1:
+        lo = math.floor(energies[0] / width) * width
+        return Spectrum(energies, counts, edges_keV=np.array([lo, lo + width]), source=source)
+    mids = 0.5 * (energies[1:] + energies[:-1])
+    lower = np.concatenate([[energies[0] - (mids[0] - energies[0])], mids])
+    upper = np.concatenate([mids, [energies[-1] + (energies[-1] - mids[-1])]])
+    lower = np.maximum(lower, 0.0)
+    first = math.floor(lower[0] / width)
+    last = math.ceil(upper[-1] / width)
+    edges = np.arange(first, last + 1) * width
+    n_bins = len(edges) - 1
+    binned = np.zeros(n_bins)
+    moment = np.zeros(n_bins)
+    for lo, hi, n in zip(lower, upper, counts):
+        if n == 0 or hi <= lo:
+            continue
+        k0 = max(int(math.floor(lo / width)) - first, 0)
+        k1 = min(int(math.ceil(hi / width)) - first, n_bins)
+        for k in range(k0, k1):
+            a, b = max(lo, edges[k]), min(hi, edges[k + 1])
+            if b > a:
+                share = n * (b - a) / (hi - lo)
+                binned[k] += share
+                moment[k] += share * 0.5 * (a + b)
+    keep = binned > 0
+    mean_energy = moment[keep] / binned[keep]
+    kept_edges = np.stack([edges[:-1][keep], edges[1:][keep]], axis=1)
+    return Spectrum(mean_energy, binned[keep], edges_keV=_edges(kept_edges), source=source)
+
+
+def _edges(pairs: np.ndarray) -> np.ndarray:
+    """Edges of the kept bins, (B+1,) when contiguous, else (B, 2) lower/upper pairs."""
+    if len(pairs) and np.allclose(pairs[1:, 0], pairs[:-1, 1]):
+        return np.concatenate([pairs[:, 0], pairs[-1:, 1]])
+    return pairs
+
+
+_SPLIT = re.compile(r"[,;\t ]+")
+
+
+def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
+    """Read ``keV, photons`` rows (comma, semicolon, tab or spaces; ``#`` comments;
+    an optional header line) and rebin them to ``bin_width_keV`` (None: as given)."""
+    path = Path(path)
+    label = str(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise SceneError(f"{label}: cannot read spectrum file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{label}: the spectrum file is not text (expected CSV rows 'keV, photons')") from None
+    energies, photons = [], []
+    header_allowed = True
+    for number, line in enumerate(text.splitlines(), start=1):
+        content = line.split("#", 1)[0].strip()
+        if not content:
+            continue
+        fields = [f for f in _SPLIT.split(content) if f]
+        try:
+            values = [float(f) for f in fields[:2]]
+        except ValueError:
+            if header_allowed:
+                header_allowed = False  # one header line is allowed before the data
+                continue
+            raise SceneError(f"{label}, line {number}: expected two numbers 'keV, photons', found {line.strip()!r}") from None
+        header_allowed = False
+        if len(values) < 2:
+            raise SceneError(f"{label}, line {number}: expected two columns 'keV, photons', found {line.strip()!r}")
+        if not all(math.isfinite(v) for v in values):
+            raise SceneError(f"{label}, line {number}: values must be finite, found {line.strip()!r}")
+        if values[0] <= 0:
+            raise SceneError(f"{label}, line {number}: energy must be positive (keV), found {values[0]:g}")
+        if values[1] < 0:
+            raise SceneError(f"{label}, line {number}: photon number must not be negative, found {values[1]:g}")
+        energies.append(values[0])
+        photons.append(values[1])
+    if not energies:
+        raise SceneError(f"{label}: the spectrum file has no data rows (expected 'keV, photons' per line)")
+    return spectrum_from_samples(energies, photons, bin_width_keV, source=label)
+
+
+def spectrum_from_spec(spec, base_dir: str | Path | None = None, where: str = "spectrum") -> Spectrum:
+    """A spectrum from a scene field: a number (keV), ``{"energy_keV": 70}``,
+    ``{"csv": "tube.csv", "bin_width_keV": 1}`` or ``{"energies_keV": [...], "photons": [...]}``."""
+    if isinstance(spec, bool):
+        raise SceneError(f"{where}: must be an energy in keV or an object, found {spec!r}")
+    if isinstance(spec, (int, float)):
+        return _mono(spec, where)
+    if not isinstance(spec, dict):
+        raise SceneError(f"{where}: must be an energy in keV or an object such as {{\"csv\": \"tube.csv\"}}, found {spec!r}")
+    width = spec.get("bin_width_keV", 1.0)
+    if width is not None and (isinstance(width, bool) or not isinstance(width, (int, float))):
+        raise SceneError(f"{where}: field 'bin_width_keV' must be a number (keV), found {width!r}")
+    if "energy_keV" in spec:
+        return _mono(spec["energy_keV"], f"{where}: field 'energy_keV'")
+    if "csv" in spec:
+        if not isinstance(spec["csv"], str):
+            raise SceneError(f"{where}: field 'csv' must be a file name, found {spec['csv']!r}")
+        return load_spectrum_csv(Path(base_dir or ".") / spec["csv"], width)
+    if "energies_keV" in spec and "photons" in spec:
+        try:
+            return spectrum_from_samples(spec["energies_keV"], spec["photons"], width, source=where)
+        except (TypeError, ValueError):
+            raise SceneError(f"{where}: fields 'energies_keV' and 'photons' must be lists of numbers") from None
+    raise SceneError(f"{where}: needs 'energy_keV', 'csv', or 'energies_keV' with 'photons'")
+
+
+def _mono(value, label) -> Spectrum:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise SceneError(f"{label}: the energy must be a positive number of keV, found {value!r}")
+    return Spectrum.monochromatic(value)
