@@ -2,9 +2,14 @@
 
 Projectors (an OpenCL context with compiled programs and device buffers)
 are kept per device and strategy, so a sweep of many calls compiles once.
+A scene with a spectrum, a detector or a photon count (``Scene.imaging``)
+is projected once into per-material path lengths, which then feed the
+energy loop and the detector model (compute/absorption.py) directly.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from .projector import Projector
 
@@ -21,10 +26,38 @@ def get_projector(device=None, strategy: str = "local", **options) -> Projector:
 def render(scene, device=None, outputs=("line_integral",), views=None, strategy="local", progress=None, **options):
     """Project ``scene``; returns float32 arrays of shape (views, H, W).
 
-    ``outputs`` may name ``line_integral`` (sum of mu*L, always returned),
-    ``intensity`` (i0 * exp(-line_integral)) and ``path_length`` (one array
-    ``path_length.<material>`` in mm per material). ``device`` is a spec for
+    ``outputs`` may name ``line_integral`` (always returned), ``intensity``,
+    ``path_length`` (one array ``path_length.<material>`` in mm per material)
+    and, for scenes with imaging settings, ``counts``. Without imaging
+    settings the line integral is sum(mu * L) and the intensity
+    i0 * exp(-line_integral); with them both come from the detector model,
+    the line integral as -ln(I / I_flat). ``device`` is a spec for
     ``compute.device.choose_device`` or a pyopencl device.
     """
     projector = get_projector(device, strategy, **options)
-    return projector.render(scene, views=views, outputs=outputs, progress=progress)
+    if scene.imaging is None:
+        return projector.render(scene, views=views, outputs=outputs, progress=progress)
+    views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
+    paths = projector.render(scene, views=views, outputs=("line_integral", "path_length"), progress=progress)
+    return _detector_images(scene, views, paths, outputs)
+
+
+def _detector_images(scene, views, paths, outputs) -> dict:
+    from .absorption import absorb
+    from .materials import attenuation_table
+
+    imaging = scene.imaging
+    names = scene.material_names()
+    table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in names},
+                              imaging.spectrum.energies_keV)
+    wanted = {"line_integral", *(o for o in outputs if o in ("intensity", "counts"))}
+    images = {key: [] for key in wanted}
+    for k, view in enumerate(views):
+        stack = np.stack([paths[f"path_length.{n}"][k] for n in names])
+        result = absorb(stack, table, imaging.spectrum, imaging.detector, imaging.n0, imaging.seed, view, i0=scene.i0)
+        for key in wanted:
+            images[key].append(result[key].astype(np.float32))
+    out = {key: np.stack(value) for key, value in images.items()}
+    if any(o == "path_length" or o.startswith("path_length.") for o in outputs):
+        out.update({key: value for key, value in paths.items() if key.startswith("path_length.")})
+    return out

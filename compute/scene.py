@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,14 +23,31 @@ log = logging.getLogger(__name__)
 
 FORMAT_NAME = "xray-projector-scene"
 FORMAT_VERSION = 1
+DEFAULT_ENERGY_KEV = 70.0  # where materials given by composition are evaluated
 
 
 @dataclass(frozen=True)
 class Material:
-    """A material; ``mu`` is its linear attenuation in 1/mm at the scene's energy."""
+    """A material; ``mu`` is its linear attenuation in 1/mm at the scene's energy.
+
+    ``spec`` (a ``compute.materials.MaterialSpec``) gives mu at any energy,
+    for polychromatic imaging.
+    """
 
     name: str
     mu: float
+    spec: object = None
+
+
+@dataclass
+class Imaging:
+    """How path lengths become detector images, when a scene asks for more
+    than monochromatic, noise-free Lambert-Beer (docs/physics.md)."""
+
+    spectrum: object  # compute.spectrum.Spectrum
+    detector: object  # compute.absorption.Detector
+    n0: float | None = None  # photons per pixel; None: noise-free
+    seed: int = 0
 
 
 @dataclass
@@ -59,7 +76,8 @@ class Scene:
     geometry: Geometry
     i0: float = 1.0
     source: str = "<dict>"  # where the scene came from, for messages and metadata
-    extra: dict = field(default_factory=dict)
+    energy_keV: float = DEFAULT_ENERGY_KEV
+    imaging: Imaging | None = None
 
     def material_names(self) -> list[str]:
         """Materials used by at least one object, in first-use order."""
@@ -97,7 +115,10 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
     if version != FORMAT_VERSION:
         raise SceneError(f"{where}: field 'version' must be {FORMAT_VERSION}, found {version!r}")
 
-    materials = _read_materials(_require(data, "materials", where, dict), where)
+    energy = _finite_number(data.get("energy_keV", DEFAULT_ENERGY_KEV), f"{where}: field 'energy_keV'")
+    if energy <= 0:
+        raise SceneError(f"{where}: field 'energy_keV' must be positive, found {energy}")
+    materials = _read_materials(_require(data, "materials", where, dict), where, energy, base)
     objects_data = _require(data, "objects", where, list)
     if not objects_data:
         raise SceneError(f"{where}: field 'objects' is empty: the scene has nothing to project")
@@ -128,7 +149,32 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
     i0 = _finite_number(data.get("i0", 1.0), f"{where}: field 'i0'")
     if i0 <= 0:
         raise SceneError(f"{where}: field 'i0' must be positive, found {i0}")
-    return Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where)
+    return Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
+                 energy_keV=energy, imaging=_read_imaging(data, where, base))
+
+
+def _read_imaging(data: dict, where: str, base: Path) -> Imaging | None:
+    """The optional spectrum, detector and noise fields (docs/physics.md)."""
+    if not any(key in data for key in ("spectrum", "detector", "n0", "seed")):
+        return None
+    from .absorption import detector_from_spec
+    from .spectrum import spectrum_from_spec
+
+    spectrum = spectrum_from_spec(data.get("spectrum", data.get("energy_keV", DEFAULT_ENERGY_KEV)), base,
+                                  f"{where}: field 'spectrum'")
+    try:
+        detector = detector_from_spec(data.get("detector"))
+    except SceneError as exc:
+        raise SceneError(f"{where}: {exc}") from None
+    n0 = data.get("n0")
+    if n0 is not None:
+        n0 = _finite_number(n0, f"{where}: field 'n0'")
+        if n0 <= 0:
+            raise SceneError(f"{where}: field 'n0' (photons per pixel) must be positive, found {n0}")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise SceneError(f"{where}: field 'seed' must be a non-negative integer, found {seed!r}")
+    return Imaging(spectrum, detector, n0, seed)
 
 
 def _require(data: dict, key: str, where: str, kind: type):
@@ -148,14 +194,25 @@ def _finite_number(value, label: str) -> float:
     return float(value)
 
 
-def _read_materials(data: dict, where: str) -> dict[str, Material]:
+def _read_materials(data: dict, where: str, energy_keV: float, base: Path) -> dict[str, Material]:
+    """Materials by mu (1/mm) or by composition, database name, iodine
+    concentration or table (compute/materials.py), evaluated at ``energy_keV``."""
     materials = {}
     for name, spec in data.items():
         label = f"{where}: material {name!r}"
         if not isinstance(spec, dict):
             raise SceneError(f"{label} must be an object such as {{\"mu\": 0.01929}}")
+        if set(spec) & {"composition", "database", "iodine_mg_per_ml", "table"}:
+            from .materials import material_from_spec
+
+            full = material_from_spec(name, spec, where, base)
+            materials[name] = Material(name=name, mu=float(full.mu([energy_keV])[0]), spec=full)
+            continue
         if "mu" not in spec:
-            raise SceneError(f"{label}: missing field 'mu' (linear attenuation, 1/mm)")
+            raise SceneError(
+                f"{label}: needs 'mu' (linear attenuation, 1/mm) or one of 'composition', 'database', "
+                f"'iodine_mg_per_ml', 'table' (docs/physics.md)"
+            )
         mu = _finite_number(spec["mu"], f"{label}: field 'mu'")
         if mu < 0:
             raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
