@@ -26,3 +26,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
 fi
 site="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 ln -sfn "$root" "$site/xray_projector"
+# The Blender extension bundles unmodified PyPI wheels; fetch the missing ones
+# into the wheel cache (.whl/) once, so building the zip needs no network.
+.venv/bin/python tools/build_extension.py --download-only >&2

@@ -1,0 +1,158 @@
+"""``blender -b file.blend -c xray_projector render --out DIR [--views N] [--frames A:B]``.
+
+Registered with ``bpy.utils.register_cli_command`` when the extension is
+enabled; ``main(argv)`` returns the exit status (0 success, 1 a render or
+output error, 2 a usage or scene error). Messages go to stderr as
+``xray_projector: error: ...``; no tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+COMMAND = "xray_projector"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise _Usage(message)
+
+
+class _Usage(Exception):
+    pass
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=f"blender -b FILE.blend -c {COMMAND}", description="X-ray projections of the Blender scene")
+    sub = p.add_subparsers(dest="command", metavar="{render,export,devices}")
+    r = sub.add_parser("render", help="render the scene's X-ray views into EXR files")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--views", type=int, help="number of views (default: the scene's setting)")
+    r.add_argument("--frames", help="frame range A:B (or one frame A); with time mode Current it renders every frame")
+    r.add_argument("--time-mode", choices=("current", "sweep", "every-frame"), help="default: the scene's setting")
+    r.add_argument("--outputs", help="comma-separated: line_integral,intensity,path_length")
+    r.add_argument("--device", help="OpenCL device: P:D or part of its name")
+    r.add_argument("--scene", help="scene name (default: the active scene)")
+    r.add_argument("--overwrite", action="store_true", help="replace existing files")
+    r.add_argument("--no-preview", action="store_true", help="skip the PNG previews")
+    e = sub.add_parser("export", help="write the scene file (JSON + .npy) for rendering without Blender")
+    e.add_argument("--out", required=True, help="scene file path (.json)")
+    e.add_argument("--views", type=int)
+    e.add_argument("--frames")
+    e.add_argument("--time-mode", choices=("current", "sweep", "every-frame"))
+    e.add_argument("--scene")
+    sub.add_parser("devices", help="list OpenCL devices")
+    return p
+
+
+def _err(message: str) -> None:
+    print(f"{COMMAND}: error: {message}", file=sys.stderr)
+
+
+def _overrides(args, scene) -> dict:
+    from .api import parse_frames
+
+    out = {}
+    if args.views is not None:
+        out["views"] = args.views
+    if args.time_mode:
+        out["time_mode"] = args.time_mode.upper().replace("-", "_")
+    if args.frames:
+        from .settings import SettingsError
+
+        try:
+            out["frames"] = parse_frames(args.frames)
+        except SettingsError as exc:
+            raise _Usage(str(exc)) from None
+        current = getattr(getattr(scene, "xray", None), "time_mode", "CURRENT")
+        if not args.time_mode and current == "CURRENT":
+            out["time_mode"] = "EVERY_FRAME"
+    return out
+
+
+def _scene(name):
+    import bpy
+
+    if name is None:
+        return bpy.context.scene
+    scene = bpy.data.scenes.get(name)
+    if scene is None:
+        raise _Usage(f"no scene named {name!r} (scenes: {', '.join(s.name for s in bpy.data.scenes)})")
+    return scene
+
+
+def main(argv=None) -> int:
+    from ..compute.errors import OutputError, XrayError
+    from .job import user_message
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = parser().parse_args(argv)
+        if args.command is None:
+            raise _Usage("give a command: render, export or devices")
+        if args.command == "devices":
+            from .preferences import probe
+
+            devices, error = probe(force=True)
+            if error:
+                _err(error)
+                return 1
+            for d in devices:
+                print(f"{d.spec}  {d.name} ({d.platform}, {d.kind}{'' if d.fp64 else ', no fp64'})")
+            return 0
+        scene = _scene(args.scene)
+        overrides = _overrides(args, scene)
+        if args.command == "export":
+            from .api import export_scene
+
+            path = export_scene(scene, args.out, **overrides)
+            print(f"{COMMAND}: wrote {path}")
+            return 0
+        from .api import render_scene
+
+        if args.outputs:
+            overrides["outputs"] = tuple(o.strip() for o in args.outputs.split(",") if o.strip())
+        if args.device:
+            overrides["device"] = args.device
+        result = render_scene(
+            scene, out_dir=args.out, overwrite=args.overwrite, previews=not args.no_preview,
+            update_images=False, write_files=True, **overrides,
+        )
+        for warning in result.warnings:
+            print(f"{COMMAND}: warning: {warning}", file=sys.stderr)
+        views = next(iter(result.arrays.values())).shape[0] if result.arrays else 0
+        print(f"{COMMAND}: rendered {views} views, wrote {len(result.files)} files to {args.out}")
+        return 0
+    except _Usage as exc:
+        _err(str(exc))
+        return 2
+    except OutputError as exc:
+        _err(str(exc))
+        return 1
+    except XrayError as exc:
+        _err(user_message(exc))
+        return 1
+    except Exception as exc:  # a bug: say what, without a traceback
+        _err(f"{type(exc).__name__}: {exc}")
+        return 1
+
+
+_handle = None
+
+
+def register():
+    global _handle
+    import bpy
+
+    if hasattr(bpy.utils, "register_cli_command"):
+        _handle = bpy.utils.register_cli_command(COMMAND, main)
+
+
+def unregister():
+    global _handle
+    import bpy
+
+    if _handle is not None:
+        bpy.utils.unregister_cli_command(_handle)
+        _handle = None

@@ -1,0 +1,581 @@
+"""Reading a Blender scene: included objects, their shapes at given times, the views.
+
+Pure ``bpy`` reading: nothing here renders. ``build_scene_dict`` returns a
+dict in the scene-file format (docs/scene-format.md) that
+``compute.load_scene`` accepts, plus the view bookkeeping the operator needs.
+
+NURBS surfaces: ``evaluated_get`` alone gives keyframed control points but
+misses shape keys, hooks and deform modifiers. Each surface therefore gets a
+temporary copy whose splines are set to order 2, resolution 1 and no
+endpoint/Bezier/cyclic flags: Blender's tessellation of that copy is exactly
+its (deformed) control net. Weights come from the evaluated original.
+Deform modifiers other than hooks that are not set to "Apply On Spline" act on
+Blender's tessellated surface; here they act on the control points, which is
+the same for affine deformations and an approximation otherwise.
+
+Meshes: the evaluated, triangulated mesh in world space (modifiers and shape
+keys included).
+
+Lengths are converted to mm with the scene's unit scale (``settings.mm_per_unit``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..compute.errors import SceneError
+from . import materials
+from .settings import Settings, object_settings
+
+FORMAT_NAME = "xray-projector-scene"
+FORMAT_VERSION = 1
+TMP_PREFIX = "__xray_projector_tmp__"
+
+
+class ExtractError(SceneError):
+    """The Blender scene cannot be turned into a projector scene; the message names the object."""
+
+
+@dataclass
+class Extraction:
+    """A scene dict plus the bookkeeping of its views."""
+
+    scene: dict
+    view_frames: list  # per view: the frame of an Every Frame render (int), else None
+    base_views: int  # views per time set (Every Frame: per frame)
+    warnings: list = field(default_factory=list)
+    object_names: dict = field(default_factory=dict)  # scene-file name -> Blender object name
+    # time -> {mesh object name: (n, 3) vertices} for meshes that move; empty when none does.
+    # The scene dict holds every mesh at the first view time (scene files have static meshes).
+    mesh_poses: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- objects
+
+
+def view_layer_of(scene):
+    context_scene = getattr(bpy.context, "scene", None)
+    if context_scene is not None and context_scene == scene and getattr(bpy.context, "view_layer", None):
+        return bpy.context.view_layer
+    return scene.view_layers[0]
+
+
+def candidate_objects(scene, view_layer=None) -> list:
+    """NURBS surface and mesh objects that are visible and renderable, each once."""
+    view_layer = view_layer or view_layer_of(scene)
+    found = []
+    seen = set()
+    for ob in view_layer.objects:
+        if ob.type not in {"SURFACE", "MESH"} or ob.name.startswith(TMP_PREFIX):
+            continue
+        if ob.hide_render or not ob.visible_get(view_layer=view_layer):
+            continue
+        key = ob.name_full
+        if key in seen:
+            continue
+        seen.add(key)
+        found.append(ob)
+    return found
+
+
+def included_objects(scene, view_layer=None) -> list:
+    """Candidate objects whose X-ray "Include" is on (the default)."""
+    return [ob for ob in candidate_objects(scene, view_layer) if object_settings(ob).include]
+
+
+def spline_problem(spline) -> str | None:
+    """Why Blender cannot build this NURBS spline, or None."""
+    if spline.type != "NURBS":
+        return f"is a {spline.type} spline; surfaces need NURBS splines"
+    for axis, points, order, endpoint, bezier, cyclic in (
+        ("U", spline.point_count_u, spline.order_u, spline.use_endpoint_u, spline.use_bezier_u, spline.use_cyclic_u),
+        ("V", spline.point_count_v, spline.order_v, spline.use_endpoint_v, spline.use_bezier_v, spline.use_cyclic_v),
+    ):
+        if points < 2:
+            return f"has {points} control point(s) along {axis}; at least 2 are needed"
+        if points < order:
+            return f"has order {order} along {axis} but only {points} points; the order may be at most the point count"
+        if bezier and cyclic and points % (order - 1):
+            return (
+                f"is Bezier and cyclic along {axis} with order {order}: it needs a multiple of {order - 1} "
+                f"points, found {points}"
+            )
+        if bezier and not cyclic and not endpoint and points <= order:
+            return (
+                f"is Bezier without endpoint along {axis} with order {order}: it needs more than {order} "
+                f"points, found {points}"
+            )
+    return None
+
+
+def _spline_label(ob, index: int) -> str:
+    return f"object {ob.name!r}, spline {index}"
+
+
+def object_material(ob, settings=None):
+    """(scene-file material name, mu in 1/mm) of ``ob``."""
+    s = settings or object_settings(ob)
+    try:
+        return materials.resolve(s.material, s.custom_mu, s.use_density_override, s.density, ob.name, s.custom_name)
+    except KeyError:
+        raise ExtractError(f"object {ob.name!r}: unknown X-ray material {s.material!r}") from None
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+class Sampler:
+    """Samples included objects at scene times; restores the frame and removes temporaries on close."""
+
+    def __init__(self, scene, objects, mm_per_unit: float, view_layer=None):
+        self.scene = scene
+        self.view_layer = view_layer or view_layer_of(scene)
+        self.objects = list(objects)
+        self.mm = float(mm_per_unit)
+        self._frame = (scene.frame_current, scene.frame_subframe)
+        self._temps: dict[str, tuple] = {}
+        self._splines: dict[str, list] = {}
+        try:
+            for ob in self.objects:
+                if ob.type == "SURFACE":
+                    self._prepare_surface(ob)
+        except BaseException:
+            self.close()
+            raise
+
+    def _prepare_surface(self, ob):
+        splines = list(ob.data.splines)
+        if not splines:
+            raise ExtractError(f"object {ob.name!r}: the surface has no splines")
+        info = []
+        for index, spline in enumerate(splines):
+            problem = spline_problem(spline)
+            if problem:
+                raise ExtractError(f"{_spline_label(ob, index)} {problem}")
+            info.append(
+                {
+                    "points": (spline.point_count_u, spline.point_count_v),
+                    "order": (spline.order_u, spline.order_v),
+                    "endpoint": (bool(spline.use_endpoint_u), bool(spline.use_endpoint_v)),
+                    "bezier": (bool(spline.use_bezier_u), bool(spline.use_bezier_v)),
+                    "cyclic": (bool(spline.use_cyclic_u), bool(spline.use_cyclic_v)),
+                    "resolution": (spline.resolution_u, spline.resolution_v),
+                }
+            )
+        self._splines[ob.name] = info
+        data = ob.data.copy()
+        data.name = TMP_PREFIX + ob.data.name
+        tmp = ob.copy()
+        tmp.data = data
+        tmp.name = TMP_PREFIX + ob.name
+        self._temps[ob.name] = (tmp, data)
+        for spline in data.splines:
+            spline.order_u = spline.order_v = 2
+            spline.resolution_u = spline.resolution_v = 1
+            spline.use_endpoint_u = spline.use_endpoint_v = False
+            spline.use_bezier_u = spline.use_bezier_v = False
+            spline.use_cyclic_u = spline.use_cyclic_v = False
+        self.scene.collection.objects.link(tmp)
+
+    def set_time(self, time: float):
+        frame = math.floor(time)
+        self.scene.frame_set(int(frame), subframe=float(time - frame))
+        return self.view_layer.depsgraph
+
+    def sample(self, time: float) -> dict:
+        """Per object name: ("nurbs", [nets (nu, nv, 4) per spline]) or ("mesh", vertices, triangles)."""
+        depsgraph = self.set_time(time)
+        out = {}
+        for ob in self.objects:
+            if ob.type == "SURFACE":
+                out[ob.name] = ("nurbs", self._surface_nets(ob, depsgraph))
+            else:
+                out[ob.name] = ("mesh",) + self._mesh(ob, depsgraph)
+        return out
+
+    def _world(self, matrix, local: np.ndarray) -> np.ndarray:
+        m = np.array(matrix, dtype=np.float64)
+        return (local @ m[:3, :3].T + m[:3, 3]) * self.mm
+
+    def _surface_nets(self, ob, depsgraph) -> list:
+        tmp, _ = self._temps[ob.name]
+        info = self._splines[ob.name]
+        tmp_eval = tmp.evaluated_get(depsgraph)
+        mesh = tmp_eval.to_mesh()
+        try:
+            count = len(mesh.vertices)
+            co = np.empty(count * 3, dtype=np.float64)
+            mesh.vertices.foreach_get("co", co)
+        finally:
+            tmp_eval.to_mesh_clear()
+        expected = sum(i["points"][0] * i["points"][1] for i in info)
+        if count != expected:
+            raise ExtractError(
+                f"object {ob.name!r}: its modifiers change the number of control points "
+                f"({expected} points, {count} after modifiers); only deforming modifiers are supported"
+            )
+        world = self._world(tmp_eval.matrix_world, co.reshape(-1, 3))
+        ob_eval = ob.evaluated_get(depsgraph)
+        nets = []
+        offset = 0
+        for index, (spline, spec) in enumerate(zip(ob_eval.data.splines, info)):
+            nu, nv = spec["points"]
+            n = nu * nv
+            if len(spline.points) != n:
+                raise ExtractError(f"{_spline_label(ob, index)}: the evaluated spline has {len(spline.points)} points, expected {n}")
+            weights = np.empty(n * 4, dtype=np.float64)
+            spline.points.foreach_get("co", weights)
+            # Blender's point index is v * nu + u; the tessellated copy lists u-major (u * nv + v).
+            w = weights.reshape(nv, nu, 4)[..., 3].T
+            if np.any(w <= 0):
+                raise ExtractError(f"{_spline_label(ob, index)} has a control point weight <= 0")
+            net = np.empty((nu, nv, 4))
+            net[..., :3] = world[offset : offset + n].reshape(nu, nv, 3)
+            net[..., 3] = w
+            nets.append(net)
+            offset += n
+        return nets
+
+    def _mesh(self, ob, depsgraph):
+        ob_eval = ob.evaluated_get(depsgraph)
+        mesh = ob_eval.to_mesh()
+        try:
+            mesh.calc_loop_triangles()
+            nv = len(mesh.vertices)
+            nt = len(mesh.loop_triangles)
+            co = np.empty(nv * 3, dtype=np.float64)
+            mesh.vertices.foreach_get("co", co)
+            tris = np.empty(nt * 3, dtype=np.int64)
+            if nt:
+                tri32 = np.empty(nt * 3, dtype=np.int32)
+                mesh.loop_triangles.foreach_get("vertices", tri32)
+                tris = tri32.astype(np.int64)
+        finally:
+            ob_eval.to_mesh_clear()
+        if nt == 0:
+            raise ExtractError(f"object {ob.name!r}: the mesh has no faces; x-ray path lengths need a closed surface")
+        return self._world(ob_eval.matrix_world, co.reshape(-1, 3)), tris.reshape(-1, 3)
+
+    def object_matrix(self, ob, depsgraph) -> np.ndarray:
+        return np.array(ob.evaluated_get(depsgraph).matrix_world, dtype=np.float64)
+
+    def close(self):
+        for tmp, data in self._temps.values():
+            try:
+                bpy.data.objects.remove(tmp, do_unlink=True)
+            except ReferenceError:
+                pass
+            try:
+                if data.users == 0:
+                    bpy.data.curves.remove(data)
+            except ReferenceError:
+                pass
+        self._temps.clear()
+        frame, subframe = self._frame
+        self.scene.frame_set(frame, subframe=subframe)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --------------------------------------------------------------------------- times and views
+
+
+def frame_range(scene, settings: Settings) -> tuple[float, float]:
+    if settings.frame_range is not None:
+        return float(settings.frame_range[0]), float(settings.frame_range[1])
+    return float(scene.frame_start), float(scene.frame_end)
+
+
+def view_schedule(scene, settings: Settings) -> tuple[np.ndarray, list, int]:
+    """Per view: its time (frames, sub-frames allowed) and its frame (Every Frame) or None.
+
+    Camera geometry with the current frame gives one view (all would be equal).
+    """
+    views = int(settings.views)
+    if settings.geometry == "CAMERA" and settings.time_mode == "CURRENT":
+        views = 1
+    if settings.time_mode == "CURRENT":
+        now = scene.frame_current + scene.frame_subframe
+        return np.full(views, float(now)), [None] * views, views
+    start, end = frame_range(scene, settings)
+    if settings.time_mode == "SWEEP":
+        if views == 1:
+            times = np.array([float(start)])
+        else:
+            times = start + (end - start) * np.arange(views) / (views - 1)
+        return times, [None] * views, views
+    first, last = math.ceil(start - 1e-9), math.floor(end + 1e-9)
+    frames = list(range(int(first), int(last) + 1, int(settings.frame_step)))
+    if not frames:
+        raise ExtractError(f"the frame range {start:g}:{end:g} holds no whole frame")
+    times = np.repeat(np.array(frames, dtype=np.float64), views)
+    return times, [f for f in frames for _ in range(views)], views
+
+
+def view_angles(settings: Settings, count: int) -> np.ndarray:
+    from ..compute.geometry import circular_angles
+
+    return circular_angles(count, settings.start_angle, settings.arc)
+
+
+def camera_matrix(world: np.ndarray, settings: Settings) -> np.ndarray:
+    """Projection matrix of a camera (its local -z is the view axis, +x the detector's u, -y its v)."""
+    rotation = np.array(world[:3, :3], dtype=np.float64)
+    # orthonormalise: cameras may be scaled or sheared
+    u, _, vt = np.linalg.svd(rotation)
+    rotation = u @ vt
+    if np.linalg.det(rotation) < 0:
+        rotation = -rotation
+    source = np.array(world[:3, 3], dtype=np.float64) * settings.mm_per_unit
+    e_u = rotation[:, 0]
+    e_v = -rotation[:, 1]
+    e_w = -rotation[:, 2]
+    r = np.stack([e_u, e_v, e_w])
+    return _intrinsics(settings) @ np.hstack([r, (-r @ source)[:, None]])
+
+
+def _intrinsics(settings: Settings) -> np.ndarray:
+    width, height = settings.detector
+    du, dv = settings.pixel_size
+    u0 = (width - 1) / 2.0 + settings.principal_point[0]
+    v0 = (height - 1) / 2.0 + settings.principal_point[1]
+    return np.array([[settings.sdd / du, 0.0, u0], [0.0, settings.sdd / dv, v0], [0.0, 0.0, 1.0]])
+
+
+def circular_view_matrices(settings: Settings, angles: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Circular matrices about +z through each view's centre (mm)."""
+    from ..compute.geometry import circular_matrices
+
+    matrices = circular_matrices(
+        settings.sid, settings.sdd, tuple(settings.detector), tuple(settings.pixel_size), angles,
+        tuple(settings.principal_point),
+    )
+    shifted = matrices.copy()
+    shifted[:, :, 3] = matrices[:, :, 3] - np.einsum("vij,vj->vi", matrices[:, :, :3], centres)
+    return shifted
+
+
+# --------------------------------------------------------------------------- the scene dict
+
+
+def auto_tolerance(settings: Settings, matrices: np.ndarray) -> float:
+    """A tenth of a detector pixel at the isocentre (mm), as the engine's default."""
+    from ..compute.geometry import Geometry
+    from ..compute.nurbs_grid import tolerance_for_geometry
+
+    description = {"type": "circular", "sid": settings.sid, "sdd": settings.sdd} if settings.geometry == "CIRCULAR" else {}
+    geometry = Geometry(matrices, tuple(settings.detector), tuple(settings.pixel_size), description=description)
+    return float(tolerance_for_geometry(geometry))
+
+
+def _nurbs_entries(name: str, nets_by_time: list, info: list, times: list, material: str, priority: int, settings: Settings) -> list:
+    """One scene object per spline."""
+    entries = []
+    for index, spec in enumerate(info):
+        keyed = np.stack([nets[index] for nets in nets_by_time])  # (keys, nu, nv, 4)
+        keys, key_times = _dedupe_keys(keyed, times)
+        entry = {
+            "name": name if len(info) == 1 else f"{name}[{index}]",
+            "type": "nurbs_surface",
+            "material": material,
+            "priority": priority,
+            "control_points": keys,
+            "order": [int(spec["order"][0]), int(spec["order"][1])],
+            "cyclic": [bool(spec["cyclic"][0]), bool(spec["cyclic"][1])],
+            "knot_mode": [_knot_mode(spec, 0), _knot_mode(spec, 1)],
+            "times": [float(t) for t in key_times],
+            "time_mode": "clamp",
+        }
+        if settings.sampling == "BLENDER":
+            nu, nv = spec["points"]
+            ru, rv = spec["resolution"]
+            entry["grid"] = [int(nu * ru), int(nv * rv)]
+        else:
+            entry["tolerance_mm"] = float(settings.tolerance)
+        entries.append(entry)
+    return entries
+
+
+def _knot_mode(spec: dict, axis: int) -> str:
+    if spec["endpoint"][axis] and spec["bezier"][axis]:
+        return "endpoint+bezier"
+    if spec["endpoint"][axis]:
+        return "endpoint"
+    if spec["bezier"][axis]:
+        return "bezier"
+    return "uniform"
+
+
+def _dedupe_keys(keyed: np.ndarray, times: list):
+    """Drop keys equal to their predecessor at every point: a static surface keeps one key."""
+    if len(keyed) > 1 and all(np.array_equal(keyed[0], k) for k in keyed[1:]):
+        return keyed[:1], [times[0]]
+    return keyed, list(times)
+
+
+def build_scene_dict(scene, settings: Settings, objects=None) -> Extraction:
+    """Sample every included object at every view time; return the scene dict and its views.
+
+    The objects' X-ray settings (include, material, priority) are read at the
+    first view's time; the scene's frame is restored afterwards.
+    """
+    settings.check()
+    times, view_frames, base_views = view_schedule(scene, settings)
+    original = (scene.frame_current, scene.frame_subframe)
+    first = float(np.min(times))
+    try:
+        scene.frame_set(int(math.floor(first)), subframe=first - math.floor(first))
+        return _build(scene, settings, objects, times, view_frames, base_views)
+    finally:
+        scene.frame_set(original[0], subframe=original[1])
+
+
+def _build(scene, settings: Settings, objects, times, view_frames, base_views) -> Extraction:
+    view_layer = view_layer_of(scene)
+    objects = included_objects(scene, view_layer) if objects is None else list(objects)
+    if not objects:
+        raise ExtractError(
+            "nothing to project: no visible, renderable NURBS surface or mesh object has X-ray \"Include\" on"
+        )
+    if settings.geometry == "CAMERA":
+        camera = settings.camera or scene.camera
+        if camera is None:
+            raise ExtractError("geometry \"From Camera\" needs a camera: set the scene camera or pick one")
+        if camera.type != "CAMERA":
+            raise ExtractError(f"object {camera.name!r} is not a camera")
+    else:
+        camera = None
+    distinct = sorted(set(float(t) for t in times))
+
+    materials_table: dict = {}
+    object_specs = []
+    for ob in objects:
+        s = object_settings(ob)
+        mat_name, mu = object_material(ob, s)
+        if mu < 0:
+            raise ExtractError(f"object {ob.name!r}: the attenuation must not be negative, found {mu:g} /mm")
+        if mat_name in materials_table and abs(materials_table[mat_name] - mu) > 1e-15:
+            other = next(o.name for o, m, _ in object_specs if m == mat_name)
+            raise ExtractError(
+                f"object {ob.name!r}: material {mat_name!r} has μ = {mu:g} /mm here but {materials_table[mat_name]:g} /mm "
+                f"on object {other!r}; give the custom materials different names"
+            )
+        materials_table[mat_name] = mu
+        object_specs.append((ob, mat_name, s.priority))
+
+    warnings: list = []
+    samples = []
+    cameras = []
+    centres = []
+    with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
+        info = dict(sampler._splines)
+        for t in distinct:
+            samples.append(sampler.sample(t))
+            depsgraph = sampler.view_layer.depsgraph
+            if camera is not None:
+                cameras.append(sampler.object_matrix(camera, depsgraph))
+            if settings.isocenter is not None:
+                centres.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
+            else:
+                centres.append(np.zeros(3))
+
+    index_of_time = {t: k for k, t in enumerate(distinct)}
+    view_time_index = [index_of_time[float(t)] for t in times]
+    if camera is not None:
+        matrices = np.stack([camera_matrix(cameras[k], settings) for k in view_time_index])
+        angles = None
+    else:
+        per_set = view_angles(settings, base_views)
+        angles = np.tile(per_set, len(times) // base_views)
+        matrices = circular_view_matrices(settings, angles, np.stack([centres[k] for k in view_time_index]))
+
+    if settings.sampling == "TOLERANCE" and not settings.tolerance > 0:
+        settings = settings.replace(tolerance=auto_tolerance(settings, matrices))
+    scene_objects = []
+    names = {}
+    mesh_poses: dict = {}
+    for ob, mat_name, priority in object_specs:
+        if ob.type == "SURFACE":
+            nets_by_time = [sample[ob.name][1] for sample in samples]
+            entries = _nurbs_entries(ob.name, nets_by_time, info[ob.name], distinct, mat_name, priority, settings)
+        else:
+            vertices, triangles = samples[0][ob.name][1], samples[0][ob.name][2]
+            moving = False
+            for t, sample in zip(distinct[1:], samples[1:]):
+                other, other_triangles = sample[ob.name][1], sample[ob.name][2]
+                if other.shape != vertices.shape or not np.array_equal(other_triangles, triangles):
+                    raise ExtractError(
+                        f"mesh {ob.name!r} changes its topology between frames {distinct[0]:g} and {t:g} "
+                        "(a modifier adds or removes faces); the projector needs a fixed mesh"
+                    )
+                if not np.array_equal(other, vertices):
+                    moving = True
+            if moving:
+                for t, sample in zip(distinct, samples):
+                    mesh_poses.setdefault(t, {})[ob.name] = sample[ob.name][1]
+                warnings.append(
+                    f"mesh {ob.name!r} moves or deforms between the view times: renders pose it at each view's "
+                    f"time, but an exported scene file holds it at frame {distinct[0]:g} only (scene files have static meshes)"
+                )
+            entries = [
+                {
+                    "name": ob.name,
+                    "type": "mesh",
+                    "material": mat_name,
+                    "priority": priority,
+                    "vertices": vertices,
+                    "triangles": triangles,
+                }
+            ]
+        for entry in entries:
+            names[entry["name"]] = ob.name
+        scene_objects += entries
+
+    circular = camera is None and settings.isocenter is None and settings.time_mode != "EVERY_FRAME"
+    if circular:
+        # the same matrices as below, but the file keeps the trajectory (and the angles in the metadata)
+        geometry = {
+            "type": "circular",
+            "sid": float(settings.sid),
+            "sdd": float(settings.sdd),
+            "views": int(len(times)),
+            "start_angle": float(settings.start_angle),
+            "arc": float(settings.arc),
+            "principal_point_offset": [float(settings.principal_point[0]), float(settings.principal_point[1])],
+        }
+    else:
+        geometry = {"type": "matrices", "matrices": matrices.tolist()}
+    geometry.update(
+        detector=[int(settings.detector[0]), int(settings.detector[1])],
+        pixel_size=[float(settings.pixel_size[0]), float(settings.pixel_size[1])],
+        times=[float(t) for t in times],
+    )
+    data = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "materials": {name: {"mu": float(mu)} for name, mu in materials_table.items()},
+        "objects": scene_objects,
+        "geometry": geometry,
+        "i0": float(settings.i0),
+        "blender": {
+            "scene": scene.name,
+            "file": bpy.data.filepath,
+            "time_unit": "frame",
+            "fps": scene.render.fps / scene.render.fps_base,
+            "time_mode": settings.time_mode,
+            "geometry": settings.geometry,
+            "mm_per_unit": settings.mm_per_unit,
+        },
+    }
+    return Extraction(
+        scene=data, view_frames=view_frames, base_views=base_views, warnings=warnings,
+        object_names=names, mesh_poses=mesh_poses,
+    )

@@ -1,0 +1,240 @@
+"""Scene file -> Blender objects (the reverse of ``api.export_scene``).
+
+NURBS objects given by knot modes become NURBS surface objects (explicit
+knot vectors have no Blender equivalent and are refused); keyed control nets
+become keyframes on the control points (a Cycles modifier repeats a
+``"time_mode": "cyclic"`` surface with its period). Meshes become mesh
+objects. Materials become custom X-ray materials with the file's names; the
+geometry becomes the scene's X-ray settings. Scene-file times map to frames
+by ``frame = frame_offset + time * time_scale`` (default: seconds at the
+scene's frame rate, time 0 at frame 1).
+
+Between keys Blender's animation curves interpolate differently from the
+engine's cubic B-spline in time, so a sweep rendered from the .blend matches
+the scene file at the keyed times only.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ..compute.errors import SceneError
+
+KNOT_FLAGS = {
+    "uniform": (False, False),
+    "endpoint": (True, False),
+    "bezier": (False, True),
+    "endpoint+bezier": (True, True),
+    "bezier+endpoint": (True, True),
+}
+
+
+def _load(path_or_dict, base_dir=None) -> tuple[dict, Path]:
+    import json
+
+    if isinstance(path_or_dict, dict):
+        return path_or_dict, Path(base_dir) if base_dir else Path.cwd()
+    path = Path(path_or_dict)
+    return json.loads(path.read_text(encoding="utf-8")), path.parent
+
+
+def _array(value, base: Path) -> np.ndarray:
+    if isinstance(value, str):
+        return np.load(base / value, allow_pickle=False)
+    return np.asarray(value, dtype=np.float64)
+
+
+def _surface_data(name: str, nu: int, nv: int):
+    """A NURBS surface datablock with one nu x nv spline (made by extruding a row, as in the UI)."""
+    data = bpy.data.curves.new(name, "SURFACE")
+    spline = data.splines.new("NURBS")
+    spline.points.add(nu - 1)
+    ob = bpy.data.objects.new(name, data)
+    return ob, data
+
+
+def _grow_rows(ob, nv: int, view_layer):
+    """Extrude the single row of ``ob`` to ``nv`` rows (Blender's Python API cannot size a surface)."""
+    if nv == 1:
+        return
+    previous = view_layer.objects.active
+    view_layer.objects.active = ob
+    ob.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bpy.ops.curve.select_all(action="SELECT")
+        for _ in range(nv - 1):
+            bpy.ops.curve.extrude()
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+        ob.select_set(False)
+        view_layer.objects.active = previous
+
+
+def _settings_material(ob, material: str, mu: float):
+    props = getattr(ob, "xray", None)
+    if props is None:
+        return
+    props.material = "CUSTOM"
+    props.custom_mu = mu
+    props.custom_name = material
+
+
+def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, frame_offset=1.0,
+                 collection=None, set_geometry=True) -> list:
+    """Create the file's objects in ``scene`` (default: the context scene); return them."""
+    scene = scene or bpy.context.scene
+    data, base = _load(path_or_dict, base_dir)
+    mm = scene.unit_settings.scale_length * 1000.0
+    fps = scene.render.fps / scene.render.fps_base
+    scale = float(fps if time_scale is None else time_scale)
+    collection = collection or scene.collection
+    view_layer = scene.view_layers[0] if bpy.context.scene != scene else bpy.context.view_layer
+    materials = {name: float(spec["mu"]) for name, spec in data.get("materials", {}).items() if "mu" in spec}
+    created = []
+    for index, obj in enumerate(data.get("objects", [])):
+        name = obj.get("name", f"objects[{index}]")
+        kind = obj.get("type", "mesh")
+        material = obj.get("material")
+        if material not in materials:
+            raise SceneError(f"object {name!r}: material {material!r} has no 'mu' (only mu materials can be imported)")
+        if kind == "mesh":
+            vertices = _array(obj["vertices"], base) / mm
+            triangles = _array(obj["triangles"], base).astype(np.int64)
+            mesh = bpy.data.meshes.new(name)
+            mesh.from_pydata(vertices.tolist(), [], triangles.tolist())
+            mesh.update()
+            ob = bpy.data.objects.new(name, mesh)
+            collection.objects.link(ob)
+        elif kind == "nurbs_surface":
+            ob = _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer)
+        else:
+            raise SceneError(f"object {name!r}: unknown type {kind!r}")
+        _settings_material(ob, material, materials[material])
+        if getattr(ob, "xray", None) is not None:
+            ob.xray.priority = int(obj.get("priority", 0))
+        created.append(ob)
+    if set_geometry and getattr(scene, "xray", None) is not None and "geometry" in data:
+        _set_geometry(scene, data["geometry"], mm, scale, frame_offset)
+        scene.xray.i0 = float(data.get("i0", 1.0))
+    return created
+
+
+def _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer):
+    if "knots_u" in obj or "knots_v" in obj:
+        raise SceneError(f"object {name!r}: explicit knot vectors cannot be represented in Blender")
+    cp = _array(obj["control_points"], base)
+    if cp.ndim == 3:
+        cp = cp[None]
+    keys, nu, nv = cp.shape[:3]
+    if cp.shape[3] == 3:
+        cp = np.concatenate([cp, np.ones(cp.shape[:3] + (1,))], axis=3)
+    order = obj["order"]
+    modes = obj.get("knot_mode", ["uniform", "uniform"])
+    if isinstance(modes, str):
+        modes = [modes, modes]
+    cyclic = obj.get("cyclic", [False, False])
+    ob, data = _surface_data(name, nu, nv)
+    collection.objects.link(ob)
+    _grow_rows(ob, nv, view_layer)
+    spline = ob.data.splines[0]
+    if (spline.point_count_u, spline.point_count_v) != (nu, nv):
+        raise SceneError(f"object {name!r}: could not build a {nu} x {nv} surface in Blender")
+    (eu, bu), (ev, bv) = KNOT_FLAGS[(modes[0] or "uniform").lower()], KNOT_FLAGS[(modes[1] or "uniform").lower()]
+    spline.use_endpoint_u, spline.use_bezier_u, spline.use_cyclic_u = eu, bu, bool(cyclic[0])
+    spline.use_endpoint_v, spline.use_bezier_v, spline.use_cyclic_v = ev, bv, bool(cyclic[1])
+    spline.order_u, spline.order_v = int(order[0]), int(order[1])
+    if obj.get("grid"):
+        spline.resolution_u = max(1, math.ceil(obj["grid"][0] / nu))
+        spline.resolution_v = max(1, math.ceil(obj["grid"][1] / nv))
+    else:
+        spline.resolution_u = spline.resolution_v = 4  # display only; renders use the tolerance
+    spline.use_smooth = True
+
+    def blender_points(net):
+        # Blender's point index is v * nu + u; co is (x, y, z, w) with Cartesian x, y, z
+        flat = np.transpose(net, (1, 0, 2)).reshape(-1, 4).copy()
+        flat[:, :3] /= mm
+        return flat
+
+    spline.points.foreach_set("co", blender_points(cp[0]).ravel())
+    if keys > 1:
+        times = [float(t) for t in obj["times"]]
+        frames = [frame_offset + t * scale for t in times]
+        nets = list(cp)
+        cyclic_time = obj.get("time_mode", "clamp") == "cyclic"
+        if cyclic_time:
+            period = obj.get("period")
+            if period is None:
+                period = (times[-1] - times[0]) * keys / (keys - 1)
+            frames.append(frame_offset + (times[0] + float(period)) * scale)
+            nets.append(cp[0])
+        _keyframe_points(data, spline, [blender_points(n) for n in nets], frames, cyclic_time)
+    data.update_tag()
+    return ob
+
+
+def _keyframe_points(data, spline, nets, frames, cyclic):
+    """Keyframes on every control point's co (one F-curve per point and component)."""
+    count = len(spline.points)
+    for p in range(count):
+        spline.points[p].keyframe_insert("co", frame=frames[0])
+    action = data.animation_data.action
+    curves = {}
+    for fc in _fcurves(action, data):
+        if fc.data_path.startswith("splines[0].points["):
+            point = int(fc.data_path.split("points[")[1].split("]")[0])
+            curves[(point, fc.array_index)] = fc
+    for (point, component), fc in curves.items():
+        values = [net[point, component] for net in nets]
+        fc.keyframe_points.add(len(frames) - 1)
+        for k, (frame, value) in enumerate(zip(frames, values)):
+            kp = fc.keyframe_points[k]
+            kp.co = (frame, float(value))
+            kp.interpolation = "BEZIER"
+        for kp in fc.keyframe_points:
+            kp.handle_left_type = kp.handle_right_type = "AUTO_CLAMPED"
+        if cyclic:
+            fc.modifiers.new("CYCLES")
+        fc.update()
+
+
+def _fcurves(action, data):
+    fcurves = getattr(action, "fcurves", None)
+    if fcurves is not None:
+        return list(fcurves)
+    from bpy_extras.anim_utils import action_get_channelbag_for_slot  # Blender 5.0+
+
+    bag = action_get_channelbag_for_slot(action, data.animation_data.action_slot)
+    return list(bag.fcurves) if bag is not None else []
+
+
+def _set_geometry(scene, geometry: dict, mm: float, scale: float, frame_offset: float):
+    props = scene.xray
+    props.detector_width, props.detector_height = (int(x) for x in geometry["detector"])
+    props.pixel_size = (geometry["pixel_size"][0] / mm, geometry["pixel_size"][1] / mm)
+    if geometry.get("type") == "circular":
+        props.geometry = "CIRCULAR"
+        props.sid = geometry["sid"] / mm
+        props.sdd = geometry["sdd"] / mm
+        props.views = int(geometry.get("views", 1))
+        props.arc = math.radians(geometry.get("arc", 360.0))
+        props.start_angle = math.radians(geometry.get("start_angle", 0.0))
+        props.principal_point = tuple(geometry.get("principal_point_offset", (0.0, 0.0)))
+    times = geometry.get("times")
+    if times and len(set(times)) > 1:
+        frames = [frame_offset + float(t) * scale for t in times]
+        props.time_mode = "SWEEP"
+        props.use_frame_range = True
+        props.frame_start = frames[0]
+        props.frame_end = frames[-1]
+        scene.frame_start = int(math.floor(frames[0]))
+        scene.frame_end = int(math.ceil(frames[-1]))
+    else:
+        props.time_mode = "CURRENT"
+        frame = frame_offset + float(times[0] if times else 0.0) * scale
+        scene.frame_set(int(math.floor(frame)), subframe=frame - math.floor(frame))

@@ -1,0 +1,204 @@
+"""Operators: render (modal from the UI, synchronous from scripts) and scene export.
+
+``bpy.ops.xray_projector.render()`` from a script or in background mode runs
+``execute``: the whole render, synchronously, with the window manager's
+progress. From the UI (``INVOKE_DEFAULT``) it runs modally, one view per
+timer step; Esc cancels between views: nothing partial is written and the
+report says what was. Every user error becomes an operator report.
+"""
+
+import logging
+
+import bpy
+from bpy.props import IntProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper
+
+from .job import RenderJob, user_errors, user_message
+
+log = logging.getLogger(__name__)
+
+_running: dict = {"job": None}
+
+
+def _message(exc: Exception) -> str:
+    return user_message(exc)
+
+
+class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
+    bl_idname = "xray_projector.render"
+    bl_label = "Render X-ray Projections"
+    bl_description = "Project every included object for every view; write EXR files and X-ray images"
+    bl_options = {"REGISTER"}
+
+    views: IntProperty(
+        name="Views", description="Number of views (0: the scene's setting)", default=0, min=0,
+        options={"SKIP_SAVE"},
+    )
+    cancel_after: IntProperty(
+        name="Cancel After", description="Testing: behave as if Esc were pressed after this many views (-1: never)",
+        default=-1, min=-1, options={"HIDDEN", "SKIP_SAVE"},
+    )
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and _running["job"] is None
+
+    def _make_job(self, context):
+        overrides = {"views": self.views} if self.views > 0 else {}
+        job = RenderJob(context.scene, **overrides)
+        try:
+            job.prepare()
+        except user_errors() as exc:
+            self.report({"ERROR"}, _message(exc))
+            return None
+        except Exception as exc:  # a bug, not a user error: the log keeps the details
+            log.exception("X-ray render failed while preparing")
+            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+            return None
+        for warning in job.warnings:
+            self.report({"WARNING"}, warning)
+        return job
+
+    def _finish_report(self, job):
+        self.report({"INFO"}, job.summary())
+
+    # -- synchronous ----------------------------------------------------------
+
+    def execute(self, context):
+        job = self._make_job(context)
+        if job is None:
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, max(job.total, 1))
+        _running["job"] = job
+        try:
+            if self.cancel_after >= 0:
+                while job.done < min(self.cancel_after, job.total):
+                    job.step(1)
+                    wm.progress_update(job.done)
+                if job.done < job.total:
+                    self.report({"WARNING"}, job.cancel())
+                    return {"CANCELLED"}
+            job.run(progress=lambda done, total: wm.progress_update(job.done + done))
+        except user_errors() as exc:
+            self.report({"ERROR"}, _message(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            log.exception("X-ray render failed")
+            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+            return {"CANCELLED"}
+        finally:
+            wm.progress_end()
+            _running["job"] = None
+        self._finish_report(job)
+        return {"FINISHED"}
+
+    # -- modal ----------------------------------------------------------------
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        job = self._make_job(context)
+        if job is None:
+            return {"CANCELLED"}
+        self._job = job
+        wm = context.window_manager
+        wm.progress_begin(0, max(job.total, 1))
+        self._timer = wm.event_timer_add(0.001, window=context.window)
+        wm.modal_handler_add(self)
+        _running["job"] = job
+        self._status(context)
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, text: str | None = None):
+        job = self._job
+        if context.workspace is not None:
+            context.workspace.status_text_set(
+                text if text is not None or job is None else f"X-ray: view {job.done} of {job.total}  (Esc: cancel)"
+            )
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        _running["job"] = None
+
+    def cancel(self, context):
+        """Blender ends the modal run (a file is loaded, the window closes): stop without writing more."""
+        job = getattr(self, "_job", None)
+        if job is not None and not job.finished:
+            log.warning("%s", job.cancel())
+        self._cleanup(context)
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            message = job.cancel()
+            self._cleanup(context)
+            self.report({"WARNING"}, message)
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            more = job.step(1)
+            context.window_manager.progress_update(job.done)
+            self._status(context)
+            if more:
+                return {"RUNNING_MODAL"}
+            job.finish()
+        except user_errors() as exc:
+            self._cleanup(context)
+            self.report({"ERROR"}, _message(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            log.exception("X-ray render failed")
+            self._cleanup(context)
+            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+            return {"CANCELLED"}
+        self._cleanup(context)
+        self._finish_report(job)
+        for area in context.screen.areas if context.screen else ():
+            if area.type == "IMAGE_EDITOR":
+                area.tag_redraw()
+        return {"FINISHED"}
+
+
+class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
+    bl_idname = "xray_projector.export_scene"
+    bl_label = "Export X-ray Scene"
+    bl_description = "Write the scene file (JSON and .npy arrays) that the command line renders without Blender"
+    filename_ext = ".json"
+
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def execute(self, context):
+        from .api import export_scene
+
+        try:
+            path = export_scene(context.scene, self.filepath)
+        except user_errors() as exc:
+            self.report({"ERROR"}, _message(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            log.exception("X-ray scene export failed")
+            self.report({"ERROR"}, f"X-ray scene export failed: {type(exc).__name__}: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"X-ray: wrote {path}")
+        return {"FINISHED"}
+
+
+CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_export_scene)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,189 @@
+"""Panels in the Properties editor.
+
+Object tab: "X-ray Material" for NURBS surfaces and meshes. Output tab:
+"X-ray Projector" with the Render button and sub-panels Geometry, Time,
+Output and Sampling.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from . import materials
+from .preferences import draw_no_opencl, probe
+
+
+class _Properties:
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+
+
+class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
+    bl_label = "X-ray Material"
+    bl_context = "object"
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.object
+        return ob is not None and ob.type in {"SURFACE", "MESH"}
+
+    def draw_header(self, context):
+        self.layout.prop(context.object.xray, "include", text="")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = True
+        ob = context.object
+        props = ob.xray
+        layout.active = props.include
+        col = layout.column()
+        col.prop(props, "material")
+        if props.material == materials.CUSTOM:
+            col.prop(props, "custom_mu", text="μ (1/mm)")
+            col.prop(props, "custom_name")
+        else:
+            row = col.row(heading="Density Override")
+            row.prop(props, "use_density_override", text="")
+            sub = row.row()
+            sub.active = props.use_density_override
+            sub.prop(props, "density", text="")
+        col.prop(props, "priority")
+        try:
+            name, mu = materials.resolve(
+                props.material, props.custom_mu, props.use_density_override, props.density, ob.name, props.custom_name
+            )
+        except KeyError:
+            return
+        col.label(text=f"μ = {mu:.5f} /mm  ({name})", icon="INFO")
+        if ob.hide_render:
+            col.label(text="Disabled in renders: not projected", icon="ERROR")
+
+
+class XRAY_PROJECTOR_PT_main(_Properties, bpy.types.Panel):
+    bl_label = "X-ray Projector"
+    bl_context = "output"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        devices, error = probe()
+        if error:
+            draw_no_opencl(layout, error)
+        row = layout.row()
+        row.scale_y = 1.4
+        row.enabled = not error
+        row.operator("xray_projector.render", icon="RENDER_STILL")
+        layout.operator("xray_projector.export_scene", icon="EXPORT")
+        from .extract import included_objects
+
+        count = len(included_objects(context.scene))
+        layout.label(text=f"{count} object(s) included", icon="OBJECT_DATA" if count else "ERROR")
+
+
+class _Sub(_Properties):
+    bl_context = "output"
+    bl_parent_id = "XRAY_PROJECTOR_PT_main"
+
+
+class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
+    bl_label = "Geometry"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        props = context.scene.xray
+        col = layout.column()
+        col.prop(props, "geometry")
+        if props.geometry == "CAMERA":
+            col.prop(props, "camera")
+            if props.camera is None and context.scene.camera is None:
+                col.label(text="The scene has no camera", icon="ERROR")
+        else:
+            col.prop(props, "sid")
+        col.prop(props, "sdd")
+        sub = layout.column(align=True)
+        sub.prop(props, "detector_width", text="Detector Width")
+        sub.prop(props, "detector_height", text="Height")
+        layout.prop(props, "pixel_size")
+        layout.prop(props, "principal_point")
+        col = layout.column()
+        col.prop(props, "views")
+        if props.geometry == "CIRCULAR":
+            col.prop(props, "arc")
+            col.prop(props, "start_angle")
+            col.prop(props, "isocenter")
+
+
+class XRAY_PROJECTOR_PT_time(_Sub, bpy.types.Panel):
+    bl_label = "Time"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        props = context.scene.xray
+        layout.prop(props, "time_mode")
+        if props.time_mode != "CURRENT":
+            layout.prop(props, "use_frame_range")
+            col = layout.column(align=True)
+            if props.use_frame_range:
+                col.prop(props, "frame_start", text="Frame Start")
+                col.prop(props, "frame_end", text="End")
+            else:
+                col.label(text=f"Scene frames {context.scene.frame_start}–{context.scene.frame_end}")
+
+
+class XRAY_PROJECTOR_PT_output(_Sub, bpy.types.Panel):
+    bl_label = "Output"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        props = context.scene.xray
+        col = layout.column(heading="Quantities", align=True)
+        col.prop(props, "output_line_integral")
+        col.prop(props, "output_intensity")
+        col.prop(props, "output_path_length")
+        if props.output_intensity:
+            layout.prop(props, "i0")
+        layout.prop(props, "write_files")
+        col = layout.column()
+        col.active = props.write_files
+        col.prop(props, "output_dir")
+        col.prop(props, "file_naming")
+        col.prop(props, "overwrite")
+        col.prop(props, "previews")
+        layout.prop(props, "preview_view")
+
+
+class XRAY_PROJECTOR_PT_sampling(_Sub, bpy.types.Panel):
+    bl_label = "Sampling"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        props = context.scene.xray
+        layout.prop(props, "sampling")
+        if props.sampling == "TOLERANCE":
+            layout.prop(props, "tolerance")
+
+
+CLASSES = (
+    XRAY_PROJECTOR_PT_object,
+    XRAY_PROJECTOR_PT_main,
+    XRAY_PROJECTOR_PT_geometry,
+    XRAY_PROJECTOR_PT_time,
+    XRAY_PROJECTOR_PT_output,
+    XRAY_PROJECTOR_PT_sampling,
+)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,160 @@
+"""Add-on preferences: the OpenCL device, and what to do when there is none.
+
+The device list is probed once (pyopencl's platform query) and cached;
+"Refresh" probes again. With no OpenCL platform the preferences, the render
+panel and the log say so and name the fix (``NO_OPENCL_FIX``).
+"""
+
+import logging
+
+import bpy
+from bpy.props import EnumProperty
+
+log = logging.getLogger(__name__)
+
+ADDON_ID = __package__.rpartition(".")[0]  # the extension's module, e.g. bl_ext.user_default.xray_projector
+
+NO_OPENCL_FIX = (
+    "Install an OpenCL driver: the GPU vendor's driver (NVIDIA, AMD, Intel), or a CPU runtime "
+    "(Linux: the pocl-opencl-icd or intel-opencl-icd package; Windows/macOS: Intel's CPU Runtime for OpenCL), "
+    "then restart Blender"
+)
+
+# (devices: list of compute.device.DeviceInfo, error message or None)
+_status: dict = {"probed": False, "devices": [], "error": None, "logged": False}
+_keep_alive: list = []
+_device_items: list = [("AUTO", "Automatic", "First GPU with double precision, else the first such device")]
+
+
+def probe(force: bool = False) -> tuple[list, str | None]:
+    """The OpenCL devices, or an error message naming the fix (cached)."""
+    if _status["probed"] and not force:
+        return _status["devices"], _status["error"]
+    from ..compute.errors import DeviceError
+
+    devices, error = [], None
+    try:
+        from ..compute.device import list_devices
+
+        devices = list_devices()
+    except DeviceError as exc:
+        error = str(exc)
+    except Exception as exc:  # a broken driver may raise anything from pyopencl
+        error = f"OpenCL failed: {exc}"
+    if error:
+        error = friendly_device_error(error)
+    _status.update(probed=True, devices=devices, error=error)
+    if error and not _status["logged"]:
+        log.error("%s", error)
+        _status["logged"] = True
+    items = [
+        (d.spec, f"{d.name} ({d.platform})", f"{d.kind}, {d.memory_mb} MB{'' if d.fp64 else ', no double precision'}")
+        for d in devices
+    ]
+    _keep_alive.extend(items)  # Blender keeps pointers into the strings of earlier item lists
+    _device_items[1:] = items
+    return devices, error
+
+
+def friendly_device_error(message: str) -> str:
+    """The engine's device message, with the fix for Blender users when no platform exists."""
+    if "no OpenCL platform" in message:
+        return f"No OpenCL platform found. {NO_OPENCL_FIX}."
+    return message
+
+
+def _items(self, context):
+    probe()
+    return _device_items
+
+
+def preferences():
+    addon = bpy.context.preferences.addons.get(ADDON_ID)
+    return addon.preferences if addon is not None else None
+
+
+def device_from_preferences() -> str | None:
+    prefs = preferences()
+    if prefs is None:
+        return None
+    try:
+        spec = prefs.device
+    except (TypeError, ValueError):
+        return None
+    return None if spec in ("", "AUTO") else spec
+
+
+class XRAY_PROJECTOR_OT_refresh_devices(bpy.types.Operator):
+    bl_idname = "xray_projector.refresh_devices"
+    bl_label = "Refresh OpenCL Devices"
+    bl_description = "Look for OpenCL platforms and devices again"
+
+    def execute(self, context):
+        devices, error = probe(force=True)
+        if error:
+            self.report({"ERROR"}, error)
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"X-ray Projector: {len(devices)} OpenCL device(s)")
+        return {"FINISHED"}
+
+
+class XrayProjectorPreferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    device: EnumProperty(name="OpenCL Device", description="Device the projector runs on", items=_items)
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        devices, error = probe()
+        if error:
+            draw_no_opencl(layout, error)
+        else:
+            row = layout.row(align=True)
+            row.prop(self, "device")
+            row.operator(XRAY_PROJECTOR_OT_refresh_devices.bl_idname, text="", icon="FILE_REFRESH")
+
+
+def draw_no_opencl(layout, error: str):
+    box = layout.box()
+    col = box.column(align=True)
+    col.label(text="No usable OpenCL device", icon="ERROR")
+    for line in _wrap(error, 70):
+        col.label(text=line)
+    col.operator(XRAY_PROJECTOR_OT_refresh_devices.bl_idname, icon="FILE_REFRESH")
+
+
+def _wrap(text: str, width: int) -> list:
+    words, lines, line = text.split(), [], ""
+    for word in words:
+        if line and len(line) + 1 + len(word) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}".strip()
+    if line:
+        lines.append(line)
+    return lines
+
+
+CLASSES = (XRAY_PROJECTOR_OT_refresh_devices, XrayProjectorPreferences)
+
+
+def _startup_probe():
+    """Look for OpenCL once the UI is up, so a missing driver shows in the log at startup."""
+    probe()
+    return None
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    if not bpy.app.background:
+        bpy.app.timers.register(_startup_probe, first_interval=2.0)
+
+
+def unregister():
+    if bpy.app.timers.is_registered(_startup_probe):
+        bpy.app.timers.unregister(_startup_probe)
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
