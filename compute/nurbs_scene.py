@@ -1,0 +1,315 @@
+"""Scene objects of type "nurbs_surface" (docs/nurbs.md).
+
+``read_nurbs_object`` turns the JSON object into a ``NurbsObject``, which
+meets the scene object contract of docs/architecture.md: ``name``,
+``material``, ``priority``, ``is_static`` and ``mesh_at(time)`` returning a
+closed, outward-oriented triangle mesh. Its sampling grid is either given
+("grid": [U, V], equal parameter steps like Blender) or chosen from a chord
+tolerance the first time a mesh is asked for (``grid`` attribute; change the
+tolerance with ``set_tolerance`` or ``apply_default_tolerance(scene)``).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+from .nurbs import Direction, NurbsError, NurbsSurface, TimeModel
+from .nurbs_grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
+from .nurbs_mesh import MeshTopology, build_topology
+from .scene import check_material, check_priority
+
+log = logging.getLogger(__name__)
+
+__all__ = ["NurbsObject", "read_nurbs_object", "apply_default_tolerance", "KNOT_MODES", "FIELDS"]
+
+KNOT_MODES = {
+    "uniform": (False, False),
+    "endpoint": (True, False),
+    "bezier": (False, True),
+    "endpoint+bezier": (True, True),
+    "bezier+endpoint": (True, True),
+}
+
+FIELDS = {
+    "name", "type", "material", "priority", "control_points", "order", "knots_u", "knots_v", "knot_mode",
+    "cyclic", "times", "time_mode", "time_interpolation", "period", "grid", "tolerance_mm",
+}
+
+
+class NurbsObject:
+    """A (possibly moving) NURBS surface object of a scene."""
+
+    def __init__(
+        self,
+        name: str,
+        material: str,
+        priority: int,
+        surface: NurbsSurface,
+        grid: tuple[int, int] | None = None,
+        tolerance_mm: float | None = None,
+        label: str | None = None,
+    ):
+        self.name = name
+        self.material = material
+        self.priority = int(priority)
+        self.surface = surface
+        self.label = label or f"object {name!r}"
+        self.grid_request = None if grid is None else (int(grid[0]), int(grid[1]))
+        self._tolerance = float(tolerance_mm) if tolerance_mm is not None else None
+        self._tolerance_given = tolerance_mm is not None  # by the scene file
+        self._grid: Grid | None = None
+        self._topology: MeshTopology | None = None
+        self._static_mesh = None
+        self._basis = None
+
+    # -- contract ------------------------------------------------------------
+
+    @property
+    def is_static(self) -> bool:
+        return self.surface.is_static
+
+    @property
+    def tolerance_mm(self) -> float:
+        """Chord tolerance used when the grid is chosen automatically."""
+        return self._tolerance if self._tolerance is not None else DEFAULT_TOLERANCE_MM
+
+    def set_tolerance(self, tolerance_mm: float, *, override: bool = True) -> None:
+        """Set the chord tolerance (mm); the grid is chosen again on next use.
+
+        With ``override=False`` a tolerance given in the scene file stays.
+        Has no effect on an object whose scene gives an explicit "grid".
+        """
+        if not override and self._tolerance_given:
+            return
+        tolerance_mm = float(tolerance_mm)
+        if not tolerance_mm > 0:
+            raise ValueError(f"tolerance must be positive, found {tolerance_mm}")
+        if self._tolerance == tolerance_mm and self._grid is not None:
+            return
+        self._tolerance = tolerance_mm
+        if self.grid_request is None:
+            self._grid = None
+            self._topology = None
+            self._static_mesh = None
+
+    @property
+    def grid(self) -> Grid:
+        """The sampling grid (chosen on first use when not given)."""
+        if self._grid is None:
+            if self.grid_request is not None:
+                self._grid = uniform_grid(self.surface, *self.grid_request)
+            else:
+                self._grid = choose_grid(self.surface, self.tolerance_mm, label=self.label)
+            log.info("%s: tessellation grid %s", self.label, self._grid.describe())
+        return self._grid
+
+    def set_grid(self, grid: Grid | tuple[int, int]) -> None:
+        """Use this grid (a ``Grid`` or (U, V) counts with equal steps)."""
+        if not isinstance(grid, Grid):
+            grid = uniform_grid(self.surface, int(grid[0]), int(grid[1]))
+        self._grid = grid
+        self._topology = None
+        self._static_mesh = None
+
+    @property
+    def topology(self) -> MeshTopology:
+        if self._topology is None:
+            g = self.grid
+            surf = self.surface
+            bu = surf.u.basis_matrix(g.u)
+            bv = surf.v.basis_matrix(g.v)
+            grids = []
+            for net in surf.coefficients:
+                hom = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
+                h = np.einsum("ui,ijc,vj->uvc", bu, hom, bv, optimize=True)
+                grids.append(h[..., :3] / h[..., 3:])
+            if surf.is_static:
+                grids = grids[:1]
+            self._topology = build_topology(grids, surf.cyclic, label=self.label)
+        return self._topology
+
+    def samples_at(self, time: float) -> np.ndarray:
+        """Surface samples (U, V, 3) on the grid at ``time``."""
+        g = self.grid
+        if self._basis is None or self._basis[0] is not g:
+            self._basis = (g, self.surface.u.basis_matrix(g.u), self.surface.v.basis_matrix(g.v))
+        _, bu, bv = self._basis
+        net = self.surface.net_at(float(time))
+        hom = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
+        h = np.einsum("ui,ijc,vj->uvc", bu, hom, bv, optimize=True)
+        return h[..., :3] / h[..., 3:]
+
+    def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (N, 3) float64 mm and triangles (M, 3) int64, closed and outward."""
+        if self.is_static and self._static_mesh is not None:
+            return self._static_mesh
+        topo = self.topology
+        vertices = topo.vertices(self.samples_at(time))
+        mesh = (vertices, topo.triangles)
+        if self.is_static:
+            self._static_mesh = mesh
+        return mesh
+
+    @property
+    def triangle_count(self) -> int:
+        return len(self.topology.triangles)
+
+    def __repr__(self) -> str:
+        return f"NurbsObject({self.name!r}, material={self.material!r}, priority={self.priority}, {self.surface.describe()})"
+
+
+# ---------------------------------------------------------------------------
+# Reading the JSON object
+# ---------------------------------------------------------------------------
+
+
+def _int_pair(value, label: str, field: str) -> tuple[int, int]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise SceneError(f"{label}: field {field!r} must be a pair [u, v], found {value!r}")
+    out = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or x != int(x):
+            raise SceneError(f"{label}: field {field!r} must hold integers, found {value!r}")
+        out.append(int(x))
+    return out[0], out[1]
+
+
+def _bool_pair(value, label: str, field: str) -> tuple[bool, bool]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(x, bool) for x in value):
+        raise SceneError(f"{label}: field {field!r} must be a pair of booleans [u, v], found {value!r}")
+    return bool(value[0]), bool(value[1])
+
+
+def _number(value, label: str, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise SceneError(f"{label}: field {field!r} must be a finite number, found {value!r}")
+    return float(value)
+
+
+def _read_control_points(value, label: str, base: Path) -> np.ndarray:
+    field = f"{label}: field 'control_points'"
+    if isinstance(value, str):
+        path = base / value
+        try:
+            array = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise SceneError(f"{field}: cannot read {path}: {exc}") from None
+        array = np.asarray(array, dtype=np.float64)
+    else:
+        try:
+            array = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SceneError(f"{field} must be a keys x nu x nv x 4 nested list of numbers (x, y, z, weight)") from None
+    if array.ndim == 3:
+        array = array[None]
+    if array.ndim != 4 or array.shape[3] not in (3, 4) or min(array.shape) == 0:
+        raise SceneError(f"{field} must have shape (keys, nu, nv, 4) (x, y, z, weight), found {array.shape}")
+    if not np.all(np.isfinite(array)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
+        raise SceneError(f"{field}: entry {list(bad)} is not finite (NaN or infinity)")
+    if array.shape[3] == 3:
+        array = np.concatenate([array, np.ones(array.shape[:3] + (1,))], axis=3)
+    if np.any(array[..., 3] <= 0):
+        k, i, j = (int(x) for x in np.argwhere(array[..., 3] <= 0)[0])
+        raise SceneError(f"{field}: weight of key {k}, point [{i}, {j}] is {array[k, i, j, 3]!r}; weights must be positive")
+    return array
+
+
+def _direction(obj: dict, label: str, axis: int, points: int, order: int, cyclic: bool, modes) -> Direction:
+    name = "uv"[axis]
+    knots_field = f"knots_{name}"
+    try:
+        if knots_field in obj:
+            if modes is not None and modes[axis] is not None:
+                raise SceneError(
+                    f"{label}: give either {knots_field!r} or knot_mode[{axis}], not both (use null in knot_mode)"
+                )
+            knots = obj[knots_field]
+            if isinstance(knots, str) or not isinstance(knots, (list, tuple)):
+                raise SceneError(f"{label}: field {knots_field!r} must be a list of numbers")
+            return Direction.from_knots(points, order, knots, cyclic)
+        mode = "uniform" if modes is None or modes[axis] is None else modes[axis]
+        if not isinstance(mode, str) or mode.lower() not in KNOT_MODES:
+            raise SceneError(
+                f"{label}: knot_mode[{axis}] must be one of {', '.join(repr(k) for k in KNOT_MODES)} or null, found {mode!r}"
+            )
+        endpoint, bezier = KNOT_MODES[mode.lower()]
+        return Direction.from_blender(points, order, endpoint, bezier, cyclic)
+    except NurbsError as exc:
+        where = knots_field if knots_field in obj else f"knot_mode/order/cyclic ({name} direction)"
+        raise SceneError(f"{label}: {where}: {exc}") from None
+
+
+def read_nurbs_object(obj: dict, label: str, base: Path, materials: dict) -> NurbsObject:
+    """Read one scene object of type "nurbs_surface" (see docs/nurbs.md)."""
+    unknown = sorted(set(obj) - FIELDS)
+    if unknown:
+        log.warning("%s: ignoring unknown field(s) %s", label, ", ".join(repr(k) for k in unknown))
+    for key in ("material", "control_points", "order"):
+        if key not in obj:
+            raise SceneError(f"{label}: missing field {key!r}")
+    material = check_material(obj["material"], label, materials)
+    priority = check_priority(obj.get("priority", 0), label)
+    cp = _read_control_points(obj["control_points"], label, Path(base))
+    keys, nu, nv = cp.shape[:3]
+    order = _int_pair(obj["order"], label, "order")
+    cyclic = _bool_pair(obj.get("cyclic", [False, False]), label, "cyclic")
+    modes = obj.get("knot_mode")
+    if modes is not None:
+        if isinstance(modes, str):
+            modes = [modes, modes]
+        if not isinstance(modes, (list, tuple)) or len(modes) != 2:
+            raise SceneError(f"{label}: field 'knot_mode' must be a pair [u_mode, v_mode], found {modes!r}")
+    du = _direction(obj, label, 0, nu, order[0], cyclic[0], modes)
+    dv = _direction(obj, label, 1, nv, order[1], cyclic[1], modes)
+
+    if "times" in obj:
+        times = obj["times"]
+        if not isinstance(times, (list, tuple)):
+            raise SceneError(f"{label}: field 'times' must be a list with one time per key")
+        times = [_number(t, label, "times") for t in times]
+    elif keys == 1:
+        times = [0.0]
+    else:
+        raise SceneError(f"{label}: {keys} keyed control nets need field 'times' (one time per key)")
+    if len(times) != keys:
+        raise SceneError(f"{label}: field 'times' has {len(times)} values but 'control_points' has {keys} keys")
+    time_mode = obj.get("time_mode", "clamp")
+    interpolation = obj.get("time_interpolation", "interpolating")
+    period = obj.get("period")
+    if period is not None:
+        period = _number(period, label, "period")
+    try:
+        time = TimeModel(times, time_mode, interpolation, period)
+        surface = NurbsSurface(cp, du, dv, time, name=str(obj.get("name", "")))
+    except NurbsError as exc:
+        raise SceneError(f"{label}: {exc}") from None
+
+    grid = None
+    if "grid" in obj and obj["grid"] is not None:
+        grid = _int_pair(obj["grid"], label, "grid")
+        for count, d, axis in ((grid[0], du, "U"), (grid[1], dv, "V")):
+            need = 3 if d.cyclic else 2
+            if count < need:
+                raise SceneError(f"{label}: field 'grid': {axis} = {count} is too small (at least {need})")
+    tolerance = obj.get("tolerance_mm")
+    if tolerance is not None:
+        tolerance = _number(tolerance, label, "tolerance_mm")
+        if tolerance <= 0:
+            raise SceneError(f"{label}: field 'tolerance_mm' must be positive, found {tolerance}")
+    return NurbsObject(obj.get("name"), material, priority, surface, grid, tolerance, label)
+
+
+def apply_default_tolerance(scene, fraction: float = 0.1) -> float:
+    """Give every NURBS object of ``scene`` without its own "tolerance_mm" the
+    default chord tolerance: ``fraction`` of a detector pixel at the isocentre.
+    Returns the tolerance (mm)."""
+    tolerance = tolerance_for_geometry(scene.geometry, fraction)
+    for obj in scene.objects:
+        if isinstance(obj, NurbsObject):
+            obj.set_tolerance(tolerance, override=False)
+    return tolerance

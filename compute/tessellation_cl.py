@@ -1,0 +1,442 @@
+"""OpenCL tessellation of NURBS surfaces (kernels/tessellate.cl).
+
+The device computes float32 vertices **relative to a local origin** chosen in
+float64 on the host (default: the centre of the control points' bounding
+box), so vertices keep float32's precision for their small offsets and the
+projector can consume them without a host round trip.
+
+Host API
+--------
+``upload_surface(queue, surface, origin=None) -> SurfaceData``
+    Copies the time coefficients of a ``compute.nurbs.NurbsSurface``
+    (positions minus ``origin``, weights), its knot vectors and orders.
+``upload_grid(queue, grid, topology=None) -> DeviceGrid``
+    The parameters of a ``compute.nurbs_grid.Grid``; with a
+    ``compute.nurbs_mesh.MeshTopology`` the output is the mesh vertex list
+    (pole merges and cap centres applied) that ``topology.triangles`` indexes.
+``tessellate_on_device(queue, surface_data, t, grid, out=None) -> pyopencl.array.Array``
+    (N, 3) float32 vertices at time ``t`` relative to ``surface_data.origin``:
+    N = grid U*V (no topology) or the mesh's vertex count. The returned
+    array carries the kernels' last event (``out.events``); profiling events
+    of the call are in ``surface_data.last_events``.
+``DeviceTessellation(queue, nurbs_object, origin=None)``
+    The three above for a scene's ``NurbsObject``: ``vertices_at(t)``,
+    ``triangles`` (int32 device array, constant), ``origin``.
+
+Scattered points (tests, bench/tessellation.py): ``upload_curve`` (1-D),
+``upload_patch`` (2-D), ``upload_surface`` (3-D: u, v, time), then
+``points_kernel(data, method)`` returns a launcher for one of
+
+* ``"direct"`` - variant (a): spans, Cox-de Boor basis and the rational
+  tensor sum in float32, time by the 4-tap cubic B-spline;
+* ``"lerp8"`` - variant (b): uniform cubic B-splines by the paper's
+  reformulation into 2 / 4 / 8 linear interpolations, plain arithmetic;
+* ``"image"`` - variant (b) with the texture unit's linear filter
+  (image2d / image3d, CLK_FILTER_LINEAR).
+
+``evaluate_points`` runs one and returns float64 world coordinates.
+Variant (b) needs order 4, equally spaced knots (Blender "uniform", cyclic
+or not) and all weights 1; other surfaces raise ``ValueError``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .nurbs import Direction, NurbsSurface, TimeModel
+
+KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "tessellate.cl"
+METHODS = ("direct", "lerp8", "image")
+
+__all__ = [
+    "SurfaceData",
+    "DeviceGrid",
+    "DeviceTessellation",
+    "upload_surface",
+    "upload_patch",
+    "upload_curve",
+    "upload_grid",
+    "tessellate_on_device",
+    "points_kernel",
+    "evaluate_points",
+    "METHODS",
+]
+
+_PROGRAMS: dict = {}
+_KERNELS: dict = {}
+
+
+def _cl():
+    import pyopencl as cl
+    import pyopencl.array as cl_array
+
+    return cl, cl_array
+
+
+def _types():
+    import pyopencl.cltypes as cltypes
+
+    return cltypes
+
+
+def program(context, dims: int = 3, order_u: int = 4, order_v: int = 4):
+    """The tessellation program built for these orders (cached per context)."""
+    cl, _ = _cl()
+    key = (context.int_ptr, dims, order_u, order_v)
+    prog = _PROGRAMS.get(key)
+    if prog is None:
+        source = KERNEL_FILE.read_text(encoding="utf-8")
+        options = [f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}"]
+        prog = cl.Program(context, source).build(options=options)
+        _PROGRAMS[key] = prog
+    return prog
+
+
+def _f32(x) -> np.float32:
+    return np.float32(x)
+
+
+@dataclass(eq=False)
+class SurfaceData:
+    """A spline's coefficients and knots on the device."""
+
+    queue: object
+    dims: int
+    origin: np.ndarray  # float64 (3,)
+    u: Direction
+    v: Direction | None
+    time: TimeModel | None
+    coefficients: np.ndarray  # float64 host copy (K, nu, nv, 4), positions absolute
+    coeffs_dev: object  # float4 [K][nu][nv], positions relative to origin
+    knots_u_dev: object
+    knots_v_dev: object
+    net_dev: object  # scratch: the net at one time
+    last_events: list = field(default_factory=list)
+    _lerp: object = None
+
+    @property
+    def orders(self) -> tuple[int, int]:
+        return self.u.order, (self.v.order if self.v is not None else 2)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        k, nu, nv = self.coefficients.shape[:3]
+        return k, nu, nv
+
+    def program(self):
+        ku, kv = self.orders
+        return program(self.queue.context, self.dims, ku, kv)
+
+    def kernel(self, name: str):
+        """One kernel object per program and name (pyopencl warns on re-retrieval)."""
+        cl, _ = _cl()
+        prog = self.program()
+        key = (id(prog), name)
+        knl = _KERNELS.get(key)
+        if knl is None:
+            knl = _KERNELS[key] = cl.Kernel(prog, name)
+        return knl
+
+
+def _spans(d: Direction | None) -> tuple[int, int]:
+    if d is None:
+        return 0, 0
+    return d._first_span, d._last_span
+
+
+def _upload(queue, coefficients, du, dv, time, dims, origin) -> SurfaceData:
+    cl, cl_array = _cl()
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    if origin is None:
+        xyz = coefficients[..., :3].reshape(-1, 3)
+        origin = 0.5 * (xyz.min(axis=0) + xyz.max(axis=0))
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    rel = coefficients.copy()
+    rel[..., :3] -= origin
+    coeffs_dev = cl_array.to_device(queue, np.ascontiguousarray(rel.astype(np.float32)).view(_types().float4).reshape(-1))
+    knots_u = cl_array.to_device(queue, du.knots.astype(np.float32))
+    knots_v = cl_array.to_device(queue, (dv.knots if dv is not None else np.zeros(2)).astype(np.float32))
+    net = cl_array.empty(queue, coefficients.shape[1] * coefficients.shape[2], _types().float4)
+    return SurfaceData(queue, dims, origin, du, dv, time, coefficients, coeffs_dev, knots_u, knots_v, net)
+
+
+def upload_surface(queue, surface: NurbsSurface, origin=None) -> SurfaceData:
+    """A time-variant (or static) surface: internal dimension 3 (u, v, time)."""
+    return _upload(queue, surface.coefficients, surface.u, surface.v, surface.time, 3, origin)
+
+
+def upload_patch(queue, net, du: Direction, dv: Direction, origin=None) -> SurfaceData:
+    """A static surface patch (nu, nv, 4): internal dimension 2."""
+    net = np.asarray(net, dtype=np.float64)
+    return _upload(queue, net[None], du, dv, None, 2, origin)
+
+
+def upload_curve(queue, points, du: Direction, origin=None) -> SurfaceData:
+    """A curve (n, 4) (x, y, z, weight): internal dimension 1."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape[1] == 3:
+        points = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    return _upload(queue, points[None, :, None, :], du, None, None, 1, origin)
+
+
+# ---------------------------------------------------------------------------
+# Grids and tessellation
+
+
+@dataclass(eq=False)
+class DeviceGrid:
+    shape: tuple[int, int]
+    params_u: object
+    params_v: object
+    samples: object  # float [U*V*3] scratch (with topology) or None
+    source: object = None
+    cap_start: object = None
+    cap_members: object = None
+    n_source: int = 0
+    n_caps: int = 0
+
+    @property
+    def vertex_count(self) -> int:
+        if self.source is None:
+            return self.shape[0] * self.shape[1]
+        return self.n_source + self.n_caps
+
+
+def upload_grid(queue, grid, topology=None, surface_data: SurfaceData | None = None) -> DeviceGrid:
+    """Grid parameters (and the mesh topology's gather lists) on the device."""
+    _, cl_array = _cl()
+    u = np.asarray(grid.u, dtype=np.float64)
+    v = np.asarray(grid.v, dtype=np.float64)
+    if surface_data is not None:
+        u = surface_data.u.clip(u)
+        v = surface_data.v.clip(v)
+    pu = cl_array.to_device(queue, u.astype(np.float32))
+    pv = cl_array.to_device(queue, v.astype(np.float32))
+    shape = (len(u), len(v))
+    if topology is None:
+        return DeviceGrid(shape, pu, pv, None)
+    if tuple(topology.shape) != shape:
+        raise ValueError(f"topology is for a {topology.shape} grid, not {shape}")
+    samples = cl_array.empty(queue, shape[0] * shape[1] * 3, np.float32)
+    source = cl_array.to_device(queue, topology.source.astype(np.int32))
+    caps = topology.caps
+    start = np.concatenate([[0], np.cumsum([len(c) for c in caps])]).astype(np.int32)
+    members = np.concatenate(caps).astype(np.int32) if caps else np.zeros(1, np.int32)
+    return DeviceGrid(
+        shape,
+        pu,
+        pv,
+        samples,
+        source,
+        cl_array.to_device(queue, start),
+        cl_array.to_device(queue, members),
+        len(topology.source),
+        len(caps),
+    )
+
+
+def tessellate_on_device(queue, surface_data: SurfaceData, t: float, grid: DeviceGrid, out=None, wait_for=None):
+    """Vertices (N, 3) float32 at time ``t``, relative to ``surface_data.origin``.
+
+    Three kernels: blend the time coefficients into the net at ``t`` (taps
+    and weights computed in float64 on the host), evaluate the grid (variant
+    (a)), and, with a topology, gather the mesh vertices and cap centres.
+    """
+    cl, cl_array = _cl()
+    data = surface_data
+    if data.dims != 3 or data.v is None:
+        raise ValueError("tessellate_on_device needs a surface from upload_surface")
+    k, nu, nv = data.shape
+    idx, w = data.time.taps(float(t))
+    idx4 = _types().make_int4(*[int(i) for i in idx])
+    w4 = _types().make_float4(*[float(x) for x in w])
+    events = []
+    ev = data.kernel("blend_time")(queue, (nu * nv,), None, data.coeffs_dev.data, np.int32(nu * nv), idx4, w4, data.net_dev.data,
+                         wait_for=wait_for)
+    events.append(ev)
+    U, V = grid.shape
+    n_out = grid.vertex_count
+    if out is None:
+        out = cl_array.empty(queue, (n_out, 3), np.float32)
+    elif out.shape != (n_out, 3) or out.dtype != np.float32:
+        raise ValueError(f"out must be a ({n_out}, 3) float32 array")
+    target = out if grid.source is None else grid.samples
+    fu, lu = _spans(data.u)
+    fv, lv = _spans(data.v)
+    ev = data.kernel("eval_grid")(
+        queue, (U, V), None, data.net_dev.data, np.int32(nu), np.int32(nv),
+        data.knots_u_dev.data, np.int32(fu), np.int32(lu), np.int32(data.u.cyclic),
+        data.knots_v_dev.data, np.int32(fv), np.int32(lv), np.int32(data.v.cyclic),
+        grid.params_u.data, np.int32(U), grid.params_v.data, np.int32(V), target.data,
+        wait_for=[ev],
+    )
+    events.append(ev)
+    if grid.source is not None:
+        ev = data.kernel("gather_vertices")(queue, (grid.n_source,), None, grid.samples.data, grid.source.data,
+                                  np.int32(grid.n_source), out.data, wait_for=[ev])
+        events.append(ev)
+        if grid.n_caps:
+            ev = data.kernel("cap_centres")(queue, (grid.n_caps,), None, out.data, np.int32(grid.n_source),
+                                  grid.cap_start.data, grid.cap_members.data, np.int32(grid.n_caps), wait_for=[ev])
+            events.append(ev)
+    out.add_event(ev)
+    data.last_events = events
+    return out
+
+
+class DeviceTessellation:
+    """A scene ``NurbsObject`` ready to tessellate on the device every frame."""
+
+    def __init__(self, queue, nurbs_object, origin=None):
+        _, cl_array = _cl()
+        self.queue = queue
+        self.object = nurbs_object
+        self.data = upload_surface(queue, nurbs_object.surface, origin)
+        topo = nurbs_object.topology
+        self.grid = upload_grid(queue, nurbs_object.grid, topo, self.data)
+        self.triangles = cl_array.to_device(queue, topo.triangles.astype(np.int32))
+        self.triangle_count = len(topo.triangles)
+        self.vertex_count = topo.vertex_count
+
+    @property
+    def origin(self) -> np.ndarray:
+        return self.data.origin
+
+    def vertices_at(self, t: float, out=None, wait_for=None):
+        """(N, 3) float32 device array relative to ``origin``; indexes match ``triangles``."""
+        return tessellate_on_device(self.queue, self.data, t, self.grid, out, wait_for)
+
+
+# ---------------------------------------------------------------------------
+# Scattered points
+
+
+def _uniform_map(d: Direction) -> tuple[float, float]:
+    """Index-coordinate map (in the padded lerp8 array) of a uniform cubic direction."""
+    if d.order != 4:
+        raise ValueError(f"lerp8 needs cubic (order 4) directions, found order {d.order}")
+    steps = np.diff(d.knots)
+    h = steps[0]
+    if not (h > 0 and np.allclose(steps, h, rtol=1e-12, atol=0)):
+        raise ValueError("lerp8 needs equally spaced knots (Blender 'uniform'); this direction has "
+                         + ("endpoint/Bezier or explicit non-uniform knots" if d.flags is None or any(d.flags) else "uneven knots"))
+    k0 = d.knots[0]
+    # basis i is beta((u - k0)/h - 2 - i); padded index = i + 1
+    return 1.0 / h, -k0 / h - 2.0 + 1.0
+
+
+def _pad_axis(n: int, cyclic: bool) -> np.ndarray:
+    idx = np.arange(-1, n + 3)
+    return np.mod(idx, n) if cyclic else np.clip(idx, 0, n - 1)
+
+
+@dataclass(eq=False)
+class _LerpData:
+    array: np.ndarray  # float32 [t][v][u][4]
+    buffer: object
+    image: object
+    maps: tuple
+
+
+def _lerp_data(data: SurfaceData) -> _LerpData:
+    if data._lerp is not None:
+        return data._lerp
+    cl, cl_array = _cl()
+    coeffs = data.coefficients
+    if not np.allclose(coeffs[..., 3], 1.0, rtol=0, atol=1e-9):
+        raise ValueError("lerp8 evaluates non-rational B-splines: all weights must be 1")
+    mu = _uniform_map(data.u)
+    rel = coeffs.copy()
+    rel[..., :3] -= data.origin
+    arr = rel.transpose(0, 2, 1, 3)  # [t][v][u]
+    arr = arr[:, :, _pad_axis(arr.shape[2], data.u.cyclic)]
+    mv = (0.0, 0.0)
+    mt = (0.0, 0.0)
+    if data.dims >= 2:
+        mv = _uniform_map(data.v)
+        arr = arr[:, _pad_axis(arr.shape[1], data.v.cyclic)]
+    if data.dims >= 3:
+        arr = arr[_pad_axis(arr.shape[0], data.time.mode == "cyclic")]
+        mt = (1.0, 1.0)  # key coordinate s -> padded index s + 1
+    arr = np.ascontiguousarray(arr.astype(np.float32))
+    buf = cl_array.to_device(data.queue, arr.view(_types().float4).reshape(-1))
+    fmt = cl.ImageFormat(cl.channel_order.RGBA, cl.channel_type.FLOAT)
+    mf = cl.mem_flags
+    make_image = getattr(cl, "create_image", cl.Image)
+    if data.dims == 3:
+        image = make_image(data.queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, fmt,
+                         shape=(arr.shape[2], arr.shape[1], arr.shape[0]), hostbuf=arr)
+    else:
+        flat = np.ascontiguousarray(arr[0])
+        image = make_image(data.queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, fmt,
+                         shape=(flat.shape[1], flat.shape[0]), hostbuf=flat)
+    data._lerp = _LerpData(arr, buf, image, (mu, mv, mt))
+    return data._lerp
+
+
+def points_kernel(data: SurfaceData, method: str = "direct"):
+    """A launcher ``run(pu, pv, ps, out, count) -> event`` for scattered points.
+
+    ``pu``, ``pv``, ``ps`` are float32 device arrays of u, v and the key
+    coordinate (``data.time.key_coordinate(t)``); unused ones may be any
+    array. ``out`` is a float32 device array of ``3 * count``.
+    """
+    cl, cl_array = _cl()
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, found {method!r}")
+    queue = data.queue
+    k, nu, nv = data.shape
+    if method == "direct":
+        fu, lu = _spans(data.u)
+        fv, lv = _spans(data.v)
+        mode = 1 if data.time is not None and data.time.mode == "cyclic" else 0
+        knl = data.kernel("direct_points")
+        cu = int(data.u.cyclic)
+        cv = int(data.v.cyclic) if data.v is not None else 0
+
+        def run(pu, pv, ps, out, count, wait_for=None):
+            return knl(queue, (count,), None, data.coeffs_dev.data, np.int32(k), np.int32(mode), np.int32(nu), np.int32(nv),
+                       data.knots_u_dev.data, np.int32(fu), np.int32(lu), np.int32(cu),
+                       data.knots_v_dev.data, np.int32(fv), np.int32(lv), np.int32(cv),
+                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for)
+
+        return run
+    lerp = _lerp_data(data)
+    maps = [_types().make_float2(*m) for m in lerp.maps]
+    if method == "lerp8":
+        knl = data.kernel("lerp8_points")
+        nu_p, nv_p = lerp.array.shape[2], lerp.array.shape[1]
+
+        def run(pu, pv, ps, out, count, wait_for=None):
+            return knl(queue, (count,), None, lerp.buffer.data, np.int32(nu_p), np.int32(nv_p), *maps,
+                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for)
+
+        return run
+    knl = data.kernel("image_points")
+
+    def run(pu, pv, ps, out, count, wait_for=None):
+        return knl(queue, (count,), None, lerp.image, *maps, pu.data, pv.data, ps.data, np.int32(count), out.data,
+                   wait_for=wait_for)
+
+    return run
+
+
+def evaluate_points(queue, data: SurfaceData, u, v=None, t=None, method: str = "direct") -> np.ndarray:
+    """World coordinates (M, 3) float64 of the device evaluation at (u, v, t)."""
+    _, cl_array = _cl()
+    u = data.u.clip(np.atleast_1d(np.asarray(u, dtype=np.float64)))
+    count = len(u)
+    v = data.v.clip(np.broadcast_to(v, u.shape)) if data.v is not None and v is not None else np.zeros(count)
+    if data.dims == 3:
+        s = data.time.key_coordinate(np.broadcast_to(np.asarray(0.0 if t is None else t, dtype=np.float64), u.shape))
+    else:
+        s = np.zeros(count)
+    pu = cl_array.to_device(queue, u.astype(np.float32))
+    pv = cl_array.to_device(queue, np.ascontiguousarray(v, dtype=np.float32))
+    ps = cl_array.to_device(queue, np.ascontiguousarray(s, dtype=np.float32))
+    out = cl_array.empty(queue, 3 * count, np.float32)
+    points_kernel(data, method)(pu, pv, ps, out, count).wait()
+    return out.get().reshape(-1, 3).astype(np.float64) + data.origin

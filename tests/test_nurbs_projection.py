@@ -1,0 +1,71 @@
+"""NURBS scenes through the float64 reference ray caster (compute.reference).
+
+The exact-quadric phantom has closed-form projections: with the default
+chord tolerance (0.05 mm) the line integrals agree except on rays grazing a
+surface, where any tessellation moves the chord a lot. The heart phantom's
+23 moving, overlapping surfaces must give no unpaired entry/exit anywhere.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+reference = pytest.importorskip("xray_projector.compute.reference")
+
+from xray_projector.compute import load_scene  # noqa: E402
+from xray_projector.compute.geometry import ray_directions, source_position  # noqa: E402
+from xray_projector.compute.nurbs_scene import apply_default_tolerance  # noqa: E402
+from xray_projector.compute.nurbs_shapes import ellipsoid_chord  # noqa: E402
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
+
+
+def pixel_subset(geometry, step):
+    jj, ii = np.mgrid[0 : geometry.height : step, 0 : geometry.width : step]
+    return np.stack([ii.ravel(), jj.ravel()], axis=1)
+
+
+@pytest.mark.parametrize("view", [0, 37])
+def test_ellipsoid_phantom_matches_closed_form(view):
+    scene = load_scene(SAMPLES / "ellipsoid_phantom.json")
+    assert apply_default_tolerance(scene) == pytest.approx(0.05)
+    analytic = json.loads((SAMPLES / "ellipsoid_phantom_analytic.json").read_text())["objects"]
+    pixels = pixel_subset(scene.geometry, 8)
+    got = reference.reference_view(scene, view, pixels)
+    assert got["unpaired"] == 0
+    m = scene.geometry.matrices[view]
+    source = source_position(m)
+    d = ray_directions(m, scene.geometry.width, scene.geometry.height)[pixels[:, 1], pixels[:, 0]]
+    body = analytic[0]
+    lengths = {}
+    grazing = np.zeros(len(d), dtype=bool)
+    for a in analytic:
+        rot = np.array(a["rotation"])
+        lengths[a["name"]] = ellipsoid_chord(np.broadcast_to(source, d.shape), d, a["centre"], a["radii"], rot)
+        lo = ((source - a["centre"]) @ rot) / a["radii"]
+        ld = (d @ rot) / a["radii"]
+        closest = lo - ((ld @ lo) / (ld**2).sum(axis=1))[:, None] * ld
+        grazing |= np.abs(np.linalg.norm(closest, axis=1) - 1.0) * min(a["radii"]) < 2.0
+    # nested, disjoint inner objects of higher priority inside the body
+    expected = body["mu"] * lengths["body"] + sum((a["mu"] - body["mu"]) * lengths[a["name"]] for a in analytic[1:])
+    err = np.abs(got["line_integral"] - expected)
+    assert grazing.mean() < 0.1
+    assert err[~grazing].max() < 0.01
+    assert err.mean() < 0.002
+    # per material path lengths, e.g. the bone sphere
+    bone = lengths["bone_sphere"]
+    far = ~grazing
+    assert np.abs(got["path_length.bone"] - bone)[far].max() < 0.5
+
+
+def test_heart_phantom_rays_pair_up():
+    scene = load_scene(SAMPLES / "heart_phantom.json")
+    apply_default_tolerance(scene)
+    pixels = pixel_subset(scene.geometry, 10)
+    for view in (0, 200):
+        got = reference.reference_view(scene, view, pixels)
+        assert got["unpaired"] == 0
+        assert got["line_integral"].max() > 1.0
+        assert got["path_length.contrast"].max() > 2.0  # the coronaries show
