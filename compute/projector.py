@@ -36,11 +36,23 @@ KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
 
 @dataclass
 class PackedMeshes:
-    """All objects of one scene time, concatenated for the device."""
+    """All objects of a scene, concatenated for the device.
 
-    vertices: np.ndarray  # (N, 4) float64, relative to the local origin
+    Static objects' vertices come first (``static_count`` of them, shared by
+    every view); moving objects' vertices follow and are replaced for every
+    scene time (``moving``: object index, offset after the static block,
+    count).
+    """
+
+    vertices: np.ndarray  # (N, 4) float64, relative to the local origin, at the packing time
     triangles: np.ndarray  # (M, 4) uint32: three corners and the object index
     vertex_object: np.ndarray  # (N,) object index of each vertex, for messages
+    static_count: int
+    moving: list[tuple[int, int, int]]
+
+    @property
+    def moving_count(self) -> int:
+        return len(self.vertices) - self.static_count
 
 
 @dataclass
@@ -95,10 +107,18 @@ def local_origin(scene) -> np.ndarray:
 
 
 def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
-    vertex_blocks, triangle_blocks, owner = [], [], []
+    order = [k for k, o in enumerate(scene.objects) if o.is_static]
+    order += [k for k, o in enumerate(scene.objects) if not o.is_static]
+    vertex_blocks, triangle_blocks, owner, moving = [], [], [], []
     offset = 0
-    for k, obj in enumerate(scene.objects):
+    static_count = 0
+    for k in order:
+        obj = scene.objects[k]
         vertices, triangles = obj.mesh_at(time)
+        if obj.is_static:
+            static_count += len(vertices)
+        else:
+            moving.append((k, offset - static_count, len(vertices)))
         vertex_blocks.append(vertices - origin)
         tri = np.empty((len(triangles), 4), dtype=np.uint32)
         tri[:, :3] = triangles + offset
@@ -106,11 +126,11 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
         triangle_blocks.append(tri)
         owner.append(np.full(len(vertices), k, dtype=np.int32))
         offset += len(vertices)
-    if offset >= 2**32 - 1:
-        raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 32-bit indices")
+    if offset >= 2**31:
+        raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 31-bit indices")
     vertices = np.zeros((offset, 4), dtype=np.float64)
     vertices[:, :3] = np.concatenate(vertex_blocks)
-    return PackedMeshes(vertices, np.concatenate(triangle_blocks), np.concatenate(owner))
+    return PackedMeshes(vertices, np.concatenate(triangle_blocks), np.concatenate(owner), static_count, moving)
 
 
 def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -146,6 +166,7 @@ class Projector:
         min_fragments: int = 2**16,
         profile: bool = False,
         depth_precision: str = "double",
+        device_tessellation: bool | None = None,
     ):
         import pyopencl as cl
 
@@ -168,7 +189,7 @@ class Projector:
         self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)
-            for name in ("project_vertices", "rasterize_global", "rasterize_local", "resolve")
+            for name in ("project_vertices", "place_vertices", "rasterize_global", "rasterize_local", "resolve")
         }
         # The append buffer may take a quarter of the device memory (and no
         # more than one allocation allows); views needing more are tiled.
@@ -178,8 +199,14 @@ class Projector:
         self.min_fragments = int(min_fragments)
         self.group_size = 64
         self._buffers: dict[str, tuple[int, object]] = {}
+        # Moving NURBS surfaces are tessellated on a GPU (float32, no host round
+        # trip); on a CPU device the float64 host evaluation is as fast.
+        is_gpu = bool(self.device.type & cl.device_type.GPU)
+        self.device_tessellation = is_gpu if device_tessellation is None else bool(device_tessellation)
         self.stats = RenderStats()
         self._i0 = 1.0
+        self._vertex_buffer = None
+        self._origin = np.zeros(3)
         self._events = []
 
     # -- device memory -------------------------------------------------
@@ -225,6 +252,7 @@ class Projector:
             raise SceneError(f"unknown output {unknown[0]!r} (known: line_integral, intensity, path_length)")
 
         origin = local_origin(scene)
+        self._origin = origin
         self.stats = RenderStats(views=[ViewStats() for _ in views])
         self._events = []
         line = np.empty((len(views), height, width), dtype=np.float32)
@@ -233,31 +261,28 @@ class Projector:
 
         objects_buf = self._upload("objects", objects)
         mu_buf = self._upload("mu", mu)
-        static = all(o.is_static for o in scene.objects)
-        packed_key, packed = None, None
         self._i0 = float(scene.i0)
+        packed = pack_meshes(scene, float(geometry.times[views[0]]), origin)
+        self._upload("triangles", packed.triangles)
+        self._vertex_buffer = self._upload("vertices", packed.vertices)
+        tessellators = self._tessellators(scene, packed, origin)
         done = 0
         for start in range(0, len(views), self.batch_views):
             batch = views[start : start + self.batch_views]
             times = [float(geometry.times[v]) for v in batch]
-            # Views of one batch share one upload of the meshes only if they share a time.
-            groups = [[k for k in range(len(batch)) if times[k] == t] for t in dict.fromkeys(times)]
+            # One copy of the moving objects' vertices per distinct time of the batch.
+            slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
+            if packed.moving:
+                self._place_moving(scene, packed, tessellators, slices)
+            shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
             params = np.stack([view_parameters(geometry.matrices[v], origin) for v in batch])
-            for group in groups:
-                t = times[group[0]]
-                key = None if static else t  # a static scene is packed and uploaded once
-                if packed is None or packed_key != key:
-                    packed, packed_key = pack_meshes(scene, t, origin), key
-                    self._upload("vertices", packed.vertices)
-                    self._upload("triangles", packed.triangles)
-                self._render_group(
-                    scene, packed, params[group], [batch[k] for k in group], objects_buf, mu_buf,
-                    len(materials), want_intensity, want_paths, width, height,
-                    line, inten, paths, [start + k for k in group],
-                )
-                done += len(group)
-                if progress is not None:
-                    progress(done, len(views))
+            self._render_group(
+                scene, packed, params, batch, shifts, objects_buf, mu_buf, len(materials), want_intensity,
+                want_paths, width, height, line, inten, paths, list(range(start, start + len(batch))),
+            )
+            done += len(batch)
+            if progress is not None:
+                progress(done, len(views))
         results = {"line_integral": line}
         if want_intensity:
             results["intensity"] = inten
@@ -272,9 +297,49 @@ class Projector:
             )
         return results
 
-    def _render_group(self, scene, packed, params, views, objects_buf, mu_buf, n_materials,
+    def _tessellators(self, scene, packed, origin) -> dict:
+        """Device tessellation of every moving NURBS object, when enabled."""
+        if not (self.device_tessellation and packed.moving):
+            return {}
+        from .nurbs_scene import NurbsObject
+        from .tessellation_cl import DeviceTessellation
+
+        return {
+            k: DeviceTessellation(self.queue, scene.objects[k], origin)
+            for k, _, _ in packed.moving
+            if isinstance(scene.objects[k], NurbsObject)
+        }
+
+    def _place_moving(self, scene, packed, tessellators, slices: dict):
+        """Fill one copy of the moving objects' vertices per scene time.
+
+        NURBS surfaces are tessellated on the device straight into the vertex
+        buffer; other moving objects are evaluated on the host and uploaded.
+        """
+        cl = self.cl
+        vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(slices)) * 32)
+        if vertices is not self._vertex_buffer:
+            # A larger buffer was allocated: the static block must be uploaded again.
+            cl.enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
+            self._vertex_buffer = vertices
+        for time, k_slice in slices.items():
+            base = packed.static_count + k_slice * packed.moving_count
+            for index, offset, count in packed.moving:
+                if index in tessellators:
+                    out = tessellators[index].vertices_at(time)
+                    self.kernels["place_vertices"](
+                        self.queue, (_round_up(count, 64),), None, out.data, np.uint32(count),
+                        np.uint32(base + offset), vertices, wait_for=out.events,
+                    )
+                else:
+                    mesh, _ = scene.objects[index].mesh_at(time)
+                    block = np.zeros((count, 4), dtype=np.float64)
+                    block[:, :3] = mesh - self._origin
+                    cl.enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
+
+    def _render_group(self, scene, packed, params, views, shifts, objects_buf, mu_buf, n_materials,
                       want_intensity, want_paths, width, height, line, inten, paths, slots):
-        """Render views that share one packed mesh; re-run any that overflowed."""
+        """Render a batch of views; re-run any that overflowed."""
         cl = self.cl
         n = len(views)
         pixels = width * height
@@ -295,12 +360,12 @@ class Projector:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 16)
                 ev = self.kernels["project_vertices"](
                     self.queue, (_round_up(len(packed.vertices), 64),), None,
-                    self._buffer("vertices", 0), np.uint32(len(packed.vertices)), params_buf, np.uint32(k),
-                    self._buffer("screen", len(packed.vertices) * 16),
+                    self._buffer("vertices", 0), np.uint32(len(packed.vertices)), np.uint32(packed.static_count),
+                    np.uint32(shifts[k]), params_buf, np.uint32(k), self._buffer("screen", len(packed.vertices) * 16),
                 )
                 self._timed("project", ev)
                 for y0, rows in tiles[k]:
-                    self._draw_tile(packed, params_buf, k, 0, y0, width, rows, width, pixels, nodes, capacity,
+                    self._draw_tile(packed, params_buf, k, shifts[k], 0, y0, width, rows, width, pixels, nodes, capacity,
                                     objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf,
                                     inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1)
             cl.enqueue_copy(self.queue, counters, counters_buf)
@@ -354,7 +419,7 @@ class Projector:
                 tiles = row_bands(height, min(height, int(np.ceil(wanted / self.node_budget)) + 1))
         return capacity, scratch_words, tiles
 
-    def _draw_tile(self, packed, params_buf, k, x0, y0, tw, th, width, pixels, nodes, capacity,
+    def _draw_tile(self, packed, params_buf, k, shift, x0, y0, tw, th, width, pixels, nodes, capacity,
                    objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf, inten_buf,
                    paths_buf, scratch, scratch_words, counters_buf, checked):
         """Rasterize and resolve one tile of view slot ``k``.
@@ -375,7 +440,7 @@ class Projector:
             ev = kernel(
                 self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
                 self._buffer("triangles", 0), np.uint32(n_tri), self._buffer("vertices", 0),
-                self._buffer("screen", 0), params_buf, np.uint32(k),
+                np.uint32(packed.static_count), np.uint32(shift), self._buffer("screen", 0), params_buf, np.uint32(k),
                 np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows),
                 nodes, np.uint32(capacity), heads, counters_buf,
             )

@@ -149,8 +149,14 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
     i0 = _finite_number(data.get("i0", 1.0), f"{where}: field 'i0'")
     if i0 <= 0:
         raise SceneError(f"{where}: field 'i0' must be positive, found {i0}")
-    return Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
-                 energy_keV=energy, imaging=_read_imaging(data, where, base))
+    scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
+                  energy_keV=energy, imaging=_read_imaging(data, where, base))
+    if any(obj_data.get("type") == "nurbs_surface" for obj_data in objects_data):
+        from .nurbs_scene import apply_default_tolerance
+
+        # Surfaces without their own tolerance get a tenth of a detector pixel at the isocentre.
+        apply_default_tolerance(scene)
+    return scene
 
 
 def _read_imaging(data: dict, where: str, base: Path) -> Imaging | None:

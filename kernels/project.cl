@@ -15,7 +15,16 @@
 
 #define VIEW_PARAMS 32
 
+/* Vertex k of the view: static objects' vertices come first and are shared
+ * by every view; moving objects' vertices follow, one copy per scene time
+ * in the batch, `shift` entries further on for this view. */
+inline uint vertex_slot(uint k, uint static_count, uint shift)
+{
+    return k < static_count ? k : k + shift;
+}
+
 __kernel void project_vertices(__global const double4 *vertices, uint vertex_count,
+                               uint static_count, uint shift,
                                __constant double *params, uint view,
                                __global double2 *screen)
 {
@@ -23,8 +32,7 @@ __kernel void project_vertices(__global const double4 *vertices, uint vertex_cou
     if (k >= vertex_count)
         return;
     __constant double *p = params + view * VIEW_PARAMS;
-    double4 x = vertices[k];
-    x.w = 1.0;
+    double4 x = vertices[vertex_slot(k, static_count, shift)];
     double w = p[8] * x.x + p[9] * x.y + p[10] * x.z + p[11];
     if (!(w > 0.0)) {
         /* Behind (or on) the plane through the source: no ray reaches it.
@@ -35,4 +43,15 @@ __kernel void project_vertices(__global const double4 *vertices, uint vertex_cou
     double u = (p[0] * x.x + p[1] * x.y + p[2] * x.z + p[3]) / w;
     double v = (p[4] * x.x + p[5] * x.y + p[6] * x.z + p[7]) / w;
     screen[k] = (double2)(u, v);
+}
+
+/* Copy float32 vertices tessellated on the device (kernels/tessellate.cl)
+ * into the projector's double4 vertex array. */
+__kernel void place_vertices(__global const float *src, uint count, uint offset,
+                             __global double4 *dst)
+{
+    uint k = get_global_id(0);
+    if (k >= count)
+        return;
+    dst[offset + k] = (double4)(src[3 * k], src[3 * k + 1], src[3 * k + 2], 0.0);
 }

@@ -61,7 +61,8 @@ inline bool covers(const Triangle *t, int i, int j)
 
 /* Returns false if the triangle draws nothing in this tile. */
 inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
-                           __global const double4 *vertices, __global const double2 *screen,
+                           __global const double4 *vertices, uint static_count, uint shift,
+                           __global const double2 *screen,
                            __constant double *view_params, int x0, int y0, int tw, int th,
                            __global uint *counters)
 {
@@ -91,9 +92,9 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     if (area == 0.0)
         return false;
     t->orient = area > 0.0 ? 1.0 : -1.0;
-    t->A = vertices[tri.x].xyz;
-    t->B = vertices[tri.y].xyz;
-    t->C = vertices[tri.z].xyz;
+    t->A = vertices[vertex_slot(tri.x, static_count, shift)].xyz;
+    t->B = vertices[vertex_slot(tri.y, static_count, shift)].xyz;
+    t->C = vertices[vertex_slot(tri.z, static_count, shift)].xyz;
     /* Seen from the source, an outward face whose winding agrees with
      * sign(det M) is left by the ray (derivation in docs/projector.md). */
     double handed = view_params[24];
@@ -148,8 +149,8 @@ inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
 
 /* Global strategy: one atomic increment of the tail per fragment. */
 __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_count,
-                               __global const double4 *vertices, __global const double2 *screen,
-                               __constant double *params, uint view,
+                               __global const double4 *vertices, uint static_count, uint shift,
+                               __global const double2 *screen, __constant double *params, uint view,
                                int x0, int y0, int tw, int th,
                                __global Fragment *nodes, uint capacity,
                                __global uint *heads, __global uint *counters_all)
@@ -160,7 +161,7 @@ __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_co
     __constant double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     Triangle t;
-    if (!setup_triangle(&t, index, triangles, vertices, screen, p, x0, y0, tw, th, counters))
+    if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters))
         return;
     for (int j = t.j0; j <= t.j1; ++j)
         for (int i = t.i0; i <= t.i1; ++i)
@@ -176,8 +177,8 @@ __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_co
  * trades a second inclusion pass for far fewer global atomics on the tail;
  * nothing is staged in local memory, so no triangle is too large for it. */
 __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_count,
-                              __global const double4 *vertices, __global const double2 *screen,
-                              __constant double *params, uint view,
+                              __global const double4 *vertices, uint static_count, uint shift,
+                              __global const double2 *screen, __constant double *params, uint view,
                               int x0, int y0, int tw, int th,
                               __global Fragment *nodes, uint capacity,
                               __global uint *heads, __global uint *counters_all)
@@ -193,7 +194,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
 
     Triangle t;
     bool draws = index < triangle_count &&
-                 setup_triangle(&t, index, triangles, vertices, screen, p, x0, y0, tw, th, counters);
+                 setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters);
     uint mine = 0;
     if (draws)
         for (int j = t.j0; j <= t.j1; ++j)

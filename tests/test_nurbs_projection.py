@@ -69,3 +69,22 @@ def test_heart_phantom_rays_pair_up():
         assert got["unpaired"] == 0
         assert got["line_integral"].max() > 1.0
         assert got["path_length.contrast"].max() > 2.0  # the coronaries show
+
+
+def test_device_tessellation_feeds_the_projector_like_the_host_path():
+    """Moving surfaces tessellated in float32 on the device, placed straight
+    into the projector's vertex buffer, against the float64 host tessellation."""
+    from xray_projector.compute.projector import Projector
+
+    scene = load_scene(SAMPLES / "heart_phantom.json")
+    views = [0, 90, 200]
+    device = Projector(device_tessellation=True, batch_views=2)
+    host = Projector(device_tessellation=False)
+    a = device.render(scene, views=views, outputs=("line_integral", "path_length"))
+    b = host.render(scene, views=views, outputs=("line_integral", "path_length"))
+    assert device.stats.unpaired_pixels == 0 and host.stats.unpaired_pixels == 0
+    np.testing.assert_allclose(a["line_integral"], b["line_integral"], atol=1e-3)
+    for name in scene.material_names():
+        # float32 vertices (about 2e-5 mm off) move grazing chords by up to a few microns
+        assert np.max(np.abs(a[f"path_length.{name}"] - b[f"path_length.{name}"])) < 1e-2
+        assert np.mean(np.abs(a[f"path_length.{name}"] - b[f"path_length.{name}"])) < 1e-5
