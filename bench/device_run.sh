@@ -10,8 +10,10 @@ out="${OUT:-/tmp/out}"; mkdir -p "$out"
 python3 -m xray_projector devices 2>&1 | tee "$out/devices.txt"
 for step in "$@"; do
   case "$step" in
-    tests) python3 -m pytest -q -p no:cacheprovider tests/test_projector.py 2>&1 | tee "$out/tests.txt" ;;
+    tests) python3 -m pytest -q -p no:cacheprovider tests/test_projector.py tests/test_stress.py \
+             tests/test_nurbs_projection.py tests/test_imaging.py tests/test_nurbs_gpu.py 2>&1 | tee "$out/tests.txt" ;;
     projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee "$out/projector.txt" ;;
+    projection) python3 bench/projection.py --repeats 20 --sweep-views 360 --out "$out" 2>&1 | tee "$out/projection.txt" ;;
     *) python3 $step 2>&1 | tee -a "$out/extra.txt" ;;
   esac
 done

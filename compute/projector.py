@@ -327,10 +327,13 @@ class Projector:
             for index, offset, count in packed.moving:
                 if index in tessellators:
                     out = tessellators[index].vertices_at(time)
-                    self.kernels["place_vertices"](
+                    for ev in tessellators[index].data.last_events:
+                        self._timed("tessellate", ev)
+                    ev = self.kernels["place_vertices"](
                         self.queue, (_round_up(count, 64),), None, out.data, np.uint32(count),
                         np.uint32(base + offset), vertices, wait_for=out.events,
                     )
+                    self._timed("tessellate", ev)
                 else:
                     mesh, _ = scene.objects[index].mesh_at(time)
                     block = np.zeros((count, 4), dtype=np.float64)
