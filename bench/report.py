@@ -63,8 +63,71 @@ def projector_section() -> list[str]:
     return lines
 
 
+def tessellation_section() -> list[str]:
+    lines = [
+        "## Tessellation (issue 3): the paper's Table 1",
+        "",
+        "One million evaluations; OpenCL kernel time from profiling events (median of 10 after",
+        "warm-up), float64 numpy wall clock; error = max distance from float64. `python bench/tessellation.py`.",
+        "",
+        "| device | spline | direct (a) ms / mm | lerp8 (b) ms / mm | image (b) ms / mm | float64 numpy ms |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    records = load("tessellation")
+    for record in records:
+        label = f"{record['device']} ({record['platform']})"
+        for dim, row in record["table1"].items():
+            cells = [f"{row[m]['ms_median']:.4g} / {row[m]['max_error_mm']:.2e}" for m in ("direct", "lerp8", "image")]
+            lines.append(f"| {label} | {dim} {'x'.join(map(str, row['control_points']))} | {' | '.join(cells)} | {row['float64_numpy_ms']:.0f} |")
+    if records:
+        paper = records[0]["paper_table1"]
+        for dim, row in paper.items():
+            lines.append(f"| paper, Quadro FX 5800 | {dim} | {row['opencl_ms']} / {row['opencl_error_mm']:.2e} | - "
+                         f"| {row['texture_ms']} / {row['texture_error_mm']:.2e} | Java {row['cpu_java_ms']} |")
+    lines += ["", "Heart phantom tessellation per frame (23 surfaces, automatic grids at the default tolerance):", "",
+              "| device | triangles | device ms/frame | float64 numpy ms/frame | max error mm | triangles at equal error: ours / paper's rule |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for record in records:
+        h = record["heart_tessellation"]
+        rule = h["grid_vs_paper_rule_voxel_1mm"]
+        lines.append(f"| {record['device']} | {h['triangles']} | {h['device_ms_per_frame_median']:.3f} "
+                     f"| {h['float64_numpy_ms_per_frame']:.1f} | {h['max_error_vs_float64_mm']:.2e} "
+                     f"| {rule['our_triangles']} / {rule['paper_triangles']} |")
+    return lines
+
+
+def projection_section() -> list[str]:
+    lines = [
+        "## Projection of the beating heart (issues 3 and 6): the paper's Table 2 and run time against error",
+        "",
+        "`sample_scenes/heart_phantom.json`: 23 time-variant NURBS surfaces, 640×480, every view at its",
+        "own time of the heartbeat, so every view is tessellated anew. Device ms/view sums the view's kernels",
+        "(tessellation on GPUs; on CPU devices the float64 host tessellation is used and is not in the device",
+        "time). Sweep ms/view: wall clock of a whole sweep through the Python API, tessellation, host overhead",
+        "and read-back included, no disk. Errors on every pixel of view 0: against the float64 reference of the",
+        "same triangles (the projector's own error) and against the float64 reference of a fine tessellation",
+        "(the sampling error). `python bench/projection.py`.",
+        "",
+        "| device | sampling | triangles | strategy | device ms/view | sweep ms/view | max err same triangles mm | LI max err vs fine | LI rms err vs fine |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for record in load("projection"):
+        label = device_label(record["machine"])
+        for r in record["results"]:
+            lines.append(f"| {label} | {r['sampling']} | {r['triangles']} | {r['strategy']} | {r['device_ms_per_view']:.3f} "
+                         f"| {r['sweep_ms_per_view']:.2f} ({r['sweep_views']} views) | {r['same_triangles_path_length_max_mm']:.2e} "
+                         f"| {r['vs_fine_line_integral_max']:.2e} | {r['vs_fine_line_integral_rms']:.2e} |")
+    lines += ["", "The paper (Quadro FX 5800, tessellation included): 50×50 405 ms (global), 70×70 165 ms, 100×100 254 ms (local).",
+              "Stage breakdown per view (ms, median):", "", "| device | sampling | strategy | stages |", "| --- | --- | --- | --- |"]
+    for record in load("projection"):
+        for r in record["results"]:
+            stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
+            lines.append(f"| {device_label(record['machine'])} | {r['sampling']} | {r['strategy']} | {stages} |")
+    return lines
+
+
 def main():
-    sections = [projector_section()]
+    sections = [projector_section(), tessellation_section(), projection_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)

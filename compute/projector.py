@@ -167,6 +167,7 @@ class Projector:
         profile: bool = False,
         depth_precision: str = "double",
         device_tessellation: bool | None = None,
+        depth_quantum_mm: float | None = None,
     ):
         import pyopencl as cl
 
@@ -186,6 +187,9 @@ class Projector:
         options = [f"-DPRIVATE_CAPACITY={self.private_capacity}"]
         if depth_precision == "double":
             options.append("-DDEPTH_DOUBLE")
+        if depth_quantum_mm:
+            # Only to reproduce the paper's integer-depth contrast (Tables 2 and 3).
+            options.append(f"-DDEPTH_QUANTUM={float(depth_quantum_mm)!r}")
         self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)

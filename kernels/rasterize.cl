@@ -134,7 +134,13 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
      * corners' depths. Clamping keeps grazing triangles (n.d near 0) sane. */
     depth_t da = dot(ra, df), db = dot(rb, df), dc = dot(rc, df);
     depth_t lo = fmin(da, fmin(db, dc)), hi = fmax(da, fmax(db, dc));
-    return (float)(isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi));
+    depth_t depth = isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi);
+#ifdef DEPTH_QUANTUM
+    /* The paper's "depth as integer" contrast: depths rounded to a fixed
+     * step, as a z-buffer would store them. For comparisons only. */
+    depth = round(depth / DEPTH_QUANTUM) * DEPTH_QUANTUM;
+#endif
+    return (float)depth;
 }
 
 inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,
