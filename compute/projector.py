@@ -193,7 +193,8 @@ class Projector:
         self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)
-            for name in ("project_vertices", "place_vertices", "rasterize_global", "rasterize_local", "resolve")
+            for name in ("project_vertices", "place_vertices", "rasterize_global", "rasterize_local",
+                         "rasterize_large_global", "rasterize_large_local", "resolve")
         }
         # The append buffer may take a quarter of the device memory (and no
         # more than one allocation allows); views needing more are tiled.
@@ -202,6 +203,9 @@ class Projector:
         self.fragments_per_pixel = float(initial_fragments_per_pixel)
         self.min_fragments = int(min_fragments)
         self.group_size = 64
+        # Work-groups that share the large triangles of a view: a few per compute unit.
+        self.large_group_size = 64
+        self.large_groups = 4 * self.device.max_compute_units
         self._buffers: dict[str, tuple[int, object]] = {}
         # Moving NURBS surfaces are tessellated on a GPU (float32, no host round
         # trip); on a CPU device the float64 host evaluation is as fast.
@@ -442,14 +446,21 @@ class Projector:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
             heads = self._buffer("heads", tw * rows * 4)
             cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
-            kernel = self.kernels["rasterize_" + self.strategy]
             n_tri = len(packed.triangles)
-            ev = kernel(
+            large = self._buffer("large", (n_tri + 1) * 4)
+            cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
+            geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(shift),
+                             self._buffer("screen", 0), params_buf, np.uint32(k),
+                             np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows))
+            output_args = (nodes, np.uint32(capacity), heads, counters_buf, large)
+            ev = self.kernels["rasterize_" + self.strategy](
                 self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
-                self._buffer("triangles", 0), np.uint32(n_tri), self._buffer("vertices", 0),
-                np.uint32(packed.static_count), np.uint32(shift), self._buffer("screen", 0), params_buf, np.uint32(k),
-                np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows),
-                nodes, np.uint32(capacity), heads, counters_buf,
+                self._buffer("triangles", 0), np.uint32(n_tri), *geometry_args, *output_args,
+            )
+            self._timed("rasterize", ev)
+            ev = self.kernels["rasterize_large_" + self.strategy](
+                self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
+                self._buffer("triangles", 0), *geometry_args, *output_args,
             )
             self._timed("rasterize", ev)
             if checked:

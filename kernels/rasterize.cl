@@ -153,13 +153,31 @@ inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
     nodes[index] = f;
 }
 
+/* Triangles whose bounding box holds more than LARGE_TRIANGLE_PIXELS pixel
+ * centres are not drawn by their own work-item: one work-item looping over
+ * thousands of pixels would hold up its whole launch (end caps and coarse
+ * grids make such triangles). They are listed in `large` ([0] = count) and
+ * drawn afterwards by whole work-groups, each work-item taking some pixels. */
+#ifndef LARGE_TRIANGLE_PIXELS
+#define LARGE_TRIANGLE_PIXELS 256
+#endif
+
+inline bool defer_if_large(const Triangle *t, uint index, __global uint *large)
+{
+    uint area = (uint)(t->i1 - t->i0 + 1) * (uint)(t->j1 - t->j0 + 1);
+    if (area <= LARGE_TRIANGLE_PIXELS)
+        return false;
+    large[1 + atomic_inc(&large[0])] = index;
+    return true;
+}
+
 /* Global strategy: one atomic increment of the tail per fragment. */
 __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_count,
                                __global const double4 *vertices, uint static_count, uint shift,
                                __global const double2 *screen, __constant double *params, uint view,
                                int x0, int y0, int tw, int th,
                                __global Fragment *nodes, uint capacity,
-                               __global uint *heads, __global uint *counters_all)
+                               __global uint *heads, __global uint *counters_all, __global uint *large)
 {
     uint index = get_global_id(0);
     if (index >= triangle_count)
@@ -167,7 +185,8 @@ __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_co
     __constant double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     Triangle t;
-    if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters))
+    if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) ||
+        defer_if_large(&t, index, large))
         return;
     for (int j = t.j0; j <= t.j1; ++j)
         for (int i = t.i0; i <= t.i1; ++i)
@@ -187,7 +206,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
                               __global const double2 *screen, __constant double *params, uint view,
                               int x0, int y0, int tw, int th,
                               __global Fragment *nodes, uint capacity,
-                              __global uint *heads, __global uint *counters_all)
+                              __global uint *heads, __global uint *counters_all, __global uint *large)
 {
     __local uint group_count;
     __local uint group_base;
@@ -200,7 +219,8 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
 
     Triangle t;
     bool draws = index < triangle_count &&
-                 setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters);
+                 setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) &&
+                 !defer_if_large(&t, index, large);
     uint mine = 0;
     if (draws)
         for (int j = t.j0; j <= t.j1; ++j)
@@ -220,4 +240,76 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
             if (covers(&t, i, j))
                 store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
                                fragment_depth(&t, p, i, j), t.tag);
+}
+
+/* The large triangles: a work-group per triangle, its work-items striding over
+ * the bounding box. `local_reserve` selects the local strategy: the group
+ * counts the triangle's fragments, reserves one chunk, then writes. */
+inline void draw_large(__global const uint4 *triangles, __global const double4 *vertices, uint static_count,
+                       uint shift, __global const double2 *screen, __constant double *p,
+                       int x0, int y0, int tw, int th, __global Fragment *nodes, uint capacity,
+                       __global uint *heads, __global uint *counters, __global const uint *large,
+                       bool local_reserve, __local uint *group_count, __local uint *group_base)
+{
+    uint count = large[0];
+    uint lid = get_local_id(0), size = get_local_size(0);
+    for (uint q = get_group_id(0); q < count; q += get_num_groups(0)) {
+        Triangle t;
+        setup_triangle(&t, large[1 + q], triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th,
+                       counters);
+        uint width = (uint)(t.i1 - t.i0 + 1);
+        uint area = width * (uint)(t.j1 - t.j0 + 1);
+        if (!local_reserve) {
+            for (uint k = lid; k < area; k += size) {
+                int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
+                if (covers(&t, i, j))
+                    store_fragment(nodes, heads, atomic_inc(&counters[COUNTER_TAIL]), capacity,
+                                   (uint)((j - y0) * tw + (i - x0)), fragment_depth(&t, p, i, j), t.tag);
+            }
+            continue;
+        }
+        if (lid == 0)
+            *group_count = 0;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        uint mine = 0;
+        for (uint k = lid; k < area; k += size)
+            mine += covers(&t, t.i0 + (int)(k % width), t.j0 + (int)(k / width));
+        uint offset = mine ? atomic_add(group_count, mine) : 0;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (lid == 0)
+            *group_base = *group_count ? atomic_add(&counters[COUNTER_TAIL], *group_count) : 0;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        uint slot = *group_base + offset;
+        for (uint k = lid; k < area && mine; k += size) {
+            int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
+            if (covers(&t, i, j))
+                store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
+                               fragment_depth(&t, p, i, j), t.tag);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+}
+
+__kernel void rasterize_large_global(__global const uint4 *triangles, __global const double4 *vertices,
+                                     uint static_count, uint shift, __global const double2 *screen,
+                                     __constant double *params, uint view, int x0, int y0, int tw, int th,
+                                     __global Fragment *nodes, uint capacity, __global uint *heads,
+                                     __global uint *counters_all, __global const uint *large)
+{
+    __local uint group_count, group_base;
+    draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
+               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, false, &group_count,
+               &group_base);
+}
+
+__kernel void rasterize_large_local(__global const uint4 *triangles, __global const double4 *vertices,
+                                    uint static_count, uint shift, __global const double2 *screen,
+                                    __constant double *params, uint view, int x0, int y0, int tw, int th,
+                                    __global Fragment *nodes, uint capacity, __global uint *heads,
+                                    __global uint *counters_all, __global const uint *large)
+{
+    __local uint group_count, group_base;
+    draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
+               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, true, &group_count,
+               &group_base);
 }
