@@ -306,17 +306,21 @@ class Projector:
         return results
 
     def _tessellators(self, scene, packed, origin) -> dict:
-        """Device tessellation of every moving NURBS object, when enabled."""
+        """Device tessellation of every moving NURBS object, when enabled:
+        object index -> (DeviceTessellation, its reusable float32 output array)."""
         if not (self.device_tessellation and packed.moving):
             return {}
+        import pyopencl.array as cl_array
+
         from .nurbs_scene import NurbsObject
         from .tessellation_cl import DeviceTessellation
 
-        return {
-            k: DeviceTessellation(self.queue, scene.objects[k], origin)
-            for k, _, _ in packed.moving
-            if isinstance(scene.objects[k], NurbsObject)
-        }
+        tessellators = {}
+        for k, _, count in packed.moving:
+            if isinstance(scene.objects[k], NurbsObject):
+                tessellation = DeviceTessellation(self.queue, scene.objects[k], origin)
+                tessellators[k] = (tessellation, cl_array.empty(self.queue, (count, 3), np.float32))
+        return tessellators
 
     def _place_moving(self, scene, packed, tessellators, slices: dict):
         """Fill one copy of the moving objects' vertices per scene time.
@@ -334,8 +338,9 @@ class Projector:
             base = packed.static_count + k_slice * packed.moving_count
             for index, offset, count in packed.moving:
                 if index in tessellators:
-                    out = tessellators[index].vertices_at(time)
-                    for ev in tessellators[index].data.last_events:
+                    tessellator, scratch = tessellators[index]
+                    out = tessellator.vertices_at(time, out=scratch)
+                    for ev in tessellator.data.last_events:
                         self._timed("tessellate", ev)
                     ev = self.kernels["place_vertices"](
                         self.queue, (_round_up(count, 64),), None, out.data, np.uint32(count),
