@@ -43,3 +43,17 @@ def machine_info(device=None) -> dict:
 
 def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]
+
+
+def write_result(out_dir, name: str, record: dict):
+    """Write ``record`` as ``out_dir/name.json`` atomically; returns the path."""
+    import json
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+    return path

@@ -24,8 +24,6 @@ Writes bench/results/projection-<device>.json and prints a table.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -35,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug  # noqa: E402
+from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.nurbs_grid import isocentre_pixel_mm  # noqa: E402
@@ -138,12 +136,7 @@ def main(argv=None):
     record = {"benchmark": "projection", "scene": str(SCENE.name), "machine": machine_info(device),
               "truth_tolerance_mm": TRUTH_TOLERANCE_MM, "truth_triangles": truth_triangles,
               "pixel_at_isocentre_mm": pixel_mm, "results": rows}
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"projection-{slug(device.name)}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
+    path = write_result(args.out, f"projection-{slug(device.name)}", record)
     print(f"wrote {path}")
 
 

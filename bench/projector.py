@@ -22,8 +22,6 @@ Writes bench/results/projector-<device>.json and prints a table.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -33,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug  # noqa: E402
+from machine import machine_info, slug, write_result  # noqa: E402
 from scenes import heart_scene_dict  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
@@ -125,12 +123,7 @@ def main(argv=None):
         )
     record = {"benchmark": "projector", "machine": machine_info(device), "reference_seconds_view0": ref_seconds,
               "results": rows}
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"projector-{slug(device.name)}-r{args.resolution}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
+    path = write_result(args.out, f"projector-{slug(device.name)}-r{args.resolution}", record)
 
     print(f"device: {device.name.strip()} ({device.platform.name.strip()}); {triangles} triangles; reference {ref_seconds:.1f} s")
     print(f"{'strategy':8} {'depth':6} {'device ms':>10} {'wall ms':>9} {'max err mm':>11} {'mean err mm':>12} {'memory MB':>10}")
