@@ -34,7 +34,11 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     the line integral as -ln(I / I_flat). ``device`` is a spec for
     ``compute.device.choose_device`` or a pyopencl device.
     """
-    projector = get_projector(device, strategy, **options)
+    return render_on(get_projector(device, strategy, **options), scene, views, outputs, progress)
+
+
+def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None) -> dict:
+    """``render`` on a given projector (for callers that hold one per device)."""
     if scene.imaging is None:
         return projector.render(scene, views=views, outputs=outputs, progress=progress)
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
@@ -50,7 +54,7 @@ def _detector_images(scene, views, paths, outputs) -> dict:
     names = scene.material_names()
     table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in names},
                               imaging.spectrum.energies_keV)
-    wanted = {"line_integral", *(o for o in outputs if o in ("intensity", "counts"))}
+    wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
     images = {key: [] for key in wanted}
     for k, view in enumerate(views):
         stack = np.stack([paths[f"path_length.{n}"][k] for n in names])
