@@ -106,7 +106,10 @@ def projection_section() -> list[str]:
         "time). Sweep ms/view: wall clock of a whole sweep through the Python API, tessellation, host overhead",
         "and read-back included, no disk. Errors on every pixel of view 0: against the float64 reference of the",
         "same triangles (the projector's own error) and against the float64 reference of a fine tessellation",
-        "(the sampling error). `python bench/projection.py`.",
+        "(the sampling error). On GPUs the surfaces are tessellated in float32 on the device (vertices about",
+        "2e-5 mm from float64), so there the same-triangle error includes that rounding, which grazing rays",
+        "magnify; on CPU devices the tessellation is float64 and the column is the projector's error alone.",
+        "`python bench/projection.py`.",
         "",
         "| device | sampling | triangles | strategy | device ms/view | sweep ms/view | max err same triangles mm | LI max err vs fine | LI rms err vs fine |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -118,6 +121,8 @@ def projection_section() -> list[str]:
                          f"| {r['sweep_ms_per_view']:.2f} ({r['sweep_views']} views) | {r['same_triangles_path_length_max_mm']:.2e} "
                          f"| {r['vs_fine_line_integral_max']:.2e} | {r['vs_fine_line_integral_rms']:.2e} |")
     lines += ["", "The paper (Quadro FX 5800, tessellation included): 50×50 405 ms (global), 70×70 165 ms, 100×100 254 ms (local).",
+              "CPU rows were measured on the 2-core development machine while other processes were running; PoCL's",
+              "event times there are noisy (see the spread between device and sweep columns).",
               "Stage breakdown per view (ms, median):", "", "| device | sampling | strategy | stages |", "| --- | --- | --- | --- |"]
     for record in load("projection"):
         for r in record["results"]:
