@@ -16,7 +16,6 @@ message naming the object or setting at fault.
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,6 +129,7 @@ def export_scene(scene=None, path="scene.json", **overrides) -> Path:
     Returns the JSON path. Existing files are replaced.
     """
     from ..compute.errors import OutputError
+    from ..compute.scene_files import write_scene_file
 
     data = scene_dict(scene, **overrides)
     path = Path(path)
@@ -143,22 +143,20 @@ def export_scene(scene=None, path="scene.json", **overrides) -> Path:
             stale.unlink()
         document = dict(data)
         objects = []
+        arrays = {}
         for index, obj in enumerate(data["objects"]):
             entry = {}
             for key, value in obj.items():
                 if isinstance(value, np.ndarray):
                     stem = re.sub(r"[^A-Za-z0-9_-]+", "_", str(obj.get("name", index))).strip("_") or "object"
                     name = f"{index:03d}_{stem}_{key}.npy"
-                    np.save(data_dir / name, value, allow_pickle=False)
                     entry[key] = f"{data_dir_name}/{name}"
+                    arrays[entry[key]] = value
                 else:
                     entry[key] = value
             objects.append(entry)
         document["objects"] = objects
-        text = json.dumps(document, indent=1, allow_nan=False)
-        temp = path.with_name(f".{path.name}.tmp")
-        temp.write_text(text + "\n", encoding="utf-8")
-        temp.replace(path)
+        write_scene_file(path, document, arrays)
     except OSError as exc:
         raise OutputError(f"cannot write scene file {path}: {exc.strerror or exc}") from None
     return path

@@ -23,14 +23,7 @@ import bpy
 import numpy as np
 
 from ..compute.errors import SceneError
-
-KNOT_FLAGS = {
-    "uniform": (False, False),
-    "endpoint": (True, False),
-    "bezier": (False, True),
-    "endpoint+bezier": (True, True),
-    "bezier+endpoint": (True, True),
-}
+from ..compute.nurbs_scene import KNOT_MODES
 
 
 def _load(path_or_dict, base_dir=None) -> tuple[dict, Path]:
@@ -144,7 +137,7 @@ def _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_lay
     spline = ob.data.splines[0]
     if (spline.point_count_u, spline.point_count_v) != (nu, nv):
         raise SceneError(f"object {name!r}: could not build a {nu} x {nv} surface in Blender")
-    (eu, bu), (ev, bv) = KNOT_FLAGS[(modes[0] or "uniform").lower()], KNOT_FLAGS[(modes[1] or "uniform").lower()]
+    (eu, bu), (ev, bv) = KNOT_MODES[(modes[0] or "uniform").lower()], KNOT_MODES[(modes[1] or "uniform").lower()]
     spline.use_endpoint_u, spline.use_bezier_u, spline.use_cyclic_u = eu, bu, bool(cyclic[0])
     spline.use_endpoint_v, spline.use_bezier_v, spline.use_cyclic_v = ev, bv, bool(cyclic[1])
     spline.order_u, spline.order_v = int(order[0]), int(order[1])

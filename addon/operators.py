@@ -20,8 +20,14 @@ log = logging.getLogger(__name__)
 _running: dict = {"job": None}
 
 
-def _message(exc: Exception) -> str:
-    return user_message(exc)
+def _report_error(operator, exc: Exception, what: str, log_detail: str = "") -> None:
+    """Report ``exc``, caught while doing ``what``: a user error by its message; anything else
+    is a bug, so the log keeps its traceback (call this inside the ``except`` block)."""
+    if isinstance(exc, user_errors()):
+        operator.report({"ERROR"}, user_message(exc))
+        return
+    log.exception("%s failed%s", what, log_detail)
+    operator.report({"ERROR"}, f"{what} failed: {type(exc).__name__}: {exc}")
 
 
 class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
@@ -48,12 +54,8 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
         job = RenderJob(context.scene, **overrides)
         try:
             job.prepare()
-        except user_errors() as exc:
-            self.report({"ERROR"}, _message(exc))
-            return None
-        except Exception as exc:  # a bug, not a user error: the log keeps the details
-            log.exception("X-ray render failed while preparing")
-            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+        except Exception as exc:
+            _report_error(self, exc, "X-ray render", " while preparing")
             return None
         for warning in job.warnings:
             self.report({"WARNING"}, warning)
@@ -80,12 +82,8 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
                     self.report({"WARNING"}, job.cancel())
                     return {"CANCELLED"}
             job.run(progress=lambda done, total: wm.progress_update(job.done + done))
-        except user_errors() as exc:
-            self.report({"ERROR"}, _message(exc))
-            return {"CANCELLED"}
         except Exception as exc:
-            log.exception("X-ray render failed")
-            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+            _report_error(self, exc, "X-ray render")
             return {"CANCELLED"}
         finally:
             wm.progress_end()
@@ -150,14 +148,9 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
             if more:
                 return {"RUNNING_MODAL"}
             job.finish()
-        except user_errors() as exc:
-            self._cleanup(context)
-            self.report({"ERROR"}, _message(exc))
-            return {"CANCELLED"}
         except Exception as exc:
-            log.exception("X-ray render failed")
             self._cleanup(context)
-            self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
+            _report_error(self, exc, "X-ray render")
             return {"CANCELLED"}
         self._cleanup(context)
         self._finish_report(job)
@@ -180,12 +173,8 @@ class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
 
         try:
             path = export_scene(context.scene, self.filepath)
-        except user_errors() as exc:
-            self.report({"ERROR"}, _message(exc))
-            return {"CANCELLED"}
         except Exception as exc:
-            log.exception("X-ray scene export failed")
-            self.report({"ERROR"}, f"X-ray scene export failed: {type(exc).__name__}: {exc}")
+            _report_error(self, exc, "X-ray scene export")
             return {"CANCELLED"}
         self.report({"INFO"}, f"X-ray: wrote {path}")
         return {"FINISHED"}
@@ -194,11 +183,4 @@ class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
 CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_export_scene)
 
 
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

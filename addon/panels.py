@@ -10,7 +10,7 @@ from __future__ import annotations
 import bpy
 
 from . import materials
-from .preferences import draw_no_opencl, probe
+from .preferences import draw_opencl_check
 
 
 class _Properties:
@@ -67,9 +67,7 @@ class XRAY_PROJECTOR_PT_main(_Properties, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
-        devices, error = probe()
-        if error:
-            draw_no_opencl(layout, error)
+        error = draw_opencl_check(layout)
         row = layout.row()
         row.scale_y = 1.4
         row.enabled = not error
@@ -179,11 +177,4 @@ CLASSES = (
 )
 
 
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

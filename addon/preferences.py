@@ -106,13 +106,21 @@ class XrayProjectorPreferences(bpy.types.AddonPreferences):
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
-        devices, error = probe()
-        if error:
-            draw_no_opencl(layout, error)
-        else:
+        if not draw_opencl_check(layout):
             row = layout.row(align=True)
             row.prop(self, "device")
             row.operator(XRAY_PROJECTOR_OT_refresh_devices.bl_idname, text="", icon="FILE_REFRESH")
+
+
+def draw_opencl_check(layout) -> str | None:
+    """Probe OpenCL (cached); with no usable device, draw the notice naming the fix.
+
+    Returns the probe's error message, None when there is a device.
+    """
+    error = probe()[1]
+    if error:
+        draw_no_opencl(layout, error)
+    return error
 
 
 def draw_no_opencl(layout, error: str):
@@ -146,9 +154,11 @@ def _startup_probe():
     return None
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+    _register_classes()
     if not bpy.app.background:
         bpy.app.timers.register(_startup_probe, first_interval=2.0)
 
@@ -156,5 +166,4 @@ def register():
 def unregister():
     if bpy.app.timers.is_registered(_startup_probe):
         bpy.app.timers.unregister(_startup_probe)
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+    _unregister_classes()

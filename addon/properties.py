@@ -191,9 +191,11 @@ class XraySceneSettings(bpy.types.PropertyGroup):
 CLASSES = (XrayObjectSettings, XraySceneSettings)
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+    _register_classes()
     bpy.types.Object.xray = PointerProperty(type=XrayObjectSettings, name="X-ray")
     bpy.types.Scene.xray = PointerProperty(type=XraySceneSettings, name="X-ray")
 
@@ -201,5 +203,4 @@ def register():
 def unregister():
     del bpy.types.Scene.xray
     del bpy.types.Object.xray
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+    _unregister_classes()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from xray_projector.compute.primitives import ellipsoid, rotation_about
+from xray_projector.compute.scene_files import paper_geometry
 
 WATER_MU = 0.01929  # 1/mm at 70 keV
 MATERIALS = {
@@ -56,11 +57,6 @@ def heart_meshes(resolution: int = 100) -> list[dict]:
              "vertices": vertices.tolist(), "triangles": triangles.tolist()}
         )
     return objects
-
-
-def paper_geometry(views: int = 1, detector=(640, 480)) -> dict:
-    return {"type": "circular", "sid": 800.0, "sdd": 1200.0, "detector": list(detector),
-            "pixel_size": [0.75, 0.75], "views": views}
 
 
 def heart_scene_dict(resolution: int = 100, views: int = 1, detector=(640, 480)) -> dict:

@@ -49,6 +49,20 @@ def _platforms():
     return platforms
 
 
+def _devices() -> list[tuple]:
+    """(spec "P:D", platform, device) of every device; a platform that cannot list its devices is skipped."""
+    import pyopencl as cl
+
+    found = []
+    for p, platform in enumerate(_platforms()):
+        try:
+            devices = platform.get_devices()
+        except cl.Error:
+            continue
+        found += [(f"{p}:{d}", platform, device) for d, device in enumerate(devices)]
+    return found
+
+
 def _has_fp64(device) -> bool:
     return "cl_khr_fp64" in device.extensions
 
@@ -56,23 +70,17 @@ def _has_fp64(device) -> bool:
 def list_devices() -> list[DeviceInfo]:
     import pyopencl as cl
 
-    infos = []
-    for p, platform in enumerate(_platforms()):
-        try:
-            devices = platform.get_devices()
-        except cl.Error:
-            continue
-        for d, device in enumerate(devices):
-            infos.append(
-                DeviceInfo(
-                    spec=f"{p}:{d}",
-                    platform=platform.name.strip(),
-                    name=device.name.strip(),
-                    kind=cl.device_type.to_string(device.type),
-                    fp64=_has_fp64(device),
-                    memory_mb=device.global_mem_size // 2**20,
-                )
-            )
+    infos = [
+        DeviceInfo(
+            spec=spec,
+            platform=platform.name.strip(),
+            name=device.name.strip(),
+            kind=cl.device_type.to_string(device.type),
+            fp64=_has_fp64(device),
+            memory_mb=device.global_mem_size // 2**20,
+        )
+        for spec, platform, device in _devices()
+    ]
     if not infos:
         raise DeviceError(INSTALL_HINT)
     return infos
@@ -83,13 +91,7 @@ def choose_device(spec: str | None = None):
     import pyopencl as cl
 
     spec = spec if spec is not None else os.environ.get(ENV_VAR) or None
-    candidates = []
-    for p, platform in enumerate(_platforms()):
-        try:
-            devices = platform.get_devices()
-        except cl.Error:
-            continue
-        candidates += [(f"{p}:{d}", platform, device) for d, device in enumerate(devices)]
+    candidates = _devices()
     if not candidates:
         raise DeviceError(INSTALL_HINT)
     if spec:

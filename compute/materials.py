@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
+from .scene import _finite_number
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ def material_from_spec(name: str, spec, where: str | None = None, base_dir: str 
         raise SceneError(f"{label}: fields {' and '.join(repr(k) for k in kinds)} exclude each other; give one")
     kind = kinds[0]
     if kind == "mu":
-        mu = _number(spec["mu"], f"{label}: field 'mu'")
+        mu = _finite_number(spec["mu"], f"{label}: field 'mu'")
         if mu < 0:
             raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
         if "density" in spec:
@@ -170,16 +170,8 @@ def database_names() -> list[str]:
 # --------------------------------------------------------------------------- internals
 
 
-def _number(value, label: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SceneError(f"{label} must be a number, found {value!r}")
-    if not math.isfinite(value):
-        raise SceneError(f"{label} must be finite, found {value!r}")
-    return float(value)
-
-
 def _positive(value, label: str, unit: str) -> float:
-    number = _number(value, label)
+    number = _finite_number(value, label)
     if number <= 0:
         raise SceneError(f"{label} must be positive ({unit}), found {number}")
     return number
@@ -315,7 +307,7 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
         totals: dict[int, float] = {}
         fraction_sum = 0.0
         for part, weight in value.items():
-            w = _number(weight, f"{field_label}[{part!r}]")
+            w = _finite_number(weight, f"{field_label}[{part!r}]")
             if w < 0:
                 raise SceneError(f"{field_label}[{part!r}]: mass fraction must not be negative, found {w}")
             fraction_sum += w
@@ -341,7 +333,7 @@ def _iodine_material(name, spec, label, base_dir) -> MaterialSpec:
     The iodine adds mass without displacing base volume, so the density is
     rho_base + c/1000 (c in mg/ml) and the mass fractions follow.
     """
-    concentration = _number(spec["iodine_mg_per_ml"], f"{label}: field 'iodine_mg_per_ml'")
+    concentration = _finite_number(spec["iodine_mg_per_ml"], f"{label}: field 'iodine_mg_per_ml'")
     if concentration < 0:
         raise SceneError(f"{label}: field 'iodine_mg_per_ml' must not be negative, found {concentration}")
     base = spec.get("base", "water")

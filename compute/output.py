@@ -35,6 +35,7 @@ import os
 import secrets
 import struct
 import zlib
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -86,29 +87,34 @@ def _remove_quietly(path: Path) -> None:
         pass
 
 
-def _stage(path: Path, writer) -> Path:
-    """Run ``writer(temp_path)`` on a temporary file beside ``path``; return the temporary path."""
-    temp = _temp_path(path)
+@contextmanager
+def _removed_on_failure(temp: Path, path: Path):
+    """Remove the temporary file ``temp`` if the block fails; an ``OSError`` becomes an
+    ``OutputError`` naming ``path``, the file being written."""
     try:
-        writer(temp)
-    except OutputError:
-        _remove_quietly(temp)
-        raise
+        yield
     except OSError as exc:
         _remove_quietly(temp)
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    except RuntimeError as exc:  # how the OpenEXR binding reports I/O and attribute problems
-        _remove_quietly(temp)
-        raise OutputError(f"cannot write {path}: {exc}") from None
     except BaseException:
         _remove_quietly(temp)
         raise
+
+
+def _stage(path: Path, writer) -> Path:
+    """Run ``writer(temp_path)`` on a temporary file beside ``path``; return the temporary path."""
+    temp = _temp_path(path)
+    with _removed_on_failure(temp, path):
+        try:
+            writer(temp)
+        except RuntimeError as exc:  # how the OpenEXR binding reports I/O and attribute problems
+            raise OutputError(f"cannot write {path}: {exc}") from None
     return temp
 
 
 def _commit(temp: Path, path: Path, overwrite: bool) -> None:
     """Move a staged file into place; without ``overwrite`` an existing file is an error."""
-    try:
+    with _removed_on_failure(temp, path):
         if overwrite:
             if path.is_dir():
                 raise OutputError(f"cannot write {path}: a folder of that name exists")
@@ -126,12 +132,6 @@ def _commit(temp: Path, path: Path, overwrite: bool) -> None:
             os.replace(temp, path)
             return
         os.unlink(temp)
-    except OutputError:
-        _remove_quietly(temp)
-        raise
-    except OSError as exc:
-        _remove_quietly(temp)
-        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _atomic_write(path, writer, overwrite: bool) -> Path:

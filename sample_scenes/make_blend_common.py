@@ -7,6 +7,7 @@ script.py``: registers this checkout's add-on by hand).
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import sys
 from pathlib import Path
@@ -50,9 +51,7 @@ def load_addon():
 def make_blend(scene_file: Path, blend_file: Path, title: str) -> Path:
     """Import ``scene_file`` into an empty scene and save it as ``blend_file``."""
     package = load_addon()
-    from importlib import import_module
-
-    importer = import_module(f"{package.__name__}.addon.import_scene")
+    importer = importlib.import_module(f"{package.__name__}.addon.import_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     scene.name = title
@@ -66,3 +65,15 @@ def make_blend(scene_file: Path, blend_file: Path, title: str) -> Path:
     bpy.ops.wm.save_as_mainfile(filepath=str(blend_file), compress=True)
     print(f"wrote {blend_file}: {len(objects)} objects from {scene_file.name}")
     return blend_file
+
+
+def blend_script_main(stem: str, title: str) -> int:
+    """The body of a make_blend_*.py script: ``[out.blend]`` (default ``<stem>.blend`` here) from
+    ``<stem>.json``, which ``make_<stem>.py`` writes first if it is missing."""
+    args = script_args()
+    out = Path(args[0]) if args else HERE / f"{stem}.blend"
+    source = HERE / f"{stem}.json"
+    if not source.exists():
+        importlib.import_module(f"make_{stem}").main([str(source)])
+    make_blend(source, out, title)
+    return 0

@@ -14,19 +14,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from make_blend_common import HERE, make_blend, script_args  # noqa: E402
+from make_blend_common import blend_script_main  # noqa: E402
 
 
 def main() -> int:
-    args = script_args()
-    out = Path(args[0]) if args else HERE / "ellipsoid_phantom.blend"
-    source = HERE / "ellipsoid_phantom.json"
-    if not source.exists():
-        import make_ellipsoid_phantom
-
-        make_ellipsoid_phantom.main([str(source)])
-    make_blend(source, out, "Ellipsoid Phantom")
-    return 0
+    return blend_script_main("ellipsoid_phantom", "Ellipsoid Phantom")
 
 
 if __name__ == "__main__":

@@ -15,19 +15,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from make_blend_common import HERE, make_blend, script_args  # noqa: E402
+from make_blend_common import blend_script_main  # noqa: E402
 
 
 def main() -> int:
-    args = script_args()
-    out = Path(args[0]) if args else HERE / "heart_phantom.blend"
-    source = HERE / "heart_phantom.json"
-    if not source.exists():
-        import make_heart_phantom
-
-        make_heart_phantom.main([str(source)])
-    make_blend(source, out, "Heart Phantom")
-    return 0
+    return blend_script_main("heart_phantom", "Heart Phantom")
 
 
 if __name__ == "__main__":

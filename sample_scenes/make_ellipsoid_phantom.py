@@ -28,6 +28,7 @@ from xray_projector.compute.nurbs_shapes import (
     ellipsoid_net,
     rotation_matrix,
 )
+from xray_projector.compute.scene_files import paper_geometry, write_scene_file
 
 WATER_MU = 0.01929  # 1/mm at 70 keV
 
@@ -48,16 +49,7 @@ OBJECTS = [
     ("contrast_sphere", "contrast", 3, (-10.0, 45.0, 30.0), (8.0, 8.0, 8.0), (0.0, 0.0, 0.0), True),
 ]
 
-GEOMETRY = {
-    "type": "circular",
-    "sid": 800.0,
-    "sdd": 1200.0,
-    "detector": [640, 480],
-    "pixel_size": [0.75, 0.75],
-    "views": 360,
-    "start_angle": 0.0,
-    "arc": 360.0,
-}
+GEOMETRY = paper_geometry(360, start_angle=0.0, arc=360.0)
 
 
 def build() -> tuple[dict, dict]:
@@ -108,7 +100,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     out = Path(argv[0]) if argv else Path(__file__).with_name("ellipsoid_phantom.json")
     scene, analytic = build()
-    out.write_text(json.dumps(scene, indent=1) + "\n", encoding="utf-8")
+    write_scene_file(out, scene)
     out.with_name(out.stem + "_analytic.json").write_text(json.dumps(analytic, indent=1) + "\n", encoding="utf-8")
     print(f"wrote {out} ({len(scene['objects'])} objects) and {out.stem}_analytic.json")
     return 0

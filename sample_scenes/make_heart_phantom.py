@@ -26,13 +26,13 @@ Usage: python sample_scenes/make_heart_phantom.py [output.json]
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from xray_projector.compute.nurbs_shapes import BLOB_SPEC, TUBE_SPEC, blob_net, rotation_matrix, tube_net
+from xray_projector.compute.scene_files import paper_geometry, write_scene_file
 
 WATER_MU = 0.01929
 MATERIALS = {
@@ -173,14 +173,14 @@ def material_of(name: str) -> tuple[str, int]:
     return "blood", 3  # vessels
 
 
-def build(out_dir: Path, rel: str) -> dict:
+def build(rel: str) -> tuple[dict, dict]:
+    """The scene dict and its control points ({path relative to the scene file: array})."""
     keyed = [surfaces_at(t) for t in KEY_TIMES]
     names = list(keyed[0])
-    out_dir.mkdir(parents=True, exist_ok=True)
     objects = []
+    arrays = {}
     for name in names:
-        cp = np.stack([k[name] for k in keyed])  # keys x nu x nv x 4
-        np.save(out_dir / f"{name}.npy", cp)
+        arrays[f"{rel}/{name}.npy"] = np.stack([k[name] for k in keyed])  # keys x nu x nv x 4
         material, priority = material_of(name)
         spec = TUBE_SPEC if material != "heart" and priority != 2 else BLOB_SPEC
         objects.append(
@@ -199,18 +199,8 @@ def build(out_dir: Path, rel: str) -> dict:
                 "period": PERIOD,
             }
         )
-    geometry = {
-        "type": "circular",
-        "sid": 800.0,
-        "sdd": 1200.0,
-        "detector": [640, 480],
-        "pixel_size": [0.75, 0.75],
-        "views": VIEWS,
-        "start_angle": 0.0,
-        "arc": 360.0,
-        "times": [PERIOD * k / VIEWS for k in range(VIEWS)],
-    }
-    return {
+    geometry = paper_geometry(VIEWS, start_angle=0.0, arc=360.0, times=[PERIOD * k / VIEWS for k in range(VIEWS)])
+    scene = {
         "format": "xray-projector-scene",
         "version": 1,
         "description": "Beating heart-like phantom, 23 cubic NURBS surfaces, one 1 s heartbeat over 360 views; "
@@ -220,13 +210,14 @@ def build(out_dir: Path, rel: str) -> dict:
         "geometry": geometry,
         "i0": 1.0,
     }
+    return scene, arrays
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     out = Path(argv[0]) if argv else Path(__file__).with_name("heart_phantom.json")
-    scene = build(out.parent / out.stem, out.stem)
-    out.write_text(json.dumps(scene, indent=1) + "\n", encoding="utf-8")
+    scene, arrays = build(out.stem)
+    write_scene_file(out, scene, arrays)
     total = sum((out.parent / o["control_points"]).stat().st_size for o in scene["objects"])
     print(f"wrote {out}: {len(scene['objects'])} surfaces, {total / 1024:.0f} KiB of control points in {out.stem}/")
     return 0

@@ -38,7 +38,6 @@ a CPU OpenCL device.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -49,6 +48,7 @@ HERE = Path(__file__).resolve().parent
 try:
     from xray_projector.compute import load_scene, primitives
     from xray_projector.compute.scene import FORMAT_NAME, FORMAT_VERSION
+    from xray_projector.compute.scene_files import paper_geometry, write_scene_file
 except ImportError as exc:  # pragma: no cover
     raise SystemExit(
         f"cannot import xray_projector ({exc}); run this with the project's virtualenv, "
@@ -166,16 +166,7 @@ def build_scene(objects: list[dict], data_folder: str, inline_limit: int = 64) -
         "mu at 70 keV (written by sample_scenes/make_organ_phantom.py)",
         "materials": MATERIALS,
         "objects": scene_objects,
-        "geometry": {
-            "type": "circular",
-            "sid": 800.0,
-            "sdd": 1200.0,
-            "detector": [640, 480],
-            "pixel_size": [0.75, 0.75],
-            "views": 8,
-            "start_angle": 0.0,
-            "arc": 360.0,
-        },
+        "geometry": paper_geometry(8, start_angle=0.0, arc=360.0),
         "i0": 100000.0,
     }
     return scene, arrays
@@ -193,10 +184,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"{obj['name']} sticks out of the body (ellipsoid value {worst:.3f} > 1)")
     folder = args.out.with_suffix("")
     scene, arrays = build_scene(objects, folder.name)
-    folder.mkdir(parents=True, exist_ok=True)
-    for relative, array in arrays.items():
-        np.save(args.out.parent / relative, array, allow_pickle=False)
-    args.out.write_text(json.dumps(scene, indent=1) + "\n", encoding="utf-8")
+    write_scene_file(args.out, scene, arrays)
 
     loaded = load_scene(args.out)  # checks closure, orientation, materials and geometry
     triangles = sum(len(o.triangles) for o in loaded.objects)

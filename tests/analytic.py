@@ -212,6 +212,35 @@ def matrices_geometry(matrices, detector, pixel_size=(1.0, 1.0), times=None):
     return geometry
 
 
+CUBE_VERTICES = [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]]
+CUBE_TRIANGLES = [
+    [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+    [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+]  # the corners of [-1, 1]^3, outward
+
+
+def cube_scene_dict(geometry, i0: float | None = None) -> dict:
+    """A scene dict of one water cube "cube", 40 mm across at the origin, written as by hand
+    (no "type" or "priority": the defaults apply); ``geometry``: a geometry dict."""
+    data = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "materials": {"water": {"mu": 0.01929}},
+        "objects": [
+            {
+                "name": "cube",
+                "material": "water",
+                "vertices": [[20.0 * c for c in v] for v in CUBE_VERTICES],
+                "triangles": [list(t) for t in CUBE_TRIANGLES],
+            }
+        ],
+        "geometry": dict(geometry),
+    }
+    if i0 is not None:
+        data["i0"] = float(i0)
+    return data
+
+
 def scene_dict(objects, materials, geometry, i0: float | None = None) -> dict:
     """A scene dict for ``load_scene``.
 

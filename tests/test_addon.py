@@ -63,6 +63,17 @@ def sweep(scene, views=4, start=1.0, end=11.0):
     return props
 
 
+def every_frame_into_folders(scene, out_dir: Path):
+    """A NURBS sphere, 2 views at every frame of 1 to 3, a folder per frame in ``out_dir``."""
+    blender_env.nurbs_sphere()
+    props = blender_env.small_geometry(scene, views=2)
+    props.time_mode = "EVERY_FRAME"
+    scene.frame_start, scene.frame_end = 1, 3
+    props.file_naming = "FRAME_FOLDERS"
+    props.output_dir = str(out_dir)
+    return props
+
+
 # --------------------------------------------------------------------------- animated spheres
 
 
@@ -305,12 +316,7 @@ def test_moving_mesh_is_posed_per_view(scene, tmp_path):
 
 
 def test_every_frame_renders_a_full_set_per_frame(scene, tmp_path):
-    blender_env.nurbs_sphere()
-    props = blender_env.small_geometry(scene, views=2)
-    props.time_mode = "EVERY_FRAME"
-    scene.frame_start, scene.frame_end = 1, 3
-    props.file_naming = "FRAME_FOLDERS"
-    props.output_dir = str(tmp_path)
+    every_frame_into_folders(scene, tmp_path)
     assert bpy.ops.xray_projector.render() == {"FINISHED"}
     for frame in (1, 2, 3):
         folder = tmp_path / f"frame_{frame:04d}"
@@ -407,12 +413,7 @@ def test_cancel_leaves_no_partial_file(scene, tmp_path, capfd):
 
 
 def test_cancel_keeps_completed_frames_only(scene, tmp_path, capfd):
-    blender_env.nurbs_sphere()
-    props = blender_env.small_geometry(scene, views=2)
-    props.time_mode = "EVERY_FRAME"
-    scene.frame_start, scene.frame_end = 1, 3
-    props.file_naming = "FRAME_FOLDERS"
-    props.output_dir = str(tmp_path)
+    every_frame_into_folders(scene, tmp_path)
     assert bpy.ops.xray_projector.render(cancel_after=3) == {"CANCELLED"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frame_0001"]
     assert len(list((tmp_path / "frame_0001").iterdir())) == 5

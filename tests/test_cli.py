@@ -23,29 +23,10 @@ from xray_projector.compute import device as device_module
 from xray_projector.compute.errors import DeviceError
 from xray_projector.compute.output import read_exr
 
-from test_output import CUBE_TRIANGLES, CUBE_VERTICES, decode_png
+from analytic import circular_geometry, cube_scene_dict
+from test_output import decode_png
 
-BASE_SCENE = {
-    "format": "xray-projector-scene",
-    "version": 1,
-    "materials": {"water": {"mu": 0.01929}},
-    "objects": [
-        {
-            "name": "cube",
-            "material": "water",
-            "vertices": [[20.0 * c for c in v] for v in CUBE_VERTICES],
-            "triangles": CUBE_TRIANGLES,
-        }
-    ],
-    "geometry": {
-        "type": "circular",
-        "sid": 800.0,
-        "sdd": 1200.0,
-        "detector": [32, 24],
-        "pixel_size": [4.0, 4.0],
-        "views": 2,
-    },
-}
+BASE_SCENE = cube_scene_dict(circular_geometry(detector=(32, 24), pixel_size=(4.0, 4.0), views=2))
 
 
 def run_cli(*args, cwd=None, env=None, timeout=300):

@@ -26,39 +26,12 @@ from xray_projector.compute.output import (
     write_results,
 )
 
-CUBE_VERTICES = [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]]
-CUBE_TRIANGLES = [
-    [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-    [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
-]
+from analytic import circular_geometry, cube_scene_dict
 
 
 def cube_scene(views=4, detector=(32, 24)):
-    return load_scene(
-        {
-            "format": "xray-projector-scene",
-            "version": 1,
-            "materials": {"water": {"mu": 0.01929}},
-            "objects": [
-                {
-                    "name": "cube",
-                    "material": "water",
-                    "vertices": [[20.0 * c for c in v] for v in CUBE_VERTICES],
-                    "triangles": CUBE_TRIANGLES,
-                }
-            ],
-            "geometry": {
-                "type": "circular",
-                "sid": 800.0,
-                "sdd": 1200.0,
-                "detector": list(detector),
-                "pixel_size": [0.75, 0.5],
-                "views": views,
-                "start_angle": 10.0,
-            },
-            "i0": 1000.0,
-        }
-    )
+    geometry = circular_geometry(detector=detector, pixel_size=(0.75, 0.5), views=views, start_angle=10.0)
+    return load_scene(cube_scene_dict(geometry, i0=1000.0))
 
 
 def fake_results(count, height=24, width=32, seed=0):
