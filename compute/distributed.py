@@ -33,11 +33,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import OutputError
+from .output import exr_name, preview_channel, temporary_files
 from .sweep import (
     DEFAULT_CHUNK_VIEWS,
-    exr_name,
     plan_chunks,
-    preview_channel,
     render_views,
     sweep_views,
     write_previews,
@@ -156,20 +155,12 @@ def render_chunk_task(scene, views, out_dir, outputs, device, strategy, options,
     return report, list(result)
 
 
-def _stale_temporaries(folder: Path, names) -> list[Path]:
-    """Temporary files that compute.output's atomic writes of ``names`` left (a killed writer)."""
-    found = []
-    for name in names:
-        found += folder.glob(f".{name}.*.tmp")
-    return found
-
-
 def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[str]:
     """The last task: clean up, check every view's file, write previews and geometry.json."""
     from .output import read_exr
 
     folder = Path(out_dir)
-    for stale in _stale_temporaries(folder, names):
+    for stale in temporary_files(folder, names):
         try:
             os.unlink(stale)
         except FileNotFoundError:

@@ -421,11 +421,44 @@ def write_geometry_sidecar(path, scene_geometry, views=None, overwrite: bool = F
 # --------------------------------------------------------------------------- a whole render
 
 
+def exr_name(view: int) -> str:
+    """The EXR file of a scene view."""
+    return f"view_{int(view):04d}.exr"
+
+
+def preview_name(view: int) -> str:
+    """The PNG preview of a scene view."""
+    return f"preview_{int(view):04d}.png"
+
+
+def preview_channel(channels) -> str:
+    """The output a preview shows: the first of PREVIEW_ORDER present, else the first."""
+    channels = list(channels)
+    return next((name for name in PREVIEW_ORDER if name in channels), channels[0])
+
+
+def sidecar_extra(scene, channels) -> dict:
+    """What ``geometry.json`` adds to the geometry: channels, i0 and the scene's source."""
+    return {
+        "channels": list(channels),
+        "i0": float(getattr(scene, "i0", 1.0)),
+        "scene": str(getattr(scene, "source", "")),
+    }
+
+
+def temporary_files(folder: Path, names) -> list[Path]:
+    """Temporary files that atomic writes of ``names`` in ``folder`` left behind (a killed writer)."""
+    found = []
+    for name in names:
+        found += Path(folder).glob(f".{name}.*.tmp")
+    return found
+
+
 def output_names(views, previews: bool = True) -> list[str]:
     """File names ``write_results`` writes for these view indices, in writing order."""
-    names = [f"view_{v:04d}.exr" for v in views]
+    names = [exr_name(v) for v in views]
     if previews:
-        names += [f"preview_{v:04d}.png" for v in views]
+        names += [preview_name(v) for v in views]
     names.append("geometry.json")
     return names
 
@@ -545,19 +578,14 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
     try:
         for position, index in enumerate(views):
             channels = {name: array[position] for name, array in arrays.items()}
-            stage(f"view_{index:04d}.exr", _exr_writer(channels, view_header(scene, index)))
+            stage(exr_name(index), _exr_writer(channels, view_header(scene, index)))
         if previews:
-            shown = next((name for name in PREVIEW_ORDER if name in arrays), next(iter(arrays)))
+            shown = preview_channel(arrays)
             lo, hi = robust_window(arrays[shown])  # one window for all views, so they compare
             for position, index in enumerate(views):
                 data = png_bytes(arrays[shown][position], lo, hi)
-                stage(f"preview_{index:04d}.png", _bytes_writer(data))
-        extra = {
-            "channels": list(arrays),
-            "i0": float(getattr(scene, "i0", 1.0)),
-            "scene": str(getattr(scene, "source", "")),
-        }
-        document = geometry_document(scene.geometry, views, [f"view_{v:04d}.exr" for v in views], extra)
+                stage(preview_name(index), _bytes_writer(data))
+        document = geometry_document(scene.geometry, views, [exr_name(v) for v in views], sidecar_extra(scene, arrays))
         stage("geometry.json", _bytes_writer(_json_bytes(document)))
     except BaseException:
         for temp, _ in staged:

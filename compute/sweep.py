@@ -33,11 +33,14 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
-from .output import (
-    PREVIEW_ORDER,
+from .output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
     check_output_targets,
+    exr_name,
     output_names,
+    preview_channel,
+    preview_name,
     robust_window,
+    sidecar_extra,
     view_header,
     write_exr,
     write_geometry_sidecar,
@@ -116,25 +119,9 @@ def render_views(projector, scene, views, outputs=("line_integral",)) -> dict[st
 # --------------------------------------------------------------------------- files
 
 
-def exr_name(view: int) -> str:
-    """The EXR file name of a scene view, as ``write_results`` names it."""
-    return output_names([int(view)], previews=False)[0]
-
-
-def preview_name(view: int) -> str:
-    """The PNG preview file name of a scene view, as ``write_results`` names it."""
-    return output_names([int(view)], previews=True)[1]
-
-
 def write_view(out_dir, scene, view: int, channels: dict, overwrite: bool = False) -> Path:
     """Write ``view_NNNN.exr`` of one view atomically, as ``write_results`` fills it."""
     return write_exr(Path(out_dir) / exr_name(view), channels, view_header(scene, view), overwrite=overwrite)
-
-
-def preview_channel(channels) -> str:
-    """The output a preview shows, by ``write_results``' rule."""
-    channels = list(channels)
-    return next((name for name in PREVIEW_ORDER if name in channels), channels[0])
 
 
 def write_previews(out_dir, views, images, overwrite: bool = False) -> list[Path]:
@@ -152,14 +139,9 @@ def write_previews(out_dir, views, images, overwrite: bool = False) -> list[Path
 
 def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> Path:
     """``geometry.json`` with the entries ``write_results`` adds (files, channels, i0, scene)."""
-    extra = {
-        "channels": list(channels),
-        "i0": float(getattr(scene, "i0", 1.0)),
-        "scene": str(getattr(scene, "source", "")),
-    }
     return write_geometry_sidecar(
         Path(out_dir) / "geometry.json", scene.geometry, views, overwrite=overwrite,
-        files=[exr_name(v) for v in views], extra=extra,
+        files=[exr_name(v) for v in views], extra=sidecar_extra(scene, channels),
     )
 
 
