@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         default=None,
         help="OpenCL device: 'platform:device' indices (see the devices command) or part of its name; "
-        "default: $XRAY_PROJECTOR_DEVICE or the first GPU",
+        "default: $XRAY_PROJECTOR_DEVICE or the first GPU; several, comma-separated, share the views",
     )
     render.add_argument(
         "--views", metavar="A:B", default=None, help="render views A to B-1 (Python slice, e.g. 0:4, 5, 3:, :2, 0:8:2)"
@@ -253,6 +253,9 @@ def _cmd_render(args) -> int:
     # Check the output folder before the (long) render, without creating it yet.
     check_output_targets(args.out, output_names(views, previews), overwrite=args.overwrite)
 
+    if args.device and "," in args.device:
+        return _render_on_devices(args, scene, views, outputs, previews)
+
     from .device import choose_device
     from .rendering import render
 
@@ -277,6 +280,23 @@ def _cmd_render(args) -> int:
     finally:
         writing.close()
     print(f"{PROG}: wrote {len(paths)} file(s) to {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _render_on_devices(args, scene, views, outputs, previews) -> int:
+    """``--device A,B,...``: split the views over several devices (compute/sweep.py)."""
+    from .sweep import parse_devices, render_sweep
+
+    devices = parse_devices(args.device)
+    print(f"{PROG}: rendering {len(views)} view(s) of {args.scene} on {len(devices)} devices", file=sys.stderr)
+    started = time.monotonic()
+    progress = Progress("rendering view")
+    try:
+        render_sweep(scene, devices, out_dir=args.out, outputs=outputs, views=views, strategy=args.strategy,
+                     overwrite=args.overwrite, previews=previews, progress=progress)
+    finally:
+        progress.close()
+    print(f"{PROG}: rendered and wrote {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)
     return EXIT_OK
 
 

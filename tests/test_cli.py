@@ -286,3 +286,17 @@ def test_scene_format_doc_example_renders_as_documented(tmp_path):
         assert header["angle"] == 90.0 * view
         # The doc says: 24 mm of water and 16 mm of bone on the central ray.
         assert channels["line_integral"][47:49, 63:65] == pytest.approx(0.01929 * 24 + 0.049344 * 16, rel=1e-3)
+
+
+def test_render_on_several_devices_writes_the_same_files(tmp_path):
+    """``--device A,B`` splits the views over two contexts; the files are byte-identical."""
+    path = write_scene(tmp_path, copy.deepcopy(BASE_SCENE))
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert run_cli("render", path, "--out", one, "--outputs", "line_integral,intensity").returncode == 0
+    result = run_cli("render", path, "--out", two, "--outputs", "line_integral,intensity", "--device", "0:0,0:0")
+    assert result.returncode == 0, result.stderr
+    assert "2 devices" in result.stderr
+    names = sorted(p.name for p in one.iterdir())
+    assert names == sorted(p.name for p in two.iterdir())
+    for name in names:
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
