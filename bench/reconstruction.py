@@ -45,11 +45,19 @@ max |line-integral difference| to the reference per view, and run times
 0.05 HU of the reference's std and 0.1 HU of its mean.
 
 ``--views``, ``--voxels`` and ``--detector-scale`` (detector 640/s x 480/s
-pixels of 0.75 s mm) give a reduced run; the JSON then says ``"reduced": true``.
-``--reference-views N`` runs the reference on N evenly spaced views only (line
-integral differences, no reference reconstruction); 0 skips it.
+pixels of 0.75 s mm) give a reduced run. ``--reference-views N`` runs the
+reference on N evenly spaced views only (line integral differences, no
+reference reconstruction); 0 skips it. ``--filter`` picks another FDK window
+(``hann`` shows how much of the ROI's spread is the filter's upper band).
+Any of these, or ``--tolerance``, makes the JSON say ``"reduced": true``.
 
 Writes bench/results/reconstruction-<device>.json and prints a table.
+Full size on 2 CPU cores (PoCL): about 9 minutes, 4 once the reference is
+cached (three 256^3 backprojections of about 65 s each). On a GPU
+host with 16 cores (``--workers 16``), estimated from per-view timings
+(reference about 1.3 s per view on one core, projection about 2 ms per
+view, host filtering about 6 s per variant): a few minutes, mostly the
+reference.
 """
 
 from __future__ import annotations
@@ -123,7 +131,7 @@ class Settings:
     @property
     def reduced(self) -> bool:
         return (self.views, self.voxels, self.detector_scale, self.fov_mm) != (FULL_VIEWS, FULL_VOXELS, 1.0, FOV_MM) \
-            or self.tolerance_mm is not None or (self.reference_views is not None and self.reference_views < self.views)
+            or self.tolerance_mm is not None or self.filter != "shepp-logan" or (self.reference_views is not None and self.reference_views < self.views)
 
     @property
     def detector(self) -> tuple[int, int]:
@@ -256,18 +264,27 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
     relevant = [o for o in scene.objects
                 if o is pool or (o.priority >= pool.priority and o.material != pool.material)]
     meshes = {o.name: o.mesh_at(0.0) for o in scene.objects}
-    # s: offset along the long axis; from the point at z = 0 back towards the LV centre
-    s_mid = -centre0[2] / axis[2] if abs(axis[2]) > 1e-9 else 0.0
-    half_length = float(lv["semi_axes"][long_axis]) - radius - margin
-    s_mid = float(np.clip(s_mid, -half_length, half_length))
-    for s in np.linspace(s_mid, 0.0, 41):
-        centre = centre0 + s * axis
-        distances = {o.name: distance_to_mesh(centre, *meshes[o.name]) for o in relevant}
-        nearest = min(distances, key=distances.get)
-        if distances[nearest] >= radius + margin:
-            break
-    else:
+
+    def place(margin):
+        # s: offset along the long axis; from the point at z = 0 back towards the LV centre
+        s_mid = -centre0[2] / axis[2] if abs(axis[2]) > 1e-9 else 0.0
+        half_length = max(0.0, float(lv["semi_axes"][long_axis]) - radius - margin)
+        s_mid = float(np.clip(s_mid, -half_length, half_length))
+        for s in np.linspace(s_mid, 0.0, 41):
+            centre = centre0 + s * axis
+            distances = {o.name: distance_to_mesh(centre, *meshes[o.name]) for o in relevant}
+            nearest = min(distances, key=distances.get)
+            if distances[nearest] >= radius + margin:
+                return s, centre, distances, nearest
+        return None
+
+    found = place(margin)
+    if found is None and margin_mm is None and margin > 5.0:
+        margin = 5.0  # very coarse voxels: fall back to the fixed margin
+        found = place(margin)
+    if found is None:
         raise RuntimeError(f"no LV ROI of radius {radius:.1f} mm with {margin:.1f} mm margin fits on the LV axis")
+    s, centre, distances, nearest = found
     order = {o.name: k for k, o in enumerate(scene.objects)}
     containing = [o for o in scene.objects if winding_number(centre, *meshes[o.name]) > 0.5]
     owner = min(containing, key=lambda o: (-o.priority, order[o.name])) if containing else None
@@ -659,6 +676,8 @@ def main(argv=None):
     parser.add_argument("--detector-scale", type=float, default=1.0,
                         help="detector 640/s x 480/s pixels of 0.75 s mm")
     parser.add_argument("--tolerance", type=float, default=None, help="chord tolerance, mm (default: the scene's)")
+    parser.add_argument("--filter", default="shepp-logan", help="FDK window: shepp-logan (the paper's), ram-lak, "
+                        "cosine, hann")
     parser.add_argument("--reference-views", default="all",
                         help="'all', or N evenly spaced views for the reference (no reference FDK then), 0: none")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes for the reference")
@@ -667,19 +686,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     ref_views = None if args.reference_views == "all" else int(args.reference_views)
     settings = Settings(views=args.views, voxels=args.voxels, detector_scale=args.detector_scale,
-                        tolerance_mm=args.tolerance, device=args.device, reference_views=ref_views,
+                        tolerance_mm=args.tolerance, filter=args.filter, device=args.device, reference_views=ref_views,
                         workers=max(1, args.workers), cache_dir=None if args.no_cache else str(CACHE_DIR))
     state = run(settings)
     sys.path.insert(0, str(HERE))
-    from machine import machine_info, slug
+    from machine import machine_info, slug, write_result
 
     record = {**state.results, "machine": machine_info(state.device)}
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"reconstruction-{slug(state.device.name)}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
+    path = write_result(args.out, f"reconstruction-{slug(state.device.name)}", record)
     print_table(state.results)
     say(f"{'REDUCED run' if state.results['reduced'] else 'full-size run'}; total {state.results['wall_s']:.0f} s; "
         f"wrote {path}")

@@ -131,8 +131,33 @@ def projection_section() -> list[str]:
     return lines
 
 
+def reconstruction_section() -> list[str]:
+    lines = [
+        "## Reconstruction accuracy (issue 5): the paper's Table 3",
+        "",
+        "Static heart phantom, 360 views over 360°, 640×480 pixels of 0.75 mm, FDK with Shepp–Logan on",
+        "256³ voxels of 1 mm, 70 keV, no noise; HU in a left-ventricle ROI (`bench/reconstruction.py`, the ROI",
+        "rule and the reason for the absolute noise floor are in docs/physics.md).",
+        "",
+        "| device | size | variant | ROI mean HU | ROI std HU | std of difference to float64 HU | projection s | filter s | backprojection s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for record in load("reconstruction"):
+        label = device_label(record["machine"])
+        size = "reduced" if record.get("reduced") else "full"
+        for name, v in record["variants"].items():
+            t = v.get("times_s", {})
+            diff = v.get("difference_to_reference", {}).get("std_hu")
+            lines.append(f"| {label} | {size} | {name} | {v['mean_hu']:.3f} | {v['std_hu']:.3f} "
+                         f"| {'-' if diff is None else f'{diff:.4f}'} | {t.get('projection', float('nan')):.1f} "
+                         f"| {t.get('filtering', float('nan')):.1f} | {t.get('backprojection', float('nan')):.1f} |")
+    lines += ["", "The paper (Quadro FX 5800): proposed 60.5 ± 0.468 HU, CPU ray casting 60.9 ± 0.404 HU, "
+              "depth as integer 59.4 ± 8.76 HU; 98.5 s for the proposed sweep."]
+    return lines
+
+
 def main():
-    sections = [projector_section(), tessellation_section(), projection_section()]
+    sections = [projector_section(), tessellation_section(), projection_section(), reconstruction_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
