@@ -13,6 +13,7 @@ for step in "$@"; do
     tests) python3 -m pytest -q -p no:cacheprovider tests/test_projector.py tests/test_stress.py \
              tests/test_nurbs_projection.py tests/test_imaging.py tests/test_nurbs_gpu.py 2>&1 | tee "$out/tests.txt" ;;
     projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee "$out/projector.txt" ;;
+    reconstruction) python3 bench/reconstruction.py --workers 14 --out "$out" 2>&1 | tee "$out/reconstruction.txt" ;;
     projection) python3 bench/projection.py --repeats 20 --sweep-views 360 --out "$out" 2>&1 | tee "$out/projection.txt" ;;
     *) python3 $step 2>&1 | tee -a "$out/extra.txt" ;;
   esac
