@@ -193,7 +193,7 @@ class Projector:
         self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)
-            for name in ("project_vertices", "place_vertices", "rasterize_global", "rasterize_local",
+            for name in ("project_vertices", "rasterize_global", "rasterize_local",
                          "rasterize_large_global", "rasterize_large_local", "resolve")
         }
         # The append buffer may take a quarter of the device memory (and no
@@ -306,27 +306,32 @@ class Projector:
         return results
 
     def _tessellators(self, scene, packed, origin) -> dict:
-        """Device tessellation of every moving NURBS object, when enabled:
-        object index -> (DeviceTessellation, its reusable float32 output array)."""
+        """Device tessellation of the moving NURBS objects, when enabled:
+        ``{"batch": BatchTessellation, "objects": their indices}`` (empty when not).
+
+        One batch holds them all, with each object's vertex offset in the
+        moving block, and the time taps of every view time already uploaded.
+        """
         if not (self.device_tessellation and packed.moving):
             return {}
-        import pyopencl.array as cl_array
-
         from .nurbs_scene import NurbsObject
-        from .tessellation_cl import DeviceTessellation
+        from .tessellation_cl import BatchTessellation
 
-        tessellators = {}
-        for k, _, count in packed.moving:
-            if isinstance(scene.objects[k], NurbsObject):
-                tessellation = DeviceTessellation(self.queue, scene.objects[k], origin)
-                tessellators[k] = (tessellation, cl_array.empty(self.queue, (count, 3), np.float32))
-        return tessellators
+        chosen = [(k, offset) for k, offset, _ in packed.moving if isinstance(scene.objects[k], NurbsObject)]
+        if not chosen:
+            return {}
+        batch = BatchTessellation(self.queue, [scene.objects[k] for k, _ in chosen], origin,
+                                  offsets=[offset for _, offset in chosen])
+        if scene.geometry.views:
+            batch.prepare_times(np.asarray(scene.geometry.times, dtype=np.float64))
+        return {"batch": batch, "objects": frozenset(k for k, _ in chosen)}
 
     def _place_moving(self, scene, packed, tessellators, slices: dict):
         """Fill one copy of the moving objects' vertices per scene time.
 
         NURBS surfaces are tessellated on the device straight into the vertex
-        buffer; other moving objects are evaluated on the host and uploaded.
+        buffer, all of them in one batch (three launches per time); other
+        moving objects are evaluated on the host and uploaded.
         """
         cl = self.cl
         vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(slices)) * 32)
@@ -334,24 +339,20 @@ class Projector:
             # A larger buffer was allocated: the static block must be uploaded again.
             cl.enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
             self._vertex_buffer = vertices
+        batch = tessellators.get("batch")
+        on_device = tessellators.get("objects", frozenset())
         for time, k_slice in slices.items():
             base = packed.static_count + k_slice * packed.moving_count
-            for index, offset, count in packed.moving:
-                if index in tessellators:
-                    tessellator, scratch = tessellators[index]
-                    out = tessellator.vertices_at(time, out=scratch)
-                    for ev in tessellator.data.last_events:
-                        self._timed("tessellate", ev)
-                    ev = self.kernels["place_vertices"](
-                        self.queue, (_round_up(count, 64),), None, out.data, np.uint32(count),
-                        np.uint32(base + offset), vertices, wait_for=out.events,
-                    )
+            if batch is not None:
+                for ev in batch.vertices_into(vertices, time, base):
                     self._timed("tessellate", ev)
-                else:
-                    mesh, _ = scene.objects[index].mesh_at(time)
-                    block = np.zeros((count, 4), dtype=np.float64)
-                    block[:, :3] = mesh - self._origin
-                    cl.enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
+            for index, offset, count in packed.moving:
+                if index in on_device:
+                    continue
+                mesh, _ = scene.objects[index].mesh_at(time)
+                block = np.zeros((count, 4), dtype=np.float64)
+                block[:, :3] = mesh - self._origin
+                cl.enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
 
     def _render_group(self, scene, packed, params, views, shifts, objects_buf, mu_buf, n_materials,
                       want_intensity, want_paths, width, height, line, inten, paths, slots):

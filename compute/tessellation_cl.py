@@ -22,6 +22,13 @@ Host API
 ``DeviceTessellation(queue, nurbs_object, origin=None)``
     The three above for a scene's ``NurbsObject``: ``vertices_at(t)``,
     ``triangles`` (int32 device array, constant), ``origin``.
+``BatchTessellation(queue, nurbs_objects, origin=None, offsets=None)``
+    Many objects at once (what the projector uses): three launches per
+    time whatever the number of surfaces, double4 vertices written straight
+    into a caller's buffer (``vertices_into(buffer, t, base)``) at
+    ``base + offsets[k]``; ``prepare_times(times)`` uploads the time taps of
+    a whole sweep once. Bit-identical to ``tessellate_on_device`` with the
+    same origin.
 
 Scattered points (tests, bench/tessellation.py): ``upload_curve`` (1-D),
 ``upload_patch`` (2-D), ``upload_surface`` (3-D: u, v, time), then
@@ -55,6 +62,7 @@ __all__ = [
     "SurfaceData",
     "DeviceGrid",
     "DeviceTessellation",
+    "BatchTessellation",
     "upload_surface",
     "upload_patch",
     "upload_curve",
@@ -308,6 +316,214 @@ class DeviceTessellation:
     def vertices_at(self, t: float, out=None, wait_for=None):
         """(N, 3) float32 device array relative to ``origin``; indexes match ``triangles``."""
         return tessellate_on_device(self.queue, self.data, t, self.grid, out, wait_for)
+
+
+# ---------------------------------------------------------------------------
+# All moving surfaces of a scene at once
+
+
+_SURF_FIELDS = 24  # kernels/tessellate.cl, SURF_FIELDS and the S_* field indices
+
+
+def _time_key(tm: TimeModel):
+    """TimeModels with equal keys give equal taps (the interpolation only shapes the coefficients)."""
+    return (tm.times.tobytes(), tm.mode, tm.period)
+
+
+def _prefix(counts) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(counts, dtype=np.int64)]).astype(np.int32)
+
+
+class BatchTessellation:
+    """Every (moving) ``NurbsObject`` of a scene, tessellated together.
+
+    Variant (a) in three launches per time whatever the number of surfaces:
+    ``batch_blend_time`` (all nets), ``batch_eval_vertices`` (every mesh
+    vertex evaluated at its gathered grid sample) and ``batch_cap_centres``;
+    the vertices go as double4 (x, y, z relative to ``origin``, 0) straight
+    into a caller's buffer at ``base + offsets[k]``. The arithmetic is that of
+    ``tessellate_on_device`` (float32 relative to the one ``origin``), so the
+    result equals it bit for bit. Surfaces may differ in orders (2..8),
+    weights, knots, grid and topology; all parameters live in device arrays
+    built here once. Time taps are computed on the host in float64, one
+    vectorised step per distinct time model; ``prepare_times`` uploads those
+    of many times at once so that a call for a prepared time copies nothing.
+
+    ``offsets``: vertex offset of each object in the destination block
+    (default: one after the other). Profiling events of the last call are in
+    ``last_events``.
+    """
+
+    def __init__(self, queue, nurbs_objects, origin=None, offsets=None):
+        cl, cl_array = _cl()
+        self.queue = queue
+        self.objects = list(nurbs_objects)
+        surfaces = [o.surface for o in self.objects]
+        for o, sf in zip(self.objects, surfaces):
+            if sf.v is None or sf.time is None:
+                raise ValueError(f"{getattr(o, 'name', o)!r}: a time-variant surface (u, v, time) is needed")
+            for d in (sf.u, sf.v):
+                if not 2 <= d.order <= 8:
+                    raise ValueError(f"{getattr(o, 'name', o)!r}: orders 2..8 only, found {d.order}")
+        if origin is None:
+            xyz = np.concatenate([np.asarray(sf.coefficients, dtype=np.float64)[..., :3].reshape(-1, 3) for sf in surfaces]) \
+                if surfaces else np.zeros((1, 3))
+            origin = 0.5 * (xyz.min(axis=0) + xyz.max(axis=0))
+        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        topologies = [o.topology for o in self.objects]
+        counts = [t.vertex_count for t in topologies]
+        if offsets is None:
+            offsets = _prefix(counts)[:-1]
+        self.offsets = [int(x) for x in offsets]
+        self.counts = counts
+        self.vertex_count = max([a + b for a, b in zip(self.offsets, counts)], default=0)
+        self.last_events: list = []
+
+        table = np.zeros((len(surfaces), _SURF_FIELDS), dtype=np.int32)
+        coeffs, knots, params, source, cap_start, members = [], [], [], [], [], []
+        n_coeff = n_net = n_knots = n_params = n_source = n_start = n_members = 0
+        nets, verts, caps = [], [], []
+        for s, (o, sf, topo) in enumerate(zip(self.objects, surfaces, topologies)):
+            rel = np.asarray(sf.coefficients, dtype=np.float64).copy()
+            rel[..., :3] -= self.origin
+            k, nu, nv = rel.shape[:3]
+            fu, lu = _spans(sf.u)
+            fv, lv = _spans(sf.v)
+            u = sf.u.clip(np.asarray(o.grid.u, dtype=np.float64))
+            v = sf.v.clip(np.asarray(o.grid.v, dtype=np.float64))
+            if tuple(topo.shape) != (len(u), len(v)):
+                raise ValueError(f"topology is for a {topo.shape} grid, not {(len(u), len(v))}")
+            starts = np.concatenate([[0], np.cumsum([len(c) for c in topo.caps], dtype=np.int64)])
+            table[s] = [n_coeff, n_net, nu, nv, sf.u.order, sf.v.order,
+                        n_knots, fu, lu, int(sf.u.cyclic), n_knots + len(sf.u.knots), fv, lv, int(sf.v.cyclic),
+                        n_params, n_params + len(u), len(v), n_source, len(topo.source), n_start, len(topo.caps),
+                        self.offsets[s], 0, 0]
+            coeffs.append(rel.astype(np.float32).reshape(-1, 4))
+            knots += [sf.u.knots.astype(np.float32), sf.v.knots.astype(np.float32)]
+            params += [u.astype(np.float32), v.astype(np.float32)]
+            source.append(np.asarray(topo.source, dtype=np.int32))
+            cap_start.append((starts + n_members).astype(np.int32))
+            if topo.caps:
+                members.append(np.concatenate(topo.caps).astype(np.int32))
+            n_coeff += k * nu * nv
+            n_net += nu * nv
+            n_knots += len(sf.u.knots) + len(sf.v.knots)
+            n_params += len(u) + len(v)
+            n_source += len(topo.source)
+            n_start += len(starts)
+            n_members += int(starts[-1])
+            nets.append(nu * nv)
+            verts.append(len(topo.source))
+            caps.append(len(topo.caps))
+        self.surfaces = len(surfaces)
+        self.net_total, self.vert_total, self.cap_total = n_net, n_source, sum(caps)
+
+        def dev(arrays, dtype, width=1):
+            a = np.concatenate(arrays).astype(dtype) if arrays else np.zeros(width, dtype)
+            if a.size == 0:
+                a = np.zeros(width, dtype)
+            return cl_array.to_device(queue, np.ascontiguousarray(a))
+
+        f4 = _types().float4
+        self._table = dev([table.reshape(-1)], np.int32)
+        self._coeffs = cl_array.to_device(queue, np.ascontiguousarray(
+            np.concatenate(coeffs) if coeffs else np.zeros((1, 4), np.float32)).view(f4).reshape(-1))
+        self._net = cl_array.empty(queue, max(n_net, 1), f4)
+        self._knots = dev(knots, np.float32)
+        self._params = dev(params, np.float32)
+        self._source = dev(source, np.int32)
+        self._cap_start = dev(cap_start, np.int32)
+        self._members = dev(members, np.int32)
+        self._net_starts = dev([_prefix(nets)], np.int32)
+        self._vert_starts = dev([_prefix(verts)], np.int32)
+        self._cap_prefix = dev([_prefix(caps)], np.int32)
+
+        groups: dict = {}
+        for s, sf in enumerate(surfaces):
+            groups.setdefault(_time_key(sf.time), (sf.time, []))[1].append(s)
+        self._groups = [(tm, np.array(rows)) for tm, rows in groups.values()]
+        self._rows: dict = {}  # prepared time -> first int4 of its taps in _taps
+        self._taps = None
+        self._one = cl_array.empty(queue, 2 * max(self.surfaces, 1), _types().int4)
+
+        # Own kernel objects: the constant arguments are set once here.
+        prog = program(queue.context, 3, 4, 4)
+        self._blend = cl.Kernel(prog, "batch_blend_time")
+        self._eval = cl.Kernel(prog, "batch_eval_vertices")
+        self._caps = cl.Kernel(prog, "batch_cap_centres")
+        S = np.int32(self.surfaces)
+        self._blend.set_args(self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
+                             self._one.data, np.int32(0), self._net.data)
+        self._eval.set_args(self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
+                            self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data)
+        self._caps.set_args(self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
+                            self._cap_start.data, self._members.data, np.uint32(0), self._net.data)
+        self._sizes = [(_round_up(n, 64),) for n in (n_net, n_source, self.cap_total)]
+
+    # -- time taps ----------------------------------------------------------
+
+    def taps(self, times) -> np.ndarray:
+        """Taps of every surface at each time: int32 (T, S, 8), indices then float32 weight bits."""
+        times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        out = np.zeros((len(times), self.surfaces, 8), dtype=np.int32)
+        weights = out[..., 4:].view(np.float32)
+        for tm, rows in self._groups:
+            idx, w = tm.taps(times)
+            out[:, rows, :4] = idx[:, None, :]
+            weights[:, rows, :] = w.astype(np.float32)[:, None, :]
+        return out
+
+    def prepare_times(self, times) -> None:
+        """Upload the taps of these times once; later calls at them copy nothing."""
+        _, cl_array = _cl()
+        times = [float(t) for t in dict.fromkeys(float(t) for t in np.atleast_1d(times))]
+        if not times or not self.surfaces:
+            return
+        taps = self.taps(times)
+        self._taps = cl_array.to_device(self.queue, np.ascontiguousarray(taps.reshape(-1, 4)).view(_types().int4).reshape(-1))
+        self._rows = {t: 2 * self.surfaces * k for k, t in enumerate(times)}
+
+    # -- tessellation ---------------------------------------------------------
+
+    def vertices_into(self, dst, t: float, base: int = 0, wait_for=None) -> list:
+        """Enqueue the vertices at time ``t`` into ``dst`` (a double4 buffer) at
+        ``base + offsets[k]``; returns the kernel events (also ``last_events``)."""
+        cl, _ = _cl()
+        if not self.surfaces:
+            self.last_events = []
+            return []
+        first = self._rows.get(float(t))
+        if first is None:
+            taps = self.taps([float(t)])[0]
+            cl.enqueue_copy(self.queue, self._one.data, np.ascontiguousarray(taps), is_blocking=True)
+            self._blend.set_arg(5, self._one.data)
+            first = 0
+        else:
+            self._blend.set_arg(5, self._taps.data)
+        self._blend.set_arg(6, np.int32(first))
+        for knl in (self._eval, self._caps):
+            knl.set_arg(8 if knl is self._eval else 6, np.uint32(base))
+            knl.set_arg(9 if knl is self._eval else 7, dst)
+        q = self.queue
+        events = [cl.enqueue_nd_range_kernel(q, self._blend, self._sizes[0], None, wait_for=wait_for)]
+        events.append(cl.enqueue_nd_range_kernel(q, self._eval, self._sizes[1], None, wait_for=events[-1:]))
+        if self.cap_total:
+            events.append(cl.enqueue_nd_range_kernel(q, self._caps, self._sizes[2], None, wait_for=events[-1:]))
+        self.last_events = events
+        return events
+
+    def vertices_at(self, t: float):
+        """(vertex_count, 4) float64 device array (x, y, z relative to ``origin``, 0) at time ``t``."""
+        _, cl_array = _cl()
+        out = cl_array.zeros(self.queue, (max(self.vertex_count, 1), 4), np.float64)
+        events = self.vertices_into(out.data, t)
+        if events:
+            out.add_event(events[-1])
+        return out
+
+
+def _round_up(n: int, m: int) -> int:
+    return max(m, (int(n) + m - 1) // m * m)
 
 
 # ---------------------------------------------------------------------------

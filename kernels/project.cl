@@ -44,14 +44,3 @@ __kernel void project_vertices(__global const double4 *vertices, uint vertex_cou
     double v = (p[4] * x.x + p[5] * x.y + p[6] * x.z + p[7]) / w;
     screen[k] = (double2)(u, v);
 }
-
-/* Copy float32 vertices tessellated on the device (kernels/tessellate.cl)
- * into the projector's double4 vertex array. */
-__kernel void place_vertices(__global const float *src, uint count, uint offset,
-                             __global double4 *dst)
-{
-    uint k = get_global_id(0);
-    if (k >= count)
-        return;
-    dst[offset + k] = (double4)(src[3 * k], src[3 * k + 1], src[3 * k + 2], 0.0);
-}
