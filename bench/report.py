@@ -120,6 +120,9 @@ def projection_section() -> list[str]:
             lines.append(f"| {label} | {r['sampling']} | {r['triangles']} | {r['strategy']} | {r['device_ms_per_view']:.3f} "
                          f"| {r['sweep_ms_per_view']:.2f} ({r['sweep_views']} views) | {r['same_triangles_path_length_max_mm']:.2e} "
                          f"| {r['vs_fine_line_integral_max']:.2e} | {r['vs_fine_line_integral_rms']:.2e} |")
+    for record in load("projection"):
+        if record.get("note"):
+            lines += ["", f"Note on the {device_label(record['machine'])} rows: {record['note']}"]
     lines += ["", "The paper (Quadro FX 5800, tessellation included): 50×50 405 ms (global), 70×70 165 ms, 100×100 254 ms (local).",
               "CPU rows were measured on the 2-core development machine while other processes were running; PoCL's",
               "event times there are noisy (see the spread between device and sweep columns).",
