@@ -53,13 +53,19 @@ def projector_section() -> list[str]:
                 f"| {r['wall_ms_per_view']:.2f} ({r['batched_views']}) | {r['path_length_max_mm']:.2e} "
                 f"| {r['path_length_mean_mm']:.2e} | {r['peak_device_memory_mb']:.0f} |"
             )
-    stage_rows = []
-    for record in load("projector"):
+    lines += ["", "Device time per stage (ms, median):", ""]
+    lines += stage_table(load("projector"), ("strategy", "depth_precision"))
+    return lines
+
+
+def stage_table(records: list[dict], keys: tuple[str, ...]) -> list[str]:
+    """One row per result: the device, the result's ``keys`` and its per-stage device ms."""
+    lines = [f"| device | {' | '.join(keys)} | stages |", "| --- | " + "--- | " * len(keys) + "--- |"]
+    for record in records:
         for r in record["results"]:
             stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
-            stage_rows.append(f"| {device_label(record['machine'])} | {r['strategy']} | {r.get('depth_precision', 'float')} | {stages} |")
-    lines += ["", "Device time per stage (ms, median):", "", "| device | strategy | depth | stages |", "| --- | --- | --- | --- |"]
-    lines += stage_rows
+            cells = " | ".join(str(r.get(k, "-")) for k in keys)
+            lines.append(f"| {device_label(record['machine'])} | {cells} | {stages} |")
     return lines
 
 
@@ -126,11 +132,8 @@ def projection_section() -> list[str]:
     lines += ["", "The paper (Quadro FX 5800, tessellation included): 50×50 405 ms (global), 70×70 165 ms, 100×100 254 ms (local).",
               "CPU rows were measured on the 2-core development machine while other processes were running; PoCL's",
               "event times there are noisy (see the spread between device and sweep columns).",
-              "Stage breakdown per view (ms, median):", "", "| device | sampling | strategy | stages |", "| --- | --- | --- | --- |"]
-    for record in load("projection"):
-        for r in record["results"]:
-            stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
-            lines.append(f"| {device_label(record['machine'])} | {r['sampling']} | {r['strategy']} | {stages} |")
+              "Stage breakdown per view (ms, median):", ""]
+    lines += stage_table(load("projection"), ("sampling", "strategy"))
     return lines
 
 

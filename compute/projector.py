@@ -193,8 +193,7 @@ class Projector:
         self.program = build_program(self.context, KERNEL_FILES, tuple(options))
         self.kernels = {
             name: getattr(self.program, name)
-            for name in ("project_vertices", "rasterize_global", "rasterize_local",
-                         "rasterize_large_global", "rasterize_large_local", "resolve")
+            for name in ("project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "resolve")
         }
         # The append buffer may take a quarter of the device memory (and no
         # more than one allocation allows); views needing more are tiled.
@@ -464,9 +463,9 @@ class Projector:
                 self._buffer("triangles", 0), np.uint32(n_tri), *geometry_args, *output_args,
             )
             self._timed("rasterize", ev)
-            ev = self.kernels["rasterize_large_" + self.strategy](
+            ev = self.kernels["rasterize_large"](
                 self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
-                self._buffer("triangles", 0), *geometry_args, *output_args,
+                self._buffer("triangles", 0), *geometry_args, *output_args, np.int32(self.strategy == "local"),
             )
             self._timed("rasterize", ev)
             if checked:

@@ -290,26 +290,14 @@ inline void draw_large(__global const uint4 *triangles, __global const double4 *
     }
 }
 
-__kernel void rasterize_large_global(__global const uint4 *triangles, __global const double4 *vertices,
-                                     uint static_count, uint shift, __global const double2 *screen,
-                                     __constant double *params, uint view, int x0, int y0, int tw, int th,
-                                     __global Fragment *nodes, uint capacity, __global uint *heads,
-                                     __global uint *counters_all, __global const uint *large)
+__kernel void rasterize_large(__global const uint4 *triangles, __global const double4 *vertices,
+                              uint static_count, uint shift, __global const double2 *screen,
+                              __constant double *params, uint view, int x0, int y0, int tw, int th,
+                              __global Fragment *nodes, uint capacity, __global uint *heads,
+                              __global uint *counters_all, __global const uint *large, int local_reserve)
 {
     __local uint group_count, group_base;
     draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
-               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, false, &group_count,
-               &group_base);
-}
-
-__kernel void rasterize_large_local(__global const uint4 *triangles, __global const double4 *vertices,
-                                    uint static_count, uint shift, __global const double2 *screen,
-                                    __constant double *params, uint view, int x0, int y0, int tw, int th,
-                                    __global Fragment *nodes, uint capacity, __global uint *heads,
-                                    __global uint *counters_all, __global const uint *large)
-{
-    __local uint group_count, group_base;
-    draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
-               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, true, &group_count,
-               &group_base);
+               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, local_reserve != 0,
+               &group_count, &group_base);
 }
