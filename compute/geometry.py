@@ -118,3 +118,21 @@ def ray_directions(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     pixels = np.stack([i, j, np.ones_like(i)], axis=-1).astype(np.float64)
     d = pixels @ m_inv.T
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def subpixel_geometry(geometry: Geometry, n: int) -> Geometry:
+    """The same views on a detector with ``n x n`` sub-pixels per pixel.
+
+    Sub-pixel ``(a, b)`` of pixel ``(i, j)`` has its centre at
+    ``u = i + (a + 0.5) / n - 0.5``: the new matrices are ``A @ P`` with
+    ``A`` mapping ``u`` to ``n * u + (n - 1) / 2``.
+    """
+    scale = np.array([[n, 0.0, (n - 1) / 2.0], [0.0, n, (n - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return Geometry(
+        scale @ geometry.matrices,
+        (geometry.width * n, geometry.height * n),
+        (geometry.pixel_size[0] / n, geometry.pixel_size[1] / n),
+        geometry.times.copy(),
+        None if geometry.angles is None else geometry.angles.copy(),
+        description=dict(geometry.description, rays_per_pixel=n),
+    )

@@ -39,6 +39,8 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
 
 def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None) -> dict:
     """``render`` on a given projector (for callers that hold one per device)."""
+    if scene.rays_per_pixel > 1:
+        return _supersampled(projector, scene, views, outputs, progress)
     if scene.imaging is None:
         return projector.render(scene, views=views, outputs=outputs, progress=progress)
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
@@ -64,4 +66,35 @@ def _detector_images(scene, views, paths, outputs) -> dict:
     out = {key: np.stack(value) for key, value in images.items()}
     if any(o == "path_length" or o.startswith("path_length.") for o in outputs):
         out.update({key: value for key, value in paths.items() if key.startswith("path_length.")})
+    return out
+
+
+def _supersampled(projector: Projector, scene, views, outputs, progress) -> dict:
+    """``rays_per_pixel`` n > 1: n x n rays per pixel, averaging intensities.
+
+    Each pixel's intensity is the mean of its rays' intensities (what a
+    detector element integrates), the line integral is -ln of that mean
+    relative to i0, and path lengths are the rays' mean (area averages).
+    """
+    from dataclasses import replace
+
+    from .geometry import subpixel_geometry
+
+    n = scene.rays_per_pixel
+    fine = replace(scene, geometry=subpixel_geometry(scene.geometry, n), rays_per_pixel=1)
+    want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
+    rays = projector.render(fine, views=views, outputs=("line_integral", "path_length") if want_paths
+                            else ("line_integral",), progress=progress)
+    height, width = scene.geometry.height, scene.geometry.width
+
+    def pixel_mean(array):
+        return array.reshape(len(array), height, n, width, n).mean(axis=(2, 4), dtype=np.float64)
+
+    transmission = pixel_mean(np.exp(-rays["line_integral"].astype(np.float64)))
+    out = {"line_integral": (-np.log(transmission)).astype(np.float32)}
+    if "intensity" in outputs:
+        out["intensity"] = (scene.i0 * transmission).astype(np.float32)
+    if want_paths:
+        out.update({key: pixel_mean(value).astype(np.float32) for key, value in rays.items()
+                    if key.startswith("path_length.")})
     return out

@@ -78,6 +78,7 @@ class Scene:
     source: str = "<dict>"  # where the scene came from, for messages and metadata
     energy_keV: float = DEFAULT_ENERGY_KEV
     imaging: Imaging | None = None
+    rays_per_pixel: int = 1  # n: n x n rays per pixel, intensities averaged
 
     def material_names(self) -> list[str]:
         """Materials used by at least one object, in first-use order."""
@@ -149,8 +150,17 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
     i0 = _finite_number(data.get("i0", 1.0), f"{where}: field 'i0'")
     if i0 <= 0:
         raise SceneError(f"{where}: field 'i0' must be positive, found {i0}")
+    rays = data.get("rays_per_pixel", 1)
+    if isinstance(rays, bool) or not isinstance(rays, int) or not 1 <= rays <= 16:
+        raise SceneError(f"{where}: field 'rays_per_pixel' must be an integer from 1 to 16, found {rays!r}")
+    imaging = _read_imaging(data, where, base)
+    if rays > 1 and imaging is not None:
+        raise SceneError(
+            f"{where}: field 'rays_per_pixel' > 1 works with monochromatic, noise-free scenes only so far "
+            f"(this scene has spectrum/detector/n0/seed settings)"
+        )
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
-                  energy_keV=energy, imaging=_read_imaging(data, where, base))
+                  energy_keV=energy, imaging=imaging, rays_per_pixel=rays)
     if any(obj_data.get("type") == "nurbs_surface" for obj_data in objects_data):
         from .nurbs_scene import apply_default_tolerance
 

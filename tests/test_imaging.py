@@ -63,3 +63,49 @@ def test_noise_is_seeded_unbiased_and_scales_with_photons():
 def test_bad_imaging_fields_are_named(top, message):
     with pytest.raises(SceneError, match=message):
         load_scene(water_scene(**top))
+
+
+def edge_scene(rays_per_pixel):
+    """A slab between z = 100 and 110 mm whose side faces lie in planes through
+    the source, so its image has a sharp straight edge at u = 10.3 px."""
+    from analytic import matrices_geometry
+
+    from xray_projector.compute.primitives import box
+
+    vertices, triangles = box((0.103, -0.2, 100.0), (0.3, 0.2, 110.0))
+    vertices[:, :2] *= vertices[:, 2:3]  # (s, t, z) -> (s z, t z, z)
+    p = np.array([[100.0, 0.0, 0.0, 0.0], [0.0, 100.0, 25.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    data = scene_dict([("slab", "m", 0, vertices, triangles)], {"m": 0.1}, matrices_geometry([p], (40, 50)))
+    data["rays_per_pixel"] = rays_per_pixel
+    return load_scene(data)
+
+
+def pixel_area_transmission(i, j, samples=1200):
+    """The slab's transmission averaged over the area of pixel (i, j), by dense quadrature."""
+    offsets = (np.arange(samples) + 0.5) / samples - 0.5
+    u, v = np.meshgrid(i + offsets, j + offsets)
+    s, t = u / 100.0, (v - 25.0) / 100.0
+    inside = (s > 0.103) & (s < 0.3) & (np.abs(t) < 0.2)
+    return float(np.mean(np.where(inside, np.exp(-0.1 * 10.0 * np.sqrt(1 + s**2 + t**2)), 1.0)))
+
+
+def test_supersampling_converges_to_the_area_integral_across_an_edge():
+    truth_edge = pixel_area_transmission(10, 25)  # 20 % of this pixel lies beyond the edge
+    truth_inside = pixel_area_transmission(20, 25)
+    contrast = 1.0 - np.exp(-1.0)
+    errors = []
+    for n in (1, 2, 4, 8):
+        out = render(edge_scene(n), outputs=("line_integral", "intensity"))
+        edge = float(out["intensity"][0, 25, 10])
+        errors.append(abs(edge - truth_edge))
+        assert errors[-1] <= contrast / n + 1e-6  # n x n rays resolve the covered fraction to 1/n
+        # inside, the transmission varies smoothly: the centre ray is within its curvature of the mean
+        assert float(out["intensity"][0, 25, 20]) == pytest.approx(truth_inside, abs=1e-5)
+        np.testing.assert_allclose(out["line_integral"][0], -np.log(out["intensity"][0]), atol=2e-6)
+    assert errors[-1] < errors[0] / 4
+    print("edge pixel error by rays per pixel 1, 2, 4, 8:", ", ".join(f"{e:.2e}" for e in errors))
+
+
+def test_rays_per_pixel_with_imaging_settings_is_refused():
+    with pytest.raises(SceneError, match="rays_per_pixel"):
+        load_scene(water_scene(rays_per_pixel=2, n0=1e4))
