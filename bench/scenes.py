@@ -7,8 +7,6 @@ nested and overlapping with priorities vessel > blood pool > myocardium.
 
 from __future__ import annotations
 
-import numpy as np
-
 from xray_projector.compute.primitives import ellipsoid, rotation_about
 from xray_projector.compute.scene_files import paper_geometry
 

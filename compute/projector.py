@@ -14,7 +14,6 @@ crossings.
 from __future__ import annotations
 
 import logging
-import time as _time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,7 +45,6 @@ class PackedMeshes:
 
     vertices: np.ndarray  # (N, 4) float64, relative to the local origin, at the packing time
     triangles: np.ndarray  # (M, 4) uint32: three corners and the object index
-    vertex_object: np.ndarray  # (N,) object index of each vertex, for messages
     static_count: int
     moving: list[tuple[int, int, int]]
 
@@ -109,7 +107,7 @@ def local_origin(scene) -> np.ndarray:
 def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
     order = [k for k, o in enumerate(scene.objects) if o.is_static]
     order += [k for k, o in enumerate(scene.objects) if not o.is_static]
-    vertex_blocks, triangle_blocks, owner, moving = [], [], [], []
+    vertex_blocks, triangle_blocks, moving = [], [], []
     offset = 0
     static_count = 0
     for k in order:
@@ -124,13 +122,12 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
         tri[:, :3] = triangles + offset
         tri[:, 3] = k
         triangle_blocks.append(tri)
-        owner.append(np.full(len(vertices), k, dtype=np.int32))
         offset += len(vertices)
     if offset >= 2**31:
         raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 31-bit indices")
     vertices = np.zeros((offset, 4), dtype=np.float64)
     vertices[:, :3] = np.concatenate(vertex_blocks)
-    return PackedMeshes(vertices, np.concatenate(triangle_blocks), np.concatenate(owner), static_count, moving)
+    return PackedMeshes(vertices, np.concatenate(triangle_blocks), static_count, moving)
 
 
 def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
