@@ -397,8 +397,9 @@ class Projector:
                 if tail > drawn_with[0] or scratch_used > drawn_with[1]:
                     stat.reruns += 1
                     retry.append(k)
-                    capacity, scratch_words, tiles[k] = self._grow(tail, max(capacity, drawn_with[0]), scratch_used,
-                                                                    max(scratch_words, drawn_with[1]), height, tiles[k])
+                    # capacity and scratch_words only ever grow, so they already cover earlier views' needs
+                    capacity, scratch_words, tiles[k] = self._grow(tail, capacity, scratch_used, scratch_words,
+                                                                    height, tiles[k])
             pending = retry
         self.fragments_per_pixel = max(self.fragments_per_pixel, max(s.fragments for s in
                                        (self.stats.views[i] for i in slots)) * 1.25 / pixels)
