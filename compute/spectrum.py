@@ -7,7 +7,8 @@ unattenuated beam are a separate number, ``n0``.
 
 Polychromatic spectra come from a user CSV file of ``keV, photons`` rows (any
 tube model or measurement, e.g. exported from SpekPy or TASMIP), rebinned to a
-user bin width. A built-in tube model is not provided (see docs/physics.md).
+user bin width, or from a tube model (kVp, anode angle, filtration) through
+the optional package SpekPy (``compute.tube``).
 """
 
 from __future__ import annotations
@@ -193,7 +194,8 @@ def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
 
 def spectrum_from_spec(spec, base_dir: str | Path | None = None, where: str = "spectrum") -> Spectrum:
     """A spectrum from a scene field: a number (keV), ``{"energy_keV": 70}``,
-    ``{"csv": "tube.csv", "bin_width_keV": 1}`` or ``{"energies_keV": [...], "photons": [...]}``."""
+    ``{"csv": "tube.csv", "bin_width_keV": 1}``, ``{"energies_keV": [...], "photons": [...]}`` or
+    ``{"tube": {"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}}, "bin_width_keV": 1}``."""
     if isinstance(spec, bool):
         raise SceneError(f"{where}: must be an energy in keV or an object, found {spec!r}")
     if isinstance(spec, (int, float)):
@@ -209,12 +211,16 @@ def spectrum_from_spec(spec, base_dir: str | Path | None = None, where: str = "s
         if not isinstance(spec["csv"], str):
             raise SceneError(f"{where}: field 'csv' must be a file name, found {spec['csv']!r}")
         return load_spectrum_csv(Path(base_dir or ".") / spec["csv"], width)
+    if "tube" in spec:
+        from .tube import tube_spectrum
+
+        return tube_spectrum(spec["tube"], width, f"{where}: field 'tube'")
     if "energies_keV" in spec and "photons" in spec:
         try:
             return spectrum_from_samples(spec["energies_keV"], spec["photons"], width, source=where)
         except (TypeError, ValueError):
             raise SceneError(f"{where}: fields 'energies_keV' and 'photons' must be lists of numbers") from None
-    raise SceneError(f"{where}: needs 'energy_keV', 'csv', or 'energies_keV' with 'photons'")
+    raise SceneError(f"{where}: needs 'energy_keV', 'csv', 'tube', or 'energies_keV' with 'photons'")
 
 
 def _mono(value, label) -> Spectrum:
