@@ -263,6 +263,30 @@ def absorb(
     (noise-free, blurred) and ``flat``.
     """
     detector = detector or Detector()
+    mean, var = expected_signal(path_lengths, attenuation, spectrum, detector)
+    return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, queue)
+
+
+def detect(
+    mean,
+    var,
+    spectrum,
+    detector: Detector | None = None,
+    n0=None,
+    seed: int = 0,
+    view: int = 0,
+    i0: float = 1.0,
+    flat_frames: int | None = None,
+    min_counts: float = 0.5,
+    queue=None,
+) -> dict:
+    """``absorb`` from the expected signal per incident photon: ``(mean, var)``,
+    each (channels, H, W), as ``expected_signal`` gives them with ``n0 = 1``.
+
+    Callers that average several rays per pixel (sub-pixel rays, focal spot
+    samples) average these first: noise and blur act on whole pixels.
+    """
+    detector = detector or Detector()
     noisy = n0 is not None
     if queue is None:
         draw_poisson, draw_normal = compound_poisson, normal
@@ -272,12 +296,12 @@ def absorb(
 
         def draw_normal(shape_, channels_, seed_, view_, stream_):
             return normal_opencl(shape_, channels_, seed_, view_, stream_, queue)
-    mean, var = expected_signal(path_lengths, attenuation, spectrum, detector, 1.0 if n0 is None else n0)
     shape = mean.shape[1:]
     per_photon_flat = flat_signal(spectrum, detector)
     n0_map = np.broadcast_to(np.asarray(1.0 if n0 is None else n0, dtype=np.float64), shape)
     if noisy and (np.any(n0_map < 0) or not np.all(np.isfinite(n0_map))):
         raise SceneError(f"n0 (photons per pixel) must be finite and non-negative, found {n0!r}")
+    mean, var = mean * n0_map[None], var * n0_map[None]
     flat_mean = per_photon_flat[:, None, None] * n0_map[None]
     expected = blur(mean, detector)
     if noisy:

@@ -136,3 +136,66 @@ def subpixel_geometry(geometry: Geometry, n: int) -> Geometry:
         None if geometry.angles is None else geometry.angles.copy(),
         description=dict(geometry.description, rays_per_pixel=n),
     )
+
+
+def principal_axis(matrix: np.ndarray) -> np.ndarray:
+    """Unit vector from the source along the principal ray (the direction in which ``w`` grows)."""
+    row = np.asarray(matrix, dtype=np.float64)[2, :3]
+    return row / np.linalg.norm(row)
+
+
+def cosine_weights(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
+    """cos of the angle between each pixel's ray and the principal ray, (H, W) float64."""
+    return ray_directions(matrix, width, height) @ principal_axis(matrix)
+
+
+def detector_frame(matrix: np.ndarray, pixel_size: tuple[float, float]) -> dict:
+    """The physical frame behind ``P``: source, unit detector axes, normal and distance.
+
+    ``M = P[:, :3]`` factors as ``K R`` (RQ decomposition, ``K`` upper triangular
+    with a positive diagonal); rows of ``R`` are the directions of increasing
+    ``u`` and ``v`` and the principal axis, and ``K[0, 0] = sdd / du``, so the
+    detector is the plane at ``sdd`` along the axis. ``P`` alone does not fix
+    that distance; the pixel size does.
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    flip = np.eye(3)[::-1]
+    q, r = np.linalg.qr((flip @ m[:, :3]).T)
+    k = flip @ r.T @ flip
+    rot = flip @ q.T
+    signs = np.sign(np.diag(k))
+    k, rot = k * signs[None, :], rot * signs[:, None]
+    k = k / k[2, 2]
+    sdd_u, sdd_v = k[0, 0] * pixel_size[0], k[1, 1] * pixel_size[1]
+    axis = principal_axis(m)
+    return {"source": source_position(m), "e_u": rot[0], "e_v": rot[1], "normal": axis,
+            "sdd": 0.5 * (sdd_u + sdd_v)}
+
+
+def moved_source_matrix(matrix: np.ndarray, pixel_size: tuple[float, float], offset_mm: tuple[float, float]) -> np.ndarray:
+    """``P`` for the source moved by ``offset_mm`` along the detector's u and v axes,
+    the detector staying where it is (a focal spot sample).
+
+    A point ``X`` seen from the new source ``C'`` lands on the detector plane
+    ``n.Y = c`` at ``Y = C' + s (X - C')``; in homogeneous coordinates ``Y``
+    is linear in ``X``, ``Y_h = A X_h``, so the new matrix is ``P A``.
+    """
+    frame = detector_frame(matrix, pixel_size)
+    n = frame["normal"]
+    moved = frame["source"] + offset_mm[0] * frame["e_u"] + offset_mm[1] * frame["e_v"]
+    c = float(n @ frame["source"]) + frame["sdd"]
+    a = np.zeros((4, 4))
+    a[:3, :3] = np.outer(moved, n) + (c - n @ moved) * np.eye(3)
+    a[:3, 3] = -c * moved
+    a[3, :3] = n
+    a[3, 3] = -(n @ moved)
+    moved_matrix = np.asarray(matrix, dtype=np.float64) @ a
+    return moved_matrix / np.abs(moved_matrix).max()
+
+
+def moved_source_geometry(geometry: Geometry, offset_mm: tuple[float, float]) -> Geometry:
+    """Every view of ``geometry`` with its source moved by ``offset_mm`` (u, v) in mm."""
+    matrices = np.stack([moved_source_matrix(m, geometry.pixel_size, offset_mm) for m in geometry.matrices])
+    return Geometry(matrices, geometry.detector, geometry.pixel_size, geometry.times.copy(),
+                    None if geometry.angles is None else geometry.angles.copy(),
+                    description=dict(geometry.description, source_offset_mm=list(offset_mm)))

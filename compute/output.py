@@ -43,7 +43,8 @@ import numpy as np
 from .errors import OutputError
 from .geometry import source_position
 
-UNITS = "line_integral: dimensionless (sum mu*L); intensity: same units as i0; path_length: mm"
+UNITS = ("line_integral: dimensionless (sum mu*L); cosine_weighted: line_integral times cos(ray, principal ray); "
+         "intensity: same units as i0; path_length: mm")
 CONVENTIONS = (
     "P maps world (x, y, z, 1) in mm to (u*w, v*w, w), w > 0 in front of the source; "
     "pixel column i, row j has its centre at u = i, v = j; row 0 is the first scanline"
@@ -438,11 +439,16 @@ def preview_channel(channels) -> str:
 
 
 def sidecar_extra(scene, channels) -> dict:
-    """What ``geometry.json`` adds to the geometry: channels, i0 and the scene's source."""
+    """What ``geometry.json`` adds to the geometry: channels, i0, the scene's source and
+    how many rays each pixel integrates (sub-pixel rays, focal spot samples)."""
+    spot = getattr(scene, "focal_spot", None)
     return {
         "channels": list(channels),
         "i0": float(getattr(scene, "i0", 1.0)),
         "scene": str(getattr(scene, "source", "")),
+        "rays_per_pixel": int(getattr(scene, "rays_per_pixel", 1)),
+        "focal_spot": None if spot is None else {"size_mm": list(spot.size_mm), "shape": spot.shape,
+                                                 "samples": spot.samples},
     }
 
 

@@ -5,6 +5,8 @@ are kept per device and strategy, so a sweep of many calls compiles once.
 A scene with a spectrum, a detector or a photon count (``Scene.imaging``)
 is projected once into per-material path lengths, which then feed the
 energy loop and the detector model (compute/absorption.py) directly.
+Pixels that integrate several rays (``rays_per_pixel``, a finite
+``focal_spot``) average the rays' expected signals before noise and the log.
 """
 
 from __future__ import annotations
@@ -12,6 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from .projector import Projector
+
+COSINE_WEIGHTED = "cosine_weighted"
+VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
 
 _projectors: dict[tuple, Projector] = {}
 
@@ -28,7 +33,9 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
 
     ``outputs`` may name ``line_integral`` (always returned), ``intensity``,
     ``path_length`` (one array ``path_length.<material>`` in mm per material)
-    and, for scenes with imaging settings, ``counts``. Without imaging
+    ``cosine_weighted`` (the line integral times the cosine of the ray's angle
+    to the principal ray, the paper's option) and, for scenes with imaging
+    settings, ``counts``. Without imaging
     settings the line integral is sum(mu * L) and the intensity
     i0 * exp(-line_integral); with them both come from the detector model,
     the line integral as -ln(I / I_flat). ``device`` is a spec for
@@ -39,62 +46,122 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
 
 def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None) -> dict:
     """``render`` on a given projector (for callers that hold one per device)."""
-    if scene.rays_per_pixel > 1:
-        return _supersampled(projector, scene, views, outputs, progress)
-    if scene.imaging is None:
-        return projector.render(scene, views=views, outputs=outputs, progress=progress)
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
-    paths = projector.render(scene, views=views, outputs=("line_integral", "path_length"), progress=progress)
-    return _detector_images(scene, views, paths, outputs)
-
-
-def _detector_images(scene, views, paths, outputs) -> dict:
-    from .absorption import absorb
-    from .materials import attenuation_table
-
-    imaging = scene.imaging
-    names = scene.material_names()
-    table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in names},
-                              imaging.spectrum.energies_keV)
-    wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
-    images = {key: [] for key in wanted}
-    for k, view in enumerate(views):
-        stack = np.stack([paths[f"path_length.{n}"][k] for n in names])
-        result = absorb(stack, table, imaging.spectrum, imaging.detector, imaging.n0, imaging.seed, view, i0=scene.i0)
-        for key in wanted:
-            images[key].append(result[key].astype(np.float32))
-    out = {key: np.stack(value) for key, value in images.items()}
-    if any(o == "path_length" or o.startswith("path_length.") for o in outputs):
-        out.update({key: value for key, value in paths.items() if key.startswith("path_length.")})
+    wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED)
+    if COSINE_WEIGHTED in outputs and "line_integral" not in wanted:
+        wanted = ("line_integral", *wanted)
+    if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None:
+        out = projector.render(scene, views=views, outputs=wanted, progress=progress)
+    else:
+        out = _integrated(projector, scene, views, wanted, progress)
+    if COSINE_WEIGHTED in outputs:
+        out[COSINE_WEIGHTED] = _cosine_weighted(scene.geometry, views, out["line_integral"])
     return out
 
 
-def _supersampled(projector: Projector, scene, views, outputs, progress) -> dict:
-    """``rays_per_pixel`` n > 1: n x n rays per pixel, averaging intensities.
+def _cosine_weighted(geometry, views, line_integral) -> np.ndarray:
+    """The paper's cosine-weighted projections: line integrals times cos of the ray's
+    angle to the principal ray (depth along the principal axis instead of the ray)."""
+    from .geometry import cosine_weights
 
-    Each pixel's intensity is the mean of its rays' intensities (what a
-    detector element integrates), the line integral is -ln of that mean
-    relative to i0, and path lengths are the rays' mean (area averages).
+    weights = [cosine_weights(geometry.matrices[v], geometry.width, geometry.height) for v in views]
+    return (line_integral * np.stack(weights)).astype(np.float32)
+
+
+def ray_sets(scene) -> list[tuple[object, float]]:
+    """The geometries whose rays make up each pixel, with weights summing to 1:
+    one per focal spot sample, each on the ``n x n`` sub-pixel detector."""
+    from .geometry import moved_source_geometry, subpixel_geometry
+
+    spots = scene.focal_spot.positions() if scene.focal_spot is not None else [((0.0, 0.0), 1.0)]
+    sets = []
+    for offset, weight in spots:
+        geometry = scene.geometry if offset == (0.0, 0.0) else moved_source_geometry(scene.geometry, offset)
+        if scene.rays_per_pixel > 1:
+            geometry = subpixel_geometry(geometry, scene.rays_per_pixel)
+        sets.append((geometry, weight))
+    return sets
+
+
+def _integrated(projector: Projector, scene, views, outputs, progress) -> dict:
+    """Pixels that integrate several rays (sub-pixel rays, focal spot samples), a detector
+    model, or both.
+
+    A detector element integrates photons, so what is averaged over a
+    pixel's rays is the expected signal (the transmission without imaging
+    settings), never line integrals; noise, blur and the log come after,
+    on whole pixels. Path lengths are the rays' weighted means. Views go in
+    chunks so the per-ray arrays stay small.
     """
     from dataclasses import replace
 
-    from .geometry import subpixel_geometry
-
-    n = scene.rays_per_pixel
-    fine = replace(scene, geometry=subpixel_geometry(scene.geometry, n), rays_per_pixel=1)
     want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
-    rays = projector.render(fine, views=views, outputs=("line_integral", "path_length") if want_paths
-                            else ("line_integral",), progress=progress)
-    height, width = scene.geometry.height, scene.geometry.width
+    sets = ray_sets(scene)
+    model = _DetectorModel(scene) if scene.imaging is not None else None
+    chunks = [views[k:k + VIEW_CHUNK] for k in range(0, len(views), VIEW_CHUNK)]
+    parts = []
+    for number, chunk in enumerate(chunks):
+        signal, paths = None, {}
+        for geometry, weight in sets:
+            rays = projector.render(replace(scene, geometry=geometry, rays_per_pixel=1, focal_spot=None), views=chunk,
+                                    outputs=("line_integral", "path_length") if (want_paths or model) else ("line_integral",))
+            part = model.expected(rays) if model else np.exp(-rays["line_integral"].astype(np.float64))[:, None]
+            signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
+            for key, value in rays.items():
+                if want_paths and key.startswith("path_length."):
+                    paths[key] = _accumulate(paths.get(key), value, weight, scene.rays_per_pixel)
+        images = model.detect(signal, chunk, outputs) if model else _transmission_images(signal[:, 0], scene.i0, outputs)
+        images.update({key: value.astype(np.float32) for key, value in paths.items()})
+        parts.append(images)
+        if progress is not None:
+            progress(min(len(views), (number + 1) * VIEW_CHUNK), len(views))
+    return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
 
-    def pixel_mean(array):
-        return array.reshape(len(array), height, n, width, n).mean(axis=(2, 4), dtype=np.float64)
 
-    transmission = pixel_mean(np.exp(-rays["line_integral"].astype(np.float64)))
+def _accumulate(total, rays: np.ndarray, weight: float, n: int) -> np.ndarray:
+    """``total + weight * (mean of each pixel's n x n rays)`` over the last two axes, float64."""
+    shape = rays.shape[:-2] + (rays.shape[-2] // n, n, rays.shape[-1] // n, n)
+    term = weight * rays.reshape(shape).mean(axis=(-3, -1), dtype=np.float64)
+    return term if total is None else total + term
+
+
+def _transmission_images(transmission: np.ndarray, i0: float, outputs) -> dict:
     out = {"line_integral": (-np.log(transmission)).astype(np.float32)}
     if "intensity" in outputs:
-        out["intensity"] = (scene.i0 * transmission).astype(np.float32)
-    if want_paths:
-        out.update({key: pixel_mean(value).astype(np.float32) for key, value in rays.items()
-                    if key.startswith("path_length.")})
+        out["intensity"] = (i0 * transmission).astype(np.float32)
     return out
+
+
+class _DetectorModel:
+    """The scene's spectrum and detector, turning per-ray path lengths into detector images."""
+
+    def __init__(self, scene):
+        from .materials import attenuation_table
+
+        self.scene = scene
+        self.imaging = scene.imaging
+        self.names = scene.material_names()
+        self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
+                                       self.imaging.spectrum.energies_keV)
+
+    def expected(self, rays: dict) -> np.ndarray:
+        """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""
+        from .absorption import expected_signal
+
+        views = []
+        for k in range(len(rays["line_integral"])):
+            stack = np.stack([rays[f"path_length.{n}"][k] for n in self.names])
+            views.append(np.stack(expected_signal(stack, self.table, self.imaging.spectrum, self.imaging.detector)))
+        return np.stack(views)
+
+    def detect(self, signal: np.ndarray, views, outputs) -> dict:
+        from .absorption import detect
+
+        wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
+        images = {key: [] for key in wanted}
+        for k, view in enumerate(views):
+            result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.imaging.detector, self.imaging.n0,
+                            self.imaging.seed, view, i0=self.scene.i0)
+            for key in wanted:
+                images[key].append(result[key].astype(np.float32))
+        return {key: np.stack(value) for key, value in images.items()}

@@ -79,6 +79,7 @@ class Scene:
     energy_keV: float = DEFAULT_ENERGY_KEV
     imaging: Imaging | None = None
     rays_per_pixel: int = 1  # n: n x n rays per pixel, intensities averaged
+    focal_spot: object = None  # compute.focal_spot.FocalSpot; None: a point source
 
     def material_names(self) -> list[str]:
         """Materials used by at least one object, in first-use order."""
@@ -154,13 +155,11 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
     if isinstance(rays, bool) or not isinstance(rays, int) or not 1 <= rays <= 16:
         raise SceneError(f"{where}: field 'rays_per_pixel' must be an integer from 1 to 16, found {rays!r}")
     imaging = _read_imaging(data, where, base)
-    if rays > 1 and imaging is not None:
-        raise SceneError(
-            f"{where}: field 'rays_per_pixel' > 1 works with monochromatic, noise-free scenes only so far "
-            f"(this scene has spectrum/detector/n0/seed settings)"
-        )
+    from .focal_spot import focal_spot_from_spec
+
+    focal_spot = focal_spot_from_spec(data.get("focal_spot"), f"{where}: field 'focal_spot'")
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
-                  energy_keV=energy, imaging=imaging, rays_per_pixel=rays)
+                  energy_keV=energy, imaging=imaging, rays_per_pixel=rays, focal_spot=focal_spot)
     if any(obj_data.get("type") == "nurbs_surface" for obj_data in objects_data):
         from .nurbs_scene import apply_default_tolerance
 

@@ -1,0 +1,194 @@
+"""Finite focal spot (compute/focal_spot.py, geometry.moved_source_matrix) and cosine-weighted output."""
+
+import numpy as np
+import pytest
+
+from analytic import box_chord, circular_geometry, matrices_geometry, scene_dict
+from xray_projector.compute import SceneError, load_scene, render
+from xray_projector.compute.focal_spot import FWHM_PER_SIGMA, FocalSpot
+from xray_projector.compute.geometry import (
+    circular_matrices,
+    detector_frame,
+    moved_source_matrix,
+    source_position,
+)
+from xray_projector.compute.primitives import box, uv_sphere
+
+SID, SDD, PIXEL = 600.0, 1000.0, 0.5
+DETECTOR = (48, 32)
+CENTRE, RADIUS, MU = np.array([3.0, 0.0, 1.5]), 8.0, 0.05
+BOX = (np.array([-5.0, -6.0, -4.0]), np.array([7.0, 9.0, 3.0]))  # a mesh whose chords are exact
+
+
+def project(matrix, point):
+    h = matrix @ np.r_[point, 1.0]
+    return h[:2] / h[2], h[2]
+
+
+def general_matrix(seed=3):
+    """A camera that is not a circular-trajectory one: tilted, skewless, off-centre."""
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    k = np.array([[1500.0, 0.0, 37.0], [0.0, 1400.0, 21.0], [0.0, 0.0, 1.0]])
+    source = np.array([40.0, -700.0, 30.0])
+    return 2.5 * k @ np.hstack([q, (-q @ source)[:, None]]), k, q, source
+
+
+def test_detector_frame_recovers_the_physical_camera():
+    matrix, k, rotation, source = general_matrix()
+    frame = detector_frame(matrix, (0.8, 0.8 * 1500 / 1400))
+    np.testing.assert_allclose(frame["source"], source, atol=1e-9)
+    np.testing.assert_allclose(frame["e_u"], rotation[0], atol=1e-12)
+    np.testing.assert_allclose(frame["e_v"], rotation[1], atol=1e-12)
+    np.testing.assert_allclose(frame["normal"], rotation[2], atol=1e-12)
+    assert frame["sdd"] == pytest.approx(1500 * 0.8, rel=1e-12)
+
+
+@pytest.mark.parametrize("which", ["circular", "general"])
+def test_moved_source_keeps_the_detector(which):
+    """The new matrix has the moved source as its null vector, maps every point of the
+    detector plane to the same pixel as before, and keeps w > 0 in front."""
+    if which == "circular":
+        matrix, pixel = circular_matrices(SID, SDD, DETECTOR, (PIXEL, PIXEL), [37.0])[0], (PIXEL, PIXEL)
+    else:
+        matrix, pixel = general_matrix()[0], (0.8, 0.8 * 1500 / 1400)
+    frame = detector_frame(matrix, pixel)
+    moved = moved_source_matrix(matrix, pixel, (1.2, -0.7))
+    expected_source = frame["source"] + 1.2 * frame["e_u"] - 0.7 * frame["e_v"]
+    np.testing.assert_allclose(source_position(moved), expected_source, atol=1e-9)
+    for a, b in ((0, 0), (-30.0, 12.0), (55.0, -41.0)):
+        on_detector = frame["source"] + frame["sdd"] * frame["normal"] + a * frame["e_u"] + b * frame["e_v"]
+        np.testing.assert_allclose(project(moved, on_detector)[0], project(matrix, on_detector)[0], atol=1e-9)
+    # a point halfway: seen from the moved source it shifts on the detector by -offset * (sdd - d) / d
+    halfway = frame["source"] + 0.5 * frame["sdd"] * frame["normal"]
+    shift = project(moved, halfway)[0] - project(matrix, halfway)[0]
+    np.testing.assert_allclose(shift * np.array(pixel), [-1.2, 0.7], atol=1e-9)
+    assert project(moved, halfway)[1] > 0
+
+
+def test_spot_rules_have_unit_weight_and_the_stated_moments():
+    uniform = FocalSpot((1.2, 0.6), "uniform", 4)
+    offsets, weights = uniform.nodes(0)
+    np.testing.assert_allclose(offsets, [-0.45, -0.15, 0.15, 0.45])
+    np.testing.assert_allclose(weights, 0.25)
+    gauss = FocalSpot((1.0, 2.0), "gaussian", 4)
+    sigma = 2.0 / FWHM_PER_SIGMA
+    x, w = gauss.nodes(1)
+    assert w.sum() == pytest.approx(1.0, abs=1e-15)
+    # Gauss-Hermite with 4 nodes is exact up to degree 7: E[x^2] = s^2, E[x^4] = 3 s^4, E[x^6] = 15 s^6
+    for power, moment in ((1, 0.0), (2, sigma**2), (4, 3 * sigma**4), (6, 15 * sigma**6)):
+        assert np.dot(w, x**power) == pytest.approx(moment, abs=1e-12)
+    positions = gauss.positions()
+    assert len(positions) == 16 and sum(p for _, p in positions) == pytest.approx(1.0, abs=1e-15)
+
+
+def sphere_scene(**top):
+    data = scene_dict([("ball", "m", 0, *uv_sphere(tuple(CENTRE), RADIUS, 48, 96))], {"m": MU},
+                      circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
+    data.update(top)
+    return load_scene(data)
+
+
+def box_scene(**top):
+    data = scene_dict([("box", "m", 0, *box(tuple(BOX[0]), tuple(BOX[1])))], {"m": MU},
+                      circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
+    data.update(top)
+    return load_scene(data)
+
+
+def spot_truth(offsets, weights):
+    """Sum over source positions of w exp(-mu chord), by closed-form chords of the box.
+
+    At angle 0 the source is at (0, -sid, 0), the detector's u axis is +x and v is -z,
+    so pixel (i, j) sits at x = (i - (W-1)/2) du, z = -(j - (H-1)/2) dv on the plane y = sdd - sid.
+    """
+    width, height = DETECTOR
+    j, i = np.mgrid[0:height, 0:width]
+    pixels = np.stack([(i - (width - 1) / 2) * PIXEL, np.full(i.shape, SDD - SID), -(j - (height - 1) / 2) * PIXEL], -1)
+    total = np.zeros((height, width))
+    for (du, dv), weight in zip(offsets, weights):
+        source = np.array([du, -SID, -dv])
+        d = pixels - source
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        total += weight * np.exp(-MU * box_chord(np.broadcast_to(source, d.shape), d, *BOX))
+    return total
+
+
+@pytest.mark.parametrize("shape", ["uniform", "gaussian"])
+def test_focal_spot_image_is_the_weighted_sum_over_source_positions(shape):
+    spot = {"size_mm": [1.6, 0.8], "shape": shape, "samples": 3}
+    out = render(box_scene(focal_spot=spot), outputs=("line_integral", "intensity"))
+    positions = FocalSpot((1.6, 0.8), shape, 3).positions()
+    truth = spot_truth([p for p, _ in positions], [w for _, w in positions])
+    error = np.abs(out["intensity"][0] - truth)
+    print(f"{shape} focal spot: max |I - truth| {error.max():.2e}")
+    assert error.max() < 1e-6
+    point = render(box_scene(), outputs=("intensity",))["intensity"][0]
+    blurred = np.abs(out["intensity"][0] - point).max()
+    print(f"largest change from the point source: {blurred:.3f}")
+    assert blurred > 0.05  # the spot visibly widens the edges
+    np.testing.assert_allclose(out["line_integral"][0], -np.log(out["intensity"][0]), atol=3e-6)
+
+
+def test_one_sample_or_zero_size_is_the_point_source():
+    point = render(sphere_scene())["line_integral"]
+    np.testing.assert_array_equal(render(sphere_scene(focal_spot={"size_mm": 1.0, "samples": 1}))["line_integral"], point)
+    assert load_scene(dict(sphere_scene_dict(), focal_spot={"size_mm": [0, 0]})).focal_spot is None
+
+
+def sphere_scene_dict():
+    return scene_dict([("ball", "m", 0, *uv_sphere(tuple(CENTRE), RADIUS, 8, 16))], {"m": MU},
+                      circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
+
+
+def test_focal_spot_with_supersampling_and_noise_runs_and_is_seeded():
+    top = {"focal_spot": {"size_mm": 1.0, "samples": 2}, "rays_per_pixel": 2, "n0": 1e4, "seed": 3, "spectrum": 70}
+    a = render(sphere_scene(**top), outputs=("line_integral", "counts", "path_length"))
+    b = render(sphere_scene(**top), outputs=("line_integral",))
+    np.testing.assert_array_equal(a["line_integral"], b["line_integral"])
+    # path lengths are the rays' mean: the sphere's volume over the pixel footprint stays the same
+    point = render(sphere_scene(), outputs=("path_length",))["path_length.m"]
+    assert a["path_length.m"].sum() == pytest.approx(point.sum(), rel=2e-3)
+
+
+@pytest.mark.parametrize(
+    "spot, fragment",
+    [
+        ({"size_mm": [-1, 1]}, "size_mm"),
+        ({"size_mm": "big"}, "size_mm"),
+        ({"size_mm": 1, "shape": "square"}, "shape"),
+        ({"size_mm": 1, "samples": 0}, "samples"),
+        ({"size_mm": 1, "samples": 9}, "samples"),
+        ({"size_mm": 1, "width": 2}, "width"),
+        ([1, 1], "focal_spot"),
+    ],
+)
+def test_bad_focal_spots_are_clear_errors(spot, fragment):
+    with pytest.raises(SceneError, match="focal_spot") as info:
+        load_scene(dict(sphere_scene_dict(), focal_spot=spot))
+    assert fragment in str(info.value)
+
+
+def test_cosine_weighted_output_is_the_line_integral_times_the_fdk_cosine():
+    """The paper's cosine-weighted projection: depth along the principal axis, i.e. the line
+    integral times sdd / sqrt(sdd^2 + x^2 + z^2) at the pixel's detector position (x, z) in mm."""
+    width, height = DETECTOR
+    out = render(sphere_scene(), outputs=("cosine_weighted",))
+    j, i = np.mgrid[0:height, 0:width]
+    x, z = (i - (width - 1) / 2) * PIXEL, (j - (height - 1) / 2) * PIXEL
+    np.testing.assert_allclose(out["cosine_weighted"][0], out["line_integral"][0] * SDD / np.sqrt(SDD**2 + x**2 + z**2),
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_cosine_weighted_output_for_a_general_camera():
+    """Tilted camera, principal point (37, 21), focal lengths 1500 and 1400 px: the cosine is
+    1 / sqrt(1 + ((u - 37) / 1500)^2 + ((v - 21) / 1400)^2)."""
+    matrix, _, rotation, source = general_matrix()
+    ball = uv_sphere(tuple(source + 700.0 * rotation[2]), 30.0, 16, 32)
+    data = scene_dict([("ball", "m", 0, *ball)], {"m": MU}, matrices_geometry([matrix], (80, 60), (0.8, 0.8 * 1500 / 1400)))
+    out = render(load_scene(data), outputs=("cosine_weighted", "line_integral"))
+    j, i = np.mgrid[0:60, 0:80]
+    cosine = 1.0 / np.sqrt(1.0 + ((i - 37.0) / 1500.0) ** 2 + ((j - 21.0) / 1400.0) ** 2)
+    assert out["line_integral"][0].max() > 1.0
+    np.testing.assert_allclose(out["cosine_weighted"][0], out["line_integral"][0] * cosine, rtol=1e-6, atol=1e-9)
