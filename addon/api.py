@@ -122,8 +122,22 @@ def scene_dict(scene=None, **overrides) -> dict:
     return build_scene_dict(scene, settings_for(scene, **overrides)).scene
 
 
+def _copy_spectrum_csv(spectrum: dict, source: Path, data_dir: Path) -> dict:
+    """Copy the spectrum's CSV file into ``data_dir``; the spectrum with the path relative to the scene file.
+
+    Like the arrays, the spectrum then travels with the scene file to a machine without the .blend.
+    """
+    import shutil
+
+    target = data_dir / source.name
+    if target.resolve() != source:
+        shutil.copyfile(source, target)
+    return {**spectrum, "csv": f"{data_dir.name}/{source.name}"}
+
+
 def export_scene(scene=None, path="scene.json", **overrides) -> Path:
-    """Write ``scene`` as a scene file: ``path`` (JSON) plus ``<stem>_data/*.npy`` for the arrays.
+    """Write ``scene`` as a scene file: ``path`` (JSON) plus ``<stem>_data/*.npy`` for the arrays
+    (and the spectrum's CSV file, when the imaging settings use one).
 
     The file renders without Blender: ``python -m xray_projector render path --out DIR``.
     Returns the JSON path. Existing files are replaced.
@@ -139,9 +153,15 @@ def export_scene(scene=None, path="scene.json", **overrides) -> Path:
     data_dir = path.parent / data_dir_name
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
-        for stale in data_dir.glob("*.npy"):
-            stale.unlink()
+        spectrum = data.get("spectrum")
+        csv = Path(spectrum["csv"]).resolve() if isinstance(spectrum, dict) and "csv" in spectrum else None
+        for pattern in ("*.npy", "*.csv"):
+            for stale in data_dir.glob(pattern):
+                if stale.resolve() != csv:  # the spectrum may already live there
+                    stale.unlink()
         document = dict(data)
+        if csv is not None:
+            document["spectrum"] = _copy_spectrum_csv(spectrum, csv, data_dir)
         objects = []
         arrays = {}
         for index, obj in enumerate(data["objects"]):

@@ -22,13 +22,15 @@ Lengths are converted to mm with the scene's unit scale (``settings.mm_per_unit`
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import bpy
 import numpy as np
 
 from ..compute.errors import SceneError
-from . import materials
+from . import imaging, materials
 from .settings import Settings, object_settings
 
 FORMAT_NAME = "xray-projector-scene"
@@ -52,6 +54,15 @@ class Extraction:
     # time -> {mesh object name: (n, 3) vertices} for meshes that move; empty when none does.
     # The scene dict holds every mesh at the first view time (scene files have static meshes).
     mesh_poses: dict = field(default_factory=dict)
+
+
+def blend_path(path: str) -> Path:
+    """``path`` with Blender's conventions: ``//`` is the .blend file's folder (the current folder for an
+    unsaved file), ``~`` the home folder."""
+    if path.startswith("//"):
+        base = os.path.dirname(bpy.data.filepath) if bpy.data.filepath else os.getcwd()
+        return Path(base) / path[2:]
+    return Path(bpy.path.abspath(path)).expanduser()
 
 
 # --------------------------------------------------------------------------- objects
@@ -565,6 +576,8 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views) -
         "objects": scene_objects,
         "geometry": geometry,
         "i0": float(settings.i0),
+        # the CSV path is made absolute so the dict loads from any working folder
+        **imaging.scene_fields(settings, resolve=lambda path: str(blend_path(path).absolute())),
         "blender": {
             "scene": scene.name,
             "file": bpy.data.filepath,

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from pathlib import Path
 
 import bpy
 import numpy as np
 
 from . import images
-from .extract import build_scene_dict
+from .extract import blend_path, build_scene_dict
 from .settings import Settings, scene_settings
 
 log = logging.getLogger(__name__)
@@ -50,10 +49,38 @@ def user_message(exc: Exception) -> str:
 
 def resolve_output_dir(path: str) -> Path:
     """``//`` is the .blend file's folder, or the current folder for an unsaved file."""
-    if path.startswith("//"):
-        base = os.path.dirname(bpy.data.filepath) if bpy.data.filepath else os.getcwd()
-        return Path(base) / path[2:]
-    return Path(bpy.path.abspath(path)).expanduser()
+    return blend_path(path)
+
+
+def photon_counting_windows(compute_scene) -> list[str]:
+    """Names of the energy windows of a photon-counting detector (empty for any other)."""
+    from ..compute.absorption import PHOTON_COUNTING
+    from .imaging import window_labels
+
+    imaging = compute_scene.imaging
+    if imaging is None or imaging.detector.kind != PHOTON_COUNTING:
+        return []
+    return window_labels(imaging.detector.thresholds_keV)
+
+
+def split_windows(out: dict, windows: list[str]) -> dict:
+    """(views, windows, H, W) photon-counting arrays as one (views, H, W) array per window.
+
+    EXR files, previews and Blender images take (views, H, W) only; each window
+    becomes ``<output>.<window>`` (``line_integral.20-50keV``), and a single
+    window keeps the plain name, as an energy-integrating detector's would.
+    """
+    result = {}
+    for name, array in out.items():
+        if array.ndim != 4:
+            result[name] = array
+        elif array.shape[1] == 1:
+            result[name] = array[:, 0]
+        else:
+            labels = windows if len(windows) == array.shape[1] else [f"window{k}" for k in range(array.shape[1])]
+            for k, label in enumerate(labels):
+                result[f"{name}.{label}"] = array[:, k]
+    return result
 
 
 class RenderJob:
@@ -83,6 +110,7 @@ class RenderJob:
         self.compute_scene = compute.load_scene(self.extraction.scene)
         self.compute_scene.source = f"blender:{bpy.data.filepath or '<unsaved>'}:{self.scene.name}"
         self._variants = self._mesh_variants()
+        self._windows = photon_counting_windows(self.compute_scene)
         geometry = self.compute_scene.geometry
         self.total = geometry.views
         self.outputs = tuple(s.outputs)
@@ -145,6 +173,7 @@ class RenderJob:
                 scene, device=self.device, outputs=self.outputs, views=group,
                 strategy=self.settings.strategy, progress=progress,
             )
+            out = split_windows(out, self._windows)
             for name, array in out.items():
                 if name not in self.results:
                     self.results[name] = np.zeros((self.total,) + array.shape[1:], dtype=np.float32)

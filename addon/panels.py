@@ -2,7 +2,7 @@
 
 Object tab: "X-ray Material" for NURBS surfaces and meshes. Output tab:
 "X-ray Projector" with the Render button and sub-panels Geometry, Time,
-Output and Sampling.
+Output, Imaging and Sampling.
 """
 
 from __future__ import annotations
@@ -167,12 +167,90 @@ class XRAY_PROJECTOR_PT_sampling(_Sub, bpy.types.Panel):
             layout.prop(props, "tolerance")
 
 
+_spekpy: dict = {}
+
+
+def spekpy_available() -> bool:
+    """Whether the tube model's package can be imported (looked up once: panels redraw often)."""
+    if "found" not in _spekpy:
+        import importlib.util
+
+        _spekpy["found"] = importlib.util.find_spec("spekpy") is not None
+    return _spekpy["found"]
+
+
+def _draw_spectrum(col, props):
+    col.prop(props, "spectrum_source")
+    source = props.spectrum_source
+    if source == "MONOCHROMATIC":
+        col.prop(props, "energy_kev")
+        return
+    if source == "CSV":
+        col.prop(props, "spectrum_csv")
+    else:
+        col.prop(props, "tube_kvp")
+        col.prop(props, "tube_anode_angle")
+        sub = col.column(align=True)
+        sub.prop(props, "tube_filter_al")
+        sub.prop(props, "tube_filter_cu")
+        if not spekpy_available():
+            col.label(text="Needs the Python package spekpy", icon="ERROR")
+    col.prop(props, "bin_width_kev")
+
+
+def _draw_detector(col, props):
+    col.prop(props, "detector_kind")
+    if props.detector_kind == "PHOTON_COUNTING":
+        col.prop(props, "thresholds_kev")
+        from .imaging import parse_thresholds
+        from .settings import SettingsError
+
+        try:  # say what is wrong while typing, not only when the render stops
+            parse_thresholds(props.thresholds_kev)
+        except SettingsError as exc:
+            col.label(text=str(exc), icon="ERROR")
+    col.prop(props, "detector_efficiency")
+    col.prop(props, "psf_sigma")
+
+
+def _draw_noise(col, props):
+    col.prop(props, "use_noise")
+    if props.use_noise:
+        col.prop(props, "n0")
+        col.prop(props, "seed")
+        col.prop(props, "electronic_noise")
+
+
+class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
+    bl_label = "Imaging"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        props = context.scene.xray
+        layout.prop(props, "imaging")
+        if props.imaging == "DETECTOR":
+            _draw_spectrum(layout.column(), props)
+            _draw_detector(layout.column(), props)
+            _draw_noise(layout.column(), props)
+        layout.prop(props, "rays_per_pixel")
+        col = layout.column()
+        col.prop(props, "use_focal_spot")
+        if props.use_focal_spot:
+            sub = col.column()
+            sub.prop(props, "focal_spot_size")
+            sub.prop(props, "focal_spot_shape")
+            sub.prop(props, "focal_spot_samples")
+
+
 CLASSES = (
     XRAY_PROJECTOR_PT_object,
     XRAY_PROJECTOR_PT_main,
     XRAY_PROJECTOR_PT_geometry,
     XRAY_PROJECTOR_PT_time,
     XRAY_PROJECTOR_PT_output,
+    XRAY_PROJECTOR_PT_imaging,
     XRAY_PROJECTOR_PT_sampling,
 )
 

@@ -6,6 +6,8 @@ to millimetres with the scene's unit scale. Angles are stored in radians
 (subtype ANGLE). Every property is animatable (Blender's default).
 """
 
+import math
+
 import bpy
 from bpy.props import (
     BoolProperty,
@@ -21,6 +23,10 @@ from . import materials
 
 # Keep the enum item list alive: Blender keeps pointers into these strings.
 _MATERIAL_ITEMS = materials.enum_items()
+
+# Blender 4.5 warns when a path property is set to a "//" (blend-relative) path unless the
+# property says it supports them; older versions know no such option and refuse it.
+_PATH_OPTIONS = {"ANIMATABLE", "PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (4, 5, 0) else {"ANIMATABLE"}
 
 
 def _camera_poll(self, obj):
@@ -152,7 +158,7 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     i0: FloatProperty(name="I0", description="Unattenuated intensity", default=1.0, min=1e-30)
     output_dir: StringProperty(
         name="Folder", description="Where EXR files go (// is the .blend file's folder)",
-        default="//xray/", subtype="DIR_PATH",
+        default="//xray/", subtype="DIR_PATH", options=_PATH_OPTIONS,
     )
     file_naming: EnumProperty(
         name="Naming",
@@ -185,6 +191,124 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         description="Largest distance between the NURBS surface and its tessellation "
         "(0: automatic, a tenth of a detector pixel at the isocenter)",
         default=0.0, min=0.0, subtype="DISTANCE", unit="LENGTH", precision=6,
+    )
+
+    # -- imaging (docs/scene-format.md, "Imaging settings"); the defaults write nothing, so a
+    # scene stays monochromatic and noise-free until "Imaging" is set to the detector model.
+    imaging: EnumProperty(
+        name="Imaging",
+        items=(
+            ("MONOCHROMATIC", "Monochromatic", "Lambert-Beer with each material's μ, noise-free"),
+            ("DETECTOR", "Detector Model",
+             "A spectrum, a detector response and optional photon noise turn path lengths into images"),
+        ),
+        default="MONOCHROMATIC",
+    )
+    spectrum_source: EnumProperty(
+        name="Spectrum",
+        items=(
+            ("MONOCHROMATIC", "Monochromatic", "One energy"),
+            ("CSV", "CSV File", "Rows of 'keV, photons' (a tube model or a measurement), rebinned"),
+            ("TUBE", "X-ray Tube", "A tungsten tube spectrum from kVp, anode angle and filtration "
+             "(needs the Python package spekpy)"),
+        ),
+        default="MONOCHROMATIC",
+    )
+    energy_kev: FloatProperty(
+        name="Energy (keV)", description="Photon energy of the monochromatic beam",
+        default=70.0, min=0.001, soft_min=10.0, soft_max=200.0, precision=2,
+    )
+    spectrum_csv: StringProperty(
+        name="CSV File", description="Spectrum file of 'keV, photons' rows (// is the .blend file's folder)",
+        default="", subtype="FILE_PATH", options=_PATH_OPTIONS,
+    )
+    bin_width_kev: FloatProperty(
+        name="Bin Width (keV)",
+        description="Width of the energy bins the spectrum is summed into (above 2 keV loses accuracy)",
+        default=1.0, min=0.001, soft_min=0.1, soft_max=5.0, precision=2,
+    )
+    tube_kvp: FloatProperty(
+        name="kVp", description="Peak tube voltage in kV",
+        default=120.0, min=1.0, soft_min=30.0, soft_max=150.0, precision=1,
+    )
+    tube_anode_angle: FloatProperty(
+        name="Anode Angle", description="Angle of the anode target",
+        default=math.radians(12.0), min=math.radians(0.1), max=math.radians(89.9), subtype="ANGLE",
+    )
+    tube_filter_al: FloatProperty(
+        name="Aluminium (mm)", description="Aluminium filtration of the beam, in mm (0: none)",
+        default=2.5, min=0.0, soft_max=10.0, precision=2,
+    )
+    tube_filter_cu: FloatProperty(
+        name="Copper (mm)", description="Copper filtration of the beam, in mm (0: none)",
+        default=0.0, min=0.0, soft_max=2.0, precision=2,
+    )
+    detector_kind: EnumProperty(
+        name="Detector",
+        items=(
+            ("ENERGY_INTEGRATING", "Energy Integrating", "Signal proportional to the deposited energy"),
+            ("PHOTON_COUNTING", "Photon Counting", "Counts photons in energy windows between thresholds"),
+        ),
+        default="ENERGY_INTEGRATING",
+    )
+    thresholds_kev: StringProperty(
+        name="Thresholds (keV)",
+        description="Increasing energy thresholds in keV, separated by commas; window k counts photons from "
+        "threshold k up to the next (the last window is open above), one image per window",
+        default="20, 50",
+    )
+    detector_efficiency: FloatProperty(
+        name="Efficiency", description="Quantum efficiency: the fraction of photons the detector registers",
+        default=1.0, min=0.001, max=1.0, subtype="FACTOR",
+    )
+    psf_sigma: FloatProperty(
+        name="Blur (px)", description="Standard deviation of the Gaussian detector blur, in pixels (0: none)",
+        default=0.0, min=0.0, soft_max=5.0, precision=2,
+    )
+    use_noise: BoolProperty(
+        name="Noise", description="Draw Poisson photon noise (and electronic noise) from a seeded generator",
+        default=False,
+    )
+    n0: FloatProperty(
+        name="Photons per Pixel", description="Photons per pixel of the unattenuated beam, before the efficiency",
+        default=1e5, min=1e-3, soft_min=1.0, soft_max=1e8, precision=0, step=100000,
+    )
+    seed: IntProperty(
+        name="Seed", description="Seed of the noise generator: the same seed gives the same noise",
+        default=0, min=0,
+    )
+    electronic_noise: FloatProperty(
+        name="Electronic Noise",
+        description="Standard deviation of additive Gaussian noise, in counts (photon equivalents)",
+        default=0.0, min=0.0, soft_max=100.0, precision=2,
+    )
+    rays_per_pixel: IntProperty(
+        name="Rays per Pixel",
+        description="n: n × n rays per pixel at sub-pixel centres; a pixel averages their signals "
+        "(edges are area-integrated instead of point-sampled)",
+        default=1, min=1, max=16,
+    )
+    use_focal_spot: BoolProperty(
+        name="Focal Spot", description="A finite focal spot instead of a point source (blurs edges)",
+        default=False,
+    )
+    focal_spot_size: FloatVectorProperty(
+        name="Size",
+        description="Focal spot size seen from the detector, along its u and v: full width (uniform) or FWHM "
+        "(Gaussian); 0 along one axis: a line",
+        size=2, default=(0.0008, 0.0008), min=0.0, subtype="NONE", unit="LENGTH", precision=5,
+    )
+    focal_spot_shape: EnumProperty(
+        name="Shape",
+        items=(
+            ("UNIFORM", "Uniform", "Equal emission over the spot's full width"),
+            ("GAUSSIAN", "Gaussian", "Gaussian emission; the size is its full width at half maximum"),
+        ),
+        default="UNIFORM",
+    )
+    focal_spot_samples: IntProperty(
+        name="Samples", description="n: n × n source positions across the spot",
+        default=3, min=1, max=8,
     )
 
 

@@ -64,6 +64,29 @@ class Settings:
     write_files: bool = True
     device: str | None = None  # compute.device spec; None: preferences, environment, default rule
     strategy: str = "local"
+    # imaging (addon/imaging.py turns these into scene-file fields); the defaults add none
+    imaging: str = "MONOCHROMATIC"  # or "DETECTOR": spectrum, detector model, optional noise
+    spectrum_source: str = "MONOCHROMATIC"  # or "CSV", "TUBE"
+    energy_kev: float = 70.0
+    spectrum_csv: str = ""  # path; // is the .blend file's folder
+    bin_width_kev: float = 1.0
+    tube_kvp: float = 120.0
+    tube_anode_angle: float = 12.0  # degrees
+    tube_filter_al: float = 2.5  # mm
+    tube_filter_cu: float = 0.0  # mm
+    detector_kind: str = "ENERGY_INTEGRATING"  # or "PHOTON_COUNTING"
+    thresholds_kev: object = "20, 50"  # keV: "a, b, ..." or a sequence of numbers; photon counting only
+    detector_efficiency: float = 1.0
+    psf_sigma: float = 0.0  # pixels
+    use_noise: bool = False
+    n0: float = 1e5  # photons per pixel of the unattenuated beam
+    seed: int = 0
+    electronic_noise: float = 0.0  # counts
+    rays_per_pixel: int = 1
+    use_focal_spot: bool = False
+    focal_spot_size: tuple = (0.8, 0.8)  # mm along u and v: full width (uniform) or FWHM (Gaussian)
+    focal_spot_shape: str = "UNIFORM"  # or "GAUSSIAN"
+    focal_spot_samples: int = 3
     mm_per_unit: float = 1000.0  # scene unit scale * 1000
     extra: dict = field(default_factory=dict)
 
@@ -112,6 +135,9 @@ class Settings:
                 raise SettingsError(f"the frame range {a}:{b} ends before it starts")
         if int(self.frame_step) < 1:
             raise SettingsError(f"the frame step must be at least 1, found {self.frame_step}")
+        from .imaging import check_imaging
+
+        check_imaging(self)
         return self
 
 
@@ -171,11 +197,40 @@ def scene_settings(scene, **overrides) -> Settings:
             overwrite=bool(props.overwrite),
             previews=bool(props.previews),
             write_files=bool(props.write_files),
+            **_imaging_values(props, mm),
         )
     settings = Settings(**values)
     if settings.device is None:
         settings.device = preferred_device()
     return settings.replace(**overrides) if overrides else settings
+
+
+def _imaging_values(props, mm: float) -> dict:
+    """The imaging properties as plain values (keV, mm, degrees, pixels)."""
+    return dict(
+        imaging=props.imaging,
+        spectrum_source=props.spectrum_source,
+        energy_kev=_f(props.energy_kev),
+        spectrum_csv=str(props.spectrum_csv),
+        bin_width_kev=_f(props.bin_width_kev),
+        tube_kvp=_f(props.tube_kvp),
+        tube_anode_angle=_deg(props.tube_anode_angle),
+        tube_filter_al=_f(props.tube_filter_al),
+        tube_filter_cu=_f(props.tube_filter_cu),
+        detector_kind=props.detector_kind,
+        thresholds_kev=str(props.thresholds_kev),  # parsed by check(), so a typo is a report, not a crash here
+        detector_efficiency=_f(props.detector_efficiency),
+        psf_sigma=_f(props.psf_sigma),
+        use_noise=bool(props.use_noise),
+        n0=_f(props.n0),
+        seed=int(props.seed),
+        electronic_noise=_f(props.electronic_noise),
+        rays_per_pixel=int(props.rays_per_pixel),
+        use_focal_spot=bool(props.use_focal_spot),
+        focal_spot_size=(_f(props.focal_spot_size[0], mm), _f(props.focal_spot_size[1], mm)),
+        focal_spot_shape=props.focal_spot_shape,
+        focal_spot_samples=int(props.focal_spot_samples),
+    )
 
 
 def preferred_device() -> str | None:

@@ -1,0 +1,234 @@
+"""Imaging settings -> the scene file's imaging fields (docs/scene-format.md).
+
+``check_imaging`` refuses values the engine would refuse, with the name of
+the setting at fault, before anything is extracted; ``scene_fields`` gives
+the top-level scene-file fields (``spectrum``, ``energy_keV``, ``detector``,
+``n0``, ``seed``, ``rays_per_pixel``, ``focal_spot``). At the defaults it
+gives none, so a scene renders exactly as before these settings existed.
+No ``bpy`` here: paths are resolved by the caller's ``resolve``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+from .settings import SettingsError
+
+IMAGING_MODES = ("MONOCHROMATIC", "DETECTOR")
+SPECTRUM_SOURCES = ("MONOCHROMATIC", "CSV", "TUBE")
+DETECTOR_KINDS = {"ENERGY_INTEGRATING": "energy_integrating", "PHOTON_COUNTING": "photon_counting"}
+FOCAL_SPOT_SHAPES = {"UNIFORM": "uniform", "GAUSSIAN": "gaussian"}
+DEFAULT_ENERGY_KEV = 70.0  # compute.scene's default; written only when it differs
+MAX_RAYS_PER_PIXEL = 16
+MAX_FOCAL_SPOT_SAMPLES = 8
+
+THRESHOLDS_LABEL = "photon-counting thresholds (keV)"
+_EXAMPLE = "e.g. \"20, 50\""
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _fail(message: str):
+    raise SettingsError(message)
+
+
+def _finite(value, label: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        _fail(f"{label} must be a number, found {value!r}")
+    if not math.isfinite(number):
+        _fail(f"{label} must be finite, found {value!r}")
+    return number
+
+
+def _positive(value, label: str) -> float:
+    number = _finite(value, label)
+    if number <= 0:
+        _fail(f"{label} must be positive, found {number:g}")
+    return number
+
+
+def _not_negative(value, label: str) -> float:
+    number = _finite(value, label)
+    if number < 0:
+        _fail(f"{label} must not be negative, found {number:g}")
+    return number
+
+
+def _integer(value, label: str, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) and not (isinstance(value, float) and value.is_integer()):
+        _fail(f"{label} must be a whole number, found {value!r}")
+    number = int(value)
+    if number < low or high is not None and number > high:
+        bounds = f"from {low} to {high}" if high is not None else f"at least {low}"
+        _fail(f"{label} must be {bounds}, found {number}")
+    return number
+
+
+def _choice(value, allowed, label: str) -> str:
+    if value not in allowed:
+        _fail(f"{label} must be one of {', '.join(allowed)}, found {value!r}")
+    return value
+
+
+def parse_thresholds(value) -> tuple[float, ...]:
+    """Photon-counting thresholds from ``"20, 50"`` (commas, an optional keV unit) or a sequence.
+
+    Empty entries are skipped (a trailing comma is harmless); everything else
+    must be a number, and the energies must be non-negative and increasing,
+    as the engine's detector model requires.
+    """
+    if isinstance(value, str):
+        numbers = []
+        for part in value.split(","):
+            text = re.sub(r"(?i)\s*kev\s*$", "", part.strip())
+            if not text:
+                continue
+            try:
+                numbers.append(float(text))
+            except ValueError:
+                _fail(f"{THRESHOLDS_LABEL}: {part.strip()!r} is not a number in {value!r}; "
+                      f"give energies in keV separated by commas, {_EXAMPLE}")
+    else:
+        try:
+            numbers = [float(v) for v in value]
+        except (TypeError, ValueError):
+            _fail(f"{THRESHOLDS_LABEL} must be numbers in keV, found {value!r}")
+    if not numbers:
+        _fail(f"{THRESHOLDS_LABEL}: a photon-counting detector needs at least one threshold, {_EXAMPLE}")
+    if not all(math.isfinite(t) and t >= 0 for t in numbers):
+        _fail(f"{THRESHOLDS_LABEL} must be finite, non-negative energies, found {_listed(numbers)}")
+    for low, high in zip(numbers, numbers[1:]):
+        if high <= low:
+            _fail(f"{THRESHOLDS_LABEL} must increase from one to the next, found {_listed(numbers)} "
+                  f"({high:g} does not exceed {low:g})")
+    return tuple(numbers)
+
+
+def _listed(numbers) -> str:
+    return ", ".join(f"{t:g}" for t in numbers)
+
+
+def check_imaging(s) -> None:
+    """Raise ``SettingsError`` naming the first imaging setting the engine would refuse.
+
+    Only settings that reach the scene file are checked: a stale tube voltage
+    does not block a render from a CSV spectrum.
+    """
+    _choice(s.imaging, IMAGING_MODES, "imaging")
+    _integer(s.rays_per_pixel, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)
+    if s.use_focal_spot:
+        _choice(s.focal_spot_shape, tuple(FOCAL_SPOT_SHAPES), "focal spot shape")
+        for size in s.focal_spot_size:
+            _not_negative(size, "focal spot size (mm)")  # 0 along one axis is a line focus
+        _integer(s.focal_spot_samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)
+    if s.imaging != "DETECTOR":
+        return
+    _check_spectrum(s)
+    _choice(s.detector_kind, tuple(DETECTOR_KINDS), "detector kind")
+    if s.detector_kind == "PHOTON_COUNTING":
+        parse_thresholds(s.thresholds_kev)
+    efficiency = _finite(s.detector_efficiency, "detector efficiency")
+    if not 0 < efficiency <= 1:
+        _fail(f"detector efficiency must lie in (0, 1], found {efficiency:g}")
+    _not_negative(s.psf_sigma, "detector blur (psf sigma, pixels)")
+    if s.use_noise:
+        _positive(s.n0, "photons per pixel (n0)")
+        _integer(s.seed, "noise seed", 0)
+        _not_negative(s.electronic_noise, "electronic noise")
+
+
+def _check_spectrum(s) -> None:
+    _choice(s.spectrum_source, SPECTRUM_SOURCES, "spectrum source")
+    if s.spectrum_source == "MONOCHROMATIC":
+        _positive(s.energy_kev, "energy (keV)")
+        return
+    _positive(s.bin_width_kev, "spectrum bin width (keV)")
+    if s.spectrum_source == "CSV":
+        if not str(s.spectrum_csv).strip():
+            _fail("spectrum: the source is a CSV file but no CSV file is chosen")
+        return
+    _positive(s.tube_kvp, "tube voltage (kVp)")
+    angle = _finite(s.tube_anode_angle, "anode angle (degrees)")
+    if not 0 < angle < 90:
+        _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
+    _not_negative(s.tube_filter_al, "aluminium filtration (mm)")
+    _not_negative(s.tube_filter_cu, "copper filtration (mm)")
+
+
+# --------------------------------------------------------------------------- scene-file fields
+
+
+def scene_fields(s, resolve=str) -> dict:
+    """The imaging fields of settings ``s`` (already checked) for the top level of a scene dict.
+
+    ``resolve(path)`` turns the CSV setting into an absolute path (Blender's
+    ``//`` convention lives in addon.extract).
+    """
+    fields: dict = {}
+    if s.imaging == "DETECTOR":
+        fields.update(_detector_model_fields(s, resolve))
+    if int(s.rays_per_pixel) != 1:
+        fields["rays_per_pixel"] = int(s.rays_per_pixel)
+    if s.use_focal_spot:
+        fields["focal_spot"] = {
+            "size_mm": [float(s.focal_spot_size[0]), float(s.focal_spot_size[1])],
+            "shape": FOCAL_SPOT_SHAPES[s.focal_spot_shape],
+            "samples": int(s.focal_spot_samples),
+        }
+    return fields
+
+
+def _detector_model_fields(s, resolve) -> dict:
+    # "spectrum" is always written in this mode: it is what makes the engine use the detector model.
+    fields: dict = {"spectrum": spectrum_field(s, resolve)}
+    if s.spectrum_source == "MONOCHROMATIC" and float(s.energy_kev) != DEFAULT_ENERGY_KEV:
+        fields["energy_keV"] = float(s.energy_kev)  # materials given by composition use the same energy
+    detector = detector_field(s)
+    if detector:
+        fields["detector"] = detector
+    if s.use_noise:
+        fields["n0"] = float(s.n0)
+        if int(s.seed) != 0:
+            fields["seed"] = int(s.seed)
+    return fields
+
+
+def spectrum_field(s, resolve=str):
+    """The ``spectrum`` value: keV, a CSV file or a tube, with the bin width."""
+    if s.spectrum_source == "MONOCHROMATIC":
+        return float(s.energy_kev)
+    if s.spectrum_source == "CSV":
+        path = Path(resolve(str(s.spectrum_csv)))
+        if not path.is_file():
+            _fail(f"spectrum: CSV file {path} does not exist")
+        return {"csv": str(path), "bin_width_keV": float(s.bin_width_kev)}
+    filtration = {name: float(mm) for name, mm in (("Al", s.tube_filter_al), ("Cu", s.tube_filter_cu)) if mm > 0}
+    tube = {"kvp": float(s.tube_kvp), "anode_angle_deg": float(s.tube_anode_angle), "filtration_mm": filtration}
+    return {"tube": tube, "bin_width_keV": float(s.bin_width_kev)}
+
+
+def detector_field(s) -> dict:
+    """The ``detector`` object without its defaults (empty: an ideal energy-integrating detector)."""
+    detector: dict = {}
+    if s.detector_kind == "PHOTON_COUNTING":
+        detector["kind"] = DETECTOR_KINDS["PHOTON_COUNTING"]
+        detector["thresholds_keV"] = list(parse_thresholds(s.thresholds_kev))
+    if float(s.detector_efficiency) != 1.0:
+        detector["efficiency"] = float(s.detector_efficiency)
+    if float(s.psf_sigma) > 0:
+        detector["psf_sigma_px"] = float(s.psf_sigma)
+    # electronic noise is drawn only with photon noise (compute.absorption), so it is written only then
+    if s.use_noise and float(s.electronic_noise) > 0:
+        detector["electronic_noise"] = float(s.electronic_noise)
+    return detector
+
+
+def window_labels(thresholds) -> list[str]:
+    """Names of the photon-counting windows: ``20-50keV``, ..., the last open above: ``50keV+``."""
+    edges = [f"{t:g}" for t in thresholds]
+    return [f"{lo}-{hi}keV" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]}keV+"]

@@ -1,0 +1,324 @@
+"""Imaging settings in the add-on: properties -> scene-file fields -> compute.load_scene -> renders.
+
+bpy from PyPI with the add-on enabled from a temporary extension repository
+(tests/blender_env.py). Renders use a 6 x 5 detector and one small sphere so
+they stay quick on a CPU OpenCL device.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
+
+bpy = blender_env.bpy
+
+IMAGING_KEYS = ("spectrum", "energy_keV", "detector", "n0", "seed", "rays_per_pixel", "focal_spot")
+
+
+@pytest.fixture(scope="module")
+def addon():
+    return blender_env.enable()
+
+
+@pytest.fixture()
+def scene(addon):
+    sc = blender_env.reset()
+    yield sc
+    blender_env.reset()
+
+
+def mod(name):
+    return blender_env.addon_module(name)
+
+
+def tiny(scene):
+    """One 2 cm sphere seen whole by a 6 x 5 detector of 8 mm pixels, one view."""
+    blender_env.nurbs_sphere(radius_m=0.02)
+    return blender_env.small_geometry(scene, width=6, height=5, pixel_mm=8.0, views=1)
+
+
+def imaging_fields(scene) -> dict:
+    data = mod("addon.api").scene_dict(scene)
+    return {key: data[key] for key in IMAGING_KEYS if key in data}
+
+
+def write_csv(path):
+    # Samples at bin centres of 1 keV bins, so rebinning keeps them exactly (compute.spectrum).
+    path.write_text("keV, photons\n30.5, 1\n31.5, 3\n32.5, 4\n", encoding="utf-8")
+    return path
+
+
+# --------------------------------------------------------------------------- extraction
+
+
+def test_defaults_write_no_imaging_field(scene):
+    tiny(scene)
+    assert imaging_fields(scene) == {}
+    assert mod("compute").load_scene(mod("addon.api").scene_dict(scene)).imaging is None
+
+
+def test_detector_model_fields_and_loaded_imaging(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    assert imaging_fields(scene) == {"spectrum": 70.0}  # the defaults of the detector model add nothing
+
+    props.energy_kev = 60.0
+    props.detector_kind = "PHOTON_COUNTING"
+    props.thresholds_kev = "20, 45.5 , 50keV,"  # spaces, a unit and a trailing comma are fine
+    props.detector_efficiency = 0.8
+    props.psf_sigma = 0.5
+    props.use_noise = True
+    props.n0 = 5000.0
+    props.seed = 7
+    props.electronic_noise = 2.5
+    assert imaging_fields(scene) == {
+        "spectrum": 60.0,
+        "energy_keV": 60.0,
+        "detector": {"kind": "photon_counting", "thresholds_keV": [20.0, 45.5, 50.0], "efficiency": 0.8,
+                     "psf_sigma_px": 0.5, "electronic_noise": 2.5},
+        "n0": 5000.0,
+        "seed": 7,
+    }
+    loaded = mod("compute").load_scene(mod("addon.api").scene_dict(scene))
+    imaging = loaded.imaging
+    assert imaging.spectrum.energies_keV.tolist() == [60.0] and loaded.energy_keV == 60.0
+    assert imaging.detector.kind == "photon_counting" and imaging.detector.thresholds_keV == (20.0, 45.5, 50.0)
+    assert imaging.detector.efficiency == pytest.approx(0.8)
+    assert (imaging.detector.psf_sigma_px, imaging.detector.electronic_noise) == (0.5, 2.5)
+    assert (imaging.n0, imaging.seed) == (5000.0, 7)
+
+    props.use_noise = False  # seed and electronic noise belong to the noise
+    assert "n0" not in imaging_fields(scene) and "seed" not in imaging_fields(scene)
+    assert "electronic_noise" not in imaging_fields(scene)["detector"]
+
+
+def test_csv_spectrum_is_resolved_next_to_the_blend_file(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.spectrum_source = "CSV"
+    csv = write_csv(tmp_path / "tube.csv")
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
+    props = bpy.context.scene.xray
+    props.spectrum_csv = "//tube.csv"
+    fields = imaging_fields(bpy.context.scene)
+    assert fields == {"spectrum": {"csv": str(csv), "bin_width_keV": 1.0}}
+    loaded = mod("compute").load_scene(mod("addon.api").scene_dict(bpy.context.scene), base_dir="/")
+    spectrum = loaded.imaging.spectrum
+    assert spectrum.energies_keV == pytest.approx([30.5, 31.5, 32.5])
+    assert spectrum.fractions == pytest.approx([1 / 8, 3 / 8, 4 / 8])
+    assert loaded.imaging.detector.kind == "energy_integrating" and loaded.imaging.n0 is None
+
+    # the exported scene file carries the fields and a copy of the spectrum beside it
+    path = mod("addon.api").export_scene(bpy.context.scene, tmp_path / "out" / "exported.json")
+    document = json.loads(path.read_text())
+    assert document["spectrum"] == {"csv": "exported_data/tube.csv", "bin_width_keV": 1.0}
+    assert (tmp_path / "out" / "exported_data" / "tube.csv").read_text() == csv.read_text()
+    again = mod("compute").load_scene(path).imaging.spectrum
+    assert np.array_equal(again.energies_keV, spectrum.energies_keV)
+
+    props.spectrum_csv = "//missing.csv"
+    with pytest.raises(mod("compute.errors").XrayError, match=r"spectrum: CSV file .*missing\.csv does not exist"):
+        mod("addon.api").scene_dict(bpy.context.scene)
+
+
+def test_tube_spectrum_focal_spot_and_rays_per_pixel_fields(scene):
+    props = tiny(scene)
+    props.rays_per_pixel = 3
+    props.use_focal_spot = True
+    props.focal_spot_size = (0.0008, 0.0004)  # Blender units (m): 0.8 x 0.4 mm
+    props.focal_spot_shape = "GAUSSIAN"
+    props.focal_spot_samples = 4
+    assert imaging_fields(scene) == {
+        "rays_per_pixel": 3,
+        "focal_spot": {"size_mm": [0.8, 0.4], "shape": "gaussian", "samples": 4},
+    }
+    props.use_focal_spot = False
+    assert mod("compute").load_scene(mod("addon.api").scene_dict(scene)).rays_per_pixel == 3
+
+    props.rays_per_pixel = 1
+    props.imaging = "DETECTOR"
+    props.spectrum_source = "TUBE"
+    props.tube_filter_cu = 0.1
+    assert imaging_fields(scene) == {
+        "spectrum": {"tube": {"kvp": 120.0, "anode_angle_deg": 12.0, "filtration_mm": {"Al": 2.5, "Cu": 0.1}},
+                     "bin_width_keV": 1.0},
+    }
+    props.tube_kvp, props.tube_filter_al, props.tube_filter_cu, props.bin_width_kev = 80.0, 0.0, 0.0, 0.5
+    assert imaging_fields(scene)["spectrum"] == {
+        "tube": {"kvp": 80.0, "anode_angle_deg": 12.0, "filtration_mm": {}}, "bin_width_keV": 0.5,
+    }
+
+
+def test_api_overrides_use_the_settings_names(scene):
+    tiny(scene)
+    data = mod("addon.api").scene_dict(scene, imaging="DETECTOR", use_noise=True, n0=100.0, seed=3,
+                                       detector_kind="PHOTON_COUNTING", thresholds_kev=(30, 60))
+    assert (data["n0"], data["seed"], data["detector"]["thresholds_keV"]) == (100.0, 3, [30.0, 60.0])
+
+
+# --------------------------------------------------------------------------- renders
+
+
+def render(scene, **overrides):
+    result = mod("addon.api").render_scene(scene, write_files=False, update_images=False, **overrides)
+    return result.arrays
+
+
+def test_noise_is_reproducible_per_seed(scene):
+    props = tiny(scene)
+    clean = render(scene)["line_integral"]
+    props.imaging = "DETECTOR"
+    props.use_noise = True
+    props.n0 = 2000.0
+    props.seed = 11
+    first = render(scene)["line_integral"]
+    second = render(scene)["line_integral"]
+    assert first.shape == clean.shape == (1, 5, 6)
+    assert np.array_equal(first, second)
+    assert not np.array_equal(first, clean)
+    assert np.abs(first - clean).max() < 0.2  # 2000 photons: a few per cent of noise
+    props.seed = 12
+    other = render(scene)["line_integral"]
+    assert not np.array_equal(first, other)
+    props.use_noise = False  # the noise-free detector model is Lambert-Beer again
+    assert np.abs(render(scene)["line_integral"] - clean).max() < 1e-5
+
+
+def test_cli_renders_the_imaging_settings_saved_in_the_blend_file(scene, tmp_path, capfd):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.use_noise = True
+    props.n0 = 500.0
+    props.seed = 5
+    expected = render(scene)["line_integral"]
+    blend = tmp_path / "noisy.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    blender_env.reset()
+    bpy.ops.wm.open_mainfile(filepath=str(blend))  # what `blender -b noisy.blend -c xray_projector ...` sees
+    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "out")]) == 0, capfd.readouterr().err
+    channels, _ = mod("compute.output").read_exr(tmp_path / "out" / "view_0000.exr")
+    assert np.array_equal(channels["line_integral"], expected[0])
+
+
+def test_photon_counting_windows_become_separate_images_and_exr_channels(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.spectrum_source = "CSV"
+    props.spectrum_csv = str(write_csv(tmp_path / "tube.csv"))
+    props.detector_kind = "PHOTON_COUNTING"
+    props.thresholds_kev = "30, 32"
+    props.output_intensity = True
+    props.output_dir = str(tmp_path / "out")
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    names = {"line_integral.30-32keV", "line_integral.32keV+", "intensity.30-32keV", "intensity.32keV+"}
+    assert names <= {image.name.removeprefix("X-ray ") for image in bpy.data.images}
+    channels, _ = mod("compute.output").read_exr(tmp_path / "out" / "view_0000.exr")
+    assert set(channels) == names and all(a.shape == (5, 6) for a in channels.values())
+    # materials have one mu at every energy, so every window sees the same line integral
+    assert np.abs(channels["line_integral.30-32keV"] - channels["line_integral.32keV+"]).max() < 1e-5
+
+    props.thresholds_kev = "30"  # one window keeps the plain names
+    assert set(render(scene, outputs=("line_integral",))) == {"line_integral"}
+
+
+# --------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize("thresholds, message", [
+    ("40,abc", r"photon-counting thresholds \(keV\): 'abc' is not a number in '40,abc'"),
+    ("50, 40", r"photon-counting thresholds \(keV\) must increase from one to the next, found 50, 40"),
+    (" , ", r"photon-counting thresholds \(keV\): a photon-counting detector needs at least one threshold"),
+])
+def test_bad_thresholds_are_reports_naming_the_field(scene, tmp_path, capfd, thresholds, message):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.detector_kind = "PHOTON_COUNTING"
+    props.thresholds_kev = thresholds
+    props.output_dir = str(tmp_path)
+    with pytest.raises(RuntimeError, match=message):  # an operator's ERROR report, in a script
+        bpy.ops.xray_projector.render()
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.xray_projector.export_scene(filepath=str(tmp_path / "s.json"))
+    capfd.readouterr()
+    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 1
+    err = capfd.readouterr().err
+    assert err.startswith("xray_projector: error: photon-counting thresholds (keV)") and "Traceback" not in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_other_bad_values_name_their_setting(scene, tmp_path):
+    tiny(scene)
+    api = mod("addon.api")
+    errors = mod("compute.errors")
+    for overrides, message in (
+        ({"n0": 0.0, "use_noise": True}, r"photons per pixel \(n0\) must be positive"),
+        ({"seed": -1, "use_noise": True}, "noise seed must be at least 0"),
+        ({"detector_efficiency": 1.5}, r"detector efficiency must lie in \(0, 1\]"),
+        ({"spectrum_source": "CSV"}, "no CSV file is chosen"),
+        ({"energy_kev": -5.0}, r"energy \(keV\) must be positive"),
+    ):
+        with pytest.raises(errors.XrayError, match=message):
+            api.scene_dict(scene, imaging="DETECTOR", **overrides)
+    with pytest.raises(errors.XrayError, match="rays per pixel must be from 1 to 16"):
+        api.scene_dict(scene, rays_per_pixel=17)
+    with pytest.raises(errors.XrayError, match="focal spot samples must be from 1 to 8"):
+        api.scene_dict(scene, use_focal_spot=True, focal_spot_samples=9)
+
+
+# --------------------------------------------------------------------------- the panel
+
+
+class FakeLayout:
+    """Stands in for UILayout: records the properties a panel draws (and checks they exist)."""
+
+    def __init__(self, log):
+        self.log = log
+        self.use_property_split = self.use_property_decorate = self.active = self.enabled = True
+
+    def column(self, *args, **kwargs):
+        return FakeLayout(self.log)
+
+    row = column
+
+    def prop(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
+        self.log.append(name)
+
+    def label(self, **kwargs):
+        self.log.append(kwargs.get("text", ""))
+
+
+def drawn(scene) -> list:
+    log = []
+    bpy.types.XRAY_PROJECTOR_PT_imaging.draw(SimpleNamespace(layout=FakeLayout(log)), SimpleNamespace(scene=scene))
+    return log
+
+
+def test_panel_shows_only_the_relevant_fields(scene):
+    props = scene.xray
+    assert drawn(scene) == ["imaging", "rays_per_pixel", "use_focal_spot"]
+    props.imaging = "DETECTOR"
+    assert drawn(scene) == ["imaging", "spectrum_source", "energy_kev", "detector_kind", "detector_efficiency",
+                            "psf_sigma", "use_noise", "rays_per_pixel", "use_focal_spot"]
+    props.spectrum_source = "CSV"
+    props.detector_kind = "PHOTON_COUNTING"
+    props.use_noise = True
+    props.use_focal_spot = True
+    shown = drawn(scene)
+    assert {"spectrum_csv", "bin_width_kev", "thresholds_kev", "n0", "seed", "electronic_noise",
+            "focal_spot_size", "focal_spot_shape", "focal_spot_samples"} <= set(shown)
+    assert "energy_kev" not in shown and "tube_kvp" not in shown
+    props.spectrum_source = "TUBE"
+    props.thresholds_kev = "40,abc"
+    shown = drawn(scene)
+    assert {"tube_kvp", "tube_anode_angle", "tube_filter_al", "tube_filter_cu", "bin_width_kev"} <= set(shown)
+    assert any("'abc' is not a number" in text for text in shown)  # the typo is shown while typing
