@@ -243,7 +243,7 @@ class Progress:
 
 
 def _cmd_render(args) -> int:
-    from .output import check_output_targets, output_names, write_results
+    from .output import check_output_targets, output_names
     from .scene import load_scene
 
     outputs = parse_outputs(args.outputs)
@@ -252,43 +252,24 @@ def _cmd_render(args) -> int:
     previews = not args.no_preview
     # Check the output folder before the (long) render, without creating it yet.
     check_output_targets(args.out, output_names(views, previews), overwrite=args.overwrite)
+    return _render_and_write(args, scene, views, outputs, previews)
 
-    if args.device and "," in args.device:
-        return _render_on_devices(args, scene, views, outputs, previews)
 
+def _render_and_write(args, scene, views, outputs, previews) -> int:
+    """Render on one or several devices (``--device A,B``) through compute/sweep.py: the
+    devices work in their own threads while this one writes each view's EXR as its chunk
+    arrives, so file writing overlaps device work."""
     from .device import choose_device
-    from .rendering import render
-
-    device = choose_device(args.device)
-    log = logging.getLogger(PROG)
-    log.info("device: %s", device)
-    print(
-        f"{PROG}: rendering {len(views)} view(s) of {args.scene} "
-        f"({scene.geometry.width}x{scene.geometry.height} pixels, {len(scene.objects)} object(s))",
-        file=sys.stderr,
-    )
-    started = time.monotonic()
-    progress = Progress("rendering view")
-    try:
-        results = render(scene, device=device, outputs=outputs, views=views, strategy=args.strategy, progress=progress)
-    finally:
-        progress.close()
-    print(f"{PROG}: rendered in {time.monotonic() - started:.1f} s", file=sys.stderr)
-    writing = Progress("writing file")
-    try:
-        paths = write_results(args.out, scene, results, views, overwrite=args.overwrite, previews=previews, progress=writing)
-    finally:
-        writing.close()
-    print(f"{PROG}: wrote {len(paths)} file(s) to {args.out}", file=sys.stderr)
-    return EXIT_OK
-
-
-def _render_on_devices(args, scene, views, outputs, previews) -> int:
-    """``--device A,B,...``: split the views over several devices (compute/sweep.py)."""
     from .sweep import parse_devices, render_sweep
 
-    devices = parse_devices(args.device)
-    print(f"{PROG}: rendering {len(views)} view(s) of {args.scene} on {len(devices)} devices", file=sys.stderr)
+    devices = parse_devices(args.device) if args.device and "," in args.device else [choose_device(args.device)]
+    logging.getLogger(PROG).info("device(s): %s", ", ".join(map(str, devices)))
+    on = f"on {len(devices)} devices" if len(devices) > 1 else f"on {getattr(devices[0], 'name', devices[0])}".strip()
+    print(
+        f"{PROG}: rendering {len(views)} view(s) of {args.scene} "
+        f"({scene.geometry.width}x{scene.geometry.height} pixels, {len(scene.objects)} object(s)) {on}",
+        file=sys.stderr,
+    )
     started = time.monotonic()
     progress = Progress("rendering view")
     try:
