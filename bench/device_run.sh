@@ -15,6 +15,9 @@ for step in "$@"; do
     projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee "$out/projector.txt" ;;
     reconstruction) python3 bench/reconstruction.py --workers 14 --out "$out" 2>&1 | tee "$out/reconstruction.txt" ;;
     projection) python3 bench/projection.py --repeats 20 --sweep-views 360 --out "$out" 2>&1 | tee "$out/projection.txt" ;;
+    # figure beside the JSON in $out; copy it to docs/figures/ (or redraw: bench/pareto.py --replot)
+    pareto) python3 bench/pareto.py --repeats 20 --views 360 --error-views 8 --workers 14 --out "$out" \
+              --figure-dir "$out" 2>&1 | tee "$out/pareto.txt" ;;
     *) python3 $step 2>&1 | tee -a "$out/extra.txt" ;;
   esac
 done

@@ -39,6 +39,7 @@ from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.nurbs_grid import isocentre_pixel_mm  # noqa: E402
 from xray_projector.compute.projector import Projector  # noqa: E402
 from xray_projector.compute.reference import reference_view  # noqa: E402
+from xray_projector.compute.rendering import render_on  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 GRIDS = (50, 70, 100)
@@ -54,6 +55,12 @@ def sampled_scene(grid=None, tolerance_mm=None):
         else:
             obj.set_tolerance(tolerance_mm)
     return scene
+
+
+def sampling_configs(grids, fractions, pixel_mm):
+    """(label, ``sampled_scene`` keywords) for fixed grids and pixel-fraction chord tolerances."""
+    configs = [(f"{g}x{g}", dict(grid=g)) for g in grids]
+    return configs + [(f"auto {f:g} px ({f * pixel_mm:.3g} mm)", dict(tolerance_mm=f * pixel_mm)) for f in fractions]
 
 
 def reference_outputs(scene, view=0):
@@ -75,19 +82,20 @@ def error_stats(out, ref, scene, prefix):
 
 
 def measure(projector, scene, repeats, sweep_views):
+    # render_on, not projector.render, so that scenes with rays_per_pixel > 1 are timed as rendered
     views = scene.geometry.views
     samples, stages = [], {}
     for r in range(repeats + 2):
-        projector.render(scene, views=[(r * 37) % views])
+        render_on(projector, scene, views=[(r * 37) % views])
         per_stage = {k: sum(v) for k, v in projector.stats.stage_ms.items()}
         if r >= 2:
             samples.append(sum(per_stage.values()))
             for k, v in per_stage.items():
                 stages.setdefault(k, []).append(v)
     projector.profile = False
-    projector.render(scene, views=range(min(sweep_views, projector.batch_views)))
+    render_on(projector, scene, views=range(min(sweep_views, projector.batch_views)))
     t0 = time.perf_counter()
-    projector.render(scene, views=range(sweep_views))
+    render_on(projector, scene, views=range(sweep_views))
     sweep_ms = (time.perf_counter() - t0) * 1e3 / sweep_views
     projector.profile = True
     return statistics.median(samples), {k: statistics.median(v) for k, v in stages.items()}, sweep_ms
@@ -107,10 +115,8 @@ def main(argv=None):
     truth_triangles = sum(o.triangle_count for o in truth_scene.objects)
     pixel_mm = isocentre_pixel_mm(truth_scene.geometry)
 
-    configs = [(f"{g}x{g}", dict(grid=g)) for g in GRIDS]
-    configs += [(f"auto {f:g} px ({f * pixel_mm:.3g} mm)", dict(tolerance_mm=f * pixel_mm)) for f in FRACTIONS]
     rows, device = [], None
-    for label, sampling in configs:
+    for label, sampling in sampling_configs(GRIDS, FRACTIONS, pixel_mm):
         scene = sampled_scene(**sampling)
         triangles = sum(o.triangle_count for o in scene.objects)
         for strategy in ("local", "global") if sampling.get("grid") == 100 else ("local",):

@@ -137,6 +137,61 @@ def projection_section() -> list[str]:
     return lines
 
 
+def pareto_section() -> list[str]:
+    lines = [
+        "## Run time against error (Pareto)",
+        "",
+        "Issue 6: the heart sweep above over every combination of sampling (fixed grids; automatic grids from chord",
+        "tolerances in pixels at the isocentre), buffering strategy, tessellation (host: float64 on the host;",
+        "device: the float32 batch kernels, where the device runs them) and rays per pixel (1, or 2×2 with",
+        "intensities averaged). Device ms/view: the view's kernel events, median of single-view renders after",
+        "warm-up; host tessellation and the host's 2×2 averaging are not in it. Wall ms/view: one sweep through",
+        "the Python API divided by its views, everything included; the front is taken on it. Errors: the line",
+        "integral against the float64 reference ray caster (`compute/reference.py`) on the 0.005 mm tessellation",
+        "(the fine truth of the table above), cast with the same rays per pixel and averaged the same way, so",
+        "each row is compared with the exact value of its own detector model; max and RMS over every pixel of",
+        "the evenly spaced views named below. A configuration is on a front when no other is at most as slow",
+        "and at most as wrong, and better in one of the two; front (max) judges by the max error, front (RMS)",
+        "by the RMS error. Rows of one sampling whose times differ by less than the run-to-run spread (the",
+        "device against the wall column gives an idea of it) fall on or off the front by chance; the error",
+        "levels are what the measurement settles. `python bench/pareto.py`; ids are those of the figure.",
+    ]
+    for record in load("pareto"):
+        lines += ["", *pareto_device(record)]
+    return lines
+
+
+def pareto_device(record: dict) -> list[str]:
+    """One device's Pareto run: its settings, table and figure."""
+    m, s = record["machine"], record["settings"]
+    before, after = record["load_average_before_after"]
+    model = record["rays_per_pixel_model_difference"]
+    lines = [
+        f"### {device_label(m)}",
+        "",
+        f"{s['views']}-view sweep for wall time, {s['repeats']} repeats for device time, errors on views "
+        f"{', '.join(map(str, record['error_views']))}; host {m['host_cpu']}, {m['host_cores']} cores, load average "
+        f"{before[0]:.2f} before and {after[0]:.2f} after. Errors within {record['front_error_rtol']:.0%} of each other "
+        f"count as equal on the fronts. The two detector models differ by themselves (reference with 2×2 rays "
+        f"against 1 ray per pixel): max {model['line_integral_max_error']:.2e}, RMS {model['line_integral_rms_error']:.2e}.",
+    ]
+    lines += [f"Left out: {variant} ({why})." for variant, why in record.get("skipped_variants", {}).items()]
+    if record.get("note"):
+        lines.append(record["note"])
+    lines += ["", "| # | config | triangles | device ms/view | wall ms/view | max error | RMS error | front (max) | front (RMS) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    yes = {True: "yes", False: "no"}
+    for r in record["results"]:
+        lines.append(f"| {r['id']} | {r['label']} | {r['triangles']} | {r['device_ms_per_view']:.2f} "
+                     f"| {r['wall_ms_per_view']:.2f} | {r['line_integral_max_error']:.2e} "
+                     f"| {r['line_integral_rms_error']:.2e} | {yes[r['front_max']]} | {yes[r['front_rms']]} |")
+    figure = ROOT / "docs" / "figures" / record["figure"]
+    if figure.exists():
+        link = Path(os.path.relpath(figure, DOC.parent)).as_posix()
+        lines += ["", f"![Run time against error on {m.get('device', '?')}]({link})"]
+    return lines
+
+
 def reconstruction_section() -> list[str]:
     lines = [
         "## Reconstruction accuracy (issue 5): the paper's Table 3",
@@ -163,7 +218,8 @@ def reconstruction_section() -> list[str]:
 
 
 def main():
-    sections = [projector_section(), tessellation_section(), projection_section(), reconstruction_section()]
+    sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
+                reconstruction_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
