@@ -154,6 +154,17 @@ class NurbsObject:
             self._static_mesh = mesh
         return mesh
 
+    def bounds(self) -> np.ndarray:
+        """(2, 3): a box holding the surface at every time.
+
+        The net at any time blends the time coefficients with cubic B-spline
+        weights (non-negative, summing to one), and a NURBS surface with
+        positive weights lies in the convex hull of its net, so the box of
+        all coefficients' points holds every tessellation at every time.
+        """
+        points = self.surface.coefficients[..., :3].reshape(-1, 3)
+        return np.stack([points.min(axis=0), points.max(axis=0)])
+
     @property
     def triangle_count(self) -> int:
         return len(self.topology.triangles)

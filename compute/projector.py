@@ -47,6 +47,7 @@ class PackedMeshes:
     triangles: np.ndarray  # (M, 4) uint32: three corners and the object index
     static_count: int
     moving: list[tuple[int, int, int]]
+    runs: np.ndarray  # (objects, 3) int64 in packing order: object index, first triangle, triangle count
 
     @property
     def moving_count(self) -> int:
@@ -60,6 +61,7 @@ class ViewStats:
     unpaired_pixels: int = 0
     tiles: int = 1
     reruns: int = 0
+    drawn_triangles: int = 0  # after object culling
 
 
 @dataclass
@@ -107,9 +109,10 @@ def local_origin(scene) -> np.ndarray:
 def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
     order = [k for k, o in enumerate(scene.objects) if o.is_static]
     order += [k for k, o in enumerate(scene.objects) if not o.is_static]
-    vertex_blocks, triangle_blocks, moving = [], [], []
+    vertex_blocks, triangle_blocks, moving, runs = [], [], [], []
     offset = 0
     static_count = 0
+    first_triangle = 0
     for k in order:
         obj = scene.objects[k]
         vertices, triangles = obj.mesh_at(time)
@@ -122,12 +125,57 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
         tri[:, :3] = triangles + offset
         tri[:, 3] = k
         triangle_blocks.append(tri)
+        runs.append((k, first_triangle, len(tri)))
+        first_triangle += len(tri)
         offset += len(vertices)
     if offset >= 2**31:
         raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 31-bit indices")
     vertices = np.zeros((offset, 4), dtype=np.float64)
     vertices[:, :3] = np.concatenate(vertex_blocks)
-    return PackedMeshes(vertices, np.concatenate(triangle_blocks), static_count, moving)
+    return PackedMeshes(vertices, np.concatenate(triangle_blocks), static_count, moving,
+                        np.array(runs, dtype=np.int64).reshape(-1, 3))
+
+
+def object_corners(scene) -> np.ndarray:
+    """(objects, 8, 3): the corners of a box holding each object at every scene time."""
+    boxes = np.array([obj.bounds() for obj in scene.objects], dtype=np.float64)  # (objects, 2, 3)
+    # a margin for float32 device tessellation rounding just outside the exact box
+    pad = 1e-3 + 1e-6 * np.abs(boxes).max(axis=(1, 2))
+    boxes = boxes + np.stack([-pad, pad], axis=1)[:, :, None]
+    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])  # (8, 3) of 0/1
+    return np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])
+
+
+def visible_runs(packed: PackedMeshes, corners: np.ndarray, matrix: np.ndarray, width: int, height: int):
+    """Object culling for one view: ``(runs, triangles)`` with ``runs`` (R, 2) uint32 of
+    (first triangle, work-items before it) over the objects that may draw a pixel.
+
+    An object is dropped when its box lies entirely behind the source plane,
+    or entirely in front of it and projecting beyond one detector edge: a box
+    wholly in front projects inside the convex hull of its projected corners,
+    so no pixel centre can be hit. Boxes crossing the source plane are kept
+    (the kernel reports straddling triangles). Neighbouring kept objects merge
+    into one run.
+    """
+    h = corners @ matrix[:, :3].T + matrix[:, 3]  # (objects, 8, 3)
+    w = h[..., 2]
+    in_front = np.all(w > 0, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = h[..., 0] / w, h[..., 1] / w
+    off_detector = in_front & (np.all(u < 0, axis=1) | np.all(u > width - 1, axis=1)
+                               | np.all(v < 0, axis=1) | np.all(v > height - 1, axis=1))
+    keep = ~(off_detector | np.all(w <= 0, axis=1))
+    runs, items = [], 0
+    for obj, first, count in packed.runs:
+        if not keep[obj] or count == 0:
+            continue
+        if runs and runs[-1][2] == first:  # continues the previous run
+            runs[-1][2] = first + count
+        else:
+            runs.append([first, items, first + count])
+        items += count
+    table = np.array([(first, before) for first, before, _ in runs] or [(0, 0)], dtype=np.uint32)
+    return table, items
 
 
 def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -165,6 +213,7 @@ class Projector:
         depth_precision: str = "double",
         device_tessellation: bool | None = None,
         depth_quantum_mm: float | None = None,
+        cull_objects: bool = True,
     ):
         import pyopencl as cl
 
@@ -207,6 +256,7 @@ class Projector:
         # trip); on a CPU device the float64 host evaluation is as fast.
         is_gpu = bool(self.device.type & cl.device_type.GPU)
         self.device_tessellation = is_gpu if device_tessellation is None else bool(device_tessellation)
+        self.cull_objects = bool(cull_objects)
         self.stats = RenderStats()
         self._i0 = 1.0
         self._vertex_buffer = None
@@ -270,6 +320,7 @@ class Projector:
         self._upload("triangles", packed.triangles)
         self._vertex_buffer = self._upload("vertices", packed.vertices)
         tessellators = self._tessellators(scene, packed, origin)
+        corners = object_corners(scene) if self.cull_objects else None
         done = 0
         for start in range(0, len(views), self.batch_views):
             batch = views[start : start + self.batch_views]
@@ -280,9 +331,10 @@ class Projector:
                 self._place_moving(scene, packed, tessellators, slices)
             shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
             params = np.stack([view_parameters(geometry.matrices[v], origin) for v in batch])
+            runs = self._upload_runs(packed, corners, [geometry.matrices[v] for v in batch], width, height)
             self._render_group(
                 scene, packed, params, batch, shifts, objects_buf, mu_buf, len(materials), want_intensity,
-                want_paths, width, height, line, inten, paths, list(range(start, start + len(batch))),
+                want_paths, width, height, line, inten, paths, list(range(start, start + len(batch))), runs,
             )
             done += len(batch)
             if progress is not None:
@@ -300,6 +352,16 @@ class Projector:
                 scene.source, self.stats.unpaired_pixels,
             )
         return results
+
+    def _upload_runs(self, packed, corners, matrices, width, height) -> list[tuple[int, int, int]]:
+        """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
+        if corners is None:
+            tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(matrices)
+        else:
+            tables = [visible_runs(packed, corners, m, width, height) for m in matrices]
+        offsets = np.cumsum([0] + [len(t) for t, _ in tables])
+        self._upload("runs", np.concatenate([t for t, _ in tables]))
+        return [(int(offsets[k]), len(t), items) for k, (t, items) in enumerate(tables)]
 
     def _tessellators(self, scene, packed, origin) -> dict:
         """Device tessellation of the moving NURBS objects, when enabled:
@@ -351,7 +413,7 @@ class Projector:
                 cl.enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
 
     def _render_group(self, scene, packed, params, views, shifts, objects_buf, mu_buf, n_materials,
-                      want_intensity, want_paths, width, height, line, inten, paths, slots):
+                      want_intensity, want_paths, width, height, line, inten, paths, slots, runs):
         """Render a batch of views; re-run any that overflowed."""
         cl = self.cl
         n = len(views)
@@ -365,6 +427,7 @@ class Projector:
         capacity = int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * pixels)))
         scratch_words = int(max(self.min_fragments, pixels // 4))
         tiles = {k: [(0, height)] for k in range(n)}
+        tiled_fragments = [0] * n  # fragments of views drawn in tiles, summed over the tiles
         pending = list(range(n))
         while pending:
             nodes = self._buffer("nodes", capacity * FRAGMENT_BYTES)
@@ -377,10 +440,12 @@ class Projector:
                     np.uint32(shifts[k]), params_buf, np.uint32(k), self._buffer("screen", len(packed.vertices) * 16),
                 )
                 self._timed("project", ev)
-                for y0, rows in tiles[k]:
+                tiled_fragments[k] = sum(
                     self._draw_tile(packed, params_buf, k, shifts[k], 0, y0, width, rows, width, pixels, nodes, capacity,
                                     objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf,
-                                    inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1)
+                                    inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1,
+                                    runs[k])
+                    for y0, rows in tiles[k])
             cl.enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
             retry = []
@@ -390,9 +455,11 @@ class Projector:
                 if counters[k, COUNTER_STRADDLING]:
                     raise SceneError(self._straddling_message(scene, packed, params[k], views[k]))
                 stat.fragments, stat.scratch_words = tail, scratch_used
+                stat.drawn_triangles = runs[k][2]
                 stat.unpaired_pixels = int(counters[k, COUNTER_UNPAIRED])
                 stat.tiles = len(tiles[k])
                 if len(tiles[k]) > 1:
+                    stat.fragments = tiled_fragments[k]
                     continue  # tiled views are checked tile by tile in _draw_tile
                 if tail > drawn_with[0] or scratch_used > drawn_with[1]:
                     stat.reruns += 1
@@ -435,32 +502,37 @@ class Projector:
 
     def _draw_tile(self, packed, params_buf, k, shift, x0, y0, tw, th, width, pixels, nodes, capacity,
                    objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf, inten_buf,
-                   paths_buf, scratch, scratch_words, counters_buf, checked):
-        """Rasterize and resolve one tile of view slot ``k``.
+                   paths_buf, scratch, scratch_words, counters_buf, checked, runs):
+        """Rasterize and resolve one tile of view slot ``k``; ``runs`` = (offset, count, triangles)
+        of the view's visible triangle runs in the ``runs`` buffer. Returns the fragments
+        drawn when the view is ``checked`` (drawn in tiles), else 0 (the counters tell).
 
         A view drawn in several tiles resets its tail before each tile and is
         checked after it, splitting the tile further when it still overflows.
         """
         cl = self.cl
         band = [(y0, th)]
+        drawn = 0
         while band:
             ty0, rows = band.pop(0)
             if checked:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
             heads = self._buffer("heads", tw * rows * 4)
             cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
-            n_tri = len(packed.triangles)
-            large = self._buffer("large", (n_tri + 1) * 4)
+            run_offset, run_count, n_tri = runs
+            large = self._buffer("large", (len(packed.triangles) + 1) * 4)
             cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
             geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(shift),
                              self._buffer("screen", 0), params_buf, np.uint32(k),
                              np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows))
             output_args = (nodes, np.uint32(capacity), heads, counters_buf, large)
-            ev = self.kernels["rasterize_" + self.strategy](
-                self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
-                self._buffer("triangles", 0), np.uint32(n_tri), *geometry_args, *output_args,
-            )
-            self._timed("rasterize", ev)
+            if n_tri:
+                ev = self.kernels["rasterize_" + self.strategy](
+                    self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
+                    self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
+                    np.uint32(n_tri), *geometry_args, *output_args,
+                )
+                self._timed("rasterize", ev)
             ev = self.kernels["rasterize_large"](
                 self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
                 self._buffer("triangles", 0), *geometry_args, *output_args, np.int32(self.strategy == "local"),
@@ -478,6 +550,7 @@ class Projector:
                         f"one detector row needs {int(used[0])} fragments, more than the memory budget allows "
                         f"({capacity}); raise the budget"
                     )
+                drawn += int(used[0])
             ev = self.kernels["resolve"](
                 self.queue, (_round_up(tw, 16), _round_up(rows, 4)), (16, 4),
                 nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),

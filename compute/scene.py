@@ -68,6 +68,10 @@ class MeshObject:
     def is_static(self) -> bool:
         return True
 
+    def bounds(self) -> np.ndarray:
+        """(2, 3): the smallest and largest corner of a box holding the object at every time."""
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
 
 @dataclass
 class Scene:

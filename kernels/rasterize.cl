@@ -171,17 +171,37 @@ inline bool defer_if_large(const Triangle *t, uint index, __global uint *large)
     return true;
 }
 
+/* Work-item -> triangle index. The host culls whole objects outside the view
+ * (or behind the source) and launches one work-item per triangle of the
+ * objects left; they form runs of consecutive triangles, ranges[r] = (first
+ * triangle of run r, work-items before it), so a binary search over the few
+ * runs finds the triangle. With nothing culled there is one run, (0, 0). */
+inline uint visible_triangle(uint item, __global const uint2 *ranges, uint count)
+{
+    uint lo = 0, hi = count - 1;
+    while (lo < hi) {
+        uint mid = (lo + hi + 1) / 2;
+        if (ranges[mid].y <= item)
+            lo = mid;
+        else
+            hi = mid - 1;
+    }
+    return ranges[lo].x + (item - ranges[lo].y);
+}
+
 /* Global strategy: one atomic increment of the tail per fragment. */
-__kernel void rasterize_global(__global const uint4 *triangles, uint triangle_count,
+__kernel void rasterize_global(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
+                               uint range_count, uint triangle_count,
                                __global const double4 *vertices, uint static_count, uint shift,
                                __global const double2 *screen, __constant double *params, uint view,
                                int x0, int y0, int tw, int th,
                                __global Fragment *nodes, uint capacity,
                                __global uint *heads, __global uint *counters_all, __global uint *large)
 {
-    uint index = get_global_id(0);
-    if (index >= triangle_count)
+    uint item = get_global_id(0);
+    if (item >= triangle_count)
         return;
+    uint index = visible_triangle(item, ranges + range_offset, range_count);
     __constant double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     Triangle t;
@@ -201,7 +221,8 @@ __kernel void rasterize_global(__global const uint4 *triangles, uint triangle_co
  * chunk of the append buffer with a single global atomic, then writes. This
  * trades a second inclusion pass for far fewer global atomics on the tail;
  * nothing is staged in local memory, so no triangle is too large for it. */
-__kernel void rasterize_local(__global const uint4 *triangles, uint triangle_count,
+__kernel void rasterize_local(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
+                              uint range_count, uint triangle_count,
                               __global const double4 *vertices, uint static_count, uint shift,
                               __global const double2 *screen, __constant double *params, uint view,
                               int x0, int y0, int tw, int th,
@@ -210,7 +231,8 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
 {
     __local uint group_count;
     __local uint group_base;
-    uint index = get_global_id(0);
+    uint item = get_global_id(0);
+    uint index = item < triangle_count ? visible_triangle(item, ranges + range_offset, range_count) : 0;
     __constant double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     if (get_local_id(0) == 0)
@@ -218,7 +240,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, uint triangle_cou
     barrier(CLK_LOCAL_MEM_FENCE);
 
     Triangle t;
-    bool draws = index < triangle_count &&
+    bool draws = item < triangle_count &&
                  setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) &&
                  !defer_if_large(&t, index, large);
     uint mine = 0;

@@ -300,3 +300,27 @@ def test_zero_area_and_edge_on_triangles_keep_pairing():
         expected = np.where(inside, 30.0 * np.sqrt(1.0 + tan_u**2 + tan_v**2), 0.0)
         assert np.count_nonzero(inside) == 4
         assert np.max(np.abs(out - expected)) <= TOL_MM
+
+
+def test_object_culling_draws_the_same_image_with_fewer_triangles():
+    """Whole objects beyond the detector's edges or behind the source are not drawn:
+    the image equals the float64 reference, and alternating culled and kept objects
+    (several triangle runs per view) map every work-item to the right triangle."""
+    geometry = circular_geometry(detector=(64, 48), pixel_size=(2.0, 2.0), views=4)
+    # Detector half-width at the isocentre: 64 px * 2 mm * 800/1200 / 2 = 42.7 mm.
+    centres = [(0.0, 0.0, 0.0), (300.0, 0.0, 0.0), (-20.0, 0.0, 10.0), (0.0, 0.0, -400.0), (25.0, 5.0, -15.0),
+               (0.0, -1000.0, 0.0), (-41.0, 0.0, 0.0)]  # the last: partly in view at angle 0
+    objects = [(f"ball{k}", "water", 0, *uv_sphere(c, 6.0, 8, 16)) for k, c in enumerate(centres)]
+    scene = load_scene(scene_dict(objects, {"water": 0.02}, geometry))
+    culling, drawing = Projector(), Projector(cull_objects=False)
+    culled = culling.render(scene, outputs=("line_integral",))["line_integral"]
+    drawn_triangles = [v.drawn_triangles for v in culling.stats.views]
+    everything = drawing.render(scene, outputs=("line_integral",))["line_integral"]
+    np.testing.assert_array_equal(culled, everything)
+    per_ball = len(objects[0][4])
+    assert drawn_triangles[0] == 4 * per_ball  # balls 1, 3 and 5 (beside, below, behind the source) culled
+    assert all(v.drawn_triangles == 7 * per_ball for v in drawing.stats.views)
+    for view in range(4):
+        reference = reference_view(scene, view)["line_integral"]
+        assert np.max(np.abs(culled[view] - reference)) < 1e-5
+    assert culled[0, :, 0].max() > 0.0  # the ball at the edge is drawn where it shows

@@ -1,0 +1,111 @@
+"""Bounded memory: a 4096x4096 view of the heart phantom within 2 GiB of device memory.
+
+    python bench/memory.py [--device SPEC] [--size 4096] [--budget-mib 2048]
+
+The heart phantom (sample_scenes/heart_phantom.json) on a square detector
+of ``--size`` pixels covering the same field as the paper's 640 pixels
+(0.75 mm x 640 / size), tessellated at the 640x480 scene's default chord
+tolerance (a tenth of a 0.75 mm pixel at the isocentre), so only the
+detector grows. One view (time 0, angle 0), line integrals only:
+
+* ``budgeted``: a projector whose append buffer is capped so that all its
+  device buffers fit ``--budget-mib``; views needing more are drawn in row
+  tiles (compute/projector.py). Records the buffers' peak bytes, the
+  tiles, the fragments and the wall time;
+* ``unbounded`` (when the device has room): the same view in one piece,
+  and the largest difference between the two images (tiling changes no
+  list, so it should be 0).
+
+Also the host's peak resident memory (``ru_maxrss``) after rendering.
+Writes bench/results/memory-<device>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import machine_info, slug, write_result  # noqa: E402
+
+from xray_projector.compute import load_scene  # noqa: E402
+from xray_projector.compute.nurbs_grid import tolerance_for_geometry  # noqa: E402
+from xray_projector.compute.nurbs_scene import NurbsObject  # noqa: E402
+from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
+
+SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
+
+
+def large_detector_scene(size: int):
+    data = json.loads(SCENE.read_text())
+    tolerance = tolerance_for_geometry(load_scene(data, base_dir=SCENE.parent).geometry, 0.1)
+    pixel = 0.75 * 640 / size
+    data["geometry"].update(detector=[size, size], pixel_size=[pixel, pixel], views=1)
+    data["geometry"].pop("times", None)
+    scene = load_scene(data, base_dir=SCENE.parent)
+    for obj in scene.objects:
+        if isinstance(obj, NurbsObject):
+            obj.set_tolerance(tolerance)
+    return scene, tolerance
+
+
+def fixed_bytes(scene) -> int:
+    """Device bytes besides the append buffer and sort scratch for one view: heads,
+    line integral, vertices (double4), screen positions, triangles, the large list."""
+    pixels = scene.geometry.width * scene.geometry.height
+    vertices = sum(len(o.mesh_at(0.0)[0]) for o in scene.objects)
+    triangles = sum(o.triangle_count for o in scene.objects)
+    return pixels * 4 * 2 + vertices * (32 + 16) + triangles * (16 + 4)
+
+
+def render_once(projector, scene):
+    started = time.perf_counter()
+    image = projector.render(scene, views=[0])["line_integral"][0]
+    seconds = time.perf_counter() - started
+    stat = projector.stats.views[0]
+    return image, {"seconds": seconds, "peak_device_mib": projector.device_bytes / 2**20, "tiles": stat.tiles,
+                   "fragments": stat.fragments, "reruns": stat.reruns}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--size", type=int, default=4096)
+    parser.add_argument("--budget-mib", type=int, default=2048)
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    args = parser.parse_args(argv)
+
+    scene, tolerance = large_detector_scene(args.size)
+    budget = args.budget_mib * 2**20
+    # The append buffer and the sort scratch (capped at the same bytes) share what the rest leaves.
+    nodes = (budget - fixed_bytes(scene)) // (2 * FRAGMENT_BYTES)
+    budgeted = Projector(device=args.device, batch_views=1, max_fragments=int(nodes))
+    image, row = render_once(budgeted, scene)
+    row.update(size=args.size, budget_mib=args.budget_mib, tolerance_mm=tolerance,
+               triangles=int(sum(o.triangle_count for o in scene.objects)), within_budget=row["peak_device_mib"] <= args.budget_mib)
+    device = budgeted.device
+    needed = row["fragments"] * FRAGMENT_BYTES * 2 + fixed_bytes(scene)
+    if needed < 0.5 * device.global_mem_size:
+        unbounded = Projector(device=args.device, batch_views=1)
+        whole, info = render_once(unbounded, scene)
+        row["unbounded"] = info
+        row["max_difference_tiled_vs_whole"] = float(np.max(np.abs(whole - image)))
+    row["host_peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"{device.name.strip()}: {args.size}^2 heart, {row['triangles']} triangles, {row['fragments']} fragments: "
+          f"{row['peak_device_mib']:.0f} MiB device memory in {row['tiles']} tile(s), {row['seconds']:.2f} s; "
+          f"host peak RSS {row['host_peak_rss_mib']:.0f} MiB" +
+          (f"; unbounded {row['unbounded']['peak_device_mib']:.0f} MiB, max |difference| "
+           f"{row['max_difference_tiled_vs_whole']:.1e}" if "unbounded" in row else ""))
+    record = {"benchmark": "memory", "scene": SCENE.name, "machine": machine_info(device), "results": [row]}
+    print(f"wrote {write_result(args.out, f'memory-{slug(device.name)}-{args.size}-b{args.budget_mib}', record)}")
+
+
+if __name__ == "__main__":
+    main()
