@@ -19,6 +19,7 @@ for step in "$@"; do
     # figure beside the JSON in $out; copy it to docs/figures/ (or redraw: bench/pareto.py --replot)
     pareto) python3 bench/pareto.py --repeats 20 --views 360 --error-views 8 --workers 14 --out "$out" \
               --figure-dir "$out" 2>&1 | tee "$out/pareto.txt" ;;
+    startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee "$out/startup.txt" ;;
     writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee "$out/writing.txt" ;;
     memory) for budget in 2048 256; do python3 bench/memory.py --size 4096 --budget-mib $budget --out "$out"; done \
               2>&1 | tee "$out/memory.txt" ;;

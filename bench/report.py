@@ -55,6 +55,92 @@ def projector_section() -> list[str]:
             )
     lines += ["", "Device time per stage (ms, median):", ""]
     lines += stage_table(load("projector"), ("strategy", "depth_precision"))
+    lines += throughput_table(load("projector")) + culling_table(load("projector"))
+    return lines
+
+
+def throughput_table(records: list[dict]) -> list[str]:
+    """Fragments per second and the modelled bytes a view moves, against the copy bandwidth."""
+    rows = [(record, r) for record in records if "copy_bandwidth_gbs" in record for r in record["results"]]
+    if not rows:
+        return []
+    lines = ["", "Throughput of view 0: fragments per second of device time, and the bytes a view must move",
+             "at least (`bytes_moved` in bench/projector.py: a model from buffer sizes and counts, not a",
+             "counter reading) per second, against the device's measured copy bandwidth (256 MiB buffer copy,",
+             "read + write):", "",
+             "| device | strategy | depth | fragments | G fragments/s | MB moved | GB/s | copy GB/s | share |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for record, r in rows:
+        copy = record["copy_bandwidth_gbs"]
+        lines.append(f"| {device_label(record['machine'])} | {r['strategy']} | {r['depth_precision']} | "
+                     f"{r['fragments_view0']} | {r['fragments_per_second'] / 1e9:.2f} | {r['bytes_moved_view0'] / 1e6:.1f} | "
+                     f"{r['bandwidth_used_gbs']:.1f} | {copy:.0f} | {100 * r['bandwidth_used_gbs'] / copy:.1f} % |")
+    return lines
+
+
+def culling_table(records: list[dict]) -> list[str]:
+    rows = [(record, r) for record in records for r in record.get("culling", [])]
+    if not rows:
+        return []
+    lines = ["", "Object culling (`Projector(cull_objects=...)`): the same scene magnified 3× (pixels of 0.25 mm)",
+             "with the detector centre on one corner of the heart, so most objects lie outside the view:", "",
+             "| device | culling | triangles drawn | device ms/view | stages |", "| --- | --- | --- | --- | --- |"]
+    for record, r in rows:
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
+        lines.append(f"| {device_label(record['machine'])} | {'on' if r['cull_objects'] else 'off'} | "
+                     f"{r['drawn_triangles']} of {r['triangles']} | {r['device_ms_per_view']:.3f} | {stages} |")
+    return lines
+
+
+def host_section() -> list[str]:
+    """Writing while rendering, start-up with the program cache, bounded memory."""
+    lines = ["## Host side and memory (issue 6)", ""]
+    writing = load("writing")
+    if writing:
+        lines += ["### Writing while rendering", "",
+                  "`python bench/writing.py`: the heart phantom sweep to EXR files (and PNG previews, geometry.json)",
+                  "on a local disk, wall ms per view, median of the repeats. `sequential` renders every view and",
+                  "then writes; `overlapped` is the command line's path (`render_sweep`: the device thread renders",
+                  "the next chunk while the main thread writes the last one).", "",
+                  "| device | host | views | render only | sequential | overlapped | writing hidden |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for record in writing:
+            m = record["machine"]
+            for r in record["results"]:
+                lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['views']} | "
+                             f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
+                             f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
+        lines.append("")
+    startup = load("startup")
+    if startup:
+        lines += ["### Start-up and the compiled-program cache", "",
+                  "`python bench/startup.py`: a fresh process builds a `Projector` and renders one small view",
+                  "(seconds, median of the repeats). `cold`: our cache and the drivers' caches empty; `warm`: our",
+                  "cache (compute/program_cache.py) loads the binaries; `driver`: our cache off, the drivers' own",
+                  "caches as the cold run left them.", "",
+                  "| device | case | Projector() s | first view s |", "| --- | --- | --- | --- |"]
+        for record in startup:
+            for r in record["results"]:
+                lines.append(f"| {device_label(record['machine'])} | {r['case']} | {r['projector_s']:.3f} | "
+                             f"{r['first_view_s']:.3f} |")
+        lines.append("")
+    memory = load("memory")
+    if memory:
+        lines += ["### Bounded memory: the heart phantom on a large detector", "",
+                  "`python bench/memory.py`: one view of the heart phantom on a square detector covering the",
+                  "paper's field, tessellated at the 640×480 scene's tolerance, line integrals only. The projector's",
+                  "append buffer is capped so that all its buffers fit the budget; views that need more are drawn",
+                  "in row tiles. `difference` compares with the same view drawn in one piece.", "",
+                  "| device | detector | budget MiB | peak device MiB | tiles | fragments | s | unbounded MiB | difference | host peak RSS MiB |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for record in memory:
+            for r in record["results"]:
+                whole = r.get("unbounded")
+                compared = (f"{whole['peak_device_mib']:.0f} | {r['max_difference_tiled_vs_whole']:.1e}" if whole
+                            else "- | -")
+                lines.append(f"| {device_label(record['machine'])} | {r['size']}² | {r['budget_mib']} | "
+                             f"{r['peak_device_mib']:.0f} | {r['tiles']} | {r['fragments']} | {r['seconds']:.2f} | "
+                             f"{compared} | {r['host_peak_rss_mib']:.0f} |")
     return lines
 
 
@@ -219,7 +305,7 @@ def reconstruction_section() -> list[str]:
 
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
-                reconstruction_section()]
+                host_section(), reconstruction_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)

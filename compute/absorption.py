@@ -516,16 +516,14 @@ _NOISE_PROGRAMS: dict = {}
 def _noise_program(context):
     import pyopencl as cl
 
+    from .device import build_source
     from .errors import DeviceError
 
     key = context.int_ptr
     if key not in _NOISE_PROGRAMS:
         if not all("cl_khr_fp64" in d.extensions for d in context.devices):
             raise DeviceError("the OpenCL noise kernels need double precision (cl_khr_fp64)")
-        try:
-            program = cl.Program(context, NOISE_KERNEL_FILE.read_text(encoding="utf-8")).build()
-        except cl.Error as exc:
-            raise DeviceError(f"cannot build {NOISE_KERNEL_FILE.name}: {exc}") from None
+        program = build_source(context, NOISE_KERNEL_FILE.read_text(encoding="utf-8"), label=NOISE_KERNEL_FILE.name)
         _NOISE_PROGRAMS[key] = (cl.Kernel(program, "compound_poisson"), cl.Kernel(program, "normal"))
     return _NOISE_PROGRAMS[key]
 

@@ -118,8 +118,8 @@ def choose_device(spec: str | None = None):
 def kernel_source(*names: str) -> str:
     """Concatenate kernel files, expanding ``#include "x.h"`` from kernels/.
 
-    Expanding here (not with -I) keeps pyopencl's binary cache honest: the
-    cache key is the full source text, headers included.
+    Expanding here (not with -I) keeps the compiled-program cache honest: its
+    key is the full source text, headers included.
     """
     out = []
     for name in names:
@@ -130,10 +130,16 @@ def kernel_source(*names: str) -> str:
 
 
 def build_program(context, names: tuple[str, ...], options: tuple[str, ...] = ()):
+    """The program of kernel files ``names`` (compute/program_cache.py keeps it on disk)."""
+    return build_source(context, kernel_source(*names), options, ", ".join(names))
+
+
+def build_source(context, source: str, options: tuple[str, ...] = (), label: str = "kernels"):
     import pyopencl as cl
 
-    source = kernel_source(*names)
+    from .program_cache import build
+
     try:
-        return cl.Program(context, source).build(options=list(options))
-    except cl.RuntimeError as exc:
-        raise DeviceError(f"OpenCL build of {', '.join(names)} failed:\n{exc}") from None
+        return build(context, source, tuple(options))
+    except cl.Error as exc:
+        raise DeviceError(f"OpenCL build of {label} failed:\n{exc}") from None

@@ -344,14 +344,12 @@ def _kernel(context):
     """The compiled backprojection kernel of a context (built once)."""
     import pyopencl as cl
 
+    from .device import build_source
+
     key = context.int_ptr
     if key not in _PROGRAMS:
-        source = KERNEL_FILE.read_text(encoding="utf-8")
-        try:
-            program = cl.Program(context, source).build()
-            _PROGRAMS[key] = cl.Kernel(program, "backproject")
-        except cl.Error as exc:
-            raise DeviceError(f"cannot build {KERNEL_FILE.name}: {exc}") from None
+        program = build_source(context, KERNEL_FILE.read_text(encoding="utf-8"), label=KERNEL_FILE.name)
+        _PROGRAMS[key] = cl.Kernel(program, "backproject")
     return _PROGRAMS[key]
 
 

@@ -567,6 +567,7 @@ class Projector:
                         f"the sort scratch pool ({scratch_words} words) is too small for a tiled view "
                         f"needing {int(used[1])}; raise the memory budget"
                     )
+        return drawn
 
     def _straddling_message(self, scene, packed, params, view) -> str:
         p = params[:12].reshape(3, 4)

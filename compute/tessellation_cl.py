@@ -92,13 +92,14 @@ def _types():
 
 def program(context, dims: int = 3, order_u: int = 4, order_v: int = 4):
     """The tessellation program built for these orders (cached per context)."""
-    cl, _ = _cl()
     key = (context.int_ptr, dims, order_u, order_v)
     prog = _PROGRAMS.get(key)
     if prog is None:
+        from .device import build_source
+
         source = KERNEL_FILE.read_text(encoding="utf-8")
-        options = [f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}"]
-        prog = cl.Program(context, source).build(options=options)
+        options = (f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}")
+        prog = build_source(context, source, options, KERNEL_FILE.name)
         _PROGRAMS[key] = prog
     return prog
 
