@@ -57,3 +57,12 @@ def write_result(out_dir, name: str, record: dict):
     tmp.write_text(json.dumps(record, indent=2))
     os.replace(tmp, path)
     return path
+
+
+TRANSFER_STAGES = ("read back",)
+
+
+def kernel_ms(per_stage: dict) -> float:
+    """Device time of a view: its kernels' durations, without the read-back copies
+    (reported as a stage of their own), as in every table since the first."""
+    return sum(v for k, v in per_stage.items() if k not in TRANSFER_STAGES)

@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import kernel_ms, machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.nurbs_grid import isocentre_pixel_mm  # noqa: E402
@@ -81,24 +81,33 @@ def error_stats(out, ref, scene, prefix):
     return stats
 
 
-def measure(projector, scene, repeats, sweep_views):
-    # render_on, not projector.render, so that scenes with rays_per_pixel > 1 are timed as rendered
+def device_ms(projector, scene, repeats):
+    """Median kernel ms of single-view renders after two warm-ups, and the median per stage.
+
+    ``render_on``, not ``projector.render``, so that scenes with rays_per_pixel > 1 are
+    timed as rendered.
+    """
     views = scene.geometry.views
     samples, stages = [], {}
     for r in range(repeats + 2):
         render_on(projector, scene, views=[(r * 37) % views])
         per_stage = {k: sum(v) for k, v in projector.stats.stage_ms.items()}
         if r >= 2:
-            samples.append(sum(per_stage.values()))
+            samples.append(kernel_ms(per_stage))
             for k, v in per_stage.items():
                 stages.setdefault(k, []).append(v)
+    return statistics.median(samples), {k: statistics.median(v) for k, v in stages.items()}
+
+
+def measure(projector, scene, repeats, sweep_views):
+    dev_ms, stage_ms = device_ms(projector, scene, repeats)
     projector.profile = False
     render_on(projector, scene, views=range(min(sweep_views, projector.batch_views)))
     t0 = time.perf_counter()
     render_on(projector, scene, views=range(sweep_views))
     sweep_ms = (time.perf_counter() - t0) * 1e3 / sweep_views
     projector.profile = True
-    return statistics.median(samples), {k: statistics.median(v) for k, v in stages.items()}, sweep_ms
+    return dev_ms, stage_ms, sweep_ms
 
 
 def main(argv=None):

@@ -40,23 +40,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import machine_info, slug, write_result  # noqa: E402
+from projection import device_ms  # noqa: E402
 from scenes import heart_scene_dict  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
 from xray_projector.compute.reference import reference_view  # noqa: E402
-
-
-def device_ms_per_view(projector, scene, repeats):
-    samples, stages = [], {}
-    for r in range(repeats + 2):
-        projector.render(scene, views=[r % scene.geometry.views])
-        per_stage = {k: sum(v) for k, v in projector.stats.stage_ms.items()}
-        if r >= 2:
-            samples.append(sum(per_stage.values()))
-            for k, v in per_stage.items():
-                stages.setdefault(k, []).append(v)
-    return statistics.median(samples), {k: statistics.median(v) for k, v in stages.items()}
 
 
 def wall_ms_per_view(projector, scene, views):
@@ -109,7 +98,7 @@ def culling_rows(args, resolution: int) -> list[dict]:
         projector = Projector(device=args.device, profile=True, cull_objects=cull)
         projector.render(scene, views=[0])
         drawn = projector.stats.views[0].drawn_triangles
-        dev_ms, stage_ms = device_ms_per_view(projector, scene, args.repeats)
+        dev_ms, stage_ms = device_ms(projector, scene, args.repeats)
         rows.append({"cull_objects": cull, "drawn_triangles": int(drawn),
                      "triangles": int(sum(len(o.triangles) for o in scene.objects)),
                      "device_ms_per_view": dev_ms, "stage_ms": stage_ms})
@@ -157,7 +146,7 @@ def main(argv=None):
         out = projector.render(scene, views=[0], outputs=("line_integral", "path_length"))
         fragments = projector.stats.views[0].fragments
         unpaired = projector.stats.unpaired_pixels
-        dev_ms, stage_ms = device_ms_per_view(projector, scene, args.repeats)
+        dev_ms, stage_ms = device_ms(projector, scene, args.repeats)
         projector.profile = False
         wall_ms = wall_ms_per_view(projector, scene, args.views)
         moved = int(bytes_moved(vertices, triangles, fragments, pixels, len(scene.material_names())))

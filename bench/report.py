@@ -100,8 +100,9 @@ def host_section() -> list[str]:
         lines += ["### Writing while rendering", "",
                   "`python bench/writing.py`: the heart phantom sweep to EXR files (and PNG previews, geometry.json)",
                   "on a local disk, wall ms per view, median of the repeats. `sequential` renders every view and",
-                  "then writes; `overlapped` is the command line's path (`render_sweep`: the device thread renders",
-                  "the next chunk while the main thread writes the last one).", "",
+                  "then writes on one thread (`write_results`); `overlapped` is the command line's path",
+                  "(`render_sweep`: the device thread renders the next chunk while writer threads write the last",
+                  "ones). Rows before the switch from ZIP to RLE compression say so in their note.", "",
                   "| device | host | views | render only | sequential | overlapped | writing hidden |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         for record in writing:

@@ -10,8 +10,8 @@ a warm-up, for the heart phantom (sample_scenes/heart_phantom.json, 640x480):
 * ``sequential``: ``render`` of every view, then ``write_results`` (EXR per
   view, PNG previews, geometry.json), one after the other;
 * ``overlapped``: ``render_sweep`` with ``out_dir``, the command line's path:
-  the device thread renders the next chunk while the calling thread writes
-  the last one's files.
+  the device thread renders the next chunk while writer threads write the
+  last ones' files (and the previews at the end, also on those threads).
 
 Files go to a temporary folder on the local disk, removed after each run.
 Writes bench/results/writing-<device>.json.

@@ -210,7 +210,9 @@ def _exr_writer(channels: dict, header: dict):
     def write(temp: Path) -> None:
         import OpenEXR
 
-        attributes["compression"] = OpenEXR.ZIP_COMPRESSION
+        # RLE: on heart phantom views 2.2x faster to write than ZIP for 8 % more bytes
+        # (docs/benchmarks.md), and as lossless
+        attributes["compression"] = OpenEXR.RLE_COMPRESSION
         attributes["type"] = OpenEXR.scanlineimage
         OpenEXR.File(attributes, arrays).write(str(temp))
 
@@ -218,7 +220,7 @@ def _exr_writer(channels: dict, header: dict):
 
 
 def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Path:
-    """Write one single-part, float32, ZIP-compressed EXR file atomically.
+    """Write one single-part, float32, RLE-compressed EXR file atomically.
 
     ``channels`` maps channel names to (H, W) arrays; ``header`` maps attribute
     names to int, float, str, 3x4 matrices (stored as exact strings), 4x4
@@ -298,7 +300,7 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     return (
         b"\x89PNG\r\n\x1a\n"
         + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 6))
+        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 1))  # level 1: previews favour speed (half the time of 6, 25 % larger)
         + _png_chunk(b"IEND", b"")
     )
 

@@ -472,14 +472,14 @@ class Projector:
                                        (self.stats.views[i] for i in slots)) * 1.25 / pixels)
         idx = np.array(slots)
         out = np.empty((n, height, width), dtype=np.float32)
-        cl.enqueue_copy(self.queue, out, line_buf)
+        self._timed("read back", cl.enqueue_copy(self.queue, out, line_buf))
         line[idx] = out
         if want_intensity:
-            cl.enqueue_copy(self.queue, out, inten_buf)
+            self._timed("read back", cl.enqueue_copy(self.queue, out, inten_buf))
             inten[idx] = out
         if want_paths:
             out_paths = np.empty((n, n_materials, height, width), dtype=np.float32)
-            cl.enqueue_copy(self.queue, out_paths, paths_buf)
+            self._timed("read back", cl.enqueue_copy(self.queue, out_paths, paths_buf))
             paths[idx] = out_paths
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):

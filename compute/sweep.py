@@ -24,8 +24,10 @@ splitting logic is tested on a host with a single (CPU) device.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +50,7 @@ from .output import (  # noqa: F401  (exr_name, preview_name, preview_channel: p
 )
 
 DEFAULT_CHUNK_VIEWS = 8  # the projector's default batch: one chunk is one device batch
+WRITER_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
 
 
 # --------------------------------------------------------------------------- planning
@@ -124,17 +127,20 @@ def write_view(out_dir, scene, view: int, channels: dict, overwrite: bool = Fals
     return write_exr(Path(out_dir) / exr_name(view), channels, view_header(scene, view), overwrite=overwrite)
 
 
-def write_previews(out_dir, views, images, overwrite: bool = False) -> list[Path]:
-    """``preview_NNNN.png`` of every view, one display window for all (as ``write_results``).
+def write_previews(out_dir, views, images, overwrite: bool = False, threads: int = 1) -> list[Path]:
+    """``preview_NNNN.png`` of every view, one display window for all (as ``write_results``),
+    on ``threads`` threads (zlib releases the GIL).
 
     ``images`` is the (len(views), H, W) stack of the previewed output.
     """
     images = np.asarray(images)
     lo, hi = robust_window(images)
-    return [
-        write_png_preview(Path(out_dir) / preview_name(v), images[k], lo, hi, overwrite=overwrite)
-        for k, v in enumerate(views)
-    ]
+
+    def one(k: int) -> Path:
+        return write_png_preview(Path(out_dir) / preview_name(views[k]), images[k], lo, hi, overwrite=overwrite)
+
+    with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+        return list(pool.map(one, range(len(views))))
 
 
 def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> Path:
@@ -256,6 +262,9 @@ def render_sweep(
         for slot, p in enumerate(projectors)
     ]
     arrays: dict[str, np.ndarray] = {}
+    # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
+    writers = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
+    writes: list = []
     finished_views = 0
     running = len(threads)
     error: BaseException | None = None
@@ -294,7 +303,9 @@ def render_sweep(
                 if folder is None:
                     folder = check_output_targets(out_dir, [], overwrite=overwrite, create=True)
                 for k, v in enumerate(chunk):
-                    write_view(folder, scene, v, {name: array[k] for name, array in result.items()}, overwrite)
+                    writes.append(writers.submit(write_view, folder, scene, v,
+                                                 {name: array[k] for name, array in result.items()}, overwrite))
+                _raise_failed_write(writes)
             finished_views += len(chunk)
             if progress is not None:
                 progress(finished_views, len(views), f"views {chunk[0]}-{chunk[-1]} on device {slot}")
@@ -305,6 +316,12 @@ def render_sweep(
         stop.set()
         for thread in threads:
             thread.join()
+        writers.shutdown(wait=True)
+    if error is None:
+        try:
+            _raise_failed_write(writes)
+        except BaseException as exc:
+            error = exc
     if error is not None:
         raise error
     if finished_views != len(views):
@@ -312,9 +329,16 @@ def render_sweep(
     if out_dir is not None:
         folder = folder or check_output_targets(out_dir, [], overwrite=overwrite, create=True)
         if previews:
-            write_previews(folder, views, arrays[preview_channel(arrays)], overwrite)
+            write_previews(folder, views, arrays[preview_channel(arrays)], overwrite, threads=WRITER_THREADS)
         write_sidecar(folder, scene, views, list(arrays), overwrite)
     return arrays
+
+
+def _raise_failed_write(writes: list) -> None:
+    """Re-raise the first error of the EXR writes that have finished."""
+    for future in writes:
+        if future.done() and future.exception() is not None:
+            raise future.exception()
 
 
 def parse_devices(text: str) -> list[str]:

@@ -78,7 +78,7 @@ def test_exr_round_trip_of_channels_and_metadata(tmp_path):
     assert meta["units"] == output.UNITS
     import OpenEXR
 
-    assert meta["compression"] == OpenEXR.ZIP_COMPRESSION
+    assert meta["compression"] == OpenEXR.RLE_COMPRESSION
 
 
 def test_results_exr_header_names_view_angle_time_units_and_software(tmp_path):
