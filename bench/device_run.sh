@@ -7,22 +7,22 @@ export PYTHONPATH=/tmp/site:/tmp/pkg
 mkdir -p /tmp/pkg && ln -sfn "$PWD" /tmp/pkg/xray_projector
 export PYTHONUNBUFFERED=1
 out="${OUT:-/tmp/out}"; mkdir -p "$out"
-python3 -m xray_projector devices 2>&1 | tee "$out/devices.txt"
+python3 -m xray_projector devices 2>&1 | tee -a "$out/log.txt"
 for step in "$@"; do
   case "$step" in
     tests) python3 -m pytest -q -p no:cacheprovider tests/test_projector.py tests/test_stress.py \
              tests/test_nurbs_projection.py tests/test_imaging.py tests/test_nurbs_gpu.py \
-             tests/test_focal_spot.py 2>&1 | tee "$out/tests.txt" ;;
-    projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee "$out/projector.txt" ;;
-    reconstruction) python3 bench/reconstruction.py --workers 14 --out "$out" 2>&1 | tee "$out/reconstruction.txt" ;;
-    projection) python3 bench/projection.py --repeats 20 --sweep-views 360 --out "$out" 2>&1 | tee "$out/projection.txt" ;;
+             tests/test_focal_spot.py 2>&1 | tee -a "$out/log.txt" ;;
+    projector) python3 bench/projector.py --repeats 20 --views 32 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    reconstruction) python3 bench/reconstruction.py --workers 14 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    projection) python3 bench/projection.py --repeats 20 --sweep-views 360 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     # figure beside the JSON in $out; copy it to docs/figures/ (or redraw: bench/pareto.py --replot)
     pareto) python3 bench/pareto.py --repeats 20 --views 360 --error-views 8 --workers 14 --out "$out" \
-              --figure-dir "$out" 2>&1 | tee "$out/pareto.txt" ;;
-    startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee "$out/startup.txt" ;;
-    writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee "$out/writing.txt" ;;
+              --figure-dir "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     memory) for budget in 2048 256; do python3 bench/memory.py --size 4096 --budget-mib $budget --out "$out"; done \
-              2>&1 | tee "$out/memory.txt" ;;
-    *) python3 $step 2>&1 | tee -a "$out/extra.txt" ;;
+              2>&1 | tee -a "$out/log.txt" ;;
+    *) python3 $step 2>&1 | tee -a "$out/log.txt" ;;
   esac
 done
