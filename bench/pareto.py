@@ -40,6 +40,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -61,7 +62,7 @@ FIGURES = ROOT / "docs" / "figures"
 GRIDS = (20, 35, 50, 70, 100)
 FRACTIONS = (0.5, 0.2, 0.1, 0.05)  # chord tolerance in pixels at the isocentre
 QUICK_GRIDS, QUICK_FRACTIONS = (20, 100), (0.1,)
-TESSELLATIONS = ("host", "device")
+TESSELLATIONS = ("device", "host")  # device first: what a GPU run keeps when its time runs out
 RAYS_PER_PIXEL = (1, 2)
 # Errors this close count as equal on the front: host float64 and device float32
 # vertices of one grid differ in the third digit, which says nothing about the sampling.
@@ -77,7 +78,10 @@ class ReferenceStandIn:
     def __init__(self, workers: int):
         self.workers = workers
 
-    def render(self, scene, views=None, outputs=("line_integral",), progress=None):
+    def prepare(self, scene):
+        return None  # nothing is shared between the reference's calls
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None, prepared=None):
         size = f"{scene.geometry.width}x{scene.geometry.height}"
         ref = reference_projections(scene, views, self.workers, CACHE_DIR, label=f"reference {size}")
         if ref["unpaired"].any():
@@ -129,14 +133,20 @@ def measure_config(projector, scene, settings, views, truth) -> dict:
             "unpaired_pixels": unpaired, **error_stats(line, truth)}
 
 
-def measure_configs(samplings, projectors, settings, views, truth) -> list[dict]:
-    rows = []
+def measure_configs(samplings, projectors, settings, views, truth, save, seconds=None) -> list[dict]:
+    """Every configuration, ``save(rows, left)`` after each one (a run cut short keeps what it
+    measured); with ``seconds``, no configuration starts after that many seconds."""
+    rows, left = [], []
+    started = time.monotonic()
     for sampling_label, sampling in samplings:
         base = sampled_scene(**sampling)
         triangles = sum(o.triangle_count for o in base.objects)
         for rays in RAYS_PER_PIXEL:
             scene = replace(base, rays_per_pixel=rays)
             for (strategy, tessellation), projector in projectors.items():
+                if seconds is not None and time.monotonic() - started > seconds:
+                    left.append(config_label(sampling_label, strategy, tessellation, rays))
+                    continue
                 row = {"id": len(rows) + 1, "label": config_label(sampling_label, strategy, tessellation, rays),
                        "sampling": sampling_label, **sampling, "triangles": triangles, "strategy": strategy,
                        "tessellation": tessellation, "rays_per_pixel": rays}
@@ -145,6 +155,8 @@ def measure_configs(samplings, projectors, settings, views, truth) -> list[dict]
                 print(f"{row['id']:3d} {row['label']:55} device {row['device_ms_per_view']:8.2f} ms  "
                       f"wall {row['wall_ms_per_view']:8.2f} ms/view  max {row['line_integral_max_error']:.2e}  "
                       f"rms {row['line_integral_rms_error']:.2e}", flush=True)
+                save(rows, left)
+    save(rows, left)
     return rows
 
 
@@ -191,15 +203,23 @@ def measure_all(args) -> dict:
     pixel_mm = isocentre_pixel_mm(probe.geometry)
     samplings = sampling_configs(*((QUICK_GRIDS, QUICK_FRACTIONS) if args.quick else (GRIDS, FRACTIONS)), pixel_mm)
     projectors, skipped = make_projectors(device, settings["batch_views"], probe)
-    rows = measure_configs(samplings, projectors, settings, views, truth)
-    return {
+    record = {
         "benchmark": "pareto", "scene": SCENE.name, "machine": machine_info(device), "device_is_gpu": is_gpu(device),
-        "settings": settings, "load_average_before_after": [list(load_before), list(os.getloadavg())],
-        "error_views": views, "truth_tolerance_mm": TRUTH_TOLERANCE_MM, "pixel_at_isocentre_mm": pixel_mm,
+        "settings": settings, "error_views": views, "truth_tolerance_mm": TRUTH_TOLERANCE_MM,
+        "pixel_at_isocentre_mm": pixel_mm,
         # how far apart the two detector models are, against the errors within each
         "rays_per_pixel_model_difference": error_stats(truth[2], truth[1]), "skipped_variants": skipped,
-        "figure": f"pareto-{slug(device.name)}.png", "note": args.note, "results": rows,
+        "figure": f"pareto-{slug(device.name)}.png", "note": args.note,
     }
+
+    def save(rows, left):
+        record.update(results=rows, not_measured=left, load_average_before_after=[list(load_before),
+                                                                                  list(os.getloadavg())])
+        mark_fronts(record)
+        write_result(args.out, Path(record["figure"]).stem, record)
+
+    measure_configs(samplings, projectors, settings, views, truth, save, args.seconds)
+    return record
 
 
 # --------------------------------------------------------------------------- figure
@@ -288,6 +308,8 @@ def main(argv=None):
     parser.add_argument("--workers", type=int, default=None, help="processes for the reference (default: all cores)")
     parser.add_argument("--batch-views", type=int, default=32)
     parser.add_argument("--quick", action="store_true", help="fewer configurations and views")
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="start no configuration after this many seconds (the rest are listed as not measured)")
     parser.add_argument("--note", default="", help="recorded with the result and printed under its table")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     parser.add_argument("--figure-dir", default=str(FIGURES))

@@ -263,6 +263,8 @@ def pareto_device(record: dict) -> list[str]:
         f"against 1 ray per pixel): max {model['line_integral_max_error']:.2e}, RMS {model['line_integral_rms_error']:.2e}.",
     ]
     lines += [f"Left out: {variant} ({why})." for variant, why in record.get("skipped_variants", {}).items()]
+    if record.get("not_measured"):
+        lines.append(f"Not measured (the run's time budget, `--seconds`, ran out): {'; '.join(record['not_measured'])}.")
     if record.get("note"):
         lines.append(record["note"])
     lines += ["", "| # | config | triangles | device ms/view | wall ms/view | max error | RMS error | front (max) | front (RMS) |",

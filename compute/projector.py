@@ -74,6 +74,21 @@ class RenderStats:
         return sum(v.unpaired_pixels for v in self.views)
 
 
+@dataclass(eq=False)
+class PreparedScene:
+    """``Projector.prepare``'s result: what the renders of one scene share."""
+
+    objects: list  # the scene's object list, to check a render is given its own scene
+    times: np.ndarray  # view times the tessellation state was prepared for
+    objects_table: np.ndarray
+    mu: np.ndarray
+    materials: list[str]
+    origin: np.ndarray
+    packed: PackedMeshes
+    tessellators: dict
+    corners: np.ndarray | None
+
+
 def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Per object (material index, rank); mu per material; material names.
 
@@ -260,6 +275,7 @@ class Projector:
         self.stats = RenderStats()
         self._i0 = 1.0
         self._vertex_buffer = None
+        self._resident = None  # the PreparedScene whose tables and meshes the device holds
         self._origin = np.zeros(3)
         self._events = []
 
@@ -290,7 +306,21 @@ class Projector:
 
     # -- rendering ------------------------------------------------------
 
-    def render(self, scene, views=None, outputs=("line_integral",), progress=None) -> dict[str, np.ndarray]:
+    def prepare(self, scene) -> "PreparedScene":
+        """What every render of ``scene`` shares: tables, packed meshes, tessellation
+        state and culling boxes. Pass it to ``render(prepared=...)`` to render chunks of
+        one sweep (or the same views on other geometries with the same times: focal
+        spot samples, sub-pixel rays) without redoing that work and its uploads."""
+        objects, mu, materials = object_table(scene)
+        origin = local_origin(scene)
+        times = np.asarray(scene.geometry.times, dtype=np.float64)
+        packed = pack_meshes(scene, float(times[0]) if len(times) else 0.0, origin)
+        return PreparedScene(scene.objects, times.copy(), objects, mu, materials, origin, packed,
+                             self._tessellators(scene, packed, origin),
+                             object_corners(scene) if self.cull_objects else None)
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None,
+               prepared: "PreparedScene | None" = None) -> dict[str, np.ndarray]:
         """Project ``views`` (default all) of ``scene``; float32 arrays (views, H, W)."""
         geometry = scene.geometry
         views = list(range(geometry.views)) if views is None else [int(v) for v in views]
@@ -298,14 +328,17 @@ class Projector:
             if not 0 <= v < geometry.views:
                 raise SceneError(f"{scene.source}: view {v} does not exist (the scene has {geometry.views})")
         width, height = geometry.width, geometry.height
-        objects, mu, materials = object_table(scene)
         want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
         want_intensity = "intensity" in outputs
         unknown = [o for o in outputs if o not in ("line_integral", "intensity") and not o.startswith("path_length")]
         if unknown:
             raise SceneError(f"unknown output {unknown[0]!r} (known: line_integral, intensity, path_length)")
-
-        origin = local_origin(scene)
+        if prepared is None:
+            prepared = self.prepare(scene)
+        elif prepared.objects is not scene.objects or not np.array_equal(prepared.times, geometry.times):
+            raise ValueError("prepared belongs to another scene (other objects or view times)")
+        materials, origin, packed = prepared.materials, prepared.origin, prepared.packed
+        tessellators, corners = prepared.tessellators, prepared.corners
         self._origin = origin
         self.stats = RenderStats(views=[ViewStats() for _ in views])
         self._events = []
@@ -313,14 +346,15 @@ class Projector:
         inten = np.empty_like(line) if want_intensity else None
         paths = np.empty((len(views), len(materials), height, width), dtype=np.float32) if want_paths else None
 
-        objects_buf = self._upload("objects", objects)
-        mu_buf = self._upload("mu", mu)
         self._i0 = float(scene.i0)
-        packed = pack_meshes(scene, float(geometry.times[views[0]]), origin)
-        self._upload("triangles", packed.triangles)
-        self._vertex_buffer = self._upload("vertices", packed.vertices)
-        tessellators = self._tessellators(scene, packed, origin)
-        corners = object_corners(scene) if self.cull_objects else None
+        if self._resident is not prepared:
+            # The scene's tables and meshes stay on the device until another scene is rendered.
+            self._upload("objects", prepared.objects_table)
+            self._upload("mu", prepared.mu)
+            self._upload("triangles", packed.triangles)
+            self._vertex_buffer = self._upload("vertices", packed.vertices)
+            self._resident = prepared
+        objects_buf, mu_buf = self._buffer("objects", 0), self._buffer("mu", 0)
         done = 0
         for start in range(0, len(views), self.batch_views):
             batch = views[start : start + self.batch_views]

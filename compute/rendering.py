@@ -44,16 +44,18 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     return render_on(get_projector(device, strategy, **options), scene, views, outputs, progress)
 
 
-def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None) -> dict:
-    """``render`` on a given projector (for callers that hold one per device)."""
+def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None,
+              prepared=None) -> dict:
+    """``render`` on a given projector (for callers that hold one per device); ``prepared``:
+    ``projector.prepare(scene)``, for callers that render one scene in several calls."""
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
     wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED)
     if COSINE_WEIGHTED in outputs and "line_integral" not in wanted:
         wanted = ("line_integral", *wanted)
     if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None:
-        out = projector.render(scene, views=views, outputs=wanted, progress=progress)
+        out = projector.render(scene, views=views, outputs=wanted, progress=progress, prepared=prepared)
     else:
-        out = _integrated(projector, scene, views, wanted, progress)
+        out = _integrated(projector, scene, views, wanted, progress, prepared or projector.prepare(scene))
     if COSINE_WEIGHTED in outputs:
         out[COSINE_WEIGHTED] = _cosine_weighted(scene.geometry, views, out["line_integral"])
     return out
@@ -83,7 +85,7 @@ def ray_sets(scene) -> list[tuple[object, float]]:
     return sets
 
 
-def _integrated(projector: Projector, scene, views, outputs, progress) -> dict:
+def _integrated(projector: Projector, scene, views, outputs, progress, prepared) -> dict:
     """Pixels that integrate several rays (sub-pixel rays, focal spot samples), a detector
     model, or both.
 
@@ -104,7 +106,8 @@ def _integrated(projector: Projector, scene, views, outputs, progress) -> dict:
         signal, paths = None, {}
         for geometry, weight in sets:
             rays = projector.render(replace(scene, geometry=geometry, rays_per_pixel=1, focal_spot=None), views=chunk,
-                                    outputs=("line_integral", "path_length") if (want_paths or model) else ("line_integral",))
+                                    outputs=("line_integral", "path_length") if (want_paths or model) else ("line_integral",),
+                                    prepared=prepared)
             part = model.expected(rays) if model else np.exp(-rays["line_integral"].astype(np.float64))[:, None]
             signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
             for key, value in rays.items():

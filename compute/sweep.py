@@ -108,15 +108,16 @@ def sweep_views(scene, views=None) -> list[int]:
 # --------------------------------------------------------------------------- rendering one chunk
 
 
-def render_views(projector, scene, views, outputs=("line_integral",)) -> dict[str, np.ndarray]:
-    """What ``compute.render`` returns for ``views``, rendered on ``projector``.
+def render_views(projector, scene, views, outputs=("line_integral",), prepared=None) -> dict[str, np.ndarray]:
+    """What ``compute.render`` returns for ``views``, rendered on ``projector``
+    (``prepared``: ``projector.prepare(scene)``, shared by a sweep's chunks).
 
-    The same two paths as ``render``: plain projection, or, for scenes with
-    imaging settings, path lengths fed to the detector model.
+    The same paths as ``render``: plain projection, or, for scenes with
+    imaging settings or several rays per pixel, through the detector model.
     """
     from .rendering import render_on
 
-    return render_on(projector, scene, [int(v) for v in views], outputs)
+    return render_on(projector, scene, [int(v) for v in views], outputs, prepared=prepared)
 
 
 # --------------------------------------------------------------------------- files
@@ -241,6 +242,8 @@ def render_sweep(
     def work(slot: int, projector) -> None:
         try:
             first = slot < len(chunks)
+            # Tables, meshes and tessellation state once per device, not once per chunk.
+            prepared = projector.prepare(scene) if hasattr(projector, "prepare") else None
             while not stop.is_set():
                 if first:
                     index, chunk, first = slot, chunks[slot], False
@@ -250,7 +253,7 @@ def render_sweep(
                     except queue.Empty:
                         return
                 started = time.perf_counter()
-                result = render_views(projector, scene, chunk, outputs)
+                result = render_views(projector, scene, chunk, outputs, prepared)
                 done.put(("chunk", slot, index, chunk, result, time.perf_counter() - started))
         except BaseException as exc:  # reported to the calling thread, which re-raises it
             done.put(("error", slot, exc))

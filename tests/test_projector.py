@@ -324,3 +324,18 @@ def test_object_culling_draws_the_same_image_with_fewer_triangles():
         reference = reference_view(scene, view)["line_integral"]
         assert np.max(np.abs(culled[view] - reference)) < 1e-5
     assert culled[0, :, 0].max() > 0.0  # the ball at the edge is drawn where it shows
+
+
+def test_prepared_scene_renders_chunks_like_one_call_and_refuses_another_scene():
+    geometry = circular_geometry(detector=(40, 30), pixel_size=(3.0, 3.0), views=6)
+    scene = load_scene(scene_dict([("ball", "water", 0, *uv_sphere((5.0, 0.0, 0.0), 20.0, 12, 24))],
+                                  {"water": 0.02}, geometry))
+    projector = Projector(batch_views=2)
+    whole = projector.render(scene)["line_integral"]
+    prepared = projector.prepare(scene)
+    chunks = [projector.render(scene, views=[v, v + 1], prepared=prepared)["line_integral"] for v in (0, 2, 4)]
+    np.testing.assert_array_equal(np.concatenate(chunks), whole)
+    other = load_scene(scene_dict([("ball", "water", 0, *uv_sphere((5.0, 0.0, 0.0), 20.0, 12, 24))],
+                                  {"water": 0.02}, geometry))
+    with pytest.raises(ValueError, match="another scene"):
+        projector.render(other, views=[0], prepared=prepared)
