@@ -26,18 +26,6 @@ bpy = blender_env.bpy
 TOL = 1e-5
 
 
-@pytest.fixture(scope="module")
-def addon():
-    return blender_env.enable()
-
-
-@pytest.fixture()
-def scene(addon):
-    sc = blender_env.reset()
-    yield sc
-    blender_env.reset()
-
-
 def mod(name):
     return blender_env.addon_module(name)
 

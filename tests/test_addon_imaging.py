@@ -24,18 +24,6 @@ bpy = blender_env.bpy
 IMAGING_KEYS = ("spectrum", "energy_keV", "detector", "n0", "seed", "rays_per_pixel", "focal_spot")
 
 
-@pytest.fixture(scope="module")
-def addon():
-    return blender_env.enable()
-
-
-@pytest.fixture()
-def scene(addon):
-    sc = blender_env.reset()
-    yield sc
-    blender_env.reset()
-
-
 def mod(name):
     return blender_env.addon_module(name)
 

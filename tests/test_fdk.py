@@ -91,15 +91,6 @@ def mid_plane(grid, half_height):
 
 
 @pytest.fixture(scope="module")
-def backend():
-    try:
-        default_queue()
-    except DeviceError:
-        return "numpy"
-    return "opencl"
-
-
-@pytest.fixture(scope="module")
 def full_scan(backend):
     # a principal point off the detector centre checks the filter and weights use it
     geometry = circular(views=180, offset=(0.5, -0.25))

@@ -40,11 +40,9 @@ except (ImportError, AttributeError) as exc:
 from analytic import ellipsoid_chord, pixel_rays
 
 from xray_projector.compute import fdk as fdk_module
-from xray_projector.compute.errors import DeviceError
 from xray_projector.compute.fdk import (
     TO_RTK,
     VolumeGrid,
-    default_queue,
     fdk,
     ramp_filter,
     rtk_matrices,
@@ -246,15 +244,6 @@ def compare(ours, theirs, mask):
 
 
 # --------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture(scope="module")
-def backend():
-    try:
-        default_queue()
-    except DeviceError:
-        return "numpy"
-    return "opencl"
 
 
 @pytest.fixture(scope="module")
