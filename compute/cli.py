@@ -274,7 +274,7 @@ def _render_and_write(args, scene, views, outputs, previews) -> int:
     progress = Progress("rendering view")
     try:
         render_sweep(scene, devices, out_dir=args.out, outputs=outputs, views=views, strategy=args.strategy,
-                     overwrite=args.overwrite, previews=previews, progress=progress)
+                     overwrite=args.overwrite, previews=previews, progress=progress, return_arrays=False)
     finally:
         progress.close()
     print(f"{PROG}: rendered and wrote {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)

@@ -254,9 +254,18 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
+WINDOW_SAMPLES = 1 << 22  # a sweep's preview window comes from at most this many values
+
+
 def robust_window(image, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
-    """Display window from percentiles of the finite values; never empty."""
-    values = np.asarray(image, dtype=np.float64)
+    """Display window from percentiles of the finite values; never empty.
+
+    Large stacks (a whole sweep) are sampled with an even stride down to
+    ``WINDOW_SAMPLES`` values, so the window costs tens of MB, not a float64
+    copy and a sort of every pixel of every view.
+    """
+    flat = np.asarray(image).reshape(-1)
+    values = flat[:: max(1, flat.size // WINDOW_SAMPLES)].astype(np.float64)
     values = values[np.isfinite(values)]
     if values.size == 0:
         return 0.0, 1.0

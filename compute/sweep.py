@@ -201,6 +201,7 @@ def render_sweep(
     previews: bool = True,
     progress=None,
     timings: list | None = None,
+    return_arrays: bool = True,
     **options,
 ) -> dict[str, np.ndarray]:
     """Render ``views`` of ``scene`` on several devices at once; the arrays of ``render``.
@@ -221,8 +222,12 @@ def render_sweep(
 
     ``progress(done_views, total_views, message)`` is called from the calling
     thread after each chunk. ``timings``, if a list, receives a
-    ``ChunkTiming`` per chunk. Other keywords go to ``Projector``.
+    ``ChunkTiming`` per chunk. ``return_arrays=False`` (with ``out_dir``) keeps
+    only what the previews need and returns ``{}``: a long sweep's images are
+    on disk, not in memory as well. Other keywords go to ``Projector``.
     """
+    if not return_arrays and out_dir is None:
+        raise ValueError("return_arrays=False needs out_dir: the images would go nowhere")
     views = sweep_views(scene, views)
     names = output_names(views, previews)
     if out_dir is not None:
@@ -265,6 +270,7 @@ def render_sweep(
         for slot, p in enumerate(projectors)
     ]
     arrays: dict[str, np.ndarray] = {}
+    channels: list[str] = []
     # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
     writers = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
     writes: list = []
@@ -296,10 +302,13 @@ def render_sweep(
             _, slot, index, chunk, result, seconds = message
             if not arrays:
                 height, width = scene.geometry.height, scene.geometry.width
-                arrays = {name: np.empty((len(views), height, width), dtype=np.float32) for name in result}
+                channels = list(result)
+                kept = channels if return_arrays else [preview_channel(result)] if previews else []
+                arrays = {name: np.empty((len(views), height, width), dtype=np.float32) for name in kept}
             rows = [position[v] for v in chunk]
             for name, array in result.items():
-                arrays[name][rows] = array
+                if name in arrays:
+                    arrays[name][rows] = array
             if timings is not None:
                 timings.append(ChunkTiming(list(chunk), slot, _device_name(projectors[slot]), seconds))
             if out_dir is not None:
@@ -333,8 +342,8 @@ def render_sweep(
         folder = folder or check_output_targets(out_dir, [], overwrite=overwrite, create=True)
         if previews:
             write_previews(folder, views, arrays[preview_channel(arrays)], overwrite, threads=WRITER_THREADS)
-        write_sidecar(folder, scene, views, list(arrays), overwrite)
-    return arrays
+        write_sidecar(folder, scene, views, channels, overwrite)
+    return arrays if return_arrays else {}
 
 
 def _raise_failed_write(writes: list) -> None:

@@ -137,6 +137,18 @@ def test_same_device_twice_equals_one_render(scene, device, reference, tmp_path)
     assert [c[0] for c in calls] == list(range(2, VIEWS + 1, 2)) and {c[1] for c in calls} == {VIEWS}
 
 
+def test_files_only_sweep_keeps_no_images_and_writes_the_same_files(scene, device, reference, tmp_path):
+    """return_arrays=False (the command line's way) writes what write_results writes, previews
+    and sidecar included, and returns nothing."""
+    _, want_dir = reference
+    got = render_sweep(scene, devices=[device], out_dir=tmp_path / "sweep", outputs=OUTPUTS, chunk_views=3,
+                       return_arrays=False)
+    assert got == {}
+    assert_same_folder(tmp_path / "sweep", want_dir)
+    with pytest.raises(ValueError, match="out_dir"):
+        render_sweep(scene, devices=[device], return_arrays=False)
+
+
 def test_subset_of_views_in_uneven_chunks_equals_one_render(scene, device, tmp_path):
     views = [1, 2, 3, 5, 8, 9, 10]
     want = render(scene, outputs=("line_integral",), views=views)
