@@ -16,8 +16,10 @@ detector grows. One view (time 0, angle 0), line integrals only:
   and the largest difference between the two images (tiling changes no
   list, so it should be 0).
 
-Also the host's peak resident memory (``ru_maxrss``) after rendering.
-Writes bench/results/memory-<device>.json.
+Also the host's peak resident memory (``ru_maxrss``) after rendering, and
+with ``--cli-sweeps`` the peak resident memory of the command line rendering
+every view of each sample scene to EXR files (a process of its own each).
+Writes bench/results/memory-<device>-<size>-b<budget>.json.
 """
 
 from __future__ import annotations
@@ -41,6 +43,30 @@ from xray_projector.compute.nurbs_scene import NurbsObject  # noqa: E402
 from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
+SAMPLES = sorted(SCENE.parent.glob("*.json"))
+CHILD_RSS = (
+    "import resource, subprocess, sys\n"
+    "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+)
+
+
+def cli_sweep_rss(scene_path: Path, device) -> dict:
+    """Peak RSS (MiB) of ``python -m xray_projector render`` over all views of a scene."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="xray-bench-rss-") as folder:
+        command = [sys.executable, "-m", "xray_projector", "render", str(scene_path), "--out", folder, "--overwrite"]
+        if device:
+            command += ["--device", device]
+        started = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", CHILD_RSS, *command], check=True, capture_output=True, text=True)
+        seconds = time.perf_counter() - started
+    scene = load_scene(scene_path)
+    return {"scene": scene_path.name, "views": scene.geometry.views,
+            "detector": [scene.geometry.width, scene.geometry.height],
+            "peak_rss_mib": int(done.stdout.split()[-1]) / 1024, "seconds": seconds}
 
 
 def large_detector_scene(size: int):
@@ -79,6 +105,7 @@ def main(argv=None):
     parser.add_argument("--device", default=None)
     parser.add_argument("--size", type=int, default=4096)
     parser.add_argument("--budget-mib", type=int, default=2048)
+    parser.add_argument("--cli-sweeps", action="store_true", help="also the command line's peak RSS per sample scene")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -104,6 +131,11 @@ def main(argv=None):
           (f"; unbounded {row['unbounded']['peak_device_mib']:.0f} MiB, max |difference| "
            f"{row['max_difference_tiled_vs_whole']:.1e}" if "unbounded" in row else ""))
     record = {"benchmark": "memory", "scene": SCENE.name, "machine": machine_info(device), "results": [row]}
+    if args.cli_sweeps:
+        record["cli_sweeps"] = [cli_sweep_rss(path, args.device) for path in SAMPLES]
+        for r in record["cli_sweeps"]:
+            print(f"command line, {r['scene']}: {r['views']} views of {r['detector'][0]}x{r['detector'][1]}, "
+                  f"peak RSS {r['peak_rss_mib']:.0f} MiB, {r['seconds']:.1f} s")
     print(f"wrote {write_result(args.out, f'memory-{slug(device.name)}-{args.size}-b{args.budget_mib}', record)}")
 
 

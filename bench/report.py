@@ -142,6 +142,15 @@ def host_section() -> list[str]:
                 lines.append(f"| {device_label(record['machine'])} | {r['size']}² | {r['budget_mib']} | "
                              f"{r['peak_device_mib']:.0f} | {r['tiles']} | {r['fragments']} | {r['seconds']:.2f} | "
                              f"{compared} | {r['host_peak_rss_mib']:.0f} |")
+        sweeps = [(record, r) for record in memory for r in record.get("cli_sweeps", [])]
+        if sweeps:
+            lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
+                      "sample scene, peak resident memory of its process (`--cli-sweeps`). It keeps the previewed",
+                      "channel of every view (1.2 MB per 640×480 view) for the previews' common window:", "",
+                      "| device | scene | views | detector | peak RSS MiB | s |", "| --- | --- | --- | --- | --- | --- |"]
+            for record, r in sweeps:
+                lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
+                             f"{r['detector'][0]}×{r['detector'][1]} | {r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
     return lines
 
 

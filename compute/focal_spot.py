@@ -68,6 +68,6 @@ def focal_spot_from_spec(spec, where: str = "focal_spot") -> FocalSpot | None:
     samples = spec.get("samples", 3)
     if isinstance(samples, bool) or not isinstance(samples, int) or not 1 <= samples <= MAX_SAMPLES:
         raise SceneError(f"{where}: field 'samples' must be an integer from 1 to {MAX_SAMPLES}, found {samples!r}")
-    if max(size) == 0:
-        return None
+    if max(size) == 0 or samples == 1:
+        return None  # one sample sits at the spot's centre: the point source
     return FocalSpot((float(size[0]), float(size[1])), shape, samples)

@@ -104,11 +104,15 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
     parts = []
     for number, chunk in enumerate(chunks):
         signal, paths = None, {}
+        # Without a detector model the projector's own intensity output, with i0 = 1, is the
+        # rays' transmission, computed on the device.
+        ray_scene = replace(scene, rays_per_pixel=1, focal_spot=None, i0=1.0)
+        wanted = ("line_integral", "path_length") if model else ("line_integral", "intensity")
+        if want_paths and not model:
+            wanted += ("path_length",)
         for geometry, weight in sets:
-            rays = projector.render(replace(scene, geometry=geometry, rays_per_pixel=1, focal_spot=None), views=chunk,
-                                    outputs=("line_integral", "path_length") if (want_paths or model) else ("line_integral",),
-                                    prepared=prepared)
-            part = model.expected(rays) if model else np.exp(-rays["line_integral"].astype(np.float64))[:, None]
+            rays = projector.render(replace(ray_scene, geometry=geometry), views=chunk, outputs=wanted, prepared=prepared)
+            part = model.expected(rays) if model else rays["intensity"][:, None]
             signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
             for key, value in rays.items():
                 if want_paths and key.startswith("path_length."):
@@ -122,14 +126,23 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
 
 
 def _accumulate(total, rays: np.ndarray, weight: float, n: int) -> np.ndarray:
-    """``total + weight * (mean of each pixel's n x n rays)`` over the last two axes, float64."""
-    shape = rays.shape[:-2] + (rays.shape[-2] // n, n, rays.shape[-1] // n, n)
-    term = weight * rays.reshape(shape).mean(axis=(-3, -1), dtype=np.float64)
+    """``total + weight * (mean of each pixel's n x n rays)`` over the last two axes, float64.
+
+    Summing the n^2 strided sub-images is several times faster than a mean over
+    reshaped axes, which numpy reduces element by element.
+    """
+    blocks = rays.reshape(rays.shape[:-2] + (rays.shape[-2] // n, n, rays.shape[-1] // n, n))
+    term = blocks[..., 0, :, 0].astype(np.float64)
+    for a in range(n):
+        for b in range(n):
+            if a or b:
+                term += blocks[..., a, :, b]
+    term *= weight / (n * n)
     return term if total is None else total + term
 
 
 def _transmission_images(transmission: np.ndarray, i0: float, outputs) -> dict:
-    out = {"line_integral": (-np.log(transmission)).astype(np.float32)}
+    out = {"line_integral": (0.0 - np.log(transmission)).astype(np.float32)}  # 0 - : no -0.0 where nothing is hit
     if "intensity" in outputs:
         out["intensity"] = (i0 * transmission).astype(np.float32)
     return out

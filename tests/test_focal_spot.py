@@ -135,6 +135,7 @@ def test_one_sample_or_zero_size_is_the_point_source():
     point = render(sphere_scene())["line_integral"]
     np.testing.assert_array_equal(render(sphere_scene(focal_spot={"size_mm": 1.0, "samples": 1}))["line_integral"], point)
     assert load_scene(dict(sphere_scene_dict(), focal_spot={"size_mm": [0, 0]})).focal_spot is None
+    assert load_scene(dict(sphere_scene_dict(), focal_spot={"size_mm": 1.0, "samples": 1})).focal_spot is None
 
 
 def sphere_scene_dict():
