@@ -43,7 +43,8 @@ from xray_projector.compute.nurbs_scene import NurbsObject  # noqa: E402
 from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
-SAMPLES = sorted(SCENE.parent.glob("*.json"))
+# scene files only (ellipsoid_phantom_analytic.json describes that phantom's exact shapes)
+SAMPLES = sorted(p for p in SCENE.parent.glob("*.json") if json.loads(p.read_text()).get("format") == "xray-projector-scene")
 CHILD_RSS = (
     "import resource, subprocess, sys\n"
     "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
@@ -51,7 +52,7 @@ CHILD_RSS = (
 )
 
 
-def cli_sweep_rss(scene_path: Path, device) -> dict:
+def cli_sweep_rss(scene_path: Path, device, previews: bool) -> dict:
     """Peak RSS (MiB) of ``python -m xray_projector render`` over all views of a scene."""
     import subprocess
     import tempfile
@@ -60,11 +61,13 @@ def cli_sweep_rss(scene_path: Path, device) -> dict:
         command = [sys.executable, "-m", "xray_projector", "render", str(scene_path), "--out", folder, "--overwrite"]
         if device:
             command += ["--device", device]
+        if not previews:
+            command.append("--no-preview")
         started = time.perf_counter()
         done = subprocess.run([sys.executable, "-c", CHILD_RSS, *command], check=True, capture_output=True, text=True)
         seconds = time.perf_counter() - started
     scene = load_scene(scene_path)
-    return {"scene": scene_path.name, "views": scene.geometry.views,
+    return {"scene": scene_path.name, "views": scene.geometry.views, "previews": previews,
             "detector": [scene.geometry.width, scene.geometry.height],
             "peak_rss_mib": int(done.stdout.split()[-1]) / 1024, "seconds": seconds}
 
@@ -132,9 +135,10 @@ def main(argv=None):
            f"{row['max_difference_tiled_vs_whole']:.1e}" if "unbounded" in row else ""))
     record = {"benchmark": "memory", "scene": SCENE.name, "machine": machine_info(device), "results": [row]}
     if args.cli_sweeps:
-        record["cli_sweeps"] = [cli_sweep_rss(path, args.device) for path in SAMPLES]
+        record["cli_sweeps"] = [cli_sweep_rss(path, args.device, previews) for path in SAMPLES for previews in (True, False)]
         for r in record["cli_sweeps"]:
-            print(f"command line, {r['scene']}: {r['views']} views of {r['detector'][0]}x{r['detector'][1]}, "
+            print(f"command line, {r['scene']}{'' if r['previews'] else ' --no-preview'}: {r['views']} views of "
+                  f"{r['detector'][0]}x{r['detector'][1]}, "
                   f"peak RSS {r['peak_rss_mib']:.0f} MiB, {r['seconds']:.1f} s")
     print(f"wrote {write_result(args.out, f'memory-{slug(device.name)}-{args.size}-b{args.budget_mib}', record)}")
 

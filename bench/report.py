@@ -145,12 +145,15 @@ def host_section() -> list[str]:
         sweeps = [(record, r) for record in memory for r in record.get("cli_sweeps", [])]
         if sweeps:
             lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
-                      "sample scene, peak resident memory of its process (`--cli-sweeps`). It keeps the previewed",
-                      "channel of every view (1.2 MB per 640×480 view) for the previews' common window:", "",
-                      "| device | scene | views | detector | peak RSS MiB | s |", "| --- | --- | --- | --- | --- | --- |"]
+                      "sample scene, peak resident memory of its process (`--cli-sweeps`). With previews it keeps",
+                      "the previewed channel of every view (1.2 MB per 640×480 view) for their common window;",
+                      "with `--no-preview` it keeps no image:", "",
+                      "| device | scene | views | detector | previews | peak RSS MiB | s |",
+                      "| --- | --- | --- | --- | --- | --- | --- |"]
             for record, r in sweeps:
                 lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
-                             f"{r['detector'][0]}×{r['detector'][1]} | {r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
+                             f"{r['detector'][0]}×{r['detector'][1]} | {'yes' if r.get('previews', True) else 'no'} | "
+                             f"{r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
     return lines
 
 
