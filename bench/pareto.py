@@ -86,7 +86,8 @@ class ReferenceStandIn:
         ref = reference_projections(scene, views, self.workers, CACHE_DIR, label=f"reference {size}")
         if ref["unpaired"].any():
             raise RuntimeError(f"reference: unpaired rays in views {np.flatnonzero(ref['unpaired'])}; truth unusable")
-        return {"line_integral": ref["line_integral"]}
+        line = ref["line_integral"]
+        return {"line_integral": line, "intensity": scene.i0 * np.exp(-np.asarray(line, dtype=np.float64))}
 
 
 def error_views(total: int, count: int) -> list[int]:
