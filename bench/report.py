@@ -92,6 +92,31 @@ def culling_table(records: list[dict]) -> list[str]:
     return lines
 
 
+def targets_section() -> list[str]:
+    """Issue 6's targets against the measured heart sweeps (bench/projection.py, bench/writing.py)."""
+    lines = ["## Targets (issue 6): the heart phantom sweep, 360 views of 640×480", "",
+             "| device | measurement | ms/view | 360 views s | target |", "| --- | --- | --- | --- | --- |"]
+    for record in load("projection"):
+        label = device_label(record["machine"])
+        hundred = [r for r in record["results"] if r["sampling"].startswith("100x100") and r["strategy"] == "local"]
+        for r in hundred:
+            gpu = "CPU" not in label and "Portable" not in label
+            target = "≤ 2 ms/view, ≤ 1 s" if gpu else "≤ 150 ms/view"
+            lines.append(f"| {label} | one `render` of the sweep, 100×100 grids (wall, no disk) | "
+                         f"{r['sweep_ms_per_view']:.2f} | {r['sweep_ms_per_view'] * 0.36:.2f} | {target} |")
+            lines.append(f"| {label} | device time per view, tessellation included | {r['device_ms_per_view']:.3f} | "
+                         f"{r['device_ms_per_view'] * 0.36:.2f} | - |")
+    for record in load("writing"):
+        label = device_label(record["machine"])
+        for r in record["results"]:
+            lines.append(f"| {label} | `render_sweep` in chunks of 8, automatic grids (wall, no disk) | "
+                         f"{r['render_ms_per_view']:.2f} | {r['render_ms_per_view'] * 0.36:.2f} | - |")
+            lines.append(f"| {label} | the command line's path with EXR + PNG files on local disk | "
+                         f"{r['overlapped_ms_per_view']:.2f} | {r['overlapped_ms_per_view'] * 0.36:.2f} | (disk excluded) |")
+    lines += ["", "The paper's sweep took 98.5 s (254 ms per view at 100×100 on its GPU)."]
+    return lines
+
+
 def host_section() -> list[str]:
     """Writing while rendering, start-up with the program cache, bounded memory."""
     lines = ["## Host side and memory (issue 6)", ""]
@@ -293,6 +318,16 @@ def pareto_device(record: dict) -> list[str]:
     return lines
 
 
+def run_size(record: dict) -> str:
+    """"full", "full, no reference" (only the float64 reference skipped) or "reduced"."""
+    s = record.get("settings", {})
+    full_scan = (s.get("views") == 360 and s.get("detector") == [640, 480] and s.get("volume") == [256, 256, 256]
+                 and s.get("filter") == "shepp-logan" and str(s.get("chord_tolerance_mm", "")).startswith("scene default"))
+    if not record.get("reduced"):
+        return "full"
+    return "full, no reference" if full_scan and s.get("reference_views") == 0 else "reduced"
+
+
 def reconstruction_section() -> list[str]:
     lines = [
         "## Reconstruction accuracy (issue 5): the paper's Table 3",
@@ -306,7 +341,7 @@ def reconstruction_section() -> list[str]:
     ]
     for record in load("reconstruction"):
         label = device_label(record["machine"])
-        size = "reduced" if record.get("reduced") else "full"
+        size = run_size(record)
         for name, v in record["variants"].items():
             t = v.get("times_s", {})
             diff = v.get("difference_to_reference", {}).get("std_hu")
@@ -320,7 +355,7 @@ def reconstruction_section() -> list[str]:
 
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
-                host_section(), reconstruction_section()]
+                targets_section(), host_section(), reconstruction_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
