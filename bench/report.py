@@ -137,6 +137,20 @@ def host_section() -> list[str]:
                              f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
                              f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
         lines.append("")
+    absorption = load("absorption")
+    if absorption:
+        lines += ["### The absorption stage (polychromatic scenes)", "",
+                  "`python bench/absorption.py`: the heart phantom with ICRU-44 materials, a 120 kVp tube spectrum",
+                  "(SpekPy, 2.5 mm Al) in 1 keV bins, an energy-integrating detector and Poisson noise; wall ms per",
+                  "view, median over the views. `absorb` is Lambert–Beer over every bin plus the detector model,",
+                  "in numpy or with the energy loop and the noise on the device (`render`'s way):", "",
+                  "| device | bins | materials | project ms | absorb, numpy ms | absorb, device ms |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for record in absorption:
+            for r in record["results"]:
+                lines.append(f"| {device_label(record['machine'])} | {r['energy_bins']} | {r['materials']} | "
+                             f"{r['project_ms']:.1f} | {r['absorb_numpy_ms']:.1f} | {r['absorb_device_ms']:.1f} |")
+        lines.append("")
     startup = load("startup")
     if startup:
         lines += ["### Start-up and the compiled-program cache", "",

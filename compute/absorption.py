@@ -221,6 +221,38 @@ def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0):
     return mean * n0, var * n0
 
 
+def expected_signal_opencl(path_lengths, attenuation, spectrum, detector=None, queue=None):
+    """``expected_signal`` (with ``n0 = 1``) on an OpenCL device (kernels/absorption.cl):
+    the same sums in double precision, differing from numpy by the last bits of ``exp``."""
+    import pyopencl as cl
+
+    from .fdk import default_queue
+
+    detector = detector or Detector()
+    queue = queue or default_queue()
+    lengths, mu = _check_inputs(path_lengths, attenuation, spectrum)
+    r, q = detector.response(spectrum)
+    materials, shape = lengths.shape[0], lengths.shape[1:]
+    pixels, channels = int(np.prod(shape)), detector.channels
+    mf = cl.mem_flags
+
+    def upload(array, dtype):
+        return cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                         hostbuf=np.ascontiguousarray(array, dtype=dtype).reshape(-1) if np.size(array) else np.zeros(1, dtype))
+
+    mean = np.empty((channels, pixels))
+    var = np.empty_like(mean)
+    mean_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, mean.nbytes)
+    var_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, var.nbytes)
+    kernel = _kernels(queue.context)["expected_signal"]
+    kernel(queue, (pixels,), None, mean_buf, var_buf, upload(lengths.reshape(materials, pixels), np.float32),
+           upload(mu, np.float64), upload(spectrum.fractions, np.float64), upload(r, np.float64), upload(q, np.float64),
+           np.uint32(pixels), np.uint32(materials), np.uint32(spectrum.bins), np.uint32(channels))
+    cl.enqueue_copy(queue, mean, mean_buf)
+    cl.enqueue_copy(queue, var, var_buf)
+    return mean.reshape(channels, *shape), var.reshape(channels, *shape)
+
+
 def flat_signal(spectrum, detector=None) -> np.ndarray:
     """Expected flat-field counts per incident photon, one per channel."""
     detector = detector or Detector()
@@ -254,8 +286,9 @@ def absorb(
         mean of ``k`` simulated noisy flat frames.
     min_counts: with noise, counts below this (in photon equivalents) are
         raised to it before the log, so no pixel gives an infinite line integral.
-    queue: a pyopencl command queue: draw the noise there (kernels/absorption.cl,
-        the same Poisson draws; normals agree to about 1e-15); ``None``: numpy.
+    queue: a pyopencl command queue: compute the expected signal and draw the
+        noise there (kernels/absorption.cl: the same sums and Poisson draws;
+        exp and the normals agree to about 1e-15); ``None``: numpy.
 
     Returns float64 arrays, (H, W) for an energy-integrating detector and
     (channels, H, W) for a photon-counting one: ``line_integral``,
@@ -263,7 +296,10 @@ def absorb(
     (noise-free, blurred) and ``flat``.
     """
     detector = detector or Detector()
-    mean, var = expected_signal(path_lengths, attenuation, spectrum, detector)
+    if queue is None:
+        mean, var = expected_signal(path_lengths, attenuation, spectrum, detector)
+    else:
+        mean, var = expected_signal_opencl(path_lengths, attenuation, spectrum, detector, queue)
     return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, queue)
 
 
@@ -507,25 +543,26 @@ def compound_poisson(mean, var, seed: int, view: int, stream: int) -> np.ndarray
     return scale * poisson(mean / scale, seed, view, stream)
 
 
-# --------------------------------------------------------------------------- OpenCL noise (kernels/absorption.cl)
+# --------------------------------------------------------------------------- OpenCL (kernels/absorption.cl)
 
-NOISE_KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "absorption.cl"
-_NOISE_PROGRAMS: dict = {}
+KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "absorption.cl"
+_KERNELS: dict = {}
 
 
-def _noise_program(context):
+def _kernels(context) -> dict:
+    """kernels/absorption.cl's kernels for a context, by name (built once)."""
     import pyopencl as cl
 
     from .device import build_source
     from .errors import DeviceError
 
     key = context.int_ptr
-    if key not in _NOISE_PROGRAMS:
+    if key not in _KERNELS:
         if not all("cl_khr_fp64" in d.extensions for d in context.devices):
-            raise DeviceError("the OpenCL noise kernels need double precision (cl_khr_fp64)")
-        program = build_source(context, NOISE_KERNEL_FILE.read_text(encoding="utf-8"), label=NOISE_KERNEL_FILE.name)
-        _NOISE_PROGRAMS[key] = (cl.Kernel(program, "compound_poisson"), cl.Kernel(program, "normal"))
-    return _NOISE_PROGRAMS[key]
+            raise DeviceError("the OpenCL absorption kernels need double precision (cl_khr_fp64)")
+        program = build_source(context, KERNEL_FILE.read_text(encoding="utf-8"), label=KERNEL_FILE.name)
+        _KERNELS[key] = {name: cl.Kernel(program, name) for name in ("compound_poisson", "normal", "expected_signal")}
+    return _KERNELS[key]
 
 
 def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREAM_COUNTS, queue=None) -> np.ndarray:
@@ -538,7 +575,7 @@ def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREA
     mean = np.ascontiguousarray(mean, dtype=np.float64)
     var = np.ascontiguousarray(np.broadcast_to(var, mean.shape), dtype=np.float64)
     channels, pixels = mean.shape[0], int(np.prod(mean.shape[1:]))
-    kernel, _ = _noise_program(queue.context)
+    kernel = _kernels(queue.context)["compound_poisson"]
     lo, hi = _key(seed)
     mf = cl.mem_flags
     m_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mean)
@@ -560,7 +597,7 @@ def normal_opencl(shape, channels: int, seed: int, view: int, stream: int, queue
 
     queue = queue or default_queue()
     pixels = int(np.prod(shape))
-    _, kernel = _noise_program(queue.context)
+    kernel = _kernels(queue.context)["normal"]
     lo, hi = _key(seed)
     out = np.empty((channels, pixels), dtype=np.float64)
     o_buf = cl.Buffer(queue.context, cl.mem_flags.WRITE_ONLY, out.nbytes)

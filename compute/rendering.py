@@ -99,7 +99,7 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
 
     want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
     sets = ray_sets(scene)
-    model = _DetectorModel(scene) if scene.imaging is not None else None
+    model = _DetectorModel(scene, getattr(projector, "queue", None)) if scene.imaging is not None else None
     chunks = [views[k:k + VIEW_CHUNK] for k in range(0, len(views), VIEW_CHUNK)]
     parts = []
     for number, chunk in enumerate(chunks):
@@ -149,12 +149,14 @@ def _transmission_images(transmission: np.ndarray, i0: float, outputs) -> dict:
 
 
 class _DetectorModel:
-    """The scene's spectrum and detector, turning per-ray path lengths into detector images."""
+    """The scene's spectrum and detector, turning per-ray path lengths into detector images;
+    the energy loop and the noise on the projector's OpenCL queue (numpy without one)."""
 
-    def __init__(self, scene):
+    def __init__(self, scene, queue=None):
         from .materials import attenuation_table
 
         self.scene = scene
+        self.queue = queue
         self.imaging = scene.imaging
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
@@ -162,12 +164,16 @@ class _DetectorModel:
 
     def expected(self, rays: dict) -> np.ndarray:
         """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""
-        from .absorption import expected_signal
+        from .absorption import expected_signal, expected_signal_opencl
 
         views = []
         for k in range(len(rays["line_integral"])):
             stack = np.stack([rays[f"path_length.{n}"][k] for n in self.names])
-            views.append(np.stack(expected_signal(stack, self.table, self.imaging.spectrum, self.imaging.detector)))
+            if self.queue is None:
+                signal = expected_signal(stack, self.table, self.imaging.spectrum, self.imaging.detector)
+            else:
+                signal = expected_signal_opencl(stack, self.table, self.imaging.spectrum, self.imaging.detector, self.queue)
+            views.append(np.stack(signal))
         return np.stack(views)
 
     def detect(self, signal: np.ndarray, views, outputs) -> dict:
@@ -177,7 +183,7 @@ class _DetectorModel:
         images = {key: [] for key in wanted}
         for k, view in enumerate(views):
             result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.imaging.detector, self.imaging.n0,
-                            self.imaging.seed, view, i0=self.scene.i0)
+                            self.imaging.seed, view, i0=self.scene.i0, queue=self.queue)
             for key in wanted:
                 images[key].append(result[key].astype(np.float32))
         return {key: np.stack(value) for key, value in images.items()}

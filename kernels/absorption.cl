@@ -1,4 +1,6 @@
-// Counter-based detector noise, the same draws as compute/absorption.py.
+// The absorption stage on the device: Lambert-Beer over the energy bins and
+// the detector's response (expected_signal), and counter-based detector noise,
+// the same numbers as compute/absorption.py.
 //
 // Philox4x32-10 keyed by the 64-bit seed; counter = (pixel, view,
 // stream << 16 | channel, 0); two 53-bit uniforms in (0, 1) per counter;
@@ -88,4 +90,40 @@ __kernel void normal(__global double *out, const uint pixels, const uint channel
         return;
     const double2 u = uniforms(pixel, view, (stream << 16) | channel, (uint2)(seed_lo, seed_hi));
     out[(size_t)channel * pixels + pixel] = sqrt(-2.0 * log(u.x)) * cos(2.0 * M_PI * u.y);
+}
+
+// Expected signal per incident photon, (channels, pixels) mean and variance:
+// sum over bins b of R[c][b] (Q[c][b]) * f[b] * exp(-sum_m mu[m][b] L[m]).
+// One work-item per pixel loops over the bins, so a pixel's path lengths are
+// read from memory once per channel. Bins outside a channel's response are
+// skipped (photon-counting windows), as numpy skips them, so the sums add the
+// same terms in the same order.
+__kernel void expected_signal(__global double *mean, __global double *var,
+                              __global const float *lengths,    // (materials, pixels) mm
+                              __global const double *mu,        // (materials, bins) 1/mm
+                              __global const double *fractions, // (bins)
+                              __global const double *r,         // (channels, bins)
+                              __global const double *q,         // (channels, bins)
+                              const uint pixels, const uint materials,
+                              const uint bins, const uint channels)
+{
+    const uint pixel = get_global_id(0);
+    if (pixel >= pixels)
+        return;
+    for (uint c = 0; c < channels; ++c) {
+        double m_sum = 0.0, v_sum = 0.0;
+        for (uint b = 0; b < bins; ++b) {
+            const double weight = r[(size_t)c * bins + b];
+            if (weight == 0.0 || fractions[b] == 0.0)
+                continue;
+            double line = 0.0;
+            for (uint m = 0; m < materials; ++m)
+                line += mu[(size_t)m * bins + b] * (double)lengths[(size_t)m * pixels + pixel];
+            const double photons = fractions[b] * exp(-line);
+            m_sum += weight * photons;
+            v_sum += q[(size_t)c * bins + b] * photons;
+        }
+        mean[(size_t)c * pixels + pixel] = m_sum;
+        var[(size_t)c * pixels + pixel] = v_sum;
+    }
 }

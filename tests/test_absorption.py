@@ -248,3 +248,23 @@ def test_opencl_noise_draws_equal_numpy_draws():
     a = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1)
     b = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1, queue=queue)
     np.testing.assert_allclose(b["line_integral"], a["line_integral"], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["energy_integrating", "photon_counting"])
+def test_expected_signal_on_the_device_equals_numpy(kind):
+    """kernels/absorption.cl's energy loop adds the same terms as numpy: equal to the last bits of exp."""
+    from xray_projector.compute.absorption import expected_signal, expected_signal_opencl
+    from xray_projector.compute.fdk import default_queue
+
+    energies, photons = tube_spectrum(step=0.5)
+    spectrum = spectrum_from_samples(energies, photons, 1.0)
+    detector = Detector(kind=kind, thresholds_keV=(30.0, 60.0) if kind == "photon_counting" else (), efficiency=0.8)
+    rng = np.random.default_rng(4)
+    lengths = np.stack([rng.uniform(0, 300, (17, 23)), rng.uniform(0, 40, (17, 23))]).astype(np.float32)
+    table = attenuation_table({"water": WATER, "bone": BONE}, spectrum.energies_keV)
+    mean, var = expected_signal(lengths, table, spectrum, detector)
+    mean_cl, var_cl = expected_signal_opencl(lengths, table, spectrum, detector, default_queue())
+    assert mean.shape == mean_cl.shape == (detector.channels, 17, 23)
+    np.testing.assert_allclose(mean_cl, mean, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(var_cl, var, rtol=1e-13, atol=0)
+    assert mean.min() > 0
