@@ -4,9 +4,9 @@
 
 The heart phantom (sample_scenes/heart_phantom.json, 640x480) with its three
 materials given by ICRU-44 composition (blood, heart muscle as soft tissue,
-iodinated blood as contrast), a 120 kVp tube spectrum (SpekPy, 2.5 mm Al)
-in 1 keV bins, an energy-integrating detector and Poisson noise at 1e5
-photons per pixel. Per view, wall ms, median over ``--views`` views:
+iodinated blood as contrast), a 120 kVp tube spectrum (SpekPy, 2.5 mm Al,
+from sample_scenes/tube_120kvp_2.5mmAl.csv) in 1 keV bins, an
+energy-integrating detector and Poisson noise at 1e5 photons per pixel. Per view, wall ms, median over ``--views`` views:
 
 * ``project``: the projector's per-material path lengths (``Projector.render``);
 * ``absorb (numpy)``: Lambert-Beer per energy bin, the detector response,
@@ -45,7 +45,8 @@ MATERIALS = {
     "heart": {"database": "soft_tissue"},
     "contrast": {"iodine_mg_per_ml": 10.0, "base": "blood"},
 }
-SPECTRUM = {"tube": {"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}}, "bin_width_keV": 1.0}
+# the 120 kVp tube model (SpekPy) as a CSV file, so machines without SpekPy run it too
+SPECTRUM = {"csv": "tube_120kvp_2.5mmAl.csv", "bin_width_keV": 1.0}
 N0 = 1e5
 
 

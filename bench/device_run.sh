@@ -20,6 +20,7 @@ for step in "$@"; do
     pareto) python3 bench/pareto.py --repeats 20 --views 360 --error-views 8 --workers 14 --out "$out" \
               --figure-dir "$out" 2>&1 | tee -a "$out/log.txt" ;;
     startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    absorption) python3 bench/absorption.py --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     memory) for budget in 2048 256; do python3 bench/memory.py --size 4096 --budget-mib $budget --out "$out"; done \
               2>&1 | tee -a "$out/log.txt" ;;

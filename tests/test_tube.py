@@ -99,3 +99,15 @@ def test_missing_spekpy_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", without_spekpy)
     with pytest.raises(SceneError, match="optional package spekpy"):
         spectrum_from_spec({"tube": {"kvp": 81}})
+
+
+def test_the_sample_csv_spectrum_is_the_tube_model():
+    """sample_scenes/tube_120kvp_2.5mmAl.csv (for machines without SpekPy) holds the model's numbers."""
+    from pathlib import Path
+
+    from xray_projector.compute.spectrum import load_spectrum_csv
+
+    csv = load_spectrum_csv(Path(__file__).resolve().parent.parent / "sample_scenes" / "tube_120kvp_2.5mmAl.csv", 1.0)
+    model = tube(120, {"Al": 2.5}, width=1.0)
+    np.testing.assert_allclose(csv.energies_keV, model.energies_keV, rtol=1e-6)
+    np.testing.assert_allclose(csv.fractions, model.fractions, rtol=1e-5, atol=1e-12)
