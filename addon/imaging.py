@@ -228,7 +228,3 @@ def detector_field(s) -> dict:
     return detector
 
 
-def window_labels(thresholds) -> list[str]:
-    """Names of the photon-counting windows: ``20-50keV``, ..., the last open above: ``50keV+``."""
-    edges = [f"{t:g}" for t in thresholds]
-    return [f"{lo}-{hi}keV" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]}keV+"]

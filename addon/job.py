@@ -52,37 +52,6 @@ def resolve_output_dir(path: str) -> Path:
     return blend_path(path)
 
 
-def photon_counting_windows(compute_scene) -> list[str]:
-    """Names of the energy windows of a photon-counting detector (empty for any other)."""
-    from ..compute.absorption import PHOTON_COUNTING
-    from .imaging import window_labels
-
-    imaging = compute_scene.imaging
-    if imaging is None or imaging.detector.kind != PHOTON_COUNTING:
-        return []
-    return window_labels(imaging.detector.thresholds_keV)
-
-
-def split_windows(out: dict, windows: list[str]) -> dict:
-    """(views, windows, H, W) photon-counting arrays as one (views, H, W) array per window.
-
-    EXR files, previews and Blender images take (views, H, W) only; each window
-    becomes ``<output>.<window>`` (``line_integral.20-50keV``), and a single
-    window keeps the plain name, as an energy-integrating detector's would.
-    """
-    result = {}
-    for name, array in out.items():
-        if array.ndim != 4:
-            result[name] = array
-        elif array.shape[1] == 1:
-            result[name] = array[:, 0]
-        else:
-            labels = windows if len(windows) == array.shape[1] else [f"window{k}" for k in range(array.shape[1])]
-            for k, label in enumerate(labels):
-                result[f"{name}.{label}"] = array[:, k]
-    return result
-
-
 class RenderJob:
     """One render of ``scene`` with ``settings`` (see ``settings.scene_settings``)."""
 
@@ -110,7 +79,9 @@ class RenderJob:
         self.compute_scene = compute.load_scene(self.extraction.scene)
         self.compute_scene.source = f"blender:{bpy.data.filepath or '<unsaved>'}:{self.scene.name}"
         self._variants = self._mesh_variants()
-        self._windows = photon_counting_windows(self.compute_scene)
+        from ..compute.output import scene_windows
+
+        self._windows = scene_windows(self.compute_scene)
         geometry = self.compute_scene.geometry
         self.total = geometry.views
         self.outputs = tuple(s.outputs)
@@ -166,6 +137,8 @@ class RenderJob:
     def _render(self, views: list, progress=None):
         compute = engine()
         groups: dict = {}
+        from ..compute.output import split_windows
+
         for v in views:
             groups.setdefault(id(self._scene_for(v)), (self._scene_for(v), []))[1].append(v)
         for scene, group in groups.values():

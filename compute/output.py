@@ -449,6 +449,40 @@ def preview_channel(channels) -> str:
     return next((name for name in PREVIEW_ORDER if name in channels), channels[0])
 
 
+def window_labels(thresholds) -> list[str]:
+    """Names of the photon-counting windows: ``20-50keV``, ..., the last open above: ``50keV+``."""
+    edges = [f"{t:g}" for t in thresholds]
+    return [f"{lo}-{hi}keV" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]}keV+"]
+
+
+def scene_windows(scene) -> list[str]:
+    """The energy windows of a scene's photon-counting detector (empty for any other)."""
+    imaging = getattr(scene, "imaging", None)
+    if imaging is None or not getattr(imaging.detector, "thresholds_keV", ()):
+        return []
+    return window_labels(imaging.detector.thresholds_keV)
+
+
+def split_windows(out: dict, windows: list[str]) -> dict:
+    """(views, windows, H, W) photon-counting arrays as one (views, H, W) array per window.
+
+    EXR files, previews and Blender images take (views, H, W) only; each window
+    becomes ``<output>.<window>`` (``line_integral.20-50keV``), and a single
+    window keeps the plain name, as an energy-integrating detector's would.
+    """
+    result = {}
+    for name, array in out.items():
+        if array.ndim != 4:
+            result[name] = array
+        elif array.shape[1] == 1:
+            result[name] = array[:, 0]
+        else:
+            labels = windows if len(windows) == array.shape[1] else [f"window{k}" for k in range(array.shape[1])]
+            for k, label in enumerate(labels):
+                result[f"{name}.{label}"] = array[:, k]
+    return result
+
+
 def sidecar_extra(scene, channels) -> dict:
     """What ``geometry.json`` adds to the geometry: channels, i0, the scene's source and
     how many rays each pixel integrates (sub-pixel rays, focal spot samples)."""
@@ -580,7 +614,7 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
     for v in views:
         if not 0 <= v < scene.geometry.views:
             raise OutputError(f"view {v} is not in the scene (it has {scene.geometry.views} views)")
-    arrays = _results_per_view(results, len(views))
+    arrays = _results_per_view(split_windows(results, scene_windows(scene)), len(views))
     names = output_names(views, previews)
     out_dir = check_output_targets(out_dir, names, overwrite, create=True)
     total = len(names)

@@ -114,10 +114,15 @@ def render_views(projector, scene, views, outputs=("line_integral",), prepared=N
 
     The same paths as ``render``: plain projection, or, for scenes with
     imaging settings or several rays per pixel, through the detector model.
+    A photon-counting detector's (views, windows, H, W) arrays come as one
+    array per window, ``<output>.<window>`` (``output.split_windows``).
     """
+    from .output import scene_windows, split_windows
     from .rendering import render_on
 
-    return render_on(projector, scene, [int(v) for v in views], outputs, prepared=prepared)
+    # A photon-counting detector's windows become arrays of their own, as files take them.
+    return split_windows(render_on(projector, scene, [int(v) for v in views], outputs, prepared=prepared),
+                         scene_windows(scene))
 
 
 # --------------------------------------------------------------------------- files

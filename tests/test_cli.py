@@ -300,3 +300,27 @@ def test_render_on_several_devices_writes_the_same_files(tmp_path):
     assert names == sorted(p.name for p in two.iterdir())
     for name in names:
         assert (one / name).read_bytes() == (two / name).read_bytes(), name
+
+
+def test_photon_counting_scene_writes_one_channel_per_energy_window(tmp_path):
+    """A photon-counting detector gives (views, windows, H, W) arrays; the files carry one
+    channel per window, named after its thresholds, with render's values."""
+    from xray_projector.compute import load_scene, render
+
+    scene = copy.deepcopy(BASE_SCENE)
+    scene["materials"] = {"water": {"composition": "H2O", "density": 1.0}}
+    scene.update(spectrum={"energies_keV": [40.0, 60.0, 80.0], "photons": [1, 2, 1], "bin_width_keV": None},
+                 detector={"kind": "photon_counting", "thresholds_keV": [30, 50]}, n0=1e4, seed=2)
+    path = write_scene(tmp_path, scene)
+    result = run_cli("render", path, "--out", tmp_path / "out", "--outputs", "line_integral,intensity")
+    assert result.returncode == 0, result.stderr
+    want = render(load_scene(path), outputs=("line_integral", "intensity"))
+    assert want["line_integral"].shape == (2, 2, 24, 32)
+    for view in range(2):
+        channels, _ = read_exr(tmp_path / "out" / f"view_{view:04d}.exr")
+        assert sorted(channels) == ["intensity.30-50keV", "intensity.50keV+", "line_integral.30-50keV",
+                                    "line_integral.50keV+"]
+        for k, window in enumerate(("30-50keV", "50keV+")):
+            np.testing.assert_array_equal(channels[f"line_integral.{window}"], want["line_integral"][view, k])
+    # the two windows see different attenuation: water attenuates 40 keV photons more than 60-80 keV ones
+    assert want["line_integral"][:, 0].max() > want["line_integral"][:, 1].max()
