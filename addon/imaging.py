@@ -228,3 +228,165 @@ def detector_field(s) -> dict:
     return detector
 
 
+
+
+# --------------------------------------------------------------------------- scene-file fields -> settings
+
+# The imaging properties an import sets; the Settings field names are the property names.
+IMAGING_SETTINGS = (
+    "imaging", "spectrum_source", "energy_kev", "spectrum_csv", "bin_width_kev", "tube_kvp",
+    "tube_anode_angle", "tube_filter_al", "tube_filter_cu", "detector_kind", "thresholds_kev",
+    "detector_efficiency", "psf_sigma", "use_noise", "n0", "seed", "electronic_noise", "rays_per_pixel",
+    "use_focal_spot", "focal_spot_size", "focal_spot_shape", "focal_spot_samples",
+)
+# Any of these makes the engine use the detector model (docs/scene-format.md).
+_DETECTOR_MODEL_FIELDS = ("spectrum", "detector", "n0", "seed")
+
+
+def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
+    """The inverse of ``scene_fields``: settings values (keV, mm, degrees) from a scene dict's imaging fields.
+
+    Returns the values and one warning per field the panel cannot hold; such a
+    field is left out and the rest is kept, so an import never fails on it.
+    A CSV path is resolved against ``base_dir`` (the scene file's folder).
+    """
+    values: dict = {}
+    notes: list[str] = []
+
+    def skip(field: str, why: str):
+        notes.append(f"{field} not carried over: {why}")
+
+    readers = (
+        ("spectrum", lambda v: _spectrum_settings(v, Path(base_dir), skip)),
+        ("detector", lambda v: _detector_settings(v, skip)),
+        ("n0", lambda v: {"use_noise": True, "n0": _positive(v, "photons per pixel (n0)")}),
+        ("seed", lambda v: {"seed": _integer(v, "noise seed", 0)}),
+        ("rays_per_pixel", lambda v: {"rays_per_pixel": _integer(v, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)}),
+        ("focal_spot", lambda v: _focal_spot_settings(v, skip)),
+    )
+    for field, read in readers:
+        if field in data:
+            try:
+                values.update(read(data[field]))
+            except SettingsError as error:
+                skip(field, str(error))
+    if any(field in data for field in _DETECTOR_MODEL_FIELDS):
+        values["imaging"] = "DETECTOR"
+    _energy_settings(data, values, skip)
+    # the panel writes these only with photon noise, as the engine draws them only then
+    if not values.get("use_noise"):
+        for field, key in (("seed", "seed"), ("detector.electronic_noise", "electronic_noise")):
+            if values.pop(key, None) is not None:
+                skip(field, "it takes effect only with photon noise (n0), which the file does not set")
+    return values, notes
+
+
+def _energy_settings(data: dict, values: dict, skip) -> None:
+    # The panel has one energy: the monochromatic spectrum's, which is also written as energy_keV.
+    if "energy_keV" not in data:
+        return
+    try:
+        energy = _positive(data["energy_keV"], "energy_keV")
+    except SettingsError as error:
+        skip("energy_keV", str(error))
+        return
+    if values.get("imaging") != "DETECTOR":
+        skip("energy_keV", "the panel uses an energy only with the detector model (no spectrum in the file)")
+    elif values.get("spectrum_source", "MONOCHROMATIC") != "MONOCHROMATIC":
+        skip("energy_keV", "the panel cannot set an energy besides a CSV or tube spectrum")
+    elif "energy_kev" in values and values["energy_kev"] != energy:
+        skip("energy_keV", f"the panel's energy is the spectrum's, {values['energy_kev']:g} keV")
+    else:
+        values["energy_kev"] = energy
+
+
+def _unknown_keys(spec: dict, known, field: str, skip) -> None:
+    for key in spec:
+        if key not in known:
+            skip(f"{field}.{key}", "the panel has no such setting")
+
+
+def _object(value, field: str) -> dict:
+    if not isinstance(value, dict):
+        _fail(f"{field} must be an object, found {value!r}")
+    return value
+
+
+def _spectrum_settings(value, base_dir: Path, skip) -> dict:
+    if not isinstance(value, dict) or set(value) == {"energy_keV"}:
+        energy = value["energy_keV"] if isinstance(value, dict) else value
+        return {"spectrum_source": "MONOCHROMATIC", "energy_kev": _positive(energy, "spectrum energy (keV)")}
+    if "energies_keV" in value or "photons" in value:
+        _fail("the panel takes a spectrum as a CSV file, not inline energies and photons; "
+              "write them to a CSV file of 'keV, photons' rows")
+    width = {"bin_width_kev": _positive(value.get("bin_width_keV", 1.0), "spectrum bin width (keV)")}
+    if "csv" in value:
+        _unknown_keys(value, ("csv", "bin_width_keV"), "spectrum", skip)
+        path = Path(str(value["csv"])).expanduser()
+        path = path if path.is_absolute() else base_dir / path
+        return {"spectrum_source": "CSV", "spectrum_csv": str(path.absolute()), **width}
+    if "tube" in value:
+        _unknown_keys(value, ("tube", "bin_width_keV"), "spectrum", skip)
+        return {"spectrum_source": "TUBE", **_tube_settings(_object(value["tube"], "spectrum.tube"), skip), **width}
+    _fail(f"the spectrum must be a number, a CSV file or a tube, found keys {', '.join(map(str, value))}")
+
+
+def _tube_settings(tube: dict, skip) -> dict:
+    _unknown_keys(tube, ("kvp", "anode_angle_deg", "filtration_mm", "target"), "spectrum.tube", skip)
+    if str(tube.get("target", "W")).upper() != "W":
+        skip("spectrum.tube.target", "the panel's tube has a tungsten (W) target")
+    angle = _finite(tube.get("anode_angle_deg", 12.0), "anode angle (degrees)")
+    if not 0 < angle < 90:
+        _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
+    values = {"tube_kvp": _positive(tube.get("kvp"), "tube voltage (kVp)"), "tube_anode_angle": angle}
+    # a metal missing from the file means no filter of it, not the panel's default 2.5 mm Al
+    filtration = _object(tube.get("filtration_mm", {}), "spectrum.tube.filtration_mm")
+    for name, mm in filtration.items():
+        if name in ("Al", "Cu"):
+            values[f"tube_filter_{name.lower()}"] = _not_negative(mm, f"{name} filtration (mm)")
+        else:
+            skip(f"spectrum.tube.filtration_mm.{name}", "the panel filters with Al and Cu only")
+    values.setdefault("tube_filter_al", 0.0)
+    values.setdefault("tube_filter_cu", 0.0)
+    return values
+
+
+def _detector_settings(value, skip) -> dict:
+    spec = _object(value, "detector")
+    _unknown_keys(spec, ("kind", "thresholds_keV", "efficiency", "psf_sigma_px", "psf_kernel", "electronic_noise"),
+                  "detector", skip)
+    if "psf_kernel" in spec:
+        skip("detector.psf_kernel", "the panel's blur is a Gaussian (psf_sigma_px) only")
+    kinds = {kind: name for name, kind in DETECTOR_KINDS.items()}
+    values = {"detector_kind": kinds[_choice(spec.get("kind", "energy_integrating"), tuple(kinds), "detector kind")]}
+    if values["detector_kind"] == "PHOTON_COUNTING":
+        # repr keeps every digit, so the thresholds parse back to the very same numbers
+        values["thresholds_kev"] = ", ".join(repr(t) for t in parse_thresholds(spec.get("thresholds_keV", ())))
+    elif "thresholds_keV" in spec:
+        skip("detector.thresholds_keV", "thresholds apply to a photon-counting detector only")
+    if "efficiency" in spec:
+        efficiency = _finite(spec["efficiency"], "detector efficiency")
+        if not 0 < efficiency <= 1:
+            _fail(f"detector efficiency must lie in (0, 1], found {efficiency:g}")
+        values["detector_efficiency"] = efficiency
+    if "psf_sigma_px" in spec:
+        values["psf_sigma"] = _not_negative(spec["psf_sigma_px"], "detector blur (psf sigma, pixels)")
+    if "electronic_noise" in spec:
+        values["electronic_noise"] = _not_negative(spec["electronic_noise"], "electronic noise")
+    return values
+
+
+def _focal_spot_settings(value, skip) -> dict:
+    spec = _object(value, "focal_spot")
+    _unknown_keys(spec, ("size_mm", "shape", "samples"), "focal_spot", skip)
+    size = spec.get("size_mm", [0.8, 0.8])
+    size = [size, size] if isinstance(size, (int, float)) else list(size)  # one number: a square spot
+    if len(size) != 2:
+        _fail(f"focal spot size must be one size or a pair [u, v] in mm, found {spec.get('size_mm')!r}")
+    shapes = {shape: name for name, shape in FOCAL_SPOT_SHAPES.items()}
+    return {
+        "use_focal_spot": True,
+        "focal_spot_size": tuple(_not_negative(mm, "focal spot size (mm)") for mm in size),
+        "focal_spot_shape": shapes[_choice(spec.get("shape", "uniform"), tuple(shapes), "focal spot shape")],
+        "focal_spot_samples": _integer(spec.get("samples", 3), "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES),
+    }

@@ -5,7 +5,9 @@ knot vectors have no Blender equivalent and are refused); keyed control nets
 become keyframes on the control points (a Cycles modifier repeats a
 ``"time_mode": "cyclic"`` surface with its period). Meshes become mesh
 objects. Materials become custom X-ray materials with the file's names; the
-geometry becomes the scene's X-ray settings. Scene-file times map to frames
+geometry becomes the scene's X-ray settings, and the imaging fields (spectrum, detector, noise,
+rays per pixel, focal spot) its imaging settings; a field the panel cannot
+hold is left out with a warning (logged, and added to ``warnings``). Scene-file times map to frames
 by ``frame = frame_offset + time * time_scale`` (default: seconds at the
 scene's frame rate, time 0 at frame 1).
 
@@ -16,6 +18,7 @@ the scene file at the keyed times only.
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -24,6 +27,9 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.nurbs_scene import KNOT_MODES
+from . import imaging
+
+log = logging.getLogger(__name__)
 
 
 def _load(path_or_dict, base_dir=None) -> tuple[dict, Path]:
@@ -78,8 +84,11 @@ def _settings_material(ob, material: str, mu: float):
 
 
 def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, frame_offset=1.0,
-                 collection=None, set_geometry=True) -> list:
-    """Create the file's objects in ``scene`` (default: the context scene); return them."""
+                 collection=None, set_geometry=True, set_imaging=True, warnings=None) -> list:
+    """Create the file's objects in ``scene`` (default: the context scene); return them.
+
+    ``warnings``, a list, receives one message per imaging field that was not carried over.
+    """
     scene = scene or bpy.context.scene
     data, base = _load(path_or_dict, base_dir)
     mm = scene.unit_settings.scale_length * 1000.0
@@ -114,7 +123,26 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
     if set_geometry and getattr(scene, "xray", None) is not None and "geometry" in data:
         _set_geometry(scene, data["geometry"], mm, scale, frame_offset)
         scene.xray.i0 = float(data.get("i0", 1.0))
+    if set_imaging and getattr(scene, "xray", None) is not None:
+        for message in _set_imaging(scene.xray, data, base, mm):
+            log.warning("%s", message)
+            if warnings is not None:
+                warnings.append(message)
     return created
+
+
+def _set_imaging(props, data: dict, base: Path, mm: float) -> list:
+    """Set the imaging properties from the file's imaging fields; return the warnings."""
+    values, notes = imaging.imaging_settings(data, base)
+    for name in imaging.IMAGING_SETTINGS:
+        props.property_unset(name)  # what the file does not set is the default, as on export
+    for name, value in values.items():
+        if name == "focal_spot_size":
+            value = tuple(v / mm for v in value)  # mm -> Blender units
+        elif name == "tube_anode_angle":
+            value = math.radians(value)  # an ANGLE property holds radians
+        setattr(props, name, value)
+    return notes
 
 
 def _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer):

@@ -310,3 +310,113 @@ def test_panel_shows_only_the_relevant_fields(scene):
     shown = drawn(scene)
     assert {"tube_kvp", "tube_anode_angle", "tube_filter_al", "tube_filter_cu", "bin_width_kev"} <= set(shown)
     assert any("'abc' is not a number" in text for text in shown)  # the typo is shown while typing
+
+
+# --------------------------------------------------------------------------- import (the inverse)
+
+
+def imported_fields(scene) -> dict:
+    """``scene_fields`` of the scene's imaging properties, as an export would write them."""
+    settings = mod("addon.settings").scene_settings(scene)
+    return mod("addon.imaging").scene_fields(settings)
+
+
+def export_reset_import(scene, path):
+    """Export ``scene``, start from an empty scene, import the file; the file's imaging fields and the new scene."""
+    path = mod("addon.api").export_scene(scene, path)
+    document = json.loads(path.read_text(encoding="utf-8"))
+    fresh = blender_env.reset()
+    warnings = []
+    mod("addon.import_scene").import_scene(path, fresh, warnings=warnings)
+    assert warnings == []
+    return {key: document[key] for key in IMAGING_KEYS if key in document}, fresh
+
+
+def test_import_round_trip_tube_photon_counting_noise_focal_spot(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.spectrum_source = "TUBE"
+    props.tube_kvp, props.tube_filter_al, props.tube_filter_cu, props.bin_width_kev = 90.0, 1.5, 0.1, 0.5
+    props.tube_anode_angle = np.radians(15.0)
+    props.detector_kind = "PHOTON_COUNTING"
+    props.thresholds_kev = "20, 45.5, 60"
+    props.detector_efficiency = 0.8
+    props.psf_sigma = 0.7
+    props.use_noise = True
+    props.n0, props.seed, props.electronic_noise = 5000.0, 11, 2.5
+    props.rays_per_pixel = 3
+    props.use_focal_spot = True
+    props.focal_spot_size = (0.0008, 0.0004)
+    props.focal_spot_shape = "GAUSSIAN"
+    props.focal_spot_samples = 4
+    exported, fresh = export_reset_import(scene, tmp_path / "tube.json")
+    assert set(exported) == set(IMAGING_KEYS) - {"energy_keV"}  # every field is exercised
+    assert imported_fields(fresh) == exported
+    assert fresh.xray.imaging == "DETECTOR" and fresh.xray.spectrum_source == "TUBE"
+
+
+def test_import_round_trip_monochromatic_energy_and_noise(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.energy_kev = 55.0
+    props.use_noise = True
+    props.n0 = 2e4
+    exported, fresh = export_reset_import(scene, tmp_path / "mono.json")
+    assert exported == {"spectrum": 55.0, "energy_keV": 55.0, "n0": 2e4}
+    assert imported_fields(fresh) == exported
+
+
+def test_import_round_trip_csv_spectrum_is_absolute_next_to_the_file(scene, tmp_path):
+    props = tiny(scene)
+    props.imaging = "DETECTOR"
+    props.spectrum_source = "CSV"
+    props.spectrum_csv = str(write_csv(tmp_path / "tube.csv"))
+    props.bin_width_kev = 2.0
+    exported, fresh = export_reset_import(scene, tmp_path / "out" / "csv.json")
+    # the file names the copy relative to itself; the import makes that path absolute
+    copy = tmp_path / "out" / "csv_data" / "tube.csv"
+    assert exported == {"spectrum": {"csv": "csv_data/tube.csv", "bin_width_keV": 2.0}}
+    assert fresh.xray.spectrum_csv == str(copy)
+    assert imported_fields(fresh) == {"spectrum": {"csv": str(copy), "bin_width_keV": 2.0}}
+
+
+def test_import_round_trip_defaults_reset_imaging_settings(scene, tmp_path):
+    tiny(scene)
+    exported, fresh = export_reset_import(scene, tmp_path / "plain.json")
+    assert exported == {}
+    # an import into a scene with other imaging settings leaves the file's (default) ones
+    fresh.xray.imaging, fresh.xray.rays_per_pixel = "DETECTOR", 4
+    mod("addon.import_scene").import_scene(tmp_path / "plain.json", fresh)
+    assert imported_fields(fresh) == {}
+
+
+def test_import_warns_about_fields_the_panel_cannot_hold(scene, tmp_path):
+    tiny(scene)
+    path = mod("addon.api").export_scene(scene, tmp_path / "s.json")
+    document = json.loads(path.read_text(encoding="utf-8"))
+    document.update(
+        spectrum={"tube": {"kvp": 100, "filtration_mm": {"Al": 1.0, "Sn": 0.2}}, "bin_width_keV": 1.0},
+        detector={"efficiency": 0.9, "psf_kernel": [[0, 1, 0], [1, 4, 1], [0, 1, 0]]},
+        rays_per_pixel=2,
+    )
+    path.write_text(json.dumps(document), encoding="utf-8")
+    fresh = blender_env.reset()
+    warnings = []
+    created = mod("addon.import_scene").import_scene(path, fresh, warnings=warnings)
+    assert len(created) == 1
+    assert len(warnings) == 2
+    assert warnings[0].startswith("spectrum.tube.filtration_mm.Sn not carried over")
+    assert warnings[1].startswith("detector.psf_kernel not carried over")
+    assert imported_fields(fresh) == {
+        "spectrum": {"tube": {"kvp": 100.0, "anode_angle_deg": 12.0, "filtration_mm": {"Al": 1.0}},
+                     "bin_width_keV": 1.0},
+        "detector": {"efficiency": 0.9},
+        "rays_per_pixel": 2,
+    }
+
+    # an inline spectrum has no panel form: the detector model stays, at the default energy
+    document["spectrum"] = {"energies_keV": [30, 40], "photons": [1, 2]}
+    warnings = []
+    mod("addon.import_scene").import_scene(document, blender_env.reset(), base_dir=tmp_path, warnings=warnings)
+    assert warnings[0].startswith("spectrum not carried over: the panel takes a spectrum as a CSV file")
+    assert imported_fields(bpy.context.scene)["spectrum"] == 70.0
