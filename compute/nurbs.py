@@ -350,10 +350,13 @@ def _check_net(net: np.ndarray, where: str = "control points") -> np.ndarray:
     return net
 
 
-def _rational_grid(net: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.ndarray:
-    """Surface points on a tensor grid from dense basis matrices."""
+def rational_grid(net: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.ndarray:
+    """Surface points (U, V, 3) on a tensor grid from dense basis matrices (U, I) and (V, J)
+    and a control net (I, J, 4) of points and weights."""
     homogeneous = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
-    h = np.einsum("ui,ijc,vj->uvc", bu, homogeneous, bv, optimize=True)
+    # Two matrix products: einsum's contraction-path search cost more than the sums
+    # themselves for nets this small (a sixth of a CPU sweep's host time).
+    h = np.tensordot(np.tensordot(bu, homogeneous, axes=(1, 0)), bv, axes=(1, 1)).transpose(0, 2, 1)
     return h[..., :3] / h[..., 3:]
 
 
@@ -389,7 +392,7 @@ class NurbsPatch:
 
     def evaluate_grid(self, u, v) -> np.ndarray:
         """Points (len(u), len(v), 3) on the tensor grid of parameters."""
-        return _rational_grid(self.net, self.u.basis_matrix(u), self.v.basis_matrix(v))
+        return rational_grid(self.net, self.u.basis_matrix(u), self.v.basis_matrix(v))
 
     def evaluate(self, u, v) -> np.ndarray:
         """Points (M, 3) at parameter pairs ``(u[m], v[m])``."""
@@ -655,7 +658,7 @@ class NurbsSurface:
         return NurbsPatch(self.net_at(t), self.u, self.v)
 
     def evaluate_grid(self, u, v, t: float = 0.0) -> np.ndarray:
-        return _rational_grid(self.net_at(t), self.u.basis_matrix(u), self.v.basis_matrix(v))
+        return rational_grid(self.net_at(t), self.u.basis_matrix(u), self.v.basis_matrix(v))
 
     def evaluate(self, u, v, t=0.0) -> np.ndarray:
         """Points (M, 3) at (u[m], v[m], t[m]) (t may be a scalar)."""

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .nurbs import Direction, NurbsSurface
+from .nurbs import Direction, NurbsSurface, rational_grid
 
 log = logging.getLogger(__name__)
 
@@ -161,11 +161,9 @@ class _Sampler:
     def measure(self, t: float) -> dict:
         """Signed sagittas per cell for T1 (suffix 1) and T2 (suffix 2) at time t."""
         net = self.surface.net_at(float(t))
-        hom = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
 
         def ev(a, b):
-            h = np.einsum("ui,ijc,vj->uvc", self.bu[a], hom, self.bv[b], optimize=True)
-            return h[..., :3] / h[..., 3:]
+            return rational_grid(net, self.bu[a], self.bv[b])
 
         g = ev("e", "e")
         mu = ev("m", "e")  # (cu, cv+1): midpoints of u edges

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
-from .nurbs import Direction, NurbsError, NurbsSurface, TimeModel
+from .nurbs import Direction, NurbsError, NurbsSurface, TimeModel, rational_grid
 from .nurbs_grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
 from .nurbs_mesh import MeshTopology, build_topology
 from .scene import check_material, check_priority
@@ -122,11 +122,7 @@ class NurbsObject:
             surf = self.surface
             bu = surf.u.basis_matrix(g.u)
             bv = surf.v.basis_matrix(g.v)
-            grids = []
-            for net in surf.coefficients:
-                hom = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
-                h = np.einsum("ui,ijc,vj->uvc", bu, hom, bv, optimize=True)
-                grids.append(h[..., :3] / h[..., 3:])
+            grids = [rational_grid(net, bu, bv) for net in surf.coefficients]
             if surf.is_static:
                 grids = grids[:1]
             self._topology = build_topology(grids, surf.cyclic, label=self.label)
@@ -138,10 +134,7 @@ class NurbsObject:
         if self._basis is None or self._basis[0] is not g:
             self._basis = (g, self.surface.u.basis_matrix(g.u), self.surface.v.basis_matrix(g.v))
         _, bu, bv = self._basis
-        net = self.surface.net_at(float(time))
-        hom = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
-        h = np.einsum("ui,ijc,vj->uvc", bu, hom, bv, optimize=True)
-        return h[..., :3] / h[..., 3:]
+        return rational_grid(self.surface.net_at(float(time)), bu, bv)
 
     def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
         """Vertices (N, 3) float64 mm and triangles (M, 3) int64, closed and outward."""
