@@ -100,16 +100,16 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
     want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
     sets = ray_sets(scene)
     model = _DetectorModel(scene, getattr(projector, "queue", None)) if scene.imaging is not None else None
+    # Without a detector model the projector's own intensity output, with i0 = 1, is the
+    # rays' transmission, computed on the device.
+    ray_scene = replace(scene, rays_per_pixel=1, focal_spot=None, i0=1.0)
+    wanted = ("line_integral", "path_length") if model else ("line_integral", "intensity")
+    if want_paths and not model:
+        wanted += ("path_length",)
     chunks = [views[k:k + VIEW_CHUNK] for k in range(0, len(views), VIEW_CHUNK)]
     parts = []
     for number, chunk in enumerate(chunks):
         signal, paths = None, {}
-        # Without a detector model the projector's own intensity output, with i0 = 1, is the
-        # rays' transmission, computed on the device.
-        ray_scene = replace(scene, rays_per_pixel=1, focal_spot=None, i0=1.0)
-        wanted = ("line_integral", "path_length") if model else ("line_integral", "intensity")
-        if want_paths and not model:
-            wanted += ("path_length",)
         for geometry, weight in sets:
             rays = projector.render(replace(ray_scene, geometry=geometry), views=chunk, outputs=wanted, prepared=prepared)
             part = model.expected(rays) if model else rays["intensity"][:, None]
