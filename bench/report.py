@@ -315,7 +315,11 @@ def pareto_device(record: dict) -> list[str]:
     ]
     lines += [f"Left out: {variant} ({why})." for variant, why in record.get("skipped_variants", {}).items()]
     if record.get("not_measured"):
-        lines.append(f"Not measured (the run's time budget, `--seconds`, ran out): {'; '.join(record['not_measured'])}.")
+        # labels start with the sampling; list each sampling once with its count of configurations
+        left = list(dict.fromkeys(label.split(",")[0] for label in record["not_measured"]))
+        counts = {s: sum(label.split(",")[0] == s for label in record["not_measured"]) for s in left}
+        lines.append("Not measured (the run's time budget, `--seconds`, ran out): "
+                     + "; ".join(f"{s} ({n} configurations)" for s, n in counts.items()) + ".")
     if record.get("note"):
         lines.append(record["note"])
     lines += ["", "| # | config | triangles | device ms/view | wall ms/view | max error | RMS error | front (max) | front (RMS) |",
