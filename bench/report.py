@@ -41,8 +41,7 @@ def projector_section() -> list[str]:
         "23 closed meshes within 15 cm (`bench/scenes.py`), 640×480 pixels of 0.75 mm, SID 800 mm,",
         "SDD 1200 mm; tessellation excluded. `python bench/projector.py`.",
         "",
-        "| device | host | triangles | strategy | depth | device ms/view | wall ms/view (batch) | max error mm | mean error mm | peak device MB |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *table_head("device", "host", "triangles", "strategy", "depth", "device ms/view", "wall ms/view (batch)", "max error mm", "mean error mm", "peak device MB"),
     ]
     for record in load("projector"):
         m = record["machine"]
@@ -68,8 +67,7 @@ def throughput_table(records: list[dict]) -> list[str]:
              "at least (`bytes_moved` in bench/projector.py: a model from buffer sizes and counts, not a",
              "counter reading) per second, against the device's measured copy bandwidth (256 MiB buffer copy,",
              "read + write):", "",
-             "| device | strategy | depth | fragments | G fragments/s | MB moved | GB/s | copy GB/s | share |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             *table_head("device", "strategy", "depth", "fragments", "G fragments/s", "MB moved", "GB/s", "copy GB/s", "share")]
     for record, r in rows:
         copy = record["copy_bandwidth_gbs"]
         lines.append(f"| {device_label(record['machine'])} | {r['strategy']} | {r['depth_precision']} | "
@@ -84,18 +82,18 @@ def culling_table(records: list[dict]) -> list[str]:
         return []
     lines = ["", "Object culling (`Projector(cull_objects=...)`): the same scene magnified 3× (pixels of 0.25 mm)",
              "with the detector centre on one corner of the heart, so most objects lie outside the view:", "",
-             "| device | culling | triangles drawn | device ms/view | stages |", "| --- | --- | --- | --- | --- |"]
+             *table_head("device", "culling", "triangles drawn", "device ms/view", "stages")]
     for record, r in rows:
-        stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
         lines.append(f"| {device_label(record['machine'])} | {'on' if r['cull_objects'] else 'off'} | "
-                     f"{r['drawn_triangles']} of {r['triangles']} | {r['device_ms_per_view']:.3f} | {stages} |")
+                     f"{r['drawn_triangles']} of {r['triangles']} | {r['device_ms_per_view']:.3f} | "
+                     f"{stage_text(r['stage_ms'])} |")
     return lines
 
 
 def targets_section() -> list[str]:
     """Issue 6's targets against the measured heart sweeps (bench/projection.py, bench/writing.py)."""
     lines = ["## Targets (issue 6): the heart phantom sweep, 360 views of 640×480", "",
-             "| device | measurement | ms/view | 360 views s | target |", "| --- | --- | --- | --- | --- |"]
+             *table_head("device", "measurement", "ms/view", "360 views s", "target")]
     for record in load("projection"):
         label = device_label(record["machine"])
         hundred = [r for r in record["results"] if r["sampling"].startswith("100x100") and r["strategy"] == "local"]
@@ -118,92 +116,115 @@ def targets_section() -> list[str]:
 
 
 def host_section() -> list[str]:
-    """Writing while rendering, start-up with the program cache, bounded memory."""
+    """Writing while rendering, the absorption stage, start-up with the program cache, bounded memory."""
     lines = ["## Host side and memory (issue 6)", ""]
-    writing = load("writing")
-    if writing:
-        lines += ["### Writing while rendering", "",
-                  "`python bench/writing.py`: the heart phantom sweep to EXR files (and PNG previews, geometry.json)",
-                  "on a local disk, wall ms per view, median of the repeats. `sequential` renders every view and",
-                  "then writes on one thread (`write_results`); `overlapped` is the command line's path",
-                  "(`render_sweep`: the device thread renders the next chunk while writer threads write the last",
-                  "ones). Rows before the switch from ZIP to RLE compression say so in their note.", "",
-                  "| device | host | views | render only | sequential | overlapped | writing hidden |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
-        for record in writing:
-            m = record["machine"]
-            for r in record["results"]:
-                lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['views']} | "
-                             f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
-                             f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
-        lines.append("")
-    absorption = load("absorption")
-    if absorption:
-        lines += ["### The absorption stage (polychromatic scenes)", "",
-                  "`python bench/absorption.py`: the heart phantom with ICRU-44 materials, a 120 kVp tube spectrum",
-                  "(SpekPy, 2.5 mm Al) in 1 keV bins, an energy-integrating detector and Poisson noise; wall ms per",
-                  "view, median over the views. `absorb` is Lambert–Beer over every bin plus the detector model,",
-                  "in numpy or with the energy loop and the noise on the device (`render`'s way):", "",
-                  "| device | bins | materials | project ms | absorb, numpy ms | absorb, device ms |",
-                  "| --- | --- | --- | --- | --- | --- |"]
-        for record in absorption:
-            for r in record["results"]:
-                lines.append(f"| {device_label(record['machine'])} | {r['energy_bins']} | {r['materials']} | "
-                             f"{r['project_ms']:.1f} | {r['absorb_numpy_ms']:.1f} | {r['absorb_device_ms']:.1f} |")
-        lines.append("")
-    startup = load("startup")
-    if startup:
-        lines += ["### Start-up and the compiled-program cache", "",
-                  "`python bench/startup.py`: a fresh process builds a `Projector` and renders one small view",
-                  "(seconds, median of the repeats). `cold`: our cache and the drivers' caches empty; `warm`: our",
-                  "cache (compute/program_cache.py) loads the binaries; `driver`: our cache off, the drivers' own",
-                  "caches as the cold run left them.", "",
-                  "| device | case | Projector() s | first view s |", "| --- | --- | --- | --- |"]
-        for record in startup:
-            for r in record["results"]:
-                lines.append(f"| {device_label(record['machine'])} | {r['case']} | {r['projector_s']:.3f} | "
-                             f"{r['first_view_s']:.3f} |")
-        lines.append("")
-    memory = load("memory")
-    if memory:
-        lines += ["### Bounded memory: the heart phantom on a large detector", "",
-                  "`python bench/memory.py`: one view of the heart phantom on a square detector covering the",
-                  "paper's field, tessellated at the 640×480 scene's tolerance, line integrals only. The projector's",
-                  "append buffer is capped so that all its buffers fit the budget; views that need more are drawn",
-                  "in row tiles. `difference` compares with the same view drawn in one piece.", "",
-                  "| device | detector | budget MiB | peak device MiB | tiles | fragments | s | unbounded MiB | difference | host peak RSS MiB |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for record in memory:
-            for r in record["results"]:
-                whole = r.get("unbounded")
-                compared = (f"{whole['peak_device_mib']:.0f} | {r['max_difference_tiled_vs_whole']:.1e}" if whole
-                            else "- | -")
-                lines.append(f"| {device_label(record['machine'])} | {r['size']}² | {r['budget_mib']} | "
-                             f"{r['peak_device_mib']:.0f} | {r['tiles']} | {r['fragments']} | {r['seconds']:.2f} | "
-                             f"{compared} | {r['host_peak_rss_mib']:.0f} |")
-        sweeps = [(record, r) for record in memory for r in record.get("cli_sweeps", [])]
-        if sweeps:
-            lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
-                      "sample scene, peak resident memory of its process (`--cli-sweeps`). With previews it keeps",
-                      "the previewed channel of every view (1.2 MB per 640×480 view) for their common window;",
-                      "with `--no-preview` it keeps no image:", "",
-                      "| device | scene | views | detector | previews | peak RSS MiB | s |",
-                      "| --- | --- | --- | --- | --- | --- | --- |"]
-            for record, r in sweeps:
-                lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
-                             f"{r['detector'][0]}×{r['detector'][1]} | {'yes' if r.get('previews', True) else 'no'} | "
-                             f"{r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
+    for table in (writing_table, absorption_table, startup_table, memory_table):
+        lines += table()
     return lines
+
+
+def writing_table() -> list[str]:
+    records = load("writing")
+    if not records:
+        return []
+    lines = ["### Writing while rendering", "",
+             "`python bench/writing.py`: the heart phantom sweep to EXR files (and PNG previews, geometry.json)",
+             "on a local disk, wall ms per view, median of the repeats. `sequential` renders every view and",
+             "then writes on one thread (`write_results`); `overlapped` is the command line's path",
+             "(`render_sweep`: the device thread renders the next chunk while writer threads write the last",
+             "ones).", "",
+             *table_head("device", "host", "views", "render only", "sequential", "overlapped", "writing hidden")]
+    for record in records:
+        m = record["machine"]
+        for r in record["results"]:
+            lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['views']} | "
+                         f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
+                         f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
+    return lines + [""]
+
+
+def absorption_table() -> list[str]:
+    records = load("absorption")
+    if not records:
+        return []
+    lines = ["### The absorption stage (polychromatic scenes)", "",
+             "`python bench/absorption.py`: the heart phantom with ICRU-44 materials, a 120 kVp tube spectrum",
+             "(SpekPy, 2.5 mm Al) in 1 keV bins, an energy-integrating detector and Poisson noise; wall ms per",
+             "view, median over the views. `absorb` is Lambert–Beer over every bin plus the detector model,",
+             "in numpy or with the energy loop and the noise on the device (`render`'s way):", "",
+             *table_head("device", "bins", "materials", "project ms", "absorb, numpy ms", "absorb, device ms")]
+    for record in records:
+        for r in record["results"]:
+            lines.append(f"| {device_label(record['machine'])} | {r['energy_bins']} | {r['materials']} | "
+                         f"{r['project_ms']:.1f} | {r['absorb_numpy_ms']:.1f} | {r['absorb_device_ms']:.1f} |")
+    return lines + [""]
+
+
+def startup_table() -> list[str]:
+    records = load("startup")
+    if not records:
+        return []
+    lines = ["### Start-up and the compiled-program cache", "",
+             "`python bench/startup.py`: a fresh process builds a `Projector` and renders one small view",
+             "(seconds, median of the repeats). `cold`: our cache and the drivers' caches empty; `warm`: our",
+             "cache (compute/program_cache.py) loads the binaries; `driver`: our cache off, the drivers' own",
+             "caches as the cold run left them.", "",
+             *table_head("device", "case", "Projector() s", "first view s")]
+    for record in records:
+        for r in record["results"]:
+            lines.append(f"| {device_label(record['machine'])} | {r['case']} | {r['projector_s']:.3f} | "
+                         f"{r['first_view_s']:.3f} |")
+    return lines + [""]
+
+
+def memory_table() -> list[str]:
+    records = load("memory")
+    if not records:
+        return []
+    lines = ["### Bounded memory: the heart phantom on a large detector", "",
+             "`python bench/memory.py`: one view of the heart phantom on a square detector covering the",
+             "paper's field, tessellated at the 640×480 scene's tolerance, line integrals only. The projector's",
+             "append buffer is capped so that all its buffers fit the budget; views that need more are drawn",
+             "in row tiles. `difference` compares with the same view drawn in one piece.", "",
+             *table_head("device", "detector", "budget MiB", "peak device MiB", "tiles", "fragments", "s",
+                         "unbounded MiB", "difference", "host peak RSS MiB")]
+    for record in records:
+        for r in record["results"]:
+            whole = r.get("unbounded")
+            compared = f"{whole['peak_device_mib']:.0f} | {r['max_difference_tiled_vs_whole']:.1e}" if whole else "- | -"
+            lines.append(f"| {device_label(record['machine'])} | {r['size']}² | {r['budget_mib']} | "
+                         f"{r['peak_device_mib']:.0f} | {r['tiles']} | {r['fragments']} | {r['seconds']:.2f} | "
+                         f"{compared} | {r['host_peak_rss_mib']:.0f} |")
+    sweeps = [(record, r) for record in records for r in record.get("cli_sweeps", [])]
+    if sweeps:
+        lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
+                  "sample scene, peak resident memory of its process (`--cli-sweeps`). With previews it keeps",
+                  "the previewed channel of every view (1.2 MB per 640×480 view) for their common window;",
+                  "with `--no-preview` it keeps no image:", "",
+                  *table_head("device", "scene", "views", "detector", "previews", "peak RSS MiB", "s")]
+        for record, r in sweeps:
+            lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
+                         f"{r['detector'][0]}×{r['detector'][1]} | {'yes' if r.get('previews', True) else 'no'} | "
+                         f"{r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
+    return lines
+
+
+def table_head(*columns: str) -> list[str]:
+    """A markdown table's header row and separator."""
+    return ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+
+
+def stage_text(stage_ms: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in stage_ms.items())
 
 
 def stage_table(records: list[dict], keys: tuple[str, ...]) -> list[str]:
     """One row per result: the device, the result's ``keys`` and its per-stage device ms."""
-    lines = [f"| device | {' | '.join(keys)} | stages |", "| --- | " + "--- | " * len(keys) + "--- |"]
+    lines = table_head("device", *keys, "stages")
     for record in records:
         for r in record["results"]:
-            stages = ", ".join(f"{k} {v:.3f}" for k, v in r["stage_ms"].items())
             cells = " | ".join(str(r.get(k, "-")) for k in keys)
-            lines.append(f"| {device_label(record['machine'])} | {cells} | {stages} |")
+            lines.append(f"| {device_label(record['machine'])} | {cells} | {stage_text(r['stage_ms'])} |")
     return lines
 
 
@@ -214,8 +235,7 @@ def tessellation_section() -> list[str]:
         "One million evaluations; OpenCL kernel time from profiling events (median of 10 after",
         "warm-up), float64 numpy wall clock; error = max distance from float64. `python bench/tessellation.py`.",
         "",
-        "| device | spline | direct (a) ms / mm | lerp8 (b) ms / mm | image (b) ms / mm | float64 numpy ms |",
-        "| --- | --- | --- | --- | --- | --- |",
+        *table_head("device", "spline", "direct (a) ms / mm", "lerp8 (b) ms / mm", "image (b) ms / mm", "float64 numpy ms"),
     ]
     records = load("tessellation")
     for record in records:
@@ -229,8 +249,7 @@ def tessellation_section() -> list[str]:
             lines.append(f"| paper, Quadro FX 5800 | {dim} | {row['opencl_ms']} / {row['opencl_error_mm']:.2e} | - "
                          f"| {row['texture_ms']} / {row['texture_error_mm']:.2e} | Java {row['cpu_java_ms']} |")
     lines += ["", "Heart phantom tessellation per frame (23 surfaces, automatic grids at the default tolerance):", "",
-              "| device | triangles | device ms/frame | float64 numpy ms/frame | max error mm | triangles at equal error: ours / paper's rule |",
-              "| --- | --- | --- | --- | --- | --- |"]
+              *table_head("device", "triangles", "device ms/frame", "float64 numpy ms/frame", "max error mm", "triangles at equal error: ours / paper's rule")]
     for record in records:
         h = record["heart_tessellation"]
         rule = h["grid_vs_paper_rule_voxel_1mm"]
@@ -255,8 +274,7 @@ def projection_section() -> list[str]:
         "magnify; on CPU devices the tessellation is float64 and the column is the projector's error alone.",
         "`python bench/projection.py`.",
         "",
-        "| device | sampling | triangles | strategy | device ms/view | sweep ms/view | max err same triangles mm | LI max err vs fine | LI rms err vs fine |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *table_head("device", "sampling", "triangles", "strategy", "device ms/view", "sweep ms/view", "max err same triangles mm", "LI max err vs fine", "LI rms err vs fine"),
     ]
     for record in load("projection"):
         label = device_label(record["machine"])
@@ -322,8 +340,7 @@ def pareto_device(record: dict) -> list[str]:
                      + "; ".join(f"{s} ({n} configurations)" for s, n in counts.items()) + ".")
     if record.get("note"):
         lines.append(record["note"])
-    lines += ["", "| # | config | triangles | device ms/view | wall ms/view | max error | RMS error | front (max) | front (RMS) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", *table_head("#", "config", "triangles", "device ms/view", "wall ms/view", "max error", "RMS error", "front (max)", "front (RMS)")]
     yes = {True: "yes", False: "no"}
     for r in record["results"]:
         lines.append(f"| {r['id']} | {r['label']} | {r['triangles']} | {r['device_ms_per_view']:.2f} "
@@ -354,8 +371,7 @@ def reconstruction_section() -> list[str]:
         "256³ voxels of 1 mm, 70 keV, no noise; HU in a left-ventricle ROI (`bench/reconstruction.py`, the ROI",
         "rule and the reason for the absolute noise floor are in docs/physics.md).",
         "",
-        "| device | size | variant | ROI mean HU | ROI std HU | std of difference to float64 HU | projection s | filter s | backprojection s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *table_head("device", "size", "variant", "ROI mean HU", "ROI std HU", "std of difference to float64 HU", "projection s", "filter s", "backprojection s"),
     ]
     for record in load("reconstruction"):
         label = device_label(record["machine"])
