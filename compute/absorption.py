@@ -253,6 +253,13 @@ def expected_signal_opencl(path_lengths, attenuation, spectrum, detector=None, q
     return mean.reshape(channels, *shape), var.reshape(channels, *shape)
 
 
+def signal_per_photon(path_lengths, attenuation, spectrum, detector=None, queue=None):
+    """``expected_signal`` with ``n0 = 1``: on ``queue``'s OpenCL device, or numpy without one."""
+    if queue is None:
+        return expected_signal(path_lengths, attenuation, spectrum, detector)
+    return expected_signal_opencl(path_lengths, attenuation, spectrum, detector, queue)
+
+
 def flat_signal(spectrum, detector=None) -> np.ndarray:
     """Expected flat-field counts per incident photon, one per channel."""
     detector = detector or Detector()
@@ -296,10 +303,7 @@ def absorb(
     (noise-free, blurred) and ``flat``.
     """
     detector = detector or Detector()
-    if queue is None:
-        mean, var = expected_signal(path_lengths, attenuation, spectrum, detector)
-    else:
-        mean, var = expected_signal_opencl(path_lengths, attenuation, spectrum, detector, queue)
+    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, detector, queue)
     return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, queue)
 
 

@@ -29,6 +29,7 @@ EXR header attributes (besides OpenEXR's own) written for each view:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -492,8 +493,7 @@ def sidecar_extra(scene, channels) -> dict:
         "i0": float(getattr(scene, "i0", 1.0)),
         "scene": str(getattr(scene, "source", "")),
         "rays_per_pixel": int(getattr(scene, "rays_per_pixel", 1)),
-        "focal_spot": None if spot is None else {"size_mm": list(spot.size_mm), "shape": spot.shape,
-                                                 "samples": spot.samples},
+        "focal_spot": None if spot is None else dataclasses.asdict(spot),
     }
 
 

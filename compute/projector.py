@@ -547,13 +547,13 @@ class Projector:
         cl = self.cl
         band = [(y0, th)]
         drawn = 0
+        run_offset, run_count, n_tri = runs
         while band:
             ty0, rows = band.pop(0)
             if checked:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
             heads = self._buffer("heads", tw * rows * 4)
             cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
-            run_offset, run_count, n_tri = runs
             large = self._buffer("large", (len(packed.triangles) + 1) * 4)
             cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
             geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(shift),

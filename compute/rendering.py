@@ -164,16 +164,13 @@ class _DetectorModel:
 
     def expected(self, rays: dict) -> np.ndarray:
         """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""
-        from .absorption import expected_signal, expected_signal_opencl
+        from .absorption import signal_per_photon
 
         views = []
         for k in range(len(rays["line_integral"])):
             stack = np.stack([rays[f"path_length.{n}"][k] for n in self.names])
-            if self.queue is None:
-                signal = expected_signal(stack, self.table, self.imaging.spectrum, self.imaging.detector)
-            else:
-                signal = expected_signal_opencl(stack, self.table, self.imaging.spectrum, self.imaging.detector, self.queue)
-            views.append(np.stack(signal))
+            views.append(np.stack(signal_per_photon(stack, self.table, self.imaging.spectrum, self.imaging.detector,
+                                                    self.queue)))
         return np.stack(views)
 
     def detect(self, signal: np.ndarray, views, outputs) -> dict:

@@ -27,8 +27,8 @@ from __future__ import annotations
 import os
 import queue
 import threading
-from concurrent.futures import ThreadPoolExecutor
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -186,7 +186,7 @@ def _make_projectors(devices, strategy: str, options: dict) -> list:
     projectors = []
     for entry in entries:
         if isinstance(entry, Projector) or hasattr(entry, "render"):
-            projectors.append(entry)  # a projector to reuse (anything with Projector's render and device)
+            projectors.append(entry)  # a projector to reuse (anything with Projector's prepare, render and device)
         else:
             projectors.append(Projector(device=entry, strategy=strategy, **options))
     if len({id(p) for p in projectors}) != len(projectors):
@@ -253,7 +253,7 @@ def render_sweep(
         try:
             first = slot < len(chunks)
             # Tables, meshes and tessellation state once per device, not once per chunk.
-            prepared = projector.prepare(scene) if hasattr(projector, "prepare") else None
+            prepared = projector.prepare(scene)
             while not stop.is_set():
                 if first:
                     index, chunk, first = slot, chunks[slot], False

@@ -204,6 +204,9 @@ def test_a_failing_device_stops_the_sweep_and_reports_its_error(scene, device, t
             self.device = "failing"
             self.calls = 0
 
+        def prepare(self, scene):
+            return None
+
         def render(self, scene, views=None, outputs=(), progress=None, prepared=None):
             self.calls += 1
             raise SceneError(f"cannot render views {views}")
