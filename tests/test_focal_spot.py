@@ -83,18 +83,20 @@ def test_spot_rules_have_unit_weight_and_the_stated_moments():
     assert len(positions) == 16 and sum(p for _, p in positions) == pytest.approx(1.0, abs=1e-15)
 
 
-def sphere_scene(**top):
-    data = scene_dict([("ball", "m", 0, *uv_sphere(tuple(CENTRE), RADIUS, 48, 96))], {"m": MU},
+def one_object(name, mesh, **top) -> dict:
+    """A scene dict of one object of material mu = MU, seen at angle 0 of the test geometry."""
+    data = scene_dict([(name, "m", 0, *mesh)], {"m": MU},
                       circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
     data.update(top)
-    return load_scene(data)
+    return data
+
+
+def sphere_scene(**top):
+    return load_scene(one_object("ball", uv_sphere(tuple(CENTRE), RADIUS, 48, 96), **top))
 
 
 def box_scene(**top):
-    data = scene_dict([("box", "m", 0, *box(tuple(BOX[0]), tuple(BOX[1])))], {"m": MU},
-                      circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
-    data.update(top)
-    return load_scene(data)
+    return load_scene(one_object("box", box(tuple(BOX[0]), tuple(BOX[1])), **top))
 
 
 def spot_truth(offsets, weights):
@@ -139,8 +141,7 @@ def test_one_sample_or_zero_size_is_the_point_source():
 
 
 def sphere_scene_dict():
-    return scene_dict([("ball", "m", 0, *uv_sphere(tuple(CENTRE), RADIUS, 8, 16))], {"m": MU},
-                      circular_geometry(detector=DETECTOR, pixel_size=(PIXEL, PIXEL), sid=SID, sdd=SDD))
+    return one_object("ball", uv_sphere(tuple(CENTRE), RADIUS, 8, 16))
 
 
 def test_focal_spot_with_supersampling_and_noise_runs_and_is_seeded():
