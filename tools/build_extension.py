@@ -12,8 +12,9 @@ are downloaded once into the wheel cache (``.whl/`` at the repository root, or
 network. A build copies the source files (``git ls-files``: tracked and
 untracked-but-not-ignored) into ``build/extension/``, adds the wheels under
 ``wheels/`` there and runs Blender's own builder, ``blender_ext.py build
---split-platforms``, which ships inside the ``bpy`` package (or give
-``--blender-ext PATH``). Tests, benchmarks and tooling are excluded by the
+--split-platforms`` (``find_blender_ext``: inside an installed ``bpy`` package or a
+Debian Blender such as tools/real_blender.sh's, or ``--blender-ext PATH``; the bpy
+module itself is never needed). Tests, benchmarks and tooling are excluded by the
 manifest's ``[build] paths_exclude_pattern``.
 """
 
@@ -125,24 +126,34 @@ def missing_wheels(wheels: list[str], wheel_dir: Path) -> list[str]:
     return [w for w in wheels if not (wheel_dir / Path(w).name).exists()]
 
 
+BLENDER_EXT = "scripts/addons_core/bl_pkg/cli/blender_ext.py"  # inside a Blender's data folder
+# Debian's Blender, as tools/real_blender.sh installs it in its root (or a system-wide install).
+REAL_BLENDER_ROOT = Path(os.environ.get("XRAY_REAL_BLENDER_ROOT", "/var/cache/xray-projector/trixie-blender"))
+SYSTEM_BLENDER_EXT = ("usr/share/blender/" + BLENDER_EXT,)
+
+
 def find_blender_ext(arg: str | None = None) -> Path:
-    """Blender's extension builder: ``--blender-ext``, else the copy inside ``bpy``."""
+    """Blender's extension builder (a standalone script): ``--blender-ext``, else the copy
+    inside an installed ``bpy`` package, else a Debian Blender's (the real-Blender root of
+    tools/real_blender.sh, or /). Building never needs the bpy module itself."""
     if arg:
         path = Path(arg)
         if not path.is_file():
             raise BuildError(f"--blender-ext {arg}: no such file")
         return path
     spec = importlib.util.find_spec("bpy")
-    if spec is None or not spec.submodule_search_locations:
-        raise BuildError(
-            "cannot find Blender's extension builder: install bpy (pip install bpy==4.5.4) "
-            "or pass --blender-ext .../scripts/addons_core/bl_pkg/cli/blender_ext.py"
-        )
-    for location in spec.submodule_search_locations:
-        found = sorted(Path(location).glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    for location in (spec.submodule_search_locations or []) if spec else []:
+        found = sorted(Path(location).glob(f"*/{BLENDER_EXT}"))
         if found:
             return found[-1]
-    raise BuildError("the installed bpy package has no scripts/addons_core/bl_pkg/cli/blender_ext.py")
+    for root in (REAL_BLENDER_ROOT, Path("/")):
+        for relative in SYSTEM_BLENDER_EXT:
+            if (root / relative).is_file():
+                return root / relative
+    raise BuildError(
+        "cannot find Blender's extension builder blender_ext.py: run tools/real_blender.sh setup, "
+        f"install bpy, or pass --blender-ext .../{BLENDER_EXT}"
+    )
 
 
 def source_files(root: Path = ROOT) -> list[Path]:
@@ -252,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--platform", action="append", help="build only this platform (repeatable)")
     parser.add_argument("--output-dir", default=str(ROOT / "dist"), help="where the zips go (default dist/)")
     parser.add_argument("--no-wheels", action="store_true", help="leave the wheels out (development zip)")
-    parser.add_argument("--blender-ext", help="path to blender_ext.py (default: the one inside bpy)")
+    parser.add_argument("--blender-ext", help="path to blender_ext.py (default: found by find_blender_ext)")
     args = parser.parse_args(argv)
 
     wheel_dir = wheel_dir_from(args.wheel_dir)
