@@ -35,12 +35,14 @@ import math
 import os
 import secrets
 import struct
+import sys
 import zlib
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from . import exr_codec
 from .errors import OutputError
 from .geometry import source_position
 
@@ -193,7 +195,42 @@ def matrix_from_string(text: str) -> np.ndarray:
     return np.array([float(x) for x in text.split()], dtype=np.float64).reshape(3, 4)
 
 
-def _exr_writer(channels: dict, header: dict):
+EXR_COMPRESSION = "RLE"  # on heart phantom views 2.2x faster to write than ZIP for 8 % more bytes (docs/benchmarks.md)
+EXR_BACKEND_VARIABLE = "XRAY_PROJECTOR_EXR"  # "builtin" or "openexr" overrides exr_backend()
+
+
+def _foreign_openexr_loaded() -> bool:
+    """Whether the process has mapped an OpenEXR core library of its own (Linux): the OpenEXR
+    wheel links its copy statically, and its calls through PLT slots would bind to that one."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
+            return any("libOpenEXRCore" in line or "libOpenEXR-" in line for line in maps)
+    except OSError:
+        return False
+
+
+def exr_backend() -> str:
+    """Which code writes and reads EXR files: ``"openexr"`` (the OpenEXR package) or
+    ``"builtin"`` (``exr_codec``, no native code).
+
+    The built-in codec inside Blender (the executable or the bpy module: either has its own
+    OpenEXR library, which the OpenEXR wheel's calls bind to and crash in) and wherever a
+    process has loaded another OpenEXR library; the OpenEXR package elsewhere. Both write
+    the same channels, compression and header attributes (tests/test_exr_codec.py).
+    """
+    forced = os.environ.get(EXR_BACKEND_VARIABLE, "").strip().lower()
+    if forced in ("builtin", "openexr"):
+        return forced
+    if "bpy" in sys.modules or _foreign_openexr_loaded():
+        return "builtin"
+    try:
+        import OpenEXR  # noqa: F401
+    except ImportError:
+        return "builtin"
+    return "openexr"
+
+
+def _exr_channels(channels: dict) -> dict:
     if not channels:
         raise OutputError("an EXR file needs at least one channel")
     arrays = {}
@@ -206,18 +243,52 @@ def _exr_writer(channels: dict, header: dict):
             raise OutputError(f"EXR channel {name!r} has shape {array.shape}, others {shape}")
         shape = array.shape
         arrays[str(name)] = array
-    attributes = {key: _exr_value(key, value) for key, value in header.items() if value is not None}
+    return arrays
 
-    def write(temp: Path) -> None:
+
+def _exr_writer(channels: dict, header: dict):
+    arrays = _exr_channels(channels)
+    attributes = {key: _exr_value(key, value) for key, value in header.items() if value is not None}
+    attributes["type"] = "scanlineimage"
+
+    def write_builtin(temp: Path) -> None:
+        try:
+            data = exr_codec.encode(arrays, attributes, EXR_COMPRESSION)
+        except exr_codec.ExrFormatError as exc:
+            raise OutputError(str(exc)) from None
+        _bytes_writer(data)(temp)
+
+    def write_openexr(temp: Path) -> None:
         import OpenEXR
 
-        # RLE: on heart phantom views 2.2x faster to write than ZIP for 8 % more bytes
-        # (docs/benchmarks.md), and as lossless
-        attributes["compression"] = OpenEXR.RLE_COMPRESSION
-        attributes["type"] = OpenEXR.scanlineimage
-        OpenEXR.File(attributes, arrays).write(str(temp))
+        values = dict(attributes, compression=getattr(OpenEXR, f"{EXR_COMPRESSION}_COMPRESSION"),
+                      type=OpenEXR.scanlineimage)
+        OpenEXR.File(values, dict(arrays)).write(str(temp))  # the binding replaces the dict's arrays by Channels
+        _sync(temp)
+
+    def write(temp: Path) -> None:
+        (write_builtin if exr_backend() == "builtin" else write_openexr)(temp)
+        _verify_exr(temp)
 
     return write
+
+
+def _sync(path: Path) -> None:
+    """Flush a file written by other code to the disk (a full disk may only show here)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _verify_exr(path: Path) -> None:
+    """A staged EXR file must be whole (header, offset table, every chunk inside the file)
+    before it takes its final name."""
+    try:
+        exr_codec.check_chunks(Path(path).read_bytes())
+    except exr_codec.ExrFormatError as exc:
+        raise OutputError(f"the EXR file written to {path} is incomplete or corrupt: {exc}") from None
 
 
 def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Path:
@@ -226,6 +297,8 @@ def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Pa
     ``channels`` maps channel names to (H, W) arrays; ``header`` maps attribute
     names to int, float, str, 3x4 matrices (stored as exact strings), 4x4
     matrices, 2-/3-vectors or lists of numbers; ``None`` values are left out.
+    The file is checked whole before it is renamed into place (``exr_backend``
+    says which code writes it).
     """
     return _atomic_write(path, _exr_writer(channels, header), overwrite)
 
@@ -233,18 +306,47 @@ def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Pa
 def read_exr(path) -> tuple[dict, dict]:
     """Read an EXR file: ({channel: (H, W) float32 array}, header dict).
 
-    ``projection_matrix`` is returned as a (3, 4) float64 array.
+    ``projection_matrix`` is returned as a (3, 4) float64 array. Unreadable or
+    incomplete files raise ``OutputError`` naming the file.
     """
+    if exr_backend() == "builtin":
+        try:
+            channels, header = exr_codec.decode(Path(path).read_bytes())
+        except (OSError, exr_codec.ExrFormatError) as exc:
+            raise OutputError(f"cannot read EXR file {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    else:
+        channels, header = _read_openexr(path)
+    if isinstance(header.get("projection_matrix"), str):
+        header["projection_matrix"] = matrix_from_string(header["projection_matrix"])
+    return channels, _plain_format_attributes(header)
+
+
+def _plain_format_attributes(header: dict) -> dict:
+    """OpenEXR's own attributes in one form whichever backend read them: compression and
+    line order by name ("RLE", "INCREASING_Y"), the storage type "scanlineimage"; the
+    channel list is left out (the channels come as arrays)."""
+    header.pop("channels", None)
+    names = {value: name for name, value in exr_codec.COMPRESSIONS.items()}
+    compression = header.get("compression")
+    if compression is not None:
+        header["compression"] = names.get(int(getattr(compression, "value", compression)), str(compression))
+    if "lineOrder" in header:
+        header["lineOrder"] = {0: "INCREASING_Y", 1: "DECREASING_Y", 2: "RANDOM_Y"}.get(
+            int(getattr(header["lineOrder"], "value", header["lineOrder"])), str(header["lineOrder"]))
+    if "type" in header:
+        header["type"] = getattr(header["type"], "name", header["type"])
+    return header
+
+
+def _read_openexr(path) -> tuple[dict, dict]:
     import OpenEXR
 
     try:
         exr = OpenEXR.File(str(path), separate_channels=True)
+        header = dict(exr.header())
+        channels = {name: np.array(channel.pixels) for name, channel in exr.channels().items()}
     except Exception as exc:
         raise OutputError(f"cannot read EXR file {path}: {exc}") from None
-    header = dict(exr.header())
-    channels = {name: np.array(channel.pixels) for name, channel in exr.channels().items()}
-    if isinstance(header.get("projection_matrix"), str):
-        header["projection_matrix"] = matrix_from_string(header["projection_matrix"])
     return channels, header
 
 

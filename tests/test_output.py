@@ -76,9 +76,10 @@ def test_exr_round_trip_of_channels_and_metadata(tmp_path):
     assert meta["angle"] == 42.5
     assert meta["time"] == 0.25
     assert meta["units"] == output.UNITS
+    assert meta["compression"] == "RLE"  # read_exr's plain form of OpenEXR's own attributes
     import OpenEXR
 
-    assert meta["compression"] == OpenEXR.RLE_COMPRESSION
+    assert OpenEXR.File(str(path)).header()["compression"] == OpenEXR.RLE_COMPRESSION
 
 
 def test_results_exr_header_names_view_angle_time_units_and_software(tmp_path):
