@@ -86,7 +86,7 @@ def parse_frames(text: str) -> tuple[float, float]:
 
 
 def render_scene(scene=None, *, progress=None, update_images: bool = True, write_files: bool | None = None,
-                 **overrides) -> RenderResult:
+                 return_arrays: bool = True, **overrides) -> RenderResult:
     """Render ``scene`` (default: the context scene) synchronously.
 
     Keyword arguments: ``views``, ``frames`` ((A, B) or "A:B"), ``time_mode``
@@ -95,14 +95,18 @@ def render_scene(scene=None, *, progress=None, update_images: bool = True, write
     when it is given, or with ``write_files=True`` into the scene's output
     folder), ``device``, ``overwrite``, and any field
     of ``addon.settings.Settings`` (mm and degrees). ``progress(done, total)``
-    is called as views finish.
+    is called as views finish. ``return_arrays=False`` (files written) keeps only
+    the previewed output in memory: ``arrays`` then holds just that one.
     """
     from .job import RenderJob
+    from .settings import SettingsError
 
     scene = _context_scene(scene)
     writes = write_files if write_files is not None else overrides.get("out_dir") is not None
+    if not return_arrays and not writes:
+        raise SettingsError("return_arrays=False needs files written (out_dir or write_files=True)")
     settings = settings_for(scene, **overrides).replace(write_files=bool(writes))
-    job = RenderJob(scene, settings, update_images=update_images).prepare()
+    job = RenderJob(scene, settings, update_images=update_images, keep_arrays=return_arrays).prepare()
     files = job.run(progress=progress)
     from . import images as _images
 

@@ -115,13 +115,19 @@ def main(argv=None) -> int:
             overrides["outputs"] = tuple(o.strip() for o in args.outputs.split(",") if o.strip())
         if args.device:
             overrides["device"] = args.device
-        result = render_scene(
-            scene, out_dir=args.out, overwrite=args.overwrite, previews=not args.no_preview,
-            update_images=False, write_files=True, **overrides,
-        )
+        from ..compute.cli import Progress
+
+        progress = Progress(f"{COMMAND}: rendering view")
+        try:
+            result = render_scene(
+                scene, out_dir=args.out, overwrite=args.overwrite, previews=not args.no_preview,
+                update_images=False, write_files=True, return_arrays=False, progress=progress, **overrides,
+            )
+        finally:
+            progress.close()
         for warning in result.warnings:
             print(f"{COMMAND}: warning: {warning}", file=sys.stderr)
-        views = next(iter(result.arrays.values())).shape[0] if result.arrays else 0
+        views = result.scene.geometry.views
         print(f"{COMMAND}: rendered {views} views, wrote {len(result.files)} files to {args.out}")
         return 0
     except _Usage as exc:

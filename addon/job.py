@@ -1,26 +1,39 @@
 """A render of a Blender scene, in steps: prepare, render views, write, finish.
 
 The operator (modal: one view per step), the command line and the Python API
-all drive a ``RenderJob``. Nothing is written before every view of a file set
-is rendered, so cancelling leaves no partial file: with "Folder per Frame"
-each completed frame is written at once and is kept; otherwise nothing is
-written until the end.
+all drive a ``RenderJob``. Views are rendered in chunks of ``CHUNK_VIEWS``;
+each view's EXR file is written (atomically) as soon as its chunk is done, as
+the compute CLI's sweeps do, so a long render holds at most a chunk of images
+beyond what the caller keeps, and cancelling keeps the whole files of the
+views already done and no partial file. Previews (one display window for all
+views) and geometry.json are written at the end. With "Folder per Frame" each
+frame's folder is written when the frame is complete.
+
+What is kept in memory: every output when the caller wants the arrays (the
+Python API, Blender's images), else only the previewed output. Before the first
+view is stored the job checks that this fits in the memory available and
+refuses with advice if it does not.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from pathlib import Path
 
 import bpy
 import numpy as np
 
+from ..compute.errors import XrayError
 from . import images
 from .extract import blend_path, build_scene_dict
 from .settings import Settings, scene_settings
 
 log = logging.getLogger(__name__)
+
+CHUNK_VIEWS = 8  # views per engine call: progress, files and transient memory come per chunk
+MEMORY_SHARE = 0.8  # of the memory available, what the kept images may take
 
 
 def engine():
@@ -32,8 +45,6 @@ def engine():
 
 def user_errors() -> tuple:
     """Exceptions whose message is meant for the user (scene, settings, device, output)."""
-    from ..compute.errors import XrayError
-
     return (XrayError,)
 
 
@@ -52,14 +63,36 @@ def resolve_output_dir(path: str) -> Path:
     return blend_path(path)
 
 
+class MemoryBudgetError(XrayError):
+    """The images a render would keep do not fit in the memory available."""
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process now (Linux: MemAvailable), None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 class RenderJob:
     """One render of ``scene`` with ``settings`` (see ``settings.scene_settings``)."""
 
-    def __init__(self, scene, settings: Settings | None = None, update_images: bool = True, **overrides):
+    def __init__(self, scene, settings: Settings | None = None, update_images: bool = True,
+                 keep_arrays: bool = True, **overrides):
+        """``keep_arrays=False`` (with files written) keeps only the previewed output in memory."""
         self.scene = scene
         base = settings if settings is not None else scene_settings(scene)
         self.settings = base.replace(**overrides) if overrides else base
         self.update_images = update_images
+        self.keep_arrays = keep_arrays
         self.written: list[Path] = []
         self.done = 0
         self.cancelled = False
@@ -135,24 +168,61 @@ class RenderJob:
         return self._variants[float(self.compute_scene.geometry.times[view])]
 
     def _render(self, views: list, progress=None):
+        """Render ``views`` (in order, from ``self.done``) chunk by chunk; ``progress(done, total)``
+        after each chunk, counting every view of the job."""
+        for start in range(0, len(views), CHUNK_VIEWS):
+            chunk = views[start:start + CHUNK_VIEWS]
+            for view, channels in self._render_chunk(chunk):
+                self._keep(view, channels)
+                if self._writes_per_view():
+                    self._write_view(view, channels)
+            self.done += len(chunk)
+            self._write_completed()
+            if progress is not None:
+                progress(self.done, self.total)
+
+    def _render_chunk(self, views: list):
+        """(view, {output: (H, W) array}) of every view in ``views``, in view order."""
         compute = engine()
-        groups: dict = {}
         from ..compute.output import split_windows
 
+        groups: dict = {}
         for v in views:
             groups.setdefault(id(self._scene_for(v)), (self._scene_for(v), []))[1].append(v)
+        per_view = {}
         for scene, group in groups.values():
-            out = compute.render(
-                scene, device=self.device, outputs=self.outputs, views=group,
-                strategy=self.settings.strategy, progress=progress,
-            )
+            out = compute.render(scene, device=self.device, outputs=self.outputs, views=group,
+                                 strategy=self.settings.strategy)
             out = split_windows(out, self._windows)
-            for name, array in out.items():
-                if name not in self.results:
-                    self.results[name] = np.zeros((self.total,) + array.shape[1:], dtype=np.float32)
-                self.results[name][group] = array
-        self.done += len(views)
-        self._write_completed()
+            for k, v in enumerate(group):
+                per_view[v] = {name: array[k] for name, array in out.items()}
+        return [(v, per_view[v]) for v in views]
+
+    def _keep(self, view: int, channels: dict) -> None:
+        if not self.results:
+            self._allocate(channels)
+        for name, array in self.results.items():
+            array[view] = channels[name]
+
+    def _allocate(self, channels: dict) -> None:
+        """The kept arrays, once the first view shows the channels; refuses what cannot fit."""
+        from ..compute.output import preview_channel
+
+        keep_all = self.keep_arrays or self.out_dir is None or not self._writes_per_view()
+        names = list(channels) if keep_all else [preview_channel(channels)]
+        shape = next(iter(channels.values())).shape
+        need = self.total * len(names) * shape[0] * shape[1] * 4
+        available = available_memory()
+        if available is not None and need > MEMORY_SHARE * available:
+            raise MemoryBudgetError(
+                f"{self.total} views of {shape[1]}x{shape[0]} pixels with {len(names)} output(s) need "
+                f"{need / 2**30:.1f} GiB in memory, more than the {available / 2**30:.1f} GiB available: "
+                + ("render fewer views or a smaller detector" if not keep_all or self.out_dir is None
+                   else "render from the command line (blender -b FILE -c xray_projector render), which keeps "
+                        "only the previews while it writes each view's file, or render fewer views")
+            )
+        self.results = {name: np.zeros((self.total,) + shape, dtype=np.float32) for name in names}
+        self._channels = list(channels)
 
     def step(self, count: int = 1) -> bool:
         """Render the next ``count`` views; True while views remain."""
@@ -161,12 +231,8 @@ class RenderJob:
         return self.done < self.total
 
     def run(self, progress=None) -> list[Path]:
-        """Render every remaining view, then finish.
-
-        One engine call per frame set ("Folder per Frame": per frame, so each
-        frame is written when done), else one for all. ``progress(done, total)``
-        counts views of the current call.
-        """
+        """Render every remaining view, then finish; ``progress(done, total)`` counts the
+        job's views (one engine call per chunk, frame sets in order)."""
         for _, views in self.frame_sets:
             todo = [v for v in views if v >= self.done]
             if todo:
@@ -184,31 +250,52 @@ class RenderJob:
         geometry = Geometry(g.matrices[views], g.detector, g.pixel_size, g.times[views], angles, dict(g.description))
         return dataclasses.replace(self.compute_scene, geometry=geometry)
 
-    def _write_set(self, folder: str | None, views: list):
+    def _writes_per_view(self) -> bool:
+        """One file set in one folder: each view's file is written as its chunk is done."""
+        return self.out_dir is not None and self.frame_sets[0][0] is None
+
+    def _write_view(self, view: int, channels: dict) -> None:
+        from ..compute.output import check_output_targets
+        from ..compute.sweep import write_view
+
+        if not self.written:  # the first file: make the folder (its targets were checked in prepare)
+            check_output_targets(self.out_dir, [], overwrite=self.settings.overwrite, create=True)
+        self.written.append(write_view(self.out_dir, self.compute_scene, view, channels, self.settings.overwrite))
+
+    def _write_set(self, folder: str, views: list):
+        """A frame's folder (Folder per Frame): its views' files, previews and geometry.json."""
         from ..compute.output import write_results
 
         s = self.settings
         arrays = {name: array[views] for name, array in self.results.items()}
-        if folder is None:
-            paths = write_results(self._folder(None), self.compute_scene, arrays, views, s.overwrite, s.previews)
-        else:
-            paths = write_results(self._folder(folder), self._subscene(views), arrays, None, s.overwrite, s.previews)
-        self.written += paths
+        self.written += write_results(self._folder(folder), self._subscene(views), arrays, None, s.overwrite, s.previews)
         self._written_sets.add(folder)
 
     def _write_completed(self):
         """Write every frame folder whose views are all rendered (Folder per Frame only)."""
-        if self.out_dir is None or len(self.frame_sets) == 1 and self.frame_sets[0][0] is None:
+        if self.out_dir is None or self._writes_per_view():
             return
         for folder, views in self.frame_sets:
             if folder not in self._written_sets and max(views) < self.done:
                 self._write_set(folder, views)
 
+    def _write_previews_and_sidecar(self):
+        from ..compute.output import preview_channel
+        from ..compute.sweep import write_previews, write_sidecar
+
+        s = self.settings
+        views = list(range(self.total))
+        if s.previews:
+            self.written += write_previews(self.out_dir, views, self.results[preview_channel(self.results)], s.overwrite)
+        self.written.append(write_sidecar(self.out_dir, self.compute_scene, views, self._channels, s.overwrite))
+
     def finish(self) -> list[Path]:
         """Write what is left and fill the Blender images; returns the written paths."""
         if self.done < self.total:
             raise RuntimeError("finish() before every view is rendered")
-        if self.out_dir is not None:
+        if self._writes_per_view():
+            self._write_previews_and_sidecar()
+        elif self.out_dir is not None:
             for folder, views in self.frame_sets:
                 if folder not in self._written_sets:
                     self._write_set(folder, views)
@@ -240,7 +327,7 @@ class RenderJob:
         if not self.written:
             return f"{head}; nothing was written"
         folders = sorted({str(p.parent) for p in self.written})
-        return f"{head}; kept {len(self.written)} files of completed frames in {', '.join(folders)}"
+        return f"{head}; kept {len(self.written)} files of finished views in {', '.join(folders)}"
 
     def summary(self) -> str:
         s = self.settings

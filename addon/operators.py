@@ -81,7 +81,7 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
                 if job.done < job.total:
                     self.report({"WARNING"}, job.cancel())
                     return {"CANCELLED"}
-            job.run(progress=lambda done, total: wm.progress_update(job.done + done))
+            job.run(progress=lambda done, total: wm.progress_update(done))
         except Exception as exc:
             _report_error(self, exc, "X-ray render")
             return {"CANCELLED"}

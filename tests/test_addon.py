@@ -385,19 +385,22 @@ def test_exr_files_carry_the_engines_channels_and_metadata(scene, tmp_path):
 # --------------------------------------------------------------------------- cancelling
 
 
-def test_cancel_leaves_no_partial_file(scene, tmp_path, capfd):
+def test_cancel_keeps_the_whole_files_of_finished_views_and_no_partial_file(scene, tmp_path, capfd):
     blender_env.nurbs_sphere()
     props = blender_env.small_geometry(scene, views=4)
     props.output_dir = str(tmp_path / "out")
     assert bpy.ops.xray_projector.render(cancel_after=2) == {"CANCELLED"}
-    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
-    assert "cancelled after 2 of 4 views; nothing was written" in capfd.readouterr().out
+    # each view's file is written as it is done: the two finished views, whole, nothing else
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["view_0000.exr", "view_0001.exr"]
+    full = compute_render(mod("addon.api").scene_dict(scene), views=[0, 1])["line_integral"]
+    np.testing.assert_array_equal(read_views(tmp_path / "out", 2), full)
+    assert "cancelled after 2 of 4 views; kept 2 files of finished views" in capfd.readouterr().out
 
     job_module = mod("addon.job")
-    job = job_module.RenderJob(scene).prepare()
+    job = job_module.RenderJob(scene, overwrite=True).prepare()
     assert job.step(1) is True
-    assert "nothing was written" in job.cancel()
-    assert not job.written and not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    assert "kept 1 files of finished views" in job.cancel()
+    assert [p.name for p in job.written] == ["view_0000.exr"]
 
 
 def test_cancel_keeps_completed_frames_only(scene, tmp_path, capfd):
@@ -407,7 +410,7 @@ def test_cancel_keeps_completed_frames_only(scene, tmp_path, capfd):
     assert len(list((tmp_path / "frame_0001").iterdir())) == 5
     assert not any(p.name.endswith(".tmp") for p in tmp_path.rglob("*"))
     out = capfd.readouterr().out
-    assert "cancelled after 3 of 6 views; kept 5 files of completed frames" in out
+    assert "cancelled after 3 of 6 views; kept 5 files of finished views" in out
 
 
 # --------------------------------------------------------------------------- errors are reports
@@ -610,8 +613,9 @@ def test_modal_render_steps_one_view_at_a_time_and_esc_cancels(scene, tmp_path, 
     assert cls.modal(fake, context, SimpleNamespace(type="MOUSEMOVE", value="NOTHING")) == {"PASS_THROUGH"}
     assert cls.modal(fake, context, timer) == {"RUNNING_MODAL"}
     assert cls.modal(fake, context, esc) == {"CANCELLED"}
-    assert reports[-1] == ({"WARNING"}, "X-ray render cancelled after 1 of 3 views; nothing was written")
-    assert not (tmp_path / "cancelled").exists() or not any((tmp_path / "cancelled").iterdir())
+    assert reports[-1] == ({"WARNING"}, "X-ray render cancelled after 1 of 3 views; kept 1 files of finished "
+                                        f"views in {tmp_path / 'cancelled'}")
+    assert [p.name for p in (tmp_path / "cancelled").iterdir()] == ["view_0000.exr"]
     assert operators._running["job"] is None
 
 
