@@ -433,6 +433,39 @@ def test_nothing_included_is_a_clear_report(scene, tmp_path, capfd):
         mod("addon.api").render_scene(scene, write_files=False)
 
 
+def test_command_line_prints_progress_and_keeps_only_the_previews(scene, tmp_path, capfd, monkeypatch):
+    blender_env.nurbs_sphere()
+    blender_env.small_geometry(scene, views=3)
+    job_module = mod("addon.job")
+    kept = []
+    original = job_module.RenderJob._allocate
+
+    def spy(job, channels):
+        original(job, channels)
+        kept.append(sorted(job.results))
+
+    monkeypatch.setattr(job_module.RenderJob, "_allocate", spy)
+    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 0
+    err = capfd.readouterr().err
+    assert "xray_projector: rendering view 3/3" in err
+    assert kept == [["line_integral"]]  # the preview's output only, not every channel of every view
+    assert len(list((tmp_path / "cli").glob("view_*.exr"))) == 3
+
+
+def test_a_render_whose_images_cannot_fit_in_memory_is_refused_with_advice(scene, tmp_path, capfd, monkeypatch):
+    blender_env.nurbs_sphere()
+    blender_env.small_geometry(scene, views=4)  # 4 views of 48 x 40 float32: 30 kB per output
+    job_module = mod("addon.job")
+    monkeypatch.setattr(job_module, "available_memory", lambda: 20_000)
+    with pytest.raises(job_module.MemoryBudgetError, match=r"4 views of 48x40 pixels with 1 output\(s\) need"):
+        mod("addon.api").render_scene(scene, write_files=False)
+    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 1
+    err = capfd.readouterr().err
+    assert err.count("\n") <= 2 and "Traceback" not in err and "render fewer views" in err
+    monkeypatch.setattr(job_module, "available_memory", lambda: 10**9)
+    assert mod("addon.api").render_scene(scene, write_files=False).arrays["line_integral"].shape == (4, 40, 48)
+
+
 def test_invalid_settings_are_clear_reports(scene, tmp_path, capfd):
     ob = blender_env.nurbs_sphere()
     props = blender_env.small_geometry(scene, views=2)
