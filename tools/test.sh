@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Run the whole test suite on the CPU OpenCL device (PoCL) or whatever
-# XRAY_PROJECTOR_DEVICE names. Sets up .venv first if needed.
+# Run the whole test suite: the unit tests on the CPU OpenCL device (PoCL) or whatever
+# XRAY_PROJECTOR_DEVICE names, then the tests in a real Blender binary (tools/real_blender.sh:
+# Debian 13's Blender 4.3.2 in a chroot; builds its root the first time). Sets up .venv first.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash tools/setup_env.sh
-exec .venv/bin/python -m pytest -q -p no:cacheprovider tests "$@"
+.venv/bin/python -m pytest -q -p no:cacheprovider tests --ignore=tests/real_blender "$@"
+bash tools/real_blender.sh test
