@@ -86,7 +86,7 @@ def parse_frames(text: str) -> tuple[float, float]:
 
 
 def render_scene(scene=None, *, progress=None, update_images: bool = True, write_files: bool | None = None,
-                 return_arrays: bool = True, **overrides) -> RenderResult:
+                 return_arrays: bool = True, reading_progress=None, **overrides) -> RenderResult:
     """Render ``scene`` (default: the context scene) synchronously.
 
     Keyword arguments: ``views``, ``frames`` ((A, B) or "A:B"), ``time_mode``
@@ -95,7 +95,8 @@ def render_scene(scene=None, *, progress=None, update_images: bool = True, write
     when it is given, or with ``write_files=True`` into the scene's output
     folder), ``device``, ``overwrite``, and any field
     of ``addon.settings.Settings`` (mm and degrees). ``progress(done, total)``
-    is called as views finish. ``return_arrays=False`` (files written) keeps only
+    is called as views finish, ``reading_progress(done, total)`` as the scene is
+    read at each view time. ``return_arrays=False`` (files written) keeps only
     the previewed output in memory: ``arrays`` then holds just that one.
     """
     from .job import RenderJob
@@ -106,7 +107,7 @@ def render_scene(scene=None, *, progress=None, update_images: bool = True, write
     if not return_arrays and not writes:
         raise SettingsError("return_arrays=False needs files written (out_dir or write_files=True)")
     settings = settings_for(scene, **overrides).replace(write_files=bool(writes))
-    job = RenderJob(scene, settings, update_images=update_images, keep_arrays=return_arrays).prepare()
+    job = RenderJob(scene, settings, update_images=update_images, keep_arrays=return_arrays).prepare(reading_progress)
     files = job.run(progress=progress)
     from . import images as _images
 

@@ -117,13 +117,15 @@ def main(argv=None) -> int:
             overrides["device"] = args.device
         from ..compute.cli import Progress
 
-        progress = Progress(f"{COMMAND}: rendering view")
+        reading, progress = Progress("reading the scene at view time"), Progress("rendering view")
         try:
             result = render_scene(
                 scene, out_dir=args.out, overwrite=args.overwrite, previews=not args.no_preview,
-                update_images=False, write_files=True, return_arrays=False, progress=progress, **overrides,
+                update_images=False, write_files=True, return_arrays=False, progress=progress,
+                reading_progress=reading, **overrides,
             )
         finally:
+            reading.close()
             progress.close()
         for warning in result.warnings:
             print(f"{COMMAND}: warning: {warning}", file=sys.stderr)

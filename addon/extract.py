@@ -432,11 +432,12 @@ def _dedupe_keys(keyed: np.ndarray, times: list):
     return keyed, list(times)
 
 
-def build_scene_dict(scene, settings: Settings, objects=None) -> Extraction:
+def build_scene_dict(scene, settings: Settings, objects=None, progress=None) -> Extraction:
     """Sample every included object at every view time; return the scene dict and its views.
 
     The objects' X-ray settings (include, material, priority) are read at the
     first view's time; the scene's frame is restored afterwards.
+    ``progress(done, total)`` is called after each distinct time is sampled.
     """
     settings.check()
     times, view_frames, base_views = view_schedule(scene, settings)
@@ -444,12 +445,12 @@ def build_scene_dict(scene, settings: Settings, objects=None) -> Extraction:
     first = float(np.min(times))
     try:
         scene.frame_set(int(math.floor(first)), subframe=first - math.floor(first))
-        return _build(scene, settings, objects, times, view_frames, base_views)
+        return _build(scene, settings, objects, times, view_frames, base_views, progress)
     finally:
         scene.frame_set(original[0], subframe=original[1])
 
 
-def _build(scene, settings: Settings, objects, times, view_frames, base_views) -> Extraction:
+def _build(scene, settings: Settings, objects, times, view_frames, base_views, progress=None) -> Extraction:
     view_layer = view_layer_of(scene)
     objects = included_objects(scene, view_layer) if objects is None else list(objects)
     if not objects:
@@ -490,6 +491,8 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views) -
         info = dict(sampler._splines)
         for t in distinct:
             samples.append(sampler.sample(t))
+            if progress is not None:
+                progress(len(samples), len(distinct))
             depsgraph = sampler.view_layer.depsgraph
             if camera is not None:
                 cameras.append(sampler.object_matrix(camera, depsgraph))

@@ -101,11 +101,12 @@ class RenderJob:
 
     # -- preparing ----------------------------------------------------------
 
-    def prepare(self) -> "RenderJob":
-        """Read the scene, check every setting, the output folder and the device."""
+    def prepare(self, progress=None) -> "RenderJob":
+        """Read the scene, check every setting, the output folder and the device;
+        ``progress(done, total)`` counts the view times read from the scene."""
         compute = engine()
         s = self.settings.check()
-        self.extraction = build_scene_dict(self.scene, s)
+        self.extraction = build_scene_dict(self.scene, s, progress=progress)
         self.warnings += self.extraction.warnings
         for message in self.extraction.warnings:
             log.warning("%s", message)

@@ -118,7 +118,7 @@ def targets_section() -> list[str]:
 def host_section() -> list[str]:
     """Writing while rendering, the absorption stage, start-up with the program cache, bounded memory."""
     lines = ["## Host side and memory (issue 6)", ""]
-    for table in (writing_table, absorption_table, startup_table, memory_table):
+    for table in (writing_table, exr_codec_table, absorption_table, startup_table, memory_table):
         lines += table()
     return lines
 
@@ -140,6 +140,24 @@ def writing_table() -> list[str]:
             lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['views']} | "
                          f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
                          f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
+    return lines + [""]
+
+
+def exr_codec_table() -> list[str]:
+    records = load("exr-codec")
+    if not records:
+        return []
+    lines = ["### EXR files inside and outside Blender", "",
+             "`python bench/exr_codec.py`: one heart phantom view (640x480, five float32 channels, RLE) written",
+             "(fsync and the check of the staged file included) and read, ms per view, best of the repeats and",
+             "median over the views. `builtin` is the numpy codec used inside Blender (docs/blender.md),",
+             "`openexr` the OpenEXR package used elsewhere.", "",
+             *table_head("host", "backend", "write ms", "read ms", "MB per view")]
+    for record in records:
+        m = record["machine"]
+        for r in record["results"]:
+            lines.append(f"| {m['host_cpu']}, {m['host_cores']} cores | {r['backend']} | {r['write_ms_per_view']:.1f} | "
+                         f"{r['read_ms_per_view']:.1f} | {r['bytes_per_view'] / 1e6:.2f} |")
     return lines + [""]
 
 

@@ -179,71 +179,92 @@ def unpredict(rows: np.ndarray) -> np.ndarray:
 
 def rle_encode(rows: np.ndarray) -> list[bytes]:
     """OpenEXR's run-length code of each row: ``count - 1, byte`` for runs of 3 or more
-    (at most 128), ``-length, bytes...`` for literal stretches (at most 127 bytes)."""
+    (at most 128), ``-length, bytes...`` for literal stretches (at most 127 bytes).
+
+    Only the long runs are handled one by one (few: a view's background); the bytes
+    between them are literal stretches, found by cutting each row at the runs' ends.
+    """
     count, length = rows.shape
     data = rows.reshape(-1)
     n = data.size
-    boundary = np.zeros(n, dtype=bool)
-    boundary[::length] = True  # no run or stretch crosses a row
-    boundary[1:] |= data[1:] != data[:-1]
-    starts = np.flatnonzero(boundary)
-    lengths = np.diff(np.append(starts, n))
-    repeat = lengths >= RLE_MIN_RUN
-    # Consecutive short runs of one row merge into one literal stretch.
-    first_of_group = repeat.copy()
-    first_of_group[1:] |= repeat[:-1]
-    first_of_group |= starts % length == 0
-    group = np.cumsum(first_of_group) - 1
-    group_start = starts[first_of_group]
-    group_length = np.bincount(group, weights=lengths).astype(np.int64)
-    group_repeat = repeat[first_of_group]
-    # Each group becomes tokens of at most 128 (run) or 127 (literal) bytes.
-    limit = np.where(group_repeat, RLE_MAX_RUN, RLE_MAX_LITERAL)
-    pieces = -(-group_length // limit)
-    token_group = np.repeat(np.arange(len(group_start)), pieces)
-    within = np.arange(len(token_group)) - (np.cumsum(pieces) - pieces)[token_group]
-    token_start = group_start[token_group] + within * limit[token_group]
-    token_length = np.minimum(limit[token_group], group_start[token_group] + group_length[token_group] - token_start)
-    token_repeat = group_repeat[token_group]
+    # same[i]: byte i equals byte i + 1 of its row; triple[i]: bytes i, i + 1, i + 2 are equal.
+    same = np.zeros(n, dtype=bool)
+    np.equal(data[1:], data[:-1], out=same[:-1])
+    same[length - 1::length] = False  # no run crosses a row
+    triple = same.copy()
+    triple[:-1] &= same[1:]
+    # A byte is in a long run when some triple window covers it; runs split where values change.
+    in_run = triple.copy()
+    in_run[1:] |= triple[:-1]
+    in_run[2:] |= triple[:-2]
+    continues = in_run & same  # the next byte belongs to the same run
+    run_start = np.flatnonzero(in_run & ~np.concatenate(([False], continues[:-1])))
+    run_end = np.flatnonzero(in_run & ~continues) + 1
+    # Segments between consecutive cuts: the runs, and literal stretches between them.
+    cuts = np.unique(np.concatenate([np.arange(0, n, length), run_start, run_end, [n]]))
+    segment_start, segment_length = cuts[:-1], np.diff(cuts)
+    segment_run = np.isin(segment_start, run_start, assume_unique=True)
+    # Each segment becomes tokens of at most 128 (run) or 127 (literal) bytes.
+    limit = np.where(segment_run, RLE_MAX_RUN, RLE_MAX_LITERAL)
+    pieces = -(-segment_length // limit)
+    token_segment = np.repeat(np.arange(len(segment_start)), pieces)
+    within = np.arange(len(token_segment)) - (np.cumsum(pieces) - pieces)[token_segment]
+    token_start = segment_start[token_segment] + within * limit[token_segment]
+    token_length = np.minimum(limit[token_segment],
+                              segment_start[token_segment] + segment_length[token_segment] - token_start)
+    token_repeat = segment_run[token_segment]
     token_size = np.where(token_repeat, 2, 1 + token_length)
     position = np.cumsum(token_size) - token_size
     out = np.empty(int(token_size.sum()), dtype=np.uint8)
-    literal_byte = np.ones(len(out), dtype=bool)
-    literal_byte[position] = False
     out[position] = np.where(token_repeat, token_length - 1, -token_length).astype(np.int64) & 0xFF
     run_value = position[token_repeat] + 1
-    literal_byte[run_value] = False
     out[run_value] = data[token_start[token_repeat]]
-    out[literal_byte] = data[np.repeat(~repeat, lengths)]
+    literal_out = np.ones(len(out), dtype=bool)
+    literal_out[position] = False
+    literal_out[run_value] = False
+    out[literal_out] = data[~in_run]
     sizes = np.bincount(token_start // length, weights=token_size, minlength=count).astype(np.int64)
     ends = np.cumsum(sizes)
     packed = out.tobytes()
     return [packed[e - s:e] for s, e in zip(sizes, ends)]
 
 
-def rle_decode(raw: bytes, expected: int) -> np.ndarray:
-    """The inverse of ``rle_encode`` for a concatenation of RLE streams (any valid OpenEXR RLE)."""
-    counts = np.frombuffer(raw, dtype=np.int8)
-    # The token headers are found one after another (each says where the next one is);
-    # the copying is vectorised.
-    heads, at, end = [], 0, len(raw)
-    while at < end:
-        heads.append(at)
-        count = raw[at]
-        at += 2 if count < 128 else 257 - count  # a literal of 256 - count bytes follows
-    if at != end:
+def rle_decode(streams: list[bytes], length: int) -> np.ndarray:
+    """(streams, length) bytes: the inverse of ``rle_encode`` for each RLE stream (any valid
+    OpenEXR RLE)."""
+    raw = np.frombuffer(b"".join(streams), dtype=np.uint8)
+    counts = raw.view(np.int8)
+    ends = np.cumsum([len(stream) for stream in streams])
+    # Each token's header says where the next one is: all streams are walked at once, one
+    # token per stream and step.
+    at = ends - [len(stream) for stream in streams]
+    heads = []
+    walking = at < ends
+    while walking.any():
+        current = at[walking]
+        heads.append(current)
+        count = counts[current].astype(np.int64)
+        at[walking] = current + np.where(count < 0, 1 - count, 2)
+        walking = at < ends
+    if np.any(at != ends):
         raise ExrFormatError("RLE data ends inside a token")
-    heads = np.asarray(heads, dtype=np.int64)
+    heads = np.sort(np.concatenate(heads)) if heads else np.zeros(0, dtype=np.int64)
     count = counts[heads].astype(np.int64)
     literal = count < 0
-    length = np.where(literal, -count, count + 1)
-    if int(length.sum()) != expected:
-        raise ExrFormatError(f"RLE data decodes to {int(length.sum())} bytes, not {expected}")
-    # Source of every output byte: literal bytes follow their header, a run repeats one byte.
-    token = np.repeat(np.arange(len(heads)), length)
-    offset = np.arange(expected) - np.repeat(np.cumsum(length) - length, length)
-    source = heads[token] + 1 + np.where(literal[token], offset, 0)
-    return np.frombuffer(raw, dtype=np.uint8)[source]
+    token_length = np.where(literal, -count, count + 1)
+    per_stream = np.bincount(np.searchsorted(ends, heads, side="right"), weights=token_length,
+                             minlength=len(streams))
+    if np.any(per_stream != length):
+        raise ExrFormatError(f"RLE data decodes to {int(per_stream[per_stream != length][0])} bytes, not {length}")
+    # Runs: their byte repeated; literal stretches: the stream's bytes that are neither a
+    # header nor a run's byte, in order.
+    value = raw[np.minimum(heads + 1, len(raw) - 1)]
+    out = np.repeat(value, token_length)
+    from_stream = np.ones(len(raw), dtype=bool)
+    from_stream[heads] = False
+    from_stream[heads[~literal] + 1] = False
+    out[np.repeat(literal, token_length)] = raw[from_stream]
+    return out.reshape(len(streams), length)
 
 
 def compress_chunks(rows: np.ndarray, compression: int) -> list[bytes]:
@@ -270,7 +291,7 @@ def decompress_chunks(stored: list[bytes], compression: int, length: int) -> np.
     if not packed:
         return rows
     if compression == 1:
-        predicted = rle_decode(b"".join(stored[k] for k in packed), len(packed) * length).reshape(-1, length)
+        predicted = rle_decode([stored[k] for k in packed], length)
     else:
         predicted = np.empty((len(packed), length), dtype=np.uint8)
         for i, k in enumerate(packed):

@@ -447,7 +447,7 @@ def test_command_line_prints_progress_and_keeps_only_the_previews(scene, tmp_pat
     monkeypatch.setattr(job_module.RenderJob, "_allocate", spy)
     assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 0
     err = capfd.readouterr().err
-    assert "xray_projector: rendering view 3/3" in err
+    assert "xray_projector: reading the scene at view time 1/1" in err and "xray_projector: rendering view 3/3" in err
     assert kept == [["line_integral"]]  # the preview's output only, not every channel of every view
     assert len(list((tmp_path / "cli").glob("view_*.exr"))) == 3
 

@@ -111,9 +111,9 @@ def test_rle_round_trip_and_openexr_agree_on_runs_of_every_length(tmp_path, run)
     row = np.concatenate([np.full(run, 1.5), rng.random(run), np.zeros(run)]).astype(np.float32)[None, :]
     predicted = exr_codec.predict(row.view(np.uint8))
     (packed,) = exr_codec.rle_encode(predicted)
-    decoded = exr_codec.rle_decode(packed, predicted.size)
-    assert np.array_equal(decoded, predicted.reshape(-1))
-    assert np.array_equal(exr_codec.unpredict(decoded.reshape(1, -1)), row.view(np.uint8))
+    decoded = exr_codec.rle_decode([packed], predicted.size)
+    assert np.array_equal(decoded, predicted)
+    assert np.array_equal(exr_codec.unpredict(decoded), row.view(np.uint8))
     path = tmp_path / "runs.exr"
     path.write_bytes(exr_codec.encode({"r": row}, {}, "RLE"))
     assert_same_pixels(openexr_read(path)[0], {"r": row})
