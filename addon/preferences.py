@@ -1,24 +1,26 @@
 """Add-on preferences: the OpenCL device, and what to do when there is none.
 
-The device list is probed once (pyopencl's platform query) and cached;
-"Refresh" probes again. With no OpenCL platform the preferences, the render
-panel and the log say so and name the fix (``NO_OPENCL_FIX``).
+At registration, before pyopencl is imported, ``arrange_opencl`` lets the ICD
+loader find the bundled PoCL CPU runtime of the extension's CPU zip where no
+system device is usable (addon/opencl_icd.py). The device list is probed once
+(pyopencl's platform query) and cached; "Refresh" probes again. With no OpenCL
+platform the preferences, the render panel and the log say so and name the fix
+(``compute.device.install_hint``).
 """
 
 import logging
+import sys
+from pathlib import Path
 
 import bpy
 from bpy.props import EnumProperty
 
+from . import opencl_icd
+
 log = logging.getLogger(__name__)
 
 ADDON_ID = __package__.rpartition(".")[0]  # the extension's module, e.g. bl_ext.user_default.xray_projector
-
-NO_OPENCL_FIX = (
-    "Install an OpenCL driver: the GPU vendor's driver (NVIDIA, AMD, Intel), or a CPU runtime "
-    "(Linux: the pocl-opencl-icd or intel-opencl-icd package; Windows/macOS: Intel's CPU Runtime for OpenCL), "
-    "then restart Blender"
-)
+VENDORS_FOLDER = "opencl_vendors"  # in the extension's user folder: the generated .icd for the bundled PoCL
 
 # (devices: list of compute.device.DeviceInfo, error message or None)
 _status: dict = {"probed": False, "devices": [], "error": None, "logged": False}
@@ -26,8 +28,9 @@ _keep_alive: list = []
 _device_items: list = [("AUTO", "Automatic", "First GPU with double precision, else the first such device")]
 
 
-def probe(force: bool = False) -> tuple[list, str | None]:
-    """The OpenCL devices, or an error message naming the fix (cached)."""
+def probe(force: bool = False, log_error: bool = True) -> tuple[list, str | None]:
+    """The OpenCL devices, or an error message naming the fix (cached). The first error
+    is logged unless ``log_error`` is False (a caller that prints it itself)."""
     if _status["probed"] and not force:
         return _status["devices"], _status["error"]
     from ..compute.errors import DeviceError
@@ -44,7 +47,7 @@ def probe(force: bool = False) -> tuple[list, str | None]:
     if error:
         error = friendly_device_error(error)
     _status.update(probed=True, devices=devices, error=error)
-    if error and not _status["logged"]:
+    if error and log_error and not _status["logged"]:
         log.error("%s", error)
         _status["logged"] = True
     items = [
@@ -59,8 +62,41 @@ def probe(force: bool = False) -> tuple[list, str | None]:
 def friendly_device_error(message: str) -> str:
     """The engine's device message, with the fix for Blender users when no platform exists."""
     if "no OpenCL platform" in message:
-        return f"No OpenCL platform found. {NO_OPENCL_FIX}."
+        from ..compute.device import install_hint
+
+        hint = install_hint(blender=True)
+        if opencl_icd.STATE.uses_bundled:
+            hint += f" (the bundled PoCL CPU runtime, {opencl_icd.STATE.bundled}, gave no platform either)"
+        return f"{hint}."
     return message
+
+
+def vendors_folder() -> Path:
+    """A per-user writable folder for the generated .icd: the extension's user folder
+    (``bpy.utils.extension_path_user``), or Blender's user config folder for a legacy add-on."""
+    try:
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path=VENDORS_FOLDER, create=True))
+    except (ValueError, AttributeError):
+        return Path(bpy.utils.user_resource("CONFIG", path=f"xray_projector/{VENDORS_FOLDER}", create=True))
+
+
+def wheels_site_packages() -> Path:
+    """Where Blender installs the wheels of extensions (the CPU zip's PoCL among them)."""
+    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    return Path(bpy.utils.user_resource("EXTENSIONS"), ".local", "lib", version, "site-packages")
+
+
+def arrange_opencl() -> opencl_icd.Outcome:
+    """Before pyopencl is first imported: the bundled PoCL (installed from this extension's
+    wheels, not a copy elsewhere on sys.path) where no OpenCL device is usable as things stand."""
+    try:
+        bundled = opencl_icd.bundled_pocl(wheels_site_packages() / "pyopencl")
+        outcome = opencl_icd.setup(vendors_folder, bundled=bundled)
+    except Exception as exc:  # never keep the add-on from registering
+        log.warning("could not check for the bundled OpenCL CPU runtime: %s", exc)
+        return opencl_icd.STATE
+    log.debug("OpenCL: %s", outcome.reason)
+    return outcome
 
 
 def _items(self, context):
@@ -106,6 +142,9 @@ class XrayProjectorPreferences(bpy.types.AddonPreferences):
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
+        if opencl_icd.STATE.uses_bundled:
+            layout.label(text="No usable system OpenCL device: using the bundled PoCL CPU runtime",
+                         icon="INFO")
         if not draw_opencl_check(layout):
             row = layout.row(align=True)
             row.prop(self, "device")
@@ -158,6 +197,7 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLAS
 
 
 def register():
+    arrange_opencl()  # first: nothing has imported pyopencl or called OpenCL yet
     _register_classes()
     if not bpy.app.background:
         bpy.app.timers.register(_startup_probe, first_interval=2.0)

@@ -13,16 +13,12 @@ import logging
 import sys
 import time
 
+from .device import INSTALL_HINT
 from .errors import DeviceError, SceneError, XrayError
 
 PROG = "xray_projector"
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 OUTPUT_KINDS = ("line_integral", "intensity", "path_length", "cosine_weighted")
-INSTALL_HINT = (
-    "no OpenCL platform found. Install either a GPU driver that provides an OpenCL ICD "
-    "(NVIDIA, AMD ROCm or Intel compute runtime; it registers itself in /etc/OpenCL/vendors), "
-    "or a CPU implementation: pip install pocl-binary-distribution"
-)
 
 
 class UsageError(XrayError):

@@ -5,12 +5,17 @@ environment variable ``XRAY_PROJECTOR_DEVICE``, else the first GPU with
 double precision, else the first device with double precision. A spec is
 ``"P:D"`` (platform and device index, as ``python -m xray_projector devices``
 lists them) or a case-insensitive part of the device or platform name.
+
+``install_hint`` is the one message for a missing OpenCL platform (the
+command line, the Blender add-on's panel, log and reports all use it).
 """
 
 from __future__ import annotations
 
 import os
+import platform as _platform
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,10 +24,47 @@ from .errors import DeviceError
 ENV_VAR = "XRAY_PROJECTOR_DEVICE"
 KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
 
-INSTALL_HINT = (
-    "no OpenCL platform found. Install a GPU driver that provides OpenCL "
-    "(NVIDIA, AMD or Intel), or the CPU runtime: pip install pocl-binary-distribution"
+NO_PLATFORM = "no OpenCL platform found"
+OPENCL_DRIVERS = (
+    "a GPU driver with an OpenCL ICD (NVIDIA, AMD, Intel) or a CPU runtime "
+    "(Linux: the pocl-opencl-icd or intel-opencl-icd package; Windows, macOS: Intel's CPU Runtime for OpenCL)"
 )
+# Platforms with an extension zip that bundles PoCL (tools/build_extension.py --with-cpu-runtime):
+# pocl-binary-distribution has Linux x86_64 wheels only.
+CPU_ZIP_PLATFORMS = ("linux-x64",)
+
+
+def cpu_zip_name(platform: str = "linux-x64") -> str:
+    """The file name of the extension zip that bundles the PoCL CPU runtime."""
+    try:
+        from .. import __version__ as version
+    except ImportError:
+        version = "<version>"
+    return f"xray_projector-{version}-{platform.replace('-', '_')}-cpu.zip"
+
+
+def _this_platform() -> str | None:
+    machine = _platform.machine().lower()
+    if sys.platform.startswith("linux") and machine in ("x86_64", "amd64"):
+        return "linux-x64"
+    return None
+
+
+def install_hint(blender: bool = False) -> str:
+    """What to install when no OpenCL platform exists: the driver choices, then the
+    CPU runtime that fits (in Blender the extension's CPU zip where one exists for this
+    platform, in Python the PyPI wheel). One line, no final full stop."""
+    if blender:
+        text = f"No OpenCL platform found. Install an OpenCL driver: {OPENCL_DRIVERS}, then restart Blender"
+        if _this_platform() in CPU_ZIP_PLATFORMS:
+            text += (f"; or install the extension's CPU variant {cpu_zip_name(_this_platform())} instead "
+                     "of the plain zip: it bundles the PoCL CPU runtime")
+        return text
+    return (f"{NO_PLATFORM}. Install an OpenCL driver: {OPENCL_DRIVERS}; or the PoCL CPU runtime "
+            "from PyPI (Linux x86_64): pip install pocl-binary-distribution")
+
+
+INSTALL_HINT = install_hint()
 
 
 @dataclass(frozen=True)
@@ -63,8 +105,14 @@ def _devices() -> list[tuple]:
     return found
 
 
+def has_fp64(extensions: str) -> bool:
+    """Whether a device with this CL_DEVICE_EXTENSIONS string can run the projector
+    (double precision); the automatic choice picks only such devices."""
+    return "cl_khr_fp64" in extensions
+
+
 def _has_fp64(device) -> bool:
-    return "cl_khr_fp64" in device.extensions
+    return has_fp64(device.extensions)
 
 
 def list_devices() -> list[DeviceInfo]:

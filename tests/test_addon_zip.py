@@ -11,6 +11,10 @@ zip without them and the child uses the virtualenv's pyopencl.
 
 A second child installs the same zip where no OpenCL driver exists
 (``OCL_ICD_FILENAMES`` pointing nowhere) and checks the report and the log.
+The CPU variant (``--with-cpu-runtime``: the same plus pocl-binary-distribution)
+renders there, with the bundled PoCL that the add-on points the loader at
+(addon/opencl_icd.py); it needs that wheel in the cache too
+(``--download-wheels --with-cpu-runtime``).
 Each child is a fresh Python process: bpy and pyopencl load once per process.
 """
 
@@ -56,6 +60,8 @@ props.pixel_size = (0.006, 0.006)
 props.output_dir = out_dir
 addon = sys.modules["bl_ext.user_default.xray_projector.addon.preferences"]
 report["probe_error"] = addon.probe(force=True)[1]
+icd = sys.modules["bl_ext.user_default.xray_projector.addon.opencl_icd"].STATE
+report["opencl"] = {"uses_bundled": icd.uses_bundled, "reason": icd.reason, "bundled": str(icd.bundled)}
 try:
     report["render"] = sorted(bpy.ops.xray_projector.render())
 except RuntimeError as exc:
@@ -77,6 +83,21 @@ def built_zip(tmp_path_factory):
     zips = be.build(["linux-x64"], out, wheel_dir, with_wheels, stage_dir=out / "stage")
     assert [z.name for z in zips] == [f"xray_projector-{manifest['version']}-linux_x64.zip"]
     return zips[0], with_wheels, linux_wheels
+
+
+@pytest.fixture(scope="module")
+def built_cpu_zips(tmp_path_factory):
+    manifest = be.read_manifest()
+    wheel_dir = be.wheel_dir_from(None)
+    needed = be.wheels_for_platform(manifest["wheels"], "linux-x64") + [be.CPU_RUNTIME_WHEELS["linux-x64"]]
+    if be.missing_wheels(needed, wheel_dir):
+        pytest.skip("needs every linux-x64 wheel and pocl-binary-distribution in the wheel cache "
+                    "(tools/build_extension.py --download-wheels --with-cpu-runtime)")
+    out = tmp_path_factory.mktemp("dist_cpu")
+    zips = be.build(["linux-x64"], out, wheel_dir, True, stage_dir=out / "stage", cpu_runtime=True)
+    version = manifest["version"]
+    assert [z.name for z in zips] == [f"xray_projector-{version}-linux_x64.zip", f"xray_projector-{version}-linux_x64-cpu.zip"]
+    return zips[1], needed
 
 
 def run_child(zip_path: Path, out_dir: Path, bundled: bool, ocl_icd: str) -> tuple[dict, str]:
@@ -146,3 +167,27 @@ def test_installed_zip_without_opencl_says_so(built_zip, tmp_path):
     assert report["render"] == ["ERROR"] and "No OpenCL platform found" in report["message"]
     assert "X-ray Projector: ERROR: No OpenCL platform found" in log  # the log names it too
     assert report["files"] == []
+
+
+def test_cpu_zip_contents(built_cpu_zips):
+    zip_path, needed = built_cpu_zips
+    archive = zipfile.ZipFile(zip_path)
+    wheels = sorted(n for n in archive.namelist() if n.startswith("wheels/"))
+    assert wheels == sorted(w[2:] for w in needed)  # the plain zip's wheels plus PoCL
+    manifest = archive.read("blender_manifest.toml").decode()
+    assert 'platforms = [\n  "linux-x64",\n]' in manifest and "pocl_binary_distribution-3.0-" in manifest
+    validate = subprocess.run(
+        [sys.executable, str(be.find_blender_ext()), "validate", str(zip_path)], capture_output=True, text=True
+    )
+    assert validate.returncode == 0, validate.stdout + validate.stderr
+
+
+def test_cpu_zip_renders_where_no_driver_exists(built_cpu_zips, tmp_path):
+    zip_path, _ = built_cpu_zips
+    report, log = run_child(zip_path, tmp_path / "out", True, str(tmp_path / "no_such_libOpenCL_driver.so"))
+    assert report["enabled"] and "pocl_binary_distribution" in report["site_packages"], log
+    assert report["opencl"]["uses_bundled"], report  # the loader was pointed at the bundled PoCL
+    assert "/extensions/.local/" in report["opencl"]["bundled"]
+    assert report["probe_error"] is None, report
+    assert report["render"] == ["FINISHED"], log
+    assert report["files"] == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]

@@ -5,6 +5,8 @@
     python tools/build_extension.py                          # dist/xray_projector-<v>-<platform>.zip
     python tools/build_extension.py --platform linux-x64     # one platform only
     python tools/build_extension.py --no-wheels              # a zip without wheels (development)
+    python tools/build_extension.py --platform linux-x64 --with-cpu-runtime
+        # also dist/xray_projector-<v>-linux_x64-cpu.zip: the same plus the PoCL CPU runtime
 
 The wheels named in ``blender_manifest.toml`` are unmodified PyPI wheels. They
 are downloaded once into the wheel cache (``.whl/`` at the repository root, or
@@ -16,6 +18,14 @@ untracked-but-not-ignored) into ``build/extension/``, adds the wheels under
 Debian Blender such as tools/real_blender.sh's, or ``--blender-ext PATH``; the bpy
 module itself is never needed). Tests, benchmarks and tooling are excluded by the
 manifest's ``[build] paths_exclude_pattern``.
+
+``--with-cpu-runtime`` also builds a CPU variant of each chosen platform that has
+one (``CPU_RUNTIME_WHEELS``: linux-x64, the only platform pocl-binary-distribution
+has wheels for): ``<id>-<v>-<platform>-cpu.zip``, the same extension plus the
+unmodified PyPI wheel ``pocl-binary-distribution`` (version pinned in
+requirements.txt), so that a machine without any OpenCL driver still renders, on
+the CPU (addon/opencl_icd.py makes the ICD loader find it). ``--download-wheels``
+fetches that wheel too when ``--with-cpu-runtime`` is given.
 """
 
 from __future__ import annotations
@@ -45,6 +55,14 @@ _PLATFORM_RULES = (
     ("macosx", "universal2", "macos-arm64"),
     ("macosx", "universal2", "macos-x64"),
 )
+
+
+# The PoCL CPU runtime of the CPU variants, per Blender platform (an unmodified PyPI wheel,
+# its version pinned in requirements.txt). It installs libpocl and pocl.icd into pyopencl/.libs/.
+CPU_RUNTIME_WHEELS = {
+    "linux-x64": "./wheels/pocl_binary_distribution-3.0-py2.py3-none-manylinux_2_17_x86_64.manylinux2014_x86_64.whl",
+}
+CPU_SUFFIX = "-cpu"
 
 
 class BuildError(Exception):
@@ -106,7 +124,7 @@ def download_wheels(wheels: list[str], wheel_dir: Path, python: str = sys.execut
         if tags["platform"] != "any":
             for platform in tags["platform"].split("."):
                 command += ["--platform", platform]
-            python_tag = tags["python"]
+            python_tag = next((p for p in tags["python"].split(".") if p[2:3] == "3"), tags["python"])  # py2.py3 -> py3
             command += ["--python-version", python_tag[2:], "--implementation", python_tag[:2], "--abi", tags["abi"]]
         print("downloading", filename, flush=True)
         result = subprocess.run(command, capture_output=True, text=True)
@@ -188,8 +206,9 @@ def rewrite_manifest_lists(text: str, platforms: list[str], wheels: list[str] | 
     return text
 
 
-def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: Path = STAGE_DIR) -> Path:
-    """Copy the sources and the needed wheels into ``stage_dir``."""
+def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: Path = STAGE_DIR,
+          extra_wheels: list[str] = ()) -> Path:
+    """Copy the sources and the needed wheels (plus ``extra_wheels``) into ``stage_dir``."""
     manifest = read_manifest()
     all_platforms = manifest.get("platforms", [])
     unknown = sorted(set(platforms) - set(all_platforms))
@@ -197,11 +216,13 @@ def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: P
         raise BuildError(f"unknown platform(s) {', '.join(unknown)} (manifest lists {', '.join(all_platforms)})")
     wheels = sorted({w for p in platforms for w in wheels_for_platform(manifest.get("wheels", []), p)},
                     key=manifest.get("wheels", []).index) if with_wheels else []
+    wheels += [w for w in extra_wheels if w not in wheels]
     missing = missing_wheels(wheels, wheel_dir)
     if missing:
+        extra = " --with-cpu-runtime" if set(missing) & set(extra_wheels) else ""
         raise BuildError(
             f"{len(missing)} wheel(s) missing from {wheel_dir}, e.g. {Path(missing[0]).name}; "
-            "run: python tools/build_extension.py --download-wheels"
+            f"run: python tools/build_extension.py --download-wheels{extra}"
         )
     if stage_dir.exists():
         shutil.rmtree(stage_dir)
@@ -224,6 +245,48 @@ def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: P
     return stage_dir
 
 
+def cpu_zip_name(manifest: dict, platform: str) -> str:
+    """``<id>-<version>-<platform>-cpu.zip`` (compute.device.cpu_zip_name names it to users)."""
+    return f"{manifest['id']}-{manifest['version']}-{platform.replace('-', '_')}{CPU_SUFFIX}.zip"
+
+
+def cpu_runtime_platforms(platforms: list[str] | None, explicit: bool) -> list[str]:
+    """The chosen platforms that get a CPU variant; naming one without a CPU runtime wheel is an error."""
+    missing = [p for p in platforms if p not in CPU_RUNTIME_WHEELS]
+    if explicit and missing:
+        raise BuildError(
+            f"no CPU runtime for {', '.join(missing)}: pocl-binary-distribution has wheels for "
+            f"{', '.join(CPU_RUNTIME_WHEELS)} only"
+        )
+    return [p for p in platforms if p in CPU_RUNTIME_WHEELS]
+
+
+def build_cpu_variant(
+    platform: str,
+    output_dir: Path = ROOT / "dist",
+    wheel_dir: Path = DEFAULT_WHEEL_DIR,
+    blender_ext: str | None = None,
+    stage_dir: Path = STAGE_DIR.with_name("extension-cpu"),
+) -> Path:
+    """The zip of ``platform`` with the PoCL CPU runtime wheel added; return its path."""
+    if platform not in CPU_RUNTIME_WHEELS:
+        raise BuildError(f"no CPU runtime wheel for {platform} (only {', '.join(CPU_RUNTIME_WHEELS)})")
+    manifest = read_manifest()
+    builder = find_blender_ext(blender_ext)
+    staged = stage([platform], wheel_dir, True, stage_dir, extra_wheels=[CPU_RUNTIME_WHEELS[platform]])
+    output_dir = Path(output_dir).resolve()
+    output_dir.mkdir(parents=True, exist_ok=True)
+    path = output_dir / cpu_zip_name(manifest, platform)
+    # One platform, so no --split-platforms: the builder writes exactly this file name.
+    command = [sys.executable, str(builder), "build", "--source-dir", str(staged), "--output-filepath", str(path)]
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise BuildError(f"blender_ext.py build failed:\n{result.stdout}{result.stderr}")
+    if not path.exists():
+        raise BuildError(f"the builder did not write {path}:\n{result.stdout}")
+    return path
+
+
 def build(
     platforms: list[str] | None = None,
     output_dir: Path = ROOT / "dist",
@@ -231,10 +294,16 @@ def build(
     with_wheels: bool = True,
     blender_ext: str | None = None,
     stage_dir: Path = STAGE_DIR,
+    cpu_runtime: bool = False,
 ) -> list[Path]:
-    """Build one zip per platform into ``output_dir``; return their paths."""
+    """Build one zip per platform into ``output_dir`` (with ``cpu_runtime``, also the CPU
+    variants, ``cpu_runtime_platforms``); return their paths."""
     manifest = read_manifest()
+    explicit = bool(platforms)
     platforms = list(platforms or manifest["platforms"])
+    cpu_platforms = cpu_runtime_platforms(platforms, explicit) if cpu_runtime else []
+    if cpu_platforms and not with_wheels:
+        raise BuildError("--with-cpu-runtime needs the wheels (drop --no-wheels)")
     builder = find_blender_ext(blender_ext)
     staged = stage(platforms, wheel_dir, with_wheels, stage_dir)
     output_dir = Path(output_dir).resolve()
@@ -252,6 +321,9 @@ def build(
     for path in zips:
         if not path.exists():
             raise BuildError(f"the builder did not write {path}:\n{result.stdout}")
+    for platform in cpu_platforms:
+        zips.append(build_cpu_variant(platform, output_dir, wheel_dir, blender_ext,
+                                      stage_dir.with_name(stage_dir.name + CPU_SUFFIX)))
     return zips
 
 
@@ -264,16 +336,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output-dir", default=str(ROOT / "dist"), help="where the zips go (default dist/)")
     parser.add_argument("--no-wheels", action="store_true", help="leave the wheels out (development zip)")
     parser.add_argument("--blender-ext", help="path to blender_ext.py (default: found by find_blender_ext)")
+    parser.add_argument(
+        "--with-cpu-runtime", action="store_true",
+        help="also build <id>-<v>-<platform>-cpu.zip, bundling the PoCL CPU runtime (linux-x64 only)",
+    )
     args = parser.parse_args(argv)
 
     wheel_dir = wheel_dir_from(args.wheel_dir)
     try:
         if args.download_wheels or args.download_only:
-            fetched = download_wheels(read_manifest().get("wheels", []), wheel_dir)
-            print(f"wheel cache {wheel_dir}: {len(fetched)} downloaded, all {len(read_manifest().get('wheels', []))} present")
+            wanted = read_manifest().get("wheels", [])
+            if args.with_cpu_runtime:
+                wanted += [CPU_RUNTIME_WHEELS[p] for p in cpu_runtime_platforms(
+                    args.platform or list(CPU_RUNTIME_WHEELS), bool(args.platform))]
+            fetched = download_wheels(wanted, wheel_dir)
+            print(f"wheel cache {wheel_dir}: {len(fetched)} downloaded, all {len(wanted)} present")
             if args.download_only:
                 return 0
-        zips = build(args.platform, Path(args.output_dir), wheel_dir, not args.no_wheels, args.blender_ext)
+        zips = build(args.platform, Path(args.output_dir), wheel_dir, not args.no_wheels, args.blender_ext,
+                     cpu_runtime=args.with_cpu_runtime)
     except BuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
