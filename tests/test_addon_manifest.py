@@ -35,7 +35,7 @@ def test_manifest_fields(manifest):
     assert manifest["schema_version"] == "1.0.0"
     assert manifest["id"] == "xray_projector"
     assert manifest["type"] == "add-on"
-    assert manifest["blender_version_min"] == "4.2.0"
+    assert manifest["blender_version_min"] == "4.2.13"  # 4.2.0 installs the cp313 wheels
     assert any(lic.startswith("SPDX:GPL-") for lic in manifest["license"])
     assert "files" in manifest["permissions"]
     assert manifest["platforms"] == PLATFORMS
