@@ -20,7 +20,8 @@ pyopencl will use, the same environment) lists the devices OpenCL offers as
 things stand. If one can run the projector (double precision,
 ``compute.device.has_fp64``, what ``choose_device``'s automatic choice needs),
 nothing changes. Otherwise (or when the child fails: a driver that crashes or
-hangs counts as none) it writes ``xray_projector-pocl.icd`` naming the bundled
+hangs counts as none), if the system linker ``ld`` is on PATH (PoCL 3.0 links
+every kernel with it and aborts the process without it), it writes ``xray_projector-pocl.icd`` naming the bundled
 library by absolute path into a per-user folder (the extension's user folder,
 not the read-only extension folder) and points ``OCL_ICD_VENDORS`` at it. The
 device is still chosen by ``compute.device.choose_device``; this only decides
@@ -34,6 +35,7 @@ import importlib.util
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -96,6 +98,7 @@ class Outcome:
     system_devices: list = field(default_factory=list)  # names of usable devices (fp64) as things stood
     probe_error: str | None = None
     icd_file: Path | None = None  # the generated .icd, when the bundled PoCL is used
+    linker: str | None = None  # the system linker the bundled PoCL links kernels with (ld), if found
     reason: str = ""
 
     @property
@@ -217,6 +220,11 @@ def setup(folder, env=None, *, bundled: Path | None | bool = True, loader: tuple
     if outcome.bundled is None:
         outcome.reason = "no bundled PoCL"
         return _keep(outcome)
+    # PoCL 3.0 links each kernel with the system's ld (binutils); without it the first
+    # build aborts the whole process, so the bundled PoCL is only offered with a linker.
+    outcome.linker = shutil.which("ld", path=env.get("PATH", os.defpath))
+    if outcome.linker is None:
+        log.warning("the bundled PoCL CPU runtime needs the system linker ld (binutils), which is not on PATH")
     arranged = _arranged(env.get("OCL_ICD_VENDORS"), outcome.bundled)
     if arranged is not None:  # an earlier setup in this process (or its parent) chose the bundled PoCL
         outcome.icd_file, outcome.reason = arranged, "OCL_ICD_VENDORS already names the bundled PoCL"
@@ -235,6 +243,9 @@ def setup(folder, env=None, *, bundled: Path | None | bool = True, loader: tuple
         outcome.probe_error = str(exc)
     if outcome.system_devices:
         outcome.reason = f"usable OpenCL device(s): {', '.join(outcome.system_devices)}"
+        return _keep(outcome)
+    if outcome.linker is None:
+        outcome.reason = "no usable OpenCL device; the bundled PoCL is left out: no linker ld"
         return _keep(outcome)
     target = Path(folder() if callable(folder) else folder)
     outcome.icd_file = write_icd(target, outcome.bundled)

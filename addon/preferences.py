@@ -64,9 +64,11 @@ def friendly_device_error(message: str) -> str:
     if "no OpenCL platform" in message:
         from ..compute.device import install_hint
 
-        hint = install_hint(blender=True)
-        if opencl_icd.STATE.uses_bundled:
-            hint += f" (the bundled PoCL CPU runtime, {opencl_icd.STATE.bundled}, gave no platform either)"
+        state = opencl_icd.STATE
+        cpu_zip = "offer" if state.bundled is None else "needs-linker" if state.linker is None else "installed"
+        hint = install_hint(blender=True, cpu_zip=cpu_zip)
+        if state.uses_bundled:
+            hint += f" (the bundled PoCL CPU runtime, {state.bundled}, gave no platform either)"
         return f"{hint}."
     return message
 

@@ -50,18 +50,25 @@ def _this_platform() -> str | None:
     return None
 
 
-def install_hint(blender: bool = False) -> str:
+LINKER_HINT = "install binutils (e.g. sudo apt install binutils): the bundled PoCL CPU runtime links kernels with its ld"
+
+
+def install_hint(blender: bool = False, cpu_zip: str = "offer") -> str:
     """What to install when no OpenCL platform exists: the driver choices, then the
-    CPU runtime that fits (in Blender the extension's CPU zip where one exists for this
-    platform, in Python the PyPI wheel). One line, no final full stop."""
+    CPU runtime that fits; in Python the PyPI wheel, in Blender per ``cpu_zip``:
+    ``"offer"`` the extension's CPU zip where one exists for this platform,
+    ``"needs-linker"`` binutils (the CPU zip is installed, the system has no linker),
+    ``"installed"`` nothing more. One line, no final full stop."""
     if blender:
         text = f"No OpenCL platform found. Install an OpenCL driver: {OPENCL_DRIVERS}, then restart Blender"
-        if _this_platform() in CPU_ZIP_PLATFORMS:
+        if cpu_zip == "needs-linker":
+            text += f"; or {LINKER_HINT}"
+        elif cpu_zip == "offer" and _this_platform() in CPU_ZIP_PLATFORMS:
             text += (f"; or install the extension's CPU variant {cpu_zip_name(_this_platform())} instead "
                      "of the plain zip: it bundles the PoCL CPU runtime")
         return text
     return (f"{NO_PLATFORM}. Install an OpenCL driver: {OPENCL_DRIVERS}; or the PoCL CPU runtime "
-            "from PyPI (Linux x86_64): pip install pocl-binary-distribution")
+            "from PyPI (Linux x86_64): pip install pocl-binary-distribution (it needs binutils' ld)")
 
 
 INSTALL_HINT = install_hint()

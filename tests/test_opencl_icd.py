@@ -47,6 +47,15 @@ def maps_file(tmp_path: Path, *paths: str) -> str:
     return str(path)
 
 
+def linker_path(tmp_path: Path) -> str:
+    """A PATH folder holding an executable ``ld`` (PoCL links kernels with the system's)."""
+    folder = tmp_path / "bin"
+    folder.mkdir(exist_ok=True)
+    (folder / "ld").write_text("#!/bin/sh\n")
+    (folder / "ld").chmod(0o755)
+    return str(folder)
+
+
 class FakeProbe:
     def __init__(self, result=(), error: Exception | None = None):
         self.result, self.error, self.calls = list(result), error, []
@@ -123,13 +132,14 @@ def test_a_loader_already_in_the_process_wins_over_pyopencls_own(tmp_path):
 
 
 def test_a_usable_device_leaves_the_loader_alone(tmp_path):
-    env = {"OCL_ICD_VENDORS": "/etc/OpenCL/vendors"}
+    env = {"OCL_ICD_VENDORS": "/etc/OpenCL/vendors", "PATH": linker_path(tmp_path)}
     probe = FakeProbe(one_device(FP64, "Big GPU"))
     folder_calls = []
     outcome = opencl_icd.setup(lambda: folder_calls.append(1) or tmp_path / "v", env, bundled=tmp_path / "libpocl.so",
                                loader=("/usr/lib/libOpenCL.so.1", {}), probe=probe, platform="linux")
     assert not outcome.uses_bundled and outcome.system_devices == ["Big GPU"]
-    assert env == {"OCL_ICD_VENDORS": "/etc/OpenCL/vendors"} and folder_calls == []  # nothing written
+    assert env == {"OCL_ICD_VENDORS": "/etc/OpenCL/vendors", "PATH": linker_path(tmp_path)}
+    assert folder_calls == []  # nothing written
     assert probe.calls == [("/usr/lib/libOpenCL.so.1", env)]  # probed with the environment as it is
     assert opencl_icd.STATE is outcome
 
@@ -142,11 +152,12 @@ def test_a_usable_device_leaves_the_loader_alone(tmp_path):
 ], ids=["no-platform", "no-fp64", "no-devices", "probe-fails"])
 def test_no_usable_device_points_the_loader_at_the_bundled_pocl(tmp_path, probe):
     library = tmp_path / "site" / "pyopencl" / ".libs" / "libpocl-0123abcd.so"
-    env = {"OCL_ICD_VENDORS": str(tmp_path / "empty"), "HOME": "/home/u"}
+    env = {"OCL_ICD_VENDORS": str(tmp_path / "empty"), "HOME": "/home/u", "PATH": linker_path(tmp_path)}
     outcome = opencl_icd.setup(tmp_path / "vendors", env, bundled=library, loader=("/usr/lib/libOpenCL.so.1", {}),
                                probe=probe, platform="linux")
     assert outcome.uses_bundled and outcome.system_devices == []
     assert env["OCL_ICD_VENDORS"] == str(tmp_path / "vendors") and env["HOME"] == "/home/u"
+    assert outcome.linker == str(Path(linker_path(tmp_path)) / "ld")
     assert (tmp_path / "vendors" / opencl_icd.ICD_NAME).read_text() == f"{library.resolve()}\n"
     assert (outcome.probe_error is not None) == (probe.error is not None)
     assert "no usable OpenCL device" in outcome.reason
@@ -168,11 +179,23 @@ def test_without_a_python_to_probe_with_the_vendors_folder_decides(tmp_path):
     env = {"OCL_ICD_VENDORS": str(vendors)}
     outcome = opencl_icd.setup(tmp_path / "v", env, bundled=library, loader=("l", {}), probe=unavailable, platform="linux")
     assert not outcome.uses_bundled and "nvidia.icd" in outcome.reason and env == {"OCL_ICD_VENDORS": str(vendors)}
-    env = {"OCL_ICD_VENDORS": str(tmp_path / "no_vendors")}  # nothing listed: the bundled PoCL
+    env = {"OCL_ICD_VENDORS": str(tmp_path / "no_vendors"), "PATH": linker_path(tmp_path)}  # nothing listed: the bundled PoCL
     outcome = opencl_icd.setup(tmp_path / "v", env, bundled=library, loader=("l", {}), probe=unavailable, platform="linux")
     assert outcome.uses_bundled and env["OCL_ICD_VENDORS"] == str(tmp_path / "v")
     with pytest.raises(opencl_icd.ProbeUnavailable):
         opencl_icd.probe_devices("libOpenCL.so.1", {}, python=str(tmp_path / "no_python"))
+
+
+def test_without_a_linker_the_bundled_pocl_is_left_out(tmp_path, caplog):
+    """PoCL 3.0 links every kernel with the system's ld and aborts the process without it."""
+    (tmp_path / "nobin").mkdir()
+    env = {"OCL_ICD_VENDORS": str(tmp_path / "empty"), "PATH": str(tmp_path / "nobin")}
+    with caplog.at_level("WARNING"):
+        outcome = opencl_icd.setup(tmp_path / "v", env, bundled=tmp_path / "libpocl.so", loader=("l", {}),
+                                   probe=FakeProbe([]), platform="linux")
+    assert not outcome.uses_bundled and outcome.linker is None and "no linker ld" in outcome.reason
+    assert env["OCL_ICD_VENDORS"] == str(tmp_path / "empty") and not (tmp_path / "v").exists()
+    assert any("needs the system linker ld" in r.getMessage() for r in caplog.records)
 
 
 def test_the_probe_sees_what_pyopencls_own_loader_will_see(tmp_path):
@@ -260,9 +283,14 @@ def test_one_install_hint_for_the_command_line_and_blender(monkeypatch):
     blender = device.install_hint(blender=True)
     assert blender.startswith("No OpenCL platform found. Install an OpenCL driver: a GPU driver with an OpenCL ICD")
     assert "xray_projector-0.1.0-linux_x64-cpu.zip" in blender and "pip" not in blender
+    installed = device.install_hint(blender=True, cpu_zip="installed")  # the CPU zip is there already
+    assert installed.startswith("No OpenCL platform found. Install an OpenCL driver") and "cpu.zip" not in installed
+    linker = device.install_hint(blender=True, cpu_zip="needs-linker")  # ... but the system has no ld
+    assert "cpu.zip" not in linker and linker.endswith("; or install binutils (e.g. sudo apt install binutils): "
+                                                       "the bundled PoCL CPU runtime links kernels with its ld")
     monkeypatch.setattr(device, "_this_platform", lambda: None)  # Windows, macOS: no CPU zip to offer
     assert "cpu.zip" not in device.install_hint(blender=True) and "Intel's CPU Runtime" in device.install_hint(blender=True)
-    for message in (text, blender):
+    for message in (text, blender, installed, linker):
         assert "\n" not in message and not message.endswith(".")
 
 

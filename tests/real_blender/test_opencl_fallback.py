@@ -12,7 +12,10 @@ PoCL 6.0) the way a machine without any driver looks. There:
 * the CPU zip (``tools/build_extension.py --with-cpu-runtime``, bundling
   pocl-binary-distribution) lists the bundled PoCL's CPU device and renders a
   NURBS sphere: the centre ray's line integral is 2·r·μ;
-* with the system's PoCL visible, the CPU zip leaves the loader alone.
+* with the system's PoCL visible, the CPU zip leaves the loader alone;
+* without the system linker ``ld`` (PoCL 3.0 links every kernel with it and
+  aborts the process without it; hidden here by a bind mount in a mount
+  namespace of its own) the CPU zip leaves its PoCL out and says to install binutils.
 
 Self-contained for now (small helpers of its own that call tools/real_blender.sh);
 no files are written by the renders (``write_files=False``).
@@ -218,3 +221,19 @@ def test_cpu_zip_leaves_a_usable_system_driver_alone(installed):
     assert not report["uses_bundled"] and report["vendors"] is None, report
     assert report["pocl"] and all(p.startswith("/usr/lib/") for p in report["pocl"]), report  # Debian's PoCL 6.0
     assert report["centre"] == pytest.approx([2 * RADIUS_MM * SOFT_TISSUE_MU] * 2, rel=1e-5)
+
+
+def test_cpu_zip_without_a_linker_says_to_install_binutils(installed):
+    hide_ld = 'mount --bind /dev/null "$(readlink -f /usr/bin/ld)" && ! command -v ld >/dev/null && cd /tmp && '
+    run = shlex.join(["blender", "-b", "-c", "xray_projector", "devices"])
+    env = f"HOME={shlex.quote(installed.cpu.inside)} OCL_ICD_VENDORS={shlex.quote(installed.empty.inside)}"
+    # A mount namespace inside the chroot's own (already private): the bind mount dies with it.
+    result = in_root("unshare -m --propagation unchanged sh -c " + shlex.quote(f"{hide_ld}{env} {run}"))
+    assert result.returncode == 1 and device_lines(result) == [], output(result)
+    errors = [l for l in result.stderr.splitlines() if l.startswith("xray_projector: error: ")]
+    assert len(errors) == 1 and errors[0].endswith(
+        "; or install binutils (e.g. sudo apt install binutils): the bundled PoCL CPU runtime links kernels with its ld."
+    ), output(result)
+    assert "cpu.zip" not in errors[0] and "Traceback" not in result.stdout + result.stderr
+    assert "Aborted" not in result.stdout + result.stderr
+    assert os.access(chroot_root() / "usr/bin/ld", os.X_OK)  # the root's linker is untouched
