@@ -225,7 +225,14 @@ def test_object_properties_are_keyframeable(scene):
     props.keyframe_insert("custom_mu", frame=11)
     props.priority = 2
     props.keyframe_insert("priority", frame=1)
-    paths = {fc.data_path for fc in ob.animation_data.action.fcurves} if hasattr(ob.animation_data.action, "fcurves") else set()
+    action = ob.animation_data.action
+    if hasattr(action, "fcurves"):  # Blender 4.x
+        fcurves = action.fcurves
+    else:  # Blender 5.0+: the F-curves live in the slot's channel bag
+        from bpy_extras.anim_utils import action_get_channelbag_for_slot
+
+        fcurves = action_get_channelbag_for_slot(action, ob.animation_data.action_slot).fcurves
+    paths = {fc.data_path for fc in fcurves}
     assert {"xray.custom_mu", "xray.priority"} <= paths
     api = mod("addon.api")
     scene.frame_set(11)
