@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         if args.command == "devices":
             from .preferences import probe
 
-            devices, error = probe(force=True)
+            devices, error = probe(force=True, log_error=False)  # the error line below says it once
             if error:
                 _err(error)
                 return 1

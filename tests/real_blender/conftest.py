@@ -20,8 +20,17 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from real_blender_env import ROOT, RealBlender, Work, chroot_root, output  # noqa: E402
 
-if not os.environ.get("XRAY_REAL_BLENDER"):
-    pytest.skip("real-Blender tests run through tools/real_blender.sh test", allow_module_level=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Without ``XRAY_REAL_BLENDER`` every test here is skipped, saying how to run them."""
+    if os.environ.get("XRAY_REAL_BLENDER"):
+        return
+    skip = pytest.mark.skip(reason="real-Blender tests run through tools/real_blender.sh test")
+    here = Path(__file__).parent
+    for item in items:
+        if here in Path(item.fspath).parents:
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

@@ -17,8 +17,8 @@ PoCL 6.0) the way a machine without any driver looks. There:
   aborts the process without it; hidden here by a bind mount in a mount
   namespace of its own) the CPU zip leaves its PoCL out and says to install binutils.
 
-Self-contained for now (small helpers of its own that call tools/real_blender.sh);
-no files are written by the renders (``write_files=False``).
+Helpers from real_blender_env.py; no files are written by the renders
+(``write_files=False``).
 """
 
 from __future__ import annotations
@@ -35,12 +35,8 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.skipif(
-    not os.environ.get("XRAY_REAL_BLENDER"), reason="real-Blender tests run through tools/real_blender.sh test"
-)
+from real_blender_env import ROOT, RealBlender, Work, chroot_root, in_root, output  # tests/real_blender, on sys.path by conftest.py
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "tools" / "real_blender.sh"
 sys.path.insert(0, str(ROOT / "tools"))
 
 import build_extension as be  # noqa: E402
@@ -79,35 +75,8 @@ print("XRAY_REPORT " + json.dumps(report))
 # --------------------------------------------------------------------------- helpers
 
 
-@dataclass(frozen=True)
-class Work:
-    """A folder seen from both sides of the chroot (the root's /tmp is a folder here)."""
-
-    host: Path
-    inside: str
-
-    def __truediv__(self, name: str) -> "Work":
-        return Work(self.host / name, f"{self.inside}/{name}")
-
-
-def chroot_root() -> Path:
-    result = subprocess.run(["bash", str(SCRIPT), "root"], capture_output=True, text=True, check=True)
-    return Path(result.stdout.strip())
-
-
-def in_root(command: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """A shell command in the root (tools/real_blender.sh sh), with ``env`` exported there."""
-    exports = " ".join(f"{k}={shlex.quote(str(v))}" for k, v in (env or {}).items())
-    return subprocess.run(["bash", str(SCRIPT), "sh", f"export {exports}; {command}" if exports else command],
-                          capture_output=True, text=True, timeout=timeout)
-
-
 def blender(home: Work, args: list[str], env: dict | None = None) -> subprocess.CompletedProcess:
-    return in_root("cd /tmp && blender " + shlex.join(args), dict({"HOME": home.inside}, **(env or {})))
-
-
-def output(result: subprocess.CompletedProcess) -> str:
-    return f"exit {result.returncode}\n--- stdout\n{result.stdout[-6000:]}\n--- stderr\n{result.stderr[-6000:]}"
+    return RealBlender(home).run(args, env=env)
 
 
 def inside_report(home: Work, script: Work, what: str, env: dict | None = None) -> dict:
