@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .device import enqueue_copy, new_buffer
 from .errors import SceneError
 
 ENERGY_INTEGRATING = "energy_integrating"
@@ -237,19 +238,20 @@ def expected_signal_opencl(path_lengths, attenuation, spectrum, detector=None, q
     mf = cl.mem_flags
 
     def upload(array, dtype):
-        return cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                         hostbuf=np.ascontiguousarray(array, dtype=dtype).reshape(-1) if np.size(array) else np.zeros(1, dtype))
+        return new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                          hostbuf=np.ascontiguousarray(array, dtype=dtype).reshape(-1))
 
     mean = np.empty((channels, pixels))
     var = np.empty_like(mean)
-    mean_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, mean.nbytes)
-    var_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, var.nbytes)
+    mean_buf = new_buffer(queue.context, mf.WRITE_ONLY, mean.nbytes)
+    var_buf = new_buffer(queue.context, mf.WRITE_ONLY, var.nbytes)
     kernel = _kernels(queue.context)["expected_signal"]
     kernel(queue, (pixels,), None, mean_buf, var_buf, upload(lengths.reshape(materials, pixels), np.float32),
            upload(mu, np.float64), upload(spectrum.fractions, np.float64), upload(r, np.float64), upload(q, np.float64),
-           np.uint32(pixels), np.uint32(materials), np.uint32(spectrum.bins), np.uint32(channels))
-    cl.enqueue_copy(queue, mean, mean_buf)
-    cl.enqueue_copy(queue, var, var_buf)
+           np.uint32(pixels), np.uint32(materials), np.uint32(spectrum.bins), np.uint32(channels),
+           allow_empty_ndrange=True)
+    enqueue_copy(queue, mean, mean_buf)
+    enqueue_copy(queue, var, var_buf)
     return mean.reshape(channels, *shape), var.reshape(channels, *shape)
 
 
@@ -582,13 +584,14 @@ def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREA
     kernel = _kernels(queue.context)["compound_poisson"]
     lo, hi = _key(seed)
     mf = cl.mem_flags
-    m_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mean)
-    v_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=var)
+    m_buf = new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mean)
+    v_buf = new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=var)
     out = np.empty_like(mean)
-    o_buf = cl.Buffer(queue.context, mf.WRITE_ONLY, out.nbytes)
+    o_buf = new_buffer(queue.context, mf.WRITE_ONLY, out.nbytes)
     kernel(queue, (pixels, channels), None, o_buf, m_buf, v_buf, np.uint32(pixels), np.uint32(channels),
-           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), np.float64(POISSON_INVERSION_MAX))
-    cl.enqueue_copy(queue, out, o_buf)
+           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), np.float64(POISSON_INVERSION_MAX),
+           allow_empty_ndrange=True)
+    enqueue_copy(queue, out, o_buf)
     queue.finish()
     return out
 
@@ -604,9 +607,9 @@ def normal_opencl(shape, channels: int, seed: int, view: int, stream: int, queue
     kernel = _kernels(queue.context)["normal"]
     lo, hi = _key(seed)
     out = np.empty((channels, pixels), dtype=np.float64)
-    o_buf = cl.Buffer(queue.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
+    o_buf = new_buffer(queue.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
     kernel(queue, (pixels, channels), None, o_buf, np.uint32(pixels), np.uint32(channels),
-           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream))
-    cl.enqueue_copy(queue, out, o_buf)
+           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), allow_empty_ndrange=True)
+    enqueue_copy(queue, out, o_buf)
     queue.finish()
     return out.reshape(channels, *shape)

@@ -198,3 +198,39 @@ def build_source(context, source: str, options: tuple[str, ...] = (), label: str
         return build(context, source, tuple(options))
     except cl.Error as exc:
         raise DeviceError(f"OpenCL build of {label} failed:\n{exc}") from None
+
+
+# -- buffers and transfers that are never empty ------------------------------
+# OpenCL has no empty buffers (INVALID_BUFFER_SIZE), and spec-strict runtimes
+# (Debian's PoCL 6.0, for one) reject a zero-byte read or write with
+# INVALID_VALUE where PoCL 3.0 lets it pass. Buffers and host <-> device copies
+# of compute/ go through these two; kernels whose range may be empty are
+# launched with pyopencl's ``allow_empty_ndrange=True`` (a marker instead).
+
+MIN_BUFFER_BYTES = 16
+
+
+def new_buffer(context, flags, nbytes: int = 0, hostbuf=None):
+    """``cl.Buffer(context, flags, nbytes, hostbuf)`` of at least MIN_BUFFER_BYTES:
+    an empty ``hostbuf`` is not copied (nothing to copy), the buffer stays uninitialised."""
+    import pyopencl as cl
+
+    if hostbuf is not None:
+        if memoryview(hostbuf).nbytes:
+            return cl.Buffer(context, flags, hostbuf=hostbuf)
+        flags &= ~(cl.mem_flags.COPY_HOST_PTR | cl.mem_flags.USE_HOST_PTR)
+    return cl.Buffer(context, flags, max(int(nbytes), MIN_BUFFER_BYTES))
+
+
+def enqueue_copy(queue, dest, src, **kwargs):
+    """``cl.enqueue_copy`` that enqueues no empty transfer: a zero-byte copy (an
+    empty host array, or ``byte_count=0``) is a marker waiting for ``wait_for``,
+    so callers get an event either way."""
+    import pyopencl as cl
+
+    host = src if isinstance(dest, cl.MemoryObjectHolder) else dest
+    empty = (kwargs.get("byte_count") == 0 if isinstance(host, cl.MemoryObjectHolder)
+             else memoryview(host).nbytes == 0)
+    if empty:
+        return cl.enqueue_marker(queue, wait_for=kwargs.get("wait_for"))
+    return cl.enqueue_copy(queue, dest, src, **kwargs)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .device import build_program, choose_device
+from .device import build_program, choose_device, enqueue_copy
 from .errors import DeviceError, SceneError
 from .geometry import orientation_sign, source_position
 
@@ -297,7 +297,7 @@ class Projector:
     def _upload(self, name: str, array: np.ndarray):
         array = np.ascontiguousarray(array)
         buf = self._buffer(name, array.nbytes)
-        self.cl.enqueue_copy(self.queue, buf, array, is_blocking=False)
+        enqueue_copy(self.queue, buf, array, is_blocking=False)
         return buf
 
     def _timed(self, stage: str, event):
@@ -423,13 +423,13 @@ class Projector:
 
         NURBS surfaces are tessellated on the device straight into the vertex
         buffer, all of them in one batch (three launches per time); other
-        moving objects are evaluated on the host and uploaded.
+        moving objects are evaluated on the host and uploaded. (With no static
+        object the static block is empty: enqueue_copy then copies nothing.)
         """
-        cl = self.cl
         vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(slices)) * 32)
         if vertices is not self._vertex_buffer:
             # A larger buffer was allocated: the static block must be uploaded again.
-            cl.enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
+            enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
             self._vertex_buffer = vertices
         batch = tessellators.get("batch")
         on_device = tessellators.get("objects", frozenset())
@@ -444,7 +444,7 @@ class Projector:
                 mesh, _ = scene.objects[index].mesh_at(time)
                 block = np.zeros((count, 4), dtype=np.float64)
                 block[:, :3] = mesh - self._origin
-                cl.enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
+                enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
 
     def _render_group(self, scene, packed, params, views, shifts, objects_buf, mu_buf, n_materials,
                       want_intensity, want_paths, width, height, line, inten, paths, slots, runs):
@@ -480,7 +480,7 @@ class Projector:
                                     inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1,
                                     runs[k])
                     for y0, rows in tiles[k])
-            cl.enqueue_copy(self.queue, counters, counters_buf)
+            enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
             retry = []
             for k in pending:
@@ -506,14 +506,14 @@ class Projector:
                                        (self.stats.views[i] for i in slots)) * 1.25 / pixels)
         idx = np.array(slots)
         out = np.empty((n, height, width), dtype=np.float32)
-        self._timed("read back", cl.enqueue_copy(self.queue, out, line_buf))
+        self._timed("read back", enqueue_copy(self.queue, out, line_buf))
         line[idx] = out
         if want_intensity:
-            self._timed("read back", cl.enqueue_copy(self.queue, out, inten_buf))
+            self._timed("read back", enqueue_copy(self.queue, out, inten_buf))
             inten[idx] = out
         if want_paths:
             out_paths = np.empty((n, n_materials, height, width), dtype=np.float32)
-            self._timed("read back", cl.enqueue_copy(self.queue, out_paths, paths_buf))
+            self._timed("read back", enqueue_copy(self.queue, out_paths, paths_buf))
             paths[idx] = out_paths
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
@@ -574,7 +574,7 @@ class Projector:
             self._timed("rasterize", ev)
             if checked:
                 used = np.zeros(2, dtype=np.uint32)
-                cl.enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
+                enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
                 if used[0] > capacity and rows > 1:
                     half = rows // 2
                     band[:0] = [(ty0, half), (ty0 + half, rows - half)]
@@ -595,7 +595,7 @@ class Projector:
             self._timed("resolve", ev)
             if checked:
                 used = np.zeros(2, dtype=np.uint32)
-                cl.enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
+                enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
                 if used[1] > scratch_words:
                     raise DeviceError(
                         f"the sort scratch pool ({scratch_words} words) is too small for a tiled view "

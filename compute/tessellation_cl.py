@@ -618,7 +618,8 @@ def points_kernel(data: SurfaceData, method: str = "direct"):
             return knl(queue, (count,), None, data.coeffs_dev.data, np.int32(k), np.int32(mode), np.int32(nu), np.int32(nv),
                        data.knots_u_dev.data, np.int32(fu), np.int32(lu), np.int32(cu),
                        data.knots_v_dev.data, np.int32(fv), np.int32(lv), np.int32(cv),
-                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for)
+                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for,
+                       allow_empty_ndrange=True)
 
         return run
     lerp = _lerp_data(data)
@@ -629,14 +630,15 @@ def points_kernel(data: SurfaceData, method: str = "direct"):
 
         def run(pu, pv, ps, out, count, wait_for=None):
             return knl(queue, (count,), None, lerp.buffer.data, np.int32(nu_p), np.int32(nv_p), *maps,
-                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for)
+                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for,
+                       allow_empty_ndrange=True)
 
         return run
     knl = data.kernel("image_points")
 
     def run(pu, pv, ps, out, count, wait_for=None):
         return knl(queue, (count,), None, lerp.image, *maps, pu.data, pv.data, ps.data, np.int32(count), out.data,
-                   wait_for=wait_for)
+                   wait_for=wait_for, allow_empty_ndrange=True)
 
     return run
 
