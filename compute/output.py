@@ -35,7 +35,6 @@ import math
 import os
 import secrets
 import struct
-import sys
 import zlib
 from contextlib import contextmanager
 from pathlib import Path
@@ -199,13 +198,16 @@ EXR_COMPRESSION = "RLE"  # on heart phantom views 2.2x faster to write than ZIP 
 EXR_BACKEND_VARIABLE = "XRAY_PROJECTOR_EXR"  # "builtin" or "openexr" overrides exr_backend()
 
 
-def _foreign_openexr_loaded() -> bool:
-    """Whether the process has mapped an OpenEXR core library of its own (Linux): the OpenEXR
-    wheel links its copy statically, and its calls through PLT slots would bind to that one."""
+def _openexr_in_global_scope() -> bool:
+    """Whether OpenEXR's C functions are visible in the process's global symbol scope (the
+    executable, its libraries, RTLD_GLOBAL ones): on ELF systems the OpenEXR wheel's own calls
+    to them, through PLT slots, then bind there. A Blender executable links OpenEXR so; the
+    PyPI bpy module loads its copy RTLD_LOCAL, which does not clash."""
+    import ctypes
+
     try:
-        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
-            return any("libOpenEXRCore" in line or "libOpenEXR-" in line for line in maps)
-    except OSError:
+        return hasattr(ctypes.CDLL(None), "exr_finish")
+    except (OSError, TypeError):  # no dlopen(NULL) (Windows): symbols bind per library there
         return False
 
 
@@ -213,15 +215,16 @@ def exr_backend() -> str:
     """Which code writes and reads EXR files: ``"openexr"`` (the OpenEXR package) or
     ``"builtin"`` (``exr_codec``, no native code).
 
-    The built-in codec inside Blender (the executable or the bpy module: either has its own
-    OpenEXR library, which the OpenEXR wheel's calls bind to and crash in) and wherever a
-    process has loaded another OpenEXR library; the OpenEXR package elsewhere. Both write
-    the same channels, compression and header attributes (tests/test_exr_codec.py).
+    The built-in codec where another OpenEXR library's C functions are in the global symbol
+    scope (inside a Blender executable, which crashes in them otherwise) or the package is
+    missing; the OpenEXR package elsewhere. Both write the same channels, compression and
+    header attributes (tests/test_exr_codec.py). ``XRAY_PROJECTOR_EXR`` = ``builtin`` or
+    ``openexr`` overrides the choice.
     """
     forced = os.environ.get(EXR_BACKEND_VARIABLE, "").strip().lower()
     if forced in ("builtin", "openexr"):
         return forced
-    if "bpy" in sys.modules or _foreign_openexr_loaded():
+    if _openexr_in_global_scope():
         return "builtin"
     try:
         import OpenEXR  # noqa: F401
