@@ -76,6 +76,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xray_projector.compute import geometry as geometry_module
 from xray_projector.compute import reference as reference_module
 from xray_projector.compute.fdk import Calibration, VolumeGrid, backproject_opencl, filter_projections, water_calibration
 from xray_projector.compute.scene import MeshObject, load_scene
@@ -347,8 +348,8 @@ def _reference_one(k: int):
 def scene_digest(scene) -> str:
     """Hash of everything a reference view depends on except its matrix."""
     h = hashlib.sha256()
-    for module in ("reference.py", "geometry.py"):
-        h.update((ROOT / "compute" / module).read_bytes())
+    for module in (reference_module, geometry_module):
+        h.update(Path(module.__file__).read_bytes())
     h.update(repr((scene.geometry.width, scene.geometry.height, float(scene.i0))).encode())
     for obj in scene.objects:
         vertices, triangles = obj.mesh_at(0.0)

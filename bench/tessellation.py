@@ -48,16 +48,8 @@ PAPER_TABLE1 = {  # Quadro FX 5800, single precision; CPU = Java double precisio
 
 
 def _imports():
-    sys.path.insert(0, str(ROOT.parent))
-    try:
-        import xray_projector  # noqa: F401
-    except ImportError:  # running from a checkout whose folder is not named xray_projector
-        import importlib.util
-
-        spec = importlib.util.spec_from_file_location("xray_projector", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["xray_projector"] = module
-        spec.loader.exec_module(module)
+    sys.path.insert(0, str(ROOT))
+    import xray_projector  # noqa: F401
 
 
 def pick_device(substring: str | None):

@@ -34,7 +34,8 @@ def load_addon():
     module = sys.modules.get("xray_projector")
     if module is None:
         spec = importlib.util.spec_from_file_location(
-            "xray_projector", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+            "xray_projector", ROOT / "xray_projector" / "__init__.py",
+            submodule_search_locations=[str(ROOT / "xray_projector")]
         )
         module = importlib.util.module_from_spec(spec)
         sys.modules["xray_projector"] = module

@@ -65,7 +65,7 @@ def _ensure_repo():
     DEV_DIR.mkdir(parents=True, exist_ok=True)
     link = DEV_DIR / "xray_projector"
     if not link.exists():
-        link.symlink_to(ROOT, target_is_directory=True)
+        link.symlink_to(ROOT / "xray_projector", target_is_directory=True)
     return prefs.extensions.repos.new(name=REPO_NAME, module=REPO_NAME, custom_directory=str(DEV_DIR), source="USER")
 
 

@@ -19,7 +19,7 @@ PLATFORMS = ["linux-x64", "windows-x64", "macos-arm64", "macos-x64"]
 
 @pytest.fixture(scope="module")
 def manifest() -> dict:
-    with open(ROOT / "blender_manifest.toml", "rb") as fh:
+    with open(ROOT / "xray_projector" / "blender_manifest.toml", "rb") as fh:
         return tomllib.load(fh)
 
 
@@ -40,9 +40,11 @@ def test_manifest_fields(manifest):
     assert "files" in manifest["permissions"]
     assert manifest["platforms"] == PLATFORMS
     assert len(manifest["tagline"]) <= 64 and not manifest["tagline"].endswith((".", "!", "?"))
-    excluded = manifest["build"]["paths_exclude_pattern"]
-    for folder in ("/tests/", "/bench/", "/tools/"):
-        assert folder in excluded
+    import xray_projector
+
+    assert manifest["version"] == xray_projector.__version__  # the package's version, _version.py
+    # the zip is the package folder: tests, benchmarks and tools live outside it
+    assert not any((ROOT / "xray_projector" / folder).exists() for folder in ("tests", "bench", "tools", "docs"))
 
 
 def test_manifest_passes_blenders_own_validation(manifest):
@@ -78,7 +80,7 @@ def test_our_platform_rule_agrees_with_blenders(manifest):
 
 
 def test_rewrite_manifest_lists():
-    text = (ROOT / "blender_manifest.toml").read_text()
+    text = (ROOT / "xray_projector" / "blender_manifest.toml").read_text()
     one = be.rewrite_manifest_lists(text, ["linux-x64"], ["./wheels/a-1-py3-none-any.whl"])
     data = tomllib.loads(one)
     assert data["platforms"] == ["linux-x64"] and data["wheels"] == ["./wheels/a-1-py3-none-any.whl"]

@@ -296,7 +296,8 @@ def test_one_install_hint_for_the_command_line_and_blender(monkeypatch):
 
 def test_the_driver_list_is_written_once():
     """addon/ and compute/ take the message from compute.device; no second copy of it."""
-    copies = [p.relative_to(ROOT).as_posix() for folder in ("addon", "compute") for p in (ROOT / folder).glob("*.py")
+    package = ROOT / "xray_projector"
+    copies = [p.relative_to(package).as_posix() for folder in ("addon", "compute") for p in (package / folder).rglob("*.py")
               if re.search(r"pocl-opencl-icd|Intel's CPU Runtime", p.read_text(encoding="utf-8"))]
     assert copies == ["compute/device.py"]
 

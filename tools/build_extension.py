@@ -41,7 +41,8 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MANIFEST = ROOT / "blender_manifest.toml"
+PACKAGE = ROOT / "xray_projector"  # the extension: the package folder, its manifest inside
+MANIFEST = PACKAGE / "blender_manifest.toml"
 DEFAULT_WHEEL_DIR = ROOT / ".whl"
 STAGE_DIR = ROOT / "build" / "extension"
 
@@ -174,8 +175,9 @@ def find_blender_ext(arg: str | None = None) -> Path:
     )
 
 
-def source_files(root: Path = ROOT) -> list[Path]:
-    """Files to stage: git's view (tracked plus untracked, not ignored), else a walk."""
+def source_files(root: Path = PACKAGE) -> list[Path]:
+    """Files of the package folder to stage: git's view (tracked plus untracked, not ignored),
+    else a walk."""
     try:
         out = subprocess.run(
             ["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"],
@@ -183,7 +185,7 @@ def source_files(root: Path = ROOT) -> list[Path]:
         ).stdout.decode()
         files = [root / f for f in out.split("\0") if f]
     except (OSError, subprocess.CalledProcessError):
-        skip = {".git", ".venv", "build", "dist", ".whl", "__pycache__"}
+        skip = {"__pycache__"}
         files = []
         for dirpath, dirnames, filenames in os.walk(root):
             dirnames[:] = [d for d in dirnames if d not in skip]
@@ -228,8 +230,8 @@ def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: P
         shutil.rmtree(stage_dir)
     stage_dir.mkdir(parents=True)
     for src in source_files():
-        rel = src.relative_to(ROOT)
-        if rel.parts[0] in ("build", "dist", "wheels") or rel.name == "blender_manifest.toml" and len(rel.parts) == 1:
+        rel = src.relative_to(PACKAGE)
+        if rel.parts[0] == "wheels" or rel.name == "blender_manifest.toml" and len(rel.parts) == 1:
             continue
         dst = stage_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Create (or update) the project's virtual environment in .venv with every
-# dependency pinned in requirements.txt, and make the repository importable
-# as the package `xray_projector`. Safe to run again; it does nothing that
+# dependency pinned in requirements.txt, and install the package `xray_projector`
+# (the folder xray_projector/) into it in editable mode (`pip install -e .`). Safe to run again; it does nothing that
 # is already done.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -25,7 +25,13 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 site="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
-ln -sfn "$root" "$site/xray_projector"
+[ -L "$site/xray_projector" ] && rm "$site/xray_projector"  # the symlink of older checkouts
+# -I: not from the current folder (which holds xray_projector/ itself), from the venv only.
+if ! .venv/bin/python -I -c 'import xray_projector, pathlib, sys; sys.exit(pathlib.Path(xray_projector.__file__).parent != pathlib.Path("xray_projector").resolve())' 2>/dev/null; then
+  echo "setup: installing xray_projector in editable mode" >&2
+  # No build isolation, no dependencies: setuptools comes with the venv, the rest is pinned above.
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+fi
 # The Blender extension bundles unmodified PyPI wheels; fetch the missing ones
 # into the wheel cache (.whl/) once, so building the zip needs no network.
 .venv/bin/python tools/build_extension.py --download-only >&2

@@ -48,7 +48,7 @@ if [ \"\$(cat $site/.stamp 2>/dev/null)\" != '$stamp' ]; then
   rm -rf $site && mv $site.new $site
   echo '$stamp' > $site/.stamp
 fi
-ln -sfn /repo $site/xray_projector
+ln -sfn /repo/xray_projector $site/xray_projector
 " || die "installing the test dependencies in the root failed"
 
 # Every engine module unless test paths are given; the Blender ones are always left out.

@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .._version import __version__
 from .errors import DeviceError
 
 ENV_VAR = "XRAY_PROJECTOR_DEVICE"
@@ -36,11 +37,7 @@ CPU_ZIP_PLATFORMS = ("linux-x64",)
 
 def cpu_zip_name(platform: str = "linux-x64") -> str:
     """The file name of the extension zip that bundles the PoCL CPU runtime."""
-    try:
-        from .. import __version__ as version
-    except ImportError:
-        version = "<version>"
-    return f"xray_projector-{version}-{platform.replace('-', '_')}-cpu.zip"
+    return f"xray_projector-{__version__}-{platform.replace('-', '_')}-cpu.zip"
 
 
 def _this_platform() -> str | None:

@@ -1,12 +1,13 @@
 """X-ray Projector: x-ray transmission images of animated spline surfaces and meshes.
 
-This folder is both the Blender extension (``register``/``unregister`` below)
-and the plain-Python package ``xray_projector``: ``import xray_projector.compute``
+This folder is both the Blender extension (``register``/``unregister`` below,
+``blender_manifest.toml`` beside it) and the plain-Python package ``xray_projector``
+(``pip install -e .`` at the repository root): ``import xray_projector.compute``
 works without Blender, because nothing here imports ``bpy`` until Blender
 calls ``register``.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: F401
 
 
 def register():

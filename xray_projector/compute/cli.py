@@ -13,6 +13,7 @@ import logging
 import sys
 import time
 
+from .._version import __version__
 from .device import INSTALL_HINT
 from .errors import DeviceError, SceneError, XrayError
 
@@ -25,20 +26,12 @@ class UsageError(XrayError):
     """A command-line argument is malformed (exit code 2)."""
 
 
-def _software_version() -> str:
-    try:
-        from .. import __version__
-    except ImportError:
-        return "unknown"
-    return __version__
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Simulate x-ray projections of a scene file with OpenCL.",
     )
-    parser.add_argument("--version", action="version", version=f"{PROG} {_software_version()}")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="print more detail on stderr")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     commands.required = True

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._version import __version__
 from . import exr_codec
 from .errors import OutputError
 from .geometry import source_position
@@ -57,10 +58,6 @@ PREVIEW_ORDER = ("line_integral", "intensity")  # which array a preview shows, f
 
 
 def _software() -> str:
-    try:
-        from .. import __version__
-    except ImportError:  # compute/ used on its own
-        __version__ = "unknown"
     return f"xray_projector {__version__}"
 
 
