@@ -35,9 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.absorption import absorb  # noqa: E402
-from xray_projector.compute.materials import attenuation_table  # noqa: E402
-from xray_projector.compute.projector import Projector  # noqa: E402
+from xray_projector.compute.physics.absorption import absorb  # noqa: E402
+from xray_projector.compute.physics.materials import attenuation_table  # noqa: E402
+from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 MATERIALS = {

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene, render  # noqa: E402
-from xray_projector.compute.output import EXR_BACKEND_VARIABLE, read_exr, write_exr  # noqa: E402
+from xray_projector.compute.io.output import EXR_BACKEND_VARIABLE, read_exr, write_exr  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 OUTPUTS = ("line_integral", "intensity", "path_length")

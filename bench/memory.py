@@ -38,9 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.nurbs_grid import tolerance_for_geometry  # noqa: E402
-from xray_projector.compute.nurbs_scene import NurbsObject  # noqa: E402
-from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
+from xray_projector.compute.shapes.nurbs.grid import tolerance_for_geometry  # noqa: E402
+from xray_projector.compute.shapes.nurbs.surface import NurbsObject  # noqa: E402
+from xray_projector.compute.opencl.projector import FRAGMENT_BYTES, Projector  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 # scene files only (ellipsoid_phantom_analytic.json describes that phantom's exact shapes)

@@ -52,9 +52,9 @@ from machine import machine_info, slug, write_result  # noqa: E402
 from projection import SCENE, TRUTH_TOLERANCE_MM, measure, sampled_scene, sampling_configs  # noqa: E402
 from reconstruction import CACHE_DIR, reference_projections  # noqa: E402
 
-from xray_projector.compute.device import choose_device  # noqa: E402
-from xray_projector.compute.nurbs_grid import isocentre_pixel_mm  # noqa: E402
-from xray_projector.compute.projector import STRATEGIES, Projector  # noqa: E402
+from xray_projector.compute.opencl.device import choose_device  # noqa: E402
+from xray_projector.compute.shapes.nurbs.grid import isocentre_pixel_mm  # noqa: E402
+from xray_projector.compute.opencl.projector import STRATEGIES, Projector  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

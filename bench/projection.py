@@ -36,8 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import kernel_ms, machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.nurbs_grid import isocentre_pixel_mm  # noqa: E402
-from xray_projector.compute.projector import Projector  # noqa: E402
+from xray_projector.compute.shapes.nurbs.grid import isocentre_pixel_mm  # noqa: E402
+from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 from xray_projector.compute.reference import reference_view  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
 

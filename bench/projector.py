@@ -44,7 +44,7 @@ from projection import device_ms  # noqa: E402
 from scenes import heart_scene_dict  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.projector import FRAGMENT_BYTES, Projector  # noqa: E402
+from xray_projector.compute.opencl.projector import FRAGMENT_BYTES, Projector  # noqa: E402
 from xray_projector.compute.reference import reference_view  # noqa: E402
 
 

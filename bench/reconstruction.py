@@ -78,8 +78,9 @@ import numpy as np
 
 from xray_projector.compute import geometry as geometry_module
 from xray_projector.compute import reference as reference_module
-from xray_projector.compute.fdk import Calibration, VolumeGrid, backproject_opencl, filter_projections, water_calibration
-from xray_projector.compute.scene import MeshObject, load_scene
+from xray_projector.compute.reconstruction.fdk import Calibration, VolumeGrid, backproject_opencl, filter_projections, water_calibration
+from xray_projector.compute.loading import load_scene
+from xray_projector.compute.scene.model import MeshObject
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -323,7 +324,7 @@ def roi_mask(grid: VolumeGrid, roi: dict) -> np.ndarray:
 
 def calibration() -> tuple[Calibration, str]:
     try:
-        from xray_projector.compute.spectrum import Spectrum
+        from xray_projector.compute.physics.spectrum import Spectrum
 
         return water_calibration(Spectrum.monochromatic(ENERGY_KEV)), "water_calibration(70 keV), xraylib"
     except ImportError:
@@ -496,7 +497,7 @@ class Run:
 
 def run(settings: Settings, keep_volumes: bool = False) -> Run:
     """The whole experiment; returns the numbers (``Run.results``) and, optionally, the HU volumes."""
-    from xray_projector.compute.projector import Projector
+    from xray_projector.compute.opencl.projector import Projector
 
     state = Run(settings)
     t_start = time.perf_counter()

@@ -7,8 +7,8 @@ nested and overlapping with priorities vessel > blood pool > myocardium.
 
 from __future__ import annotations
 
-from xray_projector.compute.primitives import ellipsoid, rotation_about
-from xray_projector.compute.scene_files import paper_geometry
+from xray_projector.compute.shapes.primitives import ellipsoid, rotation_about
+from xray_projector.compute.scene.files import paper_geometry
 
 WATER_MU = 0.01929  # 1/mm at 70 keV
 MATERIALS = {

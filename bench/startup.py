@@ -34,10 +34,10 @@ from machine import machine_info, slug, write_result  # noqa: E402
 CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
-from xray_projector.compute.projector import Projector
-from xray_projector.compute.scene import load_scene
-from xray_projector.compute.primitives import uv_sphere
-from xray_projector.compute import program_cache
+from xray_projector.compute.opencl.projector import Projector
+from xray_projector.compute.loading import load_scene
+from xray_projector.compute.shapes.primitives import uv_sphere
+from xray_projector.compute.opencl import programs as program_cache
 v, t = uv_sphere((0.0, 0.0, 0.0), 30.0, 16, 32)
 scene = load_scene({"format": "xray-projector-scene", "version": 1, "materials": {"m": {"mu": 0.02}},
     "objects": [{"name": "ball", "material": "m", "vertices": v.tolist(), "triangles": t.tolist()}],
@@ -81,7 +81,7 @@ def main(argv=None):
         print(f"{case:5}: projector {row['projector_s']:.3f} s, first view {row['first_view_s']:.3f} s, cache {row['cache']}")
     import pyopencl as cl
 
-    from xray_projector.compute.device import choose_device
+    from xray_projector.compute.opencl.device import choose_device
 
     device = choose_device(args.device or None)
     for row in rows:

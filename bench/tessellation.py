@@ -73,7 +73,7 @@ def slug(text: str) -> str:
 
 def splines():
     """The three test splines (numpy control points, directions, time model)."""
-    from xray_projector.compute.nurbs import Direction, NurbsSurface, TimeModel
+    from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
 
     offset = np.array([60.0, -40.0, 25.0])
     k = np.arange(12)
@@ -106,7 +106,7 @@ def splines():
 
 
 def float64_points(case, spec, u, v, s, chunk=50_000):
-    from xray_projector.compute.nurbs import NurbsPatch
+    from xray_projector.compute.shapes.nurbs.basis import NurbsPatch
 
     out = np.empty((len(u), 3))
     for a in range(0, len(u), chunk):
@@ -138,7 +138,7 @@ def profile(run, repeats):
 def table1(queue, points, repeats, rng):
     import pyopencl.array as cl_array
 
-    from xray_projector.compute import tessellation_cl as tcl
+    from xray_projector.compute.opencl import tessellation as tcl
 
     results = {}
     for case, spec in splines().items():
@@ -191,8 +191,8 @@ def table1(queue, points, repeats, rng):
 
 def heart(queue, repeats, quick):
     from xray_projector.compute import load_scene
-    from xray_projector.compute import tessellation_cl as tcl
-    from xray_projector.compute.nurbs_grid import chord_error, choose_grid, paper_rule_grid
+    from xray_projector.compute.opencl import tessellation as tcl
+    from xray_projector.compute.shapes.nurbs.grid import chord_error, choose_grid, paper_rule_grid
 
     scene = load_scene(ROOT / "sample_scenes" / "heart_phantom.json")
     t0 = time.perf_counter()

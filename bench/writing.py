@@ -32,10 +32,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.output import write_results  # noqa: E402
-from xray_projector.compute.projector import Projector  # noqa: E402
+from xray_projector.compute.io.output import write_results  # noqa: E402
+from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
-from xray_projector.compute.sweep import render_sweep  # noqa: E402
+from xray_projector.compute.sweeps.local import render_sweep  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 

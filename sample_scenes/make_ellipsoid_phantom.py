@@ -22,13 +22,13 @@ import json
 import sys
 from pathlib import Path
 
-from xray_projector.compute.nurbs_shapes import (
+from xray_projector.compute.shapes.nurbs.library import (
     ELLIPSOID_SEAM_SPEC,
     ELLIPSOID_SPEC,
     ellipsoid_net,
     rotation_matrix,
 )
-from xray_projector.compute.scene_files import paper_geometry, write_scene_file
+from xray_projector.compute.scene.files import paper_geometry, write_scene_file
 
 WATER_MU = 0.01929  # 1/mm at 70 keV
 

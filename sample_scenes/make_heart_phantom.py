@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from xray_projector.compute.nurbs_shapes import BLOB_SPEC, TUBE_SPEC, blob_net, rotation_matrix, tube_net
-from xray_projector.compute.scene_files import paper_geometry, write_scene_file
+from xray_projector.compute.shapes.nurbs.library import BLOB_SPEC, TUBE_SPEC, blob_net, rotation_matrix, tube_net
+from xray_projector.compute.scene.files import paper_geometry, write_scene_file
 
 WATER_MU = 0.01929
 MATERIALS = {

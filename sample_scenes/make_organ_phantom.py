@@ -46,9 +46,10 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 try:
-    from xray_projector.compute import load_scene, primitives
-    from xray_projector.compute.scene import FORMAT_NAME, FORMAT_VERSION
-    from xray_projector.compute.scene_files import paper_geometry, write_scene_file
+    from xray_projector.compute import load_scene
+    from xray_projector.compute.shapes import primitives
+    from xray_projector.compute.scene.model import FORMAT_NAME, FORMAT_VERSION
+    from xray_projector.compute.scene.files import paper_geometry, write_scene_file
 except ImportError as exc:  # pragma: no cover
     raise SystemExit(
         f"cannot import xray_projector ({exc}); run this with the project's virtualenv, "

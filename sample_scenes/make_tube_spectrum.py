@@ -9,7 +9,7 @@ without SpekPy (machines without it, such as the GPU benchmark host).
 
 from pathlib import Path
 
-from xray_projector.compute.tube import SAMPLE_KEV, _spekpy_samples
+from xray_projector.compute.physics.tube import SAMPLE_KEV, tube_samples
 
 OUT = Path(__file__).resolve().parent / "tube_120kvp_2.5mmAl.csv"
 
@@ -17,7 +17,7 @@ OUT = Path(__file__).resolve().parent / "tube_120kvp_2.5mmAl.csv"
 def main():
     import spekpy
 
-    energies, photons = _spekpy_samples(120.0, 12.0, (("Al", 2.5),), "W")
+    energies, photons, _ = tube_samples({"kvp": 120.0, "anode_angle_deg": 12.0, "filtration_mm": {"Al": 2.5}, "target": "W"})
     lines = [f"# SpekPy {spekpy.__version__}: W anode, 120 kVp, 12 deg, 2.5 mm Al; photons per {SAMPLE_KEV} keV sample",
              "keV, photons"]
     lines += [f"{e:.4f}, {p:.6e}" for e, p in zip(energies, photons)]

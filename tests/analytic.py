@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from xray_projector.compute.geometry import ray_directions, source_position
-from xray_projector.compute.scene import FORMAT_NAME, FORMAT_VERSION
+from xray_projector.compute.scene.model import FORMAT_NAME, FORMAT_VERSION
 
 
 def _rays(o, d):

@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("xraylib")
 
-from xray_projector.compute.absorption import (
+from xray_projector.compute.physics.absorption import (
     Detector,
     absorb,
     absorb_views,
@@ -16,8 +16,8 @@ from xray_projector.compute.absorption import (
     poisson,
 )
 from xray_projector.compute.errors import SceneError
-from xray_projector.compute.materials import attenuation_table, material_from_spec
-from xray_projector.compute.spectrum import Spectrum, load_spectrum_csv, spectrum_from_samples
+from xray_projector.compute.physics.materials import attenuation_table, material_from_spec
+from xray_projector.compute.physics.spectrum import Spectrum, load_spectrum_csv, spectrum_from_samples
 
 WATER = material_from_spec("water", {"database": "water"})
 BONE = material_from_spec("bone", {"database": "cortical_bone"})
@@ -226,9 +226,9 @@ def test_flat_frames_add_flat_field_noise_and_bad_detectors_are_errors():
 
 def test_opencl_noise_draws_equal_numpy_draws():
     pytest.importorskip("pyopencl")
-    from xray_projector.compute.absorption import compound_poisson, compound_poisson_opencl, normal, normal_opencl
+    from xray_projector.compute.physics.absorption import compound_poisson, compound_poisson_opencl, normal, normal_opencl
     from xray_projector.compute.errors import DeviceError
-    from xray_projector.compute.fdk import default_queue
+    from xray_projector.compute.reconstruction.fdk import default_queue
 
     try:
         queue = default_queue()
@@ -253,8 +253,8 @@ def test_opencl_noise_draws_equal_numpy_draws():
 @pytest.mark.parametrize("kind", ["energy_integrating", "photon_counting"])
 def test_expected_signal_on_the_device_equals_numpy(kind):
     """kernels/absorption.cl's energy loop adds the same terms as numpy: equal to the last bits of exp."""
-    from xray_projector.compute.absorption import expected_signal, expected_signal_opencl
-    from xray_projector.compute.fdk import default_queue
+    from xray_projector.compute.physics.absorption import expected_signal, expected_signal_opencl
+    from xray_projector.compute.reconstruction.fdk import default_queue
 
     energies, photons = tube_spectrum(step=0.5)
     spectrum = spectrum_from_samples(energies, photons, 1.0)

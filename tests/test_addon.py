@@ -37,7 +37,7 @@ def compute_render(scene_or_path, views=None, outputs=("line_integral",)):
 
 
 def read_views(folder: Path, count: int, channel="line_integral") -> np.ndarray:
-    read_exr = mod("compute.output").read_exr
+    read_exr = mod("compute.io.output").read_exr
     return np.stack([read_exr(folder / f"view_{k:04d}.exr")[0][channel] for k in range(count)])
 
 
@@ -317,7 +317,7 @@ def test_every_frame_renders_a_full_set_per_frame(scene, tmp_path):
         folder = tmp_path / f"frame_{frame:04d}"
         names = sorted(p.name for p in folder.iterdir())
         assert names == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]
-        header = mod("compute.output").read_exr(folder / "view_0001.exr")[1]
+        header = mod("compute.io.output").read_exr(folder / "view_0001.exr")[1]
         assert header["time"] == frame
 
 
@@ -373,7 +373,7 @@ def test_exr_files_carry_the_engines_channels_and_metadata(scene, tmp_path):
     props.i0 = 1000.0
     props.output_dir = str(tmp_path)
     assert bpy.ops.xray_projector.render() == {"FINISHED"}
-    read_exr = mod("compute.output").read_exr
+    read_exr = mod("compute.io.output").read_exr
     channels, header = read_exr(tmp_path / "view_0001.exr")
     assert set(channels) == {"line_integral", "intensity", "path_length.soft_tissue"}
     assert header["view"] == 1 and header["angle"] == pytest.approx(90.0) and header["time"] == 1.0
@@ -498,7 +498,7 @@ def test_invalid_settings_are_clear_reports(scene, tmp_path, capfd):
 
 
 def test_no_opencl_platform_is_reported_with_the_fix(scene, capfd, monkeypatch):
-    device = mod("compute.device")
+    device = mod("compute.opencl.device")
     errors = mod("compute.errors")
     preferences = mod("addon.preferences")
 

@@ -193,7 +193,7 @@ def test_cli_renders_the_imaging_settings_saved_in_the_blend_file(scene, tmp_pat
     blender_env.reset()
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # what `blender -b noisy.blend -c xray_projector ...` sees
     assert mod("addon.cli").main(["render", "--out", str(tmp_path / "out")]) == 0, capfd.readouterr().err
-    channels, _ = mod("compute.output").read_exr(tmp_path / "out" / "view_0000.exr")
+    channels, _ = mod("compute.io.output").read_exr(tmp_path / "out" / "view_0000.exr")
     assert np.array_equal(channels["line_integral"], expected[0])
 
 
@@ -209,7 +209,7 @@ def test_photon_counting_windows_become_separate_images_and_exr_channels(scene, 
     assert bpy.ops.xray_projector.render() == {"FINISHED"}
     names = {"line_integral.30-32keV", "line_integral.32keV+", "intensity.30-32keV", "intensity.32keV+"}
     assert names <= {image.name.removeprefix("X-ray ") for image in bpy.data.images}
-    channels, _ = mod("compute.output").read_exr(tmp_path / "out" / "view_0000.exr")
+    channels, _ = mod("compute.io.output").read_exr(tmp_path / "out" / "view_0000.exr")
     assert set(channels) == names and all(a.shape == (5, 6) for a in channels.values())
     # materials have one mu at every energy, so every window sees the same line integral
     assert np.abs(channels["line_integral.30-32keV"] - channels["line_integral.32keV+"]).max() < 1e-5

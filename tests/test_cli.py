@@ -19,9 +19,9 @@ import pytest
 
 import xray_projector
 from xray_projector.compute import cli
-from xray_projector.compute import device as device_module
+from xray_projector.compute.opencl import device as device_module
 from xray_projector.compute.errors import DeviceError
-from xray_projector.compute.output import read_exr
+from xray_projector.compute.io.output import read_exr
 
 from analytic import circular_geometry, cube_scene_dict
 from test_output import decode_png
@@ -228,7 +228,7 @@ def test_parse_views():
 
 
 def test_render_end_to_end(tmp_path):
-    from xray_projector.compute.primitives import icosphere
+    from xray_projector.compute.shapes.primitives import icosphere
 
     vertices, triangles = icosphere((15.0, 0.0, 10.0), 20.0, 3)  # off centre: orientation shows
     scene = copy.deepcopy(BASE_SCENE)

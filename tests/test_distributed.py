@@ -21,11 +21,11 @@ pytest.importorskip("distributed")
 
 from test_sweep import OUTPUTS, VIEWS, assert_same_folder, sweep_scene_dict  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
-from xray_projector.compute import output  # noqa: E402
-from xray_projector.compute.distributed import device_for_worker, render_sweep_dask  # noqa: E402
+from xray_projector.compute.io import output  # noqa: E402
+from xray_projector.compute.sweeps.cluster import device_for_worker, render_sweep_dask  # noqa: E402
 from xray_projector.compute.errors import OutputError  # noqa: E402
-from xray_projector.compute.output import write_results  # noqa: E402
-from xray_projector.compute.sweep import exr_name  # noqa: E402
+from xray_projector.compute.io.output import write_results  # noqa: E402
+from xray_projector.compute.sweeps.local import exr_name  # noqa: E402
 
 WAIT_S = 120  # bound on every sweep here; a healthy one takes a few seconds
 

@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xray_projector.compute import exr_codec, output
+from xray_projector.compute.io import exr_codec
+
+from xray_projector.compute.io import output
 from xray_projector.compute.errors import OutputError
 
 OpenEXR = pytest.importorskip("OpenEXR", reason="the OpenEXR package is the reference (pip install OpenEXR)")
@@ -186,7 +188,7 @@ CLASH = r"""
 import ctypes, glob, os, sys
 ctypes.CDLL(sys.argv[1], mode=ctypes.RTLD_GLOBAL)  # what a Blender executable has loaded
 import numpy as np
-from xray_projector.compute import output
+from xray_projector.compute.io import output
 channels = {"line_integral": np.linspace(0, 3, 20 * 30, dtype=np.float32).reshape(20, 30)}
 path = output.write_exr(sys.argv[2], channels, {"view": 4, "angle": 1.5})
 pixels, header = output.read_exr(path)

@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("xraylib")
 
 from xray_projector.compute.errors import DeviceError, SceneError
-from xray_projector.compute.fdk import (
+from xray_projector.compute.reconstruction.fdk import (
     TO_RTK,
     VolumeGrid,
     astra_cone_vec,
@@ -30,8 +30,8 @@ from xray_projector.compute.fdk import (
     write_rtk_geometry,
 )
 from xray_projector.compute.geometry import Geometry, circular_angles, circular_matrices, ray_directions, source_position
-from xray_projector.compute.materials import material_from_spec
-from xray_projector.compute.spectrum import Spectrum
+from xray_projector.compute.physics.materials import material_from_spec
+from xray_projector.compute.physics.spectrum import Spectrum
 
 ENERGY = 70.0
 MU_WATER = float(material_from_spec("water", {"database": "water"}).mu(ENERGY))

@@ -5,14 +5,14 @@ import pytest
 
 from analytic import box_chord, circular_geometry, matrices_geometry, scene_dict
 from xray_projector.compute import SceneError, load_scene, render
-from xray_projector.compute.focal_spot import FWHM_PER_SIGMA, FocalSpot
+from xray_projector.compute.physics.focal_spot import FWHM_PER_SIGMA, FocalSpot
 from xray_projector.compute.geometry import (
     circular_matrices,
     detector_frame,
     moved_source_matrix,
     source_position,
 )
-from xray_projector.compute.primitives import box, uv_sphere
+from xray_projector.compute.shapes.primitives import box, uv_sphere
 
 SID, SDD, PIXEL = 600.0, 1000.0, 0.5
 DETECTOR = (48, 32)

@@ -5,7 +5,7 @@ import pytest
 
 from analytic import circular_geometry, pixel_rays, scene_dict, sphere_chord
 from xray_projector.compute import SceneError, load_scene, render
-from xray_projector.compute.primitives import uv_sphere
+from xray_projector.compute.shapes.primitives import uv_sphere
 
 BALL = uv_sphere((0.0, 0.0, 0.0), 50.0, 24, 48)
 
@@ -70,7 +70,7 @@ def edge_scene(rays_per_pixel, material=0.1, **top):
     the source, so its image has a sharp straight edge at u = 10.3 px."""
     from analytic import matrices_geometry
 
-    from xray_projector.compute.primitives import box
+    from xray_projector.compute.shapes.primitives import box
 
     vertices, triangles = box((0.103, -0.2, 100.0), (0.3, 0.2, 110.0))
     vertices[:, :2] *= vertices[:, 2:3]  # (s, t, z) -> (s z, t z, z)

@@ -8,8 +8,8 @@ import pytest
 xraylib = pytest.importorskip("xraylib")
 
 from xray_projector.compute.errors import SceneError
-from xray_projector.compute.materials import TISSUE_TABLE, attenuation_table, database_names, material_from_spec
-from xray_projector.compute.spectrum import Spectrum, load_spectrum_csv, spectrum_from_samples, spectrum_from_spec
+from xray_projector.compute.physics.materials import TISSUE_TABLE, attenuation_table, database_names, material_from_spec
+from xray_projector.compute.physics.spectrum import Spectrum, load_spectrum_csv, spectrum_from_samples, spectrum_from_spec
 
 # mu/rho at 70 keV in cm^2/g, total attenuation with coherent scattering (NIST XCOM values, docs/physics.md)
 NIST_70KEV = {

@@ -22,7 +22,7 @@ SCRIPT = textwrap.dedent(
     import itertools, json, sys
     import numpy as np
     import bpy
-    from xray_projector.compute.nurbs import Direction, NurbsPatch, blender_knot_problem
+    from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsPatch, blender_knot_problem
 
     def make_surface(nu, nv):
         bpy.ops.wm.read_homefile(use_empty=True)

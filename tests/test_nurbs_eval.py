@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from xray_projector.compute.nurbs import Direction, NurbsPatch, NurbsSurface, TimeModel
-from xray_projector.compute.nurbs_grid import (
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsPatch, NurbsSurface, TimeModel
+from xray_projector.compute.shapes.nurbs.grid import (
     choose_grid,
     chord_error,
     isocentre_pixel_mm,
@@ -12,8 +12,8 @@ from xray_projector.compute.nurbs_grid import (
     tolerance_for_geometry,
     uniform_grid,
 )
-from xray_projector.compute.nurbs_mesh import build_topology
-from xray_projector.compute.nurbs_shapes import (
+from xray_projector.compute.shapes.nurbs.mesh import build_topology
+from xray_projector.compute.shapes.nurbs.library import (
     ELLIPSOID_SEAM_SPEC,
     ELLIPSOID_SPEC,
     TUBE_SPEC,
@@ -23,7 +23,8 @@ from xray_projector.compute.nurbs_shapes import (
     surface_from_spec,
     tube_net,
 )
-from xray_projector.compute.scene import orient_closed_mesh, read_geometry, signed_volume
+from xray_projector.compute.loading import read_geometry
+from xray_projector.compute.shapes.mesh import orient_closed_mesh, signed_volume
 
 CASES = [
     ((3.0, -2.0, 1.0), (40.0, 40.0, 40.0), (0.0, 0.0, 0.0)),

@@ -14,10 +14,10 @@ cl = pytest.importorskip("pyopencl")
 cl_array = pytest.importorskip("pyopencl.array")
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute import tessellation_cl as tcl  # noqa: E402
-from xray_projector.compute.nurbs import Direction, NurbsPatch, NurbsSurface, TimeModel  # noqa: E402
-from xray_projector.compute.nurbs_scene import NurbsObject  # noqa: E402
-from xray_projector.compute.nurbs_shapes import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec  # noqa: E402
+from xray_projector.compute.opencl import tessellation as tcl  # noqa: E402
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsPatch, NurbsSurface, TimeModel  # noqa: E402
+from xray_projector.compute.shapes.nurbs.surface import NurbsObject  # noqa: E402
+from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 BOUND_FLOAT32 = 1e-4  # mm, for objects ~100 mm from their local origin
@@ -227,7 +227,7 @@ def test_batch_tessellation_equals_per_surface_bit_for_bit(queue):
 
 
 def test_projector_tessellates_all_moving_surfaces_in_three_launches_per_time():
-    from xray_projector.compute.projector import Projector
+    from xray_projector.compute.opencl.projector import Projector
 
     scene = load_scene(SAMPLES / "heart_phantom.json")
     try:

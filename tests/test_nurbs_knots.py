@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from xray_projector.compute.nurbs import Direction, NurbsError, blender_knot_problem, blender_knots
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsError, blender_knot_problem, blender_knots
 
 
 def rule_from_facts(points, order, endpoint, bezier, cyclic):

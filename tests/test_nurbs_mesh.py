@@ -5,11 +5,11 @@ import logging
 import numpy as np
 import pytest
 
-from xray_projector.compute.nurbs import Direction, NurbsSurface, TimeModel
-from xray_projector.compute.nurbs_grid import uniform_grid
-from xray_projector.compute.nurbs_mesh import build_topology, edge_mismatch, grid_triangles, merge_labels
-from xray_projector.compute.nurbs_scene import NurbsObject
-from xray_projector.compute.nurbs_shapes import (
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
+from xray_projector.compute.shapes.nurbs.grid import uniform_grid
+from xray_projector.compute.shapes.nurbs.mesh import build_topology, edge_mismatch, grid_triangles, merge_labels
+from xray_projector.compute.shapes.nurbs.surface import NurbsObject
+from xray_projector.compute.shapes.nurbs.library import (
     BLOB_SPEC,
     ELLIPSOID_SEAM_SPEC,
     TUBE_SPEC,
@@ -18,7 +18,7 @@ from xray_projector.compute.nurbs_shapes import (
     surface_from_spec,
     tube_net,
 )
-from xray_projector.compute.scene import orient_closed_mesh, signed_volume
+from xray_projector.compute.shapes.mesh import orient_closed_mesh, signed_volume
 
 
 def closed_and_outward(vertices, triangles, caplog=None):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from xray_projector.compute import SceneError
-from xray_projector.compute.nrb import NrbSurface, parse_nrb, read_nrb, write_nrb
-from xray_projector.compute.nurbs_shapes import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec
+from xray_projector.compute.shapes.nurbs.nrb import NrbSurface, parse_nrb, read_nrb, write_nrb
+from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec
 
 XCAT_LIKE = """\
 lv_blood

@@ -16,8 +16,8 @@ reference = pytest.importorskip("xray_projector.compute.reference")
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.geometry import ray_directions, source_position  # noqa: E402
-from xray_projector.compute.nurbs_scene import apply_default_tolerance  # noqa: E402
-from xray_projector.compute.nurbs_shapes import ellipsoid_chord  # noqa: E402
+from xray_projector.compute.shapes.nurbs.surface import apply_default_tolerance  # noqa: E402
+from xray_projector.compute.shapes.nurbs.library import ellipsoid_chord  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 
@@ -74,7 +74,7 @@ def test_heart_phantom_rays_pair_up():
 def test_device_tessellation_feeds_the_projector_like_the_host_path():
     """Moving surfaces tessellated in float32 on the device, placed straight
     into the projector's vertex buffer, against the float64 host tessellation."""
-    from xray_projector.compute.projector import Projector
+    from xray_projector.compute.opencl.projector import Projector
 
     scene = load_scene(SAMPLES / "heart_phantom.json")
     views = [0, 90, 200]

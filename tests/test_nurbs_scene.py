@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from xray_projector.compute import SceneError, load_scene
-from xray_projector.compute.nurbs_scene import NurbsObject, apply_default_tolerance
-from xray_projector.compute.nurbs_shapes import ELLIPSOID_SPEC, blob_net, ellipsoid_net
-from xray_projector.compute.scene import orient_closed_mesh, signed_volume
+from xray_projector.compute.shapes.nurbs.surface import NurbsObject, apply_default_tolerance
+from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, blob_net, ellipsoid_net
+from xray_projector.compute.shapes.mesh import orient_closed_mesh, signed_volume
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 

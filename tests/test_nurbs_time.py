@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xray_projector.compute.nurbs import Direction, NurbsError, NurbsSurface, TimeModel, cubic_bspline_weights
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsError, NurbsSurface, TimeModel, cubic_bspline_weights
 
 
 def keyed_values(k, rng):

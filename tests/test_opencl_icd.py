@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from xray_projector.addon import opencl_icd
-from xray_projector.compute import device
+from xray_projector.compute.opencl import device
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
@@ -299,7 +299,7 @@ def test_the_driver_list_is_written_once():
     package = ROOT / "xray_projector"
     copies = [p.relative_to(package).as_posix() for folder in ("addon", "compute") for p in (package / folder).rglob("*.py")
               if re.search(r"pocl-opencl-icd|Intel's CPU Runtime", p.read_text(encoding="utf-8"))]
-    assert copies == ["compute/device.py"]
+    assert copies == ["compute/opencl/device.py"]
 
 
 def test_the_cpu_zip_named_to_users_is_the_one_the_build_makes():

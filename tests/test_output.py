@@ -13,10 +13,10 @@ import pytest
 
 import xray_projector
 from xray_projector.compute import load_scene
-from xray_projector.compute import output
+from xray_projector.compute.io import output
 from xray_projector.compute.errors import OutputError
 from xray_projector.compute.geometry import source_position
-from xray_projector.compute.output import (
+from xray_projector.compute.io.output import (
     check_output_targets,
     png_bytes,
     read_exr,

@@ -7,9 +7,9 @@ import pytest
 
 from analytic import circular_geometry, pixel_rays, scene_dict, sphere_chord
 from xray_projector.compute import load_scene
-from xray_projector.compute import program_cache
-from xray_projector.compute.primitives import uv_sphere
-from xray_projector.compute.projector import Projector
+from xray_projector.compute.opencl import programs as program_cache
+from xray_projector.compute.shapes.primitives import uv_sphere
+from xray_projector.compute.opencl.projector import Projector
 
 
 def ball_scene():
@@ -55,7 +55,7 @@ def test_a_damaged_binary_is_rebuilt_with_a_warning(cache, caplog):
     good = Projector().render(scene)["line_integral"]
     (entry,) = cache.glob("*.bin")
     entry.write_bytes(b"not a program binary")
-    with caplog.at_level(logging.WARNING, logger="xray_projector.compute.program_cache"):
+    with caplog.at_level(logging.WARNING, logger="xray_projector.compute.opencl.programs"):
         again, counts = counted(lambda: Projector().render(scene)["line_integral"])
     assert counts["miss"] == 1 and "not accepted" in caplog.text
     np.testing.assert_array_equal(again, good)

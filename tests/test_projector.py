@@ -20,8 +20,8 @@ from analytic import (
     torus_tube_distance,
 )
 from xray_projector.compute import load_scene, render
-from xray_projector.compute.primitives import box, ellipsoid, rotation_about, torus, uv_sphere
-from xray_projector.compute.projector import Projector
+from xray_projector.compute.shapes.primitives import box, ellipsoid, rotation_about, torus, uv_sphere
+from xray_projector.compute.opencl.projector import Projector
 from xray_projector.compute.reference import reference_view
 
 TOL_MM = 1e-3  # path-length error allowed against float64 on every pixel

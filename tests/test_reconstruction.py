@@ -43,7 +43,7 @@ import pytest
 pytest.importorskip("pyopencl")
 
 from xray_projector.compute.errors import DeviceError
-from xray_projector.compute.primitives import uv_sphere
+from xray_projector.compute.shapes.primitives import uv_sphere
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "reconstruction.py"
 

@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 
 import analytic as an
-from xray_projector.compute import load_scene, primitives as pr
+from xray_projector.compute import load_scene
+from xray_projector.compute.shapes import primitives as pr
 from xray_projector.compute import reference as ref
 from xray_projector.compute.geometry import circular_matrices
-from xray_projector.compute.scene import Material, MeshObject, Scene, orient_closed_mesh, signed_volume
+from xray_projector.compute.scene.model import Material, MeshObject, Scene
+from xray_projector.compute.shapes.mesh import orient_closed_mesh, signed_volume
 
 EPS = 1e-9  # mm: rounding allowance on a bracket
 

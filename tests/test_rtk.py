@@ -39,8 +39,8 @@ except (ImportError, AttributeError) as exc:
 
 from analytic import ellipsoid_chord, pixel_rays
 
-from xray_projector.compute import fdk as fdk_module
-from xray_projector.compute.fdk import (
+from xray_projector.compute.reconstruction import fdk as fdk_module
+from xray_projector.compute.reconstruction.fdk import (
     TO_RTK,
     VolumeGrid,
     fdk,

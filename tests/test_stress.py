@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from analytic import box_chord, circular_geometry, matrices_geometry, pixel_rays, scene_dict
 from xray_projector.compute import SceneError, load_scene
 from xray_projector.compute.geometry import circular_matrices
-from xray_projector.compute.primitives import box, icosphere, uv_sphere
-from xray_projector.compute.projector import Projector
+from xray_projector.compute.shapes.primitives import box, icosphere, uv_sphere
+from xray_projector.compute.opencl.projector import Projector
 from xray_projector.compute.reference import reference_view
 
 TOL_MM = 1e-3

@@ -15,10 +15,10 @@ cl = pytest.importorskip("pyopencl")
 
 from analytic import box_chord, circular_geometry, ellipsoid_chord, pixel_rays, scene_dict  # noqa: E402
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.device import MIN_BUFFER_BYTES, choose_device, enqueue_copy, new_buffer  # noqa: E402
-from xray_projector.compute.nurbs_shapes import ELLIPSOID_SPEC, ellipsoid_net  # noqa: E402
-from xray_projector.compute.primitives import box  # noqa: E402
-from xray_projector.compute.projector import Projector  # noqa: E402
+from xray_projector.compute.opencl.device import MIN_BUFFER_BYTES, choose_device, enqueue_copy, new_buffer  # noqa: E402
+from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoid_net  # noqa: E402
+from xray_projector.compute.shapes.primitives import box  # noqa: E402
+from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 
 TOL_MM = 1e-3  # float rounding allowed on a chord
 TESSELLATION_MM = 0.05  # the NURBS objects' chord tolerance ("tolerance_mm")

@@ -16,11 +16,11 @@ import pytest
 
 from analytic import circular_geometry, scene_dict
 from xray_projector.compute import load_scene, render
-from xray_projector.compute.device import choose_device
+from xray_projector.compute.opencl.device import choose_device
 from xray_projector.compute.errors import OutputError, SceneError
-from xray_projector.compute.output import read_exr, write_results
-from xray_projector.compute.primitives import box, icosphere
-from xray_projector.compute.sweep import (
+from xray_projector.compute.io.output import read_exr, write_results
+from xray_projector.compute.shapes.primitives import box, icosphere
+from xray_projector.compute.sweeps.local import (
     ChunkTiming,
     exr_name,
     plan_chunks,
@@ -197,7 +197,7 @@ def test_bad_views_are_refused(scene, device):
 
 def test_a_failing_device_stops_the_sweep_and_reports_its_error(scene, device, tmp_path):
     """The error of one device thread reaches the caller; no sidecar claims a finished sweep."""
-    from xray_projector.compute.projector import Projector
+    from xray_projector.compute.opencl.projector import Projector
 
     class Failing:
         def __init__(self):

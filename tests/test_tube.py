@@ -7,8 +7,8 @@ pytest.importorskip("spekpy")
 xraylib = pytest.importorskip("xraylib")
 
 from xray_projector.compute.errors import SceneError
-from xray_projector.compute.materials import material_from_spec
-from xray_projector.compute.spectrum import spectrum_from_spec
+from xray_projector.compute.physics.materials import material_from_spec
+from xray_projector.compute.physics.spectrum import spectrum_from_spec
 
 
 def tube(kvp=120, filtration=None, width=None, **extra):
@@ -86,7 +86,7 @@ def test_bad_tube_settings_are_clear_errors(tube_spec, fragment):
 def test_missing_spekpy_is_a_clear_error(monkeypatch):
     import builtins
 
-    from xray_projector.compute import tube as tube_module
+    from xray_projector.compute.physics import tube as tube_module
 
     real_import = builtins.__import__
 
@@ -105,7 +105,7 @@ def test_the_sample_csv_spectrum_is_the_tube_model():
     """sample_scenes/tube_120kvp_2.5mmAl.csv (for machines without SpekPy) holds the model's numbers."""
     from pathlib import Path
 
-    from xray_projector.compute.spectrum import load_spectrum_csv
+    from xray_projector.compute.physics.spectrum import load_spectrum_csv
 
     csv = load_spectrum_csv(Path(__file__).resolve().parent.parent / "sample_scenes" / "tube_120kvp_2.5mmAl.csv", 1.0)
     model = tube(120, {"Al": 2.5}, width=1.0)

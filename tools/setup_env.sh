@@ -34,4 +34,6 @@ if ! .venv/bin/python -I -c 'import xray_projector, pathlib, sys; sys.exit(pathl
 fi
 # The Blender extension bundles unmodified PyPI wheels; fetch the missing ones
 # into the wheel cache (.whl/) once, so building the zip needs no network.
-.venv/bin/python tools/build_extension.py --download-only >&2
+# --with-cpu-runtime: the PoCL wheel of the CPU zip too, so its tests find it (tests/test_addon_zip.py,
+# tests/real_blender/test_opencl_fallback.py).
+.venv/bin/python tools/build_extension.py --download-only --with-cpu-runtime >&2

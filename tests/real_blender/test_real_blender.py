@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from xray_projector.compute.output import read_exr
+from xray_projector.compute.io.output import read_exr
 
 from real_blender_env import IN_BLENDER, ROOT, output  # tests/real_blender, on sys.path by conftest.py
 

@@ -148,7 +148,7 @@ def export_scene(scene=None, path="scene.json", **overrides) -> Path:
     Returns the JSON path. Existing files are replaced.
     """
     from ..compute.errors import OutputError
-    from ..compute.scene_files import write_scene_file
+    from ..compute.scene.files import write_scene_file
 
     data = scene_dict(scene, **overrides)
     path = Path(path)

@@ -380,7 +380,7 @@ def circular_view_matrices(settings: Settings, angles: np.ndarray, centres: np.n
 def auto_tolerance(settings: Settings, matrices: np.ndarray) -> float:
     """A tenth of a detector pixel at the isocentre (mm), as the engine's default."""
     from ..compute.geometry import Geometry
-    from ..compute.nurbs_grid import tolerance_for_geometry
+    from ..compute.shapes.nurbs.grid import tolerance_for_geometry
 
     description = {"type": "circular", "sid": settings.sid, "sdd": settings.sdd} if settings.geometry == "CIRCULAR" else {}
     geometry = Geometry(matrices, tuple(settings.detector), tuple(settings.pixel_size), description=description)

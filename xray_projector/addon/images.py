@@ -78,7 +78,7 @@ def show_view(scene, view: int) -> list:
         path = metadata[k].get("file")
         if not path:
             return []
-        from ..compute.output import read_exr
+        from ..compute.io.output import read_exr
 
         channels, _ = read_exr(path)
         results = {name: array[None] for name, array in channels.items()}

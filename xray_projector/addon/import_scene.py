@@ -26,7 +26,7 @@ import bpy
 import numpy as np
 
 from ..compute.errors import SceneError
-from ..compute.nurbs_scene import KNOT_MODES
+from ..compute.shapes.nurbs.surface import KNOT_MODES
 from . import imaging
 
 log = logging.getLogger(__name__)

@@ -113,7 +113,7 @@ class RenderJob:
         self.compute_scene = compute.load_scene(self.extraction.scene)
         self.compute_scene.source = f"blender:{bpy.data.filepath or '<unsaved>'}:{self.scene.name}"
         self._variants = self._mesh_variants()
-        from ..compute.output import scene_windows
+        from ..compute.io.output import scene_windows
 
         self._windows = scene_windows(self.compute_scene)
         geometry = self.compute_scene.geometry
@@ -122,12 +122,12 @@ class RenderJob:
         self.out_dir = resolve_output_dir(s.output_dir) if s.write_files else None
         self.frame_sets = self._frame_sets()
         if self.out_dir is not None:
-            from ..compute.output import check_output_targets, output_names
+            from ..compute.io.output import check_output_targets, output_names
 
             for folder, views in self.frame_sets:
                 local = range(len(views)) if folder is not None else views
                 check_output_targets(self._folder(folder), output_names(local, s.previews), s.overwrite)
-        from ..compute.device import choose_device
+        from ..compute.opencl.device import choose_device
 
         self.device = choose_device(s.device)
         self.results: dict[str, np.ndarray] = {}
@@ -185,7 +185,7 @@ class RenderJob:
     def _render_chunk(self, views: list):
         """(view, {output: (H, W) array}) of every view in ``views``, in view order."""
         compute = engine()
-        from ..compute.output import split_windows
+        from ..compute.io.output import split_windows
 
         groups: dict = {}
         for v in views:
@@ -207,7 +207,7 @@ class RenderJob:
 
     def _allocate(self, channels: dict) -> None:
         """The kept arrays, once the first view shows the channels; refuses what cannot fit."""
-        from ..compute.output import preview_channel
+        from ..compute.io.output import preview_channel
 
         keep_all = self.keep_arrays or self.out_dir is None or not self._writes_per_view()
         names = list(channels) if keep_all else [preview_channel(channels)]
@@ -256,8 +256,8 @@ class RenderJob:
         return self.out_dir is not None and self.frame_sets[0][0] is None
 
     def _write_view(self, view: int, channels: dict) -> None:
-        from ..compute.output import check_output_targets
-        from ..compute.sweep import write_view
+        from ..compute.io.output import check_output_targets
+        from ..compute.sweeps.local import write_view
 
         if not self.written:  # the first file: make the folder (its targets were checked in prepare)
             check_output_targets(self.out_dir, [], overwrite=self.settings.overwrite, create=True)
@@ -265,7 +265,7 @@ class RenderJob:
 
     def _write_set(self, folder: str, views: list):
         """A frame's folder (Folder per Frame): its views' files, previews and geometry.json."""
-        from ..compute.output import write_results
+        from ..compute.io.output import write_results
 
         s = self.settings
         arrays = {name: array[views] for name, array in self.results.items()}
@@ -281,8 +281,8 @@ class RenderJob:
                 self._write_set(folder, views)
 
     def _write_previews_and_sidecar(self):
-        from ..compute.output import preview_channel
-        from ..compute.sweep import write_previews, write_sidecar
+        from ..compute.io.output import preview_channel
+        from ..compute.sweeps.local import write_previews, write_sidecar
 
         s = self.settings
         views = list(range(self.total))

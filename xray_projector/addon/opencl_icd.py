@@ -196,7 +196,7 @@ def probe_devices(loader: str, env: dict | None = None, python: str | None = Non
 
 def usable_devices(platforms: list[dict]) -> list[str]:
     """Names of the probed devices the automatic device choice could pick (double precision)."""
-    from ..compute.device import has_fp64
+    from ..compute.opencl.device import has_fp64
 
     return [d["name"] for p in platforms for d in p.get("devices", []) if has_fp64(d.get("extensions", ""))]
 

@@ -37,7 +37,7 @@ def probe(force: bool = False, log_error: bool = True) -> tuple[list, str | None
 
     devices, error = [], None
     try:
-        from ..compute.device import list_devices
+        from ..compute.opencl.device import list_devices
 
         devices = list_devices()
     except DeviceError as exc:
@@ -62,7 +62,7 @@ def probe(force: bool = False, log_error: bool = True) -> tuple[list, str | None
 def friendly_device_error(message: str) -> str:
     """The engine's device message, with the fix for Blender users when no platform exists."""
     if "no OpenCL platform" in message:
-        from ..compute.device import install_hint
+        from ..compute.opencl.device import install_hint
 
         state = opencl_icd.STATE
         cpu_zip = "offer" if state.bundled is None else "needs-linker" if state.linker is None else "installed"

@@ -6,7 +6,8 @@ when called, so the scene model can be used where OpenCL is missing.
 """
 
 from .errors import DeviceError, OutputError, SceneError, XrayError
-from .scene import Material, MeshObject, Scene, load_scene
+from .loading import load_scene
+from .scene.model import Material, MeshObject, Scene
 
 
 def render(scene, device=None, outputs=("line_integral",), **options):

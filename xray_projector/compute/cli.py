@@ -14,7 +14,7 @@ import sys
 import time
 
 from .._version import __version__
-from .device import INSTALL_HINT
+from .opencl.device import INSTALL_HINT
 from .errors import DeviceError, SceneError, XrayError
 
 PROG = "xray_projector"
@@ -122,7 +122,7 @@ def _device_fields(entry) -> tuple[str, ...]:
 
 
 def _cmd_devices(args) -> int:
-    from .device import list_devices
+    from .opencl.device import list_devices
 
     try:
         entries = list(list_devices())
@@ -232,8 +232,8 @@ class Progress:
 
 
 def _cmd_render(args) -> int:
-    from .output import check_output_targets, output_names
-    from .scene import load_scene
+    from .io.output import check_output_targets, output_names
+    from .loading import load_scene
 
     outputs = parse_outputs(args.outputs)
     scene = load_scene(args.scene)
@@ -248,8 +248,8 @@ def _render_and_write(args, scene, views, outputs, previews) -> int:
     """Render on one or several devices (``--device A,B``) through compute/sweep.py: the
     devices work in their own threads while this one writes each view's EXR as its chunk
     arrives, so file writing overlaps device work."""
-    from .device import choose_device
-    from .sweep import parse_devices, render_sweep
+    from .opencl.device import choose_device
+    from .sweeps.local import parse_devices, render_sweep
 
     devices = parse_devices(args.device) if args.device and "," in args.device else [choose_device(args.device)]
     logging.getLogger(PROG).info("device(s): %s", ", ".join(map(str, devices)))

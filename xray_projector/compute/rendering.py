@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .projector import Projector
+from .opencl.projector import Projector
 
 COSINE_WEIGHTED = "cosine_weighted"
 VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
@@ -153,7 +153,7 @@ class _DetectorModel:
     the energy loop and the noise on the projector's OpenCL queue (numpy without one)."""
 
     def __init__(self, scene, queue=None):
-        from .materials import attenuation_table
+        from .physics.materials import attenuation_table
 
         self.scene = scene
         self.queue = queue
@@ -164,7 +164,7 @@ class _DetectorModel:
 
     def expected(self, rays: dict) -> np.ndarray:
         """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""
-        from .absorption import signal_per_photon
+        from .physics.absorption import signal_per_photon
 
         views = []
         for k in range(len(rays["line_integral"])):
@@ -174,7 +174,7 @@ class _DetectorModel:
         return np.stack(views)
 
     def detect(self, signal: np.ndarray, views, outputs) -> dict:
-        from .absorption import detect
+        from .physics.absorption import detect
 
         wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
         images = {key: [] for key in wanted}

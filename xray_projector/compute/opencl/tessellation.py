@@ -53,9 +53,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .nurbs import Direction, NurbsSurface, TimeModel
+from ..shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
 
-KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "tessellate.cl"
+KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "tessellate.cl"
 METHODS = ("direct", "lerp8", "image")
 
 __all__ = [

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .nurbs import Direction, NurbsSurface, rational_grid
+from .basis import Direction, NurbsSurface, rational_grid
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .nurbs import Direction, NurbsSurface, TimeModel
+from .basis import Direction, NurbsSurface, TimeModel
 
 __all__ = [
     "ELLIPSOID_SPEC",
@@ -160,7 +160,7 @@ def tube_net(centre_line, radius, around: int = 8) -> np.ndarray:
 
 def surface_from_spec(control_points, spec: dict, times=None, time_mode="clamp", interpolation="interpolating", name="") -> NurbsSurface:
     """A ``NurbsSurface`` from control points and a *_SPEC dict (or scene-like fields)."""
-    from .nurbs_scene import KNOT_MODES
+    from .surface import KNOT_MODES
 
     cp = np.asarray(control_points, dtype=np.float64)
     if cp.ndim == 3:

@@ -19,11 +19,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .._version import __version__
-from .errors import DeviceError
+from ..._version import __version__
+from ..errors import DeviceError
 
 ENV_VAR = "XRAY_PROJECTOR_DEVICE"
-KERNEL_DIR = Path(__file__).resolve().parent.parent / "kernels"
+KERNEL_DIR = Path(__file__).resolve().parents[2] / "kernels"
 
 NO_PLATFORM = "no OpenCL platform found"
 OPENCL_DRIVERS = (
@@ -189,7 +189,7 @@ def build_program(context, names: tuple[str, ...], options: tuple[str, ...] = ()
 def build_source(context, source: str, options: tuple[str, ...] = (), label: str = "kernels"):
     import pyopencl as cl
 
-    from .program_cache import build
+    from .programs import build
 
     try:
         return build(context, source, tuple(options))

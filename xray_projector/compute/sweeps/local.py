@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
+from ..errors import SceneError
+from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
     check_output_targets,
     exr_name,
     output_names,
@@ -117,8 +117,8 @@ def render_views(projector, scene, views, outputs=("line_integral",), prepared=N
     A photon-counting detector's (views, windows, H, W) arrays come as one
     array per window, ``<output>.<window>`` (``output.split_windows``).
     """
-    from .output import scene_windows, split_windows
-    from .rendering import render_on
+    from ..io.output import scene_windows, split_windows
+    from ..rendering import render_on
 
     # A photon-counting detector's windows become arrays of their own, as files take them.
     return split_windows(render_on(projector, scene, [int(v) for v in views], outputs, prepared=prepared),
@@ -176,7 +176,7 @@ def _device_name(projector) -> str:
 
 
 def _make_projectors(devices, strategy: str, options: dict) -> list:
-    from .projector import Projector
+    from ..opencl.projector import Projector
 
     entries = [None] if devices is None else list(devices)
     if isinstance(devices, (str, bytes)):

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .device import build_program, choose_device, enqueue_copy
-from .errors import DeviceError, SceneError
-from .geometry import orientation_sign, source_position
+from ..errors import DeviceError, SceneError
+from ..geometry import orientation_sign, source_position
 
 log = logging.getLogger(__name__)
 
@@ -406,8 +406,8 @@ class Projector:
         """
         if not (self.device_tessellation and packed.moving):
             return {}
-        from .nurbs_scene import NurbsObject
-        from .tessellation_cl import BatchTessellation
+        from ..shapes.nurbs.surface import NurbsObject
+        from .tessellation import BatchTessellation
 
         chosen = [(k, offset) for k, offset, _ in packed.moving if isinstance(scene.objects[k], NurbsObject)]
         if not chosen:

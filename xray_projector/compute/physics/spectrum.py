@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
+from .tube import tube_samples
 
 log = logging.getLogger(__name__)
 
@@ -212,9 +213,8 @@ def spectrum_from_spec(spec, base_dir: str | Path | None = None, where: str = "s
             raise SceneError(f"{where}: field 'csv' must be a file name, found {spec['csv']!r}")
         return load_spectrum_csv(Path(base_dir or ".") / spec["csv"], width)
     if "tube" in spec:
-        from .tube import tube_spectrum
-
-        return tube_spectrum(spec["tube"], width, f"{where}: field 'tube'")
+        energies, photons, label = tube_samples(spec["tube"], f"{where}: field 'tube'")
+        return spectrum_from_samples(energies, photons, width, source=label)
     if "energies_keV" in spec and "photons" in spec:
         try:
             return spectrum_from_samples(spec["energies_keV"], spec["photons"], width, source=where)

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .nurbs import Direction, NurbsError, NurbsSurface, TimeModel, rational_grid
-from .nurbs_grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
-from .nurbs_mesh import MeshTopology, build_topology
-from .scene import check_material, check_priority
+from ...errors import SceneError
+from .basis import Direction, NurbsError, NurbsSurface, TimeModel, rational_grid
+from .grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
+from .mesh import MeshTopology, build_topology
+from ...scene.model import check_material, check_priority
 
 log = logging.getLogger(__name__)
 

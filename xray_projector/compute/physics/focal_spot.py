@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 
 SHAPES = ("uniform", "gaussian")
 MAX_SAMPLES = 8

@@ -32,9 +32,9 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import OutputError
-from .output import exr_name, preview_channel, temporary_files
-from .sweep import (
+from ..errors import OutputError
+from ..io.output import exr_name, preview_channel, temporary_files
+from .local import (
     DEFAULT_CHUNK_VIEWS,
     plan_chunks,
     render_views,
@@ -120,7 +120,7 @@ def device_for_worker(device, name: str = "", address: str = ""):
 
 def _worker_projector(spec, strategy: str, options: dict):
     """This process's projector for ``spec``, built once, with a lock for its queue."""
-    from .projector import Projector
+    from ..opencl.projector import Projector
 
     key = (spec, strategy, tuple(sorted(options.items())))
     with _projectors_lock:
@@ -157,7 +157,7 @@ def render_chunk_task(scene, views, out_dir, outputs, device, strategy, options,
 
 def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[str]:
     """The last task: clean up, check every view's file, write previews and geometry.json."""
-    from .output import read_exr
+    from ..io.output import read_exr
 
     folder = Path(out_dir)
     for stale in temporary_files(folder, names):
@@ -179,7 +179,7 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[
 
 
 def _check_task(out_dir, names, overwrite: bool) -> str:
-    from .output import check_output_targets
+    from ..io.output import check_output_targets
 
     return str(check_output_targets(out_dir, names, overwrite=overwrite, create=True))
 
@@ -223,8 +223,8 @@ def render_sweep_dask(
     bit-for-bit. Returns a ``DaskSweepSummary``.
     """
     distributed = _distributed()
-    from .output import output_names
-    from .scene import load_scene
+    from ..io.output import output_names
+    from ..loading import load_scene
 
     started = time.monotonic()
     deadline = None if timeout is None else started + float(timeout)

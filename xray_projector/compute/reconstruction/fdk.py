@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DeviceError, OutputError, SceneError
+from ..errors import DeviceError, OutputError, SceneError
 
 log = logging.getLogger(__name__)
 
-KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "backproject.cl"
+KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "backproject.cl"
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
 
@@ -344,7 +344,7 @@ def _kernel(context):
     """The compiled backprojection kernel of a context (built once)."""
     import pyopencl as cl
 
-    from .device import build_source
+    from ..opencl.device import build_source
 
     key = context.int_ptr
     if key not in _PROGRAMS:
@@ -437,8 +437,8 @@ def water_calibration(spectrum, detector=None, thickness_mm: float = 200.0) -> C
     """Calibration simulated for a spectrum and detector: the effective mu that a
     noise-free polychromatic measurement gives for ``thickness_mm`` of water and
     of dry air (materials database). One energy bin gives mu_water(E), mu_air(E)."""
-    from .absorption import effective_mu
-    from .materials import material_from_spec
+    from ..physics.absorption import effective_mu
+    from ..physics.materials import material_from_spec
 
     water = material_from_spec("water", {"database": "water"})
     air = material_from_spec("air", {"database": "air"})

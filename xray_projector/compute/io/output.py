@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .._version import __version__
+from ..._version import __version__
 from . import exr_codec
-from .errors import OutputError
-from .geometry import source_position
+from ..errors import OutputError
+from ..geometry import source_position
 
 UNITS = ("line_integral: dimensionless (sum mu*L); cosine_weighted: line_integral times cos(ray, principal ray); "
          "intensity: same units as i0; path_length: mm")

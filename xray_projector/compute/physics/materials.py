@@ -34,12 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .scene import _finite_number
+from ..errors import SceneError
+from ..checks import finite_number
 
 log = logging.getLogger(__name__)
 
-TISSUE_TABLE = Path(__file__).resolve().parent.parent / "data" / "icru44_tissues.json"
+TISSUE_TABLE = Path(__file__).resolve().parents[2] / "data" / "icru44_tissues.json"
 IODINE_Z = 53
 SPEC_KINDS = ("mu", "composition", "database", "iodine_mg_per_ml", "table")
 
@@ -117,7 +117,7 @@ def material_from_spec(name: str, spec, where: str | None = None, base_dir: str 
         raise SceneError(f"{label}: fields {' and '.join(repr(k) for k in kinds)} exclude each other; give one")
     kind = kinds[0]
     if kind == "mu":
-        mu = _finite_number(spec["mu"], f"{label}: field 'mu'")
+        mu = finite_number(spec["mu"], f"{label}: field 'mu'")
         if mu < 0:
             raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
         if "density" in spec:
@@ -171,7 +171,7 @@ def database_names() -> list[str]:
 
 
 def _positive(value, label: str, unit: str) -> float:
-    number = _finite_number(value, label)
+    number = finite_number(value, label)
     if number <= 0:
         raise SceneError(f"{label} must be positive ({unit}), found {number}")
     return number
@@ -307,7 +307,7 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
         totals: dict[int, float] = {}
         fraction_sum = 0.0
         for part, weight in value.items():
-            w = _finite_number(weight, f"{field_label}[{part!r}]")
+            w = finite_number(weight, f"{field_label}[{part!r}]")
             if w < 0:
                 raise SceneError(f"{field_label}[{part!r}]: mass fraction must not be negative, found {w}")
             fraction_sum += w
@@ -333,7 +333,7 @@ def _iodine_material(name, spec, label, base_dir) -> MaterialSpec:
     The iodine adds mass without displacing base volume, so the density is
     rho_base + c/1000 (c in mg/ml) and the mass fractions follow.
     """
-    concentration = _finite_number(spec["iodine_mg_per_ml"], f"{label}: field 'iodine_mg_per_ml'")
+    concentration = finite_number(spec["iodine_mg_per_ml"], f"{label}: field 'iodine_mg_per_ml'")
     if concentration < 0:
         raise SceneError(f"{label}: field 'iodine_mg_per_ml' must not be negative, found {concentration}")
     base = spec.get("base", "water")

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import SceneError
+from ...errors import SceneError
 
 log = logging.getLogger(__name__)
 

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .device import enqueue_copy, new_buffer
-from .errors import SceneError
+from ..opencl.device import enqueue_copy, new_buffer
+from ..errors import SceneError
 
 ENERGY_INTEGRATING = "energy_integrating"
 PHOTON_COUNTING = "photon_counting"
@@ -227,7 +227,7 @@ def expected_signal_opencl(path_lengths, attenuation, spectrum, detector=None, q
     the same sums in double precision, differing from numpy by the last bits of ``exp``."""
     import pyopencl as cl
 
-    from .fdk import default_queue
+    from ..reconstruction.fdk import default_queue
 
     detector = detector or Detector()
     queue = queue or default_queue()
@@ -551,7 +551,7 @@ def compound_poisson(mean, var, seed: int, view: int, stream: int) -> np.ndarray
 
 # --------------------------------------------------------------------------- OpenCL (kernels/absorption.cl)
 
-KERNEL_FILE = Path(__file__).resolve().parent.parent / "kernels" / "absorption.cl"
+KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "absorption.cl"
 _KERNELS: dict = {}
 
 
@@ -559,8 +559,8 @@ def _kernels(context) -> dict:
     """kernels/absorption.cl's kernels for a context, by name (built once)."""
     import pyopencl as cl
 
-    from .device import build_source
-    from .errors import DeviceError
+    from ..opencl.device import build_source
+    from ..errors import DeviceError
 
     key = context.int_ptr
     if key not in _KERNELS:
@@ -575,7 +575,7 @@ def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREA
     """``compound_poisson`` on an OpenCL device: the same draws (float64, (channels, H, W))."""
     import pyopencl as cl
 
-    from .fdk import default_queue
+    from ..reconstruction.fdk import default_queue
 
     queue = queue or default_queue()
     mean = np.ascontiguousarray(mean, dtype=np.float64)
@@ -600,7 +600,7 @@ def normal_opencl(shape, channels: int, seed: int, view: int, stream: int, queue
     """``normal`` on an OpenCL device: the same draws, (channels, *shape)."""
     import pyopencl as cl
 
-    from .fdk import default_queue
+    from ..reconstruction.fdk import default_queue
 
     queue = queue or default_queue()
     pixels = int(np.prod(shape))

@@ -8,7 +8,7 @@ Blender installation needs it installed into Blender's Python to use
 ``{"spectrum": {"tube": ...}}``. Everything else works without it.
 
 The spectrum is sampled at ``SAMPLE_KEV`` spacing and then rebinned to the
-scene's ``bin_width_keV`` by ``compute.spectrum.spectrum_from_samples``, so
+scene's ``bin_width_keV`` by ``physics.spectrum.spectrum_from_samples``, so
 the photon total is kept exactly.
 """
 
@@ -19,21 +19,20 @@ from functools import lru_cache
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 
 SAMPLE_KEV = 0.25  # SpekPy's energy step; fine enough for 0.5 keV bins and up
 TARGETS = ("W", "Mo", "Rh")
 KNOWN = {"kvp", "anode_angle_deg", "filtration_mm", "target"}
 
 
-def tube_spectrum(spec: dict, bin_width_keV: float | None, where: str = "spectrum: field 'tube'"):
-    """A ``Spectrum`` from ``{"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}, "target": "W"}``."""
-    from .spectrum import spectrum_from_samples
-
+def tube_samples(spec: dict, where: str = "spectrum: field 'tube'") -> tuple[np.ndarray, np.ndarray, str]:
+    """(energies in keV, photons, a label) of ``{"kvp": 120, "anode_angle_deg": 12,
+    "filtration_mm": {"Al": 2.5}, "target": "W"}``; ``spectrum.spectrum_from_spec`` bins them."""
     kvp, angle, filtration, target = _read_tube(spec, where)
     energies, photons = _spekpy_samples(kvp, angle, filtration, target)
     label = f"tube {kvp:g} kVp, {angle:g} deg {target} anode" + "".join(f", {t:g} mm {m}" for m, t in filtration)
-    return spectrum_from_samples(energies, photons, bin_width_keV, source=label)
+    return energies, photons, label
 
 
 def _read_tube(spec, where: str) -> tuple[float, float, tuple, str]:

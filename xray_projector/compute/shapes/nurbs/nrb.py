@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .nurbs import Direction, NurbsError, NurbsPatch, NurbsSurface, TimeModel
+from ...errors import SceneError
+from .basis import Direction, NurbsError, NurbsPatch, NurbsSurface, TimeModel
 
 __all__ = ["NrbSurface", "read_nrb", "write_nrb", "parse_nrb"]
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import SceneError
+from ...errors import SceneError
 
 __all__ = [
     "NurbsError",

@@ -1,0 +1,1 @@
+"""Files: EXR (the OpenEXR package or the built-in codec), PNG previews, the geometry sidecar."""

@@ -1,0 +1,1 @@
+"""OpenCL: the device rule, programs and their cache, the projector, tessellation on the device."""

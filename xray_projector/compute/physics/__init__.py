@@ -1,0 +1,1 @@
+"""X-ray physics: materials, spectra, tubes, focal spots, the detector model."""

@@ -1,0 +1,1 @@
+"""Reconstruction: FDK, and geometry exports for other toolkits."""

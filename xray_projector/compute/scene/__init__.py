@@ -1,0 +1,1 @@
+"""The scene model: scene files and dicts read into a ``Scene``, checked."""

@@ -1,0 +1,101 @@
+"""The scene model: materials, objects, imaging settings and views, as ``load_scene`` makes them.
+
+``FORMAT_NAME`` and ``FORMAT_VERSION`` name the scene-file format (docs/scene-format.md);
+every writer and reader of scene files takes them from here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SceneError
+from ..geometry import Geometry
+
+FORMAT_NAME = "xray-projector-scene"
+FORMAT_VERSION = 1
+DEFAULT_ENERGY_KEV = 70.0  # where materials given by composition are evaluated
+
+
+@dataclass(frozen=True)
+class Material:
+    """A material; ``mu`` is its linear attenuation in 1/mm at the scene's energy.
+
+    ``spec`` (a ``compute.materials.MaterialSpec``) gives mu at any energy,
+    for polychromatic imaging.
+    """
+
+    name: str
+    mu: float
+    spec: object = None
+
+
+@dataclass
+class Imaging:
+    """How path lengths become detector images, when a scene asks for more
+    than monochromatic, noise-free Lambert-Beer (docs/physics.md)."""
+
+    spectrum: object  # compute.spectrum.Spectrum
+    detector: object  # compute.absorption.Detector
+    n0: float | None = None  # photons per pixel; None: noise-free
+    seed: int = 0
+
+
+@dataclass
+class MeshObject:
+    """A closed triangle mesh, oriented with outward normals."""
+
+    name: str
+    material: str
+    priority: int
+    vertices: np.ndarray  # (N, 3) float64, mm
+    triangles: np.ndarray  # (M, 3) int64
+
+    def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices and triangles at ``time`` (meshes are static)."""
+        return self.vertices, self.triangles
+
+    @property
+    def is_static(self) -> bool:
+        return True
+
+    def bounds(self) -> np.ndarray:
+        """(2, 3): the smallest and largest corner of a box holding the object at every time."""
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+
+@dataclass
+class Scene:
+    materials: dict[str, Material]
+    objects: list
+    geometry: Geometry
+    i0: float = 1.0
+    source: str = "<dict>"  # where the scene came from, for messages and metadata
+    energy_keV: float = DEFAULT_ENERGY_KEV
+    imaging: Imaging | None = None
+    rays_per_pixel: int = 1  # n: n x n rays per pixel, intensities averaged
+    focal_spot: object = None  # compute.focal_spot.FocalSpot; None: a point source
+
+    def material_names(self) -> list[str]:
+        """Materials used by at least one object, in first-use order."""
+        names: list[str] = []
+        for obj in self.objects:
+            if obj.material not in names:
+                names.append(obj.material)
+        return names
+
+
+def check_material(material, label: str, materials: dict) -> str:
+    if not isinstance(material, str):
+        raise SceneError(f"{label}: field 'material' must be a material name")
+    if material not in materials:
+        known = ", ".join(sorted(materials)) or "none defined"
+        raise SceneError(f"{label}: unknown material {material!r} (known: {known})")
+    return material
+
+
+def check_priority(value, label: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SceneError(f"{label}: field 'priority' must be an integer, found {value!r}")
+    return value

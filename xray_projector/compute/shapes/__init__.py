@@ -1,0 +1,1 @@
+"""Shapes: triangle-mesh primitives and NURBS surfaces (evaluation, tessellation, libraries)."""

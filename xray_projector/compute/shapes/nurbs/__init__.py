@@ -1,0 +1,1 @@
+"""NURBS surfaces: basis functions, tessellation grids and meshes, scene objects, shape library."""

@@ -1,0 +1,1 @@
+"""Sweeps: many views over the devices of one host, or over a Dask cluster."""
