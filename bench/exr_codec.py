@@ -71,7 +71,8 @@ def main(argv=None):
               f"{r['bytes_per_view'] / 1e6:.2f} MB per view")
     machine = machine_info()
     record = {"benchmark": "exr-codec", "scene": SCENE.name, "machine": machine, "results": rows}
-    print(f"wrote {write_result(args.out, f'exr-codec-{slug(machine['host_cpu'])}', record)}")
+    path = write_result(args.out, f"exr-codec-{slug(machine['host_cpu'])}", record)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
