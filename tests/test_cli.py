@@ -324,3 +324,47 @@ def test_photon_counting_scene_writes_one_channel_per_energy_window(tmp_path):
             np.testing.assert_array_equal(channels[f"line_integral.{window}"], want["line_integral"][view, k])
     # the two windows see different attenuation: water attenuates 40 keV photons more than 60-80 keV ones
     assert want["line_integral"][:, 0].max() > want["line_integral"][:, 1].max()
+
+
+def _imaging_scene():
+    """BASE_SCENE with a spectrum, an energy-integrating detector and photon noise."""
+    scene = copy.deepcopy(BASE_SCENE)
+    scene["materials"] = {"water": {"composition": "H2O", "density": 1.0}}
+    scene.update(spectrum={"energies_keV": [40.0, 60.0, 80.0], "photons": [1, 2, 1], "bin_width_keV": None},
+                 n0=1e4, seed=5)
+    return scene
+
+
+def test_counts_output_writes_the_detector_counts_render_gives(tmp_path):
+    """``--outputs counts`` writes the detected counts (after noise) as an EXR channel, equal to
+    what ``render(..., outputs=("counts",))`` gives in this process for the same scene."""
+    from xray_projector.compute import load_scene, render
+    from xray_projector.compute.physics.absorption import flat_signal
+
+    path = write_scene(tmp_path, _imaging_scene())
+    result = run_cli("render", path, "--out", tmp_path / "out", "--outputs", "counts")
+    assert result.returncode == 0, result.stderr
+    scene = load_scene(path)
+    want = render(scene, outputs=("counts",))
+    paths = render(scene, outputs=("path_length",))["path_length.water"]
+    assert want["counts"].shape == (2, 24, 32)
+    flat = 1e4 * float(flat_signal(scene.imaging.spectrum, scene.imaging.detector)[0])
+    for view in range(2):
+        channels, _ = read_exr(tmp_path / "out" / f"view_{view:04d}.exr")
+        assert set(channels) == {"line_integral", "counts"}
+        counts = channels["counts"]
+        assert counts.dtype == np.float32 and counts.shape == (24, 32)
+        np.testing.assert_array_equal(counts, want["counts"][view])
+        # Unattenuated pixels count the flat field, with Poisson noise; behind the cube fewer.
+        empty = paths[view] == 0
+        assert 100 < empty.sum() < empty.size
+        assert counts[empty].mean() == pytest.approx(flat, rel=0.01)
+        assert counts[empty].std() > 0
+        assert counts[~empty].mean() < counts[empty].mean()
+
+
+def test_counts_output_needs_imaging_settings(tmp_path):
+    path = write_scene(tmp_path, copy.deepcopy(BASE_SCENE))
+    result = run_cli("render", path, "--out", tmp_path / "out", "--outputs", "line_integral,counts")
+    assert_user_error(result, "--outputs counts", "imaging settings")
+    assert not (tmp_path / "out").exists()

@@ -19,7 +19,8 @@ from .errors import DeviceError, SceneError, XrayError
 
 PROG = "xray_projector"
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
-OUTPUT_KINDS = ("line_integral", "intensity", "path_length", "cosine_weighted")
+OUTPUT_KINDS = ("line_integral", "intensity", "path_length", "cosine_weighted", "counts")
+IMAGING_ONLY = ("counts",)  # outputs of the detector model: scenes with imaging settings only
 
 
 class UsageError(XrayError):
@@ -51,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         default=None,
         help="OpenCL device: 'platform:device' indices (see the devices command) or part of its name; "
-        "default: $XRAY_PROJECTOR_DEVICE or the first GPU; several, comma-separated, share the views",
+        "default: $XRAY_PROJECTOR_DEVICE, else the first GPU with double precision, else the first device with it; "
+        "several, comma-separated, share the views",
     )
     render.add_argument(
         "--views", metavar="A:B", default=None, help="render views A to B-1 (Python slice, e.g. 0:4, 5, 3:, :2, 0:8:2)"
@@ -61,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--outputs",
         metavar="LIST",
         default="line_integral",
-        help=f"comma-separated outputs among {', '.join(OUTPUT_KINDS)} (default: line_integral)",
+        help=f"comma-separated outputs among {', '.join(OUTPUT_KINDS)} (default: line_integral; "
+        f"{', '.join(IMAGING_ONLY)}: scenes with imaging settings only)",
     )
     render.add_argument("--overwrite", action="store_true", help="replace existing files in DIR")
     render.add_argument("--no-preview", action="store_true", help="do not write PNG previews")
@@ -237,6 +240,10 @@ def _cmd_render(args) -> int:
 
     outputs = parse_outputs(args.outputs)
     scene = load_scene(args.scene)
+    needs_imaging = [name for name in outputs if name in IMAGING_ONLY]
+    if needs_imaging and scene.imaging is None:
+        raise UsageError(f"--outputs {needs_imaging[0]}: {args.scene} has no imaging settings (spectrum, detector, n0 "
+                         "or seed; docs/physics.md), so there is no detector model to count photons")
     views = parse_views(args.views, scene.geometry.views)
     previews = not args.no_preview
     # Check the output folder before the (long) render, without creating it yet.
@@ -245,7 +252,7 @@ def _cmd_render(args) -> int:
 
 
 def _render_and_write(args, scene, views, outputs, previews) -> int:
-    """Render on one or several devices (``--device A,B``) through compute/sweep.py: the
+    """Render on one or several devices (``--device A,B``) through compute/sweeps/local.py: the
     devices work in their own threads while this one writes each view's EXR as its chunk
     arrives, so file writing overlaps device work."""
     from .opencl.device import choose_device

@@ -1,6 +1,6 @@
 """Projection geometry: 3x4 matrices, circular trajectories, rays.
 
-Convention (pinned by tests/test_geometry.py):
+Convention (pinned by tests/test_geometry.py against projections computed by hand):
 
 * A 3x4 matrix ``P`` maps world points ``(x, y, z, 1)`` in millimetres to
   ``(u*w, v*w, w)``; ``w > 0`` in front of the source.

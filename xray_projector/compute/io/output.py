@@ -47,7 +47,8 @@ from ..errors import OutputError
 from ..geometry import source_position
 
 UNITS = ("line_integral: dimensionless (sum mu*L); cosine_weighted: line_integral times cos(ray, principal ray); "
-         "intensity: same units as i0; path_length: mm")
+         "intensity: same units as i0; path_length: mm; counts: detected photons (energy-integrating: photon "
+         "equivalents of the flat field's mean detected energy) after noise and blur")
 CONVENTIONS = (
     "P maps world (x, y, z, 1) in mm to (u*w, v*w, w), w > 0 in front of the source; "
     "pixel column i, row j has its centre at u = i, v = j; row 0 is the first scanline"

@@ -104,10 +104,6 @@ def program(context, dims: int = 3, order_u: int = 4, order_v: int = 4):
     return prog
 
 
-def _f32(x) -> np.float32:
-    return np.float32(x)
-
-
 @dataclass(eq=False)
 class SurfaceData:
     """A spline's coefficients and knots on the device."""

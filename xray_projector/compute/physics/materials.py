@@ -73,10 +73,6 @@ class MaterialSpec:
     table: np.ndarray | None = field(default=None, repr=False, compare=False)
     description: str = ""
 
-    @property
-    def energy_dependent(self) -> bool:
-        return self.kind != "constant"
-
     def mass_attenuation(self, energies_keV) -> np.ndarray:
         """mu/rho in cm^2/g (composition materials only)."""
         if self.kind != "composition":
@@ -96,10 +92,6 @@ class MaterialSpec:
         if self.kind == "table":
             return _loglog(self.table, energies, self.name)
         raise AssertionError(self.kind)
-
-    def element_symbols(self) -> list[str]:
-        xrl = _xraylib()
-        return [xrl.AtomicNumberToSymbol(z) for z in self.elements]
 
 
 def material_from_spec(name: str, spec, where: str | None = None, base_dir: str | Path | None = None) -> MaterialSpec:

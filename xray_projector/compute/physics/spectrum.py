@@ -80,10 +80,6 @@ class Spectrum:
     def mean_energy(self) -> float:
         return float(np.dot(self.fractions, self.energies_keV))
 
-    @property
-    def is_monochromatic(self) -> bool:
-        return self.bins == 1
-
 
 def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = None, source: str = "spectrum") -> Spectrum:
     """A spectrum from samples, rebinned to ``bin_width_keV`` (None: used as given).

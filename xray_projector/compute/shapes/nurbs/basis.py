@@ -654,9 +654,6 @@ class NurbsSurface:
         idx, w = self.time.taps(float(t))
         return np.einsum("k,kijc->ijc", w, self.coefficients[idx])
 
-    def patch_at(self, t: float) -> NurbsPatch:
-        return NurbsPatch(self.net_at(t), self.u, self.v)
-
     def evaluate_grid(self, u, v, t: float = 0.0) -> np.ndarray:
         return rational_grid(self.net_at(t), self.u.basis_matrix(u), self.v.basis_matrix(v))
 
