@@ -6,8 +6,15 @@ double precision, else the first device with double precision. A spec is
 ``"P:D"`` (platform and device index, as ``python -m xray_projector devices``
 lists them) or a case-insensitive part of the device or platform name.
 
-``install_hint`` is the one message for a missing OpenCL platform (the
-command line, the Blender add-on's panel, log and reports all use it).
+``choose_device`` is the one rule: the projector, the command line, the
+FDK backprojection and the detector kernels all use it (``default_queue``
+for callers given no queue). ``install_hint`` is the one message for a
+missing OpenCL platform (the command line, the Blender add-on's panel, log
+and reports all use it).
+
+Kernels are read by file name from kernels/ (``kernel_source``, headers
+expanded) and built by ``program`` / ``kernel`` once per context
+(``opencl/cache.py``; ``cache.release()`` lets the contexts go).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from pathlib import Path
 
 from ..._version import __version__
 from ..errors import DeviceError
+from .cache import per_context
 
 ENV_VAR = "XRAY_PROJECTOR_DEVICE"
 KERNEL_DIR = Path(__file__).resolve().parents[2] / "kernels"
@@ -182,8 +190,36 @@ def kernel_source(*names: str) -> str:
 
 
 def build_program(context, names: tuple[str, ...], options: tuple[str, ...] = ()):
-    """The program of kernel files ``names`` (compute/program_cache.py keeps it on disk)."""
+    """A new program of kernel files ``names`` (opencl/programs.py keeps its binary on disk)."""
     return build_source(context, kernel_source(*names), options, ", ".join(names))
+
+
+@per_context("programs")
+def program(context, names: tuple[str, ...], options: tuple[str, ...] = ()):
+    """``build_program``, once per context, file names and options (kept until ``cache.release``)."""
+    return build_program(context, tuple(names), tuple(options))
+
+
+@per_context("kernels")
+def kernel(context, names: tuple[str, ...], name: str, options: tuple[str, ...] = ()):
+    """Kernel ``name`` of ``program(context, names, options)``, one object per context
+    (pyopencl warns when a program's kernel is fetched again and again)."""
+    import pyopencl as cl
+
+    return cl.Kernel(program(context, names, options), name)
+
+
+@per_context("queues")
+def _queue_on(device):
+    import pyopencl as cl
+
+    return cl.CommandQueue(cl.Context([device]))
+
+
+def default_queue(spec: str | None = None):
+    """A command queue, with a context of its own, on ``choose_device(spec)``'s device: one per
+    device, made at the first call (for callers given no queue: FDK, the detector kernels)."""
+    return _queue_on(choose_device(spec))
 
 
 def build_source(context, source: str, options: tuple[str, ...] = (), label: str = "kernels"):

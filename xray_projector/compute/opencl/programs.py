@@ -11,7 +11,7 @@ every platform.
 Where: ``$XRAY_PROJECTOR_CACHE_DIR``, else the user cache folder
 (``platformdirs.user_cache_dir("xray_projector")``)/programs. Off:
 ``XRAY_PROJECTOR_NO_CACHE=1``. The key hashes the full source (headers
-expanded by ``compute.device.kernel_source``), the build options, the
+expanded by ``compute.opencl.device.kernel_source``), the build options, the
 device and platform names and versions, and pyopencl's version, so a driver
 update or an edited kernel builds anew. A cached binary the driver rejects
 is removed and the program is built from source; a cache folder that cannot
