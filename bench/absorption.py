@@ -10,9 +10,9 @@ energy-integrating detector and Poisson noise at 1e5 photons per pixel. Per view
 
 * ``project``: the projector's per-material path lengths (``Projector.render``);
 * ``absorb (numpy)``: Lambert-Beer per energy bin, the detector response,
-  Poisson noise and the log (``compute.absorption.absorb``) on the host;
+  Poisson noise and the log (``compute.physics.absorption.absorb``) on the host;
 * ``absorb (device)``: the same with the energy loop and the noise on the
-  projector's OpenCL queue (``queue=``, kernels/absorption.cl; what ``render``
+  projector's OpenCL queue (``kernels=DetectorKernels(queue)``, kernels/absorption.cl; what ``render``
   does); blur and the log stay in numpy. Includes uploading the path lengths
   and reading the signal back.
 
@@ -36,6 +36,7 @@ from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.physics.absorption import absorb  # noqa: E402
+from xray_projector.compute.opencl.detector import DetectorKernels  # noqa: E402
 from xray_projector.compute.physics.materials import attenuation_table  # noqa: E402
 from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 
@@ -86,7 +87,8 @@ def main(argv=None):
 
     def absorb_on(queue):
         return lambda view: absorb(paths[view], table, imaging.spectrum, imaging.detector, imaging.n0,
-                                   imaging.seed, view, i0=scene.i0, queue=queue)
+                                   imaging.seed, view, i0=scene.i0,
+                                   kernels=DetectorKernels(queue) if queue is not None else None)
 
     project(views[0])  # warm-up: compile, tessellate
     absorb_on(None)(views[0])

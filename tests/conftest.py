@@ -7,7 +7,7 @@ import pytest
 def backend():
     """"opencl" when an OpenCL device is there for the FDK backprojection, else "numpy"."""
     from xray_projector.compute.errors import DeviceError
-    from xray_projector.compute.reconstruction.fdk import default_queue
+    from xray_projector.compute.opencl.device import default_queue
 
     try:
         default_queue()

@@ -1,4 +1,4 @@
-"""Absorption and detector model (compute/absorption.py)."""
+"""Absorption and detector model (compute/physics/absorption.py, its OpenCL half compute/opencl/detector.py)."""
 
 import numpy as np
 import pytest
@@ -226,9 +226,10 @@ def test_flat_frames_add_flat_field_noise_and_bad_detectors_are_errors():
 
 def test_opencl_noise_draws_equal_numpy_draws():
     pytest.importorskip("pyopencl")
-    from xray_projector.compute.physics.absorption import compound_poisson, compound_poisson_opencl, normal, normal_opencl
+    from xray_projector.compute.physics.absorption import compound_poisson, normal
     from xray_projector.compute.errors import DeviceError
-    from xray_projector.compute.reconstruction.fdk import default_queue
+    from xray_projector.compute.opencl.detector import DetectorKernels, compound_poisson_opencl, normal_opencl
+    from xray_projector.compute.opencl.device import default_queue
 
     try:
         queue = default_queue()
@@ -246,15 +247,16 @@ def test_opencl_noise_draws_equal_numpy_draws():
     lengths = np.full((1, 32, 48), 80.0, dtype=np.float32)
     det = Detector(psf_sigma_px=0.8, electronic_noise=2.0)
     a = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1)
-    b = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1, queue=queue)
+    b = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1, kernels=DetectorKernels(queue))
     np.testing.assert_allclose(b["line_integral"], a["line_integral"], rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["energy_integrating", "photon_counting"])
 def test_expected_signal_on_the_device_equals_numpy(kind):
     """kernels/absorption.cl's energy loop adds the same terms as numpy: equal to the last bits of exp."""
-    from xray_projector.compute.physics.absorption import expected_signal, expected_signal_opencl
-    from xray_projector.compute.reconstruction.fdk import default_queue
+    from xray_projector.compute.physics.absorption import expected_signal
+    from xray_projector.compute.opencl.detector import expected_signal_opencl
+    from xray_projector.compute.opencl.device import default_queue
 
     energies, photons = tube_spectrum(step=0.5)
     spectrum = spectrum_from_samples(energies, photons, 1.0)

@@ -12,13 +12,13 @@ import pytest
 pytest.importorskip("xraylib")
 
 from xray_projector.compute.errors import DeviceError, SceneError
+from xray_projector.compute.opencl.device import default_queue
 from xray_projector.compute.reconstruction.fdk import (
     TO_RTK,
     VolumeGrid,
     astra_cone_vec,
     backproject_numpy,
     backproject_opencl,
-    default_queue,
     fdk,
     filter_projections,
     parker_weight,

@@ -4,7 +4,8 @@ Projectors (an OpenCL context with compiled programs and device buffers)
 are kept per device and strategy, so a sweep of many calls compiles once.
 A scene with a spectrum, a detector or a photon count (``Scene.imaging``)
 is projected once into per-material path lengths, which then feed the
-energy loop and the detector model (compute/absorption.py) directly.
+energy loop and the detector model (compute/physics/absorption.py, on the
+projector's queue: compute/opencl/detector.py) directly.
 Pixels that integrate several rays (``rays_per_pixel``, a finite
 ``focal_spot``) average the rays' expected signals before noise and the log.
 """
@@ -13,19 +14,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from .opencl.cache import ContextCache
+from .opencl.detector import DetectorKernels
 from .opencl.projector import Projector
 
 COSINE_WEIGHTED = "cosine_weighted"
 VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
 
-_projectors: dict[tuple, Projector] = {}
+_projectors = ContextCache("projectors")  # by device, then strategy and options; opencl.cache.release() drops them
 
 
 def get_projector(device=None, strategy: str = "local", **options) -> Projector:
-    key = (str(device) if device is not None else None, strategy, tuple(sorted(options.items())))
-    if key not in _projectors:
-        _projectors[key] = Projector(device=device, strategy=strategy, **options)
-    return _projectors[key]
+    """The projector of ``device`` (a spec or a pyopencl device), made at the first call."""
+    rest = (strategy, tuple(sorted(options.items())))
+    return _projectors.get(str(device) if device is not None else None, rest,
+                           lambda: Projector(device=device, strategy=strategy, **options))
 
 
 def render(scene, device=None, outputs=("line_integral",), views=None, strategy="local", progress=None, **options):
@@ -156,7 +159,7 @@ class _DetectorModel:
         from .physics.materials import attenuation_table
 
         self.scene = scene
-        self.queue = queue
+        self.kernels = DetectorKernels(queue) if queue is not None else None
         self.imaging = scene.imaging
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
@@ -170,7 +173,7 @@ class _DetectorModel:
         for k in range(len(rays["line_integral"])):
             stack = np.stack([rays[f"path_length.{n}"][k] for n in self.names])
             views.append(np.stack(signal_per_photon(stack, self.table, self.imaging.spectrum, self.imaging.detector,
-                                                    self.queue)))
+                                                    self.kernels)))
         return np.stack(views)
 
     def detect(self, signal: np.ndarray, views, outputs) -> dict:
@@ -180,7 +183,7 @@ class _DetectorModel:
         images = {key: [] for key in wanted}
         for k, view in enumerate(views):
             result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.imaging.detector, self.imaging.n0,
-                            self.imaging.seed, view, i0=self.scene.i0, queue=self.queue)
+                            self.imaging.seed, view, i0=self.scene.i0, kernels=self.kernels)
             for key in wanted:
                 images[key].append(result[key].astype(np.float32))
         return {key: np.stack(value) for key, value in images.items()}

@@ -20,18 +20,17 @@ normalisation and log: ``line_integral = -ln(counts / flat)``,
 Noise is drawn from a counter-based generator (Philox4x32-10 keyed by the
 seed; counter = (pixel, view, stream/channel, 0)), so every pixel of every
 view has its own reproducible draw, independent of how views are batched.
-kernels/absorption.cl draws the same numbers on an OpenCL device.
+kernels/absorption.cl draws the same numbers on an OpenCL device (compute/opencl/detector.py;
+this module does not import OpenCL: its functions take the device half as ``kernels=``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from ..opencl.device import enqueue_copy, new_buffer
 from ..errors import SceneError
 
 ENERGY_INTEGRATING = "energy_integrating"
@@ -222,44 +221,12 @@ def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0):
     return mean * n0, var * n0
 
 
-def expected_signal_opencl(path_lengths, attenuation, spectrum, detector=None, queue=None):
-    """``expected_signal`` (with ``n0 = 1``) on an OpenCL device (kernels/absorption.cl):
-    the same sums in double precision, differing from numpy by the last bits of ``exp``."""
-    import pyopencl as cl
-
-    from ..reconstruction.fdk import default_queue
-
-    detector = detector or Detector()
-    queue = queue or default_queue()
-    lengths, mu = _check_inputs(path_lengths, attenuation, spectrum)
-    r, q = detector.response(spectrum)
-    materials, shape = lengths.shape[0], lengths.shape[1:]
-    pixels, channels = int(np.prod(shape)), detector.channels
-    mf = cl.mem_flags
-
-    def upload(array, dtype):
-        return new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                          hostbuf=np.ascontiguousarray(array, dtype=dtype).reshape(-1))
-
-    mean = np.empty((channels, pixels))
-    var = np.empty_like(mean)
-    mean_buf = new_buffer(queue.context, mf.WRITE_ONLY, mean.nbytes)
-    var_buf = new_buffer(queue.context, mf.WRITE_ONLY, var.nbytes)
-    kernel = _kernels(queue.context)["expected_signal"]
-    kernel(queue, (pixels,), None, mean_buf, var_buf, upload(lengths.reshape(materials, pixels), np.float32),
-           upload(mu, np.float64), upload(spectrum.fractions, np.float64), upload(r, np.float64), upload(q, np.float64),
-           np.uint32(pixels), np.uint32(materials), np.uint32(spectrum.bins), np.uint32(channels),
-           allow_empty_ndrange=True)
-    enqueue_copy(queue, mean, mean_buf)
-    enqueue_copy(queue, var, var_buf)
-    return mean.reshape(channels, *shape), var.reshape(channels, *shape)
-
-
-def signal_per_photon(path_lengths, attenuation, spectrum, detector=None, queue=None):
-    """``expected_signal`` with ``n0 = 1``: on ``queue``'s OpenCL device, or numpy without one."""
-    if queue is None:
+def signal_per_photon(path_lengths, attenuation, spectrum, detector=None, kernels=None):
+    """``expected_signal`` with ``n0 = 1``: with ``kernels`` (see ``absorb``) on their OpenCL device,
+    or numpy without."""
+    if kernels is None:
         return expected_signal(path_lengths, attenuation, spectrum, detector)
-    return expected_signal_opencl(path_lengths, attenuation, spectrum, detector, queue)
+    return kernels.expected_signal(path_lengths, attenuation, spectrum, detector)
 
 
 def flat_signal(spectrum, detector=None) -> np.ndarray:
@@ -280,7 +247,7 @@ def absorb(
     i0: float = 1.0,
     flat_frames: int | None = None,
     min_counts: float = 0.5,
-    queue=None,
+    kernels=None,
 ) -> dict:
     """Detector images of one view from its path lengths.
 
@@ -295,9 +262,12 @@ def absorb(
         mean of ``k`` simulated noisy flat frames.
     min_counts: with noise, counts below this (in photon equivalents) are
         raised to it before the log, so no pixel gives an infinite line integral.
-    queue: a pyopencl command queue: compute the expected signal and draw the
-        noise there (kernels/absorption.cl: the same sums and Poisson draws;
-        exp and the normals agree to about 1e-15); ``None``: numpy.
+    kernels: ``compute.opencl.detector.DetectorKernels(queue)``: compute the
+        expected signal and draw the noise on that queue's OpenCL device
+        (kernels/absorption.cl: the same sums and Poisson draws; exp and the
+        normals agree to about 1e-15); ``None``: numpy. Any object with
+        ``expected_signal``, ``compound_poisson`` and ``normal`` methods of
+        this module's signatures will do.
 
     Returns float64 arrays, (H, W) for an energy-integrating detector and
     (channels, H, W) for a photon-counting one: ``line_integral``,
@@ -305,8 +275,8 @@ def absorb(
     (noise-free, blurred) and ``flat``.
     """
     detector = detector or Detector()
-    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, detector, queue)
-    return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, queue)
+    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, detector, kernels)
+    return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, kernels)
 
 
 def detect(
@@ -320,7 +290,7 @@ def detect(
     i0: float = 1.0,
     flat_frames: int | None = None,
     min_counts: float = 0.5,
-    queue=None,
+    kernels=None,
 ) -> dict:
     """``absorb`` from the expected signal per incident photon: ``(mean, var)``,
     each (channels, H, W), as ``expected_signal`` gives them with ``n0 = 1``.
@@ -330,14 +300,10 @@ def detect(
     """
     detector = detector or Detector()
     noisy = n0 is not None
-    if queue is None:
+    if kernels is None:
         draw_poisson, draw_normal = compound_poisson, normal
     else:
-        def draw_poisson(m, v, seed_, view_, stream_):
-            return compound_poisson_opencl(m, v, seed_, view_, stream_, queue)
-
-        def draw_normal(shape_, channels_, seed_, view_, stream_):
-            return normal_opencl(shape_, channels_, seed_, view_, stream_, queue)
+        draw_poisson, draw_normal = kernels.compound_poisson, kernels.normal
     shape = mean.shape[1:]
     per_photon_flat = flat_signal(spectrum, detector)
     n0_map = np.broadcast_to(np.asarray(1.0 if n0 is None else n0, dtype=np.float64), shape)
@@ -547,69 +513,3 @@ def compound_poisson(mean, var, seed: int, view: int, stream: int) -> np.ndarray
         scale = np.where(mean > 0, np.asarray(var, dtype=np.float64) / mean, 1.0)
     scale = np.where(scale > 0, scale, 1.0)
     return scale * poisson(mean / scale, seed, view, stream)
-
-
-# --------------------------------------------------------------------------- OpenCL (kernels/absorption.cl)
-
-KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "absorption.cl"
-_KERNELS: dict = {}
-
-
-def _kernels(context) -> dict:
-    """kernels/absorption.cl's kernels for a context, by name (built once)."""
-    import pyopencl as cl
-
-    from ..opencl.device import build_source
-    from ..errors import DeviceError
-
-    key = context.int_ptr
-    if key not in _KERNELS:
-        if not all("cl_khr_fp64" in d.extensions for d in context.devices):
-            raise DeviceError("the OpenCL absorption kernels need double precision (cl_khr_fp64)")
-        program = build_source(context, KERNEL_FILE.read_text(encoding="utf-8"), label=KERNEL_FILE.name)
-        _KERNELS[key] = {name: cl.Kernel(program, name) for name in ("compound_poisson", "normal", "expected_signal")}
-    return _KERNELS[key]
-
-
-def compound_poisson_opencl(mean, var, seed: int, view: int, stream: int = STREAM_COUNTS, queue=None) -> np.ndarray:
-    """``compound_poisson`` on an OpenCL device: the same draws (float64, (channels, H, W))."""
-    import pyopencl as cl
-
-    from ..reconstruction.fdk import default_queue
-
-    queue = queue or default_queue()
-    mean = np.ascontiguousarray(mean, dtype=np.float64)
-    var = np.ascontiguousarray(np.broadcast_to(var, mean.shape), dtype=np.float64)
-    channels, pixels = mean.shape[0], int(np.prod(mean.shape[1:]))
-    kernel = _kernels(queue.context)["compound_poisson"]
-    lo, hi = _key(seed)
-    mf = cl.mem_flags
-    m_buf = new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mean)
-    v_buf = new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=var)
-    out = np.empty_like(mean)
-    o_buf = new_buffer(queue.context, mf.WRITE_ONLY, out.nbytes)
-    kernel(queue, (pixels, channels), None, o_buf, m_buf, v_buf, np.uint32(pixels), np.uint32(channels),
-           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), np.float64(POISSON_INVERSION_MAX),
-           allow_empty_ndrange=True)
-    enqueue_copy(queue, out, o_buf)
-    queue.finish()
-    return out
-
-
-def normal_opencl(shape, channels: int, seed: int, view: int, stream: int, queue=None) -> np.ndarray:
-    """``normal`` on an OpenCL device: the same draws, (channels, *shape)."""
-    import pyopencl as cl
-
-    from ..reconstruction.fdk import default_queue
-
-    queue = queue or default_queue()
-    pixels = int(np.prod(shape))
-    kernel = _kernels(queue.context)["normal"]
-    lo, hi = _key(seed)
-    out = np.empty((channels, pixels), dtype=np.float64)
-    o_buf = new_buffer(queue.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
-    kernel(queue, (pixels, channels), None, o_buf, np.uint32(pixels), np.uint32(channels),
-           np.uint32(lo), np.uint32(hi), np.uint32(view), np.uint32(stream), allow_empty_ndrange=True)
-    enqueue_copy(queue, out, o_buf)
-    queue.finish()
-    return out.reshape(channels, *shape)

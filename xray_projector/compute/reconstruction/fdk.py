@@ -32,10 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DeviceError, OutputError, SceneError
+from ..opencl.device import default_queue
+from ..opencl.device import kernel as program_kernel
 
 log = logging.getLogger(__name__)
 
-KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "backproject.cl"
+KERNEL_FILE = "backproject.cl"
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
 
@@ -313,46 +315,6 @@ def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
             + (1 - fu) * fv * sample(i0, j0 + 1) + fu * fv * sample(i0 + 1, j0 + 1))
 
 
-_PROGRAMS: dict = {}
-_DEFAULT_QUEUE = []
-
-
-def default_queue():
-    """A command queue on the first OpenCL device of the first platform (created once)."""
-    if _DEFAULT_QUEUE:
-        return _DEFAULT_QUEUE[0]
-    try:
-        import pyopencl as cl
-    except ImportError as exc:
-        raise DeviceError("FDK backprojection needs pyopencl (pip install pyopencl)") from exc
-    try:
-        platforms = cl.get_platforms()
-    except cl.Error as exc:
-        raise DeviceError(
-            f"no OpenCL platform found ({exc}); install a GPU driver with OpenCL or pocl-binary-distribution for a CPU device"
-        ) from None
-    for platform in platforms:
-        devices = platform.get_devices()
-        if devices:
-            context = cl.Context([devices[0]])
-            _DEFAULT_QUEUE.append(cl.CommandQueue(context))
-            return _DEFAULT_QUEUE[0]
-    raise DeviceError("no OpenCL device found; install a GPU driver with OpenCL or pocl-binary-distribution")
-
-
-def _kernel(context):
-    """The compiled backprojection kernel of a context (built once)."""
-    import pyopencl as cl
-
-    from ..opencl.device import build_source
-
-    key = context.int_ptr
-    if key not in _PROGRAMS:
-        program = build_source(context, KERNEL_FILE.read_text(encoding="utf-8"), label=KERNEL_FILE.name)
-        _PROGRAMS[key] = cl.Kernel(program, "backproject")
-    return _PROGRAMS[key]
-
-
 def backproject_opencl(filtered, geometry, grid: VolumeGrid, queue=None, max_views_per_launch: int = 256,
                        max_bytes_per_launch: int = 256 << 20) -> np.ndarray:
     """Voxel-driven backprojection on an OpenCL device, float32; same result as ``backproject_numpy``."""
@@ -360,7 +322,7 @@ def backproject_opencl(filtered, geometry, grid: VolumeGrid, queue=None, max_vie
 
     queue = queue or default_queue()
     context = queue.context
-    kernel = _kernel(context)
+    backproject = program_kernel(context, (KERNEL_FILE,), "backproject")
     q = np.ascontiguousarray(filtered, dtype=np.float32)
     views = _analyse(geometry)
     count, height, width = q.shape
@@ -378,7 +340,7 @@ def backproject_opencl(filtered, geometry, grid: VolumeGrid, queue=None, max_vie
             stop = min(count, start + chunk)
             proj_buf = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=q[start:stop])
             mat_buf = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(mats[start:stop]))
-            kernel(
+            backproject(
                 queue, (nx, ny, nz), None, vol_buf, proj_buf, mat_buf,
                 np.int32(stop - start), np.int32(width), np.int32(height),
                 np.int32(nx), np.int32(ny), np.int32(nz),
@@ -401,7 +363,7 @@ def fdk(projections, geometry, grid: VolumeGrid, filter: str = "shepp-logan", sh
 
     ``short_scan``: ``None`` chooses Parker weights when the views cover less
     than a full circle. ``backend``: ``"opencl"`` (float32, device from
-    ``queue`` or the first device) or ``"numpy"`` (float64 reference).
+    ``queue`` or ``opencl.device.choose_device``'s) or ``"numpy"`` (float64 reference).
     """
     if backend not in ("opencl", "numpy"):
         raise SceneError(f"FDK: unknown backend {backend!r} (known: opencl, numpy)")
