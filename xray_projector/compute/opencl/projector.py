@@ -212,6 +212,84 @@ def row_bands(height: int, count: int) -> list[tuple[int, int]]:
     return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
+@dataclass
+class _Targets:
+    """A render's host arrays, (views, ...) in render order, and the detector's sizes."""
+
+    width: int
+    height: int
+    n_materials: int
+    line: np.ndarray
+    inten: np.ndarray | None  # (views, H, W), when intensities are wanted
+    paths: np.ndarray | None  # (views, materials, H, W), when path lengths are wanted
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+    @property
+    def want_intensity(self) -> bool:
+        return self.inten is not None
+
+    @property
+    def want_paths(self) -> bool:
+        return self.paths is not None
+
+
+@dataclass
+class _Batch:
+    """One batch of views: scene view indices, their rows in the render's arrays, the
+    vertex shift of each view's moving block, view parameters and visible runs
+    (``_upload_runs``: per view (offset, runs, triangles))."""
+
+    views: list[int]
+    slots: list[int]
+    shifts: list[int]
+    params: np.ndarray
+    runs: list[tuple[int, int, int]]
+
+
+@dataclass
+class _GroupBuffers:
+    """The device buffers a batch's tiles draw with: view parameters, counters, the
+    scene's object and mu tables, and the images."""
+
+    params: object
+    counters: object
+    objects: object
+    mu: object
+    line: object
+    intensity: object
+    paths: object
+
+
+@dataclass
+class _Pools:
+    """One pass over a batch: the append buffer (``capacity`` fragments) and the sort
+    scratch pool (``scratch_words`` words)."""
+
+    nodes: object
+    capacity: int
+    scratch: object
+    scratch_words: int
+
+
+@dataclass
+class _Tile:
+    """Rows ``y0`` to ``y0 + rows`` and columns ``x0`` to ``x0 + width`` of view slot ``k``;
+    ``checked``: the view is drawn in tiles; ``runs``: its (offset, count, triangles) in
+    the ``runs`` buffer."""
+
+    k: int
+    shift: int
+    x0: int
+    y0: int
+    width: int
+    rows: int
+    checked: bool
+    runs: tuple[int, int, int]
+
+
 class Projector:
     """Holds the context, compiled programs and reusable device buffers."""
 
@@ -355,6 +433,7 @@ class Projector:
             self._vertex_buffer = self._upload("vertices", packed.vertices)
             self._resident = prepared
         objects_buf, mu_buf = self._buffer("objects", 0), self._buffer("mu", 0)
+        targets = _Targets(width, height, len(materials), line, inten, paths)
         done = 0
         for start in range(0, len(views), self.batch_views):
             batch = views[start : start + self.batch_views]
@@ -366,10 +445,8 @@ class Projector:
             shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
             params = np.stack([view_parameters(geometry.matrices[v], origin) for v in batch])
             runs = self._upload_runs(packed, corners, [geometry.matrices[v] for v in batch], width, height)
-            self._render_group(
-                scene, packed, params, batch, shifts, objects_buf, mu_buf, len(materials), want_intensity,
-                want_paths, width, height, line, inten, paths, list(range(start, start + len(batch))), runs,
-            )
+            slots = list(range(start, start + len(batch)))
+            self._render_group(scene, packed, _Batch(batch, slots, shifts, params, runs), targets, objects_buf, mu_buf)
             done += len(batch)
             if progress is not None:
                 progress(done, len(views))
@@ -446,18 +523,20 @@ class Projector:
                 block[:, :3] = mesh - self._origin
                 enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
 
-    def _render_group(self, scene, packed, params, views, shifts, objects_buf, mu_buf, n_materials,
-                      want_intensity, want_paths, width, height, line, inten, paths, slots, runs):
-        """Render a batch of views; re-run any that overflowed."""
+    def _render_group(self, scene, packed, batch: _Batch, targets: _Targets, objects_buf, mu_buf):
+        """Render a batch of views into ``targets``; re-run any that overflowed."""
         cl = self.cl
+        params, views, shifts, slots, runs = batch.params, batch.views, batch.shifts, batch.slots, batch.runs
+        width, height, pixels, n_materials = targets.width, targets.height, targets.pixels, targets.n_materials
+        want_intensity, want_paths = targets.want_intensity, targets.want_paths
         n = len(views)
-        pixels = width * height
         params_buf = self._upload("params", params)
         counters = np.zeros((n, COUNTERS_PER_VIEW), dtype=np.uint32)
         counters_buf = self._upload("counters", counters)
         line_buf = self._buffer("line", n * pixels * 4)
         inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
         paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
+        bufs = _GroupBuffers(params_buf, counters_buf, objects_buf, mu_buf, line_buf, inten_buf, paths_buf)
         capacity = int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * pixels)))
         scratch_words = int(max(self.min_fragments, pixels // 4))
         tiles = {k: [(0, height)] for k in range(n)}
@@ -466,6 +545,7 @@ class Projector:
         while pending:
             nodes = self._buffer("nodes", capacity * FRAGMENT_BYTES)
             scratch = self._buffer("scratch", scratch_words * 8)
+            pools = _Pools(nodes, capacity, scratch, scratch_words)
             for k in pending:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 16)
                 ev = self.kernels["project_vertices"](
@@ -475,10 +555,8 @@ class Projector:
                 )
                 self._timed("project", ev)
                 tiled_fragments[k] = sum(
-                    self._draw_tile(packed, params_buf, k, shifts[k], 0, y0, width, rows, width, pixels, nodes, capacity,
-                                    objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf,
-                                    inten_buf, paths_buf, scratch, scratch_words, counters_buf, len(tiles[k]) > 1,
-                                    runs[k])
+                    self._draw_tile(packed, targets, bufs, pools,
+                                    _Tile(k, shifts[k], 0, y0, width, rows, len(tiles[k]) > 1, runs[k]))
                     for y0, rows in tiles[k])
             enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
@@ -507,14 +585,14 @@ class Projector:
         idx = np.array(slots)
         out = np.empty((n, height, width), dtype=np.float32)
         self._timed("read back", enqueue_copy(self.queue, out, line_buf))
-        line[idx] = out
+        targets.line[idx] = out
         if want_intensity:
             self._timed("read back", enqueue_copy(self.queue, out, inten_buf))
-            inten[idx] = out
+            targets.inten[idx] = out
         if want_paths:
             out_paths = np.empty((n, n_materials, height, width), dtype=np.float32)
             self._timed("read back", enqueue_copy(self.queue, out_paths, paths_buf))
-            paths[idx] = out_paths
+            targets.paths[idx] = out_paths
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
         """New capacities after an overflow; bands of rows if the budget is too small."""
@@ -534,20 +612,25 @@ class Projector:
                 tiles = row_bands(height, min(height, int(np.ceil(wanted / self.node_budget)) + 1))
         return capacity, scratch_words, tiles
 
-    def _draw_tile(self, packed, params_buf, k, shift, x0, y0, tw, th, width, pixels, nodes, capacity,
-                   objects_buf, mu_buf, n_materials, want_intensity, want_paths, line_buf, inten_buf,
-                   paths_buf, scratch, scratch_words, counters_buf, checked, runs):
-        """Rasterize and resolve one tile of view slot ``k``; ``runs`` = (offset, count, triangles)
-        of the view's visible triangle runs in the ``runs`` buffer. Returns the fragments
-        drawn when the view is ``checked`` (drawn in tiles), else 0 (the counters tell).
+    def _draw_tile(self, packed, targets: _Targets, bufs: _GroupBuffers, pools: _Pools, tile: _Tile):
+        """Rasterize and resolve one tile of view slot ``tile.k``; ``tile.runs`` = (offset,
+        count, triangles) of the view's visible triangle runs in the ``runs`` buffer. Returns
+        the fragments drawn when the view is ``tile.checked`` (drawn in tiles), else 0 (the
+        counters tell).
 
         A view drawn in several tiles resets its tail before each tile and is
         checked after it, splitting the tile further when it still overflows.
         """
         cl = self.cl
-        band = [(y0, th)]
+        k, shift, x0, tw, checked = tile.k, tile.shift, tile.x0, tile.width, tile.checked
+        width, pixels, n_materials = targets.width, targets.pixels, targets.n_materials
+        want_intensity, want_paths = targets.want_intensity, targets.want_paths
+        nodes, capacity, scratch, scratch_words = pools.nodes, pools.capacity, pools.scratch, pools.scratch_words
+        params_buf, counters_buf, objects_buf, mu_buf = bufs.params, bufs.counters, bufs.objects, bufs.mu
+        line_buf, inten_buf, paths_buf = bufs.line, bufs.intensity, bufs.paths
+        band = [(tile.y0, tile.rows)]
         drawn = 0
-        run_offset, run_count, n_tri = runs
+        run_offset, run_count, n_tri = tile.runs
         while band:
             ty0, rows = band.pop(0)
             if checked:

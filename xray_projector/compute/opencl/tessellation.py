@@ -49,13 +49,14 @@ or not) and all weights 1; other surfaces raise ``ValueError``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
+from .device import kernel as device_kernel
+from .device import program as device_program
 
-KERNEL_FILE = Path(__file__).resolve().parents[2] / "kernels" / "tessellate.cl"
+KERNEL_FILE = "tessellate.cl"
 METHODS = ("direct", "lerp8", "image")
 
 __all__ = [
@@ -73,9 +74,6 @@ __all__ = [
     "METHODS",
 ]
 
-_PROGRAMS: dict = {}
-_KERNELS: dict = {}
-
 
 def _cl():
     import pyopencl as cl
@@ -91,17 +89,12 @@ def _types():
 
 
 def program(context, dims: int = 3, order_u: int = 4, order_v: int = 4):
-    """The tessellation program built for these orders (cached per context)."""
-    key = (context.int_ptr, dims, order_u, order_v)
-    prog = _PROGRAMS.get(key)
-    if prog is None:
-        from .device import build_source
+    """The tessellation program built for these orders (cached per context: ``device.program``)."""
+    return device_program(context, (KERNEL_FILE,), _options(dims, order_u, order_v))
 
-        source = KERNEL_FILE.read_text(encoding="utf-8")
-        options = (f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}")
-        prog = build_source(context, source, options, KERNEL_FILE.name)
-        _PROGRAMS[key] = prog
-    return prog
+
+def _options(dims: int, order_u: int, order_v: int) -> tuple[str, ...]:
+    return (f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}")
 
 
 @dataclass(eq=False)
@@ -137,13 +130,8 @@ class SurfaceData:
 
     def kernel(self, name: str):
         """One kernel object per program and name (pyopencl warns on re-retrieval)."""
-        cl, _ = _cl()
-        prog = self.program()
-        key = (id(prog), name)
-        knl = _KERNELS.get(key)
-        if knl is None:
-            knl = _KERNELS[key] = cl.Kernel(prog, name)
-        return knl
+        ku, kv = self.orders
+        return device_kernel(self.queue.context, (KERNEL_FILE,), name, _options(self.dims, ku, kv))
 
 
 def _spans(d: Direction | None) -> tuple[int, int]:

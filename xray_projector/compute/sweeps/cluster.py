@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import OutputError
+from ..opencl.cache import ContextCache
 from ..io.output import exr_name, preview_channel, temporary_files
 from .local import (
     DEFAULT_CHUNK_VIEWS,
@@ -88,8 +89,7 @@ def _distributed():
 
 # --------------------------------------------------------------------------- on the workers
 
-_projectors: dict[tuple, tuple] = {}
-_projectors_lock = threading.Lock()
+_projectors = ContextCache("worker projectors")  # (projector, its queue's lock) by spec, strategy, options
 
 
 def _worker_identity() -> tuple[str, str]:
@@ -122,11 +122,8 @@ def _worker_projector(spec, strategy: str, options: dict):
     """This process's projector for ``spec``, built once, with a lock for its queue."""
     from ..opencl.projector import Projector
 
-    key = (spec, strategy, tuple(sorted(options.items())))
-    with _projectors_lock:
-        if key not in _projectors:
-            _projectors[key] = (Projector(device=spec, strategy=strategy, **options), threading.Lock())
-        return _projectors[key]
+    return _projectors.get(spec, (strategy, tuple(sorted(options.items()))),
+                           lambda: (Projector(device=spec, strategy=strategy, **options), threading.Lock()))
 
 
 def render_chunk_task(scene, views, out_dir, outputs, device, strategy, options, hook=None):

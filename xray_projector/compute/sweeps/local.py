@@ -31,6 +31,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -175,6 +176,18 @@ def _device_name(projector) -> str:
     return str(getattr(device, "name", device)).strip()
 
 
+@runtime_checkable
+class ProjectorLike(Protocol):
+    """What a sweep needs of a device entry it reuses as it is: ``Projector``'s
+    ``prepare``, ``render`` and ``device``."""
+
+    device: object
+
+    def prepare(self, scene): ...
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None, prepared=None): ...
+
+
 def _make_projectors(devices, strategy: str, options: dict) -> list:
     from ..opencl.projector import Projector
 
@@ -185,13 +198,190 @@ def _make_projectors(devices, strategy: str, options: dict) -> list:
         raise ValueError("devices is empty: list at least one OpenCL device")
     projectors = []
     for entry in entries:
-        if isinstance(entry, Projector) or hasattr(entry, "render"):
-            projectors.append(entry)  # a projector to reuse (anything with Projector's prepare, render and device)
+        if isinstance(entry, (Projector, ProjectorLike)):
+            projectors.append(entry)  # a projector to reuse
         else:
             projectors.append(Projector(device=entry, strategy=strategy, **options))
     if len({id(p) for p in projectors}) != len(projectors):
         raise ValueError("the same Projector object is listed twice; give each entry its own")
     return projectors
+
+
+class _DeviceWorkers:
+    """One thread per projector, rendering chunks until none is left or ``stop`` is set.
+
+    Device k starts with chunk k, so every device has work; the rest go to
+    whichever is free. The threads report to the calling thread through
+    ``done``: ``("chunk", slot, index, chunk, result, seconds)``,
+    ``("error", slot, exc)`` and, last, ``("exit", slot)``.
+    """
+
+    def __init__(self, projectors: list, scene, chunks: list[list[int]], outputs):
+        self.projectors = projectors
+        self.scene = scene
+        self.chunks = chunks
+        self.outputs = outputs
+        self.todo: queue.Queue = queue.Queue()
+        for index in range(len(projectors), len(chunks)):
+            self.todo.put((index, chunks[index]))
+        self.done: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.threads = [
+            threading.Thread(target=self._work, args=(slot, p), name=f"xray-sweep-device-{slot}", daemon=True)
+            for slot, p in enumerate(projectors)
+        ]
+
+    def _work(self, slot: int, projector) -> None:
+        scene, chunks, todo, done = self.scene, self.chunks, self.todo, self.done
+        try:
+            first = slot < len(chunks)
+            # Tables, meshes and tessellation state once per device, not once per chunk.
+            prepared = projector.prepare(scene)
+            while not self.stop.is_set():
+                if first:
+                    index, chunk, first = slot, chunks[slot], False
+                else:
+                    try:
+                        index, chunk = todo.get_nowait()
+                    except queue.Empty:
+                        return
+                started = time.perf_counter()
+                result = render_views(projector, scene, chunk, self.outputs, prepared)
+                done.put(("chunk", slot, index, chunk, result, time.perf_counter() - started))
+        except BaseException as exc:  # reported to the calling thread, which re-raises it
+            done.put(("error", slot, exc))
+        finally:
+            done.put(("exit", slot))
+
+    def start(self) -> None:
+        for thread in self.threads:
+            thread.start()
+
+    def messages(self):
+        """The threads' chunk and error messages, until every thread has exited."""
+        running = len(self.threads)
+        while running:
+            try:
+                message = self.done.get(timeout=0.5)
+            except queue.Empty:
+                if not any(t.is_alive() for t in self.threads):
+                    break  # every thread has gone (its exit message is in the queue or lost)
+                continue
+            if message[0] == "exit":
+                running -= 1
+                continue
+            yield message
+
+    def join(self) -> None:
+        self.stop.set()
+        for thread in self.threads:
+            thread.join()
+
+
+class _Gathered:
+    """The sweep's arrays in view order, filled as the chunks arrive: every
+    output, or (``keep_all=False``) only what the previews need."""
+
+    def __init__(self, scene, views: list[int], keep_all: bool, previews: bool):
+        self.shape = (len(views), scene.geometry.height, scene.geometry.width)
+        self.position = {v: k for k, v in enumerate(views)}
+        self.keep_all = keep_all
+        self.previews = previews
+        self.arrays: dict[str, np.ndarray] = {}
+        self.channels: list[str] = []
+
+    def add(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
+        if not self.arrays:
+            self.channels = list(result)
+            kept = self.channels if self.keep_all else [preview_channel(result)] if self.previews else []
+            self.arrays = {name: np.empty(self.shape, dtype=np.float32) for name in kept}
+        rows = [self.position[v] for v in chunk]
+        for name, array in result.items():
+            if name in self.arrays:
+                self.arrays[name][rows] = array
+
+
+class _ViewWriter:
+    """Each view's EXR file as its chunk arrives, on a few writer threads; previews and
+    ``geometry.json`` once every view is written."""
+
+    def __init__(self, out_dir, scene, overwrite: bool):
+        self.out_dir = out_dir
+        self.scene = scene
+        self.overwrite = overwrite
+        self.folder = None
+        # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
+        self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
+        self.writes: list = []
+
+    def _folder(self):
+        if self.folder is None:
+            self.folder = check_output_targets(self.out_dir, [], overwrite=self.overwrite, create=True)
+        return self.folder
+
+    def write_chunk(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
+        folder = self._folder()
+        for k, v in enumerate(chunk):
+            self.writes.append(self.pool.submit(write_view, folder, self.scene, v,
+                                                {name: array[k] for name, array in result.items()}, self.overwrite))
+        _raise_failed_write(self.writes)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+
+    def raise_failed(self) -> None:
+        _raise_failed_write(self.writes)
+
+    def finish(self, views: list[int], gathered: _Gathered, previews: bool) -> None:
+        folder = self._folder()
+        if previews:
+            arrays = gathered.arrays
+            write_previews(folder, views, arrays[preview_channel(arrays)], self.overwrite, threads=WRITER_THREADS)
+        write_sidecar(folder, self.scene, views, gathered.channels, self.overwrite)
+
+
+def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
+            progress=None, timings: list | None = None) -> tuple[int, BaseException | None]:
+    """Run the device threads; gather and write their chunks on the calling thread.
+
+    Returns the views finished and the first error (of a device, a write or
+    this thread), once every device thread has been joined and every write
+    has ended.
+    """
+    finished_views = 0
+    error: BaseException | None = None
+    try:
+        workers.start()
+        for message in workers.messages():
+            if message[0] == "error":
+                if error is None:
+                    error = message[2]
+                workers.stop.set()
+                continue
+            if error is not None:
+                continue  # a device failed: no more writing, wait for the others to stop
+            _, slot, index, chunk, result, seconds = message
+            gathered.add(chunk, result)
+            if timings is not None:
+                timings.append(ChunkTiming(list(chunk), slot, _device_name(workers.projectors[slot]), seconds))
+            if writer is not None:
+                writer.write_chunk(chunk, result)
+            finished_views += len(chunk)
+            if progress is not None:
+                progress(finished_views, total, f"views {chunk[0]}-{chunk[-1]} on device {slot}")
+    except BaseException as exc:
+        workers.stop.set()
+        error = error or exc
+    finally:
+        workers.join()
+        if writer is not None:
+            writer.close()
+    if error is None and writer is not None:
+        try:
+            writer.raise_failed()
+        except BaseException as exc:
+            error = exc
+    return finished_views, error
 
 
 def render_sweep(
@@ -240,115 +430,17 @@ def render_sweep(
         check_output_targets(out_dir, names, overwrite=overwrite)
     projectors = _make_projectors(devices, strategy, options)
     chunks = plan_chunks(views, len(projectors), chunk_views)
-    position = {v: k for k, v in enumerate(views)}
-
-    # Device k starts with chunk k, so every device has work; the rest go to whichever is free.
-    todo: queue.Queue = queue.Queue()
-    for index in range(len(projectors), len(chunks)):
-        todo.put((index, chunks[index]))
-    done: queue.Queue = queue.Queue()
-    stop = threading.Event()
-
-    def work(slot: int, projector) -> None:
-        try:
-            first = slot < len(chunks)
-            # Tables, meshes and tessellation state once per device, not once per chunk.
-            prepared = projector.prepare(scene)
-            while not stop.is_set():
-                if first:
-                    index, chunk, first = slot, chunks[slot], False
-                else:
-                    try:
-                        index, chunk = todo.get_nowait()
-                    except queue.Empty:
-                        return
-                started = time.perf_counter()
-                result = render_views(projector, scene, chunk, outputs, prepared)
-                done.put(("chunk", slot, index, chunk, result, time.perf_counter() - started))
-        except BaseException as exc:  # reported to the calling thread, which re-raises it
-            done.put(("error", slot, exc))
-        finally:
-            done.put(("exit", slot))
-
-    threads = [
-        threading.Thread(target=work, args=(slot, p), name=f"xray-sweep-device-{slot}", daemon=True)
-        for slot, p in enumerate(projectors)
-    ]
-    arrays: dict[str, np.ndarray] = {}
-    channels: list[str] = []
-    # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
-    writers = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
-    writes: list = []
-    finished_views = 0
-    running = len(threads)
-    error: BaseException | None = None
-    folder = None
-    try:
-        for thread in threads:
-            thread.start()
-        while running:
-            try:
-                message = done.get(timeout=0.5)
-            except queue.Empty:
-                if not any(t.is_alive() for t in threads):
-                    break  # every thread has gone (its exit message is in the queue or lost)
-                continue
-            kind = message[0]
-            if kind == "exit":
-                running -= 1
-                continue
-            if kind == "error":
-                if error is None:
-                    error = message[2]
-                stop.set()
-                continue
-            if error is not None:
-                continue  # a device failed: no more writing, wait for the others to stop
-            _, slot, index, chunk, result, seconds = message
-            if not arrays:
-                height, width = scene.geometry.height, scene.geometry.width
-                channels = list(result)
-                kept = channels if return_arrays else [preview_channel(result)] if previews else []
-                arrays = {name: np.empty((len(views), height, width), dtype=np.float32) for name in kept}
-            rows = [position[v] for v in chunk]
-            for name, array in result.items():
-                if name in arrays:
-                    arrays[name][rows] = array
-            if timings is not None:
-                timings.append(ChunkTiming(list(chunk), slot, _device_name(projectors[slot]), seconds))
-            if out_dir is not None:
-                if folder is None:
-                    folder = check_output_targets(out_dir, [], overwrite=overwrite, create=True)
-                for k, v in enumerate(chunk):
-                    writes.append(writers.submit(write_view, folder, scene, v,
-                                                 {name: array[k] for name, array in result.items()}, overwrite))
-                _raise_failed_write(writes)
-            finished_views += len(chunk)
-            if progress is not None:
-                progress(finished_views, len(views), f"views {chunk[0]}-{chunk[-1]} on device {slot}")
-    except BaseException as exc:
-        stop.set()
-        error = error or exc
-    finally:
-        stop.set()
-        for thread in threads:
-            thread.join()
-        writers.shutdown(wait=True)
-    if error is None:
-        try:
-            _raise_failed_write(writes)
-        except BaseException as exc:
-            error = exc
+    workers = _DeviceWorkers(projectors, scene, chunks, outputs)
+    gathered = _Gathered(scene, views, return_arrays, previews)
+    writer = None if out_dir is None else _ViewWriter(out_dir, scene, overwrite)
+    finished_views, error = _gather(workers, gathered, writer, len(views), progress, timings)
     if error is not None:
         raise error
     if finished_views != len(views):
         raise RuntimeError(f"the sweep rendered {finished_views} of {len(views)} views")  # pragma: no cover
-    if out_dir is not None:
-        folder = folder or check_output_targets(out_dir, [], overwrite=overwrite, create=True)
-        if previews:
-            write_previews(folder, views, arrays[preview_channel(arrays)], overwrite, threads=WRITER_THREADS)
-        write_sidecar(folder, scene, views, channels, overwrite)
-    return arrays if return_arrays else {}
+    if writer is not None:
+        writer.finish(views, gathered, previews)
+    return gathered.arrays if return_arrays else {}
 
 
 def _raise_failed_write(writes: list) -> None:
