@@ -30,11 +30,10 @@ import bpy
 import numpy as np
 
 from ..compute.errors import SceneError
+from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
 from . import imaging, materials
 from .settings import Settings, object_settings
 
-FORMAT_NAME = "xray-projector-scene"
-FORMAT_VERSION = 1
 TMP_PREFIX = "__xray_projector_tmp__"
 
 
@@ -452,21 +451,50 @@ def build_scene_dict(scene, settings: Settings, objects=None, progress=None) -> 
 
 def _build(scene, settings: Settings, objects, times, view_frames, base_views, progress=None) -> Extraction:
     view_layer = view_layer_of(scene)
+    objects = _objects_to_project(scene, view_layer, objects)
+    camera = _source_camera(scene, settings)
+    distinct = sorted(set(float(t) for t in times))
+    materials_table, object_specs = _material_table(objects)
+    with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
+        info = dict(sampler._splines)
+        samples, cameras, centres = _sample_times(sampler, settings, camera, distinct, progress)
+    matrices = _view_matrices(settings, camera, times, distinct, cameras, centres, base_views)
+    if settings.sampling == "TOLERANCE" and not settings.tolerance > 0:
+        settings = settings.replace(tolerance=auto_tolerance(settings, matrices))
+    warnings: list = []
+    scene_objects, names, mesh_poses = _scene_objects(object_specs, samples, info, distinct, settings, warnings)
+    geometry = _geometry_field(settings, camera, times, matrices)
+    data = _scene_data(scene, settings, materials_table, scene_objects, geometry)
+    return Extraction(
+        scene=data, view_frames=view_frames, base_views=base_views, warnings=warnings,
+        object_names=names, mesh_poses=mesh_poses,
+    )
+
+
+def _objects_to_project(scene, view_layer, objects) -> list:
+    """``objects``, or the included objects of the view layer; an error when there are none."""
     objects = included_objects(scene, view_layer) if objects is None else list(objects)
     if not objects:
         raise ExtractError(
             "nothing to project: no visible, renderable NURBS surface or mesh object has X-ray \"Include\" on"
         )
-    if settings.geometry == "CAMERA":
-        camera = settings.camera or scene.camera
-        if camera is None:
-            raise ExtractError("geometry \"From Camera\" needs a camera: set the scene camera or pick one")
-        if camera.type != "CAMERA":
-            raise ExtractError(f"object {camera.name!r} is not a camera")
-    else:
-        camera = None
-    distinct = sorted(set(float(t) for t in times))
+    return objects
 
+
+def _source_camera(scene, settings: Settings):
+    """The camera of the "From Camera" geometry, None for the circular one."""
+    if settings.geometry != "CAMERA":
+        return None
+    camera = settings.camera or scene.camera
+    if camera is None:
+        raise ExtractError("geometry \"From Camera\" needs a camera: set the scene camera or pick one")
+    if camera.type != "CAMERA":
+        raise ExtractError(f"object {camera.name!r} is not a camera")
+    return camera
+
+
+def _material_table(objects) -> tuple[dict, list]:
+    """Scene-file material name -> mu, and (object, material name, priority) per object."""
     materials_table: dict = {}
     object_specs = []
     for ob in objects:
@@ -482,37 +510,43 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
             )
         materials_table[mat_name] = mu
         object_specs.append((ob, mat_name, s.priority))
+    return materials_table, object_specs
 
-    warnings: list = []
+
+def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, progress) -> tuple:
+    """Per distinct time: the objects' samples, the camera's world matrix (if any) and the isocentre (mm)."""
     samples = []
     cameras = []
     centres = []
-    with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
-        info = dict(sampler._splines)
-        for t in distinct:
-            samples.append(sampler.sample(t))
-            if progress is not None:
-                progress(len(samples), len(distinct))
-            depsgraph = sampler.view_layer.depsgraph
-            if camera is not None:
-                cameras.append(sampler.object_matrix(camera, depsgraph))
-            if settings.isocenter is not None:
-                centres.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
-            else:
-                centres.append(np.zeros(3))
+    for t in distinct:
+        samples.append(sampler.sample(t))
+        if progress is not None:
+            progress(len(samples), len(distinct))
+        depsgraph = sampler.view_layer.depsgraph
+        if camera is not None:
+            cameras.append(sampler.object_matrix(camera, depsgraph))
+        if settings.isocenter is not None:
+            centres.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
+        else:
+            centres.append(np.zeros(3))
+    return samples, cameras, centres
 
+
+def _view_matrices(settings: Settings, camera, times, distinct: list, cameras: list, centres: list,
+                   base_views: int) -> np.ndarray:
+    """One projection matrix per view, from the camera or the circular trajectory at the view's time."""
     index_of_time = {t: k for k, t in enumerate(distinct)}
     view_time_index = [index_of_time[float(t)] for t in times]
     if camera is not None:
-        matrices = np.stack([camera_matrix(cameras[k], settings) for k in view_time_index])
-        angles = None
-    else:
-        per_set = view_angles(settings, base_views)
-        angles = np.tile(per_set, len(times) // base_views)
-        matrices = circular_view_matrices(settings, angles, np.stack([centres[k] for k in view_time_index]))
+        return np.stack([camera_matrix(cameras[k], settings) for k in view_time_index])
+    per_set = view_angles(settings, base_views)
+    angles = np.tile(per_set, len(times) // base_views)
+    return circular_view_matrices(settings, angles, np.stack([centres[k] for k in view_time_index]))
 
-    if settings.sampling == "TOLERANCE" and not settings.tolerance > 0:
-        settings = settings.replace(tolerance=auto_tolerance(settings, matrices))
+
+def _scene_objects(object_specs: list, samples: list, info: dict, distinct: list, settings: Settings,
+                   warnings: list) -> tuple[list, dict, dict]:
+    """The scene file's objects, scene-file name -> Blender name, and the poses of moving meshes."""
     scene_objects = []
     names = {}
     mesh_poses: dict = {}
@@ -521,41 +555,54 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
             nets_by_time = [sample[ob.name][1] for sample in samples]
             entries = _nurbs_entries(ob.name, nets_by_time, info[ob.name], distinct, mat_name, priority, settings)
         else:
-            vertices, triangles = samples[0][ob.name][1], samples[0][ob.name][2]
-            moving = False
-            for t, sample in zip(distinct[1:], samples[1:]):
-                other, other_triangles = sample[ob.name][1], sample[ob.name][2]
-                if other.shape != vertices.shape or not np.array_equal(other_triangles, triangles):
-                    raise ExtractError(
-                        f"mesh {ob.name!r} changes its topology between frames {distinct[0]:g} and {t:g} "
-                        "(a modifier adds or removes faces); the projector needs a fixed mesh"
-                    )
-                if not np.array_equal(other, vertices):
-                    moving = True
-            if moving:
-                for t, sample in zip(distinct, samples):
-                    mesh_poses.setdefault(t, {})[ob.name] = sample[ob.name][1]
-                warnings.append(
-                    f"mesh {ob.name!r} moves or deforms between the view times: renders pose it at each view's "
-                    f"time, but an exported scene file holds it at frame {distinct[0]:g} only (scene files have static meshes)"
-                )
-            entries = [
-                {
-                    "name": ob.name,
-                    "type": "mesh",
-                    "material": mat_name,
-                    "priority": priority,
-                    "vertices": vertices,
-                    "triangles": triangles,
-                }
-            ]
+            entries = [_mesh_entry(ob, mat_name, priority, samples, distinct, mesh_poses, warnings)]
         for entry in entries:
             names[entry["name"]] = ob.name
         scene_objects += entries
+    return scene_objects, names, mesh_poses
 
+
+def _mesh_entry(ob, mat_name: str, priority: int, samples: list, distinct: list, mesh_poses: dict,
+                warnings: list) -> dict:
+    """The mesh at the first time; a moving mesh also adds its poses to ``mesh_poses`` and a warning."""
+    vertices, triangles = samples[0][ob.name][1], samples[0][ob.name][2]
+    if _mesh_moves(ob, vertices, triangles, samples, distinct):
+        for t, sample in zip(distinct, samples):
+            mesh_poses.setdefault(t, {})[ob.name] = sample[ob.name][1]
+        warnings.append(
+            f"mesh {ob.name!r} moves or deforms between the view times: renders pose it at each view's "
+            f"time, but an exported scene file holds it at frame {distinct[0]:g} only (scene files have static meshes)"
+        )
+    return {
+        "name": ob.name,
+        "type": "mesh",
+        "material": mat_name,
+        "priority": priority,
+        "vertices": vertices,
+        "triangles": triangles,
+    }
+
+
+def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:
+    """Whether the mesh's vertices change after the first time; an error when its topology does."""
+    moving = False
+    for t, sample in zip(distinct[1:], samples[1:]):
+        other, other_triangles = sample[ob.name][1], sample[ob.name][2]
+        if other.shape != vertices.shape or not np.array_equal(other_triangles, triangles):
+            raise ExtractError(
+                f"mesh {ob.name!r} changes its topology between frames {distinct[0]:g} and {t:g} "
+                "(a modifier adds or removes faces); the projector needs a fixed mesh"
+            )
+        if not np.array_equal(other, vertices):
+            moving = True
+    return moving
+
+
+def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray) -> dict:
+    """The scene file's ``geometry``: the circular trajectory where it describes the views, else the matrices."""
     circular = camera is None and settings.isocenter is None and settings.time_mode != "EVERY_FRAME"
     if circular:
-        # the same matrices as below, but the file keeps the trajectory (and the angles in the metadata)
+        # the same matrices, but the file keeps the trajectory (and the angles in the metadata)
         geometry = {
             "type": "circular",
             "sid": float(settings.sid),
@@ -572,7 +619,12 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
         pixel_size=[float(settings.pixel_size[0]), float(settings.pixel_size[1])],
         times=[float(t) for t in times],
     )
-    data = {
+    return geometry
+
+
+def _scene_data(scene, settings: Settings, materials_table: dict, scene_objects: list, geometry: dict) -> dict:
+    """The scene dict: format, materials, objects, geometry, i0, the imaging fields and the Blender metadata."""
+    return {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
         "materials": {name: {"mu": float(mu)} for name, mu in materials_table.items()},
@@ -591,7 +643,3 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
             "mm_per_unit": settings.mm_per_unit,
         },
     }
-    return Extraction(
-        scene=data, view_frames=view_frames, base_views=base_views, warnings=warnings,
-        object_names=names, mesh_poses=mesh_poses,
-    )

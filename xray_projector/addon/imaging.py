@@ -14,13 +14,14 @@ import math
 import re
 from pathlib import Path
 
-from .settings import SettingsError
+from ..compute.scene.model import DEFAULT_ENERGY_KEV
+from .errors import SettingsError
+from .setting_table import IMAGING_PROPERTIES
 
 IMAGING_MODES = ("MONOCHROMATIC", "DETECTOR")
 SPECTRUM_SOURCES = ("MONOCHROMATIC", "CSV", "TUBE")
 DETECTOR_KINDS = {"ENERGY_INTEGRATING": "energy_integrating", "PHOTON_COUNTING": "photon_counting"}
 FOCAL_SPOT_SHAPES = {"UNIFORM": "uniform", "GAUSSIAN": "gaussian"}
-DEFAULT_ENERGY_KEV = 70.0  # compute.scene's default; written only when it differs
 MAX_RAYS_PER_PIXEL = 16
 MAX_FOCAL_SPOT_SAMPLES = 8
 
@@ -233,12 +234,7 @@ def detector_field(s) -> dict:
 # --------------------------------------------------------------------------- scene-file fields -> settings
 
 # The imaging properties an import sets; the Settings field names are the property names.
-IMAGING_SETTINGS = (
-    "imaging", "spectrum_source", "energy_kev", "spectrum_csv", "bin_width_kev", "tube_kvp",
-    "tube_anode_angle", "tube_filter_al", "tube_filter_cu", "detector_kind", "thresholds_kev",
-    "detector_efficiency", "psf_sigma", "use_noise", "n0", "seed", "electronic_noise", "rays_per_pixel",
-    "use_focal_spot", "focal_spot_size", "focal_spot_shape", "focal_spot_samples",
-)
+IMAGING_SETTINGS = IMAGING_PROPERTIES
 # Any of these makes the engine use the detector model (docs/scene-format.md).
 _DETECTOR_MODEL_FIELDS = ("spectrum", "detector", "n0", "seed")
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.shapes.nurbs.surface import KNOT_MODES
-from . import imaging
+from . import imaging, setting_table
 
 log = logging.getLogger(__name__)
 
@@ -137,11 +137,7 @@ def _set_imaging(props, data: dict, base: Path, mm: float) -> list:
     for name in imaging.IMAGING_SETTINGS:
         props.property_unset(name)  # what the file does not set is the default, as on export
     for name, value in values.items():
-        if name == "focal_spot_size":
-            value = tuple(v / mm for v in value)  # mm -> Blender units
-        elif name == "tube_anode_angle":
-            value = math.radians(value)  # an ANGLE property holds radians
-        setattr(props, name, value)
+        setting_table.write(props, setting_table.SCENE_ROWS[name], value, mm)  # mm -> Blender units, degrees -> radians
     return notes
 
 
@@ -236,16 +232,19 @@ def _fcurves(action, data):
 
 def _set_geometry(scene, geometry: dict, mm: float, scale: float, frame_offset: float):
     props = scene.xray
-    props.detector_width, props.detector_height = (int(x) for x in geometry["detector"])
-    props.pixel_size = (geometry["pixel_size"][0] / mm, geometry["pixel_size"][1] / mm)
+    values = {"detector": geometry["detector"], "pixel_size": geometry["pixel_size"]}
     if geometry.get("type") == "circular":
-        props.geometry = "CIRCULAR"
-        props.sid = geometry["sid"] / mm
-        props.sdd = geometry["sdd"] / mm
-        props.views = int(geometry.get("views", 1))
-        props.arc = math.radians(geometry.get("arc", 360.0))
-        props.start_angle = math.radians(geometry.get("start_angle", 0.0))
-        props.principal_point = tuple(geometry.get("principal_point_offset", (0.0, 0.0)))
+        values.update(
+            geometry="CIRCULAR",
+            sid=geometry["sid"],
+            sdd=geometry["sdd"],
+            views=int(geometry.get("views", 1)),
+            arc=geometry.get("arc", 360.0),
+            start_angle=geometry.get("start_angle", 0.0),
+            principal_point=geometry.get("principal_point_offset", (0.0, 0.0)),
+        )
+    for name, value in values.items():
+        setting_table.write(props, setting_table.SCENE_ROWS[name], value, mm)  # mm -> Blender units, degrees -> radians
     times = geometry.get("times")
     if times and len(set(times)) > 1:
         frames = [frame_offset + float(t) * scale for t in times]

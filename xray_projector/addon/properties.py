@@ -3,7 +3,9 @@
 Lengths are stored in Blender units (subtype DISTANCE, unit LENGTH) so they
 display and edit in the scene's unit system; ``addon.settings`` converts them
 to millimetres with the scene's unit scale. Angles are stored in radians
-(subtype ANGLE). Every property is animatable (Blender's default).
+(subtype ANGLE). Every property is animatable (Blender's default). The defaults
+come from ``addon.settings`` (``_SCENE_DEFAULTS`` below); ``addon.setting_table``
+maps each property to its setting.
 """
 
 import math
@@ -20,6 +22,13 @@ from bpy.props import (
 )
 
 from . import materials
+from .settings import ObjectSettings, Settings, property_defaults
+
+# The defaults are the dataclass defaults of addon.settings, converted to Blender units (at a 1 m
+# unit scale) and radians by addon.setting_table; the properties without a setting of their own
+# (the frame range's start and end, the shown view) declare theirs here.
+_SCENE_DEFAULTS = property_defaults(Settings)
+_OBJECT_DEFAULTS = property_defaults(ObjectSettings)
 
 # Keep the enum item list alive: Blender keeps pointers into these strings.
 _MATERIAL_ITEMS = materials.enum_items()
@@ -43,18 +52,18 @@ class XrayObjectSettings(bpy.types.PropertyGroup):
     include: BoolProperty(
         name="Include",
         description="Project this object (NURBS surfaces and meshes; it must also be visible and renderable)",
-        default=True,
+        default=_OBJECT_DEFAULTS["include"],
     )
     material: EnumProperty(
         name="Material",
         description="X-ray material of the object's interior",
         items=_MATERIAL_ITEMS,
-        default=materials.DEFAULT,
+        default=_OBJECT_DEFAULTS["material"],
     )
     custom_mu: FloatProperty(
         name="μ",
         description="Linear attenuation coefficient of a custom material, in 1/mm",
-        default=0.01916,
+        default=_OBJECT_DEFAULTS["custom_mu"],
         min=0.0,
         soft_max=1.0,
         precision=5,
@@ -64,17 +73,17 @@ class XrayObjectSettings(bpy.types.PropertyGroup):
         name="Name",
         description="Material name of a custom material (objects with the same name share it); "
         "empty: custom_<object name>",
-        default="",
+        default=_OBJECT_DEFAULTS["custom_name"],
     )
     use_density_override: BoolProperty(
         name="Density Override",
         description="Replace the preset's density; μ scales with it",
-        default=False,
+        default=_OBJECT_DEFAULTS["use_density_override"],
     )
     density: FloatProperty(
         name="Density",
         description="Density in g/cm³ replacing the preset's",
-        default=1.0,
+        default=_OBJECT_DEFAULTS["density"],
         min=0.0,
         soft_max=25.0,
         precision=3,
@@ -83,7 +92,7 @@ class XrayObjectSettings(bpy.types.PropertyGroup):
         name="Priority",
         description="Where objects overlap, the one of highest priority owns the segment "
         "(equal priorities: the first listed wins)",
-        default=0,
+        default=_OBJECT_DEFAULTS["priority"],
     )
 
 
@@ -95,34 +104,40 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("CIRCULAR", "Circular", "Source and detector turn about the world z axis (or the isocenter object)"),
             ("CAMERA", "From Camera", "A Blender camera is the source; the detector sits at SDD along its view axis"),
         ),
-        default="CIRCULAR",
+        default=_SCENE_DEFAULTS["geometry"],
     )
     sid: FloatProperty(
         name="SID", description="Source to isocenter (rotation axis) distance",
-        default=0.8, min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
+        default=_SCENE_DEFAULTS["sid"], min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
     )
     sdd: FloatProperty(
         name="SDD", description="Source to detector distance",
-        default=1.2, min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
+        default=_SCENE_DEFAULTS["sdd"], min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
     )
-    detector_width: IntProperty(name="Width", description="Detector columns", default=640, min=1, soft_max=8192)
-    detector_height: IntProperty(name="Height", description="Detector rows", default=480, min=1, soft_max=8192)
+    detector_width: IntProperty(
+        name="Width", description="Detector columns", default=_SCENE_DEFAULTS["detector_width"], min=1, soft_max=8192,
+    )
+    detector_height: IntProperty(
+        name="Height", description="Detector rows", default=_SCENE_DEFAULTS["detector_height"], min=1, soft_max=8192,
+    )
     pixel_size: FloatVectorProperty(
         name="Pixel Size", description="Detector pixel width and height",
-        size=2, default=(0.00075, 0.00075), min=1e-9, subtype="NONE", unit="LENGTH", precision=5,
+        size=2, default=_SCENE_DEFAULTS["pixel_size"], min=1e-9, subtype="NONE", unit="LENGTH", precision=5,
     )
     principal_point: FloatVectorProperty(
         name="Principal Point Offset", description="Shift of the principal point from the detector centre, in pixels",
-        size=2, default=(0.0, 0.0), subtype="NONE", precision=3,
+        size=2, default=_SCENE_DEFAULTS["principal_point"], subtype="NONE", precision=3,
     )
-    views: IntProperty(name="Views", description="Number of projections", default=360, min=1, soft_max=3600)
+    views: IntProperty(
+        name="Views", description="Number of projections", default=_SCENE_DEFAULTS["views"], min=1, soft_max=3600,
+    )
     arc: FloatProperty(
         name="Arc", description="Angle covered by the views (a full circle does not repeat the first view)",
-        default=6.283185307179586, subtype="ANGLE",
+        default=_SCENE_DEFAULTS["arc"], subtype="ANGLE",
     )
     start_angle: FloatProperty(
         name="Start Angle", description="Angle of the first view; 0 puts the source at -y looking along +y",
-        default=0.0, subtype="ANGLE",
+        default=_SCENE_DEFAULTS["start_angle"], subtype="ANGLE",
     )
     isocenter: PointerProperty(
         name="Isocenter", type=bpy.types.Object,
@@ -141,24 +156,30 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("SWEEP", "Sweep", "View k at its own time, spread evenly over the frame range (first and last frame included)"),
             ("EVERY_FRAME", "Every Frame", "A full set of views at every frame of the range"),
         ),
-        default="CURRENT",
+        default=_SCENE_DEFAULTS["time_mode"],
     )
     use_frame_range: BoolProperty(
-        name="Custom Range", description="Use the frame range below instead of the scene's", default=False,
+        name="Custom Range", description="Use the frame range below instead of the scene's",
+        default=_SCENE_DEFAULTS["use_frame_range"],
     )
     frame_start: FloatProperty(name="Start", description="First frame (sub-frames allowed)", default=1.0, precision=3)
     frame_end: FloatProperty(name="End", description="Last frame (sub-frames allowed)", default=250.0, precision=3)
 
     # -- output -----------------------------------------------------------------
-    output_line_integral: BoolProperty(name="Line Integral", description="Sum of μ·L per ray", default=True)
-    output_intensity: BoolProperty(name="Intensity", description="I0·exp(−line integral)", default=False)
-    output_path_length: BoolProperty(
-        name="Path Lengths", description="Path length through each material, in mm", default=False,
+    output_line_integral: BoolProperty(
+        name="Line Integral", description="Sum of μ·L per ray", default=_SCENE_DEFAULTS["output_line_integral"],
     )
-    i0: FloatProperty(name="I0", description="Unattenuated intensity", default=1.0, min=1e-30)
+    output_intensity: BoolProperty(
+        name="Intensity", description="I0·exp(−line integral)", default=_SCENE_DEFAULTS["output_intensity"],
+    )
+    output_path_length: BoolProperty(
+        name="Path Lengths", description="Path length through each material, in mm",
+        default=_SCENE_DEFAULTS["output_path_length"],
+    )
+    i0: FloatProperty(name="I0", description="Unattenuated intensity", default=_SCENE_DEFAULTS["i0"], min=1e-30)
     output_dir: StringProperty(
         name="Folder", description="Where EXR files go (// is the .blend file's folder)",
-        default="//xray/", subtype="DIR_PATH", options=_PATH_OPTIONS,
+        default=_SCENE_DEFAULTS["output_dir"], subtype="DIR_PATH", options=_PATH_OPTIONS,
     )
     file_naming: EnumProperty(
         name="Naming",
@@ -167,11 +188,18 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("FRAME_FOLDERS", "Folder per Frame",
              "Every Frame only: frame_0001/view_0000.exr, ...; each frame is written as soon as it is done"),
         ),
-        default="VIEWS",
+        default=_SCENE_DEFAULTS["file_naming"],
     )
-    overwrite: BoolProperty(name="Overwrite", description="Replace existing files", default=False)
-    previews: BoolProperty(name="PNG Previews", description="Also write 8-bit PNG previews", default=True)
-    write_files: BoolProperty(name="Write Files", description="Write EXR files (else only Blender images)", default=True)
+    overwrite: BoolProperty(
+        name="Overwrite", description="Replace existing files", default=_SCENE_DEFAULTS["overwrite"],
+    )
+    previews: BoolProperty(
+        name="PNG Previews", description="Also write 8-bit PNG previews", default=_SCENE_DEFAULTS["previews"],
+    )
+    write_files: BoolProperty(
+        name="Write Files", description="Write EXR files (else only Blender images)",
+        default=_SCENE_DEFAULTS["write_files"],
+    )
     preview_view: IntProperty(
         name="Shown View", description="View shown in the X-ray images after a render", default=0, min=0,
         update=_preview_view_update,
@@ -184,13 +212,13 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("TOLERANCE", "Tolerance", "The engine chooses the tessellation from the tolerance"),
             ("BLENDER", "Blender Resolution", "Tessellate exactly like Blender (points × resolution per direction)"),
         ),
-        default="TOLERANCE",
+        default=_SCENE_DEFAULTS["sampling"],
     )
     tolerance: FloatProperty(
         name="Tolerance",
         description="Largest distance between the NURBS surface and its tessellation "
         "(0: automatic, a tenth of a detector pixel at the isocenter)",
-        default=0.0, min=0.0, subtype="DISTANCE", unit="LENGTH", precision=6,
+        default=_SCENE_DEFAULTS["tolerance"], min=0.0, subtype="DISTANCE", unit="LENGTH", precision=6,
     )
 
     # -- imaging (docs/scene-format.md, "Imaging settings"); the defaults write nothing, so a
@@ -202,7 +230,7 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("DETECTOR", "Detector Model",
              "A spectrum, a detector response and optional photon noise turn path lengths into images"),
         ),
-        default="MONOCHROMATIC",
+        default=_SCENE_DEFAULTS["imaging"],
     )
     spectrum_source: EnumProperty(
         name="Spectrum",
@@ -212,36 +240,36 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("TUBE", "X-ray Tube", "A tungsten tube spectrum from kVp, anode angle and filtration "
              "(needs the Python package spekpy)"),
         ),
-        default="MONOCHROMATIC",
+        default=_SCENE_DEFAULTS["spectrum_source"],
     )
     energy_kev: FloatProperty(
         name="Energy (keV)", description="Photon energy of the monochromatic beam",
-        default=70.0, min=0.001, soft_min=10.0, soft_max=200.0, precision=2,
+        default=_SCENE_DEFAULTS["energy_kev"], min=0.001, soft_min=10.0, soft_max=200.0, precision=2,
     )
     spectrum_csv: StringProperty(
         name="CSV File", description="Spectrum file of 'keV, photons' rows (// is the .blend file's folder)",
-        default="", subtype="FILE_PATH", options=_PATH_OPTIONS,
+        default=_SCENE_DEFAULTS["spectrum_csv"], subtype="FILE_PATH", options=_PATH_OPTIONS,
     )
     bin_width_kev: FloatProperty(
         name="Bin Width (keV)",
         description="Width of the energy bins the spectrum is summed into (above 2 keV loses accuracy)",
-        default=1.0, min=0.001, soft_min=0.1, soft_max=5.0, precision=2,
+        default=_SCENE_DEFAULTS["bin_width_kev"], min=0.001, soft_min=0.1, soft_max=5.0, precision=2,
     )
     tube_kvp: FloatProperty(
         name="kVp", description="Peak tube voltage in kV",
-        default=120.0, min=1.0, soft_min=30.0, soft_max=150.0, precision=1,
+        default=_SCENE_DEFAULTS["tube_kvp"], min=1.0, soft_min=30.0, soft_max=150.0, precision=1,
     )
     tube_anode_angle: FloatProperty(
         name="Anode Angle", description="Angle of the anode target",
-        default=math.radians(12.0), min=math.radians(0.1), max=math.radians(89.9), subtype="ANGLE",
+        default=_SCENE_DEFAULTS["tube_anode_angle"], min=math.radians(0.1), max=math.radians(89.9), subtype="ANGLE",
     )
     tube_filter_al: FloatProperty(
         name="Aluminium (mm)", description="Aluminium filtration of the beam, in mm (0: none)",
-        default=2.5, min=0.0, soft_max=10.0, precision=2,
+        default=_SCENE_DEFAULTS["tube_filter_al"], min=0.0, soft_max=10.0, precision=2,
     )
     tube_filter_cu: FloatProperty(
         name="Copper (mm)", description="Copper filtration of the beam, in mm (0: none)",
-        default=0.0, min=0.0, soft_max=2.0, precision=2,
+        default=_SCENE_DEFAULTS["tube_filter_cu"], min=0.0, soft_max=2.0, precision=2,
     )
     detector_kind: EnumProperty(
         name="Detector",
@@ -249,54 +277,54 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("ENERGY_INTEGRATING", "Energy Integrating", "Signal proportional to the deposited energy"),
             ("PHOTON_COUNTING", "Photon Counting", "Counts photons in energy windows between thresholds"),
         ),
-        default="ENERGY_INTEGRATING",
+        default=_SCENE_DEFAULTS["detector_kind"],
     )
     thresholds_kev: StringProperty(
         name="Thresholds (keV)",
         description="Increasing energy thresholds in keV, separated by commas; window k counts photons from "
         "threshold k up to the next (the last window is open above), one image per window",
-        default="20, 50",
+        default=_SCENE_DEFAULTS["thresholds_kev"],
     )
     detector_efficiency: FloatProperty(
         name="Efficiency", description="Quantum efficiency: the fraction of photons the detector registers",
-        default=1.0, min=0.001, max=1.0, subtype="FACTOR",
+        default=_SCENE_DEFAULTS["detector_efficiency"], min=0.001, max=1.0, subtype="FACTOR",
     )
     psf_sigma: FloatProperty(
         name="Blur (px)", description="Standard deviation of the Gaussian detector blur, in pixels (0: none)",
-        default=0.0, min=0.0, soft_max=5.0, precision=2,
+        default=_SCENE_DEFAULTS["psf_sigma"], min=0.0, soft_max=5.0, precision=2,
     )
     use_noise: BoolProperty(
         name="Noise", description="Draw Poisson photon noise (and electronic noise) from a seeded generator",
-        default=False,
+        default=_SCENE_DEFAULTS["use_noise"],
     )
     n0: FloatProperty(
         name="Photons per Pixel", description="Photons per pixel of the unattenuated beam, before the efficiency",
-        default=1e5, min=1e-3, soft_min=1.0, soft_max=1e8, precision=0, step=100000,
+        default=_SCENE_DEFAULTS["n0"], min=1e-3, soft_min=1.0, soft_max=1e8, precision=0, step=100000,
     )
     seed: IntProperty(
         name="Seed", description="Seed of the noise generator: the same seed gives the same noise",
-        default=0, min=0,
+        default=_SCENE_DEFAULTS["seed"], min=0,
     )
     electronic_noise: FloatProperty(
         name="Electronic Noise",
         description="Standard deviation of additive Gaussian noise, in counts (photon equivalents)",
-        default=0.0, min=0.0, soft_max=100.0, precision=2,
+        default=_SCENE_DEFAULTS["electronic_noise"], min=0.0, soft_max=100.0, precision=2,
     )
     rays_per_pixel: IntProperty(
         name="Rays per Pixel",
         description="n: n × n rays per pixel at sub-pixel centres; a pixel averages their signals "
         "(edges are area-integrated instead of point-sampled)",
-        default=1, min=1, max=16,
+        default=_SCENE_DEFAULTS["rays_per_pixel"], min=1, max=16,
     )
     use_focal_spot: BoolProperty(
         name="Focal Spot", description="A finite focal spot instead of a point source (blurs edges)",
-        default=False,
+        default=_SCENE_DEFAULTS["use_focal_spot"],
     )
     focal_spot_size: FloatVectorProperty(
         name="Size",
         description="Focal spot size seen from the detector, along its u and v: full width (uniform) or FWHM "
         "(Gaussian); 0 along one axis: a line",
-        size=2, default=(0.0008, 0.0008), min=0.0, subtype="NONE", unit="LENGTH", precision=5,
+        size=2, default=_SCENE_DEFAULTS["focal_spot_size"], min=0.0, subtype="NONE", unit="LENGTH", precision=5,
     )
     focal_spot_shape: EnumProperty(
         name="Shape",
@@ -304,11 +332,11 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("UNIFORM", "Uniform", "Equal emission over the spot's full width"),
             ("GAUSSIAN", "Gaussian", "Gaussian emission; the size is its full width at half maximum"),
         ),
-        default="UNIFORM",
+        default=_SCENE_DEFAULTS["focal_spot_shape"],
     )
     focal_spot_samples: IntProperty(
         name="Samples", description="n: n × n source positions across the spot",
-        default=3, min=1, max=8,
+        default=_SCENE_DEFAULTS["focal_spot_samples"], min=1, max=8,
     )
 
 

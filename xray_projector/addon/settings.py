@@ -5,6 +5,11 @@ properties) converting Blender units to mm with the scene's unit scale; when
 the add-on is not registered (``bpy`` from PyPI without enabling it) the
 defaults below apply. Keyword overrides use the field names and mm/degrees.
 ``object_settings(ob)`` does the same for ``ob.xray``.
+
+The dataclass defaults below are the one declaration of each setting's default:
+``addon.properties`` takes the properties' defaults from them (``property_defaults``)
+through ``addon.setting_table``, which also names each setting's property, its
+conversion (Blender units, radians) and where the scene file keeps it.
 """
 
 from __future__ import annotations
@@ -12,18 +17,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from ..compute.errors import XrayError
-from . import materials
+from . import materials, setting_table
+from .errors import SettingsError
+from .imaging import check_imaging
+from .setting_table import OUTPUTS, float7
 
 GEOMETRIES = ("CIRCULAR", "CAMERA")
 TIME_MODES = ("CURRENT", "SWEEP", "EVERY_FRAME")
-OUTPUTS = ("line_integral", "intensity", "path_length")
 NAMINGS = ("VIEWS", "FRAME_FOLDERS")
 SAMPLINGS = ("TOLERANCE", "BLENDER")
-
-
-class SettingsError(XrayError, ValueError):
-    """A setting out of range; the message names it."""
 
 
 @dataclass
@@ -135,8 +137,6 @@ class Settings:
                 raise SettingsError(f"the frame range {a}:{b} ends before it starts")
         if int(self.frame_step) < 1:
             raise SettingsError(f"the frame step must be at least 1, found {self.frame_step}")
-        from .imaging import check_imaging
-
         check_imaging(self)
         return self
 
@@ -144,21 +144,26 @@ class Settings:
 def mm_per_unit(scene) -> float:
     """Millimetres per Blender unit: the scene's unit scale times 1000."""
     scale = float(getattr(scene.unit_settings, "scale_length", 1.0) or 1.0)
-    return _f(scale, 1000.0)
+    return float7(scale, 1000.0)
 
 
-def _f(value: float, scale: float = 1.0) -> float:
-    """A float property (stored as float32) times ``scale``, rounded to float32's 7 digits.
+def _defaults(cls) -> dict:
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
 
-    So 0.8 m shows as 800.0 mm, not 800.0000119, and a 360 degree arc stays a full circle.
+
+def property_defaults(cls=None) -> dict:
+    """Property name -> default (Blender units at a 1 m unit scale, radians), from the dataclass defaults.
+
+    ``cls``: ``Settings`` (the default) for ``scene.xray``, ``ObjectSettings`` for ``ob.xray``;
+    ``addon.properties`` declares its defaults with these.
     """
-    return float(f"{float(value) * scale:.7g}")
-
-
-def _deg(radians: float) -> float:
-    import math
-
-    return _f(math.degrees(radians))
+    cls = cls or Settings
+    rows = setting_table.OBJECT if cls is ObjectSettings else setting_table.SCENE
+    defaults = _defaults(cls)
+    found: dict = {}
+    for row in rows:
+        found.update(setting_table.property_defaults(row, defaults[row.name]))
+    return found
 
 
 def scene_settings(scene, **overrides) -> Settings:
@@ -167,70 +172,11 @@ def scene_settings(scene, **overrides) -> Settings:
     values: dict = {"mm_per_unit": mm, "frame_step": int(scene.frame_step)}
     props = getattr(scene, "xray", None)
     if props is not None:
-        outputs = tuple(
-            name for name, on in (
-                ("line_integral", props.output_line_integral),
-                ("intensity", props.output_intensity),
-                ("path_length", props.output_path_length),
-            ) if on
-        )
-        values.update(
-            geometry=props.geometry,
-            sid=_f(props.sid, mm),
-            sdd=_f(props.sdd, mm),
-            detector=(int(props.detector_width), int(props.detector_height)),
-            pixel_size=(_f(props.pixel_size[0], mm), _f(props.pixel_size[1], mm)),
-            principal_point=(_f(props.principal_point[0]), _f(props.principal_point[1])),
-            views=int(props.views),
-            arc=_deg(props.arc),
-            start_angle=_deg(props.start_angle),
-            isocenter=props.isocenter,
-            camera=props.camera,
-            time_mode=props.time_mode,
-            frame_range=(_f(props.frame_start), _f(props.frame_end)) if props.use_frame_range else None,
-            outputs=outputs,
-            i0=_f(props.i0),
-            sampling=props.sampling,
-            tolerance=_f(props.tolerance, mm),
-            output_dir=props.output_dir,
-            file_naming=props.file_naming,
-            overwrite=bool(props.overwrite),
-            previews=bool(props.previews),
-            write_files=bool(props.write_files),
-            **_imaging_values(props, mm),
-        )
+        values.update({row.name: setting_table.read(props, row, mm) for row in setting_table.SCENE})
     settings = Settings(**values)
     if settings.device is None:
         settings.device = preferred_device()
     return settings.replace(**overrides) if overrides else settings
-
-
-def _imaging_values(props, mm: float) -> dict:
-    """The imaging properties as plain values (keV, mm, degrees, pixels)."""
-    return dict(
-        imaging=props.imaging,
-        spectrum_source=props.spectrum_source,
-        energy_kev=_f(props.energy_kev),
-        spectrum_csv=str(props.spectrum_csv),
-        bin_width_kev=_f(props.bin_width_kev),
-        tube_kvp=_f(props.tube_kvp),
-        tube_anode_angle=_deg(props.tube_anode_angle),
-        tube_filter_al=_f(props.tube_filter_al),
-        tube_filter_cu=_f(props.tube_filter_cu),
-        detector_kind=props.detector_kind,
-        thresholds_kev=str(props.thresholds_kev),  # parsed by check(), so a typo is a report, not a crash here
-        detector_efficiency=_f(props.detector_efficiency),
-        psf_sigma=_f(props.psf_sigma),
-        use_noise=bool(props.use_noise),
-        n0=_f(props.n0),
-        seed=int(props.seed),
-        electronic_noise=_f(props.electronic_noise),
-        rays_per_pixel=int(props.rays_per_pixel),
-        use_focal_spot=bool(props.use_focal_spot),
-        focal_spot_size=(_f(props.focal_spot_size[0], mm), _f(props.focal_spot_size[1], mm)),
-        focal_spot_shape=props.focal_spot_shape,
-        focal_spot_samples=int(props.focal_spot_samples),
-    )
 
 
 def preferred_device() -> str | None:
@@ -246,12 +192,4 @@ def object_settings(ob) -> ObjectSettings:
     props = getattr(ob, "xray", None)
     if props is None:
         return ObjectSettings()
-    return ObjectSettings(
-        include=bool(props.include),
-        material=props.material,
-        custom_mu=_f(props.custom_mu),
-        custom_name=str(props.custom_name),
-        use_density_override=bool(props.use_density_override),
-        density=_f(props.density),
-        priority=int(props.priority),
-    )
+    return ObjectSettings(**{row.name: setting_table.read(props, row, 1.0) for row in setting_table.OBJECT})

@@ -1,0 +1,180 @@
+"""Which Blender property holds each setting, how its value converts, and where the scene file keeps it.
+
+One row per setting of ``addon.settings.Settings`` (``SCENE``) and ``ObjectSettings``
+(``OBJECT``) that a property holds. The defaults are declared once, in those
+dataclasses (mm, degrees, keV); ``addon.properties`` takes its defaults from them
+through this table (``addon.settings.property_default``), ``scene_settings`` reads
+the properties with it (``read``) and ``import_scene`` writes them back with it (``write``). No ``bpy``
+here, and no add-on import: every add-on module may read it.
+
+``kind`` says how a property value becomes a setting value (``to_setting``) and back
+(``to_property``); ``mm`` is millimetres per Blender unit:
+
+- ``value``: as it is (enums, pointers); ``str``, ``bool``, ``int``: that type
+- ``float``: a float property rounded to float32's 7 digits (``float7``)
+- ``length``: Blender units -> mm; ``angle``: radians -> degrees
+- ``float_pair``, ``length_pair``: a 2-vector property -> a pair
+- ``int_pair``: two int properties (``prop`` names both) -> a pair
+- ``outputs``: one bool property per output (``prop`` names them, ``OUTPUTS`` order) -> the names switched on
+- ``frame_range``: (use, start, end) properties -> (start, end) or None
+
+``field`` is where the scene file holds the setting (docs/scene-format.md; ``objects[]``:
+in every object; ``blender.``: the metadata only); empty: nowhere.
+``group`` is ``imaging`` for the settings ``addon.imaging`` turns into scene-file fields.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+OUTPUTS = ("line_integral", "intensity", "path_length")
+
+
+class Row(NamedTuple):
+    name: str  # the Settings / ObjectSettings field
+    prop: str | tuple  # the property (properties, for the composite kinds)
+    kind: str
+    field: str = ""
+    group: str = ""
+
+
+SCENE = (
+    Row("geometry", "geometry", "value", "geometry.type, blender.geometry"),
+    Row("sid", "sid", "length", "geometry.sid"),
+    Row("sdd", "sdd", "length", "geometry.sdd"),
+    Row("detector", ("detector_width", "detector_height"), "int_pair", "geometry.detector"),
+    Row("pixel_size", "pixel_size", "length_pair", "geometry.pixel_size"),
+    Row("principal_point", "principal_point", "float_pair", "geometry.principal_point_offset"),
+    Row("views", "views", "int", "geometry.views"),
+    Row("arc", "arc", "angle", "geometry.arc"),
+    Row("start_angle", "start_angle", "angle", "geometry.start_angle"),
+    Row("isocenter", "isocenter", "value", "geometry.matrices"),
+    Row("camera", "camera", "value", "geometry.matrices"),
+    Row("time_mode", "time_mode", "value", "geometry.times, blender.time_mode"),
+    Row("frame_range", ("use_frame_range", "frame_start", "frame_end"), "frame_range", "geometry.times"),
+    Row("outputs", tuple(f"output_{name}" for name in OUTPUTS), "outputs"),
+    Row("i0", "i0", "float", "i0"),
+    Row("sampling", "sampling", "value", "objects[].tolerance_mm or objects[].grid"),
+    Row("tolerance", "tolerance", "length", "objects[].tolerance_mm"),
+    Row("output_dir", "output_dir", "value"),
+    Row("file_naming", "file_naming", "value"),
+    Row("overwrite", "overwrite", "bool"),
+    Row("previews", "previews", "bool"),
+    Row("write_files", "write_files", "bool"),
+    # imaging: addon.imaging.scene_fields writes these, imaging_settings reads them back
+    Row("imaging", "imaging", "value", "spectrum", "imaging"),
+    Row("spectrum_source", "spectrum_source", "value", "spectrum", "imaging"),
+    Row("energy_kev", "energy_kev", "float", "spectrum, energy_keV", "imaging"),
+    Row("spectrum_csv", "spectrum_csv", "str", "spectrum.csv", "imaging"),
+    Row("bin_width_kev", "bin_width_kev", "float", "spectrum.bin_width_keV", "imaging"),
+    Row("tube_kvp", "tube_kvp", "float", "spectrum.tube.kvp", "imaging"),
+    Row("tube_anode_angle", "tube_anode_angle", "angle", "spectrum.tube.anode_angle_deg", "imaging"),
+    Row("tube_filter_al", "tube_filter_al", "float", "spectrum.tube.filtration_mm.Al", "imaging"),
+    Row("tube_filter_cu", "tube_filter_cu", "float", "spectrum.tube.filtration_mm.Cu", "imaging"),
+    Row("detector_kind", "detector_kind", "value", "detector.kind", "imaging"),
+    # a string: parsed by check(), so a typo is a report, not a crash when the settings are read
+    Row("thresholds_kev", "thresholds_kev", "str", "detector.thresholds_keV", "imaging"),
+    Row("detector_efficiency", "detector_efficiency", "float", "detector.efficiency", "imaging"),
+    Row("psf_sigma", "psf_sigma", "float", "detector.psf_sigma_px", "imaging"),
+    Row("use_noise", "use_noise", "bool", "n0", "imaging"),
+    Row("n0", "n0", "float", "n0", "imaging"),
+    Row("seed", "seed", "int", "seed", "imaging"),
+    Row("electronic_noise", "electronic_noise", "float", "detector.electronic_noise", "imaging"),
+    Row("rays_per_pixel", "rays_per_pixel", "int", "rays_per_pixel", "imaging"),
+    Row("use_focal_spot", "use_focal_spot", "bool", "focal_spot", "imaging"),
+    Row("focal_spot_size", "focal_spot_size", "length_pair", "focal_spot.size_mm", "imaging"),
+    Row("focal_spot_shape", "focal_spot_shape", "value", "focal_spot.shape", "imaging"),
+    Row("focal_spot_samples", "focal_spot_samples", "int", "focal_spot.samples", "imaging"),
+)
+
+OBJECT = (
+    Row("include", "include", "bool"),
+    Row("material", "material", "value", "objects[].material"),
+    Row("custom_mu", "custom_mu", "float", "materials.<name>.mu"),
+    Row("custom_name", "custom_name", "str", "objects[].material"),
+    Row("use_density_override", "use_density_override", "bool", "materials.<name>.mu"),
+    Row("density", "density", "float", "materials.<name>.mu"),
+    Row("priority", "priority", "int", "objects[].priority"),
+)
+
+SCENE_ROWS = {row.name: row for row in SCENE}
+OBJECT_ROWS = {row.name: row for row in OBJECT}
+IMAGING_PROPERTIES = tuple(row.prop for row in SCENE if row.group == "imaging")
+
+
+def float7(value: float, scale: float = 1.0) -> float:
+    """A float property (stored as float32) times ``scale``, rounded to float32's 7 digits.
+
+    So 0.8 m shows as 800.0 mm, not 800.0000119, and a 360 degree arc stays a full circle.
+    """
+    return float(f"{float(value) * scale:.7g}")
+
+
+def read(props, row: Row, mm: float):
+    """The setting of ``row`` from the property group ``props``."""
+    if row.kind == "int_pair":
+        return tuple(int(getattr(props, name)) for name in row.prop)
+    if row.kind == "outputs":
+        return tuple(name for name, prop in zip(OUTPUTS, row.prop) if getattr(props, prop))
+    if row.kind == "frame_range":
+        use, start, end = (getattr(props, name) for name in row.prop)
+        return (float7(start), float7(end)) if use else None
+    return to_setting(row.kind, getattr(props, row.prop), mm)
+
+
+def write(props, row: Row, value, mm: float) -> None:
+    """Set the property (properties, for a pair of ints) of ``row`` to the setting value ``value``."""
+    if row.kind == "int_pair":
+        for name, number in zip(row.prop, value):
+            setattr(props, name, int(number))
+        return
+    if row.kind in ("outputs", "frame_range"):
+        raise ValueError(f"setting {row.name!r} is written property by property")
+    setattr(props, row.prop, to_property(row.kind, value, mm))
+
+
+def to_setting(kind: str, value, mm: float):
+    """A single property's value as a setting value (mm, degrees)."""
+    if kind == "value":
+        return value
+    if kind in ("str", "bool", "int"):
+        return {"str": str, "bool": bool, "int": int}[kind](value)
+    if kind == "float":
+        return float7(value)
+    if kind == "length":
+        return float7(value, mm)
+    if kind == "angle":
+        return float7(math.degrees(value))
+    if kind == "float_pair":
+        return (float7(value[0]), float7(value[1]))
+    if kind == "length_pair":
+        return (float7(value[0], mm), float7(value[1], mm))
+    raise ValueError(f"setting kind {kind!r} has no single property")
+
+
+def to_property(kind: str, value, mm: float):
+    """The inverse of ``to_setting``: a setting value as the property's value."""
+    if kind == "length":
+        return value / mm
+    if kind == "angle":
+        return math.radians(value)
+    if kind == "length_pair":
+        return tuple(v / mm for v in value)
+    if kind == "float_pair":
+        return tuple(value)
+    return value
+
+
+def property_defaults(row: Row, default, mm: float = 1000.0) -> dict:
+    """Property name -> its default, from the setting's ``default`` (at the default unit scale, 1 m).
+
+    A frame range gives only its switch: the start and end of an unset range are the properties' own.
+    """
+    if row.kind == "int_pair":
+        return dict(zip(row.prop, default))
+    if row.kind == "outputs":
+        return {prop: name in default for name, prop in zip(OUTPUTS, row.prop)}
+    if row.kind == "frame_range":
+        return {row.prop[0]: default is not None}
+    return {row.prop: to_property(row.kind, default, mm)}
