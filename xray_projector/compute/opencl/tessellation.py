@@ -319,6 +319,84 @@ def _prefix(counts) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts, dtype=np.int64)]).astype(np.int32)
 
 
+@dataclass
+class _SurfaceArrays:
+    """The host arrays of a ``BatchTessellation``'s surfaces, one block per surface, and
+    the per-surface table of where each block starts."""
+
+    table: np.ndarray  # (surfaces, _SURF_FIELDS) int32
+    coeffs: list
+    knots: list
+    params: list
+    source: list
+    cap_start: list
+    members: list
+    nets: list  # control points per surface
+    verts: list  # mesh vertices evaluated per surface
+    caps: list  # cap centres per surface
+    n_net: int
+    n_source: int
+
+
+def _check_surfaces(objects, surfaces) -> None:
+    for o, sf in zip(objects, surfaces):
+        if sf.v is None or sf.time is None:
+            raise ValueError(f"{getattr(o, 'name', o)!r}: a time-variant surface (u, v, time) is needed")
+        for d in (sf.u, sf.v):
+            if not 2 <= d.order <= 8:
+                raise ValueError(f"{getattr(o, 'name', o)!r}: orders 2..8 only, found {d.order}")
+
+
+def _net_centre(surfaces) -> np.ndarray:
+    """The centre of the control points' bounding box: the default origin."""
+    xyz = np.concatenate([np.asarray(sf.coefficients, dtype=np.float64)[..., :3].reshape(-1, 3) for sf in surfaces]) \
+        if surfaces else np.zeros((1, 3))
+    return 0.5 * (xyz.min(axis=0) + xyz.max(axis=0))
+
+
+def _pack_surfaces(objects, surfaces, topologies, origin, offsets) -> _SurfaceArrays:
+    """Every surface's coefficients (relative to ``origin``), knots, grid parameters and
+    topology, concatenated, with the table of offsets the batch kernels read."""
+    table = np.zeros((len(surfaces), _SURF_FIELDS), dtype=np.int32)
+    coeffs, knots, params, source, cap_start, members = [], [], [], [], [], []
+    n_coeff = n_net = n_knots = n_params = n_source = n_start = n_members = 0
+    nets, verts, caps = [], [], []
+    for s, (o, sf, topo) in enumerate(zip(objects, surfaces, topologies)):
+        rel = np.asarray(sf.coefficients, dtype=np.float64).copy()
+        rel[..., :3] -= origin
+        k, nu, nv = rel.shape[:3]
+        fu, lu = _spans(sf.u)
+        fv, lv = _spans(sf.v)
+        u = sf.u.clip(np.asarray(o.grid.u, dtype=np.float64))
+        v = sf.v.clip(np.asarray(o.grid.v, dtype=np.float64))
+        if tuple(topo.shape) != (len(u), len(v)):
+            raise ValueError(f"topology is for a {topo.shape} grid, not {(len(u), len(v))}")
+        starts = np.concatenate([[0], np.cumsum([len(c) for c in topo.caps], dtype=np.int64)])
+        table[s] = [n_coeff, n_net, nu, nv, sf.u.order, sf.v.order,
+                    n_knots, fu, lu, int(sf.u.cyclic), n_knots + len(sf.u.knots), fv, lv, int(sf.v.cyclic),
+                    n_params, n_params + len(u), len(v), n_source, len(topo.source), n_start, len(topo.caps),
+                    offsets[s], 0, 0]
+        coeffs.append(rel.astype(np.float32).reshape(-1, 4))
+        knots += [sf.u.knots.astype(np.float32), sf.v.knots.astype(np.float32)]
+        params += [u.astype(np.float32), v.astype(np.float32)]
+        source.append(np.asarray(topo.source, dtype=np.int32))
+        cap_start.append((starts + n_members).astype(np.int32))
+        if topo.caps:
+            members.append(np.concatenate(topo.caps).astype(np.int32))
+        n_coeff += k * nu * nv
+        n_net += nu * nv
+        n_knots += len(sf.u.knots) + len(sf.v.knots)
+        n_params += len(u) + len(v)
+        n_source += len(topo.source)
+        n_start += len(starts)
+        n_members += int(starts[-1])
+        nets.append(nu * nv)
+        verts.append(len(topo.source))
+        caps.append(len(topo.caps))
+    return _SurfaceArrays(table, coeffs, knots, params, source, cap_start, members, nets, verts, caps,
+                          n_net, n_source)
+
+
 class BatchTessellation:
     """Every (moving) ``NurbsObject`` of a scene, tessellated together.
 
@@ -340,20 +418,13 @@ class BatchTessellation:
     """
 
     def __init__(self, queue, nurbs_objects, origin=None, offsets=None):
-        cl, cl_array = _cl()
+        _, cl_array = _cl()
         self.queue = queue
         self.objects = list(nurbs_objects)
         surfaces = [o.surface for o in self.objects]
-        for o, sf in zip(self.objects, surfaces):
-            if sf.v is None or sf.time is None:
-                raise ValueError(f"{getattr(o, 'name', o)!r}: a time-variant surface (u, v, time) is needed")
-            for d in (sf.u, sf.v):
-                if not 2 <= d.order <= 8:
-                    raise ValueError(f"{getattr(o, 'name', o)!r}: orders 2..8 only, found {d.order}")
+        _check_surfaces(self.objects, surfaces)
         if origin is None:
-            xyz = np.concatenate([np.asarray(sf.coefficients, dtype=np.float64)[..., :3].reshape(-1, 3) for sf in surfaces]) \
-                if surfaces else np.zeros((1, 3))
-            origin = 0.5 * (xyz.min(axis=0) + xyz.max(axis=0))
+            origin = _net_centre(surfaces)
         self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
         topologies = [o.topology for o in self.objects]
         counts = [t.vertex_count for t in topologies]
@@ -364,64 +435,10 @@ class BatchTessellation:
         self.vertex_count = max([a + b for a, b in zip(self.offsets, counts)], default=0)
         self.last_events: list = []
 
-        table = np.zeros((len(surfaces), _SURF_FIELDS), dtype=np.int32)
-        coeffs, knots, params, source, cap_start, members = [], [], [], [], [], []
-        n_coeff = n_net = n_knots = n_params = n_source = n_start = n_members = 0
-        nets, verts, caps = [], [], []
-        for s, (o, sf, topo) in enumerate(zip(self.objects, surfaces, topologies)):
-            rel = np.asarray(sf.coefficients, dtype=np.float64).copy()
-            rel[..., :3] -= self.origin
-            k, nu, nv = rel.shape[:3]
-            fu, lu = _spans(sf.u)
-            fv, lv = _spans(sf.v)
-            u = sf.u.clip(np.asarray(o.grid.u, dtype=np.float64))
-            v = sf.v.clip(np.asarray(o.grid.v, dtype=np.float64))
-            if tuple(topo.shape) != (len(u), len(v)):
-                raise ValueError(f"topology is for a {topo.shape} grid, not {(len(u), len(v))}")
-            starts = np.concatenate([[0], np.cumsum([len(c) for c in topo.caps], dtype=np.int64)])
-            table[s] = [n_coeff, n_net, nu, nv, sf.u.order, sf.v.order,
-                        n_knots, fu, lu, int(sf.u.cyclic), n_knots + len(sf.u.knots), fv, lv, int(sf.v.cyclic),
-                        n_params, n_params + len(u), len(v), n_source, len(topo.source), n_start, len(topo.caps),
-                        self.offsets[s], 0, 0]
-            coeffs.append(rel.astype(np.float32).reshape(-1, 4))
-            knots += [sf.u.knots.astype(np.float32), sf.v.knots.astype(np.float32)]
-            params += [u.astype(np.float32), v.astype(np.float32)]
-            source.append(np.asarray(topo.source, dtype=np.int32))
-            cap_start.append((starts + n_members).astype(np.int32))
-            if topo.caps:
-                members.append(np.concatenate(topo.caps).astype(np.int32))
-            n_coeff += k * nu * nv
-            n_net += nu * nv
-            n_knots += len(sf.u.knots) + len(sf.v.knots)
-            n_params += len(u) + len(v)
-            n_source += len(topo.source)
-            n_start += len(starts)
-            n_members += int(starts[-1])
-            nets.append(nu * nv)
-            verts.append(len(topo.source))
-            caps.append(len(topo.caps))
+        arrays = _pack_surfaces(self.objects, surfaces, topologies, self.origin, self.offsets)
         self.surfaces = len(surfaces)
-        self.net_total, self.vert_total, self.cap_total = n_net, n_source, sum(caps)
-
-        def dev(arrays, dtype, width=1):
-            a = np.concatenate(arrays).astype(dtype) if arrays else np.zeros(width, dtype)
-            if a.size == 0:
-                a = np.zeros(width, dtype)
-            return cl_array.to_device(queue, np.ascontiguousarray(a))
-
-        f4 = _types().float4
-        self._table = dev([table.reshape(-1)], np.int32)
-        self._coeffs = cl_array.to_device(queue, np.ascontiguousarray(
-            np.concatenate(coeffs) if coeffs else np.zeros((1, 4), np.float32)).view(f4).reshape(-1))
-        self._net = cl_array.empty(queue, max(n_net, 1), f4)
-        self._knots = dev(knots, np.float32)
-        self._params = dev(params, np.float32)
-        self._source = dev(source, np.int32)
-        self._cap_start = dev(cap_start, np.int32)
-        self._members = dev(members, np.int32)
-        self._net_starts = dev([_prefix(nets)], np.int32)
-        self._vert_starts = dev([_prefix(verts)], np.int32)
-        self._cap_prefix = dev([_prefix(caps)], np.int32)
+        self.net_total, self.vert_total, self.cap_total = arrays.n_net, arrays.n_source, sum(arrays.caps)
+        self._upload_arrays(arrays)
 
         groups: dict = {}
         for s, sf in enumerate(surfaces):
@@ -430,8 +447,37 @@ class BatchTessellation:
         self._rows: dict = {}  # prepared time -> first int4 of its taps in _taps
         self._taps = None
         self._one = cl_array.empty(queue, 2 * max(self.surfaces, 1), _types().int4)
+        self._bind_kernels(arrays.n_net, arrays.n_source)
 
-        # Own kernel objects: the constant arguments are set once here.
+    def _upload_arrays(self, host: _SurfaceArrays) -> None:
+        """The surfaces' parameters in device arrays, and the blended nets' array."""
+        _, cl_array = _cl()
+        queue = self.queue
+
+        def dev(arrays, dtype, width=1):
+            a = np.concatenate(arrays).astype(dtype) if arrays else np.zeros(width, dtype)
+            if a.size == 0:
+                a = np.zeros(width, dtype)
+            return cl_array.to_device(queue, np.ascontiguousarray(a))
+
+        f4 = _types().float4
+        self._table = dev([host.table.reshape(-1)], np.int32)
+        self._coeffs = cl_array.to_device(queue, np.ascontiguousarray(
+            np.concatenate(host.coeffs) if host.coeffs else np.zeros((1, 4), np.float32)).view(f4).reshape(-1))
+        self._net = cl_array.empty(queue, max(host.n_net, 1), f4)
+        self._knots = dev(host.knots, np.float32)
+        self._params = dev(host.params, np.float32)
+        self._source = dev(host.source, np.int32)
+        self._cap_start = dev(host.cap_start, np.int32)
+        self._members = dev(host.members, np.int32)
+        self._net_starts = dev([_prefix(host.nets)], np.int32)
+        self._vert_starts = dev([_prefix(host.verts)], np.int32)
+        self._cap_prefix = dev([_prefix(host.caps)], np.int32)
+
+    def _bind_kernels(self, n_net: int, n_source: int) -> None:
+        """Own kernel objects: the constant arguments are set once here."""
+        cl, _ = _cl()
+        queue = self.queue
         prog = program(queue.context, 3, 4, 4)
         self._blend = cl.Kernel(prog, "batch_blend_time")
         self._eval = cl.Kernel(prog, "batch_eval_vertices")

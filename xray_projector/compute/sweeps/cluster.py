@@ -29,8 +29,9 @@ import os
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Callable
 
 from ..errors import OutputError
 from ..opencl.cache import ContextCache
@@ -184,6 +185,82 @@ def _check_task(out_dir, names, overwrite: bool) -> str:
 # --------------------------------------------------------------------------- on the client
 
 
+@dataclass
+class DaskSweepRun:
+    """How ``render_sweep_dask`` runs its tasks: its keywords ``retries``,
+    ``timeout``, ``progress`` and ``hook``, bundled."""
+
+    retries: int = 2
+    timeout: float | None = None
+    progress: Callable | None = None
+    hook: Callable | None = None
+
+    @classmethod
+    def pop_from(cls, options: dict) -> "DaskSweepRun":
+        """Take this dataclass's keywords out of ``options`` (the rest go to ``Projector``)."""
+        return cls(**{f.name: options.pop(f.name) for f in fields(cls) if f.name in options})
+
+
+class _Deadline:
+    """The sweep's bound on every wait: ``timeout`` seconds from now, or none."""
+
+    def __init__(self, timeout: float | None):
+        self.timeout = timeout
+        self.started = time.monotonic()
+        self.at = None if timeout is None else self.started + float(timeout)
+
+    def expired(self) -> TimeoutError:
+        return TimeoutError(f"the sweep did not finish within {self.timeout} s")
+
+    def remaining(self) -> float | None:
+        if self.at is None:
+            return None
+        left = self.at - time.monotonic()
+        if left <= 0:
+            raise self.expired()
+        return left
+
+
+def _plan_sweep(scene, client, views, chunk_views: int, previews: bool):
+    """The loaded scene, its checked views, the file names and the chunks (one task each),
+    balanced over the cluster's worker threads."""
+    from ..io.output import output_names
+    from ..loading import load_scene
+
+    if not hasattr(scene, "geometry"):
+        scene = load_scene(scene)
+    views = sweep_views(scene, views)
+    names = output_names(views, previews)
+    slots = max(1, sum(client.nthreads().values()))  # tasks the cluster runs at once
+    return scene, views, names, plan_chunks(views, slots, chunk_views)
+
+
+def _collect_chunks(distributed, client, futures: list, deadline: _Deadline, total: int, progress=None):
+    """Wait for the chunk tasks: their ``ChunkReport`` by chunk index, and the output
+    names (those of the first chunk)."""
+    reports: dict[int, ChunkReport] = {}
+    channels = None
+    order = {f.key: index for index, f in enumerate(futures)}
+    pending = set(futures)
+    finished = 0
+    while pending:
+        try:
+            done, pending = distributed.wait(pending, timeout=deadline.remaining(), return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            raise deadline.expired() from None
+        for future in sorted(done, key=lambda f: order[f.key]):
+            report, keys = future.result(timeout=deadline.remaining())  # re-raises a task's error
+            client.cancel([future])
+            index = order[future.key]
+            reports[index] = report
+            if channels is None or index == 0:
+                channels = keys
+            finished += len(report.views)
+            if progress is not None:
+                progress(finished, total, f"views {report.views[0]}-{report.views[-1]} on {report.worker}")
+    return reports, channels
+
+
 def render_sweep_dask(
     scene,
     client,
@@ -195,10 +272,6 @@ def render_sweep_dask(
     strategy: str = "local",
     overwrite: bool = False,
     previews: bool = True,
-    retries: int = 2,
-    timeout: float | None = None,
-    progress=None,
-    hook=None,
     **options,
 ) -> DaskSweepSummary:
     """Render a sweep on the workers of ``client``; they write the files into ``out_dir``.
@@ -214,73 +287,39 @@ def render_sweep_dask(
     ``progress(done_views, total_views, message)`` is called after each
     chunk; ``hook(stage, views_or_view)``, if given, runs in the chunk tasks
     ("start" with the chunk's views, "written" after each view's file), for
-    instrumentation and tests. Other keywords go to ``Projector``.
+    instrumentation and tests. (``retries=2``, ``timeout=None``,
+    ``progress=None`` and ``hook=None`` are keywords: ``DaskSweepRun``.)
+    Other keywords go to ``Projector``.
 
     The files are those ``render`` + ``write_results`` write on one device,
     bit-for-bit. Returns a ``DaskSweepSummary``.
     """
     distributed = _distributed()
-    from ..io.output import output_names
-    from ..loading import load_scene
-
-    started = time.monotonic()
-    deadline = None if timeout is None else started + float(timeout)
-
-    def remaining():
-        if deadline is None:
-            return None
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError(f"the sweep did not finish within {timeout} s")
-        return left
-
-    if not hasattr(scene, "geometry"):
-        scene = load_scene(scene)
-    views = sweep_views(scene, views)
-    names = output_names(views, previews)
+    run = DaskSweepRun.pop_from(options)
+    deadline = _Deadline(run.timeout)
+    scene, views, names, chunks = _plan_sweep(scene, client, views, chunk_views, previews)
     out_dir = os.fspath(out_dir)
     outputs = tuple(outputs)
     options = dict(options)
-    slots = max(1, sum(client.nthreads().values()))  # tasks the cluster runs at once
-    chunks = plan_chunks(views, slots, chunk_views)
     token = uuid.uuid4().hex[:12]
 
     check = client.submit(_check_task, out_dir, names, overwrite, key=f"xray-check-{token}", pure=False)
     futures = []
     scene_future = finish = None
     try:
-        check.result(timeout=remaining())
+        check.result(timeout=deadline.remaining())
         # Release every result once read: a lost worker must not make Dask recompute a finished task.
         client.cancel([check])
-        scene_future = client.scatter(scene, broadcast=True, hash=False, timeout=remaining())
+        scene_future = client.scatter(scene, broadcast=True, hash=False, timeout=deadline.remaining())
         futures = [
-            client.submit(render_chunk_task, scene_future, chunk, out_dir, outputs, device, strategy, options, hook,
-                          key=f"xray-chunk-{token}-{index:05d}", retries=retries, pure=False)
+            client.submit(render_chunk_task, scene_future, chunk, out_dir, outputs, device, strategy, options,
+                          run.hook, key=f"xray-chunk-{token}-{index:05d}", retries=run.retries, pure=False)
             for index, chunk in enumerate(chunks)
         ]
-        reports: dict[int, ChunkReport] = {}
-        channels = None
-        order = {f.key: index for index, f in enumerate(futures)}
-        pending = set(futures)
-        finished = 0
-        while pending:
-            try:
-                done, pending = distributed.wait(pending, timeout=remaining(), return_when="FIRST_COMPLETED")
-            except TimeoutError:
-                raise TimeoutError(f"the sweep did not finish within {timeout} s") from None
-            for future in sorted(done, key=lambda f: order[f.key]):
-                report, keys = future.result(timeout=remaining())  # re-raises a task's error
-                client.cancel([future])
-                index = order[future.key]
-                reports[index] = report
-                if channels is None or index == 0:
-                    channels = keys
-                finished += len(report.views)
-                if progress is not None:
-                    progress(finished, len(views), f"views {report.views[0]}-{report.views[-1]} on {report.worker}")
+        reports, channels = _collect_chunks(distributed, client, futures, deadline, len(views), run.progress)
         finish = client.submit(finish_task, scene_future, views, out_dir, channels, previews, names,
-                               key=f"xray-finish-{token}", retries=retries, pure=False)
-        files = finish.result(timeout=remaining())
+                               key=f"xray-finish-{token}", retries=run.retries, pure=False)
+        files = finish.result(timeout=deadline.remaining())
     finally:
         client.cancel([f for f in [check, scene_future, *futures, finish] if f is not None])
     return DaskSweepSummary(
@@ -289,5 +328,5 @@ def render_sweep_dask(
         files=files,
         channels=list(channels),
         chunks=[reports[k] for k in sorted(reports)],
-        seconds=time.monotonic() - started,
+        seconds=time.monotonic() - deadline.started,
     )
