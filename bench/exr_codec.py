@@ -4,7 +4,7 @@
 
 Renders ``--views`` views of the heart phantom (sample_scenes/heart_phantom.json, 640x480;
 line integral, intensity and three path lengths: five float32 channels) once, then times
-``compute.output.write_exr`` and ``read_exr`` per view with each backend
+``compute.io.output.write_exr`` and ``read_exr`` per view with each backend
 (``XRAY_PROJECTOR_EXR``): the best of ``--repeats`` runs per view (the host's other work
 only slows a run down), the median over the views. A write includes the fsync and the
 check of the staged file. Writes bench/results/exr-codec-<host cpu>.json.

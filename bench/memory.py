@@ -10,7 +10,7 @@ detector grows. One view (time 0, angle 0), line integrals only:
 
 * ``budgeted``: a projector whose append buffer is capped so that all its
   device buffers fit ``--budget-mib``; views needing more are drawn in row
-  tiles (compute/projector.py). Records the buffers' peak bytes, the
+  tiles (compute/opencl/projector.py). Records the buffers' peak bytes, the
   tiles, the fragments and the wall time;
 * ``unbounded`` (when the device has room): the same view in one piece,
   and the largest difference between the two images (tiling changes no

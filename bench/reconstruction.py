@@ -22,7 +22,7 @@ Projections (noise-free line integrals) from
 * ``integer_depth``: ``Projector(depth_quantum_mm=0.5, depth_precision="float")``,
   the paper's "depth as integer" z-buffer contrast.
 
-Each is reconstructed by FDK (compute/fdk.py: cosine and redundancy weights,
+Each is reconstructed by FDK (compute/reconstruction/fdk.py: cosine and redundancy weights,
 Shepp-Logan ramp filter in float64 numpy, OpenCL float32 backprojection on
 the same device as the projector) onto ``--voxels``^3 voxels spanning 256 mm
 (1 mm at 256), and converted to HU with ``water_calibration`` at 70 keV

@@ -185,7 +185,7 @@ def startup_table() -> list[str]:
     lines = ["### Start-up and the compiled-program cache", "",
              "`python bench/startup.py`: a fresh process builds a `Projector` and renders one small view",
              "(seconds, median of the repeats). `cold`: our cache and the drivers' caches empty; `warm`: our",
-             "cache (compute/program_cache.py) loads the binaries; `driver`: our cache off, the drivers' own",
+             "cache (compute/opencl/programs.py) loads the binaries; `driver`: our cache off, the drivers' own",
              "caches as the cold run left them.", "",
              *table_head("device", "case", "Projector() s", "first view s")]
     for record in records:

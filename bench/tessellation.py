@@ -6,7 +6,7 @@ One million evaluations each of
   3-D: a time-variant surface with 31 x 12 x 35 control points (u, v, time),
 all uniform cubic B-splines (the paper's Eq. 1-3, approximating in time) so
 every variant applies:
-  float64   compute.nurbs (numpy) - the truth, wall-clock time
+  float64   compute.shapes.nurbs.basis (numpy) - the truth, wall-clock time
   direct    variant (a): Cox-de Boor basis + tensor sum in float32 (OpenCL)
   lerp8     variant (b): 2 / 4 / 8 linear interpolations in plain arithmetic
   image     variant (b) through the texture unit (CLK_FILTER_LINEAR)

@@ -2,7 +2,7 @@
 
 Every object is an exact ellipsoid or sphere (rational quadratic, order 3 in
 both directions, Bezier/endpoint knots, corner weights sqrt(2)/2; see
-compute/nurbs_shapes.py), so its projections are known in closed form: the
+compute/shapes/nurbs/library.py), so its projections are known in closed form: the
 path length of a ray through an ellipsoid is ``ellipsoid_chord`` there, and
 the line integral of a pixel is the priority-resolved sum of mu * length.
 The analytic parameters are written beside the scene in

@@ -3,7 +3,7 @@
     python sample_scenes/make_tube_spectrum.py
 
 The same numbers as ``{"spectrum": {"tube": {"kvp": 120, "anode_angle_deg": 12,
-"filtration_mm": {"Al": 2.5}}}}`` (compute/tube.py), as a CSV file that loads
+"filtration_mm": {"Al": 2.5}}}}`` (compute/physics/tube.py), as a CSV file that loads
 without SpekPy (machines without it, such as the GPU benchmark host).
 """
 

@@ -2,7 +2,7 @@
 
 Importing this module points ``BLENDER_USER_*`` at a temporary folder *before*
 ``bpy`` is imported, registers a local extension repository "xray_dev" there
-and symlinks the repository root into it as ``xray_projector``, so
+and symlinks the package folder ``xray_projector/`` into it, so
 ``bl_ext.xray_dev.xray_projector`` is the add-on under test. ``bpy`` is
 imported once per process; test modules that need a fresh process (the
 installed-zip test) run their body in a subprocess.

@@ -40,7 +40,7 @@ def imaging_fields(scene) -> dict:
 
 
 def write_csv(path):
-    # Samples at bin centres of 1 keV bins, so rebinning keeps them exactly (compute.spectrum).
+    # Samples at bin centres of 1 keV bins, so rebinning keeps them exactly (compute.physics.spectrum).
     path.write_text("keV, photons\n30.5, 1\n31.5, 3\n32.5, 4\n", encoding="utf-8")
     return path
 

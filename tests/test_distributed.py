@@ -1,4 +1,4 @@
-"""compute/distributed.py: a sweep on a Dask LocalCluster is exactly one render.
+"""compute/sweeps/cluster.py: a sweep on a Dask LocalCluster is exactly one render.
 
 Two worker processes on the CPU OpenCL device write the files; they must be
 those of ``render`` + ``write_results`` in one process, byte for byte, also

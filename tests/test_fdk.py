@@ -1,4 +1,4 @@
-"""FDK reconstruction, HU calibration and geometry export (compute/fdk.py).
+"""FDK reconstruction, HU calibration and geometry export (compute/reconstruction/fdk.py).
 
 Projections are closed-form line integrals of an ellipsoid phantom (chord
 lengths), so the test does not depend on the projector.

@@ -1,4 +1,4 @@
-"""Finite focal spot (compute/focal_spot.py, geometry.moved_source_matrix) and cosine-weighted output."""
+"""Finite focal spot (compute/physics/focal_spot.py, geometry.moved_source_matrix) and cosine-weighted output."""
 
 import numpy as np
 import pytest

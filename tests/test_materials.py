@@ -1,4 +1,4 @@
-"""Materials database (compute/materials.py) and spectra (compute/spectrum.py)."""
+"""Materials database (compute/physics/materials.py) and spectra (compute/physics/spectrum.py)."""
 
 import json
 

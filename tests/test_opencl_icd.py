@@ -295,7 +295,7 @@ def test_one_install_hint_for_the_command_line_and_blender(monkeypatch):
 
 
 def test_the_driver_list_is_written_once():
-    """addon/ and compute/ take the message from compute.device; no second copy of it."""
+    """addon/ and compute/ take the message from compute.opencl.device; no second copy of it."""
     package = ROOT / "xray_projector"
     copies = [p.relative_to(package).as_posix() for folder in ("addon", "compute") for p in (package / folder).rglob("*.py")
               if re.search(r"pocl-opencl-icd|Intel's CPU Runtime", p.read_text(encoding="utf-8"))]

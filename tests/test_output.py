@@ -1,4 +1,4 @@
-"""compute/output.py: EXR files, PNG previews, the geometry sidecar, write_results."""
+"""compute/io/output.py: EXR files, PNG previews, the geometry sidecar, write_results."""
 
 from __future__ import annotations
 

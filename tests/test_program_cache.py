@@ -1,4 +1,4 @@
-"""The on-disk cache of compiled OpenCL programs (compute/program_cache.py)."""
+"""The on-disk cache of compiled OpenCL programs (compute/opencl/programs.py)."""
 
 import logging
 

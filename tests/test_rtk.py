@@ -1,7 +1,7 @@
 """Our FDK against RTK's FDK on the same projections (itk-rtk, an optional test dependency).
 
 Closed-form line integrals of an asymmetric ellipsoid phantom are reconstructed
-twice: by ``compute.fdk.fdk`` and by RTK's ``FDKConeBeamReconstructionFilter``.
+twice: by ``compute.reconstruction.fdk.fdk`` and by RTK's ``FDKConeBeamReconstructionFilter``.
 RTK gets its geometry only from our export (``write_rtk_geometry`` read back by
 RTK's own XML reader, which also checks every written matrix against the
 parameters), its projections from ``rtk_projections`` / ``rtk_projection_origin``,

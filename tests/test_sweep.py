@@ -1,4 +1,4 @@
-"""compute/sweep.py: one sweep split over several devices is exactly one render.
+"""compute/sweeps/local.py: one sweep split over several devices is exactly one render.
 
 The host has one OpenCL device (PoCL's CPU device in CI); listing it twice
 gives two contexts, each in its own thread, which is all the splitting,

@@ -1,4 +1,4 @@
-"""Tube spectra through SpekPy (compute/tube.py), checked against independent physics data."""
+"""Tube spectra through SpekPy (compute/physics/tube.py), checked against independent physics data."""
 
 import numpy as np
 import pytest

@@ -248,7 +248,7 @@ def stage(platforms: list[str], wheel_dir: Path, with_wheels: bool, stage_dir: P
 
 
 def cpu_zip_name(manifest: dict, platform: str) -> str:
-    """``<id>-<version>-<platform>-cpu.zip`` (compute.device.cpu_zip_name names it to users)."""
+    """``<id>-<version>-<platform>-cpu.zip`` (compute.opencl.device.cpu_zip_name names it to users)."""
     return f"{manifest['id']}-{manifest['version']}-{platform.replace('-', '_')}{CPU_SUFFIX}.zip"
 
 

@@ -63,7 +63,7 @@ exec bash tools/real_blender.sh sh "
 export PYTHONPATH=$site PYTHONDONTWRITEBYTECODE=1 XRAY_PROJECTOR_DEVICE='Portable Computing Language'
 export XRAY_PROJECTOR_CACHE_DIR=/tmp/xray-projector-pocl6-cache
 python3 -c 'import sys, numpy, pyopencl as cl
-from xray_projector.compute.device import choose_device
+from xray_projector.compute.opencl.device import choose_device
 d = choose_device()
 print(\"test_pocl6:\", d.platform.version, \"|\", d.name.strip(), \"| Python\", sys.version.split()[0], \"| numpy\", numpy.__version__)
 sys.exit(0 if \"PoCL 6\" in d.platform.version else \"test_pocl6: the device is not PoCL 6\")'

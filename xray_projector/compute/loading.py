@@ -121,7 +121,7 @@ def _read_imaging(data: dict, where: str, base: Path) -> Imaging | None:
 
 def _read_materials(data: dict, where: str, energy_keV: float, base: Path) -> dict[str, Material]:
     """Materials by mu (1/mm) or by composition, database name, iodine
-    concentration or table (compute/materials.py), evaluated at ``energy_keV``."""
+    concentration or table (compute/physics/materials.py), evaluated at ``energy_keV``."""
     materials = {}
     for name, spec in data.items():
         label = f"{where}: material {name!r}"

@@ -2,13 +2,13 @@
 
 A ``Spectrum`` is a list of energy bins: a representative energy (keV) and a
 photon number per bin. Only the relative photon numbers matter to the
-absorption model (``compute.absorption``); the photons per pixel of an
+absorption model (``compute.physics.absorption``); the photons per pixel of an
 unattenuated beam are a separate number, ``n0``.
 
 Polychromatic spectra come from a user CSV file of ``keV, photons`` rows (any
 tube model or measurement, e.g. exported from SpekPy or TASMIP), rebinned to a
 user bin width, or from a tube model (kVp, anode angle, filtration) through
-the optional package SpekPy (``compute.tube``).
+the optional package SpekPy (``compute.physics.tube``).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ DEFAULT_ENERGY_KEV = 70.0  # where materials given by composition are evaluated
 class Material:
     """A material; ``mu`` is its linear attenuation in 1/mm at the scene's energy.
 
-    ``spec`` (a ``compute.materials.MaterialSpec``) gives mu at any energy,
+    ``spec`` (a ``compute.physics.materials.MaterialSpec``) gives mu at any energy,
     for polychromatic imaging.
     """
 
@@ -36,8 +36,8 @@ class Imaging:
     """How path lengths become detector images, when a scene asks for more
     than monochromatic, noise-free Lambert-Beer (docs/physics.md)."""
 
-    spectrum: object  # compute.spectrum.Spectrum
-    detector: object  # compute.absorption.Detector
+    spectrum: object  # compute.physics.spectrum.Spectrum
+    detector: object  # compute.physics.absorption.Detector
     n0: float | None = None  # photons per pixel; None: noise-free
     seed: int = 0
 
@@ -75,7 +75,7 @@ class Scene:
     energy_keV: float = DEFAULT_ENERGY_KEV
     imaging: Imaging | None = None
     rays_per_pixel: int = 1  # n: n x n rays per pixel, intensities averaged
-    focal_spot: object = None  # compute.focal_spot.FocalSpot; None: a point source
+    focal_spot: object = None  # compute.physics.focal_spot.FocalSpot; None: a point source
 
     def material_names(self) -> list[str]:
         """Materials used by at least one object, in first-use order."""

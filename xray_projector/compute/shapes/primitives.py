@@ -3,7 +3,7 @@
 Used by tests and sample scenes. Every generator returns
 ``(vertices (N, 3) float64 mm, triangles (M, 3) int64)``; the meshes are
 closed (every directed edge has its reverse twin), have no zero-area
-triangles, and are wound so that ``compute.scene.signed_volume`` is positive
+triangles, and are wound so that ``compute.shapes.mesh.signed_volume`` is positive
 (outward normals by the right-hand rule).
 
 Curved solids are *inscribed*: every vertex lies exactly (up to rounding) on
