@@ -336,3 +336,40 @@ def test_check_output_targets_does_not_create_the_folder(tmp_path):
     assert not (tmp_path / "a").exists()
     check_output_targets(out, ["geometry.json"], create=True)
     assert out.is_dir() and listing(out) == []
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 96 KiB tmpfs: writes run out of space part way through a file (needs root)."""
+    import subprocess
+
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(folder)], capture_output=True, text=True)
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=True)
+
+
+@pytest.mark.parametrize("backend", ["openexr", "builtin"])
+def test_a_full_disk_commits_no_truncated_exr_and_names_the_file(small_disk, monkeypatch, backend):
+    """Issue 13: EXR files are written until the disk is full; every file that took its final
+    name reads back whole, the one that did not fit is named in the error and left nowhere."""
+    monkeypatch.setenv(output.EXR_BACKEND_VARIABLE, backend)
+    rng = np.random.default_rng(7)
+    channels = {"line_integral": rng.random((64, 64), dtype=np.float32)}  # noise: about 16 kB per file
+    written = []
+    with pytest.raises(OutputError) as failure:
+        for k in range(100):
+            written.append(write_exr(small_disk / f"view_{k:04d}.exr", channels, {"view": k}))
+    failed = small_disk / f"view_{len(written):04d}.exr"
+    assert str(failed) in str(failure.value) and len(written) >= 2
+    assert not failed.exists() and not list(small_disk.glob(".*.tmp"))
+    for path in written:
+        pixels, header = read_exr(path)
+        np.testing.assert_array_equal(pixels["line_integral"], channels["line_integral"])
