@@ -223,7 +223,7 @@ def detector_field(s) -> dict:
         detector["efficiency"] = float(s.detector_efficiency)
     if float(s.psf_sigma) > 0:
         detector["psf_sigma_px"] = float(s.psf_sigma)
-    # electronic noise is drawn only with photon noise (compute.absorption), so it is written only then
+    # electronic noise is drawn only with photon noise (compute.physics.absorption), so it is written only then
     if s.use_noise and float(s.electronic_noise) > 0:
         detector["electronic_noise"] = float(s.electronic_noise)
     return detector

@@ -18,13 +18,13 @@ its first OpenCL call.
 bundled PoCL is installed, a child process (``probe_devices``: the ICD loader
 pyopencl will use, the same environment) lists the devices OpenCL offers as
 things stand. If one can run the projector (double precision,
-``compute.device.has_fp64``, what ``choose_device``'s automatic choice needs),
+``compute.opencl.device.has_fp64``, what ``choose_device``'s automatic choice needs),
 nothing changes. Otherwise (or when the child fails: a driver that crashes or
 hangs counts as none), if the system linker ``ld`` is on PATH (PoCL 3.0 links
 every kernel with it and aborts the process without it), it writes ``xray_projector-pocl.icd`` naming the bundled
 library by absolute path into a per-user folder (the extension's user folder,
 not the read-only extension folder) and points ``OCL_ICD_VENDORS`` at it. The
-device is still chosen by ``compute.device.choose_device``; this only decides
+device is still chosen by ``compute.opencl.device.choose_device``; this only decides
 which platforms the loader sees. Nothing here imports ``bpy`` or pyopencl.
 """
 

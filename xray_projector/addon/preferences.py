@@ -5,7 +5,7 @@ loader find the bundled PoCL CPU runtime of the extension's CPU zip where no
 system device is usable (addon/opencl_icd.py). The device list is probed once
 (pyopencl's platform query) and cached; "Refresh" probes again. With no OpenCL
 platform the preferences, the render panel and the log say so and name the fix
-(``compute.device.install_hint``).
+(``compute.opencl.device.install_hint``).
 """
 
 import logging
@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 ADDON_ID = __package__.rpartition(".")[0]  # the extension's module, e.g. bl_ext.user_default.xray_projector
 VENDORS_FOLDER = "opencl_vendors"  # in the extension's user folder: the generated .icd for the bundled PoCL
 
-# (devices: list of compute.device.DeviceInfo, error message or None)
+# (devices: list of compute.opencl.device.DeviceInfo, error message or None)
 _status: dict = {"probed": False, "devices": [], "error": None, "logged": False}
 _keep_alive: list = []
 _device_items: list = [("AUTO", "Automatic", "First GPU with double precision, else the first such device")]

@@ -64,7 +64,7 @@ class Settings:
     overwrite: bool = False
     previews: bool = True
     write_files: bool = True
-    device: str | None = None  # compute.device spec; None: preferences, environment, default rule
+    device: str | None = None  # compute.opencl.device spec; None: preferences, environment, default rule
     strategy: str = "local"
     # imaging (addon/imaging.py turns these into scene-file fields); the defaults add none
     imaging: str = "MONOCHROMATIC"  # or "DETECTOR": spectrum, detector model, optional noise

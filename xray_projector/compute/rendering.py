@@ -42,7 +42,7 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     settings the line integral is sum(mu * L) and the intensity
     i0 * exp(-line_integral); with them both come from the detector model,
     the line integral as -ln(I / I_flat). ``device`` is a spec for
-    ``compute.device.choose_device`` or a pyopencl device.
+    ``compute.opencl.device.choose_device`` or a pyopencl device.
     """
     return render_on(get_projector(device, strategy, **options), scene, views, outputs, progress)
 

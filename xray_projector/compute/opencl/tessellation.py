@@ -8,11 +8,11 @@ projector can consume them without a host round trip.
 Host API
 --------
 ``upload_surface(queue, surface, origin=None) -> SurfaceData``
-    Copies the time coefficients of a ``compute.nurbs.NurbsSurface``
+    Copies the time coefficients of a ``compute.shapes.nurbs.basis.NurbsSurface``
     (positions minus ``origin``, weights), its knot vectors and orders.
 ``upload_grid(queue, grid, topology=None) -> DeviceGrid``
-    The parameters of a ``compute.nurbs_grid.Grid``; with a
-    ``compute.nurbs_mesh.MeshTopology`` the output is the mesh vertex list
+    The parameters of a ``compute.shapes.nurbs.grid.Grid``; with a
+    ``compute.shapes.nurbs.mesh.MeshTopology`` the output is the mesh vertex list
     (pole merges and cap centres applied) that ``topology.triangles`` indexes.
 ``tessellate_on_device(queue, surface_data, t, grid, out=None) -> pyopencl.array.Array``
     (N, 3) float32 vertices at time ``t`` relative to ``surface_data.origin``:

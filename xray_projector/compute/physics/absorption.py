@@ -253,7 +253,7 @@ def absorb(
 
     path_lengths: (materials, H, W) mm, rows in the order of ``attenuation``.
     attenuation: (materials, bins) 1/mm at ``spectrum.energies_keV``
-        (``compute.materials.attenuation_table``).
+        (``compute.physics.materials.attenuation_table``).
     n0: photons per pixel of the unattenuated beam (number or (H, W) array),
         summed over the spectrum, before the detector efficiency. ``None``:
         noise-free, no electronic noise, counts relative to ``n0 = 1``.

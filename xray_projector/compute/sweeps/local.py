@@ -402,7 +402,7 @@ def render_sweep(
     """Render ``views`` of ``scene`` on several devices at once; the arrays of ``render``.
 
     ``devices`` lists device specs (``"P:D"`` or part of a name, as for
-    ``compute.device.choose_device``), pyopencl devices, or ``Projector``
+    ``compute.opencl.device.choose_device``), pyopencl devices, or ``Projector``
     objects to reuse; ``None`` is the one default device. An entry listed
     twice gets two contexts. ``views`` (default all) are cut into contiguous
     chunks of at most ``chunk_views`` (``plan_chunks``), which the devices
