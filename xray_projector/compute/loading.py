@@ -10,6 +10,7 @@ module sits above the scene model, the shapes and the physics it reads into.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,8 @@ from .shapes.nurbs.surface import apply_default_tolerance, read_nurbs_object
 
 # "type" of a scene object -> reader(obj, label, base folder, materials) -> scene object
 OBJECT_READERS = {"mesh": read_mesh_object, "nurbs_surface": read_nurbs_object}
+
+log = logging.getLogger(__name__)
 
 
 def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
@@ -82,6 +85,8 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
         objects.append(OBJECT_READERS[kind](obj, label, base, materials))
 
     geometry = read_geometry(require(data, "geometry", where, dict), f"{where}: geometry")
+    if geometry.angles is None:  # given as matrices (a circular trajectory's are right by construction)
+        orient_views(geometry, objects, f"{where}: geometry")
     i0 = finite_number(data.get("i0", 1.0), f"{where}: field 'i0'")
     if i0 <= 0:
         raise SceneError(f"{where}: field 'i0' must be positive, found {i0}")
@@ -141,6 +146,31 @@ def _read_materials(data: dict, where: str, energy_keV: float, base: Path) -> di
             raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
         materials[name] = Material(name=name, mu=mu)
     return materials
+
+
+def orient_views(geometry: Geometry, objects, where: str) -> list[int]:
+    """Read a matrix that puts every object wholly behind the source as ``-P``; returns those views.
+
+    ``P`` and ``-P`` are the same projective map (same pixels, same source) but ``-P`` turns
+    the sign of ``w``, and the projector draws only what has ``w > 0`` (in front of the source):
+    with every corner of every object's box at ``w < 0`` the view would be blank, while ``-P``
+    has them all in front. Such a matrix (a calibration's sign, a negative scale) is negated
+    in place with a warning naming the view. Views where some object is in front, or reaches
+    across the source plane, are kept as given.
+    """
+    boxes = np.array([obj.bounds() for obj in objects], dtype=np.float64)  # (objects, 2, 3)
+    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])
+    corners = np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :]).reshape(-1, 3)
+    homogeneous = np.concatenate([corners, np.ones((len(corners), 1))], axis=1)
+    flipped = []
+    for k, matrix in enumerate(geometry.matrices):
+        w = homogeneous @ matrix[2]
+        if np.all(w < 0):
+            geometry.matrices[k] = -matrix
+            flipped.append(k)
+            log.warning("%s: view %d: every object is behind the source (w < 0) with this matrix; read as -P, "
+                        "the same projection with the objects in front (docs/scene-format.md)", where, k)
+    return flipped
 
 
 def read_geometry(data: dict, where: str) -> Geometry:

@@ -16,7 +16,7 @@ import numpy as np
 
 from .opencl.cache import ContextCache
 from .opencl.detector import DetectorKernels
-from .opencl.projector import Projector
+from .opencl.projector import Projector, warn_blank_views
 
 COSINE_WEIGHTED = "cosine_weighted"
 VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
@@ -111,10 +111,17 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
         wanted += ("path_length",)
     chunks = [views[k:k + VIEW_CHUNK] for k in range(0, len(views), VIEW_CHUNK)]
     parts = []
+    blank = []  # views none of whose rays drew a triangle: one warning for them all
+    # (a stand-in for the projector, such as bench/pareto.py's reference, renders without the stats)
+    own = isinstance(projector, Projector)
+    quiet = {"warn_blank": False} if own else {}
     for number, chunk in enumerate(chunks):
         signal, paths = None, {}
+        chunk_blank = set(chunk)
         for geometry, weight in sets:
-            rays = projector.render(replace(ray_scene, geometry=geometry), views=chunk, outputs=wanted, prepared=prepared)
+            rays = projector.render(replace(ray_scene, geometry=geometry), views=chunk, outputs=wanted, prepared=prepared,
+                                    **quiet)
+            chunk_blank &= set(projector.stats.blank_views) if own else set()
             part = model.expected(rays) if model else rays["intensity"][:, None]
             signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
             for key, value in rays.items():
@@ -123,8 +130,10 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
         images = model.detect(signal, chunk, outputs) if model else _transmission_images(signal[:, 0], scene.i0, outputs)
         images.update({key: value.astype(np.float32) for key, value in paths.items()})
         parts.append(images)
+        blank += chunk_blank
         if progress is not None:
             progress(min(len(views), (number + 1) * VIEW_CHUNK), len(views))
+    warn_blank_views(scene.source, blank)
     return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
 
 

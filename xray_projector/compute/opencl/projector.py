@@ -62,6 +62,7 @@ class ViewStats:
     tiles: int = 1
     reruns: int = 0
     drawn_triangles: int = 0  # after object culling
+    view: int = -1  # the scene's view index
 
 
 @dataclass
@@ -72,6 +73,22 @@ class RenderStats:
     @property
     def unpaired_pixels(self) -> int:
         return sum(v.unpaired_pixels for v in self.views)
+
+    @property
+    def blank_views(self) -> list[int]:
+        """The scene views of the last render where no triangle covered a pixel centre."""
+        return [v.view for v in self.views if v.fragments == 0]
+
+
+def warn_blank_views(source: str, views) -> None:
+    """One warning naming the views that drew no triangle (their images are empty)."""
+    views = sorted(views)
+    if not views:
+        return
+    shown = ", ".join(map(str, views[:20])) + (f" and {len(views) - 20} more" if len(views) > 20 else "")
+    log.warning("%s: view%s %s: no triangle drawn (every object is off the detector or behind the source); "
+                "the image%s empty", source, "s" if len(views) > 1 else "", shown,
+                "s are" if len(views) > 1 else " is")
 
 
 @dataclass(eq=False)
@@ -398,8 +415,12 @@ class Projector:
                              object_corners(scene) if self.cull_objects else None)
 
     def render(self, scene, views=None, outputs=("line_integral",), progress=None,
-               prepared: "PreparedScene | None" = None) -> dict[str, np.ndarray]:
-        """Project ``views`` (default all) of ``scene``; float32 arrays (views, H, W)."""
+               prepared: "PreparedScene | None" = None, warn_blank: bool = True) -> dict[str, np.ndarray]:
+        """Project ``views`` (default all) of ``scene``; float32 arrays (views, H, W).
+
+        Views that draw no triangle are named in a warning (``warn_blank=False``: not,
+        for callers that render each view several times and warn once themselves;
+        ``stats.blank_views`` lists them)."""
         geometry = scene.geometry
         views = list(range(geometry.views)) if views is None else [int(v) for v in views]
         for v in views:
@@ -418,7 +439,7 @@ class Projector:
         materials, origin, packed = prepared.materials, prepared.origin, prepared.packed
         tessellators, corners = prepared.tessellators, prepared.corners
         self._origin = origin
-        self.stats = RenderStats(views=[ViewStats() for _ in views])
+        self.stats = RenderStats(views=[ViewStats(view=v) for v in views])
         self._events = []
         line = np.empty((len(views), height, width), dtype=np.float32)
         inten = np.empty_like(line) if want_intensity else None
@@ -462,6 +483,8 @@ class Projector:
                 "%s: %d pixels had unpaired entries/exits (is the source inside an object?)",
                 scene.source, self.stats.unpaired_pixels,
             )
+        if warn_blank:
+            warn_blank_views(scene.source, self.stats.blank_views)
         return results
 
     def _upload_runs(self, packed, corners, matrices, width, height) -> list[tuple[int, int, int]]:
