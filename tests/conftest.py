@@ -3,17 +3,62 @@
 import pytest
 
 
+# -- OpenCL: the one rule for skipping ------------------------------------------
+# A test that needs a device skips only when there is none: pyopencl is not
+# installed, it finds no platform or no device, or none has double precision
+# (what choose_device needs). Nothing else is caught: a kernel that does not
+# build, a DeviceError or any error raised by the package's own code once a
+# device is there fails the test. Use the fixtures below, never a try/except
+# around the code under test.
+
+def opencl_absent() -> str | None:
+    """Why this machine has no OpenCL device for the tests, or None when it has one."""
+    try:
+        import pyopencl as cl
+    except ImportError as exc:
+        return f"pyopencl is not installed ({exc})"
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:
+        return f"no OpenCL platform ({exc})"
+    devices = []
+    for platform in platforms:
+        try:
+            devices += platform.get_devices()
+        except cl.Error:
+            continue
+    if not devices:
+        return "no OpenCL device"
+    from xray_projector.compute.opencl.device import has_fp64
+
+    if not any(has_fp64(d.extensions) for d in devices):
+        return "no OpenCL device with double precision (cl_khr_fp64)"
+    return None
+
+
+@pytest.fixture(scope="session")
+def opencl_device():
+    """``choose_device()``'s device; skips the test only where ``opencl_absent`` says why."""
+    reason = opencl_absent()
+    if reason:
+        pytest.skip(reason)
+    from xray_projector.compute.opencl.device import choose_device
+
+    return choose_device()
+
+
+@pytest.fixture(scope="session")
+def opencl_queue(opencl_device):
+    """``default_queue()`` (the queue FDK and the detector kernels use without one given)."""
+    from xray_projector.compute.opencl.device import default_queue
+
+    return default_queue()
+
+
 @pytest.fixture(scope="module")
 def backend():
     """"opencl" when an OpenCL device is there for the FDK backprojection, else "numpy"."""
-    from xray_projector.compute.errors import DeviceError
-    from xray_projector.compute.opencl.device import default_queue
-
-    try:
-        default_queue()
-    except DeviceError:
-        return "numpy"
-    return "opencl"
+    return "numpy" if opencl_absent() else "opencl"
 
 
 @pytest.fixture(scope="module")

@@ -224,21 +224,15 @@ def test_flat_frames_add_flat_field_noise_and_bad_detectors_are_errors():
         absorb(lengths, np.zeros((2, 1)), spectrum)
 
 
-def test_opencl_noise_draws_equal_numpy_draws():
-    pytest.importorskip("pyopencl")
+def test_opencl_noise_draws_equal_numpy_draws(opencl_queue):
     from xray_projector.compute.physics.absorption import compound_poisson, normal
-    from xray_projector.compute.errors import DeviceError
     from xray_projector.compute.opencl.detector import DetectorKernels, compound_poisson_opencl, normal_opencl
-    from xray_projector.compute.opencl.device import default_queue
 
-    try:
-        queue = default_queue()
-        rng = np.random.default_rng(0)
-        lam = np.concatenate([rng.uniform(0, 40, 20000), 10 ** rng.uniform(1, 6, 20000)]).reshape(2, 100, 200)
-        var = lam * rng.uniform(1.0, 2.0, lam.shape)
-        device = compound_poisson_opencl(lam, var, 2**40 + 5, 9, 0, queue)
-    except DeviceError as exc:
-        pytest.skip(str(exc))
+    queue = opencl_queue
+    rng = np.random.default_rng(0)
+    lam = np.concatenate([rng.uniform(0, 40, 20000), 10 ** rng.uniform(1, 6, 20000)]).reshape(2, 100, 200)
+    var = lam * rng.uniform(1.0, 2.0, lam.shape)
+    device = compound_poisson_opencl(lam, var, 2**40 + 5, 9, 0, queue)
     np.testing.assert_array_equal(device, compound_poisson(lam, var, 2**40 + 5, 9, 0))
     np.testing.assert_allclose(normal_opencl((100, 200), 2, 7, 3, 2, queue), normal((100, 200), 2, 7, 3, 2), rtol=0, atol=1e-12)
     # the whole detector chain with device noise
@@ -252,11 +246,10 @@ def test_opencl_noise_draws_equal_numpy_draws():
 
 
 @pytest.mark.parametrize("kind", ["energy_integrating", "photon_counting"])
-def test_expected_signal_on_the_device_equals_numpy(kind):
+def test_expected_signal_on_the_device_equals_numpy(kind, opencl_queue):
     """kernels/absorption.cl's energy loop adds the same terms as numpy: equal to the last bits of exp."""
     from xray_projector.compute.physics.absorption import expected_signal
     from xray_projector.compute.opencl.detector import expected_signal_opencl
-    from xray_projector.compute.opencl.device import default_queue
 
     energies, photons = tube_spectrum(step=0.5)
     spectrum = spectrum_from_samples(energies, photons, 1.0)
@@ -265,7 +258,7 @@ def test_expected_signal_on_the_device_equals_numpy(kind):
     lengths = np.stack([rng.uniform(0, 300, (17, 23)), rng.uniform(0, 40, (17, 23))]).astype(np.float32)
     table = attenuation_table({"water": WATER, "bone": BONE}, spectrum.energies_keV)
     mean, var = expected_signal(lengths, table, spectrum, detector)
-    mean_cl, var_cl = expected_signal_opencl(lengths, table, spectrum, detector, default_queue())
+    mean_cl, var_cl = expected_signal_opencl(lengths, table, spectrum, detector, opencl_queue)
     assert mean.shape == mean_cl.shape == (detector.channels, 17, 23)
     np.testing.assert_allclose(mean_cl, mean, rtol=1e-13, atol=0)
     np.testing.assert_allclose(var_cl, var, rtol=1e-13, atol=0)

@@ -11,8 +11,7 @@ import pytest
 
 pytest.importorskip("xraylib")
 
-from xray_projector.compute.errors import DeviceError, SceneError
-from xray_projector.compute.opencl.device import default_queue
+from xray_projector.compute.errors import SceneError
 from xray_projector.compute.reconstruction.fdk import (
     TO_RTK,
     VolumeGrid,
@@ -186,11 +185,8 @@ def test_ramp_filter_from_spatial_kernel():
         ramp_filter(128, 1.0, "butterworth")
 
 
-def test_opencl_backprojector_equals_numpy_reference():
-    try:
-        queue = default_queue()
-    except DeviceError as exc:
-        pytest.skip(str(exc))
+def test_opencl_backprojector_equals_numpy_reference(opencl_queue):
+    queue = opencl_queue
     geometry = circular(views=40, offset=(0.3, -0.2))
     filtered = filter_projections(line_integrals(geometry, PHANTOM), geometry)
     grid = VolumeGrid((40, 36, 30), (3.0, 3.2, 2.5), centre=(1.0, -2.0, 3.0))

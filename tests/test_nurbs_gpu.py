@@ -25,14 +25,8 @@ BOUND_TEXTURE = 0.05  # mm
 
 
 @pytest.fixture(scope="module")
-def queue():
-    try:
-        devices = [d for p in cl.get_platforms() for d in p.get_devices()]
-    except cl.Error:
-        devices = []
-    if not devices:
-        pytest.skip("no OpenCL device")
-    ctx = cl.Context([devices[0]])
+def queue(opencl_device):
+    ctx = cl.Context([opencl_device])
     return cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
 
 
@@ -226,13 +220,10 @@ def test_batch_tessellation_equals_per_surface_bit_for_bit(queue):
         np.testing.assert_array_equal(got[off : off + single.vertex_count, :3], single.vertices_at(0.31).get())
 
 
-def test_projector_tessellates_all_moving_surfaces_in_three_launches_per_time():
+def test_projector_tessellates_all_moving_surfaces_in_three_launches_per_time(opencl_device):
     from xray_projector.compute.opencl.projector import Projector
 
     scene = load_scene(SAMPLES / "heart_phantom.json")
-    try:
-        projector = Projector(device_tessellation=True, batch_views=3, profile=True)
-    except Exception as exc:  # no double-precision device
-        pytest.skip(str(exc))
+    projector = Projector(device_tessellation=True, batch_views=3, profile=True)
     projector.render(scene, views=[0, 1, 2])
     assert len(projector.stats.stage_ms["tessellate"]) == 3 * 3

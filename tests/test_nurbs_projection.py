@@ -12,12 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-reference = pytest.importorskip("xray_projector.compute.reference")
-
-from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.geometry import ray_directions, source_position  # noqa: E402
-from xray_projector.compute.shapes.nurbs.surface import apply_default_tolerance  # noqa: E402
-from xray_projector.compute.shapes.nurbs.library import ellipsoid_chord  # noqa: E402
+from xray_projector.compute import load_scene, reference  # the package's own: an import error fails
+from xray_projector.compute.geometry import ray_directions, source_position
+from xray_projector.compute.shapes.nurbs.surface import apply_default_tolerance
+from xray_projector.compute.shapes.nurbs.library import ellipsoid_chord
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 

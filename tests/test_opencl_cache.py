@@ -83,23 +83,14 @@ def test_release_drops_the_values_and_lets_the_owner_go():
     assert len(table.cache) == 0
 
 
-def new_context():
-    cl = pytest.importorskip("pyopencl")
-    from xray_projector.compute.errors import DeviceError
-    from xray_projector.compute.opencl.device import choose_device
+def test_two_threads_build_one_program_once_and_release_frees_the_context(opencl_device):
+    import pyopencl as cl
 
-    try:
-        return cl.Context([choose_device()])
-    except DeviceError as exc:
-        pytest.skip(str(exc))
-
-
-def test_two_threads_build_one_program_once_and_release_frees_the_context():
     from xray_projector.compute.opencl import detector, programs
     from xray_projector.compute.opencl.device import kernel, program
     from xray_projector.compute.reconstruction import fdk
 
-    context = new_context()  # not a fixture: pytest would hold it
+    context = cl.Context([opencl_device])  # not a fixture: pytest would hold it
     before = sum(programs.counts.values())
     start = threading.Barrier(2)
     built = []
@@ -127,13 +118,8 @@ def test_two_threads_build_one_program_once_and_release_frees_the_context():
     assert ref() is None
 
 
-def test_the_default_queue_is_choose_devices_and_made_once():
-    pytest.importorskip("pyopencl")
-    from xray_projector.compute.errors import DeviceError
+def test_the_default_queue_is_choose_devices_and_made_once(opencl_device):
     from xray_projector.compute.opencl.device import choose_device, default_queue
 
-    try:
-        queue = default_queue()
-    except DeviceError as exc:
-        pytest.skip(str(exc))
+    queue = default_queue()
     assert queue.device == choose_device() and default_queue() is queue

@@ -40,9 +40,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("pyopencl")
-
-from xray_projector.compute.errors import DeviceError
 from xray_projector.compute.shapes.primitives import uv_sphere
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "reconstruction.py"
@@ -61,13 +58,11 @@ def bench():
 
 
 @pytest.fixture(scope="module")
-def experiment(bench):
+def experiment(bench, opencl_device):
+    """The bench's run; skipped only where tests/conftest.py finds no OpenCL device,
+    a failure inside the run (a kernel that does not build, too) fails the tests."""
     settings = bench.Settings(views=180, voxels=64, detector_scale=4, workers=1, cache_dir=None)
-    try:
-        state = bench.run(settings)
-    except DeviceError as exc:
-        pytest.skip(f"no OpenCL device: {exc}")
-    return state
+    return bench.run(settings)
 
 
 def test_geometry_helpers_on_a_sphere(bench):
