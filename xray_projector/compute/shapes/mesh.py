@@ -189,13 +189,16 @@ def _nesting_depths(vertices, grouped, starts, sizes, solid, lo, hi) -> np.ndarr
         t = grouped[starts[j]:starts[j] + sizes[j]]
         tx, ty = x[t], y[t]
         x0, x1, y0, y1, z1 = tx.min(axis=1), tx.max(axis=1), ty.min(axis=1), ty.max(axis=1), z[t].max(axis=1)
-        winding = np.zeros(len(p), dtype=np.int64)  # per probe, over blocks of probes
-        step = max(1, 4_000_000 // max(len(t), 1))
-        for s0 in range(0, len(p), step):
-            q = p[s0:s0 + step]
+        winding = np.zeros(len(p), dtype=np.int64)
+        by_x = np.argsort(x[p], kind="stable")  # blocks of probes near in x meet a slab of triangles
+        for s0 in range(0, len(p), 64):
+            block = by_x[s0:s0 + 64]
+            q = p[block]
+            slab = np.flatnonzero((x0 <= x[q].max()) & (x1 >= x[q].min()))
             px, py, pz = x[q][:, None], y[q][:, None], z[q][:, None]
-            box_hit = (x0 <= px) & (px <= x1) & (y0 <= py) & (py <= y1) & (z1 > pz)
+            box_hit = (x0[slab] <= px) & (px <= x1[slab]) & (y0[slab] <= py) & (py <= y1[slab]) & (z1[slab] > pz)
             rows, cols = np.nonzero(box_hit)
+            cols = slab[cols]
             w = []
             for e in range(3):  # the side of the probe of edge (t[e], t[e+1]), computed from its lower vertex
                 u, v = t[cols, e], t[cols, (e + 1) % 3]
@@ -215,7 +218,7 @@ def _nesting_depths(vertices, grouped, starts, sizes, solid, lo, hi) -> np.ndarr
             with np.errstate(divide="ignore", invalid="ignore"):
                 zhit = a3[:, 2] - (normal[:, 0] * (x[qq] - a3[:, 0]) + normal[:, 1] * (y[qq] - a3[:, 1])) / normal[:, 2]
             ahead = zhit > z[qq]
-            np.add.at(winding, s0 + rows[ahead], np.where(positive[crossed][ahead], 1, -1))
+            np.add.at(winding, block[rows[ahead]], np.where(positive[crossed][ahead], 1, -1))
         inside = (winding != 0).reshape(len(inside_j), len(_PROBES))
         depth[inside_j[inside.all(axis=1)]] += 1
     return depth
