@@ -7,6 +7,7 @@ its own files, and the codec must read what the package writes.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -199,7 +200,7 @@ print(output.exr_backend())
 
 
 def _bpy_openexr_core() -> str:
-    spec = __import__("importlib.util").util.find_spec("bpy")
+    spec = importlib.util.find_spec("bpy")
     found = sorted(Path(spec.submodule_search_locations[0]).glob("lib/libOpenEXRCore.so*")) if spec else []
     if not found:
         pytest.skip("no bpy module with lib/libOpenEXRCore.so* (pip install bpy) to preload")

@@ -11,7 +11,6 @@ Paths: the root's /tmp is a folder of this machine, so a test's work folder
 
 from __future__ import annotations
 
-import os
 import shlex
 import subprocess
 from dataclasses import dataclass

@@ -38,6 +38,7 @@ LINES_PER_CHUNK = {0: 1, 1: 1, 2: 1, 3: 16}
 PIXEL_TYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}
 FLOAT = 2
 INCREASING_Y = 0
+LINE_ORDERS = {0: "INCREASING_Y", 1: "DECREASING_Y", 2: "RANDOM_Y"}
 ZIP_LEVEL = 4  # OpenEXR's default zlib level
 RLE_MAX_RUN = 128  # a repeat token's count byte holds run - 1 <= 127
 RLE_MAX_LITERAL = 127  # a literal token's count byte holds -length >= -127
@@ -407,8 +408,9 @@ def check_chunks(data: bytes) -> None:
     leader and size inside the file (what a write cut short by a full disk fails)."""
     header, at = read_header(data)
     (x0, y0), (x1, y1) = header["dataWindow"][1]
-    lines = LINES_PER_CHUNK.get(header["compression"][1], 1)
-    for k, offset in enumerate(chunk_offsets(data, header, at)):
+    offsets = chunk_offsets(data, header, at)  # refuses a compression it does not know
+    lines = LINES_PER_CHUNK[header["compression"][1]]
+    for k, offset in enumerate(offsets):
         y, size = struct.unpack_from("<ii", data, offset)
         if y != y0 + k * lines or size < 0 or offset + 8 + size > len(data):
             raise ExrFormatError(f"chunk {k} at byte {offset} is malformed or cut short")

@@ -332,7 +332,7 @@ def _plain_format_attributes(header: dict) -> dict:
     if compression is not None:
         header["compression"] = names.get(int(getattr(compression, "value", compression)), str(compression))
     if "lineOrder" in header:
-        header["lineOrder"] = {0: "INCREASING_Y", 1: "DECREASING_Y", 2: "RANDOM_Y"}.get(
+        header["lineOrder"] = exr_codec.LINE_ORDERS.get(
             int(getattr(header["lineOrder"], "value", header["lineOrder"])), str(header["lineOrder"]))
     if "type" in header:
         header["type"] = getattr(header["type"], "name", header["type"])
