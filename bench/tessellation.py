@@ -8,6 +8,7 @@ all uniform cubic B-splines (the paper's Eq. 1-3, approximating in time) so
 every variant applies:
   float64   compute.shapes.nurbs.basis (numpy) - the truth, wall-clock time
   direct    variant (a): Cox-de Boor basis + tensor sum in float32 (OpenCL)
+            (the variants: bench/tessellation_variants.py)
   lerp8     variant (b): 2 / 4 / 8 linear interpolations in plain arithmetic
   image     variant (b) through the texture unit (CLK_FILTER_LINEAR)
 OpenCL times are kernel times from event profiling: median of >= 10 runs
@@ -138,18 +139,20 @@ def profile(run, repeats):
 def table1(queue, points, repeats, rng):
     import pyopencl.array as cl_array
 
-    from xray_projector.compute.opencl import tessellation as tcl
+    import tessellation_variants as variants
+
+    from xray_projector.compute.opencl.tessellation import upload_surface
 
     results = {}
     for case, spec in splines().items():
         if case == "1-D":
-            data = tcl.upload_curve(queue, spec[0], spec[1])
+            data = variants.upload_curve(queue, spec[0], spec[1])
             du, dv = spec[1], None
         elif case == "2-D":
-            data = tcl.upload_patch(queue, spec[0], spec[1], spec[2])
+            data = variants.upload_patch(queue, spec[0], spec[1], spec[2])
             du, dv = spec[1], spec[2]
         else:
-            data = tcl.upload_surface(queue, spec)
+            data = upload_surface(queue, spec)
             du, dv = spec.u, spec.v
         u = rng.uniform(*du.domain, points)
         v = rng.uniform(*dv.domain, points) if dv is not None else np.zeros(points)
@@ -166,9 +169,9 @@ def table1(queue, points, repeats, rng):
             "evaluations": points,
             "float64_numpy_ms": round(cpu_ms, 1),
         }
-        for method in tcl.METHODS:
+        for method in variants.METHODS:
             try:
-                launch = tcl.points_kernel(data, method)
+                launch = variants.points_kernel(data, method)
             except Exception as exc:  # e.g. no image support
                 entry[method] = {"error": str(exc)}
                 continue
@@ -184,7 +187,7 @@ def table1(queue, points, repeats, rng):
             }
         results[case] = entry
         print(f"{case}: " + ", ".join(
-            f"{m} {entry[m].get('ms_median', '-')} ms / {entry[m].get('max_error_mm', entry[m].get('error'))} mm" for m in tcl.METHODS
+            f"{m} {entry[m].get('ms_median', '-')} ms / {entry[m].get('max_error_mm', entry[m].get('error'))} mm" for m in variants.METHODS
         ) + f"; float64 numpy {cpu_ms:.0f} ms", flush=True)
     return results
 

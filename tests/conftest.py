@@ -1,6 +1,14 @@
 """Fixtures shared by several test modules."""
 
+import sys
+from pathlib import Path
+
 import pytest
+
+# bench/ is importable (appended, so tests/ and the package come first): the paper's evaluation
+# variants are benchmark code, and tests/test_tessellation_variants.py checks them by module name
+# (import tessellation_variants), as bench's own scripts import each other.
+sys.path.append(str(Path(__file__).resolve().parent.parent / "bench"))
 
 
 # -- OpenCL: the one rule for skipping ------------------------------------------

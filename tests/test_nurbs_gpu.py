@@ -1,8 +1,7 @@
-"""OpenCL tessellation variants against the float64 evaluator (max error in mm).
+"""OpenCL tessellation (compute/opencl/tessellation.py) against the float64 host meshes (max error in mm).
 
-Runs on whatever OpenCL device is present (PoCL's CPU device in CI); the
-texture-filter bound is the paper's level (0.028 mm in 3-D on a 2009 GPU)
-since hardware interpolation weights have only 8 fractional bits.
+Runs on whatever OpenCL device is present (PoCL's CPU device in CI). The paper's
+scattered-point variants (bench code) are checked in tests/test_tessellation_variants.py.
 """
 
 from pathlib import Path
@@ -15,122 +14,18 @@ cl_array = pytest.importorskip("pyopencl.array")
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.opencl import tessellation as tcl  # noqa: E402
-from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsPatch, NurbsSurface, TimeModel  # noqa: E402
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsSurface, TimeModel  # noqa: E402
 from xray_projector.compute.shapes.nurbs.surface import NurbsObject  # noqa: E402
 from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 BOUND_FLOAT32 = 1e-4  # mm, for objects ~100 mm from their local origin
-BOUND_TEXTURE = 0.05  # mm
 
 
 @pytest.fixture(scope="module")
 def queue(opencl_device):
     ctx = cl.Context([opencl_device])
     return cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
-
-
-def splines():
-    rng = np.random.default_rng(11)
-    offset = np.array([300.0, -200.0, 150.0])  # far from the world origin on purpose
-    curve = np.concatenate([rng.normal(0, 20, (12, 3)) + offset, np.ones((12, 1))], axis=1)
-    du = Direction.from_blender(12, 4)
-    net = np.zeros((12, 8, 4))
-    net[..., :3] = rng.normal(0, 20, (12, 8, 3)) + offset
-    net[..., 3] = 1
-    dv = Direction.from_blender(8, 4, cyclic=True)
-    keys = np.zeros((9, 10, 6, 4))
-    keys[..., :3] = rng.normal(0, 20, (9, 10, 6, 3)) + offset
-    keys[..., 3] = 1
-    surf = NurbsSurface(keys, Direction.from_blender(10, 4, cyclic=True), Direction.from_blender(6, 4),
-                        TimeModel(np.linspace(0, 0.8, 9), "cyclic"))
-    return curve, du, net, dv, surf
-
-
-def max_step(points) -> float:
-    """Largest difference (mm) between neighbouring control points along any axis."""
-    xyz = np.asarray(points)[..., :3]
-    steps = [np.abs(np.diff(xyz, axis=a)).max() for a in range(xyz.ndim - 1) if xyz.shape[a] > 1]
-    return float(max(steps))
-
-
-def texture_bound(points, dims) -> float:
-    """Hardware linear filtering rounds the fraction to 1/256: each of the
-    ``dims`` nested interpolations may be off by half that of one step."""
-    return BOUND_FLOAT32 + dims * max_step(points) / 512.0
-
-
-@pytest.mark.parametrize("method", tcl.METHODS)
-def test_scattered_points_all_variants(queue, method):
-    curve, du, net, dv, surf = splines()
-    rng = np.random.default_rng(0)
-    n = 20000
-    if method == "image":
-        bound = max(texture_bound(curve, 1), texture_bound(net, 2), texture_bound(surf.coefficients, 3))
-    else:
-        bound = BOUND_FLOAT32
-    # 1-D
-    u = rng.uniform(*du.domain, n)
-    data = tcl.upload_curve(queue, curve, du)
-    m = du.basis_matrix(u)
-    truth = (m @ (curve[:, :3] * curve[:, 3:])) / (m @ curve[:, 3:])
-    err1 = np.linalg.norm(tcl.evaluate_points(queue, data, u, method=method) - truth, axis=1).max()
-    # 2-D
-    v = rng.uniform(*dv.domain, n)
-    data = tcl.upload_patch(queue, net, du, dv)
-    err2 = np.linalg.norm(tcl.evaluate_points(queue, data, u, v, method=method) - NurbsPatch(net, du, dv).evaluate(u, v), axis=1).max()
-    # 3-D: u, v, time (cyclic, interpolating)
-    uu = rng.uniform(*surf.u.domain, n)
-    vv = rng.uniform(*surf.v.domain, n)
-    tt = rng.uniform(-0.5, 2.0, n)
-    data = tcl.upload_surface(queue, surf)
-    err3 = np.linalg.norm(tcl.evaluate_points(queue, data, uu, vv, tt, method=method) - surf.evaluate(uu, vv, tt), axis=1).max()
-    print(method, err1, err2, err3)
-    assert max(err1, err2, err3) < bound
-
-
-def test_smooth_surface_texture_variant_is_within_paper_accuracy(queue):
-    # a smooth beating tube like the paper's 3-D case: the texture path stays below 0.05 mm
-    a = 2 * np.pi * np.arange(31) / 31
-    b = np.linspace(-1.0, 1.0, 12)
-    keys = []
-    for t in range(35):
-        phase = 2 * np.pi * t / 35
-        radius = (24.0 + 3.0 * np.sin(phase)) * (1.0 - 0.35 * b**2)
-        net = np.zeros((31, 12, 4))
-        net[..., 0] = radius[None, :] * np.cos(a)[:, None] + 60
-        net[..., 1] = radius[None, :] * np.sin(a)[:, None] - 40
-        net[..., 2] = 30.0 * b[None, :] * (1.0 + 0.05 * np.cos(phase)) + 25
-        net[..., 3] = 1.0
-        keys.append(net)
-    surf = NurbsSurface(np.stack(keys), Direction.from_blender(31, 4, cyclic=True), Direction.from_blender(12, 4),
-                        TimeModel(np.arange(35.0), "cyclic", "approximating"))
-    rng = np.random.default_rng(1)
-    n = 20000
-    u = rng.uniform(*surf.u.domain, n)
-    v = rng.uniform(*surf.v.domain, n)
-    t = rng.uniform(0, 35, n)
-    data = tcl.upload_surface(queue, surf)
-    truth = surf.evaluate(u, v, t)
-    for method in tcl.METHODS:
-        err = np.linalg.norm(tcl.evaluate_points(queue, data, u, v, t, method=method) - truth, axis=1).max()
-        assert err < (BOUND_TEXTURE if method == "image" else BOUND_FLOAT32), (method, err)
-
-
-def test_direct_handles_rational_orders_and_explicit_knots(queue):
-    rng = np.random.default_rng(3)
-    du = Direction.from_knots(7, 3, [0, 0, 0, 0.2, 0.5, 0.5, 0.8, 1, 1, 1])
-    dv = Direction.from_blender(7, 5, endpoint=True, bezier=False)
-    net = rng.normal(0, 30, (7, 7, 4)) + 500.0
-    net[..., 3] = rng.uniform(0.4, 2.5, (7, 7))
-    data = tcl.upload_patch(queue, net, du, dv)
-    u = rng.uniform(0, 1, 5000)
-    v = rng.uniform(*dv.domain, 5000)
-    err = np.linalg.norm(tcl.evaluate_points(queue, data, u, v) - NurbsPatch(net, du, dv).evaluate(u, v), axis=1).max()
-    assert err < BOUND_FLOAT32
-    for method in ("lerp8", "image"):
-        with pytest.raises(ValueError, match="cubic|uniform|weights"):
-            tcl.points_kernel(data, method)
 
 
 def test_tessellate_on_device_matches_mesh_at(queue):

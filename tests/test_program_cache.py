@@ -76,3 +76,16 @@ def test_an_unwritable_cache_folder_only_costs_the_next_build(tmp_path, monkeypa
     scene = ball_scene()
     image, counts = counted(lambda: Projector().render(scene)["line_integral"])
     assert counts["miss"] == 1 and image.max() > 1.0
+
+
+def test_kernel_source_reads_a_path_outside_kernels_and_expands_its_includes_from_kernels(tmp_path):
+    """bench/kernels/ sources go through the same loader: a path is read as it is, its
+    ``#include`` of a package file is replaced by that file's text (the cache key sees it)."""
+    from xray_projector.compute.opencl.device import KERNEL_DIR, kernel_source
+
+    extra = tmp_path / "variant.cl"
+    extra.write_text('#define EXTRA 1\n#include "fragments.h"\n__kernel void k(void) {}\n')
+    text = kernel_source(str(extra))
+    header = (KERNEL_DIR / "fragments.h").read_text()
+    assert text.startswith("#define EXTRA 1\n") and text.endswith("__kernel void k(void) {}")
+    assert "\n".join(header.splitlines()) in text and "#include" not in text

@@ -178,6 +178,8 @@ def choose_device(spec: str | None = None):
 def kernel_source(*names: str) -> str:
     """Concatenate kernel files, expanding ``#include "x.h"`` from kernels/.
 
+    A name is a file of kernels/, or an absolute path to a source elsewhere
+    (bench/kernels/: benchmark variants that include the package's files).
     Expanding here (not with -I) keeps the compiled-program cache honest: its
     key is the full source text, headers included.
     """

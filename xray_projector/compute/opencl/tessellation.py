@@ -30,20 +30,10 @@ Host API
     a whole sweep once. Bit-identical to ``tessellate_on_device`` with the
     same origin.
 
-Scattered points (tests, bench/tessellation.py): ``upload_curve`` (1-D),
-``upload_patch`` (2-D), ``upload_surface`` (3-D: u, v, time), then
-``points_kernel(data, method)`` returns a launcher for one of
-
-* ``"direct"`` - variant (a): spans, Cox-de Boor basis and the rational
-  tensor sum in float32, time by the 4-tap cubic B-spline;
-* ``"lerp8"`` - variant (b): uniform cubic B-splines by the paper's
-  reformulation into 2 / 4 / 8 linear interpolations, plain arithmetic;
-* ``"image"`` - variant (b) with the texture unit's linear filter
-  (image2d / image3d, CLK_FILTER_LINEAR).
-
-``evaluate_points`` runs one and returns float64 world coordinates.
-Variant (b) needs order 4, equally spaced knots (Blender "uniform", cyclic
-or not) and all weights 1; other surfaces raise ``ValueError``.
+``upload_coefficients(queue, coefficients, du, dv, time, dims, origin=None)``
+    The general upload behind ``upload_surface``: the paper's scattered-point
+    variants of Table 1 (1-D curves, 2-D patches, 3-D surfaces) upload through
+    it in bench/tessellation_variants.py, benchmark code outside the package.
 """
 
 from __future__ import annotations
@@ -57,7 +47,6 @@ from .device import kernel as device_kernel
 from .device import program as device_program
 
 KERNEL_FILE = "tessellate.cl"
-METHODS = ("direct", "lerp8", "image")
 
 __all__ = [
     "SurfaceData",
@@ -65,13 +54,10 @@ __all__ = [
     "DeviceTessellation",
     "BatchTessellation",
     "upload_surface",
-    "upload_patch",
-    "upload_curve",
+    "upload_coefficients",
     "upload_grid",
     "tessellate_on_device",
-    "points_kernel",
-    "evaluate_points",
-    "METHODS",
+    "span_range",
 ]
 
 
@@ -88,13 +74,13 @@ def _types():
     return cltypes
 
 
-def program(context, dims: int = 3, order_u: int = 4, order_v: int = 4):
+def program(context, order_u: int = 4, order_v: int = 4):
     """The tessellation program built for these orders (cached per context: ``device.program``)."""
-    return device_program(context, (KERNEL_FILE,), _options(dims, order_u, order_v))
+    return device_program(context, (KERNEL_FILE,), _options(order_u, order_v))
 
 
-def _options(dims: int, order_u: int, order_v: int) -> tuple[str, ...]:
-    return (f"-DKU={order_u}", f"-DKV={order_v}", f"-DDIMS={dims}")
+def _options(order_u: int, order_v: int) -> tuple[str, ...]:
+    return (f"-DKU={order_u}", f"-DKV={order_v}")
 
 
 @dataclass(eq=False)
@@ -113,7 +99,6 @@ class SurfaceData:
     knots_v_dev: object
     net_dev: object  # scratch: the net at one time
     last_events: list = field(default_factory=list)
-    _lerp: object = None
 
     @property
     def orders(self) -> tuple[int, int]:
@@ -125,22 +110,23 @@ class SurfaceData:
         return k, nu, nv
 
     def program(self):
-        ku, kv = self.orders
-        return program(self.queue.context, self.dims, ku, kv)
+        return program(self.queue.context, *self.orders)
 
     def kernel(self, name: str):
         """One kernel object per program and name (pyopencl warns on re-retrieval)."""
-        ku, kv = self.orders
-        return device_kernel(self.queue.context, (KERNEL_FILE,), name, _options(self.dims, ku, kv))
+        return device_kernel(self.queue.context, (KERNEL_FILE,), name, _options(*self.orders))
 
 
-def _spans(d: Direction | None) -> tuple[int, int]:
+def span_range(d: Direction | None) -> tuple[int, int]:
+    """The first and last non-empty knot span of ``d``: the range the kernels' span search covers."""
     if d is None:
         return 0, 0
     return d._first_span, d._last_span
 
 
-def _upload(queue, coefficients, du, dv, time, dims, origin) -> SurfaceData:
+def upload_coefficients(queue, coefficients, du, dv, time, dims: int, origin=None) -> SurfaceData:
+    """A spline's coefficients (keys, nu, nv, 4) with its directions (``dv`` None for a curve),
+    time model (None unless ``dims`` is 3) and internal dimension ``dims``."""
     cl, cl_array = _cl()
     coefficients = np.asarray(coefficients, dtype=np.float64)
     if origin is None:
@@ -158,21 +144,7 @@ def _upload(queue, coefficients, du, dv, time, dims, origin) -> SurfaceData:
 
 def upload_surface(queue, surface: NurbsSurface, origin=None) -> SurfaceData:
     """A time-variant (or static) surface: internal dimension 3 (u, v, time)."""
-    return _upload(queue, surface.coefficients, surface.u, surface.v, surface.time, 3, origin)
-
-
-def upload_patch(queue, net, du: Direction, dv: Direction, origin=None) -> SurfaceData:
-    """A static surface patch (nu, nv, 4): internal dimension 2."""
-    net = np.asarray(net, dtype=np.float64)
-    return _upload(queue, net[None], du, dv, None, 2, origin)
-
-
-def upload_curve(queue, points, du: Direction, origin=None) -> SurfaceData:
-    """A curve (n, 4) (x, y, z, weight): internal dimension 1."""
-    points = np.asarray(points, dtype=np.float64)
-    if points.shape[1] == 3:
-        points = np.concatenate([points, np.ones((len(points), 1))], axis=1)
-    return _upload(queue, points[None, :, None, :], du, None, None, 1, origin)
+    return upload_coefficients(queue, surface.coefficients, surface.u, surface.v, surface.time, 3, origin)
 
 
 # ---------------------------------------------------------------------------
@@ -257,8 +229,8 @@ def tessellate_on_device(queue, surface_data: SurfaceData, t: float, grid: Devic
     elif out.shape != (n_out, 3) or out.dtype != np.float32:
         raise ValueError(f"out must be a ({n_out}, 3) float32 array")
     target = out if grid.source is None else grid.samples
-    fu, lu = _spans(data.u)
-    fv, lv = _spans(data.v)
+    fu, lu = span_range(data.u)
+    fv, lv = span_range(data.v)
     ev = data.kernel("eval_grid")(
         queue, (U, V), None, data.net_dev.data, np.int32(nu), np.int32(nv),
         data.knots_u_dev.data, np.int32(fu), np.int32(lu), np.int32(data.u.cyclic),
@@ -365,8 +337,8 @@ def _pack_surfaces(objects, surfaces, topologies, origin, offsets) -> _SurfaceAr
         rel = np.asarray(sf.coefficients, dtype=np.float64).copy()
         rel[..., :3] -= origin
         k, nu, nv = rel.shape[:3]
-        fu, lu = _spans(sf.u)
-        fv, lv = _spans(sf.v)
+        fu, lu = span_range(sf.u)
+        fv, lv = span_range(sf.v)
         u = sf.u.clip(np.asarray(o.grid.u, dtype=np.float64))
         v = sf.v.clip(np.asarray(o.grid.v, dtype=np.float64))
         if tuple(topo.shape) != (len(u), len(v)):
@@ -478,7 +450,7 @@ class BatchTessellation:
         """Own kernel objects: the constant arguments are set once here."""
         cl, _ = _cl()
         queue = self.queue
-        prog = program(queue.context, 3, 4, 4)
+        prog = program(queue.context)
         self._blend = cl.Kernel(prog, "batch_blend_time")
         self._eval = cl.Kernel(prog, "batch_eval_vertices")
         self._caps = cl.Kernel(prog, "batch_cap_centres")
@@ -555,137 +527,3 @@ class BatchTessellation:
 
 def _round_up(n: int, m: int) -> int:
     return max(m, (int(n) + m - 1) // m * m)
-
-
-# ---------------------------------------------------------------------------
-# Scattered points
-
-
-def _uniform_map(d: Direction) -> tuple[float, float]:
-    """Index-coordinate map (in the padded lerp8 array) of a uniform cubic direction."""
-    if d.order != 4:
-        raise ValueError(f"lerp8 needs cubic (order 4) directions, found order {d.order}")
-    steps = np.diff(d.knots)
-    h = steps[0]
-    if not (h > 0 and np.allclose(steps, h, rtol=1e-12, atol=0)):
-        raise ValueError("lerp8 needs equally spaced knots (Blender 'uniform'); this direction has "
-                         + ("endpoint/Bezier or explicit non-uniform knots" if d.flags is None or any(d.flags) else "uneven knots"))
-    k0 = d.knots[0]
-    # basis i is beta((u - k0)/h - 2 - i); padded index = i + 1
-    return 1.0 / h, -k0 / h - 2.0 + 1.0
-
-
-def _pad_axis(n: int, cyclic: bool) -> np.ndarray:
-    idx = np.arange(-1, n + 3)
-    return np.mod(idx, n) if cyclic else np.clip(idx, 0, n - 1)
-
-
-@dataclass(eq=False)
-class _LerpData:
-    array: np.ndarray  # float32 [t][v][u][4]
-    buffer: object
-    image: object
-    maps: tuple
-
-
-def _lerp_data(data: SurfaceData) -> _LerpData:
-    if data._lerp is not None:
-        return data._lerp
-    cl, cl_array = _cl()
-    coeffs = data.coefficients
-    if not np.allclose(coeffs[..., 3], 1.0, rtol=0, atol=1e-9):
-        raise ValueError("lerp8 evaluates non-rational B-splines: all weights must be 1")
-    mu = _uniform_map(data.u)
-    rel = coeffs.copy()
-    rel[..., :3] -= data.origin
-    arr = rel.transpose(0, 2, 1, 3)  # [t][v][u]
-    arr = arr[:, :, _pad_axis(arr.shape[2], data.u.cyclic)]
-    mv = (0.0, 0.0)
-    mt = (0.0, 0.0)
-    if data.dims >= 2:
-        mv = _uniform_map(data.v)
-        arr = arr[:, _pad_axis(arr.shape[1], data.v.cyclic)]
-    if data.dims >= 3:
-        arr = arr[_pad_axis(arr.shape[0], data.time.mode == "cyclic")]
-        mt = (1.0, 1.0)  # key coordinate s -> padded index s + 1
-    arr = np.ascontiguousarray(arr.astype(np.float32))
-    buf = cl_array.to_device(data.queue, arr.view(_types().float4).reshape(-1))
-    fmt = cl.ImageFormat(cl.channel_order.RGBA, cl.channel_type.FLOAT)
-    mf = cl.mem_flags
-    make_image = getattr(cl, "create_image", cl.Image)
-    if data.dims == 3:
-        image = make_image(data.queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, fmt,
-                         shape=(arr.shape[2], arr.shape[1], arr.shape[0]), hostbuf=arr)
-    else:
-        flat = np.ascontiguousarray(arr[0])
-        image = make_image(data.queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR, fmt,
-                         shape=(flat.shape[1], flat.shape[0]), hostbuf=flat)
-    data._lerp = _LerpData(arr, buf, image, (mu, mv, mt))
-    return data._lerp
-
-
-def points_kernel(data: SurfaceData, method: str = "direct"):
-    """A launcher ``run(pu, pv, ps, out, count) -> event`` for scattered points.
-
-    ``pu``, ``pv``, ``ps`` are float32 device arrays of u, v and the key
-    coordinate (``data.time.key_coordinate(t)``); unused ones may be any
-    array. ``out`` is a float32 device array of ``3 * count``.
-    """
-    cl, cl_array = _cl()
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, found {method!r}")
-    queue = data.queue
-    k, nu, nv = data.shape
-    if method == "direct":
-        fu, lu = _spans(data.u)
-        fv, lv = _spans(data.v)
-        mode = 1 if data.time is not None and data.time.mode == "cyclic" else 0
-        knl = data.kernel("direct_points")
-        cu = int(data.u.cyclic)
-        cv = int(data.v.cyclic) if data.v is not None else 0
-
-        def run(pu, pv, ps, out, count, wait_for=None):
-            return knl(queue, (count,), None, data.coeffs_dev.data, np.int32(k), np.int32(mode), np.int32(nu), np.int32(nv),
-                       data.knots_u_dev.data, np.int32(fu), np.int32(lu), np.int32(cu),
-                       data.knots_v_dev.data, np.int32(fv), np.int32(lv), np.int32(cv),
-                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for,
-                       allow_empty_ndrange=True)
-
-        return run
-    lerp = _lerp_data(data)
-    maps = [_types().make_float2(*m) for m in lerp.maps]
-    if method == "lerp8":
-        knl = data.kernel("lerp8_points")
-        nu_p, nv_p = lerp.array.shape[2], lerp.array.shape[1]
-
-        def run(pu, pv, ps, out, count, wait_for=None):
-            return knl(queue, (count,), None, lerp.buffer.data, np.int32(nu_p), np.int32(nv_p), *maps,
-                       pu.data, pv.data, ps.data, np.int32(count), out.data, wait_for=wait_for,
-                       allow_empty_ndrange=True)
-
-        return run
-    knl = data.kernel("image_points")
-
-    def run(pu, pv, ps, out, count, wait_for=None):
-        return knl(queue, (count,), None, lerp.image, *maps, pu.data, pv.data, ps.data, np.int32(count), out.data,
-                   wait_for=wait_for, allow_empty_ndrange=True)
-
-    return run
-
-
-def evaluate_points(queue, data: SurfaceData, u, v=None, t=None, method: str = "direct") -> np.ndarray:
-    """World coordinates (M, 3) float64 of the device evaluation at (u, v, t)."""
-    _, cl_array = _cl()
-    u = data.u.clip(np.atleast_1d(np.asarray(u, dtype=np.float64)))
-    count = len(u)
-    v = data.v.clip(np.broadcast_to(v, u.shape)) if data.v is not None and v is not None else np.zeros(count)
-    if data.dims == 3:
-        s = data.time.key_coordinate(np.broadcast_to(np.asarray(0.0 if t is None else t, dtype=np.float64), u.shape))
-    else:
-        s = np.zeros(count)
-    pu = cl_array.to_device(queue, u.astype(np.float32))
-    pv = cl_array.to_device(queue, np.ascontiguousarray(v, dtype=np.float32))
-    ps = cl_array.to_device(queue, np.ascontiguousarray(s, dtype=np.float32))
-    out = cl_array.empty(queue, 3 * count, np.float32)
-    points_kernel(data, method)(pu, pv, ps, out, count).wait()
-    return out.get().reshape(-1, 3).astype(np.float64) + data.origin
