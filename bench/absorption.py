@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.physics.absorption import absorb  # noqa: E402
+from xray_projector.compute.physics.absorption import Readout, absorb  # noqa: E402
 from xray_projector.compute.opencl.detector import DetectorKernels  # noqa: E402
 from xray_projector.compute.physics.materials import attenuation_table  # noqa: E402
 from xray_projector.compute.opencl.projector import Projector  # noqa: E402
@@ -86,8 +86,8 @@ def main(argv=None):
         paths[view] = np.stack([out[f"path_length.{n}"][0] for n in names])
 
     def absorb_on(queue):
-        return lambda view: absorb(paths[view], table, imaging.spectrum, imaging.detector, imaging.n0,
-                                   imaging.seed, view, i0=scene.i0,
+        readout = Readout(imaging.detector, imaging.n0, imaging.seed, i0=scene.i0)
+        return lambda view: absorb(paths[view], table, imaging.spectrum, readout, view,
                                    kernels=DetectorKernels(queue) if queue is not None else None)
 
     project(views[0])  # warm-up: compile, tessellate

@@ -7,6 +7,7 @@ pytest.importorskip("xraylib")
 
 from xray_projector.compute.physics.absorption import (
     Detector,
+    Readout,
     absorb,
     absorb_views,
     bin_transmission,
@@ -49,7 +50,7 @@ def test_monochromatic_noise_free_line_integral_is_sum_mu_l():
     spectrum = Spectrum.monochromatic(70.0)
     mu = attenuation_table({"water": WATER, "bone": BONE}, spectrum.energies_keV)
     lengths = slab_lengths(np.linspace(0, 300, 20).reshape(4, 5), 12.5)
-    out = absorb(lengths, mu, spectrum, i0=2.0)
+    out = absorb(lengths, mu, spectrum, Readout(i0=2.0))
     expected = mu[0, 0] * lengths[0].astype(np.float64) + mu[1, 0] * lengths[1].astype(np.float64)
     np.testing.assert_allclose(out["line_integral"], expected, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(out["intensity"], 2.0 * np.exp(-expected), rtol=1e-12)
@@ -67,8 +68,8 @@ def test_one_bin_spectrum_equals_monochromatic(tmp_path):
     a = absorb(lengths, attenuation_table(table, one_bin.energies_keV), one_bin)
     b = absorb(lengths, attenuation_table(table, mono.energies_keV), mono)
     np.testing.assert_array_equal(a["line_integral"], b["line_integral"])
-    c = absorb(lengths, attenuation_table(table, one_bin.energies_keV), one_bin, n0=1e4, seed=3)
-    d = absorb(lengths, attenuation_table(table, mono.energies_keV), mono, n0=1e4, seed=3)
+    c = absorb(lengths, attenuation_table(table, one_bin.energies_keV), one_bin, Readout(n0=1e4, seed=3))
+    d = absorb(lengths, attenuation_table(table, mono.energies_keV), mono, Readout(n0=1e4, seed=3))
     np.testing.assert_array_equal(c["counts"], d["counts"])
 
 
@@ -85,7 +86,7 @@ def test_beam_hardening_lowers_effective_mu_with_thickness():
     assert np.all(np.diff((p / lengths[0]).ravel()) < 0)
     # a photon-counting window on the high energies hardens less
     pcd = Detector(kind="photon_counting", thresholds_keV=(15.0, 60.0))
-    high = absorb(lengths, mu, spectrum, pcd)["line_integral"]
+    high = absorb(lengths, mu, spectrum, Readout(pcd))["line_integral"]
     assert high.shape == (2, 3, 4)
     assert np.all(high[1] < high[0])
 
@@ -129,7 +130,7 @@ def test_counts_are_poisson_with_flat_field_mean():
     mu = attenuation_table({"water": WATER}, spectrum.energies_keV)
     lengths = np.full((1, 200, 300), 50.0, dtype=np.float32)
     n0 = 2000.0
-    out = absorb(lengths, mu, spectrum, n0=n0, seed=5, view=2)
+    out = absorb(lengths, mu, spectrum, Readout(n0=n0, seed=5), view=2)
     mean = n0 * np.exp(-mu[0, 0] * 50.0)
     assert out["expected_counts"][0, 0] == pytest.approx(mean)
     assert np.all(out["flat"] == n0)
@@ -145,7 +146,7 @@ def test_noise_scales_as_one_over_sqrt_n0():
     p_true = mu[0, 0] * 100.0
     stds = {}
     for n0 in (1e3, 1e5):
-        p = absorb(lengths, mu, spectrum, n0=n0, seed=1)["line_integral"]
+        p = absorb(lengths, mu, spectrum, Readout(n0=n0, seed=1))["line_integral"]
         assert p.mean() == pytest.approx(p_true, abs=0.01)
         stds[n0] = p.std()
         assert stds[n0] == pytest.approx(1.0 / np.sqrt(n0 * np.exp(-p_true)), rel=0.05)
@@ -158,16 +159,16 @@ def test_same_seed_same_image_other_seed_or_view_other_image():
     mu = attenuation_table({"water": WATER, "bone": BONE}, spectrum.energies_keV)
     lengths = slab_lengths(np.linspace(0, 200, 64 * 48).reshape(64, 48), 5.0, (64, 48))
     det = Detector(psf_sigma_px=0.7, electronic_noise=3.0)
-    a = absorb(lengths, mu, spectrum, det, n0=1e4, seed=42, view=7)
-    b = absorb(lengths, mu, spectrum, det, n0=1e4, seed=42, view=7)
-    c = absorb(lengths, mu, spectrum, det, n0=1e4, seed=43, view=7)
-    d = absorb(lengths, mu, spectrum, det, n0=1e4, seed=42, view=8)
+    a = absorb(lengths, mu, spectrum, Readout(det, n0=1e4, seed=42), view=7)
+    b = absorb(lengths, mu, spectrum, Readout(det, n0=1e4, seed=42), view=7)
+    c = absorb(lengths, mu, spectrum, Readout(det, n0=1e4, seed=43), view=7)
+    d = absorb(lengths, mu, spectrum, Readout(det, n0=1e4, seed=42), view=8)
     np.testing.assert_array_equal(a["line_integral"], b["line_integral"])
     assert np.mean(a["counts"] != c["counts"]) > 0.9
     assert np.mean(a["counts"] != d["counts"]) > 0.9
     assert abs(np.corrcoef((a["counts"] - a["expected_counts"]).ravel(), (c["counts"] - c["expected_counts"]).ravel())[0, 1]) < 0.05
     # a stack of views draws exactly what single views draw
-    stack = absorb_views(np.stack([lengths, lengths]), mu, spectrum, det, n0=1e4, seed=42, first_view=7)
+    stack = absorb_views(np.stack([lengths, lengths]), mu, spectrum, Readout(det, n0=1e4, seed=42), first_view=7)
     np.testing.assert_array_equal(stack["counts"][0], a["counts"])
     np.testing.assert_array_equal(stack["counts"][1], d["counts"])
 
@@ -178,15 +179,15 @@ def test_blur_and_electronic_noise_variances():
     lengths = np.zeros((1, 256, 256), dtype=np.float32)
     n0 = 1000.0
     kernel = np.array([[0.0, 1.0, 0.0], [1.0, 4.0, 1.0], [0.0, 1.0, 0.0]])
-    blurred = absorb(lengths, mu, spectrum, Detector(psf_kernel=kernel), n0=n0, seed=9)["counts"]
+    blurred = absorb(lengths, mu, spectrum, Readout(Detector(psf_kernel=kernel), n0=n0, seed=9))["counts"]
     inner = blurred[2:-2, 2:-2]
     expected_var = n0 * np.sum((kernel / kernel.sum()) ** 2)
     assert inner.mean() == pytest.approx(n0, rel=0.005)
     assert inner.var() == pytest.approx(expected_var, rel=0.05)
     sigma_e = 20.0
-    noisy = absorb(lengths, mu, spectrum, Detector(electronic_noise=sigma_e), n0=n0, seed=9)["counts"]
+    noisy = absorb(lengths, mu, spectrum, Readout(Detector(electronic_noise=sigma_e), n0=n0, seed=9))["counts"]
     assert noisy.var() == pytest.approx(n0 + sigma_e**2, rel=0.04)
-    gauss = absorb(lengths, mu, spectrum, Detector(psf_sigma_px=1.5), n0=n0, seed=9)
+    gauss = absorb(lengths, mu, spectrum, Readout(Detector(psf_sigma_px=1.5), n0=n0, seed=9))
     assert np.allclose(gauss["expected_counts"], n0) and gauss["counts"][8:-8, 8:-8].var() < 0.2 * n0
 
 
@@ -199,10 +200,10 @@ def test_energy_integrating_weights_and_photon_counting_windows():
     expected = -np.log((40 * t[0] + 80 * t[1]) / 120.0)
     assert ei["line_integral"][0, 0] == pytest.approx(expected, rel=1e-12)
     eta = Detector(efficiency=[[30.0, 1.0], [90.0, 0.4]])  # eta(40)=0.9, eta(80)=0.5
-    weighted = absorb(lengths, mu, spectrum, eta)
+    weighted = absorb(lengths, mu, spectrum, Readout(eta))
     expected = -np.log((40 * 0.9 * t[0] + 80 * 0.5 * t[1]) / (40 * 0.9 + 80 * 0.5))
     assert weighted["line_integral"][0, 0] == pytest.approx(expected, rel=1e-12)
-    pcd = absorb(lengths, mu, spectrum, Detector(kind="photon_counting", thresholds_keV=(20.0, 60.0)), n0=1e6, seed=1)
+    pcd = absorb(lengths, mu, spectrum, Readout(Detector(kind="photon_counting", thresholds_keV=(20.0, 60.0)), n0=1e6, seed=1))
     assert pcd["counts"].shape == (2, 2, 2)
     assert pcd["expected_counts"][0, 0, 0] == pytest.approx(0.5e6 * t[0])
     assert pcd["expected_counts"][1, 0, 0] == pytest.approx(0.5e6 * t[1])
@@ -212,7 +213,7 @@ def test_flat_frames_add_flat_field_noise_and_bad_detectors_are_errors():
     spectrum = Spectrum.monochromatic(70.0)
     mu = attenuation_table({"water": WATER}, spectrum.energies_keV)
     lengths = np.zeros((1, 64, 64), dtype=np.float32)
-    out = absorb(lengths, mu, spectrum, n0=1e4, seed=2, flat_frames=4)
+    out = absorb(lengths, mu, spectrum, Readout(n0=1e4, seed=2, flat_frames=4))
     assert out["flat"].std() == pytest.approx(np.sqrt(1e4 / 4), rel=0.1)
     with pytest.raises(SceneError, match="threshold"):
         Detector(kind="photon_counting")
@@ -240,8 +241,8 @@ def test_opencl_noise_draws_equal_numpy_draws(opencl_queue):
     mu = attenuation_table({"water": WATER}, spectrum.energies_keV)
     lengths = np.full((1, 32, 48), 80.0, dtype=np.float32)
     det = Detector(psf_sigma_px=0.8, electronic_noise=2.0)
-    a = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1)
-    b = absorb(lengths, mu, spectrum, det, n0=5e3, seed=4, view=1, kernels=DetectorKernels(queue))
+    a = absorb(lengths, mu, spectrum, Readout(det, n0=5e3, seed=4), view=1)
+    b = absorb(lengths, mu, spectrum, Readout(det, n0=5e3, seed=4), view=1, kernels=DetectorKernels(queue))
     np.testing.assert_allclose(b["line_integral"], a["line_integral"], rtol=0, atol=1e-12)
 
 

@@ -165,11 +165,13 @@ class _DetectorModel:
     the energy loop and the noise on the projector's OpenCL queue (numpy without one)."""
 
     def __init__(self, scene, queue=None):
+        from .physics.absorption import Readout
         from .physics.materials import attenuation_table
 
         self.scene = scene
         self.kernels = DetectorKernels(queue) if queue is not None else None
         self.imaging = scene.imaging
+        self.readout = Readout(self.imaging.detector, self.imaging.n0, self.imaging.seed, i0=scene.i0)
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
                                        self.imaging.spectrum.energies_keV)
@@ -191,8 +193,7 @@ class _DetectorModel:
         wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
         images = {key: [] for key in wanted}
         for k, view in enumerate(views):
-            result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.imaging.detector, self.imaging.n0,
-                            self.imaging.seed, view, i0=self.scene.i0, kernels=self.kernels)
+            result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.readout, view, self.kernels)
             for key in wanted:
                 images[key].append(result[key].astype(np.float32))
         return {key: np.stack(value) for key, value in images.items()}

@@ -236,32 +236,42 @@ def flat_signal(spectrum, detector=None) -> np.ndarray:
     return r @ spectrum.fractions
 
 
-def absorb(
-    path_lengths,
-    attenuation,
-    spectrum,
-    detector: Detector | None = None,
-    n0=None,
-    seed: int = 0,
-    view: int = 0,
-    i0: float = 1.0,
-    flat_frames: int | None = None,
-    min_counts: float = 0.5,
-    kernels=None,
-) -> dict:
+@dataclass(frozen=True)
+class Readout:
+    """How a view's signal is read into images, the same for every view of a scan.
+
+    detector: the ``Detector`` (``None``: an ideal energy-integrating one).
+    n0: photons per pixel of the unattenuated beam (number or (H, W) array),
+        summed over the spectrum, before the detector efficiency. ``None``:
+        noise-free, no electronic noise, counts relative to ``n0 = 1``.
+    seed: key of the noise generator (the view is its counter).
+    i0: the unattenuated ``intensity``.
+    flat_frames: ``None``: normalise by the noise-free flat field; ``k``: by the
+        mean of ``k`` simulated noisy flat frames.
+    min_counts: with noise, counts below this (in photon equivalents) are
+        raised to it before the log, so no pixel gives an infinite line integral.
+    """
+
+    detector: Detector | None = None
+    n0: object = None
+    seed: int = 0
+    i0: float = 1.0
+    flat_frames: int | None = None
+    min_counts: float = 0.5
+
+    def __post_init__(self):
+        if self.detector is None:
+            object.__setattr__(self, "detector", Detector())
+
+
+def absorb(path_lengths, attenuation, spectrum, readout: Readout | None = None, view: int = 0, kernels=None) -> dict:
     """Detector images of one view from its path lengths.
 
     path_lengths: (materials, H, W) mm, rows in the order of ``attenuation``.
     attenuation: (materials, bins) 1/mm at ``spectrum.energies_keV``
         (``compute.physics.materials.attenuation_table``).
-    n0: photons per pixel of the unattenuated beam (number or (H, W) array),
-        summed over the spectrum, before the detector efficiency. ``None``:
-        noise-free, no electronic noise, counts relative to ``n0 = 1``.
-    seed, view: key and counter of the noise generator.
-    flat_frames: ``None``: normalise by the noise-free flat field; ``k``: by the
-        mean of ``k`` simulated noisy flat frames.
-    min_counts: with noise, counts below this (in photon equivalents) are
-        raised to it before the log, so no pixel gives an infinite line integral.
+    readout: detector, photons, noise seed, flat field (``Readout``; ``None``: ``Readout()``).
+    view: the counter of the noise generator.
     kernels: ``compute.opencl.detector.DetectorKernels(queue)``: compute the
         expected signal and draw the noise on that queue's OpenCL device
         (kernels/absorption.cl: the same sums and Poisson draws; exp and the
@@ -274,31 +284,20 @@ def absorb(
     ``intensity``, ``counts`` (after noise and blur), ``expected_counts``
     (noise-free, blurred) and ``flat``.
     """
-    detector = detector or Detector()
-    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, detector, kernels)
-    return detect(mean, var, spectrum, detector, n0, seed, view, i0, flat_frames, min_counts, kernels)
+    readout = readout or Readout()
+    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, readout.detector, kernels)
+    return detect(mean, var, spectrum, readout, view, kernels)
 
 
-def detect(
-    mean,
-    var,
-    spectrum,
-    detector: Detector | None = None,
-    n0=None,
-    seed: int = 0,
-    view: int = 0,
-    i0: float = 1.0,
-    flat_frames: int | None = None,
-    min_counts: float = 0.5,
-    kernels=None,
-) -> dict:
+def detect(mean, var, spectrum, readout: Readout | None = None, view: int = 0, kernels=None) -> dict:
     """``absorb`` from the expected signal per incident photon: ``(mean, var)``,
     each (channels, H, W), as ``expected_signal`` gives them with ``n0 = 1``.
 
     Callers that average several rays per pixel (sub-pixel rays, focal spot
     samples) average these first: noise and blur act on whole pixels.
     """
-    detector = detector or Detector()
+    readout = readout or Readout()
+    detector, n0, seed = readout.detector, readout.n0, readout.seed
     noisy = n0 is not None
     if kernels is None:
         draw_poisson, draw_normal = compound_poisson, normal
@@ -319,8 +318,8 @@ def detect(
             counts = counts + detector.electronic_noise * draw_normal(shape, detector.channels, seed, view, STREAM_ELECTRONIC)
     else:
         counts = expected
-    if noisy and flat_frames:
-        k = int(flat_frames)
+    if noisy and readout.flat_frames:
+        k = int(readout.flat_frames)
         flat_var = (detector.response(spectrum)[1] @ spectrum.fractions)[:, None, None] * n0_map[None]
         flat = draw_poisson(flat_mean * k, flat_var * k, seed, view, STREAM_FLAT) / k
         flat = blur(flat, detector)
@@ -328,12 +327,12 @@ def detect(
             flat = flat + detector.electronic_noise / math.sqrt(k) * draw_normal(shape, detector.channels, seed, view, STREAM_FLAT_ELECTRONIC)
     else:
         flat = blur(flat_mean, detector)
-    floor = min_counts if noisy else 1e-300
+    floor = readout.min_counts if noisy else 1e-300
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.maximum(counts, floor) / np.maximum(flat, floor)
     out = {
         "line_integral": -np.log(ratio),
-        "intensity": i0 * counts / np.where(flat > 0, flat, np.inf),
+        "intensity": readout.i0 * counts / np.where(flat > 0, flat, np.inf),
         "counts": counts,
         "expected_counts": expected,
         "flat": flat,
@@ -351,12 +350,13 @@ def stack_path_lengths(outputs: dict, names) -> np.ndarray:
     return np.stack([np.asarray(outputs[f"path_length.{n}"]) for n in names], axis=1)
 
 
-def absorb_views(path_lengths, attenuation, spectrum, detector=None, n0=None, seed=0, first_view=0, **options) -> dict:
+def absorb_views(path_lengths, attenuation, spectrum, readout: Readout | None = None, first_view: int = 0,
+                 kernels=None) -> dict:
     """``absorb`` for a stack (views, materials, H, W); view ``k`` uses counter ``first_view + k``."""
     stack = np.asarray(path_lengths)
     if stack.ndim != 4:
         raise SceneError(f"path lengths must have shape (views, materials, H, W), found {stack.shape}")
-    results = [absorb(stack[k], attenuation, spectrum, detector, n0, seed, first_view + k, **options) for k in range(len(stack))]
+    results = [absorb(stack[k], attenuation, spectrum, readout, first_view + k, kernels) for k in range(len(stack))]
     return {key: np.stack([r[key] for r in results]) for key in results[0]}
 
 
