@@ -53,7 +53,7 @@ from projection import SCENE, TRUTH_TOLERANCE_MM, measure, sampled_scene, sampli
 from reconstruction import CACHE_DIR, reference_projections  # noqa: E402
 
 from xray_projector.compute.opencl.device import choose_device  # noqa: E402
-from xray_projector.compute.shapes.nurbs.grid import isocentre_pixel_mm  # noqa: E402
+from xray_projector.compute.shapes.nurbs.grid import isocenter_pixel_mm  # noqa: E402
 from xray_projector.compute.opencl.projector import STRATEGIES, Projector  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
 
@@ -201,13 +201,13 @@ def measure_all(args) -> dict:
     probe = sampled_scene(grid=20)
     views = error_views(probe.geometry.views, settings["error_views"])
     truth = truth_line_integrals(views, settings["workers"])
-    pixel_mm = isocentre_pixel_mm(probe.geometry)
+    pixel_mm = isocenter_pixel_mm(probe.geometry)
     samplings = sampling_configs(*((QUICK_GRIDS, QUICK_FRACTIONS) if args.quick else (GRIDS, FRACTIONS)), pixel_mm)
     projectors, skipped = make_projectors(device, settings["batch_views"], probe)
     record = {
         "benchmark": "pareto", "scene": SCENE.name, "machine": machine_info(device), "device_is_gpu": is_gpu(device),
         "settings": settings, "error_views": views, "truth_tolerance_mm": TRUTH_TOLERANCE_MM,
-        "pixel_at_isocentre_mm": pixel_mm,
+        "pixel_at_isocenter_mm": pixel_mm,
         # how far apart the two detector models are, against the errors within each
         "rays_per_pixel_model_difference": error_stats(truth[2], truth[1]), "skipped_variants": skipped,
         "figure": f"pareto-{slug(device.name)}.png", "note": args.note,

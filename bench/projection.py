@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import kernel_ms, machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.shapes.nurbs.grid import isocentre_pixel_mm  # noqa: E402
+from xray_projector.compute.shapes.nurbs.grid import isocenter_pixel_mm  # noqa: E402
 from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 from xray_projector.compute.reference import reference_view  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
@@ -122,7 +122,7 @@ def main(argv=None):
     truth_scene = sampled_scene(tolerance_mm=TRUTH_TOLERANCE_MM)
     truth = reference_outputs(truth_scene)
     truth_triangles = sum(o.triangle_count for o in truth_scene.objects)
-    pixel_mm = isocentre_pixel_mm(truth_scene.geometry)
+    pixel_mm = isocenter_pixel_mm(truth_scene.geometry)
 
     rows, device = [], None
     for label, sampling in sampling_configs(GRIDS, FRACTIONS, pixel_mm):
@@ -150,7 +150,7 @@ def main(argv=None):
                   flush=True)
     record = {"benchmark": "projection", "scene": str(SCENE.name), "machine": machine_info(device),
               "truth_tolerance_mm": TRUTH_TOLERANCE_MM, "truth_triangles": truth_triangles,
-              "pixel_at_isocentre_mm": pixel_mm, "results": rows}
+              "pixel_at_isocenter_mm": pixel_mm, "results": rows}
     path = write_result(args.out, f"projection-{slug(device.name)}", record)
     print(f"wrote {path}")
 

@@ -196,9 +196,9 @@ def lv_nominal() -> dict:
     calls = []
     original = module.chamber
 
-    def recording(centre, radii, rotation, t, scale_fn, *args, **kwargs):
-        net = original(centre, radii, rotation, t, scale_fn, *args, **kwargs)
-        calls.append((net, np.asarray(centre, float), np.asarray(radii, float), np.asarray(rotation, float),
+    def recording(center, radii, rotation, t, scale_fn, *args, **kwargs):
+        net = original(center, radii, rotation, t, scale_fn, *args, **kwargs)
+        calls.append((net, np.asarray(center, float), np.asarray(radii, float), np.asarray(rotation, float),
                       float(scale_fn(t))))
         return net
 
@@ -207,9 +207,9 @@ def lv_nominal() -> dict:
         nets = module.surfaces_at(0.0)
     finally:
         module.chamber = original
-    for net, centre, radii, rotation, scale in calls:
+    for net, center, radii, rotation, scale in calls:
         if net is nets["lv_blood"]:
-            return {"centre": centre + np.asarray(module.shift(0.0), float), "semi_axes": radii,
+            return {"center": center + np.asarray(module.shift(0.0), float), "semi_axes": radii,
                     "rotation": rotation, "scale": scale}
     raise RuntimeError(f"{PHANTOM_SCRIPT.name}: lv_blood is not made by chamber()")
 
@@ -261,7 +261,7 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
     margin = max(5.0, 2.0 * voxel_mm) if margin_mm is None else float(margin_mm)
     long_axis = int(np.argmax(lv["semi_axes"]))
     axis = lv["rotation"][:, long_axis]
-    centre0 = lv["centre"]
+    center0 = lv["center"]
     pool = next(o for o in scene.objects if o.name == "lv_blood")
     relevant = [o for o in scene.objects
                 if o is pool or (o.priority >= pool.priority and o.material != pool.material)]
@@ -269,15 +269,15 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
 
     def place(margin):
         # s: offset along the long axis; from the point at z = 0 back towards the LV centre
-        s_mid = -centre0[2] / axis[2] if abs(axis[2]) > 1e-9 else 0.0
+        s_mid = -center0[2] / axis[2] if abs(axis[2]) > 1e-9 else 0.0
         half_length = max(0.0, float(lv["semi_axes"][long_axis]) - radius - margin)
         s_mid = float(np.clip(s_mid, -half_length, half_length))
         for s in np.linspace(s_mid, 0.0, 41):
-            centre = centre0 + s * axis
-            distances = {o.name: distance_to_mesh(centre, *meshes[o.name]) for o in relevant}
+            center = center0 + s * axis
+            distances = {o.name: distance_to_mesh(center, *meshes[o.name]) for o in relevant}
             nearest = min(distances, key=distances.get)
             if distances[nearest] >= radius + margin:
-                return s, centre, distances, nearest
+                return s, center, distances, nearest
         return None
 
     found = place(margin)
@@ -286,18 +286,18 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
         found = place(margin)
     if found is None:
         raise RuntimeError(f"no LV ROI of radius {radius:.1f} mm with {margin:.1f} mm margin fits on the LV axis")
-    s, centre, distances, nearest = found
+    s, center, distances, nearest = found
     order = {o.name: k for k, o in enumerate(scene.objects)}
-    containing = [o for o in scene.objects if winding_number(centre, *meshes[o.name]) > 0.5]
+    containing = [o for o in scene.objects if winding_number(center, *meshes[o.name]) > 0.5]
     owner = min(containing, key=lambda o: (-o.priority, order[o.name])) if containing else None
     if pool not in containing or owner is None or owner.material != pool.material:
-        raise RuntimeError(f"the LV ROI centre {centre} is not blood inside 'lv_blood' "
+        raise RuntimeError(f"the LV ROI centre {center} is not blood inside 'lv_blood' "
                            f"(inside: {[o.name for o in containing]})")
-    hidden = sorted((round(distance_to_mesh(centre, *meshes[o.name]), 2), o.name) for o in scene.objects
+    hidden = sorted((round(distance_to_mesh(center, *meshes[o.name]), 2), o.name) for o in scene.objects
                     if o not in relevant)
     return {
         "shape": "sphere",
-        "centre_mm": [round(float(x), 4) for x in centre],
+        "center_mm": [round(float(x), 4) for x in center],
         "radius_mm": radius,
         "margin_mm": margin,
         "clearance_mm": round(distances[nearest], 3),
@@ -307,7 +307,7 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
         "owner_material": owner.material,
         "hidden_surfaces_within_radius": [name for d, name in hidden if d < radius + margin],
         "offset_along_lv_axis_mm": round(float(s), 3),
-        "lv_centre_mm": [round(float(x), 4) for x in centre0],
+        "lv_center_mm": [round(float(x), 4) for x in center0],
         "lv_semi_axes_mm": [float(x) for x in lv["semi_axes"]],
         "lv_long_axis": [round(float(x), 6) for x in axis],
         "rule": f"radius {fraction:g} x smallest LV semi-axis; centre on the LV long axis, nearest to z = 0 with "
@@ -317,7 +317,7 @@ def choose_roi(scene, voxel_mm: float, fraction: float = 0.4, margin_mm: float |
 
 def roi_mask(grid: VolumeGrid, roi: dict) -> np.ndarray:
     xs, ys, zs = grid.axes()
-    cx, cy, cz = roi["centre_mm"]
+    cx, cy, cz = roi["center_mm"]
     r2 = (xs[None, None, :] - cx) ** 2 + (ys[None, :, None] - cy) ** 2 + (zs[:, None, None] - cz) ** 2
     return r2 <= roi["radius_mm"] ** 2
 
@@ -514,7 +514,7 @@ def run(settings: Settings, keep_volumes: bool = False) -> Run:
     state.roi = choose_roi(scene, settings.voxel_mm, settings.roi_fraction)
     state.mask = roi_mask(state.grid, state.roi)
     roi = state.roi
-    say(f"LV ROI: sphere r = {roi['radius_mm']:g} mm at {roi['centre_mm']} ({int(state.mask.sum())} voxels), "
+    say(f"LV ROI: sphere r = {roi['radius_mm']:g} mm at {roi['center_mm']} ({int(state.mask.sum())} voxels), "
         f"clearance {roi['clearance_mm']:.1f} mm (nearest boundary: {roi['nearest_boundary']}); "
         f"centre inside {roi['inside']}, material {roi['owner_material']}")
     state.calibration, cal_source = calibration()
@@ -646,7 +646,7 @@ def print_table(results: dict) -> None:
     v = results["variants"]
     say("")
     say(f"blood expected {results['blood_expected_hu']:.2f} HU; ROI {results['roi']['voxels']} voxels "
-        f"(sphere r {results['roi']['radius_mm']:g} mm at {results['roi']['centre_mm']})")
+        f"(sphere r {results['roi']['radius_mm']:g} mm at {results['roi']['center_mm']})")
     head = (f"{'variant':14} {'mean HU':>9} {'std HU':>8} {'diff std':>9} {'max|dp|':>9} {'proj s':>8} "
             f"{'filter s':>9} {'bp s':>7} {'total s':>8}")
     say(head)

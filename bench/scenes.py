@@ -48,8 +48,8 @@ HEART_PARTS = [
 def heart_meshes(resolution: int = 100) -> list[dict]:
     """23 mesh objects; each a UV ellipsoid of ~2*resolution^2 triangles."""
     objects = []
-    for name, material, priority, centre, radii, axis, angle in HEART_PARTS:
-        vertices, triangles = ellipsoid(centre, radii, rotation_about(axis, angle), resolution, resolution)
+    for name, material, priority, center, radii, axis, angle in HEART_PARTS:
+        vertices, triangles = ellipsoid(center, radii, rotation_about(axis, angle), resolution, resolution)
         objects.append(
             {"name": name, "type": "mesh", "material": material, "priority": priority,
              "vertices": vertices.tolist(), "triangles": triangles.tolist()}

@@ -55,9 +55,9 @@ GEOMETRY = paper_geometry(360, start_angle=0.0, arc=360.0)
 def build() -> tuple[dict, dict]:
     objects = []
     analytic = []
-    for name, material, priority, centre, radii, angles, cyclic in OBJECTS:
+    for name, material, priority, center, radii, angles, cyclic in OBJECTS:
         rotation = rotation_matrix(angles)
-        net = ellipsoid_net(centre, radii, rotation, cyclic=cyclic)
+        net = ellipsoid_net(center, radii, rotation, cyclic=cyclic)
         spec = ELLIPSOID_SPEC if cyclic else ELLIPSOID_SEAM_SPEC
         objects.append(
             {
@@ -77,7 +77,7 @@ def build() -> tuple[dict, dict]:
                 "material": material,
                 "mu": MATERIALS[material]["mu"],
                 "priority": priority,
-                "centre": list(centre),
+                "center": list(center),
                 "radii": list(radii),
                 "rotation": rotation.tolist(),
                 "rotation_deg_xyz": list(angles),

@@ -47,7 +47,7 @@ KEY_TIMES = [PERIOD * k / KEYS for k in range(KEYS)]
 
 # heart frame: the long axis of the ventricles points left, forward and down
 HEART_ROTATION = rotation_matrix((0.0, 35.0, 25.0))
-LV_CENTRE = np.array([12.0, 0.0, -8.0])
+LV_CENTER = np.array([12.0, 0.0, -8.0])
 
 
 def ventricle_scale(t: float) -> float:
@@ -67,15 +67,15 @@ def shift(t: float) -> np.ndarray:
     return np.array([1.5 * np.sin(phase), 1.0 * np.sin(phase + 0.7), 2.0 * (0.5 - 0.5 * np.cos(phase))])
 
 
-def scaled(points: np.ndarray, centre, factor: float, t: float, axial: float = 0.5) -> np.ndarray:
-    """Scale about ``centre``: fully across the long axis, ``axial`` along it."""
+def scaled(points: np.ndarray, center, factor: float, t: float, axial: float = 0.5) -> np.ndarray:
+    """Scale about ``center``: fully across the long axis, ``axial`` along it."""
     out = points.copy()
     axis = HEART_ROTATION[:, 2]
-    rel = points[..., :3] - centre
+    rel = points[..., :3] - center
     along = rel @ axis
     across = rel - along[..., None] * axis
     f_along = 1.0 + axial * (factor - 1.0)
-    out[..., :3] = centre + across * factor + along[..., None] * axis * f_along + shift(t)
+    out[..., :3] = center + across * factor + along[..., None] * axis * f_along + shift(t)
     return out
 
 
@@ -84,9 +84,9 @@ def egg(theta, phi):
     return 1.0 + 0.12 * np.sin(phi)
 
 
-def chamber(centre, radii, rotation, t, scale_fn, around=10, along=8, bulge=egg):
-    net = blob_net(centre, radii, rotation, around=around, along=along, bulge=bulge)
-    return scaled(net, np.asarray(centre), scale_fn(t), t)
+def chamber(center, radii, rotation, t, scale_fn, around=10, along=8, bulge=egg):
+    net = blob_net(center, radii, rotation, around=around, along=along, bulge=bulge)
+    return scaled(net, np.asarray(center), scale_fn(t), t)
 
 
 def resample(points, count: int) -> np.ndarray:
@@ -108,7 +108,7 @@ def vessel(points, radius, t, scale_fn=None, anchor=None, around=8, count=6):
 
 def heart_frame(points) -> np.ndarray:
     """Points given in the ventricles' frame (z' = long axis, apex at -z') to world."""
-    return np.asarray(points, dtype=np.float64) @ HEART_ROTATION.T + LV_CENTRE
+    return np.asarray(points, dtype=np.float64) @ HEART_ROTATION.T + LV_CENTER
 
 
 def surfaces_at(t: float) -> dict:
@@ -116,30 +116,30 @@ def surfaces_at(t: float) -> dict:
     r = HEART_ROTATION
     s = {}
     # ventricles
-    s["lv_myocardium"] = chamber(LV_CENTRE, (36, 36, 52), r, t, ventricle_scale)
-    s["lv_blood"] = chamber(LV_CENTRE + r @ [0, 0, 4], (25, 25, 40), r, t, ventricle_scale)
-    rv_centre = LV_CENTRE + r @ [-30, 22, 2]
+    s["lv_myocardium"] = chamber(LV_CENTER, (36, 36, 52), r, t, ventricle_scale)
+    s["lv_blood"] = chamber(LV_CENTER + r @ [0, 0, 4], (25, 25, 40), r, t, ventricle_scale)
+    rv_center = LV_CENTER + r @ [-30, 22, 2]
     rv_rot = r @ rotation_matrix((0, 0, 30))
-    s["rv_myocardium"] = chamber(rv_centre, (26, 40, 48), rv_rot, t, ventricle_scale)
-    s["rv_blood"] = chamber(rv_centre + r @ [-3, 3, 3], (19, 33, 41), rv_rot, t, ventricle_scale)
+    s["rv_myocardium"] = chamber(rv_center, (26, 40, 48), rv_rot, t, ventricle_scale)
+    s["rv_blood"] = chamber(rv_center + r @ [-3, 3, 3], (19, 33, 41), rv_rot, t, ventricle_scale)
     # atria above the ventricles (towards +z' / base)
-    la_centre = LV_CENTRE + r @ [8, -22, 58]
-    ra_centre = LV_CENTRE + r @ [-40, -5, 52]
-    s["la_wall"] = chamber(la_centre, (27, 22, 21), r, t, atrium_scale, bulge=None)
-    s["la_blood"] = chamber(la_centre, (23, 18, 17), r, t, atrium_scale, bulge=None)
-    s["ra_wall"] = chamber(ra_centre, (25, 24, 26), r, t, atrium_scale, bulge=None)
-    s["ra_blood"] = chamber(ra_centre, (21, 20, 22), r, t, atrium_scale, bulge=None)
+    la_center = LV_CENTER + r @ [8, -22, 58]
+    ra_center = LV_CENTER + r @ [-40, -5, 52]
+    s["la_wall"] = chamber(la_center, (27, 22, 21), r, t, atrium_scale, bulge=None)
+    s["la_blood"] = chamber(la_center, (23, 18, 17), r, t, atrium_scale, bulge=None)
+    s["ra_wall"] = chamber(ra_center, (25, 24, 26), r, t, atrium_scale, bulge=None)
+    s["ra_blood"] = chamber(ra_center, (21, 20, 22), r, t, atrium_scale, bulge=None)
     # great vessels (world coordinates, heart at the origin, +z up)
-    aortic_root = LV_CENTRE + r @ [-6, 10, 40]
+    aortic_root = LV_CENTER + r @ [-6, 10, 40]
     s["aorta"] = vessel([aortic_root, aortic_root + [2, 0, 22], [-4, 4, 78], [-18, -16, 92], [-26, -38, 84], [-28, -50, 62]], 13.0, t)
     s["descending_aorta"] = vessel([[-28, -50, 66], [-28, -54, 30], [-27, -56, -10], [-26, -57, -55]], 11.0, t)
-    pt_root = rv_centre + r @ [-2, 16, 40]
+    pt_root = rv_center + r @ [-2, 16, 40]
     pt_top = pt_root + [6, -2, 36]
     s["pulmonary_trunk"] = vessel([pt_root, pt_root + [2, 0, 18], pt_top], 12.0, t)
     s["left_pulmonary_artery"] = vessel([pt_top - [0, 0, 6], pt_top + [16, -10, 6], pt_top + [34, -26, 0], pt_top + [48, -36, -8]], 9.0, t)
     s["right_pulmonary_artery"] = vessel([pt_top - [0, 0, 6], pt_top + [-16, -12, 4], pt_top + [-36, -26, -2], pt_top + [-54, -34, -8]], 9.0, t)
-    s["superior_vena_cava"] = vessel([ra_centre + [0, 0, 8], ra_centre + [-2, -4, 30], ra_centre + [-4, -6, 70]], 10.0, t)
-    s["inferior_vena_cava"] = vessel([ra_centre + [0, 0, -6], ra_centre + [2, -6, -40], ra_centre + [4, -10, -95]], 12.0, t)
+    s["superior_vena_cava"] = vessel([ra_center + [0, 0, 8], ra_center + [-2, -4, 30], ra_center + [-4, -6, 70]], 10.0, t)
+    s["inferior_vena_cava"] = vessel([ra_center + [0, 0, -6], ra_center + [2, -6, -40], ra_center + [4, -10, -95]], 12.0, t)
     for name, direction in (
         ("pulmonary_vein_lu", [30, -18, 10]),
         ("pulmonary_vein_ll", [28, -22, -12]),
@@ -147,19 +147,19 @@ def surfaces_at(t: float) -> dict:
         ("pulmonary_vein_rl", [-22, -30, -10]),
     ):
         d = np.asarray(direction, dtype=np.float64)
-        s[name] = vessel([la_centre, la_centre + 0.5 * d, la_centre + d, la_centre + 1.5 * d], 6.0, t, atrium_scale, la_centre)
+        s[name] = vessel([la_center, la_center + 0.5 * d, la_center + d, la_center + 1.5 * d], 6.0, t, atrium_scale, la_center)
     # coronary arteries on the epicardium (heart frame; ride with the ventricles)
     lm = heart_frame([[-8, 20, 40], [0, 30, 38], [8, 36, 34]])
-    s["left_main_coronary"] = vessel(lm, 2.5, t, ventricle_scale, LV_CENTRE)
+    s["left_main_coronary"] = vessel(lm, 2.5, t, ventricle_scale, LV_CENTER)
     phi = np.linspace(0.0, 1.0, 8)
     lad = heart_frame(np.stack([-14 + 4 * phi, 37 - 6 * phi, 34 - 82 * phi], axis=1))
-    s["lad_coronary"] = vessel(lad, 2.0, t, ventricle_scale, LV_CENTRE)
+    s["lad_coronary"] = vessel(lad, 2.0, t, ventricle_scale, LV_CENTER)
     ang = np.linspace(np.radians(100), np.radians(-40), 8)
     lcx = heart_frame(np.stack([39 * np.cos(ang), 39 * np.sin(ang), 30 - 6 * np.linspace(0, 1, 8)], axis=1))
-    s["lcx_coronary"] = vessel(lcx, 2.0, t, ventricle_scale, LV_CENTRE)
+    s["lcx_coronary"] = vessel(lcx, 2.0, t, ventricle_scale, LV_CENTER)
     ang = np.linspace(np.radians(110), np.radians(250), 8)
     rca = heart_frame(np.stack([-30 + 42 * np.cos(ang), 20 + 42 * np.sin(ang), 36 - 14 * np.linspace(0, 1, 8)], axis=1))
-    s["rca_coronary"] = vessel(rca, 2.2, t, ventricle_scale, LV_CENTRE)
+    s["rca_coronary"] = vessel(rca, 2.2, t, ventricle_scale, LV_CENTER)
     return s
 
 

@@ -37,9 +37,9 @@ MU_WATER = float(material_from_spec("water", {"database": "water"}).mu(ENERGY))
 MU_AIR = float(material_from_spec("air", {"database": "air"}).mu(ENERGY))
 MU_BONE = float(material_from_spec("bone", {"database": "cortical_bone"}).mu(ENERGY))
 
-BONE_CENTRE = (25.0, -12.0, 8.0)  # off-centre and asymmetric, so any flip of x, y or z shows
+BONE_CENTER = (25.0, -12.0, 8.0)  # off-centre and asymmetric, so any flip of x, y or z shows
 BONE_AXES = (10.0, 7.0, 6.0)
-POCKET_CENTRE = (-20.0, 15.0, -4.0)
+POCKET_CENTER = (-20.0, 15.0, -4.0)
 POCKET_AXES = (7.0, 7.0, 7.0)
 WATER_AXES = (52.0, 44.0, 38.0)
 AIR_AXES = (60.0, 56.0, 44.0)
@@ -48,8 +48,8 @@ AIR_AXES = (60.0, 56.0, 44.0)
 PHANTOM = [
     ((0.0, 0.0, 0.0), AIR_AXES, MU_AIR),
     ((0.0, 0.0, 0.0), WATER_AXES, MU_WATER - MU_AIR),
-    (BONE_CENTRE, BONE_AXES, MU_BONE - MU_WATER),
-    (POCKET_CENTRE, POCKET_AXES, MU_AIR - MU_WATER),
+    (BONE_CENTER, BONE_AXES, MU_BONE - MU_WATER),
+    (POCKET_CENTER, POCKET_AXES, MU_AIR - MU_WATER),
 ]
 
 GRID = VolumeGrid((64, 64, 64), (2.0, 2.0, 2.0))
@@ -67,8 +67,8 @@ def line_integrals(geometry, ellipsoids):
     for k, matrix in enumerate(geometry.matrices):
         source = source_position(matrix)
         d = ray_directions(matrix, width, height)
-        for centre, axes, mu in ellipsoids:
-            p = (source - np.asarray(centre)) / np.asarray(axes)
+        for center, axes, mu in ellipsoids:
+            p = (source - np.asarray(center)) / np.asarray(axes)
             q = d / np.asarray(axes)
             qq = np.einsum("hwi,hwi->hw", q, q)
             pq = q @ p
@@ -77,10 +77,10 @@ def line_integrals(geometry, ellipsoids):
     return out
 
 
-def inside(grid, centre, axes, margin=0.0):
+def inside(grid, center, axes, margin=0.0):
     xs, ys, zs = grid.axes()
     r = sum(((a[None, None, :] if i == 0 else a[None, :, None] if i == 1 else a[:, None, None]) - c) ** 2 / (s + margin) ** 2
-            for i, (a, c, s) in enumerate(zip((xs, ys, zs), centre, axes)))
+            for i, (a, c, s) in enumerate(zip((xs, ys, zs), center, axes)))
     return r <= 1.0
 
 
@@ -98,8 +98,8 @@ def full_scan(backend):
 
 
 def water_roi(grid, half_height=8.0, margin=5.0):
-    return (inside(grid, (0, 0, 0), WATER_AXES, -margin) & ~inside(grid, BONE_CENTRE, BONE_AXES, margin)
-            & ~inside(grid, POCKET_CENTRE, POCKET_AXES, margin) & mid_plane(grid, half_height))
+    return (inside(grid, (0, 0, 0), WATER_AXES, -margin) & ~inside(grid, BONE_CENTER, BONE_AXES, margin)
+            & ~inside(grid, POCKET_CENTER, POCKET_AXES, margin) & mid_plane(grid, half_height))
 
 
 def test_fdk_reproduces_phantom_mu_near_the_mid_plane(full_scan):
@@ -111,7 +111,7 @@ def test_fdk_reproduces_phantom_mu_near_the_mid_plane(full_scan):
     water = hu[water_roi(GRID)]
     assert abs(water.mean()) < 2.0, water.mean()
     assert np.median(np.abs(water)) < 6.0  # point-sampled sharp edges alias: ~7 HU rms, 4 HU median
-    bone = hu[inside(GRID, BONE_CENTRE, BONE_AXES, -3.0)]
+    bone = hu[inside(GRID, BONE_CENTER, BONE_AXES, -3.0)]
     bone_true = to_hu(MU_BONE, MU_WATER, MU_AIR)
     assert abs(bone.mean() - bone_true) < 10.0, (bone.mean(), bone_true)
 
@@ -120,7 +120,7 @@ def test_hu_of_water_is_0_and_air_is_minus_1000_after_calibration(full_scan):
     _, volume = full_scan
     hu = water_calibration(Spectrum.monochromatic(ENERGY)).to_hu(volume)
     assert abs(hu[water_roi(GRID)].mean()) < 2.0
-    pocket = hu[inside(GRID, POCKET_CENTRE, POCKET_AXES, -2.5)]
+    pocket = hu[inside(GRID, POCKET_CENTER, POCKET_AXES, -2.5)]
     assert abs(pocket.mean() + 1000.0) < 5.0, pocket.mean()
     shell = inside(GRID, (0, 0, 0), AIR_AXES, -2.5) & ~inside(GRID, (0, 0, 0), WATER_AXES, 2.5) & mid_plane(GRID, 20.0)
     assert abs(hu[shell].mean() + 1000.0) < 5.0, hu[shell].mean()
@@ -139,14 +139,14 @@ def bone_centroid(volume):
     ])
 
 
-def test_off_centre_object_is_reconstructed_at_its_position(full_scan, backend):
+def test_off_center_object_is_reconstructed_at_its_position(full_scan, backend):
     geometry, volume = full_scan
-    np.testing.assert_allclose(bone_centroid(volume), BONE_CENTRE, atol=0.5)
+    np.testing.assert_allclose(bone_centroid(volume), BONE_CENTER, atol=0.5)
     # projections taken with the opposite rotation direction, reconstructed with
     # this geometry, put the bone elsewhere: the test would catch a flipped direction
     flipped = circular(views=180, arc=-360.0, offset=(0.5, -0.25))
     wrong = fdk(line_integrals(flipped, PHANTOM), geometry, GRID, backend=backend)
-    assert np.linalg.norm(bone_centroid(wrong) - np.array(BONE_CENTRE)) > 10.0
+    assert np.linalg.norm(bone_centroid(wrong) - np.array(BONE_CENTER)) > 10.0
 
 
 @pytest.mark.parametrize("arc", [200.0, -200.0])
@@ -158,7 +158,7 @@ def test_short_scan_with_parker_weights(arc, backend):
     water = hu[water_roi(GRID)]
     assert abs(water.mean()) < 3.0, water.mean()
     assert water.std() < 12.0, water.std()  # wrong Parker weights give ~65 HU
-    np.testing.assert_allclose(bone_centroid(volume), BONE_CENTRE, atol=0.5)
+    np.testing.assert_allclose(bone_centroid(volume), BONE_CENTER, atol=0.5)
 
 
 def test_parker_weights_of_redundant_rays_sum_to_one():
@@ -189,7 +189,7 @@ def test_opencl_backprojector_equals_numpy_reference(opencl_queue):
     queue = opencl_queue
     geometry = circular(views=40, offset=(0.3, -0.2))
     filtered = filter_projections(line_integrals(geometry, PHANTOM), geometry)
-    grid = VolumeGrid((40, 36, 30), (3.0, 3.2, 2.5), centre=(1.0, -2.0, 3.0))
+    grid = VolumeGrid((40, 36, 30), (3.0, 3.2, 2.5), center=(1.0, -2.0, 3.0))
     reference = backproject_numpy(filtered, geometry, grid)
     device = backproject_opencl(filtered, geometry, grid, queue=queue, max_views_per_launch=16)
     assert device.dtype == np.float32 and device.shape == (30, 36, 40)
@@ -244,10 +244,10 @@ def test_astra_cone_vec_rays_hit_the_same_pixels():
     assert vectors.shape == (8, 12)
     width, height = geometry.detector
     for matrix, row in zip(geometry.matrices, vectors):
-        source, centre, u, v = row[:3], row[3:6], row[6:9], row[9:]
+        source, center, u, v = row[:3], row[3:6], row[6:9], row[9:]
         np.testing.assert_allclose(source, source_position(matrix), atol=1e-9)
         for i, j in [(0, 0), (63, 0), (10, 40), (31.5, 23.5)]:
-            point = centre + (i - (width - 1) / 2) * u + (j - (height - 1) / 2) * v
+            point = center + (i - (width - 1) / 2) * u + (j - (height - 1) / 2) * v
             image = matrix @ np.append(point, 1.0)
             np.testing.assert_allclose(image[:2] / image[2], (i, j), atol=1e-9)
         np.testing.assert_allclose(np.linalg.norm(u), 0.75)

@@ -16,7 +16,7 @@ from xray_projector.compute.shapes.primitives import box, uv_sphere
 
 SID, SDD, PIXEL = 600.0, 1000.0, 0.5
 DETECTOR = (48, 32)
-CENTRE, RADIUS, MU = np.array([3.0, 0.0, 1.5]), 8.0, 0.05
+CENTER, RADIUS, MU = np.array([3.0, 0.0, 1.5]), 8.0, 0.05
 BOX = (np.array([-5.0, -6.0, -4.0]), np.array([7.0, 9.0, 3.0]))  # a mesh whose chords are exact
 
 
@@ -92,7 +92,7 @@ def one_object(name, mesh, **top) -> dict:
 
 
 def sphere_scene(**top):
-    return load_scene(one_object("ball", uv_sphere(tuple(CENTRE), RADIUS, 48, 96), **top))
+    return load_scene(one_object("ball", uv_sphere(tuple(CENTER), RADIUS, 48, 96), **top))
 
 
 def box_scene(**top):
@@ -141,7 +141,7 @@ def test_one_sample_or_zero_size_is_the_point_source():
 
 
 def sphere_scene_dict():
-    return one_object("ball", uv_sphere(tuple(CENTRE), RADIUS, 8, 16))
+    return one_object("ball", uv_sphere(tuple(CENTER), RADIUS, 8, 16))
 
 
 def test_focal_spot_with_supersampling_and_noise_runs_and_is_seeded():

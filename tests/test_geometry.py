@@ -70,7 +70,7 @@ def test_the_source_is_the_null_vector(angle, source):
     np.testing.assert_allclose(source_position(p), source, atol=1e-9)
 
 
-def test_pixel_centres_are_integer_coordinates_and_row_0_is_the_top():
+def test_pixel_centers_are_integer_coordinates_and_row_0_is_the_top():
     """The ray of column i, row j goes through (u, v) = (i, j): for column 7, row 1 at angle 0
     the detector point is 2 pixels (4 mm) right of and 2 pixels (8 mm) above the principal
     point, 1000 mm from the source, so the ray runs along (4, 1000, 8)."""

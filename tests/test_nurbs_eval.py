@@ -7,7 +7,7 @@ from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsPatch, Nur
 from xray_projector.compute.shapes.nurbs.grid import (
     choose_grid,
     chord_error,
-    isocentre_pixel_mm,
+    isocenter_pixel_mm,
     paper_rule_grid,
     tolerance_for_geometry,
     uniform_grid,
@@ -32,20 +32,20 @@ CASES = [
 ]
 
 
-def ellipsoid(centre, radii, angles, cyclic=True):
+def ellipsoid(center, radii, angles, cyclic=True):
     rot = rotation_matrix(angles)
     spec = ELLIPSOID_SPEC if cyclic else ELLIPSOID_SEAM_SPEC
-    return surface_from_spec(ellipsoid_net(centre, radii, rot, cyclic=cyclic), spec), rot
+    return surface_from_spec(ellipsoid_net(center, radii, rot, cyclic=cyclic), spec), rot
 
 
-def quadric(points, centre, radii, rot):
-    q = ((points - np.asarray(centre)) @ rot) / np.asarray(radii)
+def quadric(points, center, radii, rot):
+    q = ((points - np.asarray(center)) @ rot) / np.asarray(radii)
     return (q**2).sum(axis=-1) - 1.0
 
 
-def surface_distance(points, centre, radii, rot):
+def surface_distance(points, center, radii, rot):
     """First-order distance |f| / |grad f| to the ellipsoid (exact for spheres to O(d^2/R))."""
-    q = ((points - np.asarray(centre)) @ rot) / np.asarray(radii)
+    q = ((points - np.asarray(center)) @ rot) / np.asarray(radii)
     f = (q**2).sum(axis=-1) - 1.0
     grad = 2.0 * (q / np.asarray(radii)) @ rot.T
     return np.abs(f) / np.linalg.norm(grad, axis=-1)
@@ -58,18 +58,18 @@ def mesh_of(surface, grid):
 
 
 @pytest.mark.parametrize("cyclic", [True, False])
-@pytest.mark.parametrize("centre,radii,angles", CASES)
-def test_exact_quadric_to_1e12(centre, radii, angles, cyclic):
-    s, rot = ellipsoid(centre, radii, angles, cyclic)
+@pytest.mark.parametrize("center,radii,angles", CASES)
+def test_exact_quadric_to_1e12(center, radii, angles, cyclic):
+    s, rot = ellipsoid(center, radii, angles, cyclic)
     rng = np.random.default_rng(1)
     u = rng.uniform(*s.u.domain, 4000)
     v = rng.uniform(*s.v.domain, 4000)
-    assert np.abs(quadric(s.evaluate(u, v), centre, radii, rot)).max() < 1e-12
+    assert np.abs(quadric(s.evaluate(u, v), center, radii, rot)).max() < 1e-12
     g = s.evaluate_grid(s.u.uniform_parameters(37), s.v.uniform_parameters(23))
-    assert np.abs(quadric(g, centre, radii, rot)).max() < 1e-12
+    assert np.abs(quadric(g, center, radii, rot)).max() < 1e-12
     # knots, breaks and ends are on it too
     g = s.evaluate_grid(s.u.breaks(), s.v.breaks())
-    assert np.abs(quadric(g, centre, radii, rot)).max() < 1e-12
+    assert np.abs(quadric(g, center, radii, rot)).max() < 1e-12
 
 
 def test_rational_evaluation_matches_brute_force():
@@ -95,8 +95,8 @@ def test_rational_evaluation_matches_brute_force():
 
 @pytest.mark.parametrize("cyclic", [True, False])
 def test_mesh_volume_converges_to_analytic(cyclic):
-    centre, radii, angles = CASES[1]
-    s, _ = ellipsoid(centre, radii, angles, cyclic)
+    center, radii, angles = CASES[1]
+    s, _ = ellipsoid(center, radii, angles, cyclic)
     exact = 4.0 / 3.0 * np.pi * np.prod(radii)
     errors = []
     for n in (8, 16, 32, 64, 128):
@@ -112,9 +112,9 @@ def test_mesh_volume_converges_to_analytic(cyclic):
 
 
 @pytest.mark.parametrize("tolerance", [0.2, 0.05])
-@pytest.mark.parametrize("centre,radii,angles", CASES)
-def test_automatic_grid_meets_tolerance(centre, radii, angles, tolerance):
-    s, rot = ellipsoid(centre, radii, angles)
+@pytest.mark.parametrize("center,radii,angles", CASES)
+def test_automatic_grid_meets_tolerance(center, radii, angles, tolerance):
+    s, rot = ellipsoid(center, radii, angles)
     grid = choose_grid(s, tolerance)
     assert grid.method == "tolerance" and grid.error_mm <= tolerance
     assert grid.error_mm > 0.5 * tolerance  # not grossly over-resolved
@@ -125,7 +125,7 @@ def test_automatic_grid_meets_tolerance(centre, radii, angles, tolerance):
     keep = a + b <= n
     bary = np.stack([a[keep], b[keep], n - a[keep] - b[keep]], axis=1) / n
     samples = np.einsum("sk,tkc->tsc", bary, v[t])
-    dense = surface_distance(samples, centre, radii, rot).max()
+    dense = surface_distance(samples, center, radii, rot).max()
     assert dense <= tolerance
     assert dense == pytest.approx(grid.error_mm, rel=0.02)
 
@@ -170,25 +170,25 @@ def test_kinks_are_grid_lines():
         assert np.min(np.abs(grid.u - k)) < 1e-12
 
 
-def test_default_tolerance_is_a_tenth_of_a_pixel_at_the_isocentre():
+def test_default_tolerance_is_a_tenth_of_a_pixel_at_the_isocenter():
     desc = {"type": "circular", "sid": 800.0, "sdd": 1200.0, "detector": [640, 480], "pixel_size": [0.75, 0.75], "views": 4}
     geom = read_geometry(desc, "test")
-    assert isocentre_pixel_mm(geom) == pytest.approx(0.5)
+    assert isocenter_pixel_mm(geom) == pytest.approx(0.5)
     assert tolerance_for_geometry(geom) == pytest.approx(0.05)
     matrices = read_geometry(
         {"type": "matrices", "detector": [640, 480], "pixel_size": [0.75, 0.75], "matrices": geom.matrices.tolist()}, "test"
     )
-    assert isocentre_pixel_mm(matrices) == pytest.approx(0.5, rel=1e-6)
+    assert isocenter_pixel_mm(matrices) == pytest.approx(0.5, rel=1e-6)
 
 
 def test_ellipsoid_chord_closed_form():
-    centre, radii, angles = CASES[1]
+    center, radii, angles = CASES[1]
     rot = rotation_matrix(angles)
     o = np.array([[0.0, -500.0, 0.0]] * 3)
     d = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.001], [1.0, 0.0, 0.0]])
-    lengths = ellipsoid_chord(o, d, centre, radii, rot)
+    lengths = ellipsoid_chord(o, d, center, radii, rot)
     assert lengths[2] == 0.0 and lengths[0] > 0
     # check against brute force sampling of the quadric along the ray
     s = np.linspace(0, 1000, 2_000_001)
-    inside = quadric(o[0] + s[:, None] * d[0], centre, radii, rot) < 0
+    inside = quadric(o[0] + s[:, None] * d[0], center, radii, rot) < 0
     assert lengths[0] == pytest.approx(inside.sum() * (s[1] - s[0]), abs=2e-3)

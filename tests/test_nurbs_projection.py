@@ -41,8 +41,8 @@ def test_ellipsoid_phantom_matches_closed_form(view):
     grazing = np.zeros(len(d), dtype=bool)
     for a in analytic:
         rot = np.array(a["rotation"])
-        lengths[a["name"]] = ellipsoid_chord(np.broadcast_to(source, d.shape), d, a["centre"], a["radii"], rot)
-        lo = ((source - a["centre"]) @ rot) / a["radii"]
+        lengths[a["name"]] = ellipsoid_chord(np.broadcast_to(source, d.shape), d, a["center"], a["radii"], rot)
+        lo = ((source - a["center"]) @ rot) / a["radii"]
         ld = (d @ rot) / a["radii"]
         closest = lo - ((ld @ lo) / (ld**2).sum(axis=1))[:, None] * ld
         grazing |= np.abs(np.linalg.norm(closest, axis=1) - 1.0) * min(a["radii"]) < 2.0

@@ -157,7 +157,7 @@ def test_ellipsoid_sample_scene():
     for o, a in zip(scene.objects, analytic):
         rot = np.array(a["rotation"])
         pts = o.samples_at(0.0).reshape(-1, 3)
-        q = ((pts - a["centre"]) @ rot) / a["radii"]
+        q = ((pts - a["center"]) @ rot) / a["radii"]
         assert np.abs((q**2).sum(axis=1) - 1).max() < 1e-12
         assert scene.materials[o.material].mu == pytest.approx(a["mu"])
 

@@ -265,8 +265,8 @@ def test_write_results_layout_and_geometry_sidecar(tmp_path):
         np.testing.assert_allclose(view["v_step"], [0.0, 0.0, -0.5], atol=1e-12)  # rows run down (-z)
         np.testing.assert_allclose(np.linalg.norm(np.array(view["detector_center"]) - source), 1200.0)
         # The centre pixel projects back onto the detector centre.
-        centre = np.append(view["detector_center"], 1.0) @ np.array(view["matrix"]).T
-        np.testing.assert_allclose(centre[:2] / centre[2], [15.5, 11.5], atol=1e-9)
+        center = np.append(view["detector_center"], 1.0) @ np.array(view["matrix"]).T
+        np.testing.assert_allclose(center[:2] / center[2], [15.5, 11.5], atol=1e-9)
 
     channels, _ = read_exr(out / "view_0003.exr")
     np.testing.assert_array_equal(channels["path_length.water"], fake_results(2)["path_length.water"][1])

@@ -39,7 +39,7 @@ def project(scene, **options):
     return render(scene, outputs=("line_integral", "intensity", "path_length"), **options)
 
 
-@pytest.mark.parametrize("center", [(0.0, 0.0, 0.0), (-118.0, 0.0, 84.0)], ids=["centre", "corner"])
+@pytest.mark.parametrize("center", [(0.0, 0.0, 0.0), (-118.0, 0.0, 84.0)], ids=["center", "corner"])
 def test_sphere_between_inscribed_and_circumscribed_chords(center):
     """A UV sphere lies inside its circumsphere and contains its insphere, so
     every chord is sandwiched between the two closed-form chords."""
@@ -175,7 +175,7 @@ def lattice_box_scene():
     return scene_dict([("cube", "water", 0, vertices, triangles)], {"water": 1.0}, matrices_geometry([p], (41, 41)))
 
 
-def test_vertices_and_edges_on_pixel_centres():
+def test_vertices_and_edges_on_pixel_centers():
     scene = load_scene(lattice_box_scene())
     screen = scene.objects[0].vertices @ scene.geometry.matrices[0][:, :3].T
     uv = screen[:, :2] / screen[:, 2:]
@@ -308,9 +308,9 @@ def test_object_culling_draws_the_same_image_with_fewer_triangles():
     (several triangle runs per view) map every work-item to the right triangle."""
     geometry = circular_geometry(detector=(64, 48), pixel_size=(2.0, 2.0), views=4)
     # Detector half-width at the isocentre: 64 px * 2 mm * 800/1200 / 2 = 42.7 mm.
-    centres = [(0.0, 0.0, 0.0), (300.0, 0.0, 0.0), (-20.0, 0.0, 10.0), (0.0, 0.0, -400.0), (25.0, 5.0, -15.0),
+    centers = [(0.0, 0.0, 0.0), (300.0, 0.0, 0.0), (-20.0, 0.0, 10.0), (0.0, 0.0, -400.0), (25.0, 5.0, -15.0),
                (0.0, -1000.0, 0.0), (-41.0, 0.0, 0.0)]  # the last: partly in view at angle 0
-    objects = [(f"ball{k}", "water", 0, *uv_sphere(c, 6.0, 8, 16)) for k, c in enumerate(centres)]
+    objects = [(f"ball{k}", "water", 0, *uv_sphere(c, 6.0, 8, 16)) for k, c in enumerate(centers)]
     scene = load_scene(scene_dict(objects, {"water": 0.02}, geometry))
     culling, drawing = Projector(), Projector(cull_objects=False)
     culled = culling.render(scene, outputs=("line_integral",))["line_integral"]

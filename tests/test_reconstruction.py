@@ -80,7 +80,7 @@ def test_roi_lies_in_the_lv_blood_pool_near_the_mid_plane(experiment):
     assert "lv_blood" in roi["inside"] and roi["owner_material"] == "blood"
     assert roi["radius_mm"] == pytest.approx(10.0)
     assert roi["clearance_mm"] >= roi["radius_mm"] + roi["margin_mm"]
-    assert abs(roi["centre_mm"][2]) <= 5.0
+    assert abs(roi["center_mm"][2]) <= 5.0
     assert roi["voxels"] >= 50
 
 

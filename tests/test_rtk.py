@@ -63,13 +63,13 @@ OFFSET = (0.5, -0.25)  # principal point, pixels: exercises ProjectionOffsetX/Y
 
 MU_WATER = 0.02  # 1/mm; the object contrast against the vacuum around it
 BODY_AXES = (26.0, 22.0, 16.0)
-DENSE_CENTRE, DENSE_AXES = (10.0, -8.0, 5.0), (8.0, 6.0, 5.0)  # off-centre in x, y and z
-POCKET_CENTRE, POCKET_AXES = (-10.0, 9.0, -4.0), (5.0, 5.0, 5.0)
+DENSE_CENTER, DENSE_AXES = (10.0, -8.0, 5.0), (8.0, 6.0, 5.0)  # off-centre in x, y and z
+POCKET_CENTER, POCKET_AXES = (-10.0, 9.0, -4.0), (5.0, 5.0, 5.0)
 # additive ellipsoids: (centre, semi-axes, mu added inside)
 PHANTOM = [
     ((0.0, 0.0, 0.0), BODY_AXES, MU_WATER),
-    (DENSE_CENTRE, DENSE_AXES, MU_WATER),
-    (POCKET_CENTRE, POCKET_AXES, -0.5 * MU_WATER),
+    (DENSE_CENTER, DENSE_AXES, MU_WATER),
+    (POCKET_CENTER, POCKET_AXES, -0.5 * MU_WATER),
 ]
 
 GRID = VolumeGrid((48, 48, 48), (1.25, 1.25, 1.25))
@@ -86,8 +86,8 @@ def line_integrals(geometry):
     out = np.zeros((geometry.views, height, width))
     for k, matrix in enumerate(geometry.matrices):
         origins, directions = pixel_rays(matrix, width, height)
-        for centre, axes, mu in PHANTOM:
-            out[k] += mu * ellipsoid_chord(origins, directions, centre, axes)
+        for center, axes, mu in PHANTOM:
+            out[k] += mu * ellipsoid_chord(origins, directions, center, axes)
     return out
 
 
@@ -202,12 +202,12 @@ def field_of_view(geometry, grid, margin=0.5):
     return inside
 
 
-def ellipsoid_mask(grid, centre, axes, margin=0.0):
+def ellipsoid_mask(grid, center, axes, margin=0.0):
     """Voxel centres inside the ellipsoid with every semi-axis grown by ``margin`` mm."""
     xs, ys, zs = grid.axes()
-    r = (((xs[None, None, :] - centre[0]) / (axes[0] + margin)) ** 2
-         + ((ys[None, :, None] - centre[1]) / (axes[1] + margin)) ** 2
-         + ((zs[:, None, None] - centre[2]) / (axes[2] + margin)) ** 2)
+    r = (((xs[None, None, :] - center[0]) / (axes[0] + margin)) ** 2
+         + ((ys[None, :, None] - center[1]) / (axes[1] + margin)) ** 2
+         + ((zs[:, None, None] - center[2]) / (axes[2] + margin)) ** 2)
     return r <= 1.0
 
 
@@ -219,12 +219,12 @@ def near_mid_plane(grid, half_height):
 
 def rois(grid):
     """Interiors (3 mm inside every edge) of the water body, the dense insert and the pocket."""
-    water = (ellipsoid_mask(grid, (0, 0, 0), BODY_AXES, -3.0) & ~ellipsoid_mask(grid, DENSE_CENTRE, DENSE_AXES, 3.0)
-             & ~ellipsoid_mask(grid, POCKET_CENTRE, POCKET_AXES, 3.0))
+    water = (ellipsoid_mask(grid, (0, 0, 0), BODY_AXES, -3.0) & ~ellipsoid_mask(grid, DENSE_CENTER, DENSE_AXES, 3.0)
+             & ~ellipsoid_mask(grid, POCKET_CENTER, POCKET_AXES, 3.0))
     return {
         "water": (water & near_mid_plane(grid, 6.0), MU_WATER),
-        "dense": (ellipsoid_mask(grid, DENSE_CENTRE, DENSE_AXES, -2.0), 2.0 * MU_WATER),
-        "pocket": (ellipsoid_mask(grid, POCKET_CENTRE, POCKET_AXES, -2.0), 0.5 * MU_WATER),
+        "dense": (ellipsoid_mask(grid, DENSE_CENTER, DENSE_AXES, -2.0), 2.0 * MU_WATER),
+        "pocket": (ellipsoid_mask(grid, POCKET_CENTER, POCKET_AXES, -2.0), 0.5 * MU_WATER),
     }
 
 
@@ -287,7 +287,7 @@ def test_rtk_reads_our_export_and_computes_our_matrices(scan):
     np.testing.assert_allclose(rtk_geometry_matrices(built), rtk_geometry_matrices(rtk_geometry), rtol=0, atol=1e-9)
 
 
-def test_rtk_volume_holds_our_voxel_centres_rotated_by_to_rtk():
+def test_rtk_volume_holds_our_voxel_centers_rotated_by_to_rtk():
     # from_rtk_frame must put at our voxel [z, y, x] the RTK voxel at TO_RTK @ (x, y, z)
     source = rtk_volume_source(GRID)
     source.UpdateOutputInformation()
@@ -360,12 +360,12 @@ def test_roi_means_agree_with_rtk_and_with_the_phantom(volumes):
         assert abs(b - truth) < 0.005 * truth, (name, b, truth)
 
 
-def test_both_put_the_off_centre_insert_at_its_position(volumes):
+def test_both_put_the_off_center_insert_at_its_position(volumes):
     # an RTK volume in the wrong frame (or a wrong export) would move it by ~10 mm
     for name, volume in zip(("ours", "RTK"), volumes):
         centroid = dense_centroid(volume, GRID)
         print(f"\n{name} dense insert centroid {np.round(centroid, 3)} mm, true {DENSE_CENTRE}")
-        np.testing.assert_allclose(centroid, DENSE_CENTRE, atol=0.3)
+        np.testing.assert_allclose(centroid, DENSE_CENTER, atol=0.3)
 
 
 MISTAKES = {

@@ -97,12 +97,12 @@ def nurbs_ellipsoid(name, material, keys, times=None):
     return obj
 
 
-def assert_ellipsoid_paths(got, o, d, centre, radii):
+def assert_ellipsoid_paths(got, o, d, center, radii):
     """The tessellated ellipsoid lies inside the exact one (its vertices are on it) and holds
     the one scaled down by twice the chord tolerance: each pixel's path between the two."""
     radii = np.asarray(radii, dtype=np.float64)
-    outer = ellipsoid_chord(o, d, centre, radii)
-    inner = ellipsoid_chord(o, d, centre, radii * (1.0 - 2.0 * TESSELLATION_MM / radii.min()))
+    outer = ellipsoid_chord(o, d, center, radii)
+    inner = ellipsoid_chord(o, d, center, radii * (1.0 - 2.0 * TESSELLATION_MM / radii.min()))
     assert np.all(got <= outer + TOL_MM)
     assert np.all(got >= inner - TOL_MM)
     assert np.count_nonzero(inner > 5.0) > 50  # really in view

@@ -31,7 +31,7 @@ SPHERE_RADIUS_M = 0.03
 SPHERE_PATH_M = [(-0.015 + 0.0075 * k, 0.002 * k, 0.004 * k - 0.018) for k in range(len(FRAMES))]
 TOLERANCE_M = 1e-6  # 0.001 mm between the NURBS sphere and its tessellation
 CUBE_SIZE_M = 0.016
-CUBE_CENTRE_M = (0.004, -0.003, 0.038)  # above the sphere's highest point (z 0.028 m): they never meet
+CUBE_CENTER_M = (0.004, -0.003, 0.038)  # above the sphere's highest point (z 0.028 m): they never meet
 
 
 def build(scenario: str, out: Path):
@@ -46,17 +46,17 @@ def build(scenario: str, out: Path):
     # sphere, weights 1/sqrt(2) between) makes every ring an exact circle too.
     sphere.data.splines[0].use_bezier_v = True
     sphere.xray.material = "WATER"
-    for frame, centre in zip(FRAMES, SPHERE_PATH_M):
-        sphere.location = centre
+    for frame, center in zip(FRAMES, SPHERE_PATH_M):
+        sphere.location = center
         sphere.keyframe_insert("location", frame=frame)
-    objects = {"Sphere": {"centre_mm": [[1000.0 * c for c in centre] for centre in SPHERE_PATH_M],
+    objects = {"Sphere": {"center_mm": [[1000.0 * c for c in center] for center in SPHERE_PATH_M],
                           "radius_mm": 1000.0 * SPHERE_RADIUS_M, "tolerance_mm": 1000.0 * TOLERANCE_M}}
     if scenario == "sphere_cube":
-        bpy.ops.mesh.primitive_cube_add(size=CUBE_SIZE_M, location=CUBE_CENTRE_M)
+        bpy.ops.mesh.primitive_cube_add(size=CUBE_SIZE_M, location=CUBE_CENTER_M)
         cube = bpy.context.object
         cube.name = "Cube"
         cube.xray.material = "BONE"
-        objects["Cube"] = {"centre_mm": [1000.0 * c for c in CUBE_CENTRE_M], "size_mm": 1000.0 * CUBE_SIZE_M}
+        objects["Cube"] = {"center_mm": [1000.0 * c for c in CUBE_CENTER_M], "size_mm": 1000.0 * CUBE_SIZE_M}
     props = scene.xray
     props.detector_width, props.detector_height = 48, 40
     props.pixel_size = (0.004, 0.004)  # 4 mm at unit scale 1 (1 BU = 1 m)

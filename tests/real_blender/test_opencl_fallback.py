@@ -66,7 +66,7 @@ if what == "render":
     result = api.render_scene(scene, views=2, write_files=False, update_images=False)
     li = result.arrays["line_integral"]
     h, w = li.shape[1:]
-    report.update(shape=list(li.shape), centre=[float(v[h // 2, w // 2]) for v in li], files=[str(f) for f in result.files])
+    report.update(shape=list(li.shape), center=[float(v[h // 2, w // 2]) for v in li], files=[str(f) for f in result.files])
 report["pocl"] = loaded("libpocl")
 print("XRAY_REPORT " + json.dumps(report))
 '''.replace("ADDON", ADDON).replace("RADIUS_M", repr(RADIUS_MM / 1000.0))
@@ -182,14 +182,14 @@ def test_cpu_zip_without_a_driver_lists_and_renders_with_the_bundled_pocl(instal
     assert report["vendors"].endswith("/extensions/.user/user_default/xray_projector/opencl_vendors"), report
     assert report["pocl"] and all("/extensions/.local/lib/python3.13/site-packages/" in p for p in report["pocl"]), report
     assert report["shape"] == [2, 25, 33] and report["files"] == []
-    assert report["centre"] == pytest.approx([2 * RADIUS_MM * SOFT_TISSUE_MU] * 2, rel=1e-5)
+    assert report["center"] == pytest.approx([2 * RADIUS_MM * SOFT_TISSUE_MU] * 2, rel=1e-5)
 
 
 def test_cpu_zip_leaves_a_usable_system_driver_alone(installed):
     report = inside_report(installed.cpu, installed.script, "render")
     assert not report["uses_bundled"] and report["vendors"] is None, report
     assert report["pocl"] and all(p.startswith("/usr/lib/") for p in report["pocl"]), report  # Debian's PoCL 6.0
-    assert report["centre"] == pytest.approx([2 * RADIUS_MM * SOFT_TISSUE_MU] * 2, rel=1e-5)
+    assert report["center"] == pytest.approx([2 * RADIUS_MM * SOFT_TISSUE_MU] * 2, rel=1e-5)
 
 
 def test_cpu_zip_without_a_linker_says_to_install_binutils(installed):

@@ -38,14 +38,14 @@ def pixel_rays(matrix: np.ndarray, source: np.ndarray, width: int, height: int, 
     return directions / np.linalg.norm(directions, axis=-1, keepdims=True)
 
 
-def sphere_chord(source, directions, centre, radius):
-    along = (np.asarray(centre) - source) @ directions.reshape(-1, 3).T
-    miss2 = np.sum((np.asarray(centre) - source) ** 2) - along ** 2
+def sphere_chord(source, directions, center, radius):
+    along = (np.asarray(center) - source) @ directions.reshape(-1, 3).T
+    miss2 = np.sum((np.asarray(center) - source) ** 2) - along ** 2
     return (2.0 * np.sqrt(np.clip(radius ** 2 - miss2, 0.0, None))).reshape(directions.shape[:2])
 
 
-def box_chord(source, directions, centre, size):
-    low, high = np.asarray(centre) - size / 2, np.asarray(centre) + size / 2
+def box_chord(source, directions, center, size):
+    low, high = np.asarray(center) - size / 2, np.asarray(center) + size / 2
     with np.errstate(divide="ignore", invalid="ignore"):
         t1 = (low - source) / directions
         t2 = (high - source) / directions
@@ -57,10 +57,10 @@ def box_chord(source, directions, centre, size):
 def edge_free(chord, matrix, source, width, height, tolerance=0.01):
     """Pixels whose chord moves by less than ``tolerance`` mm for rays 1e-4 pixel away: a box's
     edges and a sphere's silhouette, where the chord is not smooth, are left out."""
-    centre = chord(pixel_rays(matrix, source, width, height))
-    spread = np.zeros_like(centre)
+    center = chord(pixel_rays(matrix, source, width, height))
+    spread = np.zeros_like(center)
     for offset in ((1e-4, 0), (-1e-4, 0), (0, 1e-4), (0, -1e-4)):
-        spread = np.maximum(spread, np.abs(chord(pixel_rays(matrix, source, width, height, offset)) - centre))
+        spread = np.maximum(spread, np.abs(chord(pixel_rays(matrix, source, width, height, offset)) - center))
     return spread < tolerance
 
 
@@ -69,21 +69,21 @@ def check_view(lengths: dict, objects: dict, view: dict, width: int, height: int
     matrix, source = np.asarray(view["matrix"]), np.asarray(view["source_position"])
     rays = pixel_rays(matrix, source, width, height)
     sphere = objects["Sphere"]
-    centre = sphere["centre_mm"][int(round(view["time"])) - 1]  # every frame is keyed
+    center = sphere["center_mm"][int(round(view["time"])) - 1]  # every frame is keyed
     radius, tolerance = sphere["radius_mm"], sphere["tolerance_mm"]
-    want = sphere_chord(source, rays, centre, radius)
+    want = sphere_chord(source, rays, center, radius)
     got = lengths["path_length.water"]
     assert want.max() > 50.0  # the sphere is really in view
     # The tessellation lies within the tolerance of the sphere: between the chords of the
     # spheres that much smaller and larger (float32 rounding aside), silhouettes included.
-    inner = sphere_chord(source, rays, centre, radius - tolerance)
-    outer = sphere_chord(source, rays, centre, radius + tolerance)
+    inner = sphere_chord(source, rays, center, radius - tolerance)
+    outer = sphere_chord(source, rays, center, radius + tolerance)
     assert np.all(got >= inner - 1e-3) and np.all(got <= outer + 1e-3), np.abs(got - want).max()
     assert np.abs(got - want)[want > 10.0].max() < 0.01
     checked = int((want > 10.0).sum())
     if "Cube" in objects:
         cube = objects["Cube"]
-        chord = lambda d: box_chord(source, d, cube["centre_mm"], cube["size_mm"])  # noqa: E731
+        chord = lambda d: box_chord(source, d, cube["center_mm"], cube["size_mm"])  # noqa: E731
         want, got = chord(rays), lengths["path_length.bone"]
         inside = edge_free(chord, matrix, source, width, height)
         assert want.max() > 15.0 and inside[want > 0].mean() > 0.7  # the cube is in view

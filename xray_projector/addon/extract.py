@@ -31,7 +31,7 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
-from . import imaging, materials
+from . import imaging, material_presets
 from .settings import Settings, object_settings
 
 TMP_PREFIX = "__xray_projector_tmp__"
@@ -130,7 +130,7 @@ def object_material(ob, settings=None):
     """(scene-file material name, mu in 1/mm) of ``ob``."""
     s = settings or object_settings(ob)
     try:
-        return materials.resolve(s.material, s.custom_mu, s.use_density_override, s.density, ob.name, s.custom_name)
+        return material_presets.resolve(s.material, s.custom_mu, s.use_density_override, s.density, ob.name, s.custom_name)
     except KeyError:
         raise ExtractError(f"object {ob.name!r}: unknown X-ray material {s.material!r}") from None
 
@@ -360,7 +360,7 @@ def _intrinsics(settings: Settings) -> np.ndarray:
     return np.array([[settings.sdd / du, 0.0, u0], [0.0, settings.sdd / dv, v0], [0.0, 0.0, 1.0]])
 
 
-def circular_view_matrices(settings: Settings, angles: np.ndarray, centres: np.ndarray) -> np.ndarray:
+def circular_view_matrices(settings: Settings, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
     """Circular matrices about +z through each view's centre (mm)."""
     from ..compute.geometry import circular_matrices
 
@@ -369,7 +369,7 @@ def circular_view_matrices(settings: Settings, angles: np.ndarray, centres: np.n
         tuple(settings.principal_point),
     )
     shifted = matrices.copy()
-    shifted[:, :, 3] = matrices[:, :, 3] - np.einsum("vij,vj->vi", matrices[:, :, :3], centres)
+    shifted[:, :, 3] = matrices[:, :, 3] - np.einsum("vij,vj->vi", matrices[:, :, :3], centers)
     return shifted
 
 
@@ -457,8 +457,8 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
     materials_table, object_specs = _material_table(objects)
     with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
         info = dict(sampler._splines)
-        samples, cameras, centres = _sample_times(sampler, settings, camera, distinct, progress)
-    matrices = _view_matrices(settings, camera, times, distinct, cameras, centres, base_views)
+        samples, cameras, centers = _sample_times(sampler, settings, camera, distinct, progress)
+    matrices = _view_matrices(settings, camera, times, distinct, cameras, centers, base_views)
     if settings.sampling == "TOLERANCE" and not settings.tolerance > 0:
         settings = settings.replace(tolerance=auto_tolerance(settings, matrices))
     warnings: list = []
@@ -517,7 +517,7 @@ def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, 
     """Per distinct time: the objects' samples, the camera's world matrix (if any) and the isocentre (mm)."""
     samples = []
     cameras = []
-    centres = []
+    centers = []
     for t in distinct:
         samples.append(sampler.sample(t))
         if progress is not None:
@@ -526,13 +526,13 @@ def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, 
         if camera is not None:
             cameras.append(sampler.object_matrix(camera, depsgraph))
         if settings.isocenter is not None:
-            centres.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
+            centers.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
         else:
-            centres.append(np.zeros(3))
-    return samples, cameras, centres
+            centers.append(np.zeros(3))
+    return samples, cameras, centers
 
 
-def _view_matrices(settings: Settings, camera, times, distinct: list, cameras: list, centres: list,
+def _view_matrices(settings: Settings, camera, times, distinct: list, cameras: list, centers: list,
                    base_views: int) -> np.ndarray:
     """One projection matrix per view, from the camera or the circular trajectory at the view's time."""
     index_of_time = {t: k for k, t in enumerate(distinct)}
@@ -541,7 +541,7 @@ def _view_matrices(settings: Settings, camera, times, distinct: list, cameras: l
         return np.stack([camera_matrix(cameras[k], settings) for k in view_time_index])
     per_set = view_angles(settings, base_views)
     angles = np.tile(per_set, len(times) // base_views)
-    return circular_view_matrices(settings, angles, np.stack([centres[k] for k in view_time_index]))
+    return circular_view_matrices(settings, angles, np.stack([centers[k] for k in view_time_index]))
 
 
 def _scene_objects(object_specs: list, samples: list, info: dict, distinct: list, settings: Settings,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import materials
+from . import material_presets
 from .preferences import draw_opencl_check
 
 
@@ -39,7 +39,7 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
         layout.active = props.include
         col = layout.column()
         col.prop(props, "material")
-        if props.material == materials.CUSTOM:
+        if props.material == material_presets.CUSTOM:
             col.prop(props, "custom_mu", text="μ (1/mm)")
             col.prop(props, "custom_name")
         else:
@@ -50,7 +50,7 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
             sub.prop(props, "density", text="")
         col.prop(props, "priority")
         try:
-            name, mu = materials.resolve(
+            name, mu = material_presets.resolve(
                 props.material, props.custom_mu, props.use_density_override, props.density, ob.name, props.custom_name
             )
         except KeyError:

@@ -21,7 +21,7 @@ from bpy.props import (
     StringProperty,
 )
 
-from . import materials
+from . import material_presets
 from .settings import ObjectSettings, Settings, property_defaults
 
 # The defaults are the dataclass defaults of addon.settings, converted to Blender units (at a 1 m
@@ -31,7 +31,7 @@ _SCENE_DEFAULTS = property_defaults(Settings)
 _OBJECT_DEFAULTS = property_defaults(ObjectSettings)
 
 # Keep the enum item list alive: Blender keeps pointers into these strings.
-_MATERIAL_ITEMS = materials.enum_items()
+_MATERIAL_ITEMS = material_presets.enum_items()
 
 # Blender 4.5 warns when a path property is set to a "//" (blend-relative) path unless the
 # property says it supports them; older versions know no such option and refuse it.

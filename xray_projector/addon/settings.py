@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from . import materials, setting_table
+from . import material_presets, setting_table
 from .errors import SettingsError
 from .imaging import check_imaging
 from .setting_table import OUTPUTS, float7
@@ -31,7 +31,7 @@ SAMPLINGS = ("TOLERANCE", "BLENDER")
 @dataclass
 class ObjectSettings:
     include: bool = True
-    material: str = materials.DEFAULT
+    material: str = material_presets.DEFAULT
     custom_mu: float = 0.01916  # 1/mm
     custom_name: str = ""
     use_density_override: bool = False

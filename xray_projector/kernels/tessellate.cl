@@ -135,7 +135,7 @@ __kernel void gather_vertices(__global const float* grid, __global const int* so
 }
 
 // Cap centres: out[n_source + c] = mean of out[members[start[c] .. start[c+1]-1]].
-__kernel void cap_centres(__global float* out, int n_source, __global const int* start,
+__kernel void cap_centers(__global float* out, int n_source, __global const int* start,
                           __global const int* members, int n_caps)
 {
     int c = get_global_id(0);
@@ -153,7 +153,7 @@ __kernel void cap_centres(__global float* out, int n_source, __global const int*
 // variant (a): all moving surfaces of a scene in one launch per stage
 //
 // The same arithmetic as blend_time / eval_grid / gather_vertices /
-// cap_centres (bit-identical results), with the orders read at run time
+// cap_centers (bit-identical results), with the orders read at run time
 // (2..MAXK) and every per-surface parameter in a table of SURF_FIELDS ints
 // per surface (compute/opencl/tessellation.py, BatchTessellation). Work item n
 // finds its surface by binary search in a prefix array starts[0..S].
@@ -240,7 +240,7 @@ __kernel void batch_blend_time(__global const float4* coeffs, __global const int
 #ifdef cl_khr_fp64
 // Mesh vertices (gathered grid samples) of every surface, evaluated in place
 // and stored as double4 at dst[base + table[S_DST] + k]; cap centres follow
-// (batch_cap_centres). vert_starts: prefix of n_source.
+// (batch_cap_centers). vert_starts: prefix of n_source.
 __kernel void batch_eval_vertices(__global const float4* net, __global const int* table,
                                   __global const int* vert_starts, int surfaces, int vert_total,
                                   __global const float* knots, __global const float* params,
@@ -289,8 +289,8 @@ __kernel void batch_eval_vertices(__global const float4* net, __global const int
 
 // Cap centres of every surface: the float32 mean of member vertices (read
 // back exactly from dst). cap_prefix: prefix of n_caps; cap_start / members
-// as in cap_centres, concatenated (cap_start per surface has n_caps + 1 entries).
-__kernel void batch_cap_centres(__global const int* table, __global const int* cap_prefix, int surfaces,
+// as in cap_centers, concatenated (cap_start per surface has n_caps + 1 entries).
+__kernel void batch_cap_centers(__global const int* table, __global const int* cap_prefix, int surfaces,
                                 int cap_total, __global const int* cap_start, __global const int* members,
                                 uint base, __global double4* dst)
 {

@@ -244,7 +244,7 @@ def tessellate_on_device(queue, surface_data: SurfaceData, t: float, grid: Devic
                                   np.int32(grid.n_source), out.data, wait_for=[ev])
         events.append(ev)
         if grid.n_caps:
-            ev = data.kernel("cap_centres")(queue, (grid.n_caps,), None, out.data, np.int32(grid.n_source),
+            ev = data.kernel("cap_centers")(queue, (grid.n_caps,), None, out.data, np.int32(grid.n_source),
                                   grid.cap_start.data, grid.cap_members.data, np.int32(grid.n_caps), wait_for=[ev])
             events.append(ev)
     out.add_event(ev)
@@ -319,7 +319,7 @@ def _check_surfaces(objects, surfaces) -> None:
                 raise ValueError(f"{getattr(o, 'name', o)!r}: orders 2..8 only, found {d.order}")
 
 
-def _net_centre(surfaces) -> np.ndarray:
+def _net_center(surfaces) -> np.ndarray:
     """The centre of the control points' bounding box: the default origin."""
     xyz = np.concatenate([np.asarray(sf.coefficients, dtype=np.float64)[..., :3].reshape(-1, 3) for sf in surfaces]) \
         if surfaces else np.zeros((1, 3))
@@ -374,7 +374,7 @@ class BatchTessellation:
 
     Variant (a) in three launches per time whatever the number of surfaces:
     ``batch_blend_time`` (all nets), ``batch_eval_vertices`` (every mesh
-    vertex evaluated at its gathered grid sample) and ``batch_cap_centres``;
+    vertex evaluated at its gathered grid sample) and ``batch_cap_centers``;
     the vertices go as double4 (x, y, z relative to ``origin``, 0) straight
     into a caller's buffer at ``base + offsets[k]``. The arithmetic is that of
     ``tessellate_on_device`` (float32 relative to the one ``origin``), so the
@@ -396,7 +396,7 @@ class BatchTessellation:
         surfaces = [o.surface for o in self.objects]
         _check_surfaces(self.objects, surfaces)
         if origin is None:
-            origin = _net_centre(surfaces)
+            origin = _net_center(surfaces)
         self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
         topologies = [o.topology for o in self.objects]
         counts = [t.vertex_count for t in topologies]
@@ -453,7 +453,7 @@ class BatchTessellation:
         prog = program(queue.context)
         self._blend = cl.Kernel(prog, "batch_blend_time")
         self._eval = cl.Kernel(prog, "batch_eval_vertices")
-        self._caps = cl.Kernel(prog, "batch_cap_centres")
+        self._caps = cl.Kernel(prog, "batch_cap_centers")
         S = np.int32(self.surfaces)
         self._blend.set_args(self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
                              self._one.data, np.int32(0), self._net.data)

@@ -46,25 +46,25 @@ FILTERS = ("ram-lak", "shepp-logan", "cosine", "hann")
 
 @dataclass(frozen=True)
 class VolumeGrid:
-    """A box of ``shape = (nx, ny, nz)`` voxels of ``voxel_size`` mm around ``centre`` (mm)."""
+    """A box of ``shape = (nx, ny, nz)`` voxels of ``voxel_size`` mm around ``center`` (mm)."""
 
     shape: tuple[int, int, int]
     voxel_size: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         shape = tuple(int(n) for n in self.shape)
         size = tuple(float(s) for s in np.broadcast_to(np.asarray(self.voxel_size, dtype=np.float64), (3,)))
-        centre = tuple(float(c) for c in self.centre)
+        center = tuple(float(c) for c in self.center)
         if len(shape) != 3 or min(shape) < 1:
             raise SceneError(f"volume: 'shape' must be three positive voxel counts, found {self.shape}")
         if min(size) <= 0:
             raise SceneError(f"volume: 'voxel_size' must be positive (mm), found {self.voxel_size}")
-        if len(centre) != 3:
-            raise SceneError(f"volume: 'centre' must be a point (x, y, z) in mm, found {self.centre}")
+        if len(center) != 3:
+            raise SceneError(f"volume: 'center' must be a point (x, y, z) in mm, found {self.center}")
         object.__setattr__(self, "shape", shape)
         object.__setattr__(self, "voxel_size", size)
-        object.__setattr__(self, "centre", centre)
+        object.__setattr__(self, "center", center)
 
     @property
     def array_shape(self) -> tuple[int, int, int]:
@@ -73,7 +73,7 @@ class VolumeGrid:
 
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Voxel-centre coordinates (mm) along x, y and z."""
-        return tuple(c + (np.arange(n) - (n - 1) / 2.0) * s for n, s, c in zip(self.shape, self.voxel_size, self.centre))
+        return tuple(c + (np.arange(n) - (n - 1) / 2.0) * s for n, s, c in zip(self.shape, self.voxel_size, self.center))
 
     def origin(self) -> tuple[float, float, float]:
         """Centre of voxel [0, 0, 0] (mm)."""
@@ -542,9 +542,9 @@ def astra_cone_vec(geometry, voxel_size: float = 1.0) -> np.ndarray:
     sdd = views.fu * du
     if not np.allclose(views.fv * dv, sdd, rtol=1e-6):
         raise SceneError("geometry export: the pixel size does not match the projection matrices")
-    centre_u = (width - 1) / 2.0 - views.u0
-    centre_v = (height - 1) / 2.0 - views.v0
+    center_u = (width - 1) / 2.0 - views.u0
+    center_v = (height - 1) / 2.0 - views.v0
     detector = (views.sources + sdd[:, None] * views.e_w
-                + (centre_u * du)[:, None] * views.e_u + (centre_v * dv)[:, None] * views.e_v)
+                + (center_u * du)[:, None] * views.e_u + (center_v * dv)[:, None] * views.e_v)
     vectors = np.hstack([views.sources, detector, du * views.e_u, dv * views.e_v])
     return vectors / float(voxel_size)

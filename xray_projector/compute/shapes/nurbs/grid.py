@@ -46,7 +46,7 @@ __all__ = [
     "chord_error",
     "choose_grid",
     "paper_rule_grid",
-    "isocentre_pixel_mm",
+    "isocenter_pixel_mm",
     "tolerance_for_geometry",
     "DEFAULT_TOLERANCE_MM",
     "DEFAULT_PIXEL_FRACTION",
@@ -398,7 +398,7 @@ def paper_rule_grid(surface: NurbsSurface, voxel_mm: float = 1.0, times=None) ->
     return grid
 
 
-def isocentre_pixel_mm(geometry) -> float:
+def isocenter_pixel_mm(geometry) -> float:
     """Detector pixel size projected to the isocentre (mm).
 
     Circular geometries: ``pixel_size * sid / sdd`` (the smaller pixel side).
@@ -423,12 +423,12 @@ def isocentre_pixel_mm(geometry) -> float:
         s = np.dot(-source, axis) / np.dot(d, axis)
         return source + s * d
 
-    centre = hit(uv)
-    step_u = np.linalg.norm(hit(uv + [1.0, 0.0]) - centre)
-    step_v = np.linalg.norm(hit(uv + [0.0, 1.0]) - centre)
+    center = hit(uv)
+    step_u = np.linalg.norm(hit(uv + [1.0, 0.0]) - center)
+    step_v = np.linalg.norm(hit(uv + [0.0, 1.0]) - center)
     return float(min(step_u, step_v))
 
 
 def tolerance_for_geometry(geometry, fraction: float = DEFAULT_PIXEL_FRACTION) -> float:
     """Default chord tolerance: ``fraction`` of a detector pixel at the isocentre (mm)."""
-    return float(fraction) * isocentre_pixel_mm(geometry)
+    return float(fraction) * isocenter_pixel_mm(geometry)

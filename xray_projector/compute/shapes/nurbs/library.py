@@ -52,15 +52,15 @@ def rotation_matrix(angles_deg=(0.0, 0.0, 0.0)) -> np.ndarray:
     return rz @ ry @ rx
 
 
-def _transform(net: np.ndarray, centre, radii, rotation) -> np.ndarray:
+def _transform(net: np.ndarray, center, radii, rotation) -> np.ndarray:
     out = net.copy()
     xyz = net[..., :3] * np.asarray(radii, dtype=np.float64)
     r = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
-    out[..., :3] = xyz @ r.T + np.asarray(centre, dtype=np.float64)
+    out[..., :3] = xyz @ r.T + np.asarray(center, dtype=np.float64)
     return out
 
 
-def ellipsoid_net(centre=(0.0, 0.0, 0.0), radii=(1.0, 1.0, 1.0), rotation=None, cyclic: bool = True) -> np.ndarray:
+def ellipsoid_net(center=(0.0, 0.0, 0.0), radii=(1.0, 1.0, 1.0), rotation=None, cyclic: bool = True) -> np.ndarray:
     """Control points (nu, nv, 4) of the exact ellipsoid ``|R^T (x - c) / radii| = 1``.
 
     With ``cyclic`` (ELLIPSOID_SPEC) u has 8 points: Blender's cyclic Bezier
@@ -86,11 +86,11 @@ def ellipsoid_net(centre=(0.0, 0.0, 0.0), radii=(1.0, 1.0, 1.0), rotation=None, 
     net[..., 1] = cy[:, None] * mer[None, :, 0]
     net[..., 2] = mer[None, :, 1]
     net[..., 3] = wu[:, None] * mer[None, :, 2]
-    return _transform(net, centre, radii, rotation)
+    return _transform(net, center, radii, rotation)
 
 
 def blob_net(
-    centre=(0.0, 0.0, 0.0),
+    center=(0.0, 0.0, 0.0),
     radii=(1.0, 1.0, 1.0),
     rotation=None,
     around: int = 10,
@@ -122,18 +122,18 @@ def blob_net(
     net[:, 0, :2] = 0.0
     net[:, -1, :2] = 0.0
     net[..., 3] = 1.0
-    return _transform(net, centre, radii, rotation)
+    return _transform(net, center, radii, rotation)
 
 
-def tube_net(centre_line, radius, around: int = 8) -> np.ndarray:
-    """A cubic tube (TUBE_SPEC) around the polyline ``centre_line`` (m, 3).
+def tube_net(center_line, radius, around: int = 8) -> np.ndarray:
+    """A cubic tube (TUBE_SPEC) around the polyline ``center_line`` (m, 3).
 
     ``radius`` is a number or one value per centre-line point. The ring of
     control points at each centre-line point is perpendicular to the local
     direction (rotation-minimising frames), enlarged so the cubic surface has
     about the requested radius.
     """
-    line = np.asarray(centre_line, dtype=np.float64)
+    line = np.asarray(center_line, dtype=np.float64)
     m = len(line)
     radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (m,))
     tangent = np.gradient(line, axis=0)
@@ -181,7 +181,7 @@ def surface_from_spec(control_points, spec: dict, times=None, time_mode="clamp",
     return NurbsSurface(cp, dirs[0], dirs[1], TimeModel(times, time_mode, interpolation), name=name)
 
 
-def ellipsoid_chord(origins, directions, centre, radii, rotation=None) -> np.ndarray:
+def ellipsoid_chord(origins, directions, center, radii, rotation=None) -> np.ndarray:
     """Length (mm) of each ray's path inside the ellipsoid (0 where it misses).
 
     ``origins`` (..., 3), ``directions`` (..., 3) any non-zero length; rays are
@@ -191,7 +191,7 @@ def ellipsoid_chord(origins, directions, centre, radii, rotation=None) -> np.nda
     d = np.asarray(directions, dtype=np.float64)
     r = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
     inv = 1.0 / np.asarray(radii, dtype=np.float64)
-    lo = ((o - np.asarray(centre, dtype=np.float64)) @ r) * inv
+    lo = ((o - np.asarray(center, dtype=np.float64)) @ r) * inv
     ld = (d @ r) * inv
     a = np.einsum("...c,...c->...", ld, ld)
     b = np.einsum("...c,...c->...", lo, ld)

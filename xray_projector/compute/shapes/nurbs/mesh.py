@@ -151,8 +151,8 @@ def _components(edges: np.ndarray, vertex_count: int) -> np.ndarray:
 
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
-    centre = vertices.mean(axis=0)
-    a, b, c = (vertices[triangles[:, k]] - centre for k in range(3))
+    center = vertices.mean(axis=0)
+    a, b, c = (vertices[triangles[:, k]] - center for k in range(3))
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
@@ -187,8 +187,8 @@ class MeshTopology:
         base = flat[self.source]
         if not self.caps:
             return base
-        centres = np.array([base[c].mean(axis=0) for c in self.caps])
-        return np.concatenate([base, centres])
+        centers = np.array([base[c].mean(axis=0) for c in self.caps])
+        return np.concatenate([base, centers])
 
 
 def build_topology(
@@ -246,12 +246,12 @@ def build_topology(
         for ci, root in enumerate(roots):
             mine = open_edges[comp[open_edges[:, 0]] == root]
             loop = np.unique(mine)
-            centre_index = count + ci
+            center_index = count + ci
             caps.append(loop)
-            cap_tris.append(np.stack([np.full(len(mine), centre_index), mine[:, 1], mine[:, 0]], axis=1))
+            cap_tris.append(np.stack([np.full(len(mine), center_index), mine[:, 1], mine[:, 0]], axis=1))
             # a nearly flat, thin loop is a seam that did not close
-            centre = verts0[loop].mean(axis=0)
-            area = 0.5 * np.linalg.norm(np.cross(verts0[mine[:, 0]] - centre, verts0[mine[:, 1]] - centre).sum(axis=0))
+            center = verts0[loop].mean(axis=0)
+            area = 0.5 * np.linalg.norm(np.cross(verts0[mine[:, 0]] - center, verts0[mine[:, 1]] - center).sum(axis=0))
             perimeter = float(np.linalg.norm(verts0[mine[:, 1]] - verts0[mine[:, 0]], axis=1).sum())
             if perimeter > 0 and area < 1e-3 * perimeter**2 / (4 * np.pi):
                 note = (
