@@ -249,16 +249,16 @@ def test_other_bad_values_name_their_setting(scene, tmp_path):
     errors = mod("compute.errors")
     for overrides, message in (
         ({"n0": 0.0, "use_noise": True}, r"photons per pixel \(n0\) must be positive"),
-        ({"seed": -1, "use_noise": True}, "noise seed must be at least 0"),
+        ({"seed": -1, "use_noise": True}, "noise seed must be a non-negative integer"),
         ({"detector_efficiency": 1.5}, r"detector efficiency must lie in \(0, 1\]"),
         ({"spectrum_source": "CSV"}, "no CSV file is chosen"),
         ({"energy_kev": -5.0}, r"energy \(keV\) must be positive"),
     ):
         with pytest.raises(errors.XrayError, match=message):
             api.scene_dict(scene, imaging="DETECTOR", **overrides)
-    with pytest.raises(errors.XrayError, match="rays per pixel must be from 1 to 16"):
+    with pytest.raises(errors.XrayError, match="rays per pixel must be an integer from 1 to 16"):
         api.scene_dict(scene, rays_per_pixel=17)
-    with pytest.raises(errors.XrayError, match="focal spot samples must be from 1 to 8"):
+    with pytest.raises(errors.XrayError, match="focal spot samples must be an integer from 1 to 8"):
         api.scene_dict(scene, use_focal_spot=True, focal_spot_samples=9)
 
 

@@ -14,6 +14,7 @@ import math
 import re
 from pathlib import Path
 
+from ..compute.checks import finite_number, whole_number
 from ..compute.scene.model import DEFAULT_ENERGY_KEV
 from .errors import SettingsError
 from .setting_table import IMAGING_PROPERTIES
@@ -36,38 +37,12 @@ def _fail(message: str):
     raise SettingsError(message)
 
 
-def _finite(value, label: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        _fail(f"{label} must be a number, found {value!r}")
-    if not math.isfinite(number):
-        _fail(f"{label} must be finite, found {value!r}")
-    return number
+def _number_setting(value, label: str, **limits) -> float:
+    return finite_number(value, label, error=SettingsError, **limits)
 
 
-def _positive(value, label: str) -> float:
-    number = _finite(value, label)
-    if number <= 0:
-        _fail(f"{label} must be positive, found {number:g}")
-    return number
-
-
-def _not_negative(value, label: str) -> float:
-    number = _finite(value, label)
-    if number < 0:
-        _fail(f"{label} must not be negative, found {number:g}")
-    return number
-
-
-def _integer(value, label: str, low: int, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) and not (isinstance(value, float) and value.is_integer()):
-        _fail(f"{label} must be a whole number, found {value!r}")
-    number = int(value)
-    if number < low or high is not None and number > high:
-        bounds = f"from {low} to {high}" if high is not None else f"at least {low}"
-        _fail(f"{label} must be {bounds}, found {number}")
-    return number
+def _integer_setting(value, label: str, low: int, high: int | None = None) -> int:
+    return whole_number(value, label, minimum=low, maximum=high, error=SettingsError)
 
 
 def _choice(value, allowed, label: str) -> str:
@@ -121,44 +96,44 @@ def check_imaging(s) -> None:
     does not block a render from a CSV spectrum.
     """
     _choice(s.imaging, IMAGING_MODES, "imaging")
-    _integer(s.rays_per_pixel, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)
+    _integer_setting(s.rays_per_pixel, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)
     if s.use_focal_spot:
         _choice(s.focal_spot_shape, tuple(FOCAL_SPOT_SHAPES), "focal spot shape")
         for size in s.focal_spot_size:
-            _not_negative(size, "focal spot size (mm)")  # 0 along one axis is a line focus
-        _integer(s.focal_spot_samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)
+            _number_setting(size, "focal spot size (mm)", minimum=0)  # 0 along one axis is a line focus
+        _integer_setting(s.focal_spot_samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)
     if s.imaging != "DETECTOR":
         return
     _check_spectrum(s)
     _choice(s.detector_kind, tuple(DETECTOR_KINDS), "detector kind")
     if s.detector_kind == "PHOTON_COUNTING":
         parse_thresholds(s.thresholds_kev)
-    efficiency = _finite(s.detector_efficiency, "detector efficiency")
+    efficiency = _number_setting(s.detector_efficiency, "detector efficiency")
     if not 0 < efficiency <= 1:
         _fail(f"detector efficiency must lie in (0, 1], found {efficiency:g}")
-    _not_negative(s.psf_sigma, "detector blur (psf sigma, pixels)")
+    _number_setting(s.psf_sigma, "detector blur (psf sigma, pixels)", minimum=0)
     if s.use_noise:
-        _positive(s.n0, "photons per pixel (n0)")
-        _integer(s.seed, "noise seed", 0)
-        _not_negative(s.electronic_noise, "electronic noise")
+        _number_setting(s.n0, "photons per pixel (n0)", positive=True)
+        _integer_setting(s.seed, "noise seed", 0)
+        _number_setting(s.electronic_noise, "electronic noise", minimum=0)
 
 
 def _check_spectrum(s) -> None:
     _choice(s.spectrum_source, SPECTRUM_SOURCES, "spectrum source")
     if s.spectrum_source == "MONOCHROMATIC":
-        _positive(s.energy_kev, "energy (keV)")
+        _number_setting(s.energy_kev, "energy (keV)", positive=True)
         return
-    _positive(s.bin_width_kev, "spectrum bin width (keV)")
+    _number_setting(s.bin_width_kev, "spectrum bin width (keV)", positive=True)
     if s.spectrum_source == "CSV":
         if not str(s.spectrum_csv).strip():
             _fail("spectrum: the source is a CSV file but no CSV file is chosen")
         return
-    _positive(s.tube_kvp, "tube voltage (kVp)")
-    angle = _finite(s.tube_anode_angle, "anode angle (degrees)")
+    _number_setting(s.tube_kvp, "tube voltage (kVp)", positive=True)
+    angle = _number_setting(s.tube_anode_angle, "anode angle (degrees)")
     if not 0 < angle < 90:
         _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
-    _not_negative(s.tube_filter_al, "aluminium filtration (mm)")
-    _not_negative(s.tube_filter_cu, "copper filtration (mm)")
+    _number_setting(s.tube_filter_al, "aluminium filtration (mm)", minimum=0)
+    _number_setting(s.tube_filter_cu, "copper filtration (mm)", minimum=0)
 
 
 # --------------------------------------------------------------------------- scene-file fields
@@ -255,9 +230,9 @@ def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
     readers = (
         ("spectrum", lambda v: _spectrum_settings(v, Path(base_dir), skip)),
         ("detector", lambda v: _detector_settings(v, skip)),
-        ("n0", lambda v: {"use_noise": True, "n0": _positive(v, "photons per pixel (n0)")}),
-        ("seed", lambda v: {"seed": _integer(v, "noise seed", 0)}),
-        ("rays_per_pixel", lambda v: {"rays_per_pixel": _integer(v, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)}),
+        ("n0", lambda v: {"use_noise": True, "n0": _number_setting(v, "photons per pixel (n0)", positive=True)}),
+        ("seed", lambda v: {"seed": _integer_setting(v, "noise seed", 0)}),
+        ("rays_per_pixel", lambda v: {"rays_per_pixel": _integer_setting(v, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)}),
         ("focal_spot", lambda v: _focal_spot_settings(v, skip)),
     )
     for field, read in readers:
@@ -282,7 +257,7 @@ def _energy_settings(data: dict, values: dict, skip) -> None:
     if "energy_keV" not in data:
         return
     try:
-        energy = _positive(data["energy_keV"], "energy_keV")
+        energy = _number_setting(data["energy_keV"], "energy_keV", positive=True)
     except SettingsError as error:
         skip("energy_keV", str(error))
         return
@@ -311,11 +286,11 @@ def _object(value, field: str) -> dict:
 def _spectrum_settings(value, base_dir: Path, skip) -> dict:
     if not isinstance(value, dict) or set(value) == {"energy_keV"}:
         energy = value["energy_keV"] if isinstance(value, dict) else value
-        return {"spectrum_source": "MONOCHROMATIC", "energy_kev": _positive(energy, "spectrum energy (keV)")}
+        return {"spectrum_source": "MONOCHROMATIC", "energy_kev": _number_setting(energy, "spectrum energy (keV)", positive=True)}
     if "energies_keV" in value or "photons" in value:
         _fail("the panel takes a spectrum as a CSV file, not inline energies and photons; "
               "write them to a CSV file of 'keV, photons' rows")
-    width = {"bin_width_kev": _positive(value.get("bin_width_keV", 1.0), "spectrum bin width (keV)")}
+    width = {"bin_width_kev": _number_setting(value.get("bin_width_keV", 1.0), "spectrum bin width (keV)", positive=True)}
     if "csv" in value:
         _unknown_keys(value, ("csv", "bin_width_keV"), "spectrum", skip)
         path = Path(str(value["csv"])).expanduser()
@@ -331,15 +306,15 @@ def _tube_settings(tube: dict, skip) -> dict:
     _unknown_keys(tube, ("kvp", "anode_angle_deg", "filtration_mm", "target"), "spectrum.tube", skip)
     if str(tube.get("target", "W")).upper() != "W":
         skip("spectrum.tube.target", "the panel's tube has a tungsten (W) target")
-    angle = _finite(tube.get("anode_angle_deg", 12.0), "anode angle (degrees)")
+    angle = _number_setting(tube.get("anode_angle_deg", 12.0), "anode angle (degrees)")
     if not 0 < angle < 90:
         _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
-    values = {"tube_kvp": _positive(tube.get("kvp"), "tube voltage (kVp)"), "tube_anode_angle": angle}
+    values = {"tube_kvp": _number_setting(tube.get("kvp"), "tube voltage (kVp)", positive=True), "tube_anode_angle": angle}
     # a metal missing from the file means no filter of it, not the panel's default 2.5 mm Al
     filtration = _object(tube.get("filtration_mm", {}), "spectrum.tube.filtration_mm")
     for name, mm in filtration.items():
         if name in ("Al", "Cu"):
-            values[f"tube_filter_{name.lower()}"] = _not_negative(mm, f"{name} filtration (mm)")
+            values[f"tube_filter_{name.lower()}"] = _number_setting(mm, f"{name} filtration (mm)", minimum=0)
         else:
             skip(f"spectrum.tube.filtration_mm.{name}", "the panel filters with Al and Cu only")
     values.setdefault("tube_filter_al", 0.0)
@@ -361,14 +336,14 @@ def _detector_settings(value, skip) -> dict:
     elif "thresholds_keV" in spec:
         skip("detector.thresholds_keV", "thresholds apply to a photon-counting detector only")
     if "efficiency" in spec:
-        efficiency = _finite(spec["efficiency"], "detector efficiency")
+        efficiency = _number_setting(spec["efficiency"], "detector efficiency")
         if not 0 < efficiency <= 1:
             _fail(f"detector efficiency must lie in (0, 1], found {efficiency:g}")
         values["detector_efficiency"] = efficiency
     if "psf_sigma_px" in spec:
-        values["psf_sigma"] = _not_negative(spec["psf_sigma_px"], "detector blur (psf sigma, pixels)")
+        values["psf_sigma"] = _number_setting(spec["psf_sigma_px"], "detector blur (psf sigma, pixels)", minimum=0)
     if "electronic_noise" in spec:
-        values["electronic_noise"] = _not_negative(spec["electronic_noise"], "electronic noise")
+        values["electronic_noise"] = _number_setting(spec["electronic_noise"], "electronic noise", minimum=0)
     return values
 
 
@@ -382,7 +357,7 @@ def _focal_spot_settings(value, skip) -> dict:
     shapes = {shape: name for name, shape in FOCAL_SPOT_SHAPES.items()}
     return {
         "use_focal_spot": True,
-        "focal_spot_size": tuple(_not_negative(mm, "focal spot size (mm)") for mm in size),
+        "focal_spot_size": tuple(_number_setting(mm, "focal spot size (mm)", minimum=0) for mm in size),
         "focal_spot_shape": shapes[_choice(spec.get("shape", "uniform"), tuple(shapes), "focal spot shape")],
-        "focal_spot_samples": _integer(spec.get("samples", 3), "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES),
+        "focal_spot_samples": _integer_setting(spec.get("samples", 3), "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES),
     }

@@ -110,7 +110,8 @@ class RenderJob:
         self.warnings += self.extraction.warnings
         for message in self.extraction.warnings:
             log.warning("%s", message)
-        self.compute_scene = compute.load_scene(self.extraction.scene)
+        # the panel's CSV spectrum is any file the user picked, not one beside a scene file
+        self.compute_scene = compute.load_scene(self.extraction.scene, allow_outside_paths=True)
         self.compute_scene.source = f"blender:{bpy.data.filepath or '<unsaved>'}:{self.scene.name}"
         self._variants = self._mesh_variants()
         from ..compute.io.output import scene_windows

@@ -15,136 +15,155 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import finite_number, pair, require
+from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
 from .errors import SceneError
-from .geometry import Geometry, circular_angles, circular_matrices
+from .geometry import (Geometry, check_circular_values, check_in_front_of_the_source, check_views_finite,
+                       circular_angles, circular_matrices)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import material_from_spec
 from .physics.spectrum import spectrum_from_spec
-from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, Imaging, Material, Scene
+from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
-from .shapes.nurbs.surface import apply_default_tolerance, read_nurbs_object
+from .shapes.nurbs.surface import NurbsObject, apply_default_tolerance, read_nurbs_object
 
-# "type" of a scene object -> reader(obj, label, base folder, materials) -> scene object
+# "type" of a scene object -> reader(obj, label, data folder, materials) -> scene object
 OBJECT_READERS = {"mesh": read_mesh_object, "nurbs_surface": read_nurbs_object}
 
 log = logging.getLogger(__name__)
 
+MAX_RAYS_PER_PIXEL = 16
 
-def load_scene(path_or_dict, base_dir: str | Path | None = None) -> Scene:
-    """Read and check a scene file or dict; raise ``SceneError`` naming the fault."""
-    if isinstance(path_or_dict, dict):
-        data = path_or_dict
-        where = "<dict>"
-        base = Path(base_dir) if base_dir is not None else Path.cwd()
-    else:
-        path = Path(path_or_dict)
-        where = str(path)
-        base = Path(base_dir) if base_dir is not None else path.parent
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise SceneError(f"{where}: cannot read scene file: {exc.strerror or exc}") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SceneError(f"{where}: not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
-    if not isinstance(data, dict):
-        raise SceneError(f"{where}: the scene must be a JSON object, not {type(data).__name__}")
 
-    if data.get("format") != FORMAT_NAME:
-        raise SceneError(f"{where}: field 'format' must be {FORMAT_NAME!r}, found {data.get('format')!r}")
-    version = data.get("version")
-    if version != FORMAT_VERSION:
-        raise SceneError(f"{where}: field 'version' must be {FORMAT_VERSION}, found {version!r}")
+SCENE_FIELDS = FieldSet(
+    "top level",
+    Field("format", f'the string `"{FORMAT_NAME}"`', required=True),
+    Field("version", f"the integer `{FORMAT_VERSION}`", required=True),
+    Field("materials", "an object mapping material names to material specs (below)", required=True),
+    Field("objects", "a non-empty list of objects (below)", required=True),
+    Field("geometry", "the projection geometry (below)", required=True),
+    Field("i0", "unattenuated intensity per pixel, a positive number; `intensity = i0 * exp(-line_integral)`",
+          default=1.0),
+    Field("blender", "written by the Blender extension: the scene it came from (not read)"),
+)
+IMAGING_FIELDS = FieldSet(
+    "imaging",
+    Field("energy_keV", "monochromatic energy (keV) for materials given by composition", default=DEFAULT_ENERGY_KEV),
+    Field("spectrum", "the x-ray spectrum: a number (keV) or an object ([Spectrum](#spectrum)); default the "
+                      "`energy_keV`"),
+    Field("detector", "the detector model ([Detector](#detector)); default an ideal energy-integrating one"),
+    Field("n0", "photons per pixel of the unattenuated beam, positive; with it, Poisson noise is drawn"),
+    Field("seed", "seed of the counter-based noise generator, a non-negative integer; each view and pixel draws "
+                  "independently", default=0),
+    Field("rays_per_pixel", f"`n` (1 to {MAX_RAYS_PER_PIXEL}): `n × n` rays per pixel at sub-pixel centres, "
+                            "intensities averaged; the line integral is −ln of the mean transmission, path lengths "
+                            "are means; with a spectrum or noise the rays' expected signals are averaged before noise "
+                            "(docs/physics.md)", default=1),
+    Field("focal_spot", "a finite focal spot ([Focal spot](#focal-spot)); absent or of size 0: a point source"),
+)
+TOP_FIELDS = FieldSet("scene", *SCENE_FIELDS, *IMAGING_FIELDS)
+def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outside_paths: bool = False) -> Scene:
+    """Read and check a scene file or dict; raise ``SceneError`` naming the fault.
 
-    energy = finite_number(data.get("energy_keV", DEFAULT_ENERGY_KEV), f"{where}: field 'energy_keV'")
-    if energy <= 0:
-        raise SceneError(f"{where}: field 'energy_keV' must be positive, found {energy}")
-    materials = _read_materials(require(data, "materials", where, dict), where, energy, base)
-    objects_data = require(data, "objects", where, list)
+    Data files (.npy, CSV) named by the scene are found relative to ``base_dir`` (default: the
+    scene file's folder, for a dict the current folder) and must lie inside it unless
+    ``allow_outside_paths`` is true.
+    """
+    data, where, base = _scene_data(path_or_dict, base_dir)
+    top = Fields(data, where, TOP_FIELDS, DataFolder(base, allow_outside_paths))
+    for name, expected in (("format", FORMAT_NAME), ("version", FORMAT_VERSION)):
+        found = top.value(name)
+        if found != expected or isinstance(found, bool):
+            raise SceneError(f"{top.label(name)} must be {expected!r}, found {shown(found)}")
+    energy = top.number("energy_keV", positive=True)
+    materials = _read_materials(top.items("materials", dict), where, energy, top.folder)
+    objects_data = top.items("objects")
     if not objects_data:
-        raise SceneError(f"{where}: field 'objects' is empty: the scene has nothing to project")
-    objects = []
-    names = set()
-    for index, obj in enumerate(objects_data):
-        field_name = f"objects[{index}]"
-        if not isinstance(obj, dict):
-            raise SceneError(f"{where}: {field_name} must be an object")
-        name = obj.get("name", field_name)
-        if not isinstance(name, str) or not name:
-            raise SceneError(f"{where}: {field_name}.name must be a non-empty string")
-        if name in names:
-            raise SceneError(f"{where}: object name {name!r} is used twice")
-        names.add(name)
-        label = f"{where}: object {name!r} ({field_name})"
-        kind = obj.get("type", "mesh")
-        if not isinstance(kind, str) or kind not in OBJECT_READERS:
-            raise SceneError(f"{label}: unknown type {kind!r} (known: {', '.join(OBJECT_READERS)})")
-        objects.append(OBJECT_READERS[kind](obj, label, base, materials))
-
-    geometry = read_geometry(require(data, "geometry", where, dict), f"{where}: geometry")
+        raise SceneError(f"{top.label('objects')} is empty: the scene has nothing to project")
+    objects = _read_objects(objects_data, where, top.folder, materials)
+    geometry = read_geometry(top.items("geometry", dict), f"{where}: geometry")
     if geometry.angles is None:  # given as matrices (a circular trajectory's are right by construction)
         orient_views(geometry, objects, f"{where}: geometry")
-    i0 = finite_number(data.get("i0", 1.0), f"{where}: field 'i0'")
-    if i0 <= 0:
-        raise SceneError(f"{where}: field 'i0' must be positive, found {i0}")
-    rays = data.get("rays_per_pixel", 1)
-    if isinstance(rays, bool) or not isinstance(rays, int) or not 1 <= rays <= 16:
-        raise SceneError(f"{where}: field 'rays_per_pixel' must be an integer from 1 to 16, found {rays!r}")
-    imaging = _read_imaging(data, where, base)
-    focal_spot = focal_spot_from_spec(data.get("focal_spot"), f"{where}: field 'focal_spot'")
+    check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
+    i0 = top.number("i0", positive=True)
+    rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
+    imaging = _read_imaging(top, energy)
+    focal_spot = focal_spot_from_spec(top.value("focal_spot"), top.label("focal_spot"))
+    top.value("blender")
+    top.report_unused()
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
                   energy_keV=energy, imaging=imaging, rays_per_pixel=rays, focal_spot=focal_spot)
-    if any(obj_data.get("type") == "nurbs_surface" for obj_data in objects_data):
+    if any(isinstance(obj, NurbsObject) for obj in objects):
         # Surfaces without their own tolerance get a tenth of a detector pixel at the isocentre.
         apply_default_tolerance(scene)
     return scene
 
 
-def _read_imaging(data: dict, where: str, base: Path) -> Imaging | None:
-    """The optional spectrum, detector and noise fields (docs/physics.md)."""
-    if not any(key in data for key in ("spectrum", "detector", "n0", "seed")):
-        return None
-    spectrum = spectrum_from_spec(data.get("spectrum", data.get("energy_keV", DEFAULT_ENERGY_KEV)), base,
-                                  f"{where}: field 'spectrum'")
+def _scene_data(path_or_dict, base_dir) -> tuple[dict, str, Path]:
+    """The scene's JSON object, the name messages use for it, and the folder of its data files."""
+    if isinstance(path_or_dict, dict):
+        return path_or_dict, "<dict>", Path(base_dir) if base_dir is not None else Path.cwd()
+    path = Path(path_or_dict)
+    where = str(path)
     try:
-        detector = detector_from_spec(data.get("detector"))
-    except SceneError as exc:
-        raise SceneError(f"{where}: {exc}") from None
-    n0 = data.get("n0")
-    if n0 is not None:
-        n0 = finite_number(n0, f"{where}: field 'n0'")
-        if n0 <= 0:
-            raise SceneError(f"{where}: field 'n0' (photons per pixel) must be positive, found {n0}")
-    seed = data.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise SceneError(f"{where}: field 'seed' must be a non-negative integer, found {seed!r}")
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise SceneError(f"{where}: cannot read scene file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{where}: the scene file is not UTF-8 text (byte {exc.start} is {exc.object[exc.start]:#04x}); "
+                         "save it as UTF-8") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{where}: not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except RecursionError:
+        raise SceneError(f"{where}: not a readable scene: JSON nested too deeply") from None
+    if not isinstance(data, dict):
+        raise SceneError(f"{where}: the scene must be a JSON object, not {type(data).__name__}")
+    return data, where, Path(base_dir) if base_dir is not None else path.parent
+
+
+def _read_objects(objects_data: list, where: str, folder: DataFolder, materials: dict) -> list:
+    """Each object by the reader of its ``"type"``; names are unique."""
+    objects = []
+    names = set()
+    for index, obj in enumerate(objects_data):
+        field_name = f"objects[{index}]"
+        fields = Fields(obj, f"{where}: {field_name}", OBJECT_FIELDS)
+        name = fields.value("name") if fields.has("name") else field_name
+        if not isinstance(name, str) or not name:
+            raise SceneError(f"{where}: {field_name}.name must be a non-empty string")
+        if name in names:
+            raise SceneError(f"{where}: object name {shown(name)} is used twice")
+        names.add(name)
+        label = f"{where}: object {shown(name)} ({field_name})"
+        kind = fields.value("type")
+        if not isinstance(kind, str) or kind not in OBJECT_READERS:
+            raise SceneError(f"{label}: unknown type {shown(kind)} (known: {', '.join(OBJECT_READERS)})")
+        objects.append(OBJECT_READERS[kind](obj, label, folder, materials))
+    return objects
+
+
+def _read_imaging(top: Fields, energy_keV: float) -> Imaging | None:
+    """The optional spectrum, detector and noise fields (docs/physics.md)."""
+    if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed")):
+        return None
+    spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
+    spectrum = spectrum_from_spec(spectrum_spec, top.folder, top.label("spectrum"))
+    detector = detector_from_spec(top.value("detector"), f"{top.where}: detector")
+    n0 = top.number("n0", positive=True, unit="photons per pixel")
+    seed = top.integer("seed", minimum=0)
     return Imaging(spectrum, detector, n0, seed)
 
 
-def _read_materials(data: dict, where: str, energy_keV: float, base: Path) -> dict[str, Material]:
+def _read_materials(data: dict, where: str, energy_keV: float, folder: DataFolder) -> dict[str, Material]:
     """Materials by mu (1/mm) or by composition, database name, iodine
     concentration or table (compute/physics/materials.py), evaluated at ``energy_keV``."""
     materials = {}
     for name, spec in data.items():
-        label = f"{where}: material {name!r}"
-        if not isinstance(spec, dict):
-            raise SceneError(f"{label} must be an object such as {{\"mu\": 0.01929}}")
-        if set(spec) & {"composition", "database", "iodine_mg_per_ml", "table"}:
-            full = material_from_spec(name, spec, where, base)
-            materials[name] = Material(name=name, mu=float(full.mu([energy_keV])[0]), spec=full)
-            continue
-        if "mu" not in spec:
-            raise SceneError(
-                f"{label}: needs 'mu' (linear attenuation, 1/mm) or one of 'composition', 'database', "
-                f"'iodine_mg_per_ml', 'table' (docs/physics.md)"
-            )
-        mu = finite_number(spec["mu"], f"{label}: field 'mu'")
-        if mu < 0:
-            raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
-        materials[name] = Material(name=name, mu=mu)
+        full = material_from_spec(name, spec, where, folder)
+        mu = full.mu_constant if full.kind == "constant" else float(full.mu([energy_keV])[0])
+        materials[name] = Material(name=name, mu=mu, spec=full if full.kind != "constant" else None)
     return materials
 
 
@@ -173,48 +192,86 @@ def orient_views(geometry: Geometry, objects, where: str) -> list[int]:
     return flipped
 
 
+MAX_VIEWS = 100_000
+MAX_DETECTOR_SIDE = 32_768  # pixels along a row or a column; real flat panels have at most a few thousand
+GEOMETRY_FIELDS = FieldSet(
+    "geometry",
+    Field("type", '`"circular"` or `"matrices"`', required=True),
+    Field("detector", f"`[W, H]`: pixel columns and rows, integers from 1 to {MAX_DETECTOR_SIDE}", required=True),
+    Field("pixel_size", "`[du, dv]`: pixel pitch along a row (u) and a column (v), mm, positive", required=True),
+    Field("times", "one scene time per view (a list of numbers); default all `0`. Objects that move are posed at "
+                   "their view's time; static meshes ignore it"),
+)
+CIRCULAR_FIELDS = FieldSet(
+    "circular",
+    Field("sid", "source-to-isocentre (rotation axis) distance, mm", required=True),
+    Field("sdd", "source-to-detector distance, mm; `0 < sid < sdd`", required=True),
+    Field("views", f"number of views, 1 to {MAX_VIEWS}", default=1),
+    Field("start_angle", "angle of the first view, degrees", default=0.0),
+    Field("arc", "angular range, degrees. A full circle (a multiple of 360) does not repeat its first view: step "
+                 "`arc / views`. A shorter arc includes both ends: step `arc / (views - 1)`", default=360.0),
+    Field("principal_point_offset", "`[du, dv]` in pixels: shift of the point where the central ray meets the "
+                                    "detector", default=[0.0, 0.0]),
+    extends=GEOMETRY_FIELDS,
+)
+MATRICES_FIELDS = FieldSet(
+    "matrices",
+    Field("matrices", f"a list of 3x4 matrices, one per view (at most {MAX_VIEWS}), in the conventions above; "
+                      "finite, with an invertible left 3x3 block", required=True),
+    extends=GEOMETRY_FIELDS,
+)
+
+
 def read_geometry(data: dict, where: str) -> Geometry:
-    kind = data.get("type")
-    detector = pair(data.get("detector"), f"{where}: field 'detector'", int)
-    if min(detector) < 1:
-        raise SceneError(f"{where}: field 'detector' must be positive pixel counts, found {list(detector)}")
-    pixel_size = pair(data.get("pixel_size"), f"{where}: field 'pixel_size'")
+    kind = data.get("type") if isinstance(data, dict) else None
+    fieldset = {"circular": CIRCULAR_FIELDS, "matrices": MATRICES_FIELDS}.get(kind if isinstance(kind, str) else "",
+                                                                               GEOMETRY_FIELDS)
+    fields = Fields(data, where, fieldset)
+    if fieldset is GEOMETRY_FIELDS:
+        raise SceneError(f"{fields.label('type')} must be 'matrices' or 'circular', found {shown(kind)}")
+    fields.value("type")
+    detector = fields.pair("detector", int, minimum=1, maximum=MAX_DETECTOR_SIDE)
+    pixel_size = fields.pair("pixel_size")
     if min(pixel_size) <= 0:
-        raise SceneError(f"{where}: field 'pixel_size' must be positive (mm), found {list(pixel_size)}")
+        raise SceneError(f"{fields.label('pixel_size')} must be positive (mm), found {list(pixel_size)}")
     if kind == "matrices":
-        raw = data.get("matrices")
-        try:
-            matrices = np.array(raw, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SceneError(f"{where}: field 'matrices' must be a list of 3x4 matrices") from None
-        if matrices.ndim != 3 or matrices.shape[1:] != (3, 4) or len(matrices) == 0:
-            raise SceneError(f"{where}: field 'matrices' must have shape (views, 3, 4), found {matrices.shape}")
-        if not np.all(np.isfinite(matrices)):
-            raise SceneError(f"{where}: field 'matrices' holds NaN or infinite values")
-        for k, m in enumerate(matrices):
-            if abs(np.linalg.det(m[:, :3])) < 1e-12 * np.abs(m[:, :3]).max() ** 3:
-                raise SceneError(f"{where}: matrix of view {k} is singular (its left 3x3 block has no inverse)")
-        angles = None
-    elif kind == "circular":
-        sid = finite_number(data.get("sid"), f"{where}: field 'sid'")
-        sdd = finite_number(data.get("sdd"), f"{where}: field 'sdd'")
+        matrices, angles = _read_matrices(fields), None
+    else:
+        sid = fields.number("sid")
+        sdd = fields.number("sdd")
         if not 0 < sid < sdd:
             raise SceneError(f"{where}: need 0 < sid < sdd, found sid={sid}, sdd={sdd}")
-        views = data.get("views", 1)
-        if isinstance(views, bool) or not isinstance(views, int) or views < 1:
-            raise SceneError(f"{where}: field 'views' must be a positive integer, found {views!r}")
-        start = finite_number(data.get("start_angle", 0.0), f"{where}: field 'start_angle'")
-        arc = finite_number(data.get("arc", 360.0), f"{where}: field 'arc'")
-        offset = pair(data.get("principal_point_offset", [0.0, 0.0]), f"{where}: field 'principal_point_offset'")
-        angles = circular_angles(views, start, arc)
+        views = fields.integer("views", minimum=1, maximum=MAX_VIEWS)
+        angles = circular_angles(views, fields.number("start_angle"), fields.number("arc"))
+        offset = fields.pair("principal_point_offset")
+        check_circular_values(sid, sdd, pixel_size, offset, fields.label)
         matrices = circular_matrices(sid, sdd, detector, pixel_size, angles, offset)
-    else:
-        raise SceneError(f"{where}: field 'type' must be 'matrices' or 'circular', found {kind!r}")
-    times = data.get("times")
-    if times is None:
-        times = np.zeros(len(matrices))
-    else:
-        if not isinstance(times, list) or len(times) != len(matrices):
-            raise SceneError(f"{where}: field 'times' must list one time per view ({len(matrices)})")
-        times = np.array([finite_number(t, f"{where}: field 'times'") for t in times])
+    check_views_finite(matrices, where)
+    times = _read_times(fields, len(matrices))
+    fields.report_unused()
     return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data))
+
+
+def _read_matrices(fields: Fields) -> np.ndarray:
+    label = fields.label("matrices")
+    raw = fields.items("matrices")
+    if len(raw) > MAX_VIEWS:
+        raise SceneError(f"{label} holds {len(raw)} views, more than the {MAX_VIEWS} a scene may have")
+    matrices = numeric_array(raw, label, "a list of 3x4 matrices")
+    if matrices.ndim != 3 or matrices.shape[1:] != (3, 4) or len(matrices) == 0:
+        raise SceneError(f"{label} must have shape (views, 3, 4), found {matrices.shape}")
+    if not np.all(np.isfinite(matrices)):
+        raise SceneError(f"{label} holds NaN or infinite values")
+    for k, m in enumerate(matrices):
+        if abs(np.linalg.det(m[:, :3])) < 1e-12 * np.abs(m[:, :3]).max() ** 3:
+            raise SceneError(f"{fields.where}: matrix of view {k} is singular (its left 3x3 block has no inverse)")
+    return matrices
+
+
+def _read_times(fields: Fields, views: int) -> np.ndarray:
+    times = fields.value("times")
+    if times is None:
+        return np.zeros(views)
+    if not isinstance(times, list) or len(times) != views:
+        raise SceneError(f"{fields.label('times')} must list one time per view ({views})")
+    return np.array([finite_number(t, fields.label("times")) for t in times])

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import Field, Fields, FieldSet, finite_number, numeric_array, rows
 from ..errors import SceneError
 
 ENERGY_INTEGRATING = "energy_integrating"
@@ -141,28 +142,50 @@ class Detector:
         return r, r.copy()
 
 
-def detector_from_spec(spec) -> Detector:
-    """A ``Detector`` from a scene's ``detector`` object (same field names)."""
+DETECTOR_FIELDS = FieldSet(
+    "detector",
+    Field("kind", f"`{ENERGY_INTEGRATING}` or `{PHOTON_COUNTING}`", default=ENERGY_INTEGRATING),
+    Field("efficiency", "detection efficiency: a number in (0, 1], or `[[keV, eta], ...]` rows interpolated "
+                        "linearly; default 1"),
+    Field("thresholds_keV", "photon counting: increasing, non-negative energy thresholds; each starts a window",
+          default=[]),
+    Field("psf_sigma_px", "detector blur: the standard deviation of a Gaussian, pixels, `>= 0`", default=0.0),
+    Field("psf_kernel", "an explicit blur kernel, a 2-D list of odd sizes, normalised to sum 1; wins over "
+                        "`psf_sigma_px`"),
+    Field("electronic_noise", "standard deviation of additive Gaussian noise, counts, `>= 0`", default=0.0),
+)
+
+
+def detector_from_spec(spec, scene: str = "") -> Detector:
+    """A ``Detector`` from a scene's ``detector`` object (same field names); ``scene`` names the file."""
     if spec is None:
         return Detector()
-    if not isinstance(spec, dict):
-        raise SceneError(f"detector must be an object, found {spec!r}")
-    known = {"kind", "efficiency", "thresholds_keV", "psf_sigma_px", "psf_kernel", "electronic_noise"}
-    unknown = sorted(set(spec) - known)
-    if unknown:
-        raise SceneError(f"detector: unknown field(s) {', '.join(map(repr, unknown))} (known: {', '.join(sorted(known))})")
-    for key in ("psf_sigma_px", "electronic_noise"):
-        value = spec.get(key, 0.0)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SceneError(f"detector: field {key!r} must be a number, found {value!r}")
-    return Detector(
-        kind=spec.get("kind", ENERGY_INTEGRATING),
-        efficiency=spec.get("efficiency"),
-        thresholds_keV=tuple(spec.get("thresholds_keV", ())),
-        psf_sigma_px=float(spec.get("psf_sigma_px", 0.0)),
-        psf_kernel=None if spec.get("psf_kernel") is None else np.asarray(spec["psf_kernel"], dtype=np.float64),
-        electronic_noise=float(spec.get("electronic_noise", 0.0)),
+    prefix = f"{scene}: " if scene else ""
+    fields = Fields(spec, f"{prefix}detector", DETECTOR_FIELDS)
+    thresholds = [finite_number(t, fields.label("thresholds_keV")) for t in fields.items("thresholds_keV")]
+    kernel = fields.value("psf_kernel")
+    values = dict(
+        kind=fields.value("kind"),
+        efficiency=_efficiency(fields),
+        thresholds_keV=tuple(thresholds),
+        psf_sigma_px=fields.number("psf_sigma_px", minimum=0),
+        psf_kernel=None if kernel is None else numeric_array(kernel, fields.label("psf_kernel"), "a 2-D list of numbers"),
+        electronic_noise=fields.number("electronic_noise", minimum=0),
     )
+    fields.report_unused()
+    try:
+        return Detector(**values)
+    except SceneError as exc:
+        raise SceneError(f"{prefix}{exc}") from None
+
+
+def _efficiency(fields: Fields):
+    value = fields.value("efficiency")
+    if value is None or not isinstance(value, list):
+        return None if value is None else fields.number("efficiency")
+    label = fields.label("efficiency")
+    # a list, as Detector sorts and range-checks the rows of a list
+    return rows(numeric_array(value, label, "[keV, eta] rows"), label, np.float64, 2).tolist()
 
 
 def layer_efficiency(material, thickness_mm: float):

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import SceneError
+from ..checks import Field, Fields, FieldSet, pair
 
 SHAPES = ("uniform", "gaussian")
 MAX_SAMPLES = 8
@@ -47,27 +47,27 @@ class FocalSpot:
         return [((float(a), float(b)), float(p * q)) for a, p in zip(xu, wu) for b, q in zip(xv, wv)]
 
 
+FOCAL_SPOT_FIELDS = FieldSet(
+    "focal spot",
+    Field("size_mm", "the spot's size seen from the detector, a size or `[u, v]` in mm (`>= 0`): full width "
+                     "(uniform) or FWHM (gaussian) along the detector axes", required=True),
+    Field("shape", f"{' or '.join(f'`{shape}`' for shape in SHAPES)}", default="uniform"),
+    Field("samples", f"`n`, 1 to {MAX_SAMPLES}: the spot as `n × n` source positions", default=3),
+)
+
+
 def focal_spot_from_spec(spec, where: str = "focal_spot") -> FocalSpot | None:
     """``{"size_mm": [0.8, 0.8], "shape": "uniform", "samples": 3}``; ``None`` for a point source."""
     if spec is None:
         return None
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an object such as {{\"size_mm\": [0.8, 0.8]}}, found {spec!r}")
-    unknown = sorted(set(spec) - {"size_mm", "shape", "samples"})
-    if unknown:
-        raise SceneError(f"{where}: unknown field(s) {', '.join(map(repr, unknown))} (known: samples, shape, size_mm)")
-    size = spec.get("size_mm")
+    fields = Fields(spec, where, FOCAL_SPOT_FIELDS, example="{\"size_mm\": [0.8, 0.8]}")
+    size = fields.value("size_mm")
     if isinstance(size, (int, float)) and not isinstance(size, bool):
         size = [size, size]
-    if (not isinstance(size, (list, tuple)) or len(size) != 2
-            or any(isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s < 0 for s in size)):
-        raise SceneError(f"{where}: field 'size_mm' must be a size or a pair [u, v] of non-negative mm, found {size!r}")
-    shape = spec.get("shape", "uniform")
-    if shape not in SHAPES:
-        raise SceneError(f"{where}: field 'shape' must be one of {', '.join(SHAPES)}, found {shape!r}")
-    samples = spec.get("samples", 3)
-    if isinstance(samples, bool) or not isinstance(samples, int) or not 1 <= samples <= MAX_SAMPLES:
-        raise SceneError(f"{where}: field 'samples' must be an integer from 1 to {MAX_SAMPLES}, found {samples!r}")
+    size = pair(size, f"{fields.label('size_mm')} (a size or a pair [u, v] of mm)", minimum=0)
+    shape = fields.string("shape", SHAPES)
+    samples = fields.integer("samples", minimum=1, maximum=MAX_SAMPLES)
+    fields.report_unused()
     if max(size) == 0 or samples == 1:
         return None  # one sample sits at the spot's centre: the point source
     return FocalSpot((float(size[0]), float(size[1])), shape, samples)

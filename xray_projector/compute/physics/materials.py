@@ -34,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
+from ..checks import rows as checked_rows
 from ..errors import SceneError
-from ..checks import finite_number
 
 log = logging.getLogger(__name__)
 
@@ -94,12 +95,29 @@ class MaterialSpec:
         raise AssertionError(self.kind)
 
 
-def material_from_spec(name: str, spec, where: str | None = None, base_dir: str | Path | None = None) -> MaterialSpec:
-    """Turn a scene's material spec (see the module docstring) into a ``MaterialSpec``."""
-    label = f"{where}: material {name!r}" if where else f"material {name!r}"
-    if not isinstance(spec, dict):
-        raise SceneError(f"{label} must be an object such as {{\"mu\": 0.01929}} or {{\"database\": \"blood\"}}")
-    kinds = [k for k in SPEC_KINDS if k in spec]
+MATERIAL_FIELDS = FieldSet(
+    "material",
+    Field("mu", "linear attenuation in 1/mm, a finite number `>= 0`, the same at every energy"),
+    Field("composition", 'a chemical formula (`"H2O"`, `"Ca10(PO4)6(OH)2"`), a NIST compound name, '
+                         '`"icru44:<tissue>"` or an object of mass fractions (`{"H": 0.111, "O": 0.889}`)'),
+    Field("density", "g/cm³, positive: needed with a formula or mass fractions, else overrides the tabulated one"),
+    Field("database", 'a tissue of data/icru44_tissues.json (`"blood"`) or a NIST compound name (`"Water, Liquid"`)'),
+    Field("iodine_mg_per_ml", "iodine contrast in mg/ml (`>= 0`) dissolved in `base`"),
+    Field("base", "with `iodine_mg_per_ml`: a database name or a material spec with a composition",
+          default="water"),
+    Field("table", "`[[keV, mu_per_mm], ...]` rows, or the path of a CSV file of them; interpolated log-log"),
+)
+
+
+def material_from_spec(name: str, spec, where: str | None = None, base_dir=None) -> MaterialSpec:
+    """Turn a scene's material spec (see the module docstring) into a ``MaterialSpec``.
+
+    ``base_dir``: the folder of a table's CSV file (a ``DataFolder``, or a path allowing any file).
+    """
+    label = f"{where}: material {shown(name)}" if where else f"material {shown(name)}"
+    fields = Fields(spec, label, MATERIAL_FIELDS, DataFolder.of(base_dir),
+                    example="{\"mu\": 0.01929} or {\"database\": \"blood\"}")
+    kinds = [k for k in SPEC_KINDS if fields.has(k)]
     if not kinds:
         raise SceneError(
             f"{label}: needs one of the fields {', '.join(repr(k) for k in SPEC_KINDS)} "
@@ -107,30 +125,29 @@ def material_from_spec(name: str, spec, where: str | None = None, base_dir: str 
         )
     if len(kinds) > 1:
         raise SceneError(f"{label}: fields {' and '.join(repr(k) for k in kinds)} exclude each other; give one")
-    kind = kinds[0]
-    if kind == "mu":
-        mu = finite_number(spec["mu"], f"{label}: field 'mu'")
-        if mu < 0:
-            raise SceneError(f"{label}: field 'mu' must not be negative, found {mu}")
-        if "density" in spec:
-            raise SceneError(f"{label}: field 'density' has no meaning with a fixed 'mu'; give a 'composition' instead")
-        return MaterialSpec(name, "constant", mu_constant=mu, description=f"mu = {mu} /mm at every energy")
-    if kind == "table":
-        return _table_material(name, spec["table"], label, base_dir)
-    if kind == "iodine_mg_per_ml":
-        return _iodine_material(name, spec, label, base_dir)
-    density = None
-    if "density" in spec:
-        density = _positive(spec["density"], f"{label}: field 'density'", "g/cm^3")
-    if kind == "database":
-        entry = _database_entry(spec["database"], f"{label}: field 'database'")
-        elements, fractions, default_density, title = entry
-        return MaterialSpec(
-            name, "composition", elements=elements, mass_fractions=fractions,
-            density=default_density if density is None else density,
-            description=f"{title}, {default_density if density is None else density} g/cm^3",
-        )
-    return _composition_material(name, spec["composition"], density, label)
+    material = _SPEC_READERS[kinds[0]](name, fields)
+    fields.report_unused()
+    return material
+
+
+def _constant_material(name: str, fields: Fields) -> MaterialSpec:
+    mu = fields.number("mu", minimum=0)
+    if fields.has("density"):
+        raise SceneError(f"{fields.where}: field 'density' has no meaning with a fixed 'mu'; give a 'composition' instead")
+    return MaterialSpec(name, "constant", mu_constant=mu, description=f"mu = {mu} /mm at every energy")
+
+
+def _database_material(name: str, fields: Fields) -> MaterialSpec:
+    density = fields.number("density", positive=True, unit="g/cm^3")
+    elements, fractions, default_density, title = _database_entry(fields.value("database"), fields.label("database"))
+    density = default_density if density is None else density
+    return MaterialSpec(name, "composition", elements=elements, mass_fractions=fractions, density=density,
+                        description=f"{title}, {density} g/cm^3")
+
+
+def _composition_spec(name: str, fields: Fields) -> MaterialSpec:
+    density = fields.number("density", positive=True, unit="g/cm^3")
+    return _composition_material(name, fields.value("composition"), density, fields.where)
 
 
 def attenuation_table(materials: dict, energies_keV) -> np.ndarray:
@@ -160,13 +177,6 @@ def database_names() -> list[str]:
 
 
 # --------------------------------------------------------------------------- internals
-
-
-def _positive(value, label: str, unit: str) -> float:
-    number = finite_number(value, label)
-    if number <= 0:
-        raise SceneError(f"{label} must be positive ({unit}), found {number}")
-    return number
 
 
 def _energies(energies_keV, name: str) -> np.ndarray:
@@ -219,24 +229,17 @@ def _loglog(table: np.ndarray, energies: np.ndarray, name: str) -> np.ndarray:
     return np.where(positive, loglog, m0 * (1 - t) + m1 * t)
 
 
-def _read_table(value, label: str, base_dir) -> np.ndarray:
+def _table_rows(fields: Fields) -> np.ndarray:
+    """The table's rows, sorted by energy: inline, or from a CSV file inside the scene's folder."""
+    label = fields.label("table")
+    value = fields.value("table")
     if isinstance(value, str):
-        path = Path(base_dir or ".") / value
-        try:
-            rows = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
-        except (OSError, ValueError) as exc:
-            raise SceneError(f"{label}: cannot read {path} as two CSV columns keV, mu (1/mm): {exc}") from None
+        rows = _csv_rows(fields.path("table"), label)
     else:
-        try:
-            rows = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SceneError(f"{label} must be a list of [keV, mu_per_mm] rows") from None
+        rows = numeric_array(value, label, "a list of [keV, mu_per_mm] rows")
     if rows.size == 0:
         raise SceneError(f"{label} is empty: give at least one [keV, mu_per_mm] row")
-    if rows.ndim != 2 or rows.shape[1] != 2:
-        raise SceneError(f"{label} must be a list of [keV, mu_per_mm] rows, found shape {rows.shape}")
-    if not np.all(np.isfinite(rows)):
-        raise SceneError(f"{label}: row {int(np.argwhere(~np.isfinite(rows))[0][0])} is not finite")
+    rows = checked_rows(rows, label, np.float64, 2)
     if rows[:, 0].min() <= 0:
         raise SceneError(f"{label}: energies must be positive (keV), row {int(np.argmin(rows[:, 0]))} has {rows[:, 0].min()}")
     if rows[:, 1].min() < 0:
@@ -248,8 +251,18 @@ def _read_table(value, label: str, base_dir) -> np.ndarray:
     return rows
 
 
-def _table_material(name, value, label, base_dir) -> MaterialSpec:
-    rows = _read_table(value, f"{label}: field 'table'", base_dir)
+def _csv_rows(path: Path, label: str) -> np.ndarray:
+    # numpy's message quotes the offending text: it is left out, the file may not be the user's own
+    try:
+        return np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
+    except OSError as exc:
+        raise SceneError(f"{label}: cannot read {path}: {exc.strerror or 'no such file'}") from None
+    except (ValueError, UnicodeDecodeError):
+        raise SceneError(f"{label}: {path} is not a CSV file of two columns keV, mu (1/mm)") from None
+
+
+def _table_material(name: str, fields: Fields) -> MaterialSpec:
+    rows = _table_rows(fields)
     rows.setflags(write=False)
     return MaterialSpec(
         name, "table", table=rows,
@@ -319,25 +332,24 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
     raise SceneError(f"{field_label} must be a formula string, 'icru44:<tissue>' or an object of mass fractions, found {value!r}")
 
 
-def _iodine_material(name, spec, label, base_dir) -> MaterialSpec:
+def _iodine_material(name: str, fields: Fields) -> MaterialSpec:
     """Iodine dissolved in a base: mu = mu_base + c * (mu/rho)_I, c in g/cm^3.
 
     The iodine adds mass without displacing base volume, so the density is
     rho_base + c/1000 (c in mg/ml) and the mass fractions follow.
     """
-    concentration = finite_number(spec["iodine_mg_per_ml"], f"{label}: field 'iodine_mg_per_ml'")
-    if concentration < 0:
-        raise SceneError(f"{label}: field 'iodine_mg_per_ml' must not be negative, found {concentration}")
-    base = spec.get("base", "water")
+    label = fields.where
+    concentration = fields.number("iodine_mg_per_ml", minimum=0)
+    base = fields.value("base")
     if isinstance(base, str):
         base_spec = material_from_spec(f"{name}.base", {"database": base}, None)
     elif isinstance(base, dict):
-        base_spec = material_from_spec(f"{name}.base", base, None, base_dir)
+        base_spec = material_from_spec(f"{name}.base", base, None, fields.folder)
     else:
-        raise SceneError(f"{label}: field 'base' must be a database name such as 'blood' or a material spec, found {base!r}")
+        raise SceneError(f"{label}: field 'base' must be a database name such as 'blood' or a material spec, found {shown(base)}")
     if base_spec.kind != "composition":
         raise SceneError(f"{label}: field 'base' must have a composition and density (not a {base_spec.kind})")
-    if "density" in spec:
+    if fields.has("density"):
         raise SceneError(f"{label}: give the base's density inside 'base', e.g. {{\"database\": \"blood\", \"density\": 1.06}}")
     iodine = concentration / 1000.0  # g/cm^3
     density = base_spec.density + iodine
@@ -346,6 +358,10 @@ def _iodine_material(name, spec, label, base_dir) -> MaterialSpec:
     zs = tuple(sorted(totals))
     return MaterialSpec(name, "composition", elements=zs, mass_fractions=tuple(totals[z] for z in zs), density=density,
                         description=f"{concentration} mg I/ml in {base_spec.description}")
+
+
+_SPEC_READERS = {"mu": _constant_material, "composition": _composition_spec, "database": _database_material,
+                 "iodine_mg_per_ml": _iodine_material, "table": _table_material}
 
 
 def _key(text: str) -> str:

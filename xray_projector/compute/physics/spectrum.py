@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array
 from ..errors import SceneError
 from .tube import tube_samples
 
@@ -172,12 +173,12 @@ def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
             if header_allowed:
                 header_allowed = False  # one header line is allowed before the data
                 continue
-            raise SceneError(f"{label}, line {number}: expected two numbers 'keV, photons', found {line.strip()!r}") from None
+            raise SceneError(f"{label}, line {number}: expected two numbers 'keV, photons'") from None
         header_allowed = False
         if len(values) < 2:
-            raise SceneError(f"{label}, line {number}: expected two columns 'keV, photons', found {line.strip()!r}")
+            raise SceneError(f"{label}, line {number}: expected two columns 'keV, photons'")
         if not all(math.isfinite(v) for v in values):
-            raise SceneError(f"{label}, line {number}: values must be finite, found {line.strip()!r}")
+            raise SceneError(f"{label}, line {number}: values must be finite")
         if values[0] <= 0:
             raise SceneError(f"{label}, line {number}: energy must be positive (keV), found {values[0]:g}")
         if values[1] < 0:
@@ -189,37 +190,50 @@ def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
     return spectrum_from_samples(energies, photons, bin_width_keV, source=label)
 
 
-def spectrum_from_spec(spec, base_dir: str | Path | None = None, where: str = "spectrum") -> Spectrum:
+SPECTRUM_FIELDS = FieldSet(
+    "spectrum",
+    Field("energy_keV", "one energy (keV): a monochromatic beam"),
+    Field("csv", "the path of a CSV file of `keV, photons` rows (one header line and `#` comments allowed)"),
+    Field("energies_keV", "sample energies (keV), with `photons`"),
+    Field("photons", "relative photon numbers of the `energies_keV` samples"),
+    Field("tube", "a tube model ([Tube](#tube)), through the optional package spekpy (docs/physics.md)"),
+    Field("bin_width_keV", "width of the energy bins the samples are summed into (keV); null: the samples as given",
+          default=1.0),
+)
+
+
+def spectrum_from_spec(spec, base_dir=None, where: str = "spectrum") -> Spectrum:
     """A spectrum from a scene field: a number (keV), ``{"energy_keV": 70}``,
     ``{"csv": "tube.csv", "bin_width_keV": 1}``, ``{"energies_keV": [...], "photons": [...]}`` or
-    ``{"tube": {"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}}, "bin_width_keV": 1}``."""
-    if isinstance(spec, bool):
-        raise SceneError(f"{where}: must be an energy in keV or an object, found {spec!r}")
-    if isinstance(spec, (int, float)):
+    ``{"tube": {"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}}, "bin_width_keV": 1}``.
+
+    ``base_dir``: the folder of the CSV file (a ``DataFolder``, or a path allowing any file)."""
+    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
         return _mono(spec, where)
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an energy in keV or an object such as {{\"csv\": \"tube.csv\"}}, found {spec!r}")
-    width = spec.get("bin_width_keV", 1.0)
-    if width is not None and (isinstance(width, bool) or not isinstance(width, (int, float))):
-        raise SceneError(f"{where}: field 'bin_width_keV' must be a number (keV), found {width!r}")
-    if "energy_keV" in spec:
-        return _mono(spec["energy_keV"], f"{where}: field 'energy_keV'")
-    if "csv" in spec:
-        if not isinstance(spec["csv"], str):
-            raise SceneError(f"{where}: field 'csv' must be a file name, found {spec['csv']!r}")
-        return load_spectrum_csv(Path(base_dir or ".") / spec["csv"], width)
-    if "tube" in spec:
-        energies, photons, label = tube_samples(spec["tube"], f"{where}: field 'tube'")
+    fields = Fields(spec, where, SPECTRUM_FIELDS, DataFolder.of(base_dir),
+                    example="a number of keV or {\"csv\": \"tube.csv\"}")
+    spectrum = _spectrum_of(fields)
+    fields.report_unused()
+    return spectrum
+
+
+def _spectrum_of(fields: Fields) -> Spectrum:
+    if fields.has("energy_keV"):
+        return _mono(fields.value("energy_keV"), fields.label("energy_keV"))
+    width = fields.value("bin_width_keV")
+    if width is not None:
+        width = finite_number(width, fields.label("bin_width_keV"), positive=True, unit="keV")
+    if fields.has("csv"):
+        return load_spectrum_csv(fields.path("csv"), width)
+    if fields.has("tube"):
+        energies, photons, label = tube_samples(fields.value("tube"), fields.label("tube"))
         return spectrum_from_samples(energies, photons, width, source=label)
-    if "energies_keV" in spec and "photons" in spec:
-        try:
-            return spectrum_from_samples(spec["energies_keV"], spec["photons"], width, source=where)
-        except (TypeError, ValueError):
-            raise SceneError(f"{where}: fields 'energies_keV' and 'photons' must be lists of numbers") from None
-    raise SceneError(f"{where}: needs 'energy_keV', 'csv', 'tube', or 'energies_keV' with 'photons'")
+    if fields.has("energies_keV") and fields.has("photons"):
+        energies = numeric_array(fields.value("energies_keV"), fields.label("energies_keV"), "a list of numbers")
+        photons = numeric_array(fields.value("photons"), fields.label("photons"), "a list of numbers")
+        return spectrum_from_samples(energies, photons, width, source=fields.where)
+    raise SceneError(f"{fields.where}: needs 'energy_keV', 'csv', 'tube', or 'energies_keV' with 'photons'")
 
 
 def _mono(value, label) -> Spectrum:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise SceneError(f"{label}: the energy must be a positive number of keV, found {value!r}")
-    return Spectrum.monochromatic(value)
+    return Spectrum.monochromatic(finite_number(value, f"{label}: the energy", positive=True, unit="keV"))

@@ -14,16 +14,15 @@ the photon total is kept exactly.
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import numpy as np
 
+from ..checks import Field, Fields, FieldSet, finite_number
 from ..errors import SceneError
 
 SAMPLE_KEV = 0.25  # SpekPy's energy step; fine enough for 0.5 keV bins and up
 TARGETS = ("W", "Mo", "Rh")
-KNOWN = {"kvp", "anode_angle_deg", "filtration_mm", "target"}
 
 
 def tube_samples(spec: dict, where: str = "spectrum: field 'tube'") -> tuple[np.ndarray, np.ndarray, str]:
@@ -35,35 +34,28 @@ def tube_samples(spec: dict, where: str = "spectrum: field 'tube'") -> tuple[np.
     return energies, photons, label
 
 
+TUBE_FIELDS = FieldSet(
+    "tube",
+    Field("kvp", "tube voltage, kV, positive", required=True),
+    Field("anode_angle_deg", "anode angle, degrees, between 0 and 90", default=12.0),
+    Field("filtration_mm", 'an object of filter materials and thicknesses in mm (`{"Al": 2.5}`): element symbols '
+                           "or SpekPy material names", default={}),
+    Field("target", f"the anode: {', '.join(f'`{t}`' for t in TARGETS)}", default="W"),
+)
+
+
 def _read_tube(spec, where: str) -> tuple[float, float, tuple, str]:
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an object such as {{\"kvp\": 120, \"filtration_mm\": {{\"Al\": 2.5}}}}, found {spec!r}")
-    unknown = sorted(set(spec) - KNOWN)
-    if unknown:
-        raise SceneError(f"{where}: unknown field(s) {', '.join(map(repr, unknown))} (known: {', '.join(sorted(KNOWN))})")
-    kvp = _positive(spec.get("kvp"), f"{where}: field 'kvp' (tube voltage, kV)")
-    angle = _positive(spec.get("anode_angle_deg", 12.0), f"{where}: field 'anode_angle_deg'")
+    fields = Fields(spec, where, TUBE_FIELDS, example="{\"kvp\": 120, \"filtration_mm\": {\"Al\": 2.5}}")
+    kvp = fields.number("kvp", positive=True, unit="tube voltage, kV")
+    angle = fields.number("anode_angle_deg", positive=True)
     if angle >= 90:
         raise SceneError(f"{where}: field 'anode_angle_deg' must lie between 0 and 90 degrees, found {angle:g}")
-    target = spec.get("target", "W")
-    if target not in TARGETS:
-        raise SceneError(f"{where}: field 'target' must be one of {', '.join(TARGETS)}, found {target!r}")
-    raw = spec.get("filtration_mm", {})
-    if not isinstance(raw, dict):
-        raise SceneError(f"{where}: field 'filtration_mm' must map materials to thicknesses, e.g. {{\"Al\": 2.5}}, found {raw!r}")
-    filtration = []
-    for material, thickness in raw.items():
-        label = f"{where}: filtration_mm[{material!r}]"
-        if isinstance(thickness, bool) or not isinstance(thickness, (int, float)) or not math.isfinite(thickness) or thickness < 0:
-            raise SceneError(f"{label}: the thickness must be a non-negative number of mm, found {thickness!r}")
-        filtration.append((str(material), float(thickness)))
-    return kvp, angle, tuple(filtration), target
-
-
-def _positive(value, label: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise SceneError(f"{label} must be a positive number, found {value!r}")
-    return float(value)
+    target = fields.string("target", TARGETS)
+    raw = fields.items("filtration_mm", dict)
+    filtration = tuple((str(material), finite_number(thickness, f"{where}: filtration_mm[{material!r}]", minimum=0, unit="mm"))
+                       for material, thickness in raw.items())
+    fields.report_unused()
+    return kvp, angle, filtration, target
 
 
 @lru_cache(maxsize=32)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import Field, Fields, FieldSet, shown
 from ..errors import SceneError
 from ..geometry import Geometry
 
@@ -86,16 +87,23 @@ class Scene:
         return names
 
 
-def check_material(material, label: str, materials: dict) -> str:
+OBJECT_FIELDS = FieldSet(
+    "object",
+    Field("name", "a non-empty string, unique in the scene; default `objects[<index>]`. Messages and outputs use it"),
+    Field("type", '`"mesh"` or `"nurbs_surface"` (see [NURBS surfaces](#nurbs-surfaces))', default="mesh"),
+    Field("material", "a key of `materials`", required=True),
+    Field("priority", "an integer (may be negative); see [Overlaps](#overlaps-and-priorities)", default=0),
+)
+
+
+def read_material_and_priority(fields: Fields, materials: dict) -> tuple[str, int]:
+    """The fields every scene object has, besides its ``name`` and ``type`` (read by ``load_scene``)."""
+    fields.value("name")
+    fields.value("type")
+    material = fields.value("material")
     if not isinstance(material, str):
-        raise SceneError(f"{label}: field 'material' must be a material name")
+        raise SceneError(f"{fields.label('material')} must be a material name, found {type(material).__name__}")
     if material not in materials:
         known = ", ".join(sorted(materials)) or "none defined"
-        raise SceneError(f"{label}: unknown material {material!r} (known: {known})")
-    return material
-
-
-def check_priority(value, label: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise SceneError(f"{label}: field 'priority' must be an integer, found {value!r}")
-    return value
+        raise SceneError(f"{fields.where}: unknown material {shown(material)} (known: {known})")
+    return material, fields.integer("priority")

@@ -4,26 +4,36 @@ that make every mesh closed and outward-oriented."""
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 
-from ..checks import read_array
+from ..checks import DataFolder, Field, Fields, FieldSet
 from ..errors import SceneError
-from ..scene.model import MeshObject, check_material, check_priority
+from ..scene.model import OBJECT_FIELDS, MeshObject, read_material_and_priority
 
 log = logging.getLogger(__name__)
 
 
-def read_mesh_object(obj: dict, label: str, base: Path, materials: dict) -> MeshObject:
+MESH_FIELDS = FieldSet(
+    "mesh",
+    Field("vertices", "`(n, 3)` vertex positions in mm: a list of `[x, y, z]` rows or the path of a `.npy` file",
+          need="mesh: yes"),
+    Field("triangles", "`(m, 3)` 0-based vertex indices: a list of `[i, j, k]` rows or the path of a `.npy` file",
+          need="mesh: yes"),
+    extends=OBJECT_FIELDS,
+)
+
+
+def read_mesh_object(obj: dict, label: str, folder: DataFolder, materials: dict) -> MeshObject:
     """A ``"type": "mesh"`` object of a scene file: material, priority, vertices and triangles."""
+    fields = Fields(obj, label, MESH_FIELDS, folder)
     for key in ("material", "vertices", "triangles"):
-        if key not in obj:
+        if not fields.has(key):
             raise SceneError(f"{label}: missing field {key!r}")
-    material = check_material(obj["material"], label, materials)
-    priority = check_priority(obj.get("priority", 0), label)
-    vertices = read_array(obj["vertices"], f"{label}: field 'vertices'", base, np.float64, 3)
-    triangles = read_array(obj["triangles"], f"{label}: field 'triangles'", base, np.int64, 3)
+    material, priority = read_material_and_priority(fields, materials)
+    vertices = fields.array("vertices", np.float64, 3)
+    triangles = fields.array("triangles", np.int64, 3)
+    fields.report_unused()
     if triangles.min() < 0 or triangles.max() >= len(vertices):
         raise SceneError(
             f"{label}: field 'triangles' indexes vertex {int(triangles.max() if triangles.max() >= len(vertices) else triangles.min())}, "

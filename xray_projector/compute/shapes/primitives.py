@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from ..checks import finite_number, whole_number
+
 __all__ = [
     "box",
     "ellipsoid",
@@ -37,19 +39,6 @@ def _vector3(value, label: str) -> np.ndarray:
     if array.shape != (3,) or not np.all(np.isfinite(array)):
         raise ValueError(f"{label} must be 3 finite numbers, found {value!r}")
     return array
-
-
-def _positive(value, label: str) -> float:
-    number = float(value)
-    if not (math.isfinite(number) and number > 0):
-        raise ValueError(f"{label} must be a positive number, found {value!r}")
-    return number
-
-
-def _count(value, label: str, minimum: int) -> int:
-    if isinstance(value, bool) or int(value) != value or int(value) < minimum:
-        raise ValueError(f"{label} must be an integer >= {minimum}, found {value!r}")
-    return int(value)
 
 
 def _linear(matrix, label: str) -> np.ndarray:
@@ -130,9 +119,9 @@ def uv_sphere(center=(0.0, 0.0, 0.0), radius: float = 1.0, n_theta: int = 16, n_
     convex and inscribed; every quad of a band is planar.
     """
     center = _vector3(center, "center")
-    radius = _positive(radius, "radius")
-    n_theta = _count(n_theta, "n_theta", 2)
-    n_phi = _count(n_phi, "n_phi", 3)
+    radius = finite_number(radius, "radius", positive=True, error=ValueError)
+    n_theta = whole_number(n_theta, "n_theta", minimum=2, error=ValueError)
+    n_phi = whole_number(n_phi, "n_phi", minimum=3, error=ValueError)
     vertices, triangles = _unit_uv_sphere(n_theta, n_phi)
     return _place(vertices * radius, triangles, center, None)
 
@@ -184,8 +173,8 @@ def _subdivide(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
 def icosphere(center=(0.0, 0.0, 0.0), radius: float = 1.0, subdivisions: int = 3):
     """Geodesic sphere: an icosahedron split ``subdivisions`` times (20 * 4**s triangles)."""
     center = _vector3(center, "center")
-    radius = _positive(radius, "radius")
-    subdivisions = _count(subdivisions, "subdivisions", 0)
+    radius = finite_number(radius, "radius", positive=True, error=ValueError)
+    subdivisions = whole_number(subdivisions, "subdivisions", minimum=0, error=ValueError)
     vertices, triangles = _unit_icosahedron()
     for _ in range(subdivisions):
         vertices, triangles = _subdivide(vertices, triangles)
@@ -209,10 +198,11 @@ def ellipsoid(
     center = _vector3(center, "center")
     radii = _vector3(radii, "radii")
     for k, r in enumerate(radii):
-        _positive(r, f"radii[{k}]")
+        finite_number(r, f"radii[{k}]", positive=True, error=ValueError)
     linear = np.diag(radii) if rotation is None else _linear(rotation, "rotation") @ np.diag(radii)
     if subdivisions is None:
-        vertices, triangles = _unit_uv_sphere(_count(n_theta, "n_theta", 2), _count(n_phi, "n_phi", 3))
+        n_theta = whole_number(n_theta, "n_theta", minimum=2, error=ValueError)
+        vertices, triangles = _unit_uv_sphere(n_theta, whole_number(n_phi, "n_phi", minimum=3, error=ValueError))
     else:
         vertices, triangles = icosphere((0, 0, 0), 1.0, subdivisions)
     return _place(vertices, triangles, center, linear)
@@ -233,12 +223,12 @@ def torus(
     ``rotation`` (3x3) turns the local z axis into ``rotation[:, 2]``.
     """
     center = _vector3(center, "center")
-    major = _positive(major, "major")
-    minor = _positive(minor, "minor")
+    major = finite_number(major, "major", positive=True, error=ValueError)
+    minor = finite_number(minor, "minor", positive=True, error=ValueError)
     if not minor < major:
         raise ValueError(f"a ring torus needs minor < major, found minor={minor}, major={major}")
-    n_major = _count(n_major, "n_major", 3)
-    n_minor = _count(n_minor, "n_minor", 3)
+    n_major = whole_number(n_major, "n_major", minimum=3, error=ValueError)
+    n_minor = whole_number(n_minor, "n_minor", minimum=3, error=ValueError)
     linear = None if rotation is None else _linear(rotation, "rotation")
     u = 2.0 * np.pi * np.arange(n_major) / n_major
     v = 2.0 * np.pi * np.arange(n_minor) / n_minor

@@ -12,19 +12,19 @@ tolerance with ``set_tolerance`` or ``apply_default_tolerance(scene)``).
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 
+from ...checks import DataFolder, Field, Fields, FieldSet, finite_number, load_npy, numeric_array, shown
 from ...errors import SceneError
 from .basis import Direction, NurbsError, NurbsSurface, TimeModel, rational_grid
 from .grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
 from .mesh import MeshTopology, build_topology
-from ...scene.model import check_material, check_priority
+from ...scene.model import OBJECT_FIELDS, read_material_and_priority
 
 log = logging.getLogger(__name__)
 
-__all__ = ["NurbsObject", "read_nurbs_object", "apply_default_tolerance", "KNOT_MODES", "FIELDS"]
+__all__ = ["NurbsObject", "read_nurbs_object", "apply_default_tolerance", "KNOT_MODES", "NURBS_FIELDS"]
 
 KNOT_MODES = {
     "uniform": (False, False),
@@ -34,10 +34,29 @@ KNOT_MODES = {
     "bezier+endpoint": (True, True),
 }
 
-FIELDS = {
-    "name", "type", "material", "priority", "control_points", "order", "knots_u", "knots_v", "knot_mode",
-    "cyclic", "times", "time_mode", "time_interpolation", "period", "grid", "tolerance_mm",
-}
+MAX_GRID = 4096  # samples along u or v: 4096 x 4096 is already 16.8 M vertices per surface
+
+NURBS_FIELDS = FieldSet(
+    "nurbs_surface",
+    Field("control_points", "`(keys, nu, nv, 4)` points `(x, y, z, weight)` in mm, one net per time key "
+                            "(`(nu, nv, 4)` for one key; weight 1 may be left out): nested lists or a `.npy` file",
+          required=True),
+    Field("order", "`[order_u, order_v]`, integers (degree + 1)", required=True),
+    Field("knots_u", "an explicit knot vector along u (instead of `knot_mode`)"),
+    Field("knots_v", "an explicit knot vector along v"),
+    Field("knot_mode", "Blender's knot rule per direction: a mode or `[u_mode, v_mode]` of "
+                       f"{', '.join(f'`{mode}`' for mode in KNOT_MODES)}, or null; default `uniform`"),
+    Field("cyclic", "`[u, v]` booleans: the surface closes on itself along that direction", default=[False, False]),
+    Field("times", "one time per key of `control_points` (needed with several keys)"),
+    Field("time_mode", "how times outside the keys are read (docs/nurbs.md)", default="clamp"),
+    Field("time_interpolation", "how the nets blend between keys (docs/nurbs.md)", default="interpolating"),
+    Field("period", "the period of a periodic time mode, a number"),
+    Field("grid", f"`[U, V]` samples with equal parameter steps (like Blender), each at most {MAX_GRID}; default: "
+                  "chosen from the chord tolerance"),
+    Field("tolerance_mm", "chord tolerance (mm, positive) of the automatic grid; default a tenth of a detector "
+                          "pixel at the isocentre"),
+    extends=OBJECT_FIELDS,
+)
 
 
 class NurbsObject:
@@ -171,43 +190,13 @@ class NurbsObject:
 # ---------------------------------------------------------------------------
 
 
-def _int_pair(value, label: str, field: str) -> tuple[int, int]:
-    if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise SceneError(f"{label}: field {field!r} must be a pair [u, v], found {value!r}")
-    out = []
-    for x in value:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or x != int(x):
-            raise SceneError(f"{label}: field {field!r} must hold integers, found {value!r}")
-        out.append(int(x))
-    return out[0], out[1]
-
-
-def _bool_pair(value, label: str, field: str) -> tuple[bool, bool]:
-    if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(x, bool) for x in value):
-        raise SceneError(f"{label}: field {field!r} must be a pair of booleans [u, v], found {value!r}")
-    return bool(value[0]), bool(value[1])
-
-
-def _number(value, label: str, field: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise SceneError(f"{label}: field {field!r} must be a finite number, found {value!r}")
-    return float(value)
-
-
-def _read_control_points(value, label: str, base: Path) -> np.ndarray:
-    field = f"{label}: field 'control_points'"
+def _read_control_points(fields: Fields) -> np.ndarray:
+    field = fields.label("control_points")
+    value = fields.value("control_points")
     if isinstance(value, str):
-        path = base / value
-        try:
-            array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise SceneError(f"{field}: cannot read {path}: {exc}") from None
-        array = np.asarray(array, dtype=np.float64)
+        array = load_npy(fields.folder.resolve(value, field), field).astype(np.float64)
     else:
-        try:
-            array = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SceneError(f"{field} must be a keys x nu x nv x 4 nested list of numbers (x, y, z, weight)") from None
+        array = numeric_array(value, field, "a keys x nu x nv x 4 nested list of numbers (x, y, z, weight)")
     if array.ndim == 3:
         array = array[None]
     if array.ndim != 4 or array.shape[3] not in (3, 4) or min(array.shape) == 0:
@@ -223,16 +212,17 @@ def _read_control_points(value, label: str, base: Path) -> np.ndarray:
     return array
 
 
-def _direction(obj: dict, label: str, axis: int, points: int, order: int, cyclic: bool, modes) -> Direction:
+def _direction(fields: Fields, axis: int, points: int, order: int, cyclic: bool, modes) -> Direction:
+    label = fields.where
     name = "uv"[axis]
     knots_field = f"knots_{name}"
     try:
-        if knots_field in obj:
+        if fields.has(knots_field):
             if modes is not None and modes[axis] is not None:
                 raise SceneError(
                     f"{label}: give either {knots_field!r} or knot_mode[{axis}], not both (use null in knot_mode)"
                 )
-            knots = obj[knots_field]
+            knots = fields.value(knots_field)
             if isinstance(knots, str) or not isinstance(knots, (list, tuple)):
                 raise SceneError(f"{label}: field {knots_field!r} must be a list of numbers")
             return Direction.from_knots(points, order, knots, cyclic)
@@ -244,68 +234,70 @@ def _direction(obj: dict, label: str, axis: int, points: int, order: int, cyclic
         endpoint, bezier = KNOT_MODES[mode.lower()]
         return Direction.from_blender(points, order, endpoint, bezier, cyclic)
     except NurbsError as exc:
-        where = knots_field if knots_field in obj else f"knot_mode/order/cyclic ({name} direction)"
+        where = knots_field if fields.has(knots_field) else f"knot_mode/order/cyclic ({name} direction)"
         raise SceneError(f"{label}: {where}: {exc}") from None
 
 
-def read_nurbs_object(obj: dict, label: str, base: Path, materials: dict) -> NurbsObject:
+def read_nurbs_object(obj: dict, label: str, folder: DataFolder, materials: dict) -> NurbsObject:
     """Read one scene object of type "nurbs_surface" (see docs/nurbs.md)."""
-    unknown = sorted(set(obj) - FIELDS)
-    if unknown:
-        log.warning("%s: ignoring unknown field(s) %s", label, ", ".join(repr(k) for k in unknown))
-    for key in ("material", "control_points", "order"):
-        if key not in obj:
-            raise SceneError(f"{label}: missing field {key!r}")
-    material = check_material(obj["material"], label, materials)
-    priority = check_priority(obj.get("priority", 0), label)
-    cp = _read_control_points(obj["control_points"], label, Path(base))
-    keys, nu, nv = cp.shape[:3]
-    order = _int_pair(obj["order"], label, "order")
-    cyclic = _bool_pair(obj.get("cyclic", [False, False]), label, "cyclic")
-    modes = obj.get("knot_mode")
-    if modes is not None:
-        if isinstance(modes, str):
-            modes = [modes, modes]
-        if not isinstance(modes, (list, tuple)) or len(modes) != 2:
-            raise SceneError(f"{label}: field 'knot_mode' must be a pair [u_mode, v_mode], found {modes!r}")
-    du = _direction(obj, label, 0, nu, order[0], cyclic[0], modes)
-    dv = _direction(obj, label, 1, nv, order[1], cyclic[1], modes)
-
-    if "times" in obj:
-        times = obj["times"]
-        if not isinstance(times, (list, tuple)):
-            raise SceneError(f"{label}: field 'times' must be a list with one time per key")
-        times = [_number(t, label, "times") for t in times]
-    elif keys == 1:
-        times = [0.0]
-    else:
-        raise SceneError(f"{label}: {keys} keyed control nets need field 'times' (one time per key)")
-    if len(times) != keys:
-        raise SceneError(f"{label}: field 'times' has {len(times)} values but 'control_points' has {keys} keys")
-    time_mode = obj.get("time_mode", "clamp")
-    interpolation = obj.get("time_interpolation", "interpolating")
-    period = obj.get("period")
-    if period is not None:
-        period = _number(period, label, "period")
+    fields = Fields(obj, label, NURBS_FIELDS, folder)
+    material, priority = read_material_and_priority(fields, materials)
+    cp = _read_control_points(fields)
+    order = fields.pair("order", int)
+    cyclic = _bool_pair(fields)
+    modes = _knot_modes(fields)
+    du = _direction(fields, 0, cp.shape[1], order[0], cyclic[0], modes)
+    dv = _direction(fields, 1, cp.shape[2], order[1], cyclic[1], modes)
     try:
-        time = TimeModel(times, time_mode, interpolation, period)
+        time = TimeModel(_key_times(fields, cp.shape[0]), fields.value("time_mode"), fields.value("time_interpolation"),
+                         fields.number("period"))
         surface = NurbsSurface(cp, du, dv, time, name=str(obj.get("name", "")))
     except NurbsError as exc:
         raise SceneError(f"{label}: {exc}") from None
-
-    grid = None
-    if "grid" in obj and obj["grid"] is not None:
-        grid = _int_pair(obj["grid"], label, "grid")
-        for count, d, axis in ((grid[0], du, "U"), (grid[1], dv, "V")):
-            need = 3 if d.cyclic else 2
-            if count < need:
-                raise SceneError(f"{label}: field 'grid': {axis} = {count} is too small (at least {need})")
-    tolerance = obj.get("tolerance_mm")
-    if tolerance is not None:
-        tolerance = _number(tolerance, label, "tolerance_mm")
-        if tolerance <= 0:
-            raise SceneError(f"{label}: field 'tolerance_mm' must be positive, found {tolerance}")
+    grid = _grid(fields, du, dv)
+    tolerance = fields.number("tolerance_mm", positive=True)
+    fields.report_unused()
     return NurbsObject(obj.get("name"), material, priority, surface, grid, tolerance, label)
+
+
+def _bool_pair(fields: Fields) -> tuple[bool, bool]:
+    value = fields.value("cyclic")
+    if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(x, bool) for x in value):
+        raise SceneError(f"{fields.label('cyclic')} must be a pair of booleans [u, v], found {shown(value)}")
+    return bool(value[0]), bool(value[1])
+
+
+def _knot_modes(fields: Fields):
+    modes = fields.value("knot_mode")
+    if isinstance(modes, str):
+        return [modes, modes]
+    if modes is not None and (not isinstance(modes, (list, tuple)) or len(modes) != 2):
+        raise SceneError(f"{fields.label('knot_mode')} must be a pair [u_mode, v_mode], found {shown(modes)}")
+    return modes
+
+
+def _key_times(fields: Fields, keys: int) -> list[float]:
+    if fields.has("times"):
+        times = fields.items("times")
+        times = [finite_number(t, fields.label("times")) for t in times]
+    elif keys == 1:
+        times = [0.0]
+    else:
+        raise SceneError(f"{fields.where}: {keys} keyed control nets need field 'times' (one time per key)")
+    if len(times) != keys:
+        raise SceneError(f"{fields.label('times')} has {len(times)} values but 'control_points' has {keys} keys")
+    return times
+
+
+def _grid(fields: Fields, du: Direction, dv: Direction) -> tuple[int, int] | None:
+    grid = fields.pair("grid", int, maximum=MAX_GRID)
+    if grid is None:
+        return None
+    for count, d, axis in ((grid[0], du, "U"), (grid[1], dv, "V")):
+        need = 3 if d.cyclic else 2
+        if count < need:
+            raise SceneError(f"{fields.label('grid')}: {axis} = {count} is too small (at least {need})")
+    return grid
 
 
 def apply_default_tolerance(scene, fraction: float = 0.1) -> float:

@@ -1,0 +1,39 @@
+"""The field tables of docs/scene-format.md are generated from the readers' declarations
+(tools/scene_format_tables.py): these tests fail when the doc and the code differ."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TOOL = ROOT / "tools" / "scene_format_tables.py"
+DOC = ROOT / "docs" / "scene-format.md"
+
+
+def check(doc: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(TOOL), "--check", "--doc", str(doc)], capture_output=True, text=True)
+
+
+def test_the_field_tables_match_the_readers():
+    result = check(DOC)
+    assert result.returncode == 0, result.stderr
+
+
+def test_a_table_edited_by_hand_is_reported_with_the_command_that_regenerates_it(tmp_path):
+    doc = tmp_path / "scene-format.md"
+    text = DOC.read_text(encoding="utf-8")
+    assert "| `sid` | yes |" in text
+    doc.write_text(text.replace("| `sid` | yes |", "| `sid` | no |"), encoding="utf-8")
+    result = check(doc)
+    assert result.returncode == 1
+    assert "circular" in result.stderr and "python tools/scene_format_tables.py" in result.stderr
+    # and regenerating restores the declared text
+    subprocess.run([sys.executable, str(TOOL), "--doc", str(doc)], check=True, capture_output=True)
+    assert doc.read_text(encoding="utf-8") == text
+
+
+def test_a_table_whose_markers_are_gone_is_reported(tmp_path):
+    doc = tmp_path / "scene-format.md"
+    doc.write_text(DOC.read_text(encoding="utf-8").replace("<!-- fields: tube -->\n", ""), encoding="utf-8")
+    result = check(doc)
+    assert result.returncode == 1 and "tube" in result.stderr
