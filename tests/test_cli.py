@@ -21,6 +21,7 @@ import xray_projector
 from xray_projector.compute import cli
 from xray_projector.compute.opencl import device as device_module
 from xray_projector.compute.errors import DeviceError
+from xray_projector.compute.io.folder import RECORD_NAME
 from xray_projector.compute.io.output import read_exr
 
 from analytic import circular_geometry, cube_scene_dict
@@ -242,7 +243,8 @@ def test_render_end_to_end(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "Traceback" not in result.stderr
     assert "rendering view 2/2" in result.stderr
-    assert sorted(os.listdir(out)) == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]
+    assert sorted(os.listdir(out)) == [RECORD_NAME, "geometry.json", "preview_0000.png", "preview_0001.png",
+                                       "view_0000.exr", "view_0001.exr"]
 
     mu = 0.01929
     # Centre (15, 0, 10) magnified 1.5 onto 4 mm pixels: view 0 (u = +x, v = -z) at column 21.1, row 7.75;

@@ -18,6 +18,7 @@ from analytic import circular_geometry, scene_dict
 from xray_projector.compute import load_scene, render
 from xray_projector.compute.opencl.device import choose_device
 from xray_projector.compute.errors import OutputError, SceneError
+from xray_projector.compute.io.folder import RECORD_NAME
 from xray_projector.compute.io.output import read_exr, write_results
 from xray_projector.compute.shapes.primitives import box, icosphere
 from xray_projector.compute.sweeps.local import (
@@ -77,7 +78,8 @@ def assert_same_arrays(got: dict, want: dict) -> None:
 
 
 def assert_same_folder(got: Path, want: Path) -> None:
-    assert sorted(os.listdir(got)) == sorted(os.listdir(want))
+    # A sweep's folder also holds its record (io/folder.py), which write_results does not write.
+    assert sorted(set(os.listdir(got)) - {RECORD_NAME}) == sorted(os.listdir(want))
     for name in sorted(os.listdir(want)):
         if name.endswith(".exr"):
             got_channels, got_header = read_exr(got / name)
@@ -157,7 +159,7 @@ def test_subset_of_views_in_uneven_chunks_equals_one_render(scene, device, tmp_p
                        chunk_views=None, previews=False)
     assert_same_arrays(got, want)
     assert_same_folder(tmp_path / "sweep", tmp_path / "single")
-    assert sorted(os.listdir(tmp_path / "sweep")) == sorted([exr_name(v) for v in views] + ["geometry.json"])
+    assert sorted(os.listdir(tmp_path / "sweep")) == sorted([exr_name(v) for v in views] + ["geometry.json", RECORD_NAME])
 
 
 def test_imaging_scene_with_noise_equals_one_render(device):

@@ -3,15 +3,21 @@
 Every error a user can cause (``XrayError``) is printed as one line,
 ``xray_projector: error: <message>``, without a traceback. Exit codes:
 0 success, 1 the work could not be done (no OpenCL device, output not
-writable, rendering failed), 2 bad input (arguments or scene file).
+writable, rendering failed), 2 bad input (arguments or scene file), 130
+interrupted (SIGINT), 143 terminated (SIGTERM): both stop after the chunks
+being rendered, keep the whole view files written so far and write no
+half file (``render --resume`` completes the sweep).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 
 from .._version import __version__
 from .opencl.device import INSTALL_HINT
@@ -25,6 +31,14 @@ IMAGING_ONLY = ("counts",)  # outputs of the detector model: scenes with imaging
 
 class UsageError(XrayError):
     """A command-line argument is malformed (exit code 2)."""
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread as KeyboardInterrupt is for SIGINT, so that a sweep
+    stops the same way (compute/sweeps/local.py: finish the chunks being written, no half file)."""
+
+
+EXIT_INTERRUPTED = {KeyboardInterrupt: (130, "interrupted"), Terminated: (143, "terminated (SIGTERM)")}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
         "render",
         help="render the views of a scene file into EXR files",
         description="Render SCENE.json into DIR: view_NNNN.exr per view, preview_NNNN.png, geometry.json.",
+        epilog="DIR always holds one consistent render: geometry.json is written last, after every view, so a folder "
+        "without it is unfinished and holds whole files only; SIGINT and SIGTERM stop after the chunks being "
+        "written (exit 130, 143). Memory holds a few views at a time, whatever their number (docs/sweeps.md).",
     )
     render.add_argument("scene", metavar="SCENE.json", help="scene file (docs/scene-format.md)")
     render.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
@@ -66,7 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"comma-separated outputs among {', '.join(OUTPUT_KINDS)} (default: line_integral; "
         f"{', '.join(IMAGING_ONLY)}: scenes with imaging settings only)",
     )
-    render.add_argument("--overwrite", action="store_true", help="replace existing files in DIR")
+    existing = render.add_mutually_exclusive_group()
+    existing.add_argument("--overwrite", action="store_true",
+                          help="replace the render DIR holds: its files are removed before the first new one is written")
+    existing.add_argument("--resume", action="store_true",
+                          help="complete the sweep DIR holds (same scene and outputs): render only the views without "
+                          "a whole file; geometry.json and the previews then cover the recorded views and --views")
     render.add_argument("--no-preview", action="store_true", help="do not write PNG previews")
     render.set_defaults(handler=_cmd_render)
     return parser
@@ -78,20 +100,55 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse has printed usage and its message ("xray_projector: error: ...")
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format=f"{PROG}: %(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
     try:
-        return args.handler(args)
+        with _log_to_stderr(args.verbose), _sigterm_raises():
+            return args.handler(args)
     except (SceneError, UsageError) as exc:
         return _fail(exc, EXIT_BAD_INPUT)
     except XrayError as exc:
         return _fail(exc, EXIT_FAILURE)
-    except KeyboardInterrupt:
-        print(f"\n{PROG}: interrupted", file=sys.stderr)
-        return 130
+    except (KeyboardInterrupt, Terminated) as exc:
+        code, what = EXIT_INTERRUPTED[type(exc)]
+        print(f"{PROG}: {what}; the view files written are whole, geometry.json is not written "
+              "(render --resume completes the sweep)", file=sys.stderr)
+        return code
+
+
+@contextmanager
+def _log_to_stderr(verbose: bool):
+    """The package's log lines on this call's stderr, one line each, while the block runs."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"{PROG}: %(levelname)s: %(message)s"))
+    package = logging.getLogger(PROG)
+    saved = package.level, package.propagate
+    package.addHandler(handler)
+    package.setLevel(logging.INFO if verbose else logging.WARNING)
+    package.propagate = False  # printed here once, not again by handlers of the root logger
+    try:
+        yield
+    finally:
+        package.removeHandler(handler)
+        package.setLevel(saved[0])
+        package.propagate = saved[1]
+
+
+@contextmanager
+def _sigterm_raises():
+    """SIGTERM raises ``Terminated`` in the main thread while the block runs (a second one is
+    ignored, so that it cannot break the first one's clean-up); the old handler comes back."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminate(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _fail(exc: Exception, code: int) -> int:
@@ -235,7 +292,6 @@ class Progress:
 
 
 def _cmd_render(args) -> int:
-    from .io.output import check_output_targets, output_names
     from .loading import load_scene
 
     outputs = parse_outputs(args.outputs)
@@ -245,32 +301,46 @@ def _cmd_render(args) -> int:
         raise UsageError(f"--outputs {needs_imaging[0]}: {args.scene} has no imaging settings (spectrum, detector, n0 "
                          "or seed; docs/physics.md), so there is no detector model to count photons")
     views = parse_views(args.views, scene.geometry.views)
-    previews = not args.no_preview
-    # Check the output folder before the (long) render, without creating it yet.
-    check_output_targets(args.out, output_names(views, previews), overwrite=args.overwrite)
-    return _render_and_write(args, scene, views, outputs, previews)
+    return _render_and_write(args, scene, views, outputs, not args.no_preview)
+
+
+def parse_device_option(text: str | None) -> list:
+    """``--device``: None (the default rule), or one spec or several, comma-separated."""
+    if text is None:
+        return [None]
+    specs = [part.strip() for part in text.split(",")]
+    if not all(specs):
+        raise UsageError(f"--device {text!r}: an empty device spec; give 'P:D' indices or part of a device name, "
+                         "comma-separated for several")
+    return specs
 
 
 def _render_and_write(args, scene, views, outputs, previews) -> int:
     """Render on one or several devices (``--device A,B``) through compute/sweeps/local.py: the
     devices work in their own threads while this one writes each view's EXR as its chunk
-    arrives, so file writing overlaps device work."""
+    arrives, so file writing overlaps device work. The folder is checked (``--overwrite``,
+    ``--resume``: compute/io/folder.py) before any device starts."""
+    from .io.folder import plan_folder
     from .opencl.device import choose_device
-    from .sweeps.local import parse_devices, render_sweep
+    from .sweeps.local import render_sweep
 
-    devices = parse_devices(args.device) if args.device and "," in args.device else [choose_device(args.device)]
+    specs = parse_device_option(args.device)
+    mode = "resume" if args.resume else "overwrite" if args.overwrite else "new"
+    plan = plan_folder(args.out, scene, views, outputs, previews, mode)
+    devices = specs if len(specs) > 1 else [choose_device(specs[0])]
     logging.getLogger(PROG).info("device(s): %s", ", ".join(map(str, devices)))
     on = f"on {len(devices)} devices" if len(devices) > 1 else f"on {getattr(devices[0], 'name', devices[0])}".strip()
+    kept = f", {len(plan.kept)} kept from the earlier run" if plan.kept else ""
     print(
-        f"{PROG}: rendering {len(views)} view(s) of {args.scene} "
+        f"{PROG}: rendering {len(plan.todo)} view(s){kept} of {args.scene} "
         f"({scene.geometry.width}x{scene.geometry.height} pixels, {len(scene.objects)} object(s)) {on}",
         file=sys.stderr,
     )
     started = time.monotonic()
     progress = Progress("rendering view")
     try:
-        render_sweep(scene, devices, out_dir=args.out, outputs=outputs, views=views, strategy=args.strategy,
-                     overwrite=args.overwrite, previews=previews, progress=progress, return_arrays=False)
+        render_sweep(scene, devices, out_dir=plan, outputs=outputs, views=views, strategy=args.strategy,
+                     previews=previews, progress=progress, return_arrays=False)
     finally:
         progress.close()
     print(f"{PROG}: rendered and wrote {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)

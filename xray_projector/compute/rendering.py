@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import SceneError
 from .opencl.cache import ContextCache
 from .opencl.detector import DetectorKernels
 from .opencl.projector import Projector, warn_blank_views
@@ -31,6 +32,58 @@ def get_projector(device=None, strategy: str = "local", **options) -> Projector:
                            lambda: Projector(device=device, strategy=strategy, **options))
 
 
+def _physical_memory() -> int | None:
+    """This machine's memory in bytes; None where the system does not say."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _gigabytes(count: int) -> str:
+    return f"{count / 1e9:.3g} GB"
+
+
+def channels_per_pixel(scene, outputs) -> int:
+    """float32 arrays per view that ``render`` returns for ``outputs`` (path lengths: one per
+    material; a photon-counting detector: one per energy window)."""
+    per_output = {"path_length": len(scene.material_names()) or 1}
+    count = sum(per_output.get(name, 1) for name in dict.fromkeys(("line_integral", *outputs)))
+    detector = getattr(getattr(scene, "imaging", None), "detector", None)
+    return count * max(1, len(getattr(detector, "thresholds_keV", ()) or ()))
+
+
+def check_render_memory(scene, outputs, host_views: int, device_views: int, device=None) -> None:
+    """Refuse, before anything is rendered, a render whose arrays cannot fit: ``host_views``
+    views of every returned array in this machine's memory, and the output buffers of a batch
+    of ``device_views`` views (each ray of a pixel, ``rays_per_pixel`` squared of them) on
+    ``device``. A ``SceneError`` names the field to change and the bytes needed."""
+    geometry = scene.geometry
+    width, height = geometry.width, geometry.height
+    pixels = width * height
+    per_view = 4 * pixels * channels_per_pixel(scene, outputs)
+    memory = _physical_memory()
+    if memory is not None and host_views * per_view > memory:
+        field = "field 'detector'" if per_view > memory else "field 'views' (or --views)"
+        raise SceneError(
+            f"{scene.source}: geometry: {field}: {host_views} view(s) of {width}x{height} pixels need "
+            f"{_gigabytes(host_views * per_view)} for the rendered arrays, more than this machine's "
+            f"{_gigabytes(memory)}; render fewer views at a time or a smaller detector")
+    if device is None:
+        return
+    rays = int(getattr(scene, "rays_per_pixel", 1)) ** 2
+    per_batch = 4 * pixels * rays * (device_views * (2 + len(scene.material_names())) + 1)  # outputs + list heads
+    largest = 4 * pixels * rays * device_views * max(1, len(scene.material_names()))
+    if per_batch > device.global_mem_size or largest > device.max_mem_alloc_size:
+        raise SceneError(
+            f"{scene.source}: geometry: field 'detector': {width}x{height} pixels"
+            f"{f' x {rays} rays' if rays > 1 else ''} need {_gigabytes(per_batch)} of device buffers per batch "
+            f"of {device_views} view(s), more than {device.name.strip()!r} holds ({_gigabytes(device.global_mem_size)}, "
+            f"at most {_gigabytes(device.max_mem_alloc_size)} in one buffer); use a smaller detector")
+
+
 def render(scene, device=None, outputs=("line_integral",), views=None, strategy="local", progress=None, **options):
     """Project ``scene``; returns float32 arrays of shape (views, H, W).
 
@@ -44,7 +97,10 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     the line integral as -ln(I / I_flat). ``device`` is a spec for
     ``compute.opencl.device.choose_device`` or a pyopencl device.
     """
-    return render_on(get_projector(device, strategy, **options), scene, views, outputs, progress)
+    projector = get_projector(device, strategy, **options)
+    count = scene.geometry.views if views is None else len(views)
+    check_render_memory(scene, outputs, count, min(count, projector.batch_views), projector.device)
+    return render_on(projector, scene, views, outputs, progress)
 
 
 def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None,

@@ -358,27 +358,80 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-WINDOW_SAMPLES = 1 << 22  # a sweep's preview window comes from at most this many values
+WINDOW_SAMPLES = 1 << 20  # a preview window comes from at most this many values (16 MB of sample)
+WINDOW_BLOCK = 1 << 20  # values hashed at a time: the window's working memory stays a few blocks
+
+
+def _sample_keys(view: int, pixels: np.ndarray) -> np.ndarray:
+    """A pseudo-random 64-bit key per (view, pixel) (splitmix64): the sample a window keeps
+    depends on the values only, never on the order in which views arrive."""
+    x = (np.uint64(int(view) & 0xFFFFFFFF) << np.uint64(32)) + pixels.astype(np.uint64)
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+class PreviewWindow:
+    """The display window of many views in memory bounded by ``capacity``, not by the views.
+
+    Each finite value gets a hash key of its (view, pixel); the window keeps the
+    ``capacity`` values of smallest key (a bottom-k sample: a uniform sample
+    without replacement, the same whatever order the views are added in) and the
+    exact minimum and maximum. With at most ``capacity`` finite values the window
+    is exact: the percentiles of all of them. With more, the rank of each window
+    edge among all values is off its percentile by a standard deviation of
+    sqrt(p (1 - p) / capacity) (p = 0.005: 7e-5 of the values at the default
+    capacity); tests/test_preview_window.py holds it to six of them.
+    """
+
+    def __init__(self, capacity: int | None = None):
+        self.capacity = int(WINDOW_SAMPLES if capacity is None else capacity)
+        self.keys = np.empty(0, dtype=np.uint64)
+        self.values = np.empty(0, dtype=np.float64)
+        self.lowest, self.highest = math.inf, -math.inf
+
+    def add(self, view: int, image) -> None:
+        flat = np.asarray(image).reshape(-1)
+        for start in range(0, flat.size, WINDOW_BLOCK):
+            block = flat[start : start + WINDOW_BLOCK]
+            finite = np.flatnonzero(np.isfinite(block))
+            if finite.size:
+                self._merge(_sample_keys(view, finite + start), block[finite].astype(np.float64))
+
+    def _merge(self, keys: np.ndarray, values: np.ndarray) -> None:
+        self.lowest = min(self.lowest, float(values.min()))
+        self.highest = max(self.highest, float(values.max()))
+        if self.keys.size == self.capacity:  # full: only keys below the largest kept one can enter
+            entering = keys < self.keys.max()
+            keys, values = keys[entering], values[entering]
+        keys = np.concatenate([self.keys, keys])
+        values = np.concatenate([self.values, values])
+        if keys.size > self.capacity:
+            kept = np.argpartition(keys, self.capacity - 1)[: self.capacity]
+            keys, values = keys[kept], values[kept]
+        self.keys, self.values = keys, values
+
+    def window(self, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
+        """(lo, hi) from the percentiles of the sample; the exact extremes where those coincide; never empty."""
+        if self.values.size == 0:
+            return 0.0, 1.0
+        lo, hi = (float(x) for x in np.percentile(self.values, [low_percentile, high_percentile]))
+        if not hi > lo:
+            lo, hi = self.lowest, self.highest
+        if not hi > lo:
+            hi = lo + 1.0
+        return lo, hi
 
 
 def robust_window(image, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
-    """Display window from percentiles of the finite values; never empty.
-
-    Large stacks (a whole sweep) are sampled with an even stride down to
-    ``WINDOW_SAMPLES`` values, so the window costs tens of MB, not a float64
-    copy and a sort of every pixel of every view.
-    """
-    flat = np.asarray(image).reshape(-1)
-    values = flat[:: max(1, flat.size // WINDOW_SAMPLES)].astype(np.float64)
-    values = values[np.isfinite(values)]
-    if values.size == 0:
-        return 0.0, 1.0
-    lo, hi = (float(x) for x in np.percentile(values, [low_percentile, high_percentile]))
-    if not hi > lo:
-        lo, hi = float(values.min()), float(values.max())
-    if not hi > lo:
-        hi = lo + 1.0
-    return lo, hi
+    """Display window from percentiles of the finite values of an (H, W) image or a
+    (views, H, W) stack; never empty. ``PreviewWindow`` says how exact it is."""
+    image = np.asarray(image)
+    window = PreviewWindow()
+    for view, plane in enumerate(image.reshape(-1, *image.shape[-2:]) if image.ndim >= 2 else [image]):
+        window.add(view, plane)
+    return window.window(low_percentile, high_percentile)
 
 
 def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:

@@ -167,19 +167,23 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[
     if missing:
         raise OutputError(f"{folder}: {len(missing)} view file(s) missing after the sweep, first {exr_name(missing[0])}")
     if previews:
-        import numpy as np
-
         shown = preview_channel(channels)
-        images = np.stack([read_exr(folder / exr_name(v))[0][shown] for v in views])
-        write_previews(folder, views, images, overwrite=True)
+
+        def image_of(k: int):
+            return read_exr(folder / exr_name(views[k]))[0][shown]
+
+        # Read twice (once for the window, once per preview) rather than stack every view: the
+        # task's memory stays that of a few views, whatever their number.
+        write_previews(folder, views, image_of, overwrite=True)
     write_sidecar(folder, scene, views, channels, overwrite=True)
     return sorted(p.name for p in folder.iterdir() if p.name in set(names))
 
 
-def _check_task(out_dir, names, overwrite: bool) -> str:
-    from ..io.output import check_output_targets
+def _check_task(out_dir, scene, views, outputs, previews: bool, overwrite: bool) -> str:
+    """Check the folder, make it, and with ``overwrite`` remove the render it held (io/folder.py)."""
+    from ..io.folder import plan_folder
 
-    return str(check_output_targets(out_dir, names, overwrite=overwrite, create=True))
+    return str(plan_folder(out_dir, scene, views, outputs, previews, "overwrite" if overwrite else "new").open())
 
 
 # --------------------------------------------------------------------------- on the client
@@ -303,7 +307,8 @@ def render_sweep_dask(
     options = dict(options)
     token = uuid.uuid4().hex[:12]
 
-    check = client.submit(_check_task, out_dir, names, overwrite, key=f"xray-check-{token}", pure=False)
+    check = client.submit(_check_task, out_dir, scene, views, outputs, previews, overwrite, key=f"xray-check-{token}",
+                          pure=False)
     futures = []
     scene_future = finish = None
     try:

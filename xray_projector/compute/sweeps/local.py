@@ -28,7 +28,7 @@ import os
 import queue
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -36,13 +36,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import SceneError
+from ..io.folder import FolderPlan, plan_folder
 from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
-    check_output_targets,
+    PreviewWindow,
     exr_name,
-    output_names,
     preview_channel,
     preview_name,
-    robust_window,
+    read_exr,
     sidecar_extra,
     view_header,
     write_exr,
@@ -134,17 +134,26 @@ def write_view(out_dir, scene, view: int, channels: dict, overwrite: bool = Fals
     return write_exr(Path(out_dir) / exr_name(view), channels, view_header(scene, view), overwrite=overwrite)
 
 
-def write_previews(out_dir, views, images, overwrite: bool = False, threads: int = 1) -> list[Path]:
+def write_previews(out_dir, views, images, overwrite: bool = False, threads: int = 1,
+                   window: tuple[float, float] | None = None) -> list[Path]:
     """``preview_NNNN.png`` of every view, one display window for all (as ``write_results``),
     on ``threads`` threads (zlib releases the GIL).
 
-    ``images`` is the (len(views), H, W) stack of the previewed output.
+    ``images`` is the (len(views), H, W) stack of the previewed output, or a function from a
+    position in ``views`` to that view's image (read when its preview is written, so that
+    memory holds a few views, not all). ``window`` (lo, hi): default, ``PreviewWindow``'s
+    over ``images``.
     """
-    images = np.asarray(images)
-    lo, hi = robust_window(images)
+    image_of = images if callable(images) else np.asarray(images).__getitem__
+    if window is None:
+        sample = PreviewWindow()
+        for k, view in enumerate(views):
+            sample.add(view, image_of(k))
+        window = sample.window()
+    lo, hi = window
 
     def one(k: int) -> Path:
-        return write_png_preview(Path(out_dir) / preview_name(views[k]), images[k], lo, hi, overwrite=overwrite)
+        return write_png_preview(Path(out_dir) / preview_name(views[k]), image_of(k), lo, hi, overwrite=overwrite)
 
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         return list(pool.map(one, range(len(views))))
@@ -224,7 +233,9 @@ class _DeviceWorkers:
         self.todo: queue.Queue = queue.Queue()
         for index in range(len(projectors), len(chunks)):
             self.todo.put((index, chunks[index]))
-        self.done: queue.Queue = queue.Queue()
+        # Bounded: a device that renders faster than the files are written waits, so the chunks
+        # held in memory are a few, whatever the number of views.
+        self.done: queue.Queue = queue.Queue(maxsize=len(projectors))
         self.stop = threading.Event()
         self.threads = [
             threading.Thread(target=self._work, args=(slot, p), name=f"xray-sweep-device-{slot}", daemon=True)
@@ -273,71 +284,98 @@ class _DeviceWorkers:
             yield message
 
     def join(self) -> None:
+        """Stop and join the threads, emptying the queue so that none waits to put a message."""
         self.stop.set()
         for thread in self.threads:
-            thread.join()
+            while thread.is_alive():
+                self._drain()
+                thread.join(timeout=0.05)
+        self._drain()
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                self.done.get_nowait()
+        except queue.Empty:
+            pass
 
 
 class _Gathered:
-    """The sweep's arrays in view order, filled as the chunks arrive: every
-    output, or (``keep_all=False``) only what the previews need."""
+    """What the sweep keeps of its chunks as they arrive: every array in view order
+    (``keep_all``), else nothing but the previews' display window, whose size does not
+    grow with the views (``PreviewWindow``)."""
 
     def __init__(self, scene, views: list[int], keep_all: bool, previews: bool):
         self.shape = (len(views), scene.geometry.height, scene.geometry.width)
         self.position = {v: k for k, v in enumerate(views)}
         self.keep_all = keep_all
-        self.previews = previews
+        self.window = PreviewWindow() if previews else None
         self.arrays: dict[str, np.ndarray] = {}
         self.channels: list[str] = []
 
     def add(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
-        if not self.arrays:
+        if not self.channels:
             self.channels = list(result)
-            kept = self.channels if self.keep_all else [preview_channel(result)] if self.previews else []
-            self.arrays = {name: np.empty(self.shape, dtype=np.float32) for name in kept}
+            if self.keep_all:
+                self.arrays = {name: np.empty(self.shape, dtype=np.float32) for name in self.channels}
+        if self.window is not None:
+            shown = result[preview_channel(result)]
+            for k, view in enumerate(chunk):
+                self.window.add(view, shown[k])
         rows = [self.position[v] for v in chunk]
-        for name, array in result.items():
-            if name in self.arrays:
-                self.arrays[name][rows] = array
+        for name, array in self.arrays.items():
+            array[rows] = result[name]
 
 
 class _ViewWriter:
     """Each view's EXR file as its chunk arrives, on a few writer threads; previews and
     ``geometry.json`` once every view is written."""
 
-    def __init__(self, out_dir, scene, overwrite: bool):
-        self.out_dir = out_dir
+    def __init__(self, plan: FolderPlan, scene):
+        self.plan = plan
         self.scene = scene
-        self.overwrite = overwrite
-        self.folder = None
+        # A new sweep's folder held no render: an existing file then is another writer's, never replaced.
+        self.overwrite = plan.mode != "new"
         # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
 
-    def _folder(self):
-        if self.folder is None:
-            self.folder = check_output_targets(self.out_dir, [], overwrite=self.overwrite, create=True)
-        return self.folder
-
     def write_chunk(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
-        folder = self._folder()
+        """Queue the chunk's files; wait while more than a few views wait to be written."""
+        folder = self.plan.open()
         for k, v in enumerate(chunk):
             self.writes.append(self.pool.submit(write_view, folder, self.scene, v,
                                                 {name: array[k] for name, array in result.items()}, self.overwrite))
-        _raise_failed_write(self.writes)
+        while len(self.writes) > 2 * WRITER_THREADS + len(chunk):
+            wait(self.writes, return_when=FIRST_COMPLETED)
+            self.raise_failed()
+        self.raise_failed()
 
     def close(self) -> None:
         self.pool.shutdown(wait=True)
 
     def raise_failed(self) -> None:
+        """Re-raise the first error of the writes that have ended; forget those that succeeded."""
         _raise_failed_write(self.writes)
+        self.writes = [future for future in self.writes if not future.done()]
 
-    def finish(self, views: list[int], gathered: _Gathered, previews: bool) -> None:
-        folder = self._folder()
-        if previews:
-            arrays = gathered.arrays
-            write_previews(folder, views, arrays[preview_channel(arrays)], self.overwrite, threads=WRITER_THREADS)
-        write_sidecar(folder, self.scene, views, gathered.channels, self.overwrite)
+    def finish(self, gathered: _Gathered) -> None:
+        """Previews over the whole sweep (views an earlier run wrote included), then geometry.json."""
+        plan = self.plan
+        folder = plan.open()
+        channels = gathered.channels or plan.channels or list(read_exr(folder / exr_name(plan.views[0]))[0])
+        if gathered.window is not None:
+            shown = preview_channel(channels)
+
+            def from_file(k: int) -> np.ndarray:
+                return read_exr(folder / exr_name(plan.views[k]))[0][shown]
+
+            position = {v: k for k, v in enumerate(plan.views)}
+            for view in plan.kept:
+                gathered.window.add(view, from_file(position[view]))
+            image_of = gathered.arrays[shown].__getitem__ if gathered.arrays and not plan.kept else from_file
+            write_previews(folder, plan.views, image_of, self.overwrite, WRITER_THREADS, gathered.window.window())
+        write_sidecar(folder, self.scene, plan.views, channels, self.overwrite)
 
 
 def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
@@ -410,37 +448,65 @@ def render_sweep(
 
     Returns ``{output: float32 array (len(views), H, W)}`` in view order,
     bit-for-bit what ``render(scene, outputs=outputs, views=views)`` returns.
-    With ``out_dir`` the files of ``write_results`` are written too: every
-    target is checked first (existing files are an error unless
-    ``overwrite``), each view's EXR is written atomically as its chunk
-    arrives, previews (unless ``previews=False``) and ``geometry.json`` last.
+    With ``out_dir`` the files of ``write_results`` are written too: the
+    folder is checked first (``io.folder.plan_folder``: a folder holding
+    another render is an error unless ``overwrite``, which removes that
+    render's files before the first new one), each view's EXR is written
+    atomically as its chunk arrives, previews (unless ``previews=False``)
+    and ``geometry.json`` last. ``resume=True`` (a keyword; needs
+    ``return_arrays=False``) completes the sweep a folder holds: the
+    recorded views and ``views``, rendering only those without a whole file.
+    ``out_dir`` may also be the ``FolderPlan`` of such a check, made by the
+    caller (the command line, to report it before rendering).
 
     ``progress(done_views, total_views, message)`` is called from the calling
     thread after each chunk. ``timings``, if a list, receives a
     ``ChunkTiming`` per chunk. ``return_arrays=False`` (with ``out_dir``) keeps
-    only what the previews need and returns ``{}``: a long sweep's images are
-    on disk, not in memory as well. Other keywords go to ``Projector``.
+    only the previews' display window and returns ``{}``: a long sweep's
+    images are on disk, not in memory as well, and its memory does not grow
+    with the views. Other keywords go to ``Projector``.
     """
+    resume = bool(options.pop("resume", False))
     if not return_arrays and out_dir is None:
         raise ValueError("return_arrays=False needs out_dir: the images would go nowhere")
+    if resume and return_arrays:
+        raise ValueError("resume=True needs return_arrays=False: the views of the earlier run are on disk only")
     views = sweep_views(scene, views)
-    names = output_names(views, previews)
-    if out_dir is not None:
+    plan = out_dir if isinstance(out_dir, FolderPlan) else None
+    if out_dir is not None and plan is None:
         # Once, before any device starts: nothing is rendered for a sweep that cannot be written.
-        check_output_targets(out_dir, names, overwrite=overwrite)
-    projectors = _make_projectors(devices, strategy, options)
-    chunks = plan_chunks(views, len(projectors), chunk_views)
-    workers = _DeviceWorkers(projectors, scene, chunks, outputs)
+        plan = plan_folder(out_dir, scene, views, outputs, previews,
+                           "resume" if resume else "overwrite" if overwrite else "new")
+    if plan is not None:
+        views = plan.todo
+    projectors = _make_projectors(devices, strategy, options) if views else []
+    chunks = plan_chunks(views, len(projectors), chunk_views) if views else []
+    _check_sweep_memory(scene, outputs, projectors, chunks, len(views) if return_arrays else 0)
     gathered = _Gathered(scene, views, return_arrays, previews)
-    writer = None if out_dir is None else _ViewWriter(out_dir, scene, overwrite)
-    finished_views, error = _gather(workers, gathered, writer, len(views), progress, timings)
-    if error is not None:
-        raise error
-    if finished_views != len(views):
-        raise RuntimeError(f"the sweep rendered {finished_views} of {len(views)} views")  # pragma: no cover
+    writer = None if plan is None else _ViewWriter(plan, scene)
+    if views:
+        finished_views, error = _gather(_DeviceWorkers(projectors, scene, chunks, outputs), gathered, writer,
+                                        len(views), progress, timings)
+        if error is not None:
+            raise error
+        if finished_views != len(views):
+            raise RuntimeError(f"the sweep rendered {finished_views} of {len(views)} views")  # pragma: no cover
     if writer is not None:
-        writer.finish(views, gathered, previews)
+        writer.finish(gathered)
     return gathered.arrays if return_arrays else {}
+
+
+def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]], returned_views: int) -> None:
+    """``rendering.check_render_memory`` for a sweep: the returned arrays plus a chunk per device
+    held at once on the host, a chunk's batch on each device."""
+    from ..rendering import check_render_memory
+
+    largest = max((len(chunk) for chunk in chunks), default=0)
+    held = returned_views + largest * len(projectors)
+    for projector in projectors:
+        device = getattr(projector, "device", None)
+        batch = min(largest, getattr(projector, "batch_views", largest))
+        check_render_memory(scene, outputs, held, batch, device if hasattr(device, "global_mem_size") else None)
 
 
 def _raise_failed_write(writes: list) -> None:
