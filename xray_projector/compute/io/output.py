@@ -514,10 +514,10 @@ def detector_vectors(matrix, detector, pixel_size) -> dict:
     distance = du / np.linalg.norm(m_inv[:, 0])  # source-to-detector-plane distance
     u_step = distance * m_inv[:, 0]
     v_step = distance * m_inv[:, 1]
-    centre = source + distance * (m_inv @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0]))
+    center = source + distance * (m_inv @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0]))
     return {
         "source_position": source,
-        "detector_center": centre,
+        "detector_center": center,
         "u_step": u_step,
         "v_step": v_step,
         "source_detector_distance": float(distance),

@@ -236,6 +236,6 @@ def _nesting_depths(vertices, grouped, starts, sizes, solid, lo, hi) -> np.ndarr
 
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
     """Volume enclosed by the mesh, positive for outward normals (mm^3)."""
-    centre = vertices.mean(axis=0)
-    a, b, c = (vertices[triangles[:, k]] - centre for k in range(3))
+    center = vertices.mean(axis=0)
+    a, b, c = (vertices[triangles[:, k]] - center for k in range(3))
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
