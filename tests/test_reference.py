@@ -59,19 +59,19 @@ def _interval_minus(a0, a1, b0, b1):
 
 
 def _with_tie_count(scene):
-    """reference_view of view 0, and how many edge signs the float filter left to exact arithmetic."""
+    """reference_view of view 0, and how many edge determinants counted as 0 (broken by the tie rule)."""
     calls = []
-    exact_sign = ref._exact_edge_sign
+    tie_signs = ref._tie_signs
 
-    def counting(*args):
-        calls.append(args)
-        return exact_sign(*args)
+    def counting(normals, *steps):
+        calls.extend(normals)
+        return tie_signs(normals, *steps)
 
-    ref._exact_edge_sign = counting
+    ref._tie_signs = counting
     try:
         return ref.reference_view(scene, 0), calls
     finally:
-        ref._exact_edge_sign = exact_sign
+        ref._tie_signs = tie_signs
 
 
 GEOMETRY = an.circular_geometry(detector=(64, 48), pixel_size=(2.0, 2.0), start_angle=30.0)

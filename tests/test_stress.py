@@ -1,6 +1,7 @@
 """Numerical stress tests: every case prints its error against float64 and bounds it."""
 
 import copy
+import dataclasses
 import json
 
 import numpy as np
@@ -10,8 +11,9 @@ from hypothesis import strategies as st
 
 from analytic import box_chord, circular_geometry, matrices_geometry, pixel_rays, scene_dict
 from xray_projector.compute import SceneError, load_scene
-from xray_projector.compute.geometry import circular_matrices
-from xray_projector.compute.shapes.primitives import box, icosphere, uv_sphere
+from xray_projector.compute.geometry import circular_matrices, source_position
+from xray_projector.compute.loading import read_geometry
+from xray_projector.compute.shapes.primitives import box, icosphere, rotation_about, uv_sphere
 from xray_projector.compute.opencl.projector import Projector
 from xray_projector.compute.reference import reference_view
 
@@ -148,9 +150,133 @@ def test_object_almost_touching_the_source():
 def test_object_behind_the_source_plane_is_reported():
     geometry = circular_geometry(detector=(32, 24), pixel_size=(6.0, 6.0))
     ball = uv_sphere((0.0, -800.0, 0.0), 50.0, 12, 24)  # around the source
-    scene = load_scene(scene_dict([("ball", "water", 0, *ball)], {"water": 0.02}, geometry))
+    with pytest.raises(SceneError, match="view 0: object 'ball' reaches behind the source"):
+        load_scene(scene_dict([("ball", "water", 0, *ball)], {"water": 0.02}, geometry))
+    # a scene given another geometry after loading still meets the projector's own check
+    opposite = dict(geometry, start_angle=180.0)
+    scene = load_scene(scene_dict([("ball", "water", 0, *ball)], {"water": 0.02}, opposite))
+    scene.geometry = read_geometry(geometry, "moved")
     with pytest.raises(SceneError, match="'ball'.*behind the source"):
         Projector().render(scene)
+
+
+# --------------------------------------------------------------------------- face planes through the source
+# A ray lying in the plane of a face that contains the source (the detector row
+# in the orbit plane, for a box resting on z = 0) must get the path length of
+# a ray nudged to one side of that plane, the same for every face along it.
+
+
+def nudged_rays(matrix, pixels, step):
+    """Source and unit directions of the rays through ``pixels`` + ``step`` (detector pixels)."""
+    points = np.column_stack([np.asarray(pixels, dtype=np.float64) + step, np.ones(len(pixels))])
+    d = points @ np.linalg.inv(matrix[:, :3]).T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(source_position(matrix), d.shape), d
+
+
+def nudged_matrices(matrices, step):
+    """Matrices whose pixel (i, j) looks along the ray of (i, j) + ``step``."""
+    shift = np.array([[1.0, 0.0, -step[0]], [0.0, 1.0, -step[1]], [0.0, 0.0, 1.0]])
+    return np.array([shift @ m for m in matrices])
+
+
+def assert_one_side_of_the_plane(scene, pixels, limits, label):
+    """Per view: every pixel's path length equals one of ``limits[view]`` (two arrays, the
+    rays nudged to either side), and the float64 reference gives the same."""
+    projector = Projector()
+    out = projector.render(scene, outputs=("path_length",))["path_length.water"]
+    assert projector.stats.unpaired_pixels == 0
+    worst = 0.0
+    for view, (below, above) in enumerate(limits):
+        got = out[view][pixels[:, 1], pixels[:, 0]]
+        off = np.minimum(np.abs(got - below), np.abs(got - above))
+        ref = reference_view(scene, view, pixels)
+        assert ref["unpaired"] == 0
+        worst = max(worst, float(off.max()), float(np.abs(got - ref["path_length.water"]).max()))
+        assert np.abs(below - above).max() > 10.0, "the case should have rays on both sides of the plane"
+    print(f"{label}: max distance from a one-sided limit or the reference {worst:.3g} mm")
+    assert worst <= TOL_MM
+
+
+def box_limits(matrices, pixels, lo, hi, step, rotation=np.eye(3)):
+    """Closed-form chords of a box ``rotation @ [lo, hi]`` along the rays nudged by -step and +step."""
+    limits = []
+    for m in matrices:
+        pair = []
+        for sign in (-1.0, 1.0):
+            o, d = nudged_rays(m, pixels, sign * np.asarray(step))
+            pair.append(box_chord(o @ rotation, d @ rotation, lo, hi))
+        limits.append(pair)
+    return limits
+
+
+@pytest.mark.parametrize("detector, offset", [((64, 49), 0.0), ((64, 48), 0.5)], ids=["odd rows", "even rows"])
+def test_box_resting_on_the_orbit_plane(detector, offset):
+    """Circular geometry: the bottom face lies in the orbit plane z = 0, with the source and
+    one detector row (the middle one of an odd detector, or with the principal point moved)."""
+    lo, hi = np.array([-30.0, -25.0, 0.0]), np.array([40.0, 35.0, 20.0])
+    geometry = circular_geometry(detector=detector, pixel_size=(2.0, 2.0), views=12, start_angle=7.0,
+                                 principal_point_offset=[0.0, offset])
+    scene = load_scene(scene_dict([("slab", "water", 0, *box(lo, hi))], {"water": 1.0}, geometry))
+    row = (detector[1] - 1) // 2 + int(offset > 0)
+    pixels = np.array([(i, row) for i in range(detector[0])])
+    limits = box_limits(scene.geometry.matrices, pixels, lo, hi, (0.0, 1e-6))
+    assert_one_side_of_the_plane(scene, pixels, limits, f"box on the orbit plane, {detector}")
+
+
+def test_box_face_through_the_source_seen_along_a_column():
+    """Views at 0 and 180 degrees: the face x = 0 holds the source and the middle column's rays."""
+    lo, hi = np.array([0.0, -20.0, -15.0]), np.array([40.0, 20.0, 25.0])
+    geometry = circular_geometry(detector=(65, 40), pixel_size=(2.0, 2.0), views=2)
+    scene = load_scene(scene_dict([("block", "water", 0, *box(lo, hi))], {"water": 1.0}, geometry))
+    pixels = np.array([(32, j) for j in range(40)])
+    limits = box_limits(scene.geometry.matrices, pixels, lo, hi, (1e-6, 0.0))
+    assert_one_side_of_the_plane(scene, pixels, limits, "box face x = 0 through the source")
+
+
+def test_tilted_face_through_the_source_seen_along_a_diagonal():
+    """Matrices: P = K [I | 0] maps the plane x = y, which a box turned 45 degrees about z has a
+    face in (up to rounding of its corners), onto the detector diagonal i = j."""
+    matrix = np.array([[100.0, 0.0, 16.0, 0.0], [0.0, 100.0, 16.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    rotation = rotation_about((0.0, 0.0, 1.0), 45.0)
+    lo, hi = np.array([0.0, -10.0, 80.0]), np.array([30.0, 0.0, 120.0])
+    vertices, triangles = box(lo, hi)
+    scene = load_scene(scene_dict([("turned", "water", 0, vertices @ rotation.T, triangles)], {"water": 1.0},
+                                  matrices_geometry([matrix], (33, 33))))
+    pixels = np.array([(k, k) for k in range(33)])
+    limits = box_limits([matrix], pixels, lo, hi, (1e-6, 0.0), rotation)
+    assert_one_side_of_the_plane(scene, pixels, limits, "turned box, face plane through the source")
+
+
+def hexagonal_prism(radius, z0, z1):
+    """A closed outward prism over a regular hexagon about the z axis, its end caps fans of six."""
+    angles = np.radians(np.arange(6) * 60.0 + 15.0)
+    ring = np.column_stack([radius * np.cos(angles), radius * np.sin(angles)])
+    vertices = np.vstack([np.column_stack([ring, np.full(6, z0)]), np.column_stack([ring, np.full(6, z1)]),
+                          [[0.0, 0.0, z0], [0.0, 0.0, z1]]])
+    triangles = []
+    for k in range(6):
+        n = (k + 1) % 6
+        triangles += [[k, n, 6 + n], [k, 6 + n, 6 + k], [12, n, k], [13, 6 + k, 6 + n]]
+    return vertices, np.array(triangles)
+
+
+def test_prism_resting_on_the_orbit_plane():
+    """A fan of six triangles in the orbit plane; the one-sided limits are the reference's rays
+    through the detector moved by a millionth of a pixel either way."""
+    detector = (64, 49)
+    geometry = circular_geometry(detector=detector, pixel_size=(2.0, 2.0), views=12, start_angle=3.0)
+    scene = load_scene(scene_dict([("prism", "water", 0, *hexagonal_prism(45.0, 0.0, 30.0))], {"water": 1.0},
+                                  geometry))
+    pixels = np.array([(i, 24) for i in range(detector[0])])
+    sides = []
+    for step in (-1e-6, 1e-6):
+        moved = copy.copy(scene)
+        moved.geometry = dataclasses.replace(scene.geometry, matrices=nudged_matrices(scene.geometry.matrices,
+                                                                                      (0.0, step)))
+        sides.append([reference_view(moved, view, pixels)["path_length.water"] for view in range(12)])
+    limits = list(zip(*sides))
+    assert_one_side_of_the_plane(scene, pixels, limits, "hexagonal prism on the orbit plane")
 
 
 VALID = scene_dict(

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import SceneError
+
 
 @dataclass
 class Geometry:
@@ -199,3 +201,74 @@ def moved_source_geometry(geometry: Geometry, offset_mm: tuple[float, float]) ->
     return Geometry(matrices, geometry.detector, geometry.pixel_size, geometry.times.copy(),
                     None if geometry.angles is None else geometry.angles.copy(),
                     description=dict(geometry.description, source_offset_mm=list(offset_mm)))
+
+
+# --------------------------------------------------------------------------- checks at load time
+
+# Lengths of a circular trajectory (mm) outside this range make its matrices
+# overflow or lose their digits in float64 (a pixel size of 1e-320 makes
+# sdd / du infinite, a sid of 1e300 the products of the projector); real
+# scanners lie far inside it.
+LENGTH_RANGE_MM = (1e-6, 1e9)
+MAX_PRINCIPAL_POINT_OFFSET = 1e9  # pixels
+
+
+def check_circular_values(sid: float, sdd: float, pixel_size, offset, label) -> None:
+    """Raise ``SceneError`` naming the circular geometry field (``label(name)``) out of range."""
+    low, high = LENGTH_RANGE_MM
+    for name, values in (("sid", [sid]), ("sdd", [sdd]), ("pixel_size", list(pixel_size))):
+        for value in values:
+            if not low <= value <= high:
+                raise SceneError(f"{label(name)} must lie between {low:g} and {high:g} mm, found {value:g}")
+    if max(abs(x) for x in offset) > MAX_PRINCIPAL_POINT_OFFSET:
+        raise SceneError(f"{label('principal_point_offset')} must lie within {MAX_PRINCIPAL_POINT_OFFSET:g} pixels, "
+                         f"found {list(offset)}")
+
+
+def check_views_finite(matrices: np.ndarray, where: str) -> None:
+    """Raise ``SceneError`` for a view whose source or ray directions overflow float64."""
+    for k, matrix in enumerate(matrices):
+        with np.errstate(all="ignore"):
+            derived = np.concatenate([np.linalg.inv(matrix[:, :3]).ravel(), source_position(matrix)])
+        if not np.all(np.isfinite(derived)):
+            raise SceneError(f"{where}: view {k}: the source position or the ray directions of this matrix "
+                             "overflow float64; scale the matrix")
+
+
+def reaching_behind(w: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Per triangle: some corners behind the source plane (``w <= 0``, one value per vertex),
+    some in front. Its projection is unbounded, so the projector cannot draw it."""
+    behind = w[triangles] <= 0
+    return behind.any(axis=1) & ~behind.all(axis=1)
+
+
+def find_object_behind_the_source(objects, geometry: Geometry) -> tuple[int, int] | None:
+    """The first (object index, view) where an object reaches across the plane through the source
+    parallel to the detector, or None.
+
+    An object's box wholly on one side settles a view at once; only where the box crosses the
+    plane is the mesh at the view's time checked, triangle by triangle, as the projector would.
+    """
+    boxes = np.array([obj.bounds() for obj in objects], dtype=np.float64)  # (objects, 2, 3)
+    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])
+    corners = np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])  # (objects, 8, 3)
+    meshes = {}
+    for view, matrix in enumerate(geometry.matrices):
+        w = corners @ matrix[2, :3] + matrix[2, 3]  # (objects, 8)
+        for k in np.flatnonzero((w > 0).any(axis=1) & (w <= 0).any(axis=1)):
+            time = 0.0 if objects[k].is_static else float(geometry.times[view])
+            if (k, time) not in meshes:
+                meshes[k, time] = objects[k].mesh_at(time)
+            vertices, triangles = meshes[k, time]
+            if reaching_behind(vertices @ matrix[2, :3] + matrix[2, 3], triangles).any():
+                return int(k), view
+    return None
+
+
+def check_in_front_of_the_source(objects, geometry: Geometry, where: str) -> None:
+    """Raise ``SceneError`` naming the first object and view where it reaches behind the source."""
+    found = find_object_behind_the_source(objects, geometry)
+    if found is not None:
+        k, view = found
+        raise SceneError(f"{where}: view {view}: object {objects[k].name!r} reaches behind the source (it crosses "
+                         "the plane through the source parallel to the detector); move it in front of the source")

@@ -16,14 +16,17 @@ Method, per view:
 3. Hit test (watertight). With vertex offsets ``a = V - S`` rounded once per
    vertex, the line through ``S`` along ``d`` crosses triangle ``(a, b, c)``
    iff the three edge determinants ``det[d, a, b]``, ``det[d, b, c]``,
-   ``det[d, c, a]`` have one sign. Each sign is computed exactly: a float
-   evaluation with a forward error bound, and an exact rational evaluation
-   where the bound does not decide. An exact zero is broken by symbolic
-   perturbation of the direction, ``d + e*x + e^2*y + e^3*z``, i.e. by the
-   signs of the components of ``a x b``. The determinant of an edge seen from
-   the other triangle is the exact negative, so a ray through an edge or a
-   vertex of a closed mesh is counted once, consistently: every ray behaves
-   like a generic ray infinitesimally close to it.
+   ``det[d, c, a]`` have one sign. Each is evaluated in float64; one within
+   ``_IN_PLANE`` of 0 relative to its terms (far above the rounding, far
+   below what a generic ray keeps) counts as 0: the ray lies in the plane of
+   the edge and the source, as the rays of a detector row do in the plane of
+   a box face through the source. A 0 is broken by moving the ray an
+   infinitesimal step along +u, then +v on the detector,
+   ``d + e M^-1 (1, 0, 0) + e^2 M^-1 (0, 1, 0)``, the projector's tie rule
+   (``_tie_signs``). The determinant of an edge seen from the other triangle
+   is the exact negative, so a ray through an edge or a vertex of a closed
+   mesh is counted once, consistently, and a ray in a face plane through the
+   source gets the path length of a ray nudged to one side of that plane.
 4. The common sign says entry (outward normal faces the source) or exit;
    the distance comes from the triangle's plane; hits at ``t <= 0`` are
    behind the source and dropped.
@@ -36,9 +39,9 @@ to 0, or went negative over more than a rounding-sized gap (an exit and an
 entry at one point, e.g. a ray through a silhouette edge, may be computed in
 either order): an open mesh or a source inside an object. Such rays are
 unreliable and tests assert the count is 0. A source inside an object is not
-supported. Rays lying exactly in the plane of a face that contains the
-source (measure zero) are resolved by the same perturbation, so they belong
-to exactly one of two solids sharing that face.
+supported. Rays lying in the plane of a face that contains the source are
+resolved by the same perturbation, so they belong to exactly one of two
+solids sharing that face.
 
 Cost: about 2 s for a 640x480 view of a 460,000-triangle mesh on one core.
 """
@@ -46,7 +49,6 @@ Cost: about 2 s for a 640x480 view of a 460,000-triangle mesh on one core.
 from __future__ import annotations
 
 import operator
-from fractions import Fraction
 
 import numpy as np
 
@@ -54,9 +56,14 @@ from .geometry import source_position
 
 __all__ = ["reference_render", "reference_view"]
 
-# |float(det) - det| <= _FILTER * sum_i |d_i| (|a_j b_k| + |a_k b_j|); the true
-# forward error bound is about 6 * 2**-53 = 6.7e-16, this leaves a wide margin.
-_FILTER = 1e-14
+# Rounding moves det[d, a, b] by a few 2**-53 |d| (|a| |b| + |S| |b - a|): in
+# a = V - S and the ray d by |a| |b|, in the source found from P (common to
+# a and b) by |S| |b - a|. An edge determinant below _IN_PLANE times that
+# counts as 0 (the ray lies in the plane of the edge and the source).
+_IN_PLANE = 2.0**-46
+# as the rasterizer's FLAT_SLOPE: a step along u this small against the one
+# along v counts as none (rounding tilts the edges of a face seen edge-on)
+_FLAT_SLOPE = 2.0**-30
 _PAIR_BUDGET = 1 << 19  # ray-triangle candidate pairs held at once
 _WALK_BUDGET = 1 << 22  # hits x objects in the inside-count walk at once
 _CULL_MARGIN = 1e-6  # pixels added around every projected bounding box
@@ -161,7 +168,7 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     i1, j1 = rays.max(axis=0)
     ray_map = np.full((j1 - j0 + 1, i1 - i0 + 1), -1, dtype=np.int64)
     ray_map[rays[:, 1] - j0, rays[:, 0] - i0] = np.arange(n_rays)
-    grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1)
+    grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1, m_inv[:, 0], m_inv[:, 1])
 
     hit_ray, hit_t, hit_obj, hit_delta = [], [], [], []
     for k, obj in enumerate(scene.objects):
@@ -196,8 +203,9 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
 
 
 class _RayGrid:
-    def __init__(self, d_raw, d_unit, ray_map, i0, j0, i1, j1):
+    def __init__(self, d_raw, d_unit, ray_map, i0, j0, i1, j1, step_u, step_v):
         self.d_raw = d_raw
+        self.step_u, self.step_v = step_u, step_v  # ray direction per pixel step along u and v
         self.d_unit = d_unit
         self.ray_map = ray_map
         self.i0, self.j0, self.i1, self.j1 = int(i0), int(j0), int(i1), int(j1)
@@ -209,7 +217,13 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
     offsets = vertices - source  # rounded once per vertex: shared by all its triangles
     corners = [offsets[triangles[:, k]] for k in range(3)]
     edge_normals = np.stack([np.cross(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)  # (M,3,3)
-    edge_bounds = np.stack([_cross_magnitude(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)
+    lengths = [np.linalg.norm(c, axis=1) for c in corners]
+    source_size = np.linalg.norm(source)
+    edge_scales = np.stack(
+        [lengths[k] * lengths[(k + 1) % 3] + source_size * np.linalg.norm(corners[(k + 1) % 3] - corners[k], axis=1)
+         for k in range(3)],
+        axis=1,
+    )  # |a| |b| + |S| |b - a|
     normal = np.cross(corners[1] - corners[0], corners[2] - corners[0])
     plane = np.einsum("ij,ij->i", corners[0], normal)  # t * (d . normal) at the hit
     reach = np.sqrt(np.max([np.einsum("ij,ij->i", c, c) for c in corners], axis=0))
@@ -274,7 +288,7 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
         tri, ray = tri[keep], ray[keep]
         if tri.size:
             r, t, dl = _test_pairs(
-                tri, ray, grid, triangles, offsets, edge_normals, edge_bounds, normal, plane, reach
+                tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach
             )
             out_ray.append(r)
             out_t.append(t)
@@ -286,39 +300,17 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
     return np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_delta)
 
 
-def _cross_magnitude(a, b):
-    """Componentwise |a_j b_k| + |a_k b_j|: bounds the rounding of a x b."""
-    aa, bb = np.abs(a), np.abs(b)
-    return np.stack(
-        [
-            aa[:, 1] * bb[:, 2] + aa[:, 2] * bb[:, 1],
-            aa[:, 2] * bb[:, 0] + aa[:, 0] * bb[:, 2],
-            aa[:, 0] * bb[:, 1] + aa[:, 1] * bb[:, 0],
-        ],
-        axis=1,
-    )
-
-
-def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_bounds, normal, plane, reach):
+def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach):
     d = grid.d_raw[ray]
-    d_abs = np.abs(d)
+    d_length = np.linalg.norm(d, axis=1)
     signs = np.empty((len(tri), 3), dtype=np.int8)
-    unsure = np.zeros((len(tri), 3), dtype=bool)
     for k in range(3):
-        value = np.einsum("ij,ij->i", d, edge_normals[tri, k])
-        bound = _FILTER * np.einsum("ij,ij->i", d_abs, edge_bounds[tri, k])
-        sure = np.abs(value) > bound
-        signs[:, k] = np.where(sure, np.sign(value), 0)
-        unsure[:, k] = ~sure
-    positive = (signs > 0).any(axis=1)
-    negative = (signs < 0).any(axis=1)
-    # only pairs whose decided signs agree can be hits; settle their undecided edges exactly
-    open_pairs = np.flatnonzero(~(positive & negative) & unsure.any(axis=1))
-    for p in open_pairs:
-        for k in np.flatnonzero(unsure[p]):
-            a = offsets[triangles[tri[p], k]]
-            b = offsets[triangles[tri[p], (k + 1) % 3]]
-            signs[p, k] = _exact_edge_sign(grid.d_raw[ray[p]], a, b)
+        normals = edge_normals[tri, k]
+        value = np.einsum("ij,ij->i", d, normals)
+        in_plane = np.abs(value) <= _IN_PLANE * d_length * edge_scales[tri, k]
+        signs[:, k] = np.sign(value)
+        if in_plane.any():
+            signs[in_plane, k] = _tie_signs(normals[in_plane], grid.step_u, grid.step_v)
     hit = (signs[:, 0] != 0) & (signs[:, 0] == signs[:, 1]) & (signs[:, 1] == signs[:, 2])
     tri, ray, sigma = tri[hit], ray[hit], signs[hit, 0].astype(np.int64)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -329,20 +321,14 @@ def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_bounds, n
     return ray[front], t, -sigma[front]
 
 
-def _exact_edge_sign(d, a, b) -> int:
-    """Exact sign of det[d, a, b], ties broken by perturbing d to d + e x + e^2 y + e^3 z."""
-    dx, dy, dz = (Fraction(float(x)) for x in d)
-    ax, ay, az = (Fraction(float(x)) for x in a)
-    bx, by, bz = (Fraction(float(x)) for x in b)
-    cx = ay * bz - az * by
-    cy = az * bx - ax * bz
-    cz = ax * by - ay * bx
-    for value in (dx * cx + dy * cy + dz * cz, cx, cy, cz):
-        if value > 0:
-            return 1
-        if value < 0:
-            return -1
-    return 0  # a x b = 0: the edge points at the source; the triangle is seen edge-on
+def _tie_signs(edge_normals, step_u, step_v) -> np.ndarray:
+    """Signs of edge determinants that count as 0: the ray moved by an infinitesimal
+    step along +u, then +v on the detector, so ``det[step, a, b] = step . (a x b)``."""
+    along_u = edge_normals @ step_u
+    along_v = edge_normals @ step_v
+    flat = np.abs(along_u) <= _FLAT_SLOPE * np.abs(along_v)
+    # an edge pointing at the source (a x b = 0) gets 0: its triangle is seen edge-on
+    return np.where(flat, np.sign(along_v), np.sign(along_u)).astype(np.int8)
 
 
 # --------------------------------------------------------------------------- walk

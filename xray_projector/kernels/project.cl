@@ -11,6 +11,7 @@
  *   [12..20] M^-1, row-major 3x3 (ray directions)
  *   [21..23] the source relative to the local origin
  *   [24]     sign(det M): turns screen winding into entry/exit
+ *   [25]     width + height of the detector: bounds pixel coordinates
  */
 
 #define VIEW_PARAMS 32

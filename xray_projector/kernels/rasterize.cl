@@ -14,6 +14,17 @@
  * counted twice or missed, and zero-area triangles (which the nudged ray never
  * crosses) are skipped without breaking the pairing.
  *
+ * Rays in a face plane through the source (a box resting on the orbit plane,
+ * seen by the detector row in that plane): that face projects to a line, but
+ * rounding in the projected corners makes it a sliver whose depth is
+ * meaningless, and its neighbours' edges miss the row by rounding, each to
+ * its own side. So an edge value within rounding of zero (edge_tolerance)
+ * counts as zero, and an edge flatter than FLAT_SLOPE counts as horizontal
+ * in the tie: every edge of that plane then takes the same tie decision,
+ * the sliver none of the pixels (the interior normals of a triangle cannot
+ * all point along the nudge), and the ray gets the path length of a ray
+ * nudged to one side of the plane (docs/projector.md).
+ *
  * Depth: an exact ray-plane intersection per pixel, relative to
  * the local origin and measured from the foot of that origin on the ray, so
  * the numbers stay near the object size (not the 800 mm source distance)
@@ -24,6 +35,7 @@
 typedef struct {
     double2 a, b, c;     /* screen corners */
     double orient;       /* +1 or -1: winding on screen */
+    double tol_ab, tol_bc, tol_ca;  /* edge values this small count as 0 */
     int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
     double3 A, B, C;     /* corners relative to the local origin (mm) */
     uint tag;            /* object | EXIT_BIT */
@@ -40,23 +52,41 @@ inline double edge_value(double2 a, double2 b, double px, double py)
     return swap ? -e : e;
 }
 
-inline bool inside_edge(double2 a, double2 b, double orient, double px, double py)
+/* Relative size of rounding in edge values: about 4000 times the error of
+ * projecting a corner and evaluating the edge function, and still far below
+ * any distance a real pixel centre keeps from a real edge (1e-9 pixel). */
+#define EDGE_ROUNDING 0x1p-40
+/* Edges flatter than this are horizontal for the tie rule: rounding tilts
+ * the edges of a face plane seen along a detector row by about 1e-15. */
+#define FLAT_SLOPE 0x1p-30
+
+/* Edge values of a->b below this count as 0. Symmetric in a and b, so both
+ * triangles of an edge agree; `span` bounds the pixel coordinates. */
+inline double edge_tolerance(double2 a, double2 b, double span)
+{
+    double reach = fmax(fmax(fabs(a.x), fabs(a.y)), fmax(fabs(b.x), fabs(b.y)));
+    return EDGE_ROUNDING * (fabs(b.x - a.x) + fabs(b.y - a.y)) * (1.0 + reach + span);
+}
+
+inline bool inside_edge(double2 a, double2 b, double orient, double tolerance, double px, double py)
 {
     double side = edge_value(a, b, px, py) * orient;
-    if (side != 0.0)
+    if (fabs(side) > tolerance)
         return side > 0.0;
     /* Tie: interior normal of this edge, pointing into the triangle. */
-    double nx = -(b.y - a.y) * orient;
-    double ny = (b.x - a.x) * orient;
+    double dy = b.y - a.y;
+    double dx = b.x - a.x;
+    double nx = fabs(dy) <= FLAT_SLOPE * fabs(dx) ? 0.0 : -dy * orient;
+    double ny = dx * orient;
     return nx > 0.0 || (nx == 0.0 && ny > 0.0);
 }
 
 inline bool covers(const Triangle *t, int i, int j)
 {
     double px = (double)i, py = (double)j;
-    return inside_edge(t->a, t->b, t->orient, px, py) &&
-           inside_edge(t->b, t->c, t->orient, px, py) &&
-           inside_edge(t->c, t->a, t->orient, px, py);
+    return inside_edge(t->a, t->b, t->orient, t->tol_ab, px, py) &&
+           inside_edge(t->b, t->c, t->orient, t->tol_bc, px, py) &&
+           inside_edge(t->c, t->a, t->orient, t->tol_ca, px, py);
 }
 
 /* Returns false if the triangle draws nothing in this tile. */
@@ -80,6 +110,12 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     }
     double lo_x = fmin(t->a.x, fmin(t->b.x, t->c.x)), hi_x = fmax(t->a.x, fmax(t->b.x, t->c.x));
     double lo_y = fmin(t->a.y, fmin(t->b.y, t->c.y)), hi_y = fmax(t->a.y, fmax(t->b.y, t->c.y));
+    /* Widened by the distance within which an edge value counts as 0, so a
+     * centre that rounding put just outside the box still meets the tie. */
+    double span = view_params[25];
+    double reach = fmax(fmax(fabs(lo_x), fabs(hi_x)), fmax(fabs(lo_y), fabs(hi_y)));
+    double margin = 4.0 * EDGE_ROUNDING * (1.0 + reach + span);
+    lo_x -= margin, hi_x += margin, lo_y -= margin, hi_y += margin;
     /* Clip in double before converting: far-away corners would overflow int. */
     t->i0 = (int)ceil(fmax(lo_x, (double)x0));
     t->i1 = (int)floor(fmin(hi_x, (double)(x0 + tw - 1)));
@@ -92,6 +128,9 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     if (area == 0.0)
         return false;
     t->orient = area > 0.0 ? 1.0 : -1.0;
+    t->tol_ab = edge_tolerance(t->a, t->b, span);
+    t->tol_bc = edge_tolerance(t->b, t->c, span);
+    t->tol_ca = edge_tolerance(t->c, t->a, span);
     t->A = vertices[vertex_slot(tri.x, static_count, shift)].xyz;
     t->B = vertices[vertex_slot(tri.y, static_count, shift)].xyz;
     t->C = vertices[vertex_slot(tri.z, static_count, shift)].xyz;

@@ -20,7 +20,7 @@ import numpy as np
 
 from .device import build_program, choose_device, enqueue_copy
 from ..errors import DeviceError, SceneError
-from ..geometry import orientation_sign, source_position
+from ..geometry import orientation_sign, reaching_behind, source_position
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +210,7 @@ def visible_runs(packed: PackedMeshes, corners: np.ndarray, matrix: np.ndarray, 
     return table, items
 
 
-def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
+def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int, int]) -> np.ndarray:
     """The VIEW_PARAMS doubles of one view, relative to the local origin."""
     p = np.asarray(matrix, dtype=np.float64)
     shifted = p.copy()
@@ -220,6 +220,7 @@ def view_parameters(matrix: np.ndarray, origin: np.ndarray) -> np.ndarray:
     params[12:21] = np.linalg.inv(p[:, :3]).ravel()
     params[21:24] = source_position(p) - origin
     params[24] = orientation_sign(p)
+    params[25] = float(sum(detector))  # scales the rasterizer's edge rounding tolerance
     return params
 
 
@@ -464,7 +465,7 @@ class Projector:
             if packed.moving:
                 self._place_moving(scene, packed, tessellators, slices)
             shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
-            params = np.stack([view_parameters(geometry.matrices[v], origin) for v in batch])
+            params = np.stack([view_parameters(geometry.matrices[v], origin, (width, height)) for v in batch])
             runs = self._upload_runs(packed, corners, [geometry.matrices[v] for v in batch], width, height)
             slots = list(range(start, start + len(batch)))
             self._render_group(scene, packed, _Batch(batch, slots, shifts, params, runs), targets, objects_buf, mu_buf)
@@ -712,10 +713,8 @@ class Projector:
     def _straddling_message(self, scene, packed, params, view) -> str:
         p = params[:12].reshape(3, 4)
         w = packed.vertices[:, :3].astype(np.float64) @ p[2, :3] + p[2, 3]
-        behind = w <= 0
         tri = packed.triangles
-        mixed = behind[tri[:, :3]].any(axis=1) & ~behind[tri[:, :3]].all(axis=1)
-        names = sorted({scene.objects[int(o)].name for o in tri[mixed, 3]})
+        names = sorted({scene.objects[int(o)].name for o in tri[reaching_behind(w, tri[:, :3]), 3]})
         return (
             f"{scene.source}: view {view}: object(s) {', '.join(map(repr, names))} reach behind the source "
             f"(they cross the plane through the source parallel to the detector); move them in front of the source"
