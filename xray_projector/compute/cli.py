@@ -41,8 +41,15 @@ class Terminated(BaseException):
 EXIT_INTERRUPTED = {KeyboardInterrupt: (130, "interrupted"), Terminated: (143, "terminated (SIGTERM)")}
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with its errors as one line (no usage block), like every other error here."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{PROG}: error: {one_line(message)} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog=PROG,
         description="Simulate x-ray projections of a scene file with OpenCL.",
     )
@@ -98,7 +105,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse has printed usage and its message ("xray_projector: error: ...")
+    except SystemExit as exc:  # argparse has printed its one line ("xray_projector: error: ...") or --help
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     try:
         with _log_to_stderr(args.verbose), _sigterm_raises():
@@ -151,8 +158,14 @@ def _sigterm_raises():
         signal.signal(signal.SIGTERM, previous)
 
 
+def one_line(text) -> str:
+    """``text`` with line breaks and other unprintable characters escaped (``\\n``): a path or
+    spec a user typed must not split an error message over several lines."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(text))
+
+
 def _fail(exc: Exception, code: int) -> int:
-    print(f"{PROG}: error: {exc}", file=sys.stderr)
+    print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
     return code
 
 
@@ -187,7 +200,7 @@ def _cmd_devices(args) -> int:
     try:
         entries = list(list_devices())
     except DeviceError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
         if "pocl" not in str(exc):
             print(f"{PROG}: {INSTALL_HINT}", file=sys.stderr)
         return EXIT_FAILURE
