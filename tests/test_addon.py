@@ -146,19 +146,37 @@ def independent_render(scene, ob, scene_dict):
 # --------------------------------------------------------------------------- registration
 
 
-def test_register_unregister_twice(addon):
-    cli = mod("addon.cli")
+def test_register_unregister_twice(addon, monkeypatch):
+    # The command line goes through Blender's API: spied on, each enable registers the
+    # command once and each disable unregisters the handle that registration returned.
+    command = mod("addon.cli").COMMAND
+    calls = []
+    register_cli, unregister_cli = bpy.utils.register_cli_command, bpy.utils.unregister_cli_command
+
+    def register_spy(name, function):
+        handle = register_cli(name, function)
+        calls.append(("register", name, handle))
+        return handle
+
+    def unregister_spy(handle):
+        calls.append(("unregister", handle))
+        unregister_cli(handle)
+
+    monkeypatch.setattr(bpy.utils, "register_cli_command", register_spy)
+    monkeypatch.setattr(bpy.utils, "unregister_cli_command", unregister_spy)
+    blender_env.disable()
+    blender_env.enable()
     for _ in range(2):
         assert hasattr(bpy.types.Scene, "xray") and hasattr(bpy.types.Object, "xray")
         assert hasattr(bpy.types, "XRAY_PROJECTOR_OT_render")
-        assert cli._handle is not None
+        handle = calls[-1][2]
+        assert calls[-1] == ("register", command, handle) and handle is not None
         blender_env.disable()
         assert not hasattr(bpy.types.Scene, "xray") and not hasattr(bpy.types.Object, "xray")
         assert not hasattr(bpy.types, "XRAY_PROJECTOR_OT_render")
         assert not hasattr(bpy.types, "XRAY_PROJECTOR_PT_main")
-        assert sys.modules[blender_env.ADDON_MODULE + ".addon.cli"]._handle is None
+        assert calls[-1] == ("unregister", handle)
         blender_env.enable()
-        cli = mod("addon.cli")
     assert bpy.ops.xray_projector.render.poll()
 
 
@@ -656,7 +674,7 @@ def test_modal_render_steps_one_view_at_a_time_and_esc_cancels(scene, tmp_path, 
     assert reports[-1] == ({"WARNING"}, "X-ray render cancelled after 1 of 3 views; kept 1 files of finished "
                                         f"views in {tmp_path / 'cancelled'}")
     assert [p.name for p in (tmp_path / "cancelled").iterdir()] == ["view_0000.exr"]
-    assert operators._running["job"] is None
+    assert bpy.ops.xray_projector.render.poll()  # the cancelled job no longer holds back a new render
 
 
 def test_preferences_device_and_cli_export(scene, tmp_path):

@@ -22,6 +22,7 @@ pytest.importorskip("distributed")
 from test_sweep import OUTPUTS, VIEWS, assert_same_folder, sweep_scene_dict  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
 from xray_projector.compute.io import output  # noqa: E402
+from xray_projector.compute.io.folder import TEMPORARY_FILE  # noqa: E402
 from xray_projector.compute.sweeps.cluster import device_for_worker, render_sweep_dask  # noqa: E402
 from xray_projector.compute.errors import OutputError  # noqa: E402
 from xray_projector.compute.io.output import write_results  # noqa: E402
@@ -102,7 +103,9 @@ def kill_once(stage, view, marker: str, target_dir: str, at_view: int):
         return  # the retry: carry on
     os.write(fd, str(os.getpid()).encode())
     os.close(fd)
-    staged = output._temp_path(Path(target_dir) / exr_name(at_view + 1))
+    # a temporary named as the writers stage their files (folder.TEMPORARY_FILE), half written
+    staged = Path(target_dir) / f".{exr_name(at_view + 1)}.0badf11e.tmp"
+    assert TEMPORARY_FILE.match(staged.name)
     staged.write_bytes(b"half an EXR file")
     os.kill(os.getpid(), signal.SIGKILL)
 

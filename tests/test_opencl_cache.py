@@ -106,11 +106,14 @@ def test_two_threads_build_one_program_once_and_release_frees_the_context(opencl
         t.join()
     assert len(built) == 2 and built[0] is built[1]
     assert sum(programs.counts.values()) - before == 1  # one build (from source or the disk cache)
-    kernels = detector._kernels(context)
-    assert detector._kernels(context) is kernels and sum(programs.counts.values()) - before == 1
+    # the detector model's kernels come from that program: two runs, the same draws, no new build
+    queue = cl.CommandQueue(context)
+    draws = detector.normal_opencl((4, 6), 1, 3, 0, 2, queue)
+    assert (detector.normal_opencl((4, 6), 1, 3, 0, 2, queue) == draws).all() and draws.std() > 0
+    assert sum(programs.counts.values()) - before == 1
     assert kernel(context, (fdk.KERNEL_FILE,), "backproject") is kernel(context, (fdk.KERNEL_FILE,), "backproject")
     ref = weakref.ref(context)
-    del context, built, kernels
+    del context, built, queue
     gc.collect()
     assert ref() is not None  # the caches hold it
     cache.release(ref())

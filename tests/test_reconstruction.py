@@ -9,52 +9,38 @@ ROI is the bench's: a sphere of radius 10 mm (0.4 x the LV's smallest
 semi-axis) on the LV long axis at z = 0 (64 voxels), every surface that
 could bound another material at least 18 mm (radius + 2 voxels) away.
 
-Measured (PoCL 3.0 CPU device, 2 cores; about 20 s):
-
-| | mean HU | std HU | std of difference to reference | max line-integral difference |
-| --- | --- | --- | --- | --- |
-| float64 reference | 61.240 | 10.527 | - | - |
-| ours (double depth, local) | 61.240 | 10.527 | 0.00017 | 7.7e-7 |
-| integer depth (0.5 mm) | 60.801 | 12.563 | 4.73 | 0.063 |
-
-The std of 10.5 HU is the reconstruction's own floor at this sampling
-(point-sampled sharp edges, the ramp filter's upper band; docs/physics.md,
-"Table 3 reproduction"), identical for both projectors. Assertions:
+The ROI's std (about 10 HU here) is the reconstruction's own floor at this
+sampling (point-sampled sharp edges, the ramp filter's upper band;
+docs/physics.md, "Table 3 reproduction"), identical for both projectors; the
+full-size run's numbers are in docs/benchmarks.md ("Reconstruction accuracy").
+Assertions:
 
 * ours and the float64 reference: ROI means within 0.1 HU and ROI standard
   deviations within 0.05 HU of each other (the issue's targets), and the
-  std of the difference volume in the ROI below 0.01 HU (measured 1.7e-4:
-  float32 output rounding only);
+  std of the difference volume in the ROI below 0.01 HU (float32 output
+  rounding only);
 * the integer-depth variant is measurably worse: the std of its difference
   to the reference is above 1 HU and over 100 x ours, its line integrals are
   off by over 100 x ours;
 * blood (1.06 g/cm3, water-like, expected 60.17 HU) reads within 2.5 HU
-  (measured +1.07; with 90 views it is +2.7, hence 180 views);
+  (with 90 views the view sampling alone takes it beyond, hence 180 views);
 * no ray is unpaired in any projector.
-"""
 
-import importlib.util
-import sys
-from pathlib import Path
+The experiment is bench code: ``import reconstruction`` finds bench/reconstruction.py
+on the sys.path entry tests/conftest.py adds, as bench's own scripts import it.
+"""
 
 import numpy as np
 import pytest
 
 from xray_projector.compute.shapes.primitives import uv_sphere
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "reconstruction.py"
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_reconstruction", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look the module up
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.fixture(scope="module")
 def bench():
-    return _bench()
+    import reconstruction
+
+    return reconstruction
 
 
 @pytest.fixture(scope="module")

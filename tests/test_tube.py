@@ -86,8 +86,6 @@ def test_bad_tube_settings_are_clear_errors(tube_spec, fragment):
 def test_missing_spekpy_is_a_clear_error(monkeypatch):
     import builtins
 
-    from xray_projector.compute.physics import tube as tube_module
-
     real_import = builtins.__import__
 
     def without_spekpy(name, *args, **kwargs):
@@ -95,10 +93,10 @@ def test_missing_spekpy_is_a_clear_error(monkeypatch):
             raise ImportError("No module named 'spekpy'")
         return real_import(name, *args, **kwargs)
 
-    tube_module._spekpy_samples.cache_clear()
     monkeypatch.setattr(builtins, "__import__", without_spekpy)
     with pytest.raises(SceneError, match="optional package spekpy"):
-        spectrum_from_spec({"tube": {"kvp": 81}})
+        # a tube no other test asks for: tube.py's cache of SpekPy's results has no entry for it
+        spectrum_from_spec({"tube": {"kvp": 81.25}})
 
 
 def test_the_sample_csv_spectrum_is_the_tube_model():
