@@ -264,3 +264,36 @@ def test_expected_signal_on_the_device_equals_numpy(kind, opencl_queue):
     np.testing.assert_allclose(mean_cl, mean, rtol=1e-13, atol=0)
     np.testing.assert_allclose(var_cl, var, rtol=1e-13, atol=0)
     assert mean.min() > 0
+
+
+def test_layer_efficiency_is_the_absorbed_fraction_of_the_converter_layer():
+    """NIST's water (XCOM): mu/rho = 0.2059 cm2/g at 60 keV, so 10 mm absorb 1 - exp(-0.2059)."""
+    from xray_projector.compute.physics.absorption import layer_efficiency
+
+    eta = layer_efficiency(WATER, 10.0)
+    assert eta(np.array([60.0]))[0] == pytest.approx(1.0 - np.exp(-0.2059), rel=0.01)
+    # Lambert-Beer composes: two 5 mm layers let through what one 10 mm layer does
+    energies = np.array([20.0, 45.0, 90.0])
+    half = layer_efficiency(WATER, 5.0)(energies)
+    np.testing.assert_allclose(1.0 - (1.0 - half) ** 2, eta(energies), rtol=1e-12)
+    # as a detector's efficiency: a monochromatic flat field detects that fraction of the photons
+    spectrum = Spectrum.monochromatic(60.0)
+    flat = absorb(np.zeros((1, 2, 3)), attenuation_table({"water": WATER}, spectrum.energies_keV), spectrum,
+                  Readout(Detector(efficiency=eta)))["flat"]
+    np.testing.assert_allclose(flat, eta(np.array([60.0]))[0], rtol=1e-12)
+    with pytest.raises(SceneError, match="thickness"):
+        layer_efficiency(WATER, 0.0)
+
+
+def test_stack_path_lengths_orders_the_materials_as_asked_and_names_a_missing_one():
+    from xray_projector.compute.physics.absorption import stack_path_lengths
+
+    water = np.arange(12.0).reshape(2, 2, 3)
+    bone = -water
+    stack = stack_path_lengths({"path_length.water": water, "path_length.bone": bone, "line_integral": water},
+                               ["bone", "water"])
+    assert stack.shape == (2, 2, 2, 3)
+    np.testing.assert_array_equal(stack[:, 0], bone)
+    np.testing.assert_array_equal(stack[:, 1], water)
+    with pytest.raises(SceneError, match="'iodine'"):
+        stack_path_lengths({"path_length.water": water}, ["water", "iodine"])

@@ -263,3 +263,22 @@ def test_export_rejects_non_circular_geometry():
     bad = Geometry(tilted, geometry.detector, geometry.pixel_size)
     with pytest.raises(SceneError, match="circular"):
         rtk_matrices(bad)
+
+
+def test_calibration_from_volume_maps_the_masked_means_to_0_and_minus_1000_hu():
+    from xray_projector.compute.reconstruction.fdk import calibration_from_volume
+
+    rng = np.random.default_rng(4)
+    volume = np.full((6, 5, 4), 0.05)
+    water, air = np.zeros(volume.shape, bool), np.zeros(volume.shape, bool)
+    water[:3], air[4:] = True, True
+    volume[water] = 0.0193 + rng.normal(0, 1e-4, water.sum())
+    volume[air] = 2e-5 + rng.normal(0, 1e-6, air.sum())
+    calibration = calibration_from_volume(volume, water, air)
+    assert calibration.mu_water == pytest.approx(volume[water].sum() / water.sum(), rel=1e-12)
+    hu = calibration.to_hu(volume)
+    assert hu[water].mean() == pytest.approx(0.0, abs=1e-9)
+    assert hu[air].mean() == pytest.approx(-1000.0, abs=1e-9)
+    assert calibration_from_volume(volume, water).mu_air == 0.0  # no air mask: mu_air 0
+    with pytest.raises(SceneError, match="water mask selects no voxels"):
+        calibration_from_volume(volume, np.zeros(volume.shape, bool))

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from xray_projector.compute import SceneError
+from analytic import circular_geometry
+from xray_projector.compute import SceneError, load_scene
+from xray_projector.compute.scene.model import FORMAT_NAME, FORMAT_VERSION
 from xray_projector.compute.shapes.nurbs.nrb import NrbSurface, parse_nrb, read_nrb, write_nrb
 from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoid_net, surface_from_spec
 
@@ -130,3 +132,18 @@ def test_truncated_file(tmp_path):
     path.write_text("")
     with pytest.raises(SceneError, match="no surface"):
         read_nrb(path)
+
+
+def test_scene_object_loads_as_the_surface_it_was_read_from():
+    """An .nrb ellipsoid through ``scene_object`` and ``load_scene``: every mesh vertex lies on
+    the ellipsoid |(x - c) / radii| = 1 (the NURBS is exact, its samples are on the quadric)."""
+    center, radii = np.array([5.0, -3.0, 2.0]), np.array([30.0, 20.0, 25.0])
+    surface = NrbSurface.from_patch("ball", surface_from_spec(ellipsoid_net(center, radii), ELLIPSOID_SPEC))
+    entry = surface.scene_object("water", priority=2)
+    assert (entry["name"], entry["type"], entry["material"], entry["priority"]) == ("ball", "nurbs_surface", "water", 2)
+    scene = load_scene({"format": FORMAT_NAME, "version": FORMAT_VERSION, "materials": {"water": {"mu": 0.02}},
+                        "objects": [entry], "geometry": circular_geometry()})
+    (ball,) = scene.objects
+    vertices, triangles = ball.mesh_at(0.0)
+    np.testing.assert_allclose(np.linalg.norm((vertices - center) / radii, axis=1), 1.0, atol=1e-9)
+    assert len(triangles) > 100 and ball.priority == 2
