@@ -91,3 +91,11 @@ def test_the_layer_reader_sees_lazy_and_relative_imports():
     assert "def engine" in job.read_text() and "xray_projector.compute" in imports(job)  # lazy, in engine()
     assert "xray_projector" not in imports(job)
     assert layer_of("xray_projector.compute.opencl.device")[0] > layer_of("xray_projector.compute.physics.tube")[0]
+
+
+def test_every_module_is_named_in_docs_architecture():
+    """docs/architecture.md's module table names each module by its path below xray_projector/."""
+    text = (PACKAGE.parent / "docs" / "architecture.md").read_text(encoding="utf-8")
+    missing = [path.relative_to(PACKAGE).as_posix() for path in sorted(PACKAGE.rglob("*.py"))
+               if f"`{path.relative_to(PACKAGE).as_posix()}`" not in text]
+    assert missing == []
