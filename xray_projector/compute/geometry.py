@@ -272,3 +272,28 @@ def check_in_front_of_the_source(objects, geometry: Geometry, where: str) -> Non
         k, view = found
         raise SceneError(f"{where}: view {view}: object {objects[k].name!r} reaches behind the source (it crosses "
                          "the plane through the source parallel to the detector); move it in front of the source")
+
+
+# A scene wider than this loses the digits of its small parts: the projector keeps vertices
+# in float64 relative to the centre of the scene's box, 5e8 mm from its farthest part at
+# most, where float64 still resolves 1e-7 mm (below float32 rounding of a 1 mm coordinate).
+MAX_SCENE_EXTENT_MM = 1e9
+
+
+def check_scene_extent(objects, where: str) -> None:
+    """Raise ``SceneError`` naming the objects (or the one object) a scene's box spans wider
+    than ``MAX_SCENE_EXTENT_MM`` between: a stray vertex far away would flatten the image."""
+    boxes = np.array([obj.bounds() for obj in objects], dtype=np.float64)  # (objects, 2, 3)
+    low, high = boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
+    axis = int(np.argmax(high - low))
+    span = high[axis] - low[axis]
+    if span <= MAX_SCENE_EXTENT_MM:
+        return
+    own = boxes[:, 1, axis] - boxes[:, 0, axis]
+    if own.max() > MAX_SCENE_EXTENT_MM:  # one object is too wide by itself: a stray vertex
+        between = f"object {objects[int(np.argmax(own))].name!r} spans"
+    else:
+        first, last = objects[int(np.argmin(boxes[:, 0, axis]))].name, objects[int(np.argmax(boxes[:, 1, axis]))].name
+        between = f"objects {first!r} and {last!r} span"
+    raise SceneError(f"{where}: {between} {span:.3g} mm along {'xyz'[axis]}; a scene must fit in "
+                     f"{MAX_SCENE_EXTENT_MM:g} mm (is a vertex misplaced, or a unit wrong?)")

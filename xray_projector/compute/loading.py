@@ -17,8 +17,8 @@ import numpy as np
 
 from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
 from .errors import SceneError
-from .geometry import (Geometry, check_circular_values, check_in_front_of_the_source, check_views_finite,
-                       circular_angles, circular_matrices)
+from .geometry import (Geometry, check_circular_values, check_in_front_of_the_source, check_scene_extent,
+                       check_views_finite, circular_angles, circular_matrices)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import material_from_spec
@@ -81,6 +81,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     if not objects_data:
         raise SceneError(f"{top.label('objects')} is empty: the scene has nothing to project")
     objects = _read_objects(objects_data, where, top.folder, materials)
+    check_scene_extent(objects, where)
     geometry = read_geometry(top.items("geometry", dict), f"{where}: geometry")
     if geometry.angles is None:  # given as matrices (a circular trajectory's are right by construction)
         orient_views(geometry, objects, f"{where}: geometry")

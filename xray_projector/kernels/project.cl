@@ -12,6 +12,7 @@
  *   [21..23] the source relative to the local origin
  *   [24]     sign(det M): turns screen winding into entry/exit
  *   [25]     width + height of the detector: bounds pixel coordinates
+ *   [26..28] the view's depth reference relative to the source
  */
 
 #define VIEW_PARAMS 32

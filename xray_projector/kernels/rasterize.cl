@@ -25,10 +25,11 @@
  * all point along the nudge), and the ray gets the path length of a ray
  * nudged to one side of the plane (docs/projector.md).
  *
- * Depth: an exact ray-plane intersection per pixel, relative to
- * the local origin and measured from the foot of that origin on the ray, so
- * the numbers stay near the object size (not the 800 mm source distance)
- * and keep their digits. Linear interpolation of depth in screen space would
+ * Depth: an exact ray-plane intersection per pixel, measured from the foot
+ * on the ray of the view's depth reference (the centre of the objects the
+ * view draws), so the numbers stay near the object size (not the 800 mm
+ * source distance, nor the distance to an object outside the view) and keep
+ * their digits. Linear interpolation of depth in screen space would
  * be wrong under perspective.
  */
 
@@ -162,11 +163,14 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
     double dz = p[18] * i + p[19] * j + p[20];
     double inv = rsqrt(dx * dx + dy * dy + dz * dz);
     double3 d = (double3)(dx * inv, dy * inv, dz * inv);
-    double3 c = (double3)(p[21], p[22], p[23]);
-    double3 foot = c - dot(c, d) * d;  /* closest point of the ray to the local origin */
+    double3 source = (double3)(p[21], p[22], p[23]);
+    double3 reference = (double3)(p[26], p[27], p[28]);  /* the view's depth reference, from the source */
+    /* The closest point of the ray to the depth reference; the corners are
+     * taken relative to it in double, so float32 depths keep the digits of
+     * the objects this view draws, wherever the local origin lies. */
+    double3 foot = source + dot(reference, d) * d;
     depth3_t df = convert_depth3(d);
-    depth3_t f = convert_depth3(foot);
-    depth3_t ra = convert_depth3(t->A) - f, rb = convert_depth3(t->B) - f, rc = convert_depth3(t->C) - f;
+    depth3_t ra = convert_depth3(t->A - foot), rb = convert_depth3(t->B - foot), rc = convert_depth3(t->C - foot);
     depth3_t n = cross(rb - ra, rc - ra);
     depth_t s = dot(n, ra) / dot(n, df);
     /* The true crossing lies inside the triangle: its depth is bounded by the

@@ -103,7 +103,7 @@ class PreparedScene:
     origin: np.ndarray
     packed: PackedMeshes
     tessellators: dict
-    corners: np.ndarray | None
+    corners: np.ndarray  # (objects, 8, 3): boxes for culling and each view's depth reference
 
 
 def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -125,8 +125,9 @@ def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
 def local_origin(scene) -> np.ndarray:
     """Centre of the scene's bounding box at its first view time (float64).
 
-    Vertices and depths are taken relative to it, so distant scenes keep
-    their digits in float32 depth mode too.
+    Vertices are kept in float64 relative to it, so a scene far from the
+    world origin keeps its digits; depths use each view's own reference
+    (``depth_reference``).
     """
     t = float(scene.geometry.times[0]) if scene.geometry.views else 0.0
     lo = np.full(3, np.inf)
@@ -178,16 +179,15 @@ def object_corners(scene) -> np.ndarray:
     return np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])
 
 
-def visible_runs(packed: PackedMeshes, corners: np.ndarray, matrix: np.ndarray, width: int, height: int):
-    """Object culling for one view: ``(runs, triangles)`` with ``runs`` (R, 2) uint32 of
-    (first triangle, work-items before it) over the objects that may draw a pixel.
+def visible_objects(corners: np.ndarray, matrix: np.ndarray, width: int, height: int):
+    """Per object: may it draw a pixel of this view (``keep``), and is its box wholly in front
+    of the source (``in_front``)? Two boolean arrays.
 
-    An object is dropped when its box lies entirely behind the source plane,
-    or entirely in front of it and projecting beyond one detector edge: a box
-    wholly in front projects inside the convex hull of its projected corners,
-    so no pixel centre can be hit. Boxes crossing the source plane are kept
-    (the kernel reports straddling triangles). Neighbouring kept objects merge
-    into one run.
+    Not kept when its box lies entirely behind the source plane, or entirely
+    in front of it and projecting beyond one detector edge: a box wholly in
+    front projects inside the convex hull of its projected corners, so no
+    pixel centre can be hit. Boxes crossing the source plane are kept (the
+    kernel reports straddling triangles).
     """
     h = corners @ matrix[:, :3].T + matrix[:, 3]  # (objects, 8, 3)
     w = h[..., 2]
@@ -196,7 +196,28 @@ def visible_runs(packed: PackedMeshes, corners: np.ndarray, matrix: np.ndarray, 
         u, v = h[..., 0] / w, h[..., 1] / w
     off_detector = in_front & (np.all(u < 0, axis=1) | np.all(u > width - 1, axis=1)
                                | np.all(v < 0, axis=1) | np.all(v > height - 1, axis=1))
-    keep = ~(off_detector | np.all(w <= 0, axis=1))
+    return ~(off_detector | np.all(w <= 0, axis=1)), in_front
+
+
+def depth_reference(corners: np.ndarray, visible, origin: np.ndarray) -> np.ndarray:
+    """The point a view measures depths from: the centre of the boxes of the objects it draws
+    (``visible_objects``), of those wholly in front of the source when there are any (a box
+    crossing the source plane belongs to an object beside the source, as load_scene refuses
+    any reaching behind it), else the local origin. Depths are float32, so an object outside
+    the view, however far, costs the others no digits."""
+    keep, in_front = visible
+    chosen = keep & in_front if (keep & in_front).any() else keep
+    if not chosen.any():
+        return origin
+    seen = corners[chosen].reshape(-1, 3)
+    return (seen.min(axis=0) + seen.max(axis=0)) / 2.0
+
+
+def visible_runs(packed: PackedMeshes, keep: np.ndarray):
+    """Object culling for one view: ``(runs, triangles)`` with ``runs`` (R, 2) uint32 of
+    (first triangle, work-items before it) over the objects ``keep`` marks
+    (``visible_objects``). Neighbouring kept objects merge into one run.
+    """
     runs, items = [], 0
     for obj, first, count in packed.runs:
         if not keep[obj] or count == 0:
@@ -210,8 +231,10 @@ def visible_runs(packed: PackedMeshes, corners: np.ndarray, matrix: np.ndarray, 
     return table, items
 
 
-def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int, int]) -> np.ndarray:
-    """The VIEW_PARAMS doubles of one view, relative to the local origin."""
+def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int, int],
+                    reference: np.ndarray) -> np.ndarray:
+    """The VIEW_PARAMS doubles of one view, relative to the local origin; depths measured
+    from ``reference`` (``depth_reference``)."""
     p = np.asarray(matrix, dtype=np.float64)
     shifted = p.copy()
     shifted[:, 3] = p[:, :3] @ origin + p[:, 3]
@@ -221,6 +244,7 @@ def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int,
     params[21:24] = source_position(p) - origin
     params[24] = orientation_sign(p)
     params[25] = float(sum(detector))  # scales the rasterizer's edge rounding tolerance
+    params[26:29] = np.asarray(reference, dtype=np.float64) - source_position(p)
     return params
 
 
@@ -413,7 +437,7 @@ class Projector:
         packed = pack_meshes(scene, float(times[0]) if len(times) else 0.0, origin)
         return PreparedScene(scene.objects, times.copy(), objects, mu, materials, origin, packed,
                              self._tessellators(scene, packed, origin),
-                             object_corners(scene) if self.cull_objects else None)
+                             object_corners(scene))
 
     def render(self, scene, views=None, outputs=("line_integral",), progress=None,
                prepared: "PreparedScene | None" = None, warn_blank: bool = True) -> dict[str, np.ndarray]:
@@ -465,8 +489,11 @@ class Projector:
             if packed.moving:
                 self._place_moving(scene, packed, tessellators, slices)
             shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
-            params = np.stack([view_parameters(geometry.matrices[v], origin, (width, height)) for v in batch])
-            runs = self._upload_runs(packed, corners, [geometry.matrices[v] for v in batch], width, height)
+            visible = [visible_objects(corners, geometry.matrices[v], width, height) for v in batch]
+            params = np.stack([view_parameters(geometry.matrices[v], origin, (width, height),
+                                               depth_reference(corners, seen, origin))
+                               for v, seen in zip(batch, visible)])
+            runs = self._upload_runs(packed, visible)
             slots = list(range(start, start + len(batch)))
             self._render_group(scene, packed, _Batch(batch, slots, shifts, params, runs), targets, objects_buf, mu_buf)
             done += len(batch)
@@ -488,12 +515,12 @@ class Projector:
             warn_blank_views(scene.source, self.stats.blank_views)
         return results
 
-    def _upload_runs(self, packed, corners, matrices, width, height) -> list[tuple[int, int, int]]:
+    def _upload_runs(self, packed, visible: list[np.ndarray]) -> list[tuple[int, int, int]]:
         """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
-        if corners is None:
-            tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(matrices)
+        if not self.cull_objects:
+            tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
-            tables = [visible_runs(packed, corners, m, width, height) for m in matrices]
+            tables = [visible_runs(packed, keep) for keep, _ in visible]
         offsets = np.cumsum([0] + [len(t) for t, _ in tables])
         self._upload("runs", np.concatenate([t for t, _ in tables]))
         return [(int(offsets[k]), len(t), items) for k, (t, items) in enumerate(tables)]
