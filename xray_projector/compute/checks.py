@@ -16,6 +16,7 @@ from __future__ import annotations
 import difflib
 import math
 import numbers
+import reprlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,11 +81,20 @@ def _integer_range(minimum, maximum) -> str:
 
 
 def shown(value) -> str:
-    """``repr`` of a value, cut short: a message stays one readable line whatever the input."""
+    """``repr`` of a value, cut short and shallow: a message stays one readable line whatever
+    the input (a 10**400, a string of a megabyte, a list nested 5000 deep)."""
     if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
         return f"an integer of {len(str(abs(value)))} digits"
-    text = repr(value)
-    return text if len(text) <= 80 else text[:60] + f"... ({type(value).__name__})"
+    return _SHORT.repr(value)
+
+
+def _short_repr() -> reprlib.Repr:
+    short = reprlib.Repr()
+    short.maxlevel, short.maxlist, short.maxdict, short.maxstring, short.maxother = 3, 6, 4, 60, 60
+    return short
+
+
+_SHORT = _short_repr()
 
 
 def pair(value, label: str, kind=float, *, minimum=None, maximum=None) -> tuple:

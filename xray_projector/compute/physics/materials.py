@@ -274,7 +274,7 @@ def _parse_formula(formula: str, label: str):
     """(elements, mass fractions, NIST density or None) of a formula or NIST compound name."""
     xrl = _xraylib()
     if not isinstance(formula, str) or not formula.strip():
-        raise SceneError(f"{label} must be a chemical formula such as 'H2O', found {formula!r}")
+        raise SceneError(f"{label} must be a chemical formula such as 'H2O', found {shown(formula)}")
     text = formula.strip()
     try:
         data = xrl.CompoundParser(text)
@@ -303,7 +303,7 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
         if density is None:
             density = nist_density
         if density is None:
-            raise SceneError(f"{label}: field 'density' (g/cm^3) is required with the formula {value!r}")
+            raise SceneError(f"{label}: field 'density' (g/cm^3) is required with the formula {shown(value)}")
         return MaterialSpec(name, "composition", elements=elements, mass_fractions=fractions, density=density,
                             description=f"{value}, {density} g/cm^3")
     if isinstance(value, dict):
@@ -312,11 +312,11 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
         totals: dict[int, float] = {}
         fraction_sum = 0.0
         for part, weight in value.items():
-            w = finite_number(weight, f"{field_label}[{part!r}]")
+            w = finite_number(weight, f"{field_label}[{shown(part)}]")
             if w < 0:
-                raise SceneError(f"{field_label}[{part!r}]: mass fraction must not be negative, found {w}")
+                raise SceneError(f"{field_label}[{shown(part)}]: mass fraction must not be negative, found {w}")
             fraction_sum += w
-            elements, fractions, _ = _parse_formula(part, f"{field_label}[{part!r}]")
+            elements, fractions, _ = _parse_formula(part, f"{field_label}[{shown(part)}]")
             for z, f in zip(elements, fractions):
                 totals[z] = totals.get(z, 0.0) + w * f
         if fraction_sum <= 0:
@@ -329,7 +329,7 @@ def _composition_material(name, value, density, label) -> MaterialSpec:
         return MaterialSpec(name, "composition", elements=zs,
                             mass_fractions=tuple(totals[z] / fraction_sum for z in zs), density=density,
                             description=f"mixture {dict(value)}, {density} g/cm^3")
-    raise SceneError(f"{field_label} must be a formula string, 'icru44:<tissue>' or an object of mass fractions, found {value!r}")
+    raise SceneError(f"{field_label} must be a formula string, 'icru44:<tissue>' or an object of mass fractions, found {shown(value)}")
 
 
 def _iodine_material(name: str, fields: Fields) -> MaterialSpec:
@@ -399,7 +399,7 @@ def _nist_names() -> dict:
 
 def _database_entry(name, label: str, tissues_only: bool = False):
     if not isinstance(name, str) or not name.strip():
-        raise SceneError(f"{label} must be a material name such as 'blood', found {name!r}")
+        raise SceneError(f"{label} must be a material name such as 'blood', found {shown(name)}")
     entries, aliases = _tissues()
     key = aliases.get(_key(name))
     if key is not None:
@@ -412,4 +412,4 @@ def _database_entry(name, label: str, tissues_only: bool = False):
                     float(data["density"]), f"{nist} (NIST)")
     known = ", ".join(sorted(entries))
     more = "" if tissues_only else " or a NIST compound name known to xraylib such as 'Water, Liquid'"
-    raise SceneError(f"{label}: unknown material {name!r} (known: {known}{more})")
+    raise SceneError(f"{label}: unknown material {shown(name)} (known: {known}{more})")

@@ -48,9 +48,10 @@ NURBS_FIELDS = FieldSet(
                        f"{', '.join(f'`{mode}`' for mode in KNOT_MODES)}, or null; default `uniform`"),
     Field("cyclic", "`[u, v]` booleans: the surface closes on itself along that direction", default=[False, False]),
     Field("times", "one time per key of `control_points` (needed with several keys)"),
-    Field("time_mode", "how times outside the keys are read (docs/nurbs.md)", default="clamp"),
-    Field("time_interpolation", "how the nets blend between keys (docs/nurbs.md)", default="interpolating"),
-    Field("period", "the period of a periodic time mode, a number"),
+    Field("time_mode", '`"clamp"` or `"cyclic"`: times outside the keys (docs/nurbs.md)', default="clamp"),
+    Field("time_interpolation", '`"interpolating"` (through every keyed shape) or `"approximating"` (keys are '
+                                "B-spline coefficients)", default="interpolating"),
+    Field("period", "the cyclic period; default the key span plus one key step"),
     Field("grid", f"`[U, V]` samples with equal parameter steps (like Blender), each at most {MAX_GRID}; default: "
                   "chosen from the chord tolerance"),
     Field("tolerance_mm", "chord tolerance (mm, positive) of the automatic grid; default a tenth of a detector "
@@ -229,7 +230,7 @@ def _direction(fields: Fields, axis: int, points: int, order: int, cyclic: bool,
         mode = "uniform" if modes is None or modes[axis] is None else modes[axis]
         if not isinstance(mode, str) or mode.lower() not in KNOT_MODES:
             raise SceneError(
-                f"{label}: knot_mode[{axis}] must be one of {', '.join(repr(k) for k in KNOT_MODES)} or null, found {mode!r}"
+                f"{label}: knot_mode[{axis}] must be one of {', '.join(repr(k) for k in KNOT_MODES)} or null, found {shown(mode)}"
             )
         endpoint, bezier = KNOT_MODES[mode.lower()]
         return Direction.from_blender(points, order, endpoint, bezier, cyclic)
@@ -249,7 +250,7 @@ def read_nurbs_object(obj: dict, label: str, folder: DataFolder, materials: dict
     du = _direction(fields, 0, cp.shape[1], order[0], cyclic[0], modes)
     dv = _direction(fields, 1, cp.shape[2], order[1], cyclic[1], modes)
     try:
-        time = TimeModel(_key_times(fields, cp.shape[0]), fields.value("time_mode"), fields.value("time_interpolation"),
+        time = TimeModel(_key_times(fields, cp.shape[0]), fields.string("time_mode"), fields.string("time_interpolation"),
                          fields.number("period"))
         surface = NurbsSurface(cp, du, dv, time, name=str(obj.get("name", "")))
     except NurbsError as exc:
