@@ -34,7 +34,7 @@ import numpy as np
 
 from xray_projector.compute.opencl.device import kernel as device_kernel
 from xray_projector.compute.opencl.tessellation import SurfaceData, span_range, upload_coefficients
-from xray_projector.compute.shapes.nurbs.basis import Direction
+from xray_projector.compute.shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
 
 KERNEL_PATH = Path(__file__).resolve().parent / "kernels" / "tessellation_variants.cl"
 METHODS = ("direct", "lerp8", "image")
@@ -53,6 +53,39 @@ def upload_curve(queue, points, du: Direction, origin=None) -> SurfaceData:
     if points.shape[1] == 3:
         points = np.concatenate([points, np.ones((len(points), 1))], axis=1)
     return upload_coefficients(queue, points[None, :, None, :], du, None, None, 1, origin)
+
+
+def table1_splines():
+    """The paper's three Table 1 splines, uniform cubic B-splines so that every variant applies:
+    {"1-D": (curve (12, 4), du), "2-D": (net (12, 8, 4), du, dv), "3-D": NurbsSurface (31 x 12 x 35)}."""
+    offset = np.array([60.0, -40.0, 25.0])
+    k = np.arange(12)
+    curve = np.stack([6.0 * k, 25.0 * np.sin(0.6 * k), 12.0 * np.cos(0.45 * k)], axis=1) + offset
+    curve = np.concatenate([curve, np.ones((12, 1))], axis=1)
+    du12 = Direction.from_blender(12, 4)  # uniform cubic, open
+    j = np.arange(8)
+    net2 = np.zeros((12, 8, 4))
+    net2[..., :3] = curve[:, None, :3] + np.stack([np.zeros(8), 4.0 * j, 10.0 * np.sin(0.5 * j)], axis=1)[None]
+    net2[..., 3] = 1.0
+    dv8 = Direction.from_blender(8, 4)
+    # 3-D: a beating, atrium-like tube: 31 around (cyclic), 12 along, 35 keys (cyclic)
+    a = 2 * np.pi * np.arange(31) / 31
+    b = np.linspace(-1.0, 1.0, 12)
+    keys = []
+    for t in range(35):
+        phase = 2 * np.pi * t / 35
+        radius = (24.0 + 3.0 * np.sin(phase)) * (1.0 - 0.35 * b**2)
+        net = np.zeros((31, 12, 4))
+        net[..., 0] = radius[None, :] * np.cos(a)[:, None] * (1 + 0.1 * np.cos(3 * a))[:, None]
+        net[..., 1] = radius[None, :] * np.sin(a)[:, None]
+        net[..., 2] = 30.0 * b[None, :] * (1.0 + 0.05 * np.cos(phase))
+        net[..., :3] += offset
+        net[..., 3] = 1.0
+        keys.append(net)
+    du31 = Direction.from_blender(31, 4, cyclic=True)
+    dv12 = Direction.from_blender(12, 4)
+    surf3 = NurbsSurface(np.stack(keys), du31, dv12, TimeModel(np.arange(35, dtype=float), "cyclic", "approximating"))
+    return {"1-D": (curve, du12), "2-D": (net2, du12, dv8), "3-D": surf3}
 
 
 def _kernel(data: SurfaceData, name: str):

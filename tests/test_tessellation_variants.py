@@ -86,21 +86,8 @@ def test_scattered_points_all_variants(queue, method):
 
 
 def test_smooth_surface_texture_variant_is_within_paper_accuracy(queue):
-    # a smooth beating tube like the paper's 3-D case: the texture path stays below 0.05 mm
-    a = 2 * np.pi * np.arange(31) / 31
-    b = np.linspace(-1.0, 1.0, 12)
-    keys = []
-    for t in range(35):
-        phase = 2 * np.pi * t / 35
-        radius = (24.0 + 3.0 * np.sin(phase)) * (1.0 - 0.35 * b**2)
-        net = np.zeros((31, 12, 4))
-        net[..., 0] = radius[None, :] * np.cos(a)[:, None] + 60
-        net[..., 1] = radius[None, :] * np.sin(a)[:, None] - 40
-        net[..., 2] = 30.0 * b[None, :] * (1.0 + 0.05 * np.cos(phase)) + 25
-        net[..., 3] = 1.0
-        keys.append(net)
-    surf = NurbsSurface(np.stack(keys), Direction.from_blender(31, 4, cyclic=True), Direction.from_blender(12, 4),
-                        TimeModel(np.arange(35.0), "cyclic", "approximating"))
+    # the paper's 3-D case, a smooth beating tube (31 x 12 x 35): the texture path stays below 0.05 mm
+    surf = variants.table1_splines()["3-D"]
     rng = np.random.default_rng(1)
     n = 20000
     u = rng.uniform(*surf.u.domain, n)
