@@ -18,7 +18,9 @@ detector grows. One view (time 0, angle 0), line integrals only:
 
 Also the host's peak resident memory (``ru_maxrss``) after rendering, and
 with ``--cli-sweeps`` the peak resident memory of the command line rendering
-every view of each sample scene to EXR files (a process of its own each).
+every view of each sample scene to EXR files (a process of its own each), and
+with ``--views-growth 10,90,360`` that of the heart phantom's first 10, 90 and
+360 views (``--views 0:N``), with and without previews: it must not grow with N.
 Writes bench/results/memory-<device>-<size>-b<budget>.json.
 """
 
@@ -52,8 +54,9 @@ CHILD_RSS = (
 )
 
 
-def cli_sweep_rss(scene_path: Path, device, previews: bool) -> dict:
-    """Peak RSS (MiB) of ``python -m xray_projector render`` over all views of a scene."""
+def cli_sweep_rss(scene_path: Path, device, previews: bool, views: int | None = None) -> dict:
+    """Peak RSS (MiB) of ``python -m xray_projector render`` over all views of a scene (the first
+    ``views`` of them if given)."""
     import subprocess
     import tempfile
 
@@ -63,11 +66,13 @@ def cli_sweep_rss(scene_path: Path, device, previews: bool) -> dict:
             command += ["--device", device]
         if not previews:
             command.append("--no-preview")
+        if views is not None:
+            command += ["--views", f"0:{views}"]
         started = time.perf_counter()
         done = subprocess.run([sys.executable, "-c", CHILD_RSS, *command], check=True, capture_output=True, text=True)
         seconds = time.perf_counter() - started
     scene = load_scene(scene_path)
-    return {"scene": scene_path.name, "views": scene.geometry.views, "previews": previews,
+    return {"scene": scene_path.name, "views": views or scene.geometry.views, "previews": previews,
             "detector": [scene.geometry.width, scene.geometry.height],
             "peak_rss_mib": int(done.stdout.split()[-1]) / 1024, "seconds": seconds}
 
@@ -109,6 +114,8 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=4096)
     parser.add_argument("--budget-mib", type=int, default=2048)
     parser.add_argument("--cli-sweeps", action="store_true", help="also the command line's peak RSS per sample scene")
+    parser.add_argument("--views-growth", default=None, metavar="N,N,...",
+                        help="also the command line's peak RSS over the heart phantom's first N views, for each N")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -139,6 +146,13 @@ def main(argv=None):
         for r in record["cli_sweeps"]:
             print(f"command line, {r['scene']}{'' if r['previews'] else ' --no-preview'}: {r['views']} views of "
                   f"{r['detector'][0]}x{r['detector'][1]}, "
+                  f"peak RSS {r['peak_rss_mib']:.0f} MiB, {r['seconds']:.1f} s")
+    if args.views_growth:
+        counts = [int(n) for n in args.views_growth.split(",")]
+        record["views_growth"] = [cli_sweep_rss(SCENE, args.device, previews, n) for previews in (True, False)
+                                  for n in counts]
+        for r in record["views_growth"]:
+            print(f"command line, heart phantom views 0:{r['views']}{'' if r['previews'] else ' --no-preview'}: "
                   f"peak RSS {r['peak_rss_mib']:.0f} MiB, {r['seconds']:.1f} s")
     print(f"wrote {write_result(args.out, f'memory-{slug(device.name)}-{args.size}-b{args.budget_mib}', record)}")
 

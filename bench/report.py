@@ -216,14 +216,28 @@ def memory_table() -> list[str]:
     sweeps = [(record, r) for record in records for r in record.get("cli_sweeps", [])]
     if sweeps:
         lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
-                  "sample scene, peak resident memory of its process (`--cli-sweeps`). With previews it keeps",
-                  "the previewed channel of every view (1.2 MB per 640×480 view) for their common window;",
-                  "with `--no-preview` it keeps no image:", "",
+                  "sample scene, peak resident memory of its process (`--cli-sweeps`). The previews' common",
+                  "window comes from a fixed-size sample and the previews from the files read back",
+                  "(docs/sweeps.md, \"Memory\"), so neither keeps the images of the views:", "",
                   *table_head("device", "scene", "views", "detector", "previews", "peak RSS MiB", "s")]
         for record, r in sweeps:
             lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
                          f"{r['detector'][0]}×{r['detector'][1]} | {'yes' if r.get('previews', True) else 'no'} | "
                          f"{r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
+    return lines + views_growth_table(records)
+
+
+def views_growth_table(records: list[dict]) -> list[str]:
+    """The command line's peak RSS over the heart phantom's first N views (``--views-growth``)."""
+    rows = [(record, r) for record in records for r in record.get("views_growth", [])]
+    if not rows:
+        return []
+    lines = ["", "The command line over the heart phantom's first N views (`--views-growth`, `--views 0:N`):",
+             "memory must not grow with N.", "",
+             *table_head("device", "views", "detector", "previews", "peak RSS MiB", "s")]
+    for record, r in rows:
+        lines.append(f"| {device_label(record['machine'])} | {r['views']} | {r['detector'][0]}×{r['detector'][1]} | "
+                     f"{'yes' if r['previews'] else 'no'} | {r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
     return lines
 
 

@@ -362,11 +362,17 @@ WINDOW_SAMPLES = 1 << 20  # a preview window comes from at most this many values
 WINDOW_BLOCK = 1 << 20  # values hashed at a time: the window's working memory stays a few blocks
 
 
-def _sample_keys(view: int, pixels: np.ndarray) -> np.ndarray:
-    """A pseudo-random 64-bit key per (view, pixel) (splitmix64): the sample a window keeps
-    depends on the values only, never on the order in which views arrive."""
-    x = (np.uint64(int(view) & 0xFFFFFFFF) << np.uint64(32)) + pixels.astype(np.uint64)
-    x = x + np.uint64(0x9E3779B97F4A7C15)
+def _sample_keys(pixel_keys: np.ndarray, view_key: np.uint64) -> np.ndarray:
+    """Keys of one view's pixels: the pixel's hash XOR the view's, mixed by a multiply and a
+    shift so that the key's high bits depend on both (the views do not share one set of
+    pixels). Distinct for distinct (view, pixel), and independent of the order views come in."""
+    x = (pixel_keys ^ view_key) * np.uint64(0xBF58476D1CE4E5B9)
+    return x ^ (x >> np.uint64(31))
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser: distinct uint64 inputs to well-mixed pseudo-random keys."""
+    x = x.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     return x ^ (x >> np.uint64(31))
@@ -375,7 +381,8 @@ def _sample_keys(view: int, pixels: np.ndarray) -> np.ndarray:
 class PreviewWindow:
     """The display window of many views in memory bounded by ``capacity``, not by the views.
 
-    Each finite value gets a hash key of its (view, pixel); the window keeps the
+    Each finite value gets a pseudo-random key from its view and pixel (``_sample_keys``); the
+    window keeps the
     ``capacity`` values of smallest key (a bottom-k sample: a uniform sample
     without replacement, the same whatever order the views are added in) and the
     exact minimum and maximum. With at most ``capacity`` finite values the window
@@ -390,30 +397,52 @@ class PreviewWindow:
         self.keys = np.empty(0, dtype=np.uint64)
         self.values = np.empty(0, dtype=np.float64)
         self.lowest, self.highest = math.inf, -math.inf
+        self.threshold = None  # once the sample is full: its largest key, which no larger key can displace
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # candidates not merged yet
+        self.pending_count = 0
+        self.pixel_keys = np.empty(0, dtype=np.uint64)  # _splitmix64 of the pixel indices, computed once
 
     def add(self, view: int, image) -> None:
         flat = np.asarray(image).reshape(-1)
+        if self.pixel_keys.size < flat.size:
+            self.pixel_keys = _splitmix64(np.arange(flat.size, dtype=np.uint64))
+        view_key = _splitmix64(np.array([view], dtype=np.uint64))[0]
         for start in range(0, flat.size, WINDOW_BLOCK):
             block = flat[start : start + WINDOW_BLOCK]
-            finite = np.flatnonzero(np.isfinite(block))
-            if finite.size:
-                self._merge(_sample_keys(view, finite + start), block[finite].astype(np.float64))
+            keys = _sample_keys(self.pixel_keys[start : start + block.size], view_key)
+            finite = np.isfinite(block)
+            if not finite.all():
+                keys, block = keys[finite], block[finite]
+            if block.size:
+                self._offer(keys, block)
 
-    def _merge(self, keys: np.ndarray, values: np.ndarray) -> None:
+    def _offer(self, keys: np.ndarray, values: np.ndarray) -> None:
         self.lowest = min(self.lowest, float(values.min()))
         self.highest = max(self.highest, float(values.max()))
-        if self.keys.size == self.capacity:  # full: only keys below the largest kept one can enter
-            entering = keys < self.keys.max()
+        if self.threshold is not None:
+            entering = keys < self.threshold
             keys, values = keys[entering], values[entering]
-        keys = np.concatenate([self.keys, keys])
-        values = np.concatenate([self.values, values])
+        self.pending.append((keys, values.astype(np.float64)))
+        self.pending_count += keys.size
+        # Merging costs the whole sample: once it is full, only after half of it has come in.
+        if self.threshold is None or self.pending_count > self.capacity // 2:
+            self._merge()
+
+    def _merge(self) -> None:
+        keys = np.concatenate([self.keys, *(k for k, _ in self.pending)])
+        values = np.concatenate([self.values, *(v for _, v in self.pending)])
+        self.pending, self.pending_count = [], 0
         if keys.size > self.capacity:
             kept = np.argpartition(keys, self.capacity - 1)[: self.capacity]
             keys, values = keys[kept], values[kept]
+        if keys.size == self.capacity:
+            self.threshold = keys.max()
         self.keys, self.values = keys, values
 
     def window(self, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
         """(lo, hi) from the percentiles of the sample; the exact extremes where those coincide; never empty."""
+        if self.pending:
+            self._merge()
         if self.values.size == 0:
             return 0.0, 1.0
         lo, hi = (float(x) for x in np.percentile(self.values, [low_percentile, high_percentile]))
