@@ -235,6 +235,12 @@ def check_views_finite(matrices: np.ndarray, where: str) -> None:
                              "overflow float64; scale the matrix")
 
 
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(n, 8, 3): the corners of n boxes given as (n, 2, 3) (low, high)."""
+    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])  # (8, 3) of 0/1
+    return np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])
+
+
 def reaching_behind(w: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Per triangle: some corners behind the source plane (``w <= 0``, one value per vertex),
     some in front. Its projection is unbounded, so the projector cannot draw it."""
@@ -249,9 +255,7 @@ def find_object_behind_the_source(objects, geometry: Geometry) -> tuple[int, int
     An object's box wholly on one side settles a view at once; only where the box crosses the
     plane is the mesh at the view's time checked, triangle by triangle, as the projector would.
     """
-    boxes = np.array([obj.bounds() for obj in objects], dtype=np.float64)  # (objects, 2, 3)
-    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])
-    corners = np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])  # (objects, 8, 3)
+    corners = box_corners(np.array([obj.bounds() for obj in objects], dtype=np.float64))
     meshes = {}
     for view, matrix in enumerate(geometry.matrices):
         w = corners @ matrix[2, :3] + matrix[2, 3]  # (objects, 8)

@@ -17,8 +17,8 @@ import numpy as np
 
 from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
 from .errors import SceneError
-from .geometry import (Geometry, check_circular_values, check_in_front_of_the_source, check_scene_extent,
-                       check_views_finite, circular_angles, circular_matrices)
+from .geometry import (Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
+                       check_scene_extent, check_views_finite, circular_angles, circular_matrices)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import material_from_spec
@@ -179,8 +179,7 @@ def orient_views(geometry: Geometry, objects, where: str) -> list[int]:
     across the source plane, are kept as given.
     """
     boxes = np.array([obj.bounds() for obj in objects], dtype=np.float64)  # (objects, 2, 3)
-    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])
-    corners = np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :]).reshape(-1, 3)
+    corners = box_corners(boxes).reshape(-1, 3)
     homogeneous = np.concatenate([corners, np.ones((len(corners), 1))], axis=1)
     flipped = []
     for k, matrix in enumerate(geometry.matrices):

@@ -20,7 +20,7 @@ import numpy as np
 
 from .device import build_program, choose_device, enqueue_copy
 from ..errors import DeviceError, SceneError
-from ..geometry import orientation_sign, reaching_behind, source_position
+from ..geometry import box_corners, orientation_sign, reaching_behind, source_position
 
 log = logging.getLogger(__name__)
 
@@ -175,8 +175,7 @@ def object_corners(scene) -> np.ndarray:
     # a margin for float32 device tessellation rounding just outside the exact box
     pad = 1e-3 + 1e-6 * np.abs(boxes).max(axis=(1, 2))
     boxes = boxes + np.stack([-pad, pad], axis=1)[:, :, None]
-    pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])  # (8, 3) of 0/1
-    return np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])
+    return box_corners(boxes)
 
 
 def visible_objects(corners: np.ndarray, matrix: np.ndarray, width: int, height: int):
