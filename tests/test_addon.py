@@ -710,7 +710,12 @@ def test_shown_view_switches_and_large_results_come_back_from_exr(scene, tmp_pat
     props.overwrite = True
     props.preview_view = 0
     mod("addon.api").render_scene(scene, out_dir=str(tmp_path))
-    assert images._last_results[scene.name][0] is None  # too large to keep: only the files
+    # too large to keep: another view comes back from its file, so the file's values are shown
+    output = mod("compute.io.output")
+    channels, _ = output.read_exr(tmp_path / "view_0003.exr")
+    np.testing.assert_array_equal(channels["line_integral"], result.arrays["line_integral"][3])
+    marked = {name: array + 1.0 for name, array in channels.items()}
+    output.write_exr(tmp_path / "view_0003.exr", marked, {}, overwrite=True)
     props.preview_view = 3
-    assert np.array_equal(images.image_array(image), result.arrays["line_integral"][3])
+    assert np.array_equal(images.image_array(image), marked["line_integral"])
     assert image["xray_view"] == 3
