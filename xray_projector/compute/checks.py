@@ -243,12 +243,6 @@ class Fields:
         value = self.value(name)
         return None if self._unset(name, value) else whole_number(value, self.label(name), **limits)
 
-    def boolean(self, name: str) -> bool:
-        value = self.value(name)
-        if not isinstance(value, bool):
-            raise SceneError(f"{self.label(name)} must be true or false, found {shown(value)}")
-        return value
-
     def string(self, name: str, choices=None) -> str | None:
         value = self.value(name)
         if self._unset(name, value):
@@ -271,9 +265,6 @@ class Fields:
             raise SceneError(f"{self.label(name)} must be {noun}, found {shown(value)}")
         return value
 
-    def nested(self, name: str, fieldset: FieldSet, **options) -> "Fields":
-        return Fields(self.value(name), self.label(name), fieldset, self.folder, **options)
-
     def path(self, name: str) -> Path:
         """A data file named by the field, inside the scene's folder (``DataFolder``)."""
         return self.folder.resolve(self.value(name), self.label(name))
@@ -291,10 +282,10 @@ class Fields:
         """Refuse every key that no getter read (notes such as "description" excepted)."""
         unknown = [key for key in self.data if key not in self.read and key not in NOTE_FIELDS]
         if unknown:
-            raise SceneError(unknown_fields_message(self.where, unknown, list(self.fieldset.fields)))
+            raise SceneError(_unknown_fields_message(self.where, unknown, list(self.fieldset.fields)))
 
 
-def unknown_fields_message(where: str, unknown, known) -> str:
+def _unknown_fields_message(where: str, unknown, known) -> str:
     """``where: unknown field 'energy_kev' (did you mean 'energy_keV'?)`` (known: ...)."""
     parts = []
     for key in map(str, unknown):

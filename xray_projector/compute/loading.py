@@ -90,7 +90,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
     imaging = _read_imaging(top, energy)
     focal_spot = focal_spot_from_spec(top.value("focal_spot"), top.label("focal_spot"))
-    top.value("blender")
+    top.value("blender")  # the add-on's record of the Blender scene it came from: accepted, not read
     top.report_unused()
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
                   energy_keV=energy, imaging=imaging, rays_per_pixel=rays, focal_spot=focal_spot)
