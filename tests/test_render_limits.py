@@ -40,8 +40,9 @@ def test_a_detector_too_large_for_this_machine_fails_at_once_naming_field_and_by
     code = cli.main(["render", str(scene_file(tmp_path, detector=(32768, 32768))), "--out", str(out)])
     line = one_error_line(capsys.readouterr().err)
     assert code == 2
-    # The command line holds one chunk per device: 2 views (the whole sweep) of 2^30 float32 pixels.
-    assert "field 'detector'" in line and f"{2 * 4 * 2 ** 30 / 1e9:.3g} GB" in line, line
+    # The command line holds three chunks of the one device (rendering, queued, being written),
+    # of 2 views (the whole sweep) each, of 2^30 float32 pixels.
+    assert "field 'detector'" in line and f"{3 * 2 * 4 * 2 ** 30 / 1e9:.3g} GB" in line, line
     assert not out.exists()
 
 

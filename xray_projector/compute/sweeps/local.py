@@ -497,12 +497,13 @@ def render_sweep(
 
 
 def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]], returned_views: int) -> None:
-    """``rendering.check_render_memory`` for a sweep: the returned arrays plus a chunk per device
-    held at once on the host, a chunk's batch on each device."""
+    """``rendering.check_render_memory`` for a sweep: on the host the returned arrays plus the
+    chunks in flight (one rendering and one queued per device, one being written), a chunk's
+    batch on each device."""
     from ..rendering import check_render_memory
 
     largest = max((len(chunk) for chunk in chunks), default=0)
-    held = returned_views + largest * len(projectors)
+    held = returned_views + largest * (2 * len(projectors) + 1)
     for projector in projectors:
         device = getattr(projector, "device", None)
         batch = min(largest, getattr(projector, "batch_views", largest))
