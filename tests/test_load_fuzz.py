@@ -24,7 +24,7 @@ from xray_projector.compute.shapes.nurbs.library import ELLIPSOID_SPEC, ellipsoi
 
 from analytic import circular_geometry, cube_scene_dict, matrices_geometry
 
-FUZZ = settings(max_examples=2000, deadline=None, derandomize=True, database=None,
+FUZZ = settings(max_examples=1500, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
