@@ -4,10 +4,10 @@
  * bounding box (clipped to the current tile) and appends a fragment for each
  * centre inside it.
  *
- * Watertight inclusion, no epsilon: each edge function is evaluated with its
- * two end points in a canonical (lexicographic) order, so the two triangles
- * sharing an edge compute the very same double and see it with opposite
- * signs. A centre exactly on an edge (value 0) goes to the triangle whose
+ * Watertight inclusion: each edge function is evaluated with its two end
+ * points in a canonical (lexicographic) order, so the two triangles sharing
+ * an edge compute the very same double and see it with opposite signs. A
+ * centre on an edge (value 0, up to rounding: below) goes to the triangle whose
  * interior lies towards +x (then +y): the same as nudging every ray by an
  * infinitesimal step in that direction, which a closed mesh crosses an even
  * number of times with alternating entry and exit. Hence no centre is
