@@ -516,14 +516,10 @@ def test_invalid_settings_are_clear_reports(scene, tmp_path, capfd):
 
 
 def test_no_opencl_platform_is_reported_with_the_fix(scene, capfd, monkeypatch):
-    device = mod("compute.opencl.device")
-    errors = mod("compute.errors")
+    import pyopencl
+
     preferences = mod("addon.preferences")
-
-    def no_platform():
-        raise errors.DeviceError(device.INSTALL_HINT)
-
-    monkeypatch.setattr(device, "_platforms", no_platform)
+    monkeypatch.setattr(pyopencl, "get_platforms", lambda: [])  # a machine without an OpenCL driver
     records = []
     handler = logging.Handler()
     handler.emit = records.append

@@ -73,7 +73,7 @@ def build(scenario: str, out: Path):
 def blender_images(scene) -> dict:
     """Every view of every X-ray image, as Blender holds it (stepping the Shown View)."""
     images = importlib.import_module(f"{ADDON}.addon.images")
-    count = len(images._last_results[scene.name][1])
+    count = len(list(Path(scene.xray.output_dir).glob("view_*.exr")))  # one file per rendered view
     views: dict = {}
     for k in range(count):
         scene.xray.preview_view = k  # its update callback shows view k
