@@ -7,6 +7,7 @@ every writer and reader of scene files takes them from here.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -17,6 +18,29 @@ from ..geometry import Geometry
 FORMAT_NAME = "xray-projector-scene"
 FORMAT_VERSION = 1
 DEFAULT_ENERGY_KEV = 70.0  # where materials given by composition are evaluated
+
+
+@runtime_checkable
+class SceneObject(Protocol):
+    """What every stage after loading asks of a scene object (meshes and NURBS surfaces).
+
+    Readers registered in ``loading.OBJECT_READERS`` return one. Beyond this, only device
+    tessellation reads more of a kind it knows (a ``NurbsObject``'s surface and grid).
+    """
+
+    name: str
+    material: str  # a key of Scene.materials
+    priority: int  # the larger wins where objects overlap
+
+    @property
+    def is_static(self) -> bool:
+        """True when ``mesh_at`` gives the same mesh at every time."""
+
+    def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) float64 vertices in mm and (M, 3) int triangles, closed and outward, at ``time``."""
+
+    def bounds(self) -> np.ndarray:
+        """(2, 3): the smallest and largest corner of a box holding the object at every time."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +93,7 @@ class MeshObject:
 @dataclass
 class Scene:
     materials: dict[str, Material]
-    objects: list
+    objects: list[SceneObject]
     geometry: Geometry
     i0: float = 1.0
     source: str = "<dict>"  # where the scene came from, for messages and metadata

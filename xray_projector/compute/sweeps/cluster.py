@@ -35,6 +35,7 @@ from typing import Callable
 
 from ..errors import OutputError
 from ..opencl.cache import ContextCache
+from ..scene.model import Scene
 from ..io.output import exr_name, preview_channel, temporary_files
 from .local import (
     DEFAULT_CHUNK_VIEWS,
@@ -231,7 +232,7 @@ def _plan_sweep(scene, client, views, chunk_views: int, previews: bool):
     from ..io.output import output_names
     from ..loading import load_scene
 
-    if not hasattr(scene, "geometry"):
+    if not isinstance(scene, Scene):
         scene = load_scene(scene)
     views = sweep_views(scene, views)
     names = output_names(views, previews)
