@@ -8,7 +8,7 @@ import pytest
 # bench/ is importable (appended, so tests/ and the package come first): the paper's evaluation
 # variants and its Table 3 experiment are benchmark code, which tests/test_tessellation_variants.py
 # and tests/test_reconstruction.py import by module name (tessellation_variants, reconstruction),
-# as bench's own scripts import each other; no test loads a file by its path.
+# as bench's own scripts import each other; no test loads a bench file by its path.
 sys.path.append(str(Path(__file__).resolve().parent.parent / "bench"))
 
 
