@@ -462,18 +462,22 @@ def test_command_line_prints_progress_and_keeps_only_the_previews(scene, tmp_pat
     blender_env.nurbs_sphere()
     blender_env.small_geometry(scene, views=3)
     job_module = mod("addon.job")
-    kept = []
-    original = job_module.RenderJob._allocate
+    jobs = []
 
-    def spy(job, channels):
-        original(job, channels)
-        kept.append(sorted(job.results))
+    class RecordedJob(job_module.RenderJob):  # the CLI's job, kept to read its results afterwards
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            jobs.append(self)
 
-    monkeypatch.setattr(job_module.RenderJob, "_allocate", spy)
+    monkeypatch.setattr(job_module, "RenderJob", RecordedJob)
+    scene.xray.output_path_length = True  # a second channel in every file, not kept in memory
     assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 0
     err = capfd.readouterr().err
     assert "xray_projector: reading the scene at view time 1/1" in err and "xray_projector: rendering view 3/3" in err
-    assert kept == [["line_integral"]]  # the preview's output only, not every channel of every view
+    (job,) = jobs
+    assert sorted(job.results) == ["line_integral"]  # the preview's output only, not every channel of every view
+    channels, _ = mod("compute.io.output").read_exr(tmp_path / "cli" / "view_0000.exr")
+    assert any(name.startswith("path_length.") for name in channels)
     assert len(list((tmp_path / "cli").glob("view_*.exr"))) == 3
 
 
