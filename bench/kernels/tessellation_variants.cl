@@ -164,7 +164,34 @@ inline float4 fetch(__global const float4* c, int nu, int nv, float x, float y, 
 #endif
 }
 
-// map_*: index coordinate = param * map.x + map.y (in the padded array).
+// Positions x[2 d], x[2 d + 1] and weights g[2 d], g[2 d + 1] of dimension d (u, v, t) at
+// point n; map_*: index coordinate = param * map.x + map.y (in the padded array).
+inline void lerp_taps(int n, __global const float* pu, __global const float* pv, __global const float* ps,
+                      float2 map_u, float2 map_v, float2 map_t, float* x, float* g)
+{
+    lerp_weights(pu[n] * map_u.x + map_u.y, &x[0], &x[1], &g[0], &g[1]);
+#if DIMS >= 2
+    lerp_weights(pv[n] * map_v.x + map_v.y, &x[2], &x[3], &g[2], &g[3]);
+#endif
+#if DIMS >= 3
+    lerp_weights(ps[n] * map_t.x + map_t.y, &x[4], &x[5], &g[4], &g[5]);
+#endif
+}
+
+// The 2 / 4 / 8 linear interpolations F(x, y, z) of the taps, weighted (Eqs. 5-7): F is the
+// arithmetic fetch (lerp8_points) or the texture unit's (image_points), the sums are the same.
+#if DIMS == 1
+#define LERP_SUM(F) (g[0] * F(x[0], 0.0f, 0.0f) + g[1] * F(x[1], 0.0f, 0.0f))
+#elif DIMS == 2
+#define LERP_SUM(F) (g[0] * (g[2] * F(x[0], x[2], 0.0f) + g[3] * F(x[0], x[3], 0.0f))                 \
+                   + g[1] * (g[2] * F(x[1], x[2], 0.0f) + g[3] * F(x[1], x[3], 0.0f)))
+#else
+#define LERP_SUM(F) (g[4] * (g[0] * (g[2] * F(x[0], x[2], x[4]) + g[3] * F(x[0], x[3], x[4]))          \
+                          + g[1] * (g[2] * F(x[1], x[2], x[4]) + g[3] * F(x[1], x[3], x[4])))         \
+                   + g[5] * (g[0] * (g[2] * F(x[0], x[2], x[5]) + g[3] * F(x[0], x[3], x[5]))          \
+                          + g[1] * (g[2] * F(x[1], x[2], x[5]) + g[3] * F(x[1], x[3], x[5]))))
+#endif
+
 __kernel void lerp8_points(__global const float4* c, int nu, int nv, float2 map_u, float2 map_v, float2 map_t,
                            __global const float* pu, __global const float* pv, __global const float* ps,
                            int count, __global float* out)
@@ -172,25 +199,12 @@ __kernel void lerp8_points(__global const float4* c, int nu, int nv, float2 map_
     int n = get_global_id(0);
     if (n >= count)
         return;
-    float xu0, xu1, gu0, gu1;
-    lerp_weights(pu[n] * map_u.x + map_u.y, &xu0, &xu1, &gu0, &gu1);
-#if DIMS == 1
-    float4 s = gu0 * fetch(c, nu, nv, xu0, 0.0f, 0.0f) + gu1 * fetch(c, nu, nv, xu1, 0.0f, 0.0f);
-#else
-    float xv0, xv1, gv0, gv1;
-    lerp_weights(pv[n] * map_v.x + map_v.y, &xv0, &xv1, &gv0, &gv1);
-#if DIMS == 2
-    float4 s = gu0 * (gv0 * fetch(c, nu, nv, xu0, xv0, 0.0f) + gv1 * fetch(c, nu, nv, xu0, xv1, 0.0f))
-             + gu1 * (gv0 * fetch(c, nu, nv, xu1, xv0, 0.0f) + gv1 * fetch(c, nu, nv, xu1, xv1, 0.0f));
-#else
-    float xt0, xt1, gt0, gt1;
-    lerp_weights(ps[n] * map_t.x + map_t.y, &xt0, &xt1, &gt0, &gt1);
-    float4 s = gt0 * (gu0 * (gv0 * fetch(c, nu, nv, xu0, xv0, xt0) + gv1 * fetch(c, nu, nv, xu0, xv1, xt0))
-                    + gu1 * (gv0 * fetch(c, nu, nv, xu1, xv0, xt0) + gv1 * fetch(c, nu, nv, xu1, xv1, xt0)))
-             + gt1 * (gu0 * (gv0 * fetch(c, nu, nv, xu0, xv0, xt1) + gv1 * fetch(c, nu, nv, xu0, xv1, xt1))
-                    + gu1 * (gv0 * fetch(c, nu, nv, xu1, xv0, xt1) + gv1 * fetch(c, nu, nv, xu1, xv1, xt1)));
-#endif
-#endif
+    float x[6];
+    float g[6];
+    lerp_taps(n, pu, pv, ps, map_u, map_v, map_t, x, g);
+#define FETCH(a, b, d) fetch(c, nu, nv, a, b, d)
+    float4 s = LERP_SUM(FETCH);
+#undef FETCH
     vstore3(s.xyz, n, out);
 }
 
@@ -199,10 +213,10 @@ __constant sampler_t linear_sampler = CLK_NORMALIZED_COORDS_FALSE | CLK_ADDRESS_
 
 #if DIMS == 3
 #define IMAGE_T image3d_t
-#define TEX(x, y, z) read_imagef(img, linear_sampler, (float4)((x) + 0.5f, (y) + 0.5f, (z) + 0.5f, 0.0f))
+#define TEX(a, b, d) read_imagef(img, linear_sampler, (float4)((a) + 0.5f, (b) + 0.5f, (d) + 0.5f, 0.0f))
 #else
 #define IMAGE_T image2d_t
-#define TEX(x, y, z) read_imagef(img, linear_sampler, (float2)((x) + 0.5f, (y) + 0.5f))
+#define TEX(a, b, d) read_imagef(img, linear_sampler, (float2)((a) + 0.5f, (b) + 0.5f))
 #endif
 
 __kernel void image_points(__read_only IMAGE_T img, float2 map_u, float2 map_v, float2 map_t,
@@ -212,24 +226,9 @@ __kernel void image_points(__read_only IMAGE_T img, float2 map_u, float2 map_v, 
     int n = get_global_id(0);
     if (n >= count)
         return;
-    float xu0, xu1, gu0, gu1;
-    lerp_weights(pu[n] * map_u.x + map_u.y, &xu0, &xu1, &gu0, &gu1);
-#if DIMS == 1
-    float4 s = gu0 * TEX(xu0, 0.0f, 0.0f) + gu1 * TEX(xu1, 0.0f, 0.0f);
-#else
-    float xv0, xv1, gv0, gv1;
-    lerp_weights(pv[n] * map_v.x + map_v.y, &xv0, &xv1, &gv0, &gv1);
-#if DIMS == 2
-    float4 s = gu0 * (gv0 * TEX(xu0, xv0, 0.0f) + gv1 * TEX(xu0, xv1, 0.0f))
-             + gu1 * (gv0 * TEX(xu1, xv0, 0.0f) + gv1 * TEX(xu1, xv1, 0.0f));
-#else
-    float xt0, xt1, gt0, gt1;
-    lerp_weights(ps[n] * map_t.x + map_t.y, &xt0, &xt1, &gt0, &gt1);
-    float4 s = gt0 * (gu0 * (gv0 * TEX(xu0, xv0, xt0) + gv1 * TEX(xu0, xv1, xt0))
-                    + gu1 * (gv0 * TEX(xu1, xv0, xt0) + gv1 * TEX(xu1, xv1, xt0)))
-             + gt1 * (gu0 * (gv0 * TEX(xu0, xv0, xt1) + gv1 * TEX(xu0, xv1, xt1))
-                    + gu1 * (gv0 * TEX(xu1, xv0, xt1) + gv1 * TEX(xu1, xv1, xt1)));
-#endif
-#endif
+    float x[6];
+    float g[6];
+    lerp_taps(n, pu, pv, ps, map_u, map_v, map_t, x, g);
+    float4 s = LERP_SUM(TEX);
     vstore3(s.xyz, n, out);
 }
