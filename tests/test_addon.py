@@ -529,11 +529,13 @@ def test_no_opencl_platform_is_reported_with_the_fix(scene, capfd, monkeypatch):
     handler.emit = records.append
     logger = logging.getLogger(blender_env.ADDON_MODULE)
     logger.addHandler(handler)
-    monkeypatch.setitem(preferences._status, "logged", False)
     try:
         devices, error = preferences.probe(force=True)
         assert devices == [] and error.startswith("No OpenCL platform found") and "Install an OpenCL driver" in error
         assert any("No OpenCL platform found" in r.getMessage() for r in records)  # in the log
+        records.clear()
+        preferences.probe(force=True)  # probed again (panels do as they draw): logged once only
+        assert not any("No OpenCL platform found" in r.getMessage() for r in records)
         blender_env.nurbs_sphere()
         blender_env.small_geometry(scene, views=1)
         cancelled(r"No OpenCL platform found\. Install an OpenCL driver")

@@ -22,15 +22,16 @@ log = logging.getLogger(__name__)
 ADDON_ID = __package__.rpartition(".")[0]  # the extension's module, e.g. bl_ext.user_default.xray_projector
 VENDORS_FOLDER = "opencl_vendors"  # in the extension's user folder: the generated .icd for the bundled PoCL
 
-# (devices: list of compute.opencl.device.DeviceInfo, error message or None)
-_status: dict = {"probed": False, "devices": [], "error": None, "logged": False}
+# (devices: list of compute.opencl.device.DeviceInfo, error message or None, the error last logged)
+_status: dict = {"probed": False, "devices": [], "error": None, "logged": None}
 _keep_alive: list = []
 _device_items: list = [("AUTO", "Automatic", "First GPU with double precision, else the first such device")]
 
 
 def probe(force: bool = False, log_error: bool = True) -> tuple[list, str | None]:
-    """The OpenCL devices, or an error message naming the fix (cached). The first error
-    is logged unless ``log_error`` is False (a caller that prints it itself)."""
+    """The OpenCL devices, or an error message naming the fix (cached). An error is logged
+    once, not at every probe (panels probe as they draw), unless ``log_error`` is False (a
+    caller that prints it itself); once devices are found, the next error is logged again."""
     if _status["probed"] and not force:
         return _status["devices"], _status["error"]
     from ..compute.errors import DeviceError
@@ -47,9 +48,11 @@ def probe(force: bool = False, log_error: bool = True) -> tuple[list, str | None
     if error:
         error = friendly_device_error(error)
     _status.update(probed=True, devices=devices, error=error)
-    if error and log_error and not _status["logged"]:
+    if error and log_error and _status["logged"] != error:
         log.error("%s", error)
-        _status["logged"] = True
+        _status["logged"] = error
+    elif not error:
+        _status["logged"] = None
     items = [
         (d.spec, f"{d.name} ({d.platform})", f"{d.kind}, {d.memory_mb} MB{'' if d.fp64 else ', no double precision'}")
         for d in devices
