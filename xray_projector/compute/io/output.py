@@ -358,7 +358,7 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-WINDOW_SAMPLES = 1 << 20  # a preview window comes from at most this many values (16 MB of sample)
+WINDOW_SAMPLES = 1 << 18  # a preview window comes from at most this many values (4 MB of sample)
 WINDOW_BLOCK = 1 << 20  # values hashed at a time: the window's working memory stays a few blocks
 
 
@@ -388,7 +388,7 @@ class PreviewWindow:
     exact minimum and maximum. With at most ``capacity`` finite values the window
     is exact: the percentiles of all of them. With more, the rank of each window
     edge among all values is off its percentile by a standard deviation of
-    sqrt(p (1 - p) / capacity) (p = 0.005: 7e-5 of the values at the default
+    sqrt(p (1 - p) / capacity) (p = 0.005: 1.4e-4 of the values at the default
     capacity); tests/test_preview_window.py holds it to six of them.
     """
 
