@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analytic import circular_geometry, scene_dict
+from analytic import circular_geometry, matrices_geometry, scene_dict
 from xray_projector.compute import SceneError, load_scene
+from xray_projector.compute.geometry import circular_matrices
 from xray_projector.compute.shapes.primitives import box, uv_sphere
 
 
@@ -37,6 +38,15 @@ def test_circular_values_that_overflow_are_refused_naming_the_field(changes, fie
     geometry = circular_geometry(detector=(16, 12), views=4)
     geometry.update(changes)
     assert f"geometry: field '{field}' must lie" in one_line_error(ball_scene(geometry))
+
+
+@pytest.mark.parametrize("factor", [1e-300, 1e-310, 1e300])
+def test_matrices_scaled_beyond_float64_are_refused_naming_the_view(factor):
+    """A matrix may be scaled by any positive factor, but one of 1e-300 made the ray directions
+    overflow (an all-NaN view), one of 1e-310 a numpy traceback."""
+    good = circular_matrices(800.0, 1200.0, (16, 12), (2.0, 2.0), [0.0, 90.0])
+    geometry = matrices_geometry([good[0], good[1] * factor], (16, 12), (2.0, 2.0))
+    assert "geometry: view 1: the matrix's entries are of size" in one_line_error(ball_scene(geometry))
 
 
 def test_the_largest_accepted_circular_values_give_finite_matrices():

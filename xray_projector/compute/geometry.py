@@ -225,14 +225,28 @@ def check_circular_values(sid: float, sdd: float, pixel_size, offset, label) -> 
                          f"found {list(offset)}")
 
 
+# The projector squares ray directions (M^-1 times pixel coordinates) and multiplies matrix
+# entries by coordinates: entries of a size outside this range overflow or underflow float64.
+MATRIX_SCALE_RANGE = (1e-100, 1e100)
+
+
 def check_views_finite(matrices: np.ndarray, where: str) -> None:
-    """Raise ``SceneError`` for a view whose source or ray directions overflow float64."""
+    """Raise ``SceneError`` for a view whose matrix entries, source or ray directions leave the
+    range float64 computes them in."""
+    low, high = MATRIX_SCALE_RANGE
     for k, matrix in enumerate(matrices):
+        scale = float(np.abs(matrix[:, :3]).max())
+        if not low <= scale <= high:
+            raise SceneError(f"{where}: view {k}: the matrix's entries are of size {scale:.3g}; scale it (any "
+                             f"positive factor gives the same projection) to entries between {low:g} and {high:g}")
         with np.errstate(all="ignore"):
-            derived = np.concatenate([np.linalg.inv(matrix[:, :3]).ravel(), source_position(matrix)])
+            try:
+                derived = np.concatenate([np.linalg.inv(matrix[:, :3]).ravel(), source_position(matrix)])
+            except np.linalg.LinAlgError:
+                derived = np.array([np.inf])
         if not np.all(np.isfinite(derived)):
             raise SceneError(f"{where}: view {k}: the source position or the ray directions of this matrix "
-                             "overflow float64; scale the matrix")
+                             "overflow float64 (is its left 3x3 block singular?)")
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@
 typedef struct {
     double2 a, b, c;     /* screen corners */
     double orient;       /* +1 or -1: winding on screen */
-    double tol_ab, tol_bc, tol_ca;  /* edge values this small count as 0 */
+    double3 tolerance;   /* per edge (ab, bc, ca): values this small count as 0 */
     int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
     double3 A, B, C;     /* corners relative to the local origin (mm) */
     uint tag;            /* object | EXIT_BIT */
@@ -69,12 +69,11 @@ inline double edge_tolerance(double2 a, double2 b, double span)
     return EDGE_ROUNDING * (fabs(b.x - a.x) + fabs(b.y - a.y)) * (1.0 + reach + span);
 }
 
-inline bool inside_edge(double2 a, double2 b, double orient, double tolerance, double px, double py)
+/* The tie of edge a->b, the same for every centre on it: does the interior
+ * normal of the edge (pointing into the triangle) point towards +x, or
+ * along the edge's normal towards +y for a horizontal edge? */
+inline bool edge_tie(double2 a, double2 b, double orient)
 {
-    double side = edge_value(a, b, px, py) * orient;
-    if (fabs(side) > tolerance)
-        return side > 0.0;
-    /* Tie: interior normal of this edge, pointing into the triangle. */
     double dy = b.y - a.y;
     double dx = b.x - a.x;
     double nx = fabs(dy) <= FLAT_SLOPE * fabs(dx) ? 0.0 : -dy * orient;
@@ -82,12 +81,22 @@ inline bool inside_edge(double2 a, double2 b, double orient, double tolerance, d
     return nx > 0.0 || (nx == 0.0 && ny > 0.0);
 }
 
+/* `tolerance` is the edge's, worked out once per triangle: evaluated per
+ * pixel it made the rasterize stage 40% slower on PoCL. */
+inline bool inside_edge(double2 a, double2 b, double orient, double tolerance, double px, double py)
+{
+    double side = edge_value(a, b, px, py) * orient;
+    if (fabs(side) > tolerance)
+        return side > 0.0;
+    return edge_tie(a, b, orient);
+}
+
 inline bool covers(const Triangle *t, int i, int j)
 {
     double px = (double)i, py = (double)j;
-    return inside_edge(t->a, t->b, t->orient, t->tol_ab, px, py) &&
-           inside_edge(t->b, t->c, t->orient, t->tol_bc, px, py) &&
-           inside_edge(t->c, t->a, t->orient, t->tol_ca, px, py);
+    return inside_edge(t->a, t->b, t->orient, t->tolerance.x, px, py) &&
+           inside_edge(t->b, t->c, t->orient, t->tolerance.y, px, py) &&
+           inside_edge(t->c, t->a, t->orient, t->tolerance.z, px, py);
 }
 
 /* Returns false if the triangle draws nothing in this tile. */
@@ -129,9 +138,8 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     if (area == 0.0)
         return false;
     t->orient = area > 0.0 ? 1.0 : -1.0;
-    t->tol_ab = edge_tolerance(t->a, t->b, span);
-    t->tol_bc = edge_tolerance(t->b, t->c, span);
-    t->tol_ca = edge_tolerance(t->c, t->a, span);
+    t->tolerance = (double3)(edge_tolerance(t->a, t->b, span), edge_tolerance(t->b, t->c, span),
+                             edge_tolerance(t->c, t->a, span));
     t->A = vertices[vertex_slot(tri.x, static_count, shift)].xyz;
     t->B = vertices[vertex_slot(tri.y, static_count, shift)].xyz;
     t->C = vertices[vertex_slot(tri.z, static_count, shift)].xyz;
