@@ -218,7 +218,8 @@ def memory_table() -> list[str]:
         lines += ["", "The command line (`python -m xray_projector render SCENE --out DIR`) over every view of each",
                   "sample scene, peak resident memory of its process (`--cli-sweeps`). The previews' common",
                   "window comes from a fixed-size sample and the previews from the files read back",
-                  "(docs/sweeps.md, \"Memory\"), so neither keeps the images of the views:", "",
+                  "(docs/sweeps.md, \"Memory\"), so neither keeps the images of the views (seconds: measured",
+                  "while other work shared the host's two cores):", "",
                   *table_head("device", "scene", "views", "detector", "previews", "peak RSS MiB", "s")]
         for record, r in sweeps:
             lines.append(f"| {device_label(record['machine'])} | {r['scene']} | {r['views']} | "
@@ -232,12 +233,17 @@ def views_growth_table(records: list[dict]) -> list[str]:
     rows = [(record, r) for record in records for r in record.get("views_growth", [])]
     if not rows:
         return []
+    rows += [(record, r) for record in records for r in record.get("views_growth_before", [])]
     lines = ["", "The command line over the heart phantom's first N views (`--views-growth`, `--views 0:N`):",
-             "memory must not grow with N.", "",
-             *table_head("device", "views", "detector", "previews", "peak RSS MiB", "s")]
+             "memory must not grow with N. Rows of an older commit (`code`) measure the code before the",
+             "previews' window was sampled (it kept the previewed channel of every view). Seconds were",
+             "measured while other work shared the host's two cores: compare the memory.", "",
+             *table_head("device", "code", "views", "detector", "previews", "peak RSS MiB", "s")]
     for record, r in rows:
-        lines.append(f"| {device_label(record['machine'])} | {r['views']} | {r['detector'][0]}×{r['detector'][1]} | "
-                     f"{'yes' if r['previews'] else 'no'} | {r['peak_rss_mib']:.0f} | {r['seconds']:.1f} |")
+        seconds = f"{r['seconds']:.1f}" if "seconds" in r else "-"
+        lines.append(f"| {device_label(record['machine'])} | {r.get('code', '-')} | {r['views']} | "
+                     f"{r['detector'][0]}×{r['detector'][1]} | {'yes' if r['previews'] else 'no'} | "
+                     f"{r['peak_rss_mib']:.0f} | {seconds} |")
     return lines
 
 
