@@ -165,3 +165,28 @@ def test_closed_and_volume_checks_keep_their_messages():
     flat = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     with pytest.raises(SceneError, match="encloses no volume"):
         orient_closed_mesh(flat, np.array([[0, 1, 2], [0, 2, 1]]), "flat")
+
+
+def test_an_inside_out_part_reaching_the_projector_is_reported_as_unpaired(caplog):
+    """A count that goes below zero and comes back (exit, then entry) balances at the end of
+    the ray, yet its segment has no owner: the projector and the float64 reference must both
+    report those rays, and only those (the box's outward twin reports none)."""
+    from dataclasses import replace
+
+    from xray_projector.compute.opencl.projector import Projector
+    from xray_projector.compute.reference import reference_view
+
+    outward = load_scene(scene_dict([("part", "water", 0, *merged((*LARGE, False)))], {"water": 1.0},
+                                    matrices_geometry([MATRIX], (SIZE, SIZE))))
+    part = outward.objects[0]
+    inside_out = replace(outward, objects=[replace(part, triangles=part.triangles[:, ::-1].copy())])
+    chords = box_chord(*pixel_rays(MATRIX, SIZE, SIZE), *LARGE)
+
+    for scene, expected in ((outward, 0), (inside_out, int(np.count_nonzero(chords > TOL_MM)))):
+        projector = Projector()
+        with caplog.at_level(logging.WARNING):
+            projector.render(scene, outputs=("line_integral",))
+        reference = reference_view(scene, 0)
+        assert reference["unpaired"] == expected
+        assert projector.stats.unpaired_pixels == expected
+    assert "unpaired" in caplog.text

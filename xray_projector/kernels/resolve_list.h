@@ -22,10 +22,18 @@ inline void WITH_SPACE(sort_keys)(SPACE ulong *keys, uint n)
     }
 }
 
+/* A segment this long (relative to its depth, mm) is longer than rounding can
+ * make it: an exit and an entry at one point (a ray through a silhouette
+ * edge) may come out in either order, leaving a count of -1 over a gap of a
+ * few float steps, but a count below zero over a longer gap is an inside-out
+ * part or an open mesh, and its segment would silently get no owner. */
+#define NEGATIVE_GAP 0x1p-16f
+
 /* Walk the sorted crossings with an inside count per object and give every
  * segment to the highest-ranked object containing it. `active` has room for
  * n entries (object, count): a list of n crossings touches at most n objects.
- * Returns the sum of mu * length; adds per-material lengths to `paths`. */
+ * Returns the sum of mu * length; adds per-material lengths to `paths`.
+ * Sets *unpaired where a count ends away from zero or lasts below zero. */
 inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, uint n,
                                        __global const uint2 *objects, __constant float *mu,
                                        __global float *paths, uint material_stride,
@@ -39,7 +47,10 @@ inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, u
         uint tag = (uint)keys[k];
         if (k > 0 && depth > previous) {
             uint owner = NO_OWNER, owner_rank = 0;
+            bool lasting = depth - previous > NEGATIVE_GAP * (1.0f + fabs(depth));
             for (uint a = 0; a < n_active; ++a) {
+                if ((int)active[a].y < 0 && lasting)
+                    *unpaired = true;
                 uint rank = objects[active[a].x].y;
                 if ((int)active[a].y > 0 && (owner == NO_OWNER || rank > owner_rank)) {
                     owner = active[a].x;

@@ -507,7 +507,8 @@ class Projector:
         self._collect_profile()
         if self.stats.unpaired_pixels:
             log.warning(
-                "%s: %d pixels had unpaired entries/exits (is the source inside an object?)",
+                "%s: %d pixels had unpaired entries/exits, their path lengths are unreliable "
+                "(an open or inside-out mesh, or the source inside an object)",
                 scene.source, self.stats.unpaired_pixels,
             )
         if warn_blank:
