@@ -7,12 +7,15 @@ rendered path lengths are held to closed-form box chords (``analytic.box_chord``
 """
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from analytic import box_chord, matrices_geometry, pixel_rays, scene_dict
 from xray_projector.compute import SceneError, load_scene, render
+from xray_projector.compute.opencl.projector import Projector
+from xray_projector.compute.reference import reference_view
 from xray_projector.compute.shapes.mesh import orient_closed_mesh, signed_volume
 from xray_projector.compute.shapes.primitives import box, uv_sphere
 
@@ -171,11 +174,6 @@ def test_an_inside_out_part_reaching_the_projector_is_reported_as_unpaired(caplo
     """A count that goes below zero and comes back (exit, then entry) balances at the end of
     the ray, yet its segment has no owner: the projector and the float64 reference must both
     report those rays, and only those (the box's outward twin reports none)."""
-    from dataclasses import replace
-
-    from xray_projector.compute.opencl.projector import Projector
-    from xray_projector.compute.reference import reference_view
-
     outward = load_scene(scene_dict([("part", "water", 0, *merged((*LARGE, False)))], {"water": 1.0},
                                     matrices_geometry([MATRIX], (SIZE, SIZE))))
     part = outward.objects[0]
