@@ -141,3 +141,20 @@ def test_scene_file_path_and_view_subset(client, tmp_path):
         output.read_exr(tmp_path / "dask" / "view_0007.exr")[0]["line_integral"],
         output.read_exr(tmp_path / "single" / "view_0007.exr")[0]["line_integral"],
     )
+
+
+def test_resume_renders_only_the_missing_views_of_an_interrupted_dask_sweep(client, reference, tmp_path):
+    """Views 0-5 written by an earlier run; resume renders 6-11 only and the folder is the
+    single process's, previews and geometry.json over all twelve views (io/folder.py)."""
+    out = tmp_path / "dask"
+    render_sweep_dask(sweep_scene_dict(), client, out, views=list(range(6)), chunk_views=3, outputs=OUTPUTS,
+                      timeout=WAIT_S)
+    kept = {name: (out / name).stat().st_mtime_ns for name in ("view_0000.exr", "view_0005.exr")}
+    with pytest.raises(OutputError, match="already exists"):  # without resume, the earlier views are refused
+        render_sweep_dask(sweep_scene_dict(), client, out, chunk_views=3, outputs=OUTPUTS, timeout=WAIT_S)
+    summary = render_sweep_dask(sweep_scene_dict(), client, out, chunk_views=3, outputs=OUTPUTS, timeout=WAIT_S,
+                                resume=True)
+    assert sorted(v for r in summary.chunks for v in r.views) == list(range(6, VIEWS))
+    assert summary.views == list(range(VIEWS))
+    assert {name: (out / name).stat().st_mtime_ns for name in kept} == kept
+    assert_same_folder(out, reference)

@@ -154,8 +154,9 @@ def render_chunk_task(scene, views, out_dir, outputs, device, strategy, options,
     return report, list(result)
 
 
-def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[str]:
-    """The last task: clean up, check every view's file, write previews and geometry.json."""
+def finish_task(scene, views, out_dir, channels, previews: bool, names) -> tuple[list[str], list[str]]:
+    """The last task: clean up, check every view's file, write previews and geometry.json;
+    the file names and the channels."""
     from ..io.output import read_exr
 
     folder = Path(out_dir)
@@ -167,6 +168,7 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[
     missing = [v for v in views if not (folder / exr_name(v)).is_file()]
     if missing:
         raise OutputError(f"{folder}: {len(missing)} view file(s) missing after the sweep, first {exr_name(missing[0])}")
+    channels = channels or list(read_exr(folder / exr_name(views[0]))[0])  # a resumed sweep that rendered none
     if previews:
         shown = preview_channel(channels)
 
@@ -177,14 +179,17 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> list[
         # task's memory stays that of a few views, whatever their number.
         write_previews(folder, views, image_of, overwrite=True)
     write_sidecar(folder, scene, views, channels, overwrite=True)
-    return sorted(p.name for p in folder.iterdir() if p.name in set(names))
+    return sorted(p.name for p in folder.iterdir() if p.name in set(names)), channels
 
 
-def _check_task(out_dir, scene, views, outputs, previews: bool, overwrite: bool) -> str:
-    """Check the folder, make it, and with ``overwrite`` remove the render it held (io/folder.py)."""
+def _check_task(out_dir, scene, views, outputs, previews: bool, mode: str) -> tuple[list[int], list[int], list[str]]:
+    """Check the folder and make it (io/folder.py: ``mode`` "new", "overwrite" or "resume");
+    the sweep's views, those to render, and a resumed sweep's channels."""
     from ..io.folder import plan_folder
 
-    return str(plan_folder(out_dir, scene, views, outputs, previews, "overwrite" if overwrite else "new").open())
+    plan = plan_folder(out_dir, scene, views, outputs, previews, mode)
+    plan.open()
+    return plan.views, plan.todo, plan.channels
 
 
 # --------------------------------------------------------------------------- on the client
@@ -226,18 +231,19 @@ class _Deadline:
         return left
 
 
-def _plan_sweep(scene, client, views, chunk_views: int, previews: bool):
-    """The loaded scene, its checked views, the file names and the chunks (one task each),
-    balanced over the cluster's worker threads."""
-    from ..io.output import output_names
+def _plan_sweep(scene, views):
+    """The loaded scene and its checked views."""
     from ..loading import load_scene
 
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
-    views = sweep_views(scene, views)
-    names = output_names(views, previews)
+    return scene, sweep_views(scene, views)
+
+
+def _chunks(client, views, chunk_views: int) -> list[list[int]]:
+    """The chunks (one task each), balanced over the cluster's worker threads."""
     slots = max(1, sum(client.nthreads().values()))  # tasks the cluster runs at once
-    return scene, views, names, plan_chunks(views, slots, chunk_views)
+    return plan_chunks(views, slots, chunk_views) if views else []
 
 
 def _collect_chunks(distributed, client, futures: list, deadline: _Deadline, total: int, progress=None):
@@ -277,6 +283,7 @@ def render_sweep_dask(
     strategy: str = "local",
     overwrite: bool = False,
     previews: bool = True,
+    resume: bool = False,
     **options,
 ) -> DaskSweepSummary:
     """Render a sweep on the workers of ``client``; they write the files into ``out_dir``.
@@ -287,8 +294,10 @@ def render_sweep_dask(
     in contiguous chunks of at most ``chunk_views`` (``plan_chunks``, balanced
     over the cluster's worker threads), one task each, retried
     up to ``retries`` times on an error (a lost worker's tasks are rescheduled
-    by Dask itself). ``device``: see ``device_for_worker``. Existing files are
-    an error unless ``overwrite``. ``timeout`` (s) bounds every wait;
+    by Dask itself). ``device``: see ``device_for_worker``. A folder holding
+    another render is an error unless ``overwrite`` (which removes it first) or
+    ``resume`` (which completes it: only views without a whole file are
+    rendered; docs/sweeps.md, "Output folders"). ``timeout`` (s) bounds every wait;
     ``progress(done_views, total_views, message)`` is called after each
     chunk; ``hook(stage, views_or_view)``, if given, runs in the chunk tasks
     ("start" with the chunk's views, "written" after each view's file), for
@@ -302,30 +311,35 @@ def render_sweep_dask(
     distributed = _distributed()
     run = DaskSweepRun.pop_from(options)
     deadline = _Deadline(run.timeout)
-    scene, views, names, chunks = _plan_sweep(scene, client, views, chunk_views, previews)
+    from ..io.output import output_names
+
+    scene, views = _plan_sweep(scene, views)
+    mode = "resume" if resume else "overwrite" if overwrite else "new"
     out_dir = os.fspath(out_dir)
     outputs = tuple(outputs)
     options = dict(options)
     token = uuid.uuid4().hex[:12]
 
-    check = client.submit(_check_task, out_dir, scene, views, outputs, previews, overwrite, key=f"xray-check-{token}",
+    check = client.submit(_check_task, out_dir, scene, views, outputs, previews, mode, key=f"xray-check-{token}",
                           pure=False)
     futures = []
     scene_future = finish = None
     try:
-        check.result(timeout=deadline.remaining())
+        views, todo, channels = check.result(timeout=deadline.remaining())
         # Release every result once read: a lost worker must not make Dask recompute a finished task.
         client.cancel([check])
+        names = output_names(views, previews)
         scene_future = client.scatter(scene, broadcast=True, hash=False, timeout=deadline.remaining())
         futures = [
             client.submit(render_chunk_task, scene_future, chunk, out_dir, outputs, device, strategy, options,
                           run.hook, key=f"xray-chunk-{token}-{index:05d}", retries=run.retries, pure=False)
-            for index, chunk in enumerate(chunks)
+            for index, chunk in enumerate(_chunks(client, todo, chunk_views))
         ]
-        reports, channels = _collect_chunks(distributed, client, futures, deadline, len(views), run.progress)
+        reports, rendered = _collect_chunks(distributed, client, futures, deadline, len(todo), run.progress)
+        channels = rendered or channels
         finish = client.submit(finish_task, scene_future, views, out_dir, channels, previews, names,
                                key=f"xray-finish-{token}", retries=run.retries, pure=False)
-        files = finish.result(timeout=deadline.remaining())
+        files, channels = finish.result(timeout=deadline.remaining())
     finally:
         client.cancel([f for f in [check, scene_future, *futures, finish] if f is not None])
     return DaskSweepSummary(
