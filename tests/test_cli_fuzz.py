@@ -8,6 +8,7 @@ earlier renders.
 
 from __future__ import annotations
 
+import atexit
 import json
 import shutil
 import tempfile
@@ -20,6 +21,7 @@ from analytic import circular_geometry, cube_scene_dict
 from xray_projector.compute import cli
 
 ROOT = Path(tempfile.mkdtemp(prefix="xray-cli-fuzz-"))
+atexit.register(shutil.rmtree, ROOT, True)
 SCENE = ROOT / "scene.json"
 SCENE.write_text(json.dumps(cube_scene_dict(circular_geometry(detector=(8, 6), pixel_size=(12.0, 12.0), views=3))))
 (ROOT / "not_json.json").write_text("{ not json")
@@ -55,13 +57,19 @@ def argv_of(command, positional, chosen) -> list[str]:
     argv = [command] if command else []
     argv += [str(ROOT / p) if p and "/" not in p and not p.startswith("-") else p for p in positional]
     for option in chosen:
-        argv += [option[0]] + [str(ROOT / option[1]) if option[0] == "--out" and option[1] else x for x in option[1:]]
+        argv += [option[0]] + [str(inside_root(x)) if option[0] == "--out" else x for x in option[1:]]
     return argv
+
+
+def inside_root(junk: str) -> Path:
+    """An output folder under ROOT whatever the text: renders never land outside it."""
+    return ROOT / junk.replace("..", "__").lstrip("/")
 
 
 @settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(commands)
-def test_random_command_lines_exit_0_1_or_2_with_one_line_errors(capsys, case):
+def test_random_command_lines_exit_0_1_or_2_with_one_line_errors(capsys, monkeypatch, case):
+    monkeypatch.chdir(ROOT)  # relative paths, "" included, resolve under ROOT, not the checkout
     argv = argv_of(*case)
     try:
         code = cli.main(argv)
