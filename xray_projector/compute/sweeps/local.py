@@ -500,14 +500,16 @@ def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]
     """``rendering.check_render_memory`` for a sweep: on the host the returned arrays plus the
     chunks in flight (one rendering and one queued per device, one being written), a chunk's
     batch on each device."""
+    from ..opencl.projector import Projector
     from ..rendering import check_render_memory
 
     largest = max((len(chunk) for chunk in chunks), default=0)
     held = returned_views + largest * (2 * len(projectors) + 1)
     for projector in projectors:
-        device = getattr(projector, "device", None)
-        batch = min(largest, getattr(projector, "batch_views", largest))
-        check_render_memory(scene, outputs, held, batch, device if hasattr(device, "global_mem_size") else None)
+        if isinstance(projector, Projector):
+            check_render_memory(scene, outputs, held, min(largest, projector.batch_views), projector.device)
+        else:  # another projector-like: only the host's share is known
+            check_render_memory(scene, outputs, held, largest)
 
 
 def _raise_failed_write(writes: list) -> None:
