@@ -28,7 +28,7 @@ def _local(o, d, center, rotation):
     return (o - c) @ r, d @ r
 
 
-def _clip_interval(t0, t1):
+def clip_interval(t0, t1):
     """Length of [t0, t1] intersected with [0, inf); NaN (a miss) gives 0."""
     length = np.maximum(t1 - np.maximum(t0, 0.0), 0.0)
     return np.where(np.isfinite(length), length, 0.0)
@@ -47,7 +47,7 @@ def sphere_interval(o, d, center, radius):
 
 
 def sphere_chord(o, d, center, radius):
-    return _clip_interval(*sphere_interval(o, d, center, radius))
+    return clip_interval(*sphere_interval(o, d, center, radius))
 
 
 def ellipsoid_interval(o, d, center, radii, rotation=None):
@@ -66,7 +66,7 @@ def ellipsoid_interval(o, d, center, radii, rotation=None):
 
 
 def ellipsoid_chord(o, d, center, radii, rotation=None):
-    return _clip_interval(*ellipsoid_interval(o, d, center, radii, rotation))
+    return clip_interval(*ellipsoid_interval(o, d, center, radii, rotation))
 
 
 def box_chord(o, d, min_corner, max_corner):
@@ -82,7 +82,7 @@ def box_chord(o, d, min_corner, max_corner):
     t0 = np.max(near, axis=-1)
     t1 = np.min(far, axis=-1)
     t0 = np.where(np.isnan(near).any(axis=-1), np.nan, t0)
-    return _clip_interval(t0, t1)
+    return clip_interval(t0, t1)
 
 
 def torus_intervals(o, d, center, major, minor, rotation=None):
@@ -162,7 +162,7 @@ def torus_chord(o, d, center, major, minor, rotation=None):
     Rays may enter and leave twice; the lengths of both intervals are summed.
     """
     intervals = torus_intervals(o, d, center, major, minor, rotation)
-    return _clip_interval(intervals[..., 0], intervals[..., 1]).sum(axis=-1)
+    return clip_interval(intervals[..., 0], intervals[..., 1]).sum(axis=-1)
 
 
 def torus_tube_distance(points, center, major, rotation=None):

@@ -51,27 +51,11 @@ def _assert_bracket(value, low, high, eps=EPS):
 
 def _interval_minus(a0, a1, b0, b1):
     """Length of [a0, a1] minus [b0, b1] (NaN endpoints: empty), clipped to t >= 0."""
-    a_len = an._clip_interval(a0, a1)
+    a_len = an.clip_interval(a0, a1)
     lo = np.maximum(np.maximum(a0, b0), 0.0)
     hi = np.minimum(a1, b1)
     overlap = np.where(np.isfinite(hi - lo), np.maximum(hi - lo, 0.0), 0.0)
     return a_len - overlap
-
-
-def _with_tie_count(scene):
-    """reference_view of view 0, and how many edge determinants counted as 0 (broken by the tie rule)."""
-    calls = []
-    tie_signs = ref._tie_signs
-
-    def counting(normals, *steps):
-        calls.extend(normals)
-        return tie_signs(normals, *steps)
-
-    ref._tie_signs = counting
-    try:
-        return ref.reference_view(scene, 0), calls
-    finally:
-        ref._tie_signs = tie_signs
 
 
 GEOMETRY = an.circular_geometry(detector=(64, 48), pixel_size=(2.0, 2.0), start_angle=30.0)
@@ -279,8 +263,8 @@ def test_sphere_on_the_detector_corner_pole_ray():
     center, radius = np.array([0.0, 0.0, 600.0]), 30.0
     vertices, triangles = pr.uv_sphere(center, radius, 32, 64)
     scene = _single(vertices, triangles, geometry)
-    result, calls = _with_tie_count(scene)
-    assert len(calls) > 0, "no exact tie was exercised"
+    result = ref.reference_view(scene, 0)
+    assert result["ties"] > 0, "no exact tie was exercised"
     assert result["unpaired"] == 0
     length = result["path_length.water"]
     assert length[0, 0] == pytest.approx(2 * radius, abs=1e-9)  # pole to pole
@@ -350,8 +334,8 @@ def test_box_exact_edge_and_vertex_hits():
     geometry = an.matrices_geometry([[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0]]], (12, 9))
     lo, hi = (2.0, 1.0, 1.0), (10.0, 7.0, 2.0)
     scene = _single(*pr.box(lo, hi), geometry)
-    result, calls = _with_tie_count(scene)
-    assert len(calls) > 20
+    result = ref.reference_view(scene, 0)
+    assert result["ties"] > 20
     assert result["unpaired"] == 0
     o, d = _rays(scene)
     exact = an.box_chord(o, d, lo, hi)
@@ -442,9 +426,9 @@ def test_overlapping_spheres_split_by_priority(a_wins):
     win, lose = ("a", "b") if a_wins else ("b", "a")
     w_in, w_out, l_in, l_out = (ia_in, ia_out, ib_in, ib_out) if a_wins else (ib_in, ib_out, ia_in, ia_out)
     # the winner keeps its chord; the loser keeps its chord minus the winner's: monotone in both sets
-    _assert_bracket(result[f"path_length.{win}"], an._clip_interval(*w_in), an._clip_interval(*w_out))
+    _assert_bracket(result[f"path_length.{win}"], an.clip_interval(*w_in), an.clip_interval(*w_out))
     _assert_bracket(result[f"path_length.{lose}"], _interval_minus(*l_in, *w_out), _interval_minus(*l_out, *w_in))
-    overlap = _interval_minus(*l_out, *w_out) < an._clip_interval(*l_out) - 5.0
+    overlap = _interval_minus(*l_out, *w_out) < an.clip_interval(*l_out) - 5.0
     assert overlap.sum() > 50, "the spheres should overlap on many rays"
     alone = ref.reference_view(_single(*(mesh_a if a_wins else mesh_b), GEOMETRY), 0)["path_length.water"]
     np.testing.assert_allclose(result[f"path_length.{win}"], alone, rtol=0, atol=1e-9)
@@ -483,7 +467,8 @@ def test_pixel_subsets_and_render_stack():
     )
     full = ref.reference_render(scene)
     assert full["line_integral"].shape == (3, 48, 64)
-    assert set(full) == {"line_integral", "intensity", "path_length.water", "path_length.bone", "unpaired"}
+    assert set(full) == {"line_integral", "intensity", "path_length.water", "path_length.bone", "unpaired",
+                         "ties"}
     np.testing.assert_allclose(full["intensity"], np.exp(-full["line_integral"]), rtol=1e-15)
     assert full["unpaired"].tolist() == [0, 0, 0]
     view1 = ref.reference_view(scene, 1)

@@ -78,7 +78,9 @@ def reference_view(scene, view_index: int, pixels=None) -> dict:
     order. Returns float64 ``line_integral`` (sum of mu * L), ``intensity``
     (``i0 * exp(-line_integral)``) and ``path_length.<material>`` (mm) for
     every material used, plus ``unpaired`` (int: rays with an unbalanced
-    inside count) and ``unpaired_pixels`` ((k, 2) int64 (i, j) of those rays).
+    inside count), ``unpaired_pixels`` ((k, 2) int64 (i, j) of those rays) and
+    ``ties`` (int: ray-edge determinants within rounding of zero, decided by the
+    +u, then +v nudge; how often a scene's rays graze its edges).
     """
     geometry = scene.geometry
     index = operator.index(view_index)
@@ -107,6 +109,7 @@ def reference_view(scene, view_index: int, pixels=None) -> dict:
     bad = traced["unpaired"]
     result["unpaired"] = int(bad.sum())
     result["unpaired_pixels"] = rays[bad]
+    result["ties"] = traced["ties"]
     return result
 
 
@@ -114,7 +117,7 @@ def reference_render(scene, views=None, pixels=None) -> dict:
     """``reference_view`` for several views (all when None), outputs stacked.
 
     Arrays have shape (views, H, W), or (views, n) with ``pixels``;
-    ``unpaired`` is an int64 array with one count per view.
+    ``unpaired`` and ``ties`` are int64 arrays with one count per view.
     """
     if views is None:
         views = range(scene.geometry.views)
@@ -126,7 +129,7 @@ def reference_render(scene, views=None, pixels=None) -> dict:
     for key in per_view[0]:
         if key == "unpaired_pixels":
             continue
-        if key == "unpaired":
+        if key in ("unpaired", "ties"):
             result[key] = np.array([r[key] for r in per_view], dtype=np.int64)
         else:
             result[key] = np.stack([r[key] for r in per_view])
@@ -157,7 +160,8 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     names = scene.material_names()
     if n_rays == 0:
         empty = np.zeros(0)
-        return {"line_integral": empty, "path_length": {n: empty for n in names}, "unpaired": np.zeros(0, bool)}
+        return {"line_integral": empty, "path_length": {n: empty for n in names}, "unpaired": np.zeros(0, bool),
+                "ties": 0}
     source = source_position(matrix)
     m_inv = np.linalg.inv(matrix[:, :3])
     homogeneous = np.column_stack([rays.astype(np.float64), np.ones(n_rays)])
@@ -171,11 +175,13 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1, m_inv[:, 0], m_inv[:, 1])
 
     hit_ray, hit_t, hit_obj, hit_delta = [], [], [], []
+    ties = 0
     for k, obj in enumerate(scene.objects):
         vertices, triangles = obj.mesh_at(time)
         vertices = np.asarray(vertices, dtype=np.float64)
         triangles = np.asarray(triangles, dtype=np.int64)
-        ray, t, delta = _mesh_hits(vertices, triangles, source, matrix, grid)
+        ray, t, delta, mesh_ties = _mesh_hits(vertices, triangles, source, matrix, grid)
+        ties += mesh_ties
         hit_ray.append(ray)
         hit_t.append(t)
         hit_delta.append(delta)
@@ -199,6 +205,7 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
         "line_integral": line,
         "path_length": {name: paths[m] for m, name in enumerate(names)},
         "unpaired": unpaired,
+        "ties": ties,
     }
 
 
@@ -213,7 +220,8 @@ class _RayGrid:
 
 
 def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
-    """(ray index, distance, +1 entry / -1 exit) of every ray crossing of one mesh."""
+    """(ray index, distance, +1 entry / -1 exit) of every ray crossing of one mesh, and the
+    number of ray-edge determinants the tie rule decided."""
     offsets = vertices - source  # rounded once per vertex: shared by all its triangles
     corners = [offsets[triangles[:, k]] for k in range(3)]
     edge_normals = np.stack([np.cross(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)  # (M,3,3)
@@ -267,8 +275,9 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
     counts = n_i * n_j
     active = np.flatnonzero(counts)
     out_ray, out_t, out_delta = [], [], []
+    ties = 0
     if active.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
     cumulative = np.cumsum(counts[active])
     start = 0
     done = 0
@@ -287,23 +296,25 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
         keep = ray >= 0
         tri, ray = tri[keep], ray[keep]
         if tri.size:
-            r, t, dl = _test_pairs(
+            r, t, dl, group_ties = _test_pairs(
                 tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach
             )
+            ties += group_ties
             out_ray.append(r)
             out_t.append(t)
             out_delta.append(dl)
         done = int(cumulative[stop - 1])
         start = stop
     if not out_ray:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
-    return np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_delta)
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
+    return np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_delta), ties
 
 
 def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach):
     d = grid.d_raw[ray]
     d_length = np.linalg.norm(d, axis=1)
     signs = np.empty((len(tri), 3), dtype=np.int8)
+    ties = 0
     for k in range(3):
         normals = edge_normals[tri, k]
         value = np.einsum("ij,ij->i", d, normals)
@@ -311,6 +322,7 @@ def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, n
         signs[:, k] = np.sign(value)
         if in_plane.any():
             signs[in_plane, k] = _tie_signs(normals[in_plane], grid.step_u, grid.step_v)
+            ties += int(np.count_nonzero(in_plane))
     hit = (signs[:, 0] != 0) & (signs[:, 0] == signs[:, 1]) & (signs[:, 1] == signs[:, 2])
     tri, ray, sigma = tri[hit], ray[hit], signs[hit, 0].astype(np.int64)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -318,7 +330,7 @@ def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, n
     front = np.isfinite(t) & (t > 0)
     t = np.minimum(t[front], reach[tri[front]])  # a hit lies on the triangle: no farther than its farthest corner
     # all signs positive: d . normal > 0, the ray leaves through the triangle
-    return ray[front], t, -sigma[front]
+    return ray[front], t, -sigma[front], ties
 
 
 def _tie_signs(edge_normals, step_u, step_v) -> np.ndarray:
