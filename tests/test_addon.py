@@ -334,7 +334,8 @@ def test_every_frame_renders_a_full_set_per_frame(scene, tmp_path):
     for frame in (1, 2, 3):
         folder = tmp_path / f"frame_{frame:04d}"
         names = sorted(p.name for p in folder.iterdir())
-        assert names == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]
+        assert names == [".xray_projector_sweep.json", "geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr",
+                         "view_0001.exr"]
         header = mod("compute.io.output").read_exr(folder / "view_0001.exr")[1]
         assert header["time"] == frame
 
@@ -415,8 +416,8 @@ def test_cancel_keeps_the_whole_files_of_finished_views_and_no_partial_file(scen
     props = blender_env.small_geometry(scene, views=4)
     props.output_dir = str(tmp_path / "out")
     assert bpy.ops.xray_projector.render(cancel_after=2) == {"CANCELLED"}
-    # each view's file is written as it is done: the two finished views, whole, nothing else
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["view_0000.exr", "view_0001.exr"]
+    # each view's file is written as it is done: the sweep's record, the two finished views, whole, nothing else
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [".xray_projector_sweep.json", "view_0000.exr", "view_0001.exr"]
     full = compute_render(mod("addon.api").scene_dict(scene), views=[0, 1])["line_integral"]
     np.testing.assert_array_equal(read_views(tmp_path / "out", 2), full)
     assert "cancelled after 2 of 4 views; kept 2 files of finished views" in capfd.readouterr().out
@@ -432,7 +433,7 @@ def test_cancel_keeps_completed_frames_only(scene, tmp_path, capfd):
     every_frame_into_folders(scene, tmp_path)
     assert bpy.ops.xray_projector.render(cancel_after=3) == {"CANCELLED"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frame_0001"]
-    assert len(list((tmp_path / "frame_0001").iterdir())) == 5
+    assert len(list((tmp_path / "frame_0001").iterdir())) == 6  # 2 views, 2 previews, geometry.json, the record
     assert not any(p.name.endswith(".tmp") for p in tmp_path.rglob("*"))
     out = capfd.readouterr().out
     assert "cancelled after 3 of 6 views; kept 5 files of finished views" in out
@@ -475,22 +476,24 @@ def test_command_line_prints_progress_and_keeps_only_the_previews(scene, tmp_pat
     err = capfd.readouterr().err
     assert "xray_projector: reading the scene at view time 1/1" in err and "xray_projector: rendering view 3/3" in err
     (job,) = jobs
-    assert sorted(job.results) == ["line_integral"]  # the preview's output only, not every channel of every view
+    assert job.results == {} and job._window is not None  # no image kept: the previews come from the files
     channels, _ = mod("compute.io.output").read_exr(tmp_path / "cli" / "view_0000.exr")
     assert any(name.startswith("path_length.") for name in channels)
     assert len(list((tmp_path / "cli").glob("view_*.exr"))) == 3
 
 
-def test_a_render_whose_images_cannot_fit_in_memory_is_refused_with_advice(scene, tmp_path, capfd, monkeypatch):
+def test_a_render_whose_images_cannot_fit_in_memory_is_refused_with_advice(scene, tmp_path, monkeypatch):
     blender_env.nurbs_sphere()
     blender_env.small_geometry(scene, views=4)  # 4 views of 48 x 40 float32: 30 kB per output
     job_module = mod("addon.job")
     monkeypatch.setattr(job_module, "available_memory", lambda: 20_000)
     with pytest.raises(job_module.MemoryBudgetError, match=r"4 views of 48x40 pixels with 1 output\(s\) need"):
         mod("addon.api").render_scene(scene, write_files=False)
-    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 1
-    err = capfd.readouterr().err
-    assert err.count("\n") <= 2 and "Traceback" not in err and "render fewer views" in err
+    with pytest.raises(job_module.MemoryBudgetError, match="render from the command line .* keeps no image"):
+        mod("addon.api").render_scene(scene, out_dir=tmp_path / "api")
+    # the command line keeps no image of the views it has written: it renders within that budget
+    assert mod("addon.cli").main(["render", "--out", str(tmp_path / "cli")]) == 0
+    assert len(list((tmp_path / "cli").glob("view_*.exr"))) == 4
     monkeypatch.setattr(job_module, "available_memory", lambda: 10**9)
     assert mod("addon.api").render_scene(scene, write_files=False).arrays["line_integral"].shape == (4, 40, 48)
 
@@ -675,7 +678,7 @@ def test_modal_render_steps_one_view_at_a_time_and_esc_cancels(scene, tmp_path, 
     assert cls.modal(fake, context, esc) == {"CANCELLED"}
     assert reports[-1] == ({"WARNING"}, "X-ray render cancelled after 1 of 3 views; kept 1 files of finished "
                                         f"views in {tmp_path / 'cancelled'}")
-    assert [p.name for p in (tmp_path / "cancelled").iterdir()] == ["view_0000.exr"]
+    assert sorted(p.name for p in (tmp_path / "cancelled").iterdir()) == [".xray_projector_sweep.json", "view_0000.exr"]
     assert bpy.ops.xray_projector.render.poll()  # the cancelled job no longer holds back a new render
 
 

@@ -22,7 +22,7 @@ pytest.importorskip("distributed")
 from test_sweep import OUTPUTS, VIEWS, assert_same_folder, sweep_scene_dict  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
 from xray_projector.compute.io import output  # noqa: E402
-from xray_projector.compute.io.folder import TEMPORARY_FILE  # noqa: E402
+from xray_projector.compute.io.folder import RECORD_NAME, TEMPORARY_FILE  # noqa: E402
 from xray_projector.compute.sweeps.cluster import device_for_worker, render_sweep_dask  # noqa: E402
 from xray_projector.compute.errors import OutputError  # noqa: E402
 from xray_projector.compute.io.output import write_results  # noqa: E402
@@ -80,7 +80,7 @@ def test_dask_sweep_writes_the_single_process_files(client, reference, tmp_path)
                                 timeout=WAIT_S, progress=lambda done, total, message: calls.append(done))
     assert_same_folder(tmp_path / "dask", reference)
     assert summary.views == list(range(VIEWS)) and summary.views_written == VIEWS
-    assert summary.files == sorted(os.listdir(reference))
+    assert summary.files == sorted(set(os.listdir(reference)) - {RECORD_NAME})  # the files, not the record
     assert summary.channels == list(render(load_scene(sweep_scene_dict(views=1)), outputs=OUTPUTS))
     assert [r.views for r in summary.chunks] == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9, 10, 11]]
     assert all(min(r.setup_s, r.render_s, r.write_s) >= 0 and r.device for r in summary.chunks)

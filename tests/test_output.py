@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import struct
 import zlib
@@ -239,7 +240,7 @@ def test_write_results_layout_and_geometry_sidecar(tmp_path):
     paths = write_results(out, scene, fake_results(2), views=[1, 3], progress=lambda *a: calls.append(a))
     names = ["view_0001.exr", "view_0003.exr", "preview_0001.png", "preview_0003.png", "geometry.json"]
     assert [p.name for p in paths] == names
-    assert listing(out) == sorted(names)
+    assert listing(out) == sorted(names + [".xray_projector_sweep.json"])  # the folder's sweep record
     assert calls[-1][:2] == (5, 5)
 
     document = json.loads((out / "geometry.json").read_text())
@@ -286,8 +287,27 @@ def test_write_results_checks_every_target_before_writing(tmp_path):
     assert listing(tmp_path) == ["geometry.json"]
     assert (tmp_path / "geometry.json").read_text() == "keep me"
     write_results(tmp_path, scene, fake_results(2), overwrite=True)
-    assert len(listing(tmp_path)) == 5
+    assert len(listing(tmp_path)) == 6  # 2 views, 2 previews, geometry.json, the sweep record
     assert json.loads((tmp_path / "geometry.json").read_text())["format"] == "xray-projector-geometry"
+
+
+def test_write_results_follows_the_folder_rules(tmp_path, caplog):
+    """An overwrite with fewer views leaves no stale file of the previous render and says what it
+    removed; a plain write refuses a folder holding another render, even with other file names."""
+    scene = cube_scene(views=4)
+    write_results(tmp_path, scene, fake_results(4))
+    (tmp_path / "notes.txt").write_text("not a render file")
+    with caplog.at_level(logging.WARNING):
+        write_results(tmp_path, scene, fake_results(2), views=[0, 1], overwrite=True)
+    assert listing(tmp_path) == [".xray_projector_sweep.json", "geometry.json", "notes.txt", "preview_0000.png",
+                                 "preview_0001.png", "view_0000.exr", "view_0001.exr"]
+    assert "removed the previous render in" in caplog.text and "4 view file(s), 4 preview(s)" in caplog.text
+    assert [v["file"] for v in json.loads((tmp_path / "geometry.json").read_text())["views"]] == [
+        "view_0000.exr", "view_0001.exr"]
+    (tmp_path / "geometry.json").unlink()  # as an interrupted render leaves it: other names than the new ones
+    with pytest.raises(OutputError, match=r"and 4 more: .* holds another render; nothing was written"):
+        write_results(tmp_path, scene, fake_results(2), views=[2, 3])
+    assert not (tmp_path / "view_0002.exr").exists()
 
 
 def test_write_results_rejects_mismatched_results(tmp_path):

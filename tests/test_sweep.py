@@ -7,6 +7,7 @@ gathering and writing logic needs.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 from pathlib import Path
@@ -78,9 +79,13 @@ def assert_same_arrays(got: dict, want: dict) -> None:
 
 
 def assert_same_folder(got: Path, want: Path) -> None:
-    # A sweep's folder also holds its record (io/folder.py), which write_results does not write.
-    assert sorted(set(os.listdir(got)) - {RECORD_NAME}) == sorted(os.listdir(want))
-    for name in sorted(os.listdir(want)):
+    # Both hold the record of their sweep (io/folder.py): the same scene and views, but a sweep's
+    # lists the outputs asked for, write_results' the arrays it was given.
+    got_record, want_record = (json.loads((folder / RECORD_NAME).read_text()) for folder in (got, want))
+    for key in ("scene_fingerprint", "views"):
+        assert got_record[key] == want_record[key], key
+    assert sorted(os.listdir(got)) == sorted(os.listdir(want))
+    for name in sorted(set(os.listdir(want)) - {RECORD_NAME}):
         if name.endswith(".exr"):
             got_channels, got_header = read_exr(got / name)
             want_channels, want_header = read_exr(want / name)

@@ -96,8 +96,9 @@ def render_scene(scene=None, *, progress=None, update_images: bool = True, write
     folder), ``device``, ``overwrite``, and any field
     of ``addon.settings.Settings`` (mm and degrees). ``progress(done, total)``
     is called as views finish, ``reading_progress(done, total)`` as the scene is
-    read at each view time. ``return_arrays=False`` (files written) keeps only
-    the previewed output in memory: ``arrays`` then holds just that one.
+    read at each view time. ``return_arrays=False`` (files written into one
+    folder) keeps no image in memory, whatever the number of views, and
+    ``arrays`` is empty: the views are in the files.
     """
     from .job import RenderJob
     from .settings import SettingsError

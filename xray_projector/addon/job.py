@@ -9,10 +9,18 @@ views already done and no partial file. Previews (one display window for all
 views) and geometry.json are written at the end. With "Folder per Frame" each
 frame's folder is written when the frame is complete.
 
-What is kept in memory: every output when the caller wants the arrays (the
-Python API, Blender's images), else only the previewed output. Before the first
-view is stored the job checks that this fits in the memory available and
-refuses with advice if it does not.
+Output folders follow the engine's rules (compute/io/folder.py, docs/sweeps.md):
+a render refuses a folder holding another one, an overwrite removes the old
+render's files before the first new one, and geometry.json comes last.
+
+What is kept in memory: every output of every view when the caller wants the
+arrays (the Python API, Blender's images). With files only, no image of a view
+whose file is written: the previews' display window is the engine's
+``PreviewWindow`` and the previews are read back from the EXR files (as the
+engine's sweeps do), so memory does not grow with the views; with "Folder per
+Frame" a frame's views wait in memory until its folder is written. Before the
+first view is stored the job checks that the kept arrays fit in the memory
+available and refuses with advice if they do not.
 """
 
 from __future__ import annotations
@@ -87,7 +95,7 @@ class RenderJob:
 
     def __init__(self, scene, settings: Settings | None = None, update_images: bool = True,
                  keep_arrays: bool = True, **overrides):
-        """``keep_arrays=False`` (with files written) keeps only the previewed output in memory."""
+        """``keep_arrays=False`` (files written) keeps no image of a view once its files are written."""
         self.scene = scene
         base = settings if settings is not None else scene_settings(scene)
         self.settings = base.replace(**overrides) if overrides else base
@@ -122,18 +130,31 @@ class RenderJob:
         self.outputs = tuple(s.outputs)
         self.out_dir = resolve_output_dir(s.output_dir) if s.write_files else None
         self.frame_sets = self._frame_sets()
-        if self.out_dir is not None:
-            from ..compute.io.output import check_output_targets, output_names
-
-            for folder, views in self.frame_sets:
-                local = range(len(views)) if folder is not None else views
-                check_output_targets(self._folder(folder), output_names(local, s.previews), s.overwrite)
+        self._plans = self._plan_folders() if self.out_dir is not None else {}
+        from ..compute.io.output import PreviewWindow
         from ..compute.opencl.device import choose_device
 
         self.device = choose_device(s.device)
         self.results: dict[str, np.ndarray] = {}
+        self._channels: list[str] = []
+        self._waiting: dict[int, dict] = {}  # files only, Folder per Frame: views until their frame's folder
+        # Files written view by view: the previews' window is sampled as the views come.
+        self._window = PreviewWindow() if s.previews and self._writes_per_view() else None
         self._written_sets: set = set()
         return self
+
+    def _plan_folders(self) -> dict:
+        """Each folder of the job checked by the engine's folder rules (compute/io/folder.py)
+        before anything is rendered: folder name (None: the output folder itself) -> plan."""
+        from ..compute.io.folder import plan_folder
+
+        s = self.settings
+        mode = "overwrite" if s.overwrite else "new"
+        plans = {}
+        for folder, views in self.frame_sets:
+            scene, local = (self.compute_scene, views) if folder is None else (self._subscene(views), range(len(views)))
+            plans[folder] = plan_folder(self._folder(folder), scene, local, self.outputs, s.previews, mode)
+        return plans
 
     def _mesh_variants(self) -> dict:
         """Time -> scene whose meshes are posed at that time (only when some mesh moves)."""
@@ -201,30 +222,30 @@ class RenderJob:
         return [(v, per_view[v]) for v in views]
 
     def _keep(self, view: int, channels: dict) -> None:
-        if not self.results:
-            self._allocate(channels)
-        for name, array in self.results.items():
-            array[view] = channels[name]
+        if not self._channels:
+            self._channels = list(channels)
+            if self.keep_arrays or self.out_dir is None:
+                self._allocate(channels)
+        if self.results:
+            for name, array in self.results.items():
+                array[view] = channels[name]
+        elif not self._writes_per_view():
+            self._waiting[view] = channels  # a frame's folder is written at once, when the frame is done
 
     def _allocate(self, channels: dict) -> None:
         """The kept arrays, once the first view shows the channels; refuses what cannot fit."""
-        from ..compute.io.output import preview_channel
-
-        keep_all = self.keep_arrays or self.out_dir is None or not self._writes_per_view()
-        names = list(channels) if keep_all else [preview_channel(channels)]
         shape = next(iter(channels.values())).shape
-        need = self.total * len(names) * shape[0] * shape[1] * 4
+        need = self.total * len(channels) * shape[0] * shape[1] * 4
         available = available_memory()
         if available is not None and need > MEMORY_SHARE * available:
             raise MemoryBudgetError(
-                f"{self.total} views of {shape[1]}x{shape[0]} pixels with {len(names)} output(s) need "
+                f"{self.total} views of {shape[1]}x{shape[0]} pixels with {len(channels)} output(s) need "
                 f"{need / 2**30:.1f} GiB in memory, more than the {available / 2**30:.1f} GiB available: "
-                + ("render fewer views or a smaller detector" if not keep_all or self.out_dir is None
+                + ("render fewer views or a smaller detector" if self.out_dir is None
                    else "render from the command line (blender -b FILE -c xray_projector render), which keeps "
-                        "only the previews while it writes each view's file, or render fewer views")
+                        "no image of the views it has written, or render fewer views")
             )
-        self.results = {name: np.zeros((self.total,) + shape, dtype=np.float32) for name in names}
-        self._channels = list(channels)
+        self.results = {name: np.zeros((self.total,) + shape, dtype=np.float32) for name in channels}
 
     def step(self, count: int = 1) -> bool:
         """Render the next ``count`` views; True while views remain."""
@@ -257,21 +278,29 @@ class RenderJob:
         return self.out_dir is not None and self.frame_sets[0][0] is None
 
     def _write_view(self, view: int, channels: dict) -> None:
-        from ..compute.io.output import check_output_targets
+        from ..compute.io.output import preview_channel
         from ..compute.sweeps.local import write_view
 
-        if not self.written:  # the first file: make the folder (its targets were checked in prepare)
-            check_output_targets(self.out_dir, [], overwrite=self.settings.overwrite, create=True)
-        self.written.append(write_view(self.out_dir, self.compute_scene, view, channels, self.settings.overwrite))
+        plan = self._plans[None]
+        folder = plan.open()  # the first time: orphans and an overwritten render removed, the record written
+        self.written.append(write_view(folder, self.compute_scene, view, channels, overwrite=plan.mode != "new"))
+        if self._window is not None:
+            self._window.add(view, channels[preview_channel(channels)])
 
     def _write_set(self, folder: str, views: list):
         """A frame's folder (Folder per Frame): its views' files, previews and geometry.json."""
         from ..compute.io.output import write_results
 
-        s = self.settings
-        arrays = {name: array[views] for name, array in self.results.items()}
-        self.written += write_results(self._folder(folder), self._subscene(views), arrays, None, s.overwrite, s.previews)
+        arrays = self._frame_arrays(views)
+        self.written += write_results(self._plans[folder], self._subscene(views), arrays, previews=self.settings.previews)
         self._written_sets.add(folder)
+
+    def _frame_arrays(self, views: list) -> dict:
+        """A frame's views stacked: from the kept arrays, or the views waiting for it (let go)."""
+        if self.results:
+            return {name: array[views] for name, array in self.results.items()}
+        waiting = [self._waiting.pop(v) for v in views]
+        return {name: np.stack([channels[name] for channels in waiting]) for name in self._channels}
 
     def _write_completed(self):
         """Write every frame folder whose views are all rendered (Folder per Frame only)."""
@@ -282,14 +311,10 @@ class RenderJob:
                 self._write_set(folder, views)
 
     def _write_previews_and_sidecar(self):
-        from ..compute.io.output import preview_channel
-        from ..compute.sweeps.local import write_previews, write_sidecar
+        """As the engine's sweep ends: previews from the kept arrays or read back from the files."""
+        from ..compute.sweeps.local import finish_folder
 
-        s = self.settings
-        views = list(range(self.total))
-        if s.previews:
-            self.written += write_previews(self.out_dir, views, self.results[preview_channel(self.results)], s.overwrite)
-        self.written.append(write_sidecar(self.out_dir, self.compute_scene, views, self._channels, s.overwrite))
+        self.written += finish_folder(self._plans[None], self.compute_scene, self._channels, self._window, self.results)
 
     def finish(self) -> list[Path]:
         """Write what is left and fill the Blender images; returns the written paths."""

@@ -34,7 +34,7 @@ import numpy as np
 
 from . import exr_codec
 from ..errors import OutputError
-from .output import _atomic_write, _bytes_writer, _json_bytes, check_output_targets, exr_name
+from .files import atomic_write, bytes_writer, check_output_targets, exr_name, json_bytes, output_names
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ RECORD_FORMAT = "xray-projector-sweep"
 MODES = ("new", "overwrite", "resume")
 _RENDER_NAME = r"(?:view_\d{4,}\.exr|preview_\d{4,}\.png|geometry\.json|\.xray_projector_sweep\.json)"
 RENDER_FILE = re.compile(_RENDER_NAME + r"\Z")
-# What output._temp_path names a staged file: "." + final name + 8 hex digits + ".tmp".
+# What files._temp_path names a staged file: "." + final name + 8 hex digits + ".tmp".
 TEMPORARY_FILE = re.compile(r"\." + _RENDER_NAME + r"\.[0-9a-f]{8}\.tmp\Z")
 
 
@@ -175,7 +175,7 @@ def read_record(folder) -> SweepRecord | None:
 
 
 def write_record(folder, record: SweepRecord) -> Path:
-    return _atomic_write(Path(folder) / RECORD_NAME, _bytes_writer(_json_bytes(record.document())), overwrite=True)
+    return atomic_write(Path(folder) / RECORD_NAME, bytes_writer(json_bytes(record.document())), overwrite=True)
 
 
 def _whole_exr(path: Path) -> bool:
@@ -234,8 +234,6 @@ def plan_folder(out_dir, scene, views, outputs, previews: bool, mode: str = "new
 
     ``mode`` (see the module): ``"new"``, ``"overwrite"`` or ``"resume"``.
     """
-    from .output import output_names
-
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, not {mode!r}")
     folder = Path(out_dir)

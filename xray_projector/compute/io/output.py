@@ -30,21 +30,31 @@ EXR header attributes (besides OpenEXR's own) written for each view:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
-import secrets
 import struct
 import zlib
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from ..._version import __version__
 from . import exr_codec
+from .files import (  # noqa: F401  (check_output_targets: part of this module's API)
+    atomic_write,
+    bytes_writer,
+    check_output_targets,
+    commit_file,
+    exr_name,
+    json_bytes,
+    output_names,
+    preview_name,
+    remove_quietly,
+    stage_file,
+)
 from ..errors import OutputError
 from ..geometry import source_position
+from .folder import FolderPlan, plan_folder
 
 UNITS = ("line_integral: dimensionless (sum mu*L); cosine_weighted: line_integral times cos(ray, principal ray); "
          "intensity: same units as i0; path_length: mm; counts: detected photons (energy-integrating: photon "
@@ -60,97 +70,6 @@ PREVIEW_ORDER = ("line_integral", "intensity")  # which array a preview shows, f
 
 def _software() -> str:
     return f"xray_projector {__version__}"
-
-
-# --------------------------------------------------------------------------- atomic files
-
-
-def _temp_path(path: Path) -> Path:
-    """A fresh temporary file beside ``path``, created empty with the usual permissions."""
-    for _ in range(100):
-        candidate = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-        try:
-            # 0o666 filtered by the umask: the final file gets normal permissions.
-            fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:
-            continue
-        except OSError as exc:
-            raise OutputError(f"cannot write in folder {path.parent}: {exc.strerror or exc}") from None
-        os.close(fd)
-        return candidate
-    raise OutputError(f"cannot create a temporary file in {path.parent}")
-
-
-def _remove_quietly(path: Path) -> None:
-    try:
-        os.unlink(path)
-    except OSError:
-        pass
-
-
-@contextmanager
-def _removed_on_failure(temp: Path, path: Path):
-    """Remove the temporary file ``temp`` if the block fails; an ``OSError`` becomes an
-    ``OutputError`` naming ``path``, the file being written."""
-    try:
-        yield
-    except OSError as exc:
-        _remove_quietly(temp)
-        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    except BaseException:
-        _remove_quietly(temp)
-        raise
-
-
-def _stage(path: Path, writer) -> Path:
-    """Run ``writer(temp_path)`` on a temporary file beside ``path``; return the temporary path."""
-    temp = _temp_path(path)
-    with _removed_on_failure(temp, path):
-        try:
-            writer(temp)
-        except RuntimeError as exc:  # how the OpenEXR binding reports I/O and attribute problems
-            raise OutputError(f"cannot write {path}: {exc}") from None
-    return temp
-
-
-def _commit(temp: Path, path: Path, overwrite: bool) -> None:
-    """Move a staged file into place; without ``overwrite`` an existing file is an error."""
-    with _removed_on_failure(temp, path):
-        if overwrite:
-            if path.is_dir():
-                raise OutputError(f"cannot write {path}: a folder of that name exists")
-            os.replace(temp, path)
-            return
-        try:
-            # A hard link fails if the target exists: no window in which it could be clobbered.
-            os.link(temp, path)
-        except FileExistsError:
-            raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)") from None
-        except OSError:
-            # Filesystems without hard links: check, then rename.
-            if path.exists():
-                raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)") from None
-            os.replace(temp, path)
-            return
-        os.unlink(temp)
-
-
-def _atomic_write(path, writer, overwrite: bool) -> Path:
-    path = Path(path)
-    if not overwrite and path.exists():
-        raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)")
-    _commit(_stage(path, writer), path, overwrite)
-    return path
-
-
-def _bytes_writer(data: bytes):
-    def write(temp: Path) -> None:
-        with open(temp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-
-    return write
 
 
 # --------------------------------------------------------------------------- EXR
@@ -257,7 +176,7 @@ def _exr_writer(channels: dict, header: dict):
             data = exr_codec.encode(arrays, attributes, EXR_COMPRESSION)
         except exr_codec.ExrFormatError as exc:
             raise OutputError(str(exc)) from None
-        _bytes_writer(data)(temp)
+        bytes_writer(data)(temp)
 
     def write_openexr(temp: Path) -> None:
         import OpenEXR
@@ -301,7 +220,7 @@ def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Pa
     The file is checked whole before it is renamed into place (``exr_backend``
     says which code writes it).
     """
-    return _atomic_write(path, _exr_writer(channels, header), overwrite)
+    return atomic_write(path, _exr_writer(channels, header), overwrite)
 
 
 def read_exr(path) -> tuple[dict, dict]:
@@ -502,7 +421,7 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
 
 def write_png_preview(path, image, lo=None, hi=None, bits: int = 8, overwrite: bool = False) -> Path:
     """Write a grayscale PNG of ``image`` windowed to [lo, hi] (default: robust min/max)."""
-    return _atomic_write(path, _bytes_writer(png_bytes(image, lo, hi, bits)), overwrite)
+    return atomic_write(path, bytes_writer(png_bytes(image, lo, hi, bits)), overwrite)
 
 
 # --------------------------------------------------------------------------- geometry sidecar
@@ -602,10 +521,6 @@ def _jsonable(value):
     return value
 
 
-def _json_bytes(document: dict) -> bytes:
-    return (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8")
-
-
 def write_geometry_sidecar(path, scene_geometry, views=None, overwrite: bool = False, files=None, extra=None) -> Path:
     """Write ``geometry.json``: every listed view's matrix, detector, angle, time and source.
 
@@ -613,20 +528,10 @@ def write_geometry_sidecar(path, scene_geometry, views=None, overwrite: bool = F
     written into the file itself under ``conventions``.
     """
     document = geometry_document(scene_geometry, views, files, extra)
-    return _atomic_write(path, _bytes_writer(_json_bytes(document)), overwrite)
+    return atomic_write(path, bytes_writer(json_bytes(document)), overwrite)
 
 
 # --------------------------------------------------------------------------- a whole render
-
-
-def exr_name(view: int) -> str:
-    """The EXR file of a scene view."""
-    return f"view_{int(view):04d}.exr"
-
-
-def preview_name(view: int) -> str:
-    """The PNG preview of a scene view."""
-    return f"preview_{int(view):04d}.png"
 
 
 def preview_channel(channels) -> str:
@@ -690,67 +595,6 @@ def temporary_files(folder: Path, names) -> list[Path]:
     return found
 
 
-def output_names(views, previews: bool = True) -> list[str]:
-    """File names ``write_results`` writes for these view indices, in writing order."""
-    names = [exr_name(v) for v in views]
-    if previews:
-        names += [preview_name(v) for v in views]
-    names.append("geometry.json")
-    return names
-
-
-def check_output_targets(out_dir, names, overwrite: bool = False, create: bool = False) -> Path:
-    """Check, before anything is written, that the files ``names`` can be written in ``out_dir``.
-
-    Raises ``OutputError`` if a target exists (unless ``overwrite``), if a
-    target is a folder, or if the folder (or, when it does not exist yet, the
-    nearest existing folder above it) is not writable. With ``create`` the
-    folder is made. Returns the folder as a ``Path``.
-    """
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputError(f"output folder {out_dir} exists and is not a folder")
-    if out_dir.is_dir():
-        existing = [name for name in names if (out_dir / name).exists() or (out_dir / name).is_symlink()]
-        folders = [name for name in existing if (out_dir / name).is_dir()]
-        if folders:
-            raise OutputError(f"cannot write {out_dir / folders[0]}: a folder of that name exists")
-        if existing and not overwrite:
-            more = f" and {len(existing) - 1} more" if len(existing) > 1 else ""
-            raise OutputError(
-                f"{out_dir / existing[0]} already exists{more}; nothing was written "
-                f"(use --overwrite to replace the files)"
-            )
-        _probe_writable(out_dir, out_dir)
-        return out_dir
-    # The folder does not exist: the nearest existing ancestor must be a writable folder.
-    ancestor = out_dir.absolute().parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise OutputError(f"cannot create output folder {out_dir}: {ancestor} is not a folder")
-    _probe_writable(ancestor, out_dir)
-    if create:
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputError(f"cannot create output folder {out_dir}: {exc.strerror or exc}") from None
-        _probe_writable(out_dir, out_dir)
-    return out_dir
-
-
-def _probe_writable(folder: Path, out_dir: Path) -> None:
-    """Create and remove a file in ``folder``: the only reliable writability test (root, ACLs, read-only mounts)."""
-    probe = folder / f".xray_projector_probe_{secrets.token_hex(4)}"
-    try:
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except OSError as exc:
-        what = f"output folder {out_dir}" if folder == out_dir else f"folder {folder} (to create output folder {out_dir})"
-        raise OutputError(f"cannot write in {what}: {exc.strerror or exc}; nothing was written") from None
-    os.close(fd)
-    _remove_quietly(probe)
-
-
 def _results_per_view(results: dict, count: int) -> dict[str, np.ndarray]:
     if not results:
         raise OutputError("there are no results to write")
@@ -791,9 +635,13 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
 
     ``results`` maps output names to (len(views), H, W) arrays as returned by
     ``render``; ``views`` lists the scene view index of each (default: all
-    views). Nothing is written unless every target can be: existing files are
-    an error unless ``overwrite``. ``progress(done, total, message)`` is
-    called after each file. Returns the written paths.
+    views). The folder follows the command line's rules (``io.folder``): a
+    folder holding another render is an error, nothing written, unless
+    ``overwrite``, which removes that render's files (stale views included)
+    before the first new one; ``out_dir`` may also be the ``FolderPlan`` of
+    that check (``io.folder.plan_folder``), made by the caller before it
+    rendered. ``progress(done, total, message)`` is called after each file.
+    Returns the written paths (not the sweep record).
     """
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
     for v in views:
@@ -801,13 +649,15 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
             raise OutputError(f"view {v} is not in the scene (it has {scene.geometry.views} views)")
     arrays = _results_per_view(split_windows(results, scene_windows(scene)), len(views))
     names = output_names(views, previews)
-    out_dir = check_output_targets(out_dir, names, overwrite, create=True)
+    plan = out_dir if isinstance(out_dir, FolderPlan) else plan_folder(
+        out_dir, scene, views, list(results), previews, "overwrite" if overwrite else "new")
+    out_dir = plan.open()
     total = len(names)
     staged: list[tuple[Path, Path]] = []
 
     def stage(name: str, writer) -> None:
         path = out_dir / name
-        staged.append((_stage(path, writer), path))
+        staged.append((stage_file(path, writer), path))
         if progress is not None:
             progress(len(staged), total, f"wrote {name}")
 
@@ -820,20 +670,20 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
             lo, hi = robust_window(arrays[shown])  # one window for all views, so they compare
             for position, index in enumerate(views):
                 data = png_bytes(arrays[shown][position], lo, hi)
-                stage(preview_name(index), _bytes_writer(data))
+                stage(preview_name(index), bytes_writer(data))
         document = geometry_document(scene.geometry, views, [exr_name(v) for v in views], sidecar_extra(scene, arrays))
-        stage("geometry.json", _bytes_writer(_json_bytes(document)))
+        stage("geometry.json", bytes_writer(json_bytes(document)))
     except BaseException:
         for temp, _ in staged:
-            _remove_quietly(temp)
+            remove_quietly(temp)
         raise
     written = []
     for k, (temp, path) in enumerate(staged):
         try:
-            _commit(temp, path, overwrite)
+            commit_file(temp, path, plan.mode != "new")  # a new render's folder held none: a file there is another's
         except OutputError:
             for later, _ in staged[k + 1 :]:
-                _remove_quietly(later)
+                remove_quietly(later)
             raise
         written.append(path)
     return written

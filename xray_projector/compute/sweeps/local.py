@@ -167,6 +167,37 @@ def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> P
     )
 
 
+def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | None, arrays=None,
+                  threads: int = 1) -> list[Path]:
+    """The last files of the sweep ``plan`` holds, once every view's EXR file is there: the
+    previews (``window``: the sample of the views rendered by this run; None: no previews)
+    over every view of the sweep, views an earlier run wrote included, then geometry.json.
+    Returns their paths.
+
+    ``arrays`` (optional, ``{output: (len(plan.views), H, W)}``) are the views in memory; without
+    them, or when an earlier run wrote some views, each previewed image is read back from its
+    EXR file as its preview is written, so memory holds a few views, whatever their number.
+    ``channels`` are the rendered outputs ([]: a resumed sweep's, or those of its first file).
+    """
+    folder = plan.open()
+    overwrite = plan.mode != "new"  # a new sweep's folder held no render: an existing file is another writer's
+    channels = list(channels) or plan.channels or list(read_exr(folder / exr_name(plan.views[0]))[0])
+    written = []
+    if window is not None:
+        shown = preview_channel(channels)
+
+        def from_file(k: int) -> np.ndarray:
+            return read_exr(folder / exr_name(plan.views[k]))[0][shown]
+
+        position = {v: k for k, v in enumerate(plan.views)}
+        for view in plan.kept:
+            window.add(view, from_file(position[view]))
+        image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
+        written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window())
+    written.append(write_sidecar(folder, scene, plan.views, channels, overwrite))
+    return written
+
+
 # --------------------------------------------------------------------------- the sweep
 
 
@@ -361,21 +392,7 @@ class _ViewWriter:
 
     def finish(self, gathered: _Gathered) -> None:
         """Previews over the whole sweep (views an earlier run wrote included), then geometry.json."""
-        plan = self.plan
-        folder = plan.open()
-        channels = gathered.channels or plan.channels or list(read_exr(folder / exr_name(plan.views[0]))[0])
-        if gathered.window is not None:
-            shown = preview_channel(channels)
-
-            def from_file(k: int) -> np.ndarray:
-                return read_exr(folder / exr_name(plan.views[k]))[0][shown]
-
-            position = {v: k for k, v in enumerate(plan.views)}
-            for view in plan.kept:
-                gathered.window.add(view, from_file(position[view]))
-            image_of = gathered.arrays[shown].__getitem__ if gathered.arrays and not plan.kept else from_file
-            write_previews(folder, plan.views, image_of, self.overwrite, WRITER_THREADS, gathered.window.window())
-        write_sidecar(folder, self.scene, plan.views, channels, self.overwrite)
+        finish_folder(self.plan, self.scene, gathered.channels, gathered.window, gathered.arrays, WRITER_THREADS)
 
 
 def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
