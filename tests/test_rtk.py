@@ -364,7 +364,7 @@ def test_both_put_the_off_center_insert_at_its_position(volumes):
     # an RTK volume in the wrong frame (or a wrong export) would move it by ~10 mm
     for name, volume in zip(("ours", "RTK"), volumes):
         centroid = dense_centroid(volume, GRID)
-        print(f"\n{name} dense insert centroid {np.round(centroid, 3)} mm, true {DENSE_CENTRE}")
+        print(f"\n{name} dense insert centroid {np.round(centroid, 3)} mm, true {DENSE_CENTER}")
         np.testing.assert_allclose(centroid, DENSE_CENTER, atol=0.3)
 
 
