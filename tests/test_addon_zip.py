@@ -154,7 +154,8 @@ def test_installed_zip_renders(built_zip, tmp_path):
         assert "/extensions/.local/" in report["pyopencl"]  # the bundled copy did the work
     assert report["probe_error"] is None, report
     assert report["render"] == ["FINISHED"], log
-    assert report["files"] == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]
+    assert report["files"] == [".xray_projector_sweep.json", "geometry.json", "preview_0000.png", "preview_0001.png",
+                               "view_0000.exr", "view_0001.exr"]
 
 
 def test_installed_zip_without_opencl_says_so(built_zip, tmp_path):
@@ -190,4 +191,5 @@ def test_cpu_zip_renders_where_no_driver_exists(built_cpu_zips, tmp_path):
     assert "/extensions/.local/" in report["opencl"]["bundled"]
     assert report["probe_error"] is None, report
     assert report["render"] == ["FINISHED"], log
-    assert report["files"] == ["geometry.json", "preview_0000.png", "preview_0001.png", "view_0000.exr", "view_0001.exr"]
+    assert report["files"] == [".xray_projector_sweep.json", "geometry.json", "preview_0000.png", "preview_0001.png",
+                               "view_0000.exr", "view_0001.exr"]
