@@ -459,7 +459,7 @@ def test_nothing_included_is_a_clear_report(scene, tmp_path, capfd):
         mod("addon.api").render_scene(scene, write_files=False)
 
 
-def test_command_line_prints_progress_and_keeps_only_the_previews(scene, tmp_path, capfd, monkeypatch):
+def test_command_line_prints_progress_and_keeps_no_image(scene, tmp_path, capfd, monkeypatch):
     blender_env.nurbs_sphere()
     blender_env.small_geometry(scene, views=3)
     job_module = mod("addon.job")
