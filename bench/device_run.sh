@@ -1,10 +1,19 @@
 #!/usr/bin/env bash
 # Run on the GPU machine: install the carried wheels, list devices, run the
 # projector tests on the GPU and the benchmarks. Results go to $OUT.
+#
+# Run from the repository root; the package is xray_projector/ there, so the
+# root goes on PYTHONPATH. The wheels are the GPU machine's Python (3.12) ones,
+# made here with `pip download --no-deps --only-binary=:all: --python-version 3.12
+# --implementation cp --platform manylinux_2_28_x86_64 ... -d .whl/cp312` for pyopencl
+# and its needs (pytools, platformdirs, siphash24, typing_extensions; openexr,
+# hypothesis for the tests), and travel as `carry: [".whl/cp312"]`. They sit in a
+# folder of their own: .whl/ itself holds the Blender extension's wheels of every
+# platform (too large to carry, and pip refuses the foreign ones).
 set -uo pipefail
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .devwhl/*.whl || exit 1
-export PYTHONPATH=/tmp/site:/tmp/pkg
-mkdir -p /tmp/pkg && ln -sfn "$PWD" /tmp/pkg/xray_projector
+wheels="${WHEELS:-.whl/cp312}"
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$wheels"/*.whl || exit 1
+export PYTHONPATH="/tmp/site:$PWD"
 export PYTHONUNBUFFERED=1
 out="${OUT:-/tmp/out}"; mkdir -p "$out"
 python3 -m xray_projector devices 2>&1 | tee -a "$out/log.txt"
