@@ -587,14 +587,6 @@ def sidecar_extra(scene, channels) -> dict:
     }
 
 
-def temporary_files(folder: Path, names) -> list[Path]:
-    """Temporary files that atomic writes of ``names`` in ``folder`` left behind (a killed writer)."""
-    found = []
-    for name in names:
-        found += Path(folder).glob(f".{name}.*.tmp")
-    return found
-
-
 def _results_per_view(results: dict, count: int) -> dict[str, np.ndarray]:
     if not results:
         raise OutputError("there are no results to write")

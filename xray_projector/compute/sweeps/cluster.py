@@ -36,7 +36,8 @@ from typing import Callable
 from ..errors import OutputError
 from ..opencl.cache import ContextCache
 from ..scene.model import Scene
-from ..io.output import exr_name, preview_channel, temporary_files
+from ..io.folder import plan_folder, remove_orphaned_temporaries
+from ..io.output import exr_name, preview_channel
 from .local import (
     DEFAULT_CHUNK_VIEWS,
     plan_chunks,
@@ -160,11 +161,7 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> tuple
     from ..io.output import read_exr
 
     folder = Path(out_dir)
-    for stale in temporary_files(folder, names):
-        try:
-            os.unlink(stale)
-        except FileNotFoundError:
-            pass
+    remove_orphaned_temporaries(folder)  # a retried task's killed attempt may have left some
     missing = [v for v in views if not (folder / exr_name(v)).is_file()]
     if missing:
         raise OutputError(f"{folder}: {len(missing)} view file(s) missing after the sweep, first {exr_name(missing[0])}")
@@ -185,8 +182,6 @@ def finish_task(scene, views, out_dir, channels, previews: bool, names) -> tuple
 def _check_task(out_dir, scene, views, outputs, previews: bool, mode: str) -> tuple[list[int], list[int], list[str]]:
     """Check the folder and make it (io/folder.py: ``mode`` "new", "overwrite" or "resume");
     the sweep's views, those to render, and a resumed sweep's channels."""
-    from ..io.folder import plan_folder
-
     plan = plan_folder(out_dir, scene, views, outputs, previews, mode)
     plan.open()
     return plan.views, plan.todo, plan.channels
