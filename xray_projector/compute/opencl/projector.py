@@ -69,6 +69,8 @@ class ViewStats:
 class RenderStats:
     views: list[ViewStats] = field(default_factory=list)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    # (start, end) of every profiled command on the device clock, in ns: the device's timeline
+    spans: list[tuple[int, int]] = field(default_factory=list)
 
     @property
     def unpaired_pixels(self) -> int:
@@ -752,7 +754,9 @@ class Projector:
             return
         for stage, ev in self._events:
             ev.wait()
-            self.stats.stage_ms.setdefault(stage, []).append((ev.profile.end - ev.profile.start) * 1e-6)
+            start, end = ev.profile.start, ev.profile.end
+            self.stats.stage_ms.setdefault(stage, []).append((end - start) * 1e-6)
+            self.stats.spans.append((start, end))
         self._events = []
 
 
