@@ -21,6 +21,7 @@ LAYERS = [
     ("xray_projector.compute.loading",),
     ("xray_projector.compute.opencl",),
     ("xray_projector.compute.rendering", "xray_projector.compute.reference"),
+    ("xray_projector.compute.gradients",),
     ("xray_projector.compute.reconstruction", "xray_projector.compute.io"),
     ("xray_projector.compute.sweeps",),
     ("xray_projector.compute.cli", "xray_projector.compute"),

@@ -54,7 +54,7 @@ import numpy as np
 
 from .geometry import source_position
 
-__all__ = ["reference_render", "reference_view"]
+__all__ = ["reference_fragments", "reference_render", "reference_view"]
 
 # Rounding moves det[d, a, b] by a few 2**-53 |d| (|a| |b| + |S| |b - a|): in
 # a = V - S and the ray d by |a| |b|, in the source found from P (common to
@@ -136,6 +136,29 @@ def reference_render(scene, views=None, pixels=None) -> dict:
     return result
 
 
+def reference_fragments(scene, view_index: int, pixels) -> dict:
+    """Every crossing of the rays of ``pixels`` ((n, 2) integer (i, j)) in one view, for
+    derivatives of the line integral by the crossings' depths (compute/gradients.py).
+
+    Returns ``pixels`` (the distinct requested pixels, sorted: ray k is ``pixels[k]``),
+    ``direction`` ((rays, 3) unit vectors), ``source`` (3,), ``line_integral`` (rays,),
+    ``path_length`` ({material: (rays,)}), ``unpaired`` ((rays,) bool), ``time`` (the
+    view's) and ``hits``: arrays over the crossings sorted by ray, then depth (entries
+    first at ties): ``ray``, ``object`` (index in ``scene.objects``), ``triangle`` (of the
+    object's ``mesh_at(time)``), ``depth`` (mm from the source along the unit ray) and
+    ``owner`` (the object owning the segment after the crossing, after priorities; -1 for
+    none).
+    """
+    geometry = scene.geometry
+    index = operator.index(view_index) % geometry.views
+    rays = np.unique(_check_pixels(pixels, geometry.width, geometry.height), axis=0)
+    time = float(geometry.times[index])
+    traced = _trace(scene, geometry.matrices[index], time, rays, geometry.width, geometry.height)
+    traced["pixels"] = rays
+    traced["time"] = time
+    return traced
+
+
 def _check_pixels(pixels, width: int, height: int) -> np.ndarray:
     array = np.asarray(pixels)
     if array.ndim != 2 or array.shape[1] != 2:
@@ -155,13 +178,20 @@ def _check_pixels(pixels, width: int, height: int) -> np.ndarray:
 
 
 def _trace(scene, matrix, time, rays, width, height) -> dict:
-    """Hits of every object along the rays (unique (i, j) pixels), then the walk."""
+    """Hits of every object along the rays (unique (i, j) pixels), then the walk.
+
+    Besides the per-ray results, ``hits`` holds every crossing sorted by ray, then
+    distance: ``ray``, ``object``, ``triangle`` (of the object's ``mesh_at(time)``),
+    ``depth`` (mm from the source) and ``owner`` (the object owning the segment after
+    the crossing, -1 for none); ``direction`` the rays' unit vectors, ``source``."""
     n_rays = len(rays)
     names = scene.material_names()
     if n_rays == 0:
         empty = np.zeros(0)
+        none = np.zeros(0, np.int64)
         return {"line_integral": empty, "path_length": {n: empty for n in names}, "unpaired": np.zeros(0, bool),
-                "ties": 0}
+                "ties": 0, "hits": {"ray": none, "object": none, "triangle": none, "depth": empty, "owner": none},
+                "direction": np.zeros((0, 3)), "source": source_position(matrix)}
     source = source_position(matrix)
     m_inv = np.linalg.inv(matrix[:, :3])
     homogeneous = np.column_stack([rays.astype(np.float64), np.ones(n_rays)])
@@ -174,15 +204,16 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     ray_map[rays[:, 1] - j0, rays[:, 0] - i0] = np.arange(n_rays)
     grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1, m_inv[:, 0], m_inv[:, 1])
 
-    hit_ray, hit_t, hit_obj, hit_delta = [], [], [], []
+    hit_ray, hit_tri, hit_t, hit_obj, hit_delta = [], [], [], [], []
     ties = 0
     for k, obj in enumerate(scene.objects):
         vertices, triangles = obj.mesh_at(time)
         vertices = np.asarray(vertices, dtype=np.float64)
         triangles = np.asarray(triangles, dtype=np.int64)
-        ray, t, delta, mesh_ties = _mesh_hits(vertices, triangles, source, matrix, grid)
+        ray, tri, t, delta, mesh_ties = _mesh_hits(vertices, triangles, source, matrix, grid)
         ties += mesh_ties
         hit_ray.append(ray)
+        hit_tri.append(tri)
         hit_t.append(t)
         hit_delta.append(delta)
         hit_obj.append(np.full(len(ray), k, dtype=np.int64))
@@ -191,21 +222,21 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     obj_material = np.array([material_index[o.material] for o in scene.objects], dtype=np.int64)
     mu = np.array([scene.materials[name].mu for name in names], dtype=np.float64)
     priority = [int(o.priority) for o in scene.objects]
-    line, paths, unpaired = _walk(
-        n_rays,
-        np.concatenate(hit_ray),
-        np.concatenate(hit_t),
-        np.concatenate(hit_obj),
-        np.concatenate(hit_delta),
-        priority,
-        obj_material,
-        mu,
+    hits = {"ray": np.concatenate(hit_ray), "depth": np.concatenate(hit_t), "object": np.concatenate(hit_obj),
+            "triangle": np.concatenate(hit_tri)}
+    line, paths, unpaired, order, owner = _walk(
+        n_rays, hits["ray"], hits["depth"], hits["object"], np.concatenate(hit_delta), priority, obj_material, mu,
     )
+    hits = {key: value[order] for key, value in hits.items()}
+    hits["owner"] = owner
     return {
         "line_integral": line,
         "path_length": {name: paths[m] for m, name in enumerate(names)},
         "unpaired": unpaired,
         "ties": ties,
+        "hits": hits,
+        "direction": d_unit,
+        "source": source,
     }
 
 
@@ -220,8 +251,8 @@ class _RayGrid:
 
 
 def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
-    """(ray index, distance, +1 entry / -1 exit) of every ray crossing of one mesh, and the
-    number of ray-edge determinants the tie rule decided."""
+    """(ray index, triangle index, distance, +1 entry / -1 exit) of every ray crossing of one
+    mesh, and the number of ray-edge determinants the tie rule decided."""
     offsets = vertices - source  # rounded once per vertex: shared by all its triangles
     corners = [offsets[triangles[:, k]] for k in range(3)]
     edge_normals = np.stack([np.cross(corners[k], corners[(k + 1) % 3]) for k in range(3)], axis=1)  # (M,3,3)
@@ -274,10 +305,10 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
     n_j[n_i == 0] = 0
     counts = n_i * n_j
     active = np.flatnonzero(counts)
-    out_ray, out_t, out_delta = [], [], []
+    out_ray, out_tri, out_t, out_delta = [], [], [], []
     ties = 0
     if active.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
     cumulative = np.cumsum(counts[active])
     start = 0
     done = 0
@@ -296,18 +327,19 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
         keep = ray >= 0
         tri, ray = tri[keep], ray[keep]
         if tri.size:
-            r, t, dl, group_ties = _test_pairs(
+            r, hit_tri, t, dl, group_ties = _test_pairs(
                 tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach
             )
             ties += group_ties
             out_ray.append(r)
+            out_tri.append(hit_tri)
             out_t.append(t)
             out_delta.append(dl)
         done = int(cumulative[stop - 1])
         start = stop
     if not out_ray:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
-    return np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_delta), ties
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), ties
+    return np.concatenate(out_ray), np.concatenate(out_tri), np.concatenate(out_t), np.concatenate(out_delta), ties
 
 
 def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, normal, plane, reach):
@@ -330,7 +362,7 @@ def _test_pairs(tri, ray, grid, triangles, offsets, edge_normals, edge_scales, n
     front = np.isfinite(t) & (t > 0)
     t = np.minimum(t[front], reach[tri[front]])  # a hit lies on the triangle: no farther than its farthest corner
     # all signs positive: d . normal > 0, the ray leaves through the triangle
-    return ray[front], t, -sigma[front], ties
+    return ray[front], tri[front], t, -sigma[front], ties
 
 
 def _tie_signs(edge_normals, step_u, step_v) -> np.ndarray:
@@ -347,14 +379,17 @@ def _tie_signs(edge_normals, step_u, step_v) -> np.ndarray:
 
 
 def _walk(n_rays, ray, t, obj, delta, priority, obj_material, mu):
-    """Segment lengths per material and mu*L per ray from the sorted hits."""
+    """Segment lengths per material and mu*L per ray from the sorted hits; the order that
+    sorts the hits and, in that order, the object owning the segment after each hit (-1:
+    none)."""
     n_obj = len(priority)
     n_mat = len(mu)
     line = np.zeros(n_rays)
     paths = np.zeros((n_mat, n_rays))
     unpaired = np.zeros(n_rays, dtype=bool)
+    owner = np.full(len(ray), -1, dtype=np.int64)
     if ray.size == 0:
-        return line, paths, unpaired
+        return line, paths, unpaired, np.zeros(0, np.int64), owner
     by_rank = sorted(range(n_obj), key=lambda k: (-priority[k], k))
     rank = np.empty(n_obj, dtype=np.int64)
     rank[by_rank] = np.arange(n_obj)
@@ -370,12 +405,12 @@ def _walk(n_rays, ray, t, obj, delta, priority, obj_material, mu):
         if stop < total:
             cut = int(np.searchsorted(ray, ray[stop], side="left"))  # do not split a ray
             stop = cut if cut > start else int(np.searchsorted(ray, ray[start], side="right"))
-        _walk_chunk(
+        owner[start:stop] = _walk_chunk(
             ray[start:stop], t[start:stop], obj[start:stop], delta[start:stop],
             n_obj, rank, by_rank, obj_material, mu, line, paths, unpaired,
         )
         start = stop
-    return line, paths, unpaired
+    return line, paths, unpaired, order, owner
 
 
 def _walk_chunk(ray, t, obj, delta, n_obj, rank, by_rank, obj_material, mu, line, paths, unpaired):
@@ -399,9 +434,11 @@ def _walk_chunk(ray, t, obj, delta, n_obj, rank, by_rank, obj_material, mu, line
     unpaired[ray[first[negative | unbalanced]]] = True
 
     owner_rank = np.where(inside > 0, rank[None, :], n_obj).min(axis=1)
+    # the last hit of a ray opens no segment: whatever is still open there is unpaired
+    owner = np.where(same_ray & (owner_rank < n_obj), by_rank[np.minimum(owner_rank, n_obj - 1)], -1)
     seg = np.flatnonzero(same_ray[:-1] & (owner_rank[:-1] < n_obj))
     if seg.size == 0:
-        return
+        return owner
     length = t[seg + 1] - t[seg]
     material = obj_material[by_rank[owner_rank[seg]]]
     seg_ray = ray[seg]
@@ -409,3 +446,4 @@ def _walk_chunk(ray, t, obj, delta, n_obj, rank, by_rank, obj_material, mu, line
     line += np.bincount(seg_ray, weights=mu[material] * length, minlength=n_rays)
     flat = np.bincount(material * n_rays + seg_ray, weights=length, minlength=len(mu) * n_rays)
     paths += flat.reshape(len(mu), n_rays)
+    return owner

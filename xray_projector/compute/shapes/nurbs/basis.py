@@ -47,6 +47,8 @@ __all__ = [
     "blender_knots",
     "blender_knot_problem",
     "cubic_bspline_weights",
+    "cubic_bspline_slopes",
+    "rational_grid_vjp",
 ]
 
 
@@ -360,6 +362,24 @@ def rational_grid(net: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.ndarray
     return h[..., :3] / h[..., 3:]
 
 
+def rational_grid_vjp(net: np.ndarray, bu: np.ndarray, bv: np.ndarray, grad_points: np.ndarray) -> np.ndarray:
+    """The gradient (I, J, 4) by the control net (points and weights) of ``sum(grad_points *
+    rational_grid(net, bu, bv))``: the transpose of ``rational_grid``'s derivative.
+
+    With homogeneous points h = bu H bv^T (H = (w P, w)) and x = h_xyz / h_w the chain is
+    dx = (dh_xyz - x dh_w) / h_w, then dH through the two basis matrices, then
+    d(w P) = w dP + P dw.
+    """
+    homogeneous = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
+    h = np.tensordot(np.tensordot(bu, homogeneous, axes=(1, 0)), bv, axes=(1, 1)).transpose(0, 2, 1)
+    points = h[..., :3] / h[..., 3:]
+    grad_h = np.concatenate([grad_points, -np.sum(grad_points * points, axis=2, keepdims=True)], axis=2) / h[..., 3:]
+    grad_homogeneous = np.tensordot(np.tensordot(bu.T, grad_h, axes=(1, 0)), bv.T, axes=(1, 1)).transpose(0, 2, 1)
+    weights = net[..., 3:]
+    grad_weights = np.sum(grad_homogeneous[..., :3] * net[..., :3], axis=2, keepdims=True) + grad_homogeneous[..., 3:]
+    return np.concatenate([grad_homogeneous[..., :3] * weights, grad_weights], axis=2)
+
+
 def _rational_points(net: np.ndarray, du: Direction, dv: Direction, u, v) -> np.ndarray:
     """Surface points at scattered parameter pairs (sparse tensor sums)."""
     u = np.atleast_1d(np.asarray(u, dtype=np.float64)).ravel()
@@ -417,6 +437,13 @@ def cubic_bspline_weights(lam) -> np.ndarray:
         [m**3 / 6.0, (3.0 * lam**3 - 6.0 * lam**2 + 4.0) / 6.0, (-3.0 * lam**3 + 3.0 * lam**2 + 3.0 * lam + 1.0) / 6.0, lam**3 / 6.0],
         axis=-1,
     )
+
+
+def cubic_bspline_slopes(lam) -> np.ndarray:
+    """The derivatives by ``lam`` of ``cubic_bspline_weights(lam)``."""
+    lam = np.asarray(lam, dtype=np.float64)
+    m = 1.0 - lam
+    return np.stack([-0.5 * m**2, 1.5 * lam**2 - 2.0 * lam, -1.5 * lam**2 + lam + 0.5, 0.5 * lam**2], axis=-1)
 
 
 class TimeModel:
@@ -566,18 +593,65 @@ class TimeModel:
         """Coefficient indices and weights at time(s) t."""
         return self.taps_at_coordinate(self.key_coordinate(t))
 
-    def prefilter(self, values: np.ndarray) -> np.ndarray:
-        """Time coefficients (K, ...) from keyed values (K, ...)."""
-        values = np.asarray(values, dtype=np.float64)
+    def key_coordinate_rate(self, t) -> np.ndarray:
+        """ds/dt of ``key_coordinate``: 0 where a clamped time stands still (outside the keys)
+        and for one key."""
+        t = np.asarray(t, dtype=np.float64)
+        if self.keys == 1:
+            return np.zeros_like(t)
+        if self.mode == "clamp":
+            moving = (t >= self.times[0]) & (t <= self.times[-1])
+        else:
+            moving = np.ones(t.shape, dtype=bool)
+        t = self.wrap(t)
+        nodes = self._nodes
+        i = np.clip(np.searchsorted(nodes, t, side="right") - 1, 0, len(nodes) - 2)
+        h = nodes[i + 1] - nodes[i]
+        if self._uniform:
+            rate = 1.0 / h
+        else:
+            x = (t - nodes[i]) / h
+            d0 = self._slopes[i] * h
+            d1 = self._slopes[i + 1] * h
+            rate = ((-6.0 * x * x + 6.0 * x) + d0 * (3.0 * x * x - 4.0 * x + 1.0) + d1 * (3.0 * x * x - 2.0 * x)) / h
+        return np.where(moving, rate, 0.0)
+
+    def tap_rates(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Coefficient indices (..., 4) and the time derivatives (..., 4) of their weights at t."""
+        s = self.key_coordinate(t)
+        idx, _ = self.taps_at_coordinate(s)
+        if self.keys == 1:
+            return idx, np.zeros(idx.shape)
+        lam = s - np.minimum(np.floor(s), self.keys - 1) if self.mode == "clamp" else s - np.floor(s)
+        return idx, cubic_bspline_slopes(lam) * self.key_coordinate_rate(t)[..., None]
+
+    def _prefilter_matrix(self) -> np.ndarray | None:
+        """A with A @ coefficients = keyed values; None where the keys are the coefficients."""
         k = self.keys
         if k == 1 or self.interpolation == "approximating":
-            return values.copy()
+            return None
         idx, w = self.taps_at_coordinate(np.arange(k, dtype=np.float64))
         a = np.zeros((k, k))
         for row in range(k):
             np.add.at(a[row], idx[row], w[row])
-        flat = values.reshape(k, -1)
-        return np.linalg.solve(a, flat).reshape(values.shape)
+        return a
+
+    def prefilter(self, values: np.ndarray) -> np.ndarray:
+        """Time coefficients (K, ...) from keyed values (K, ...)."""
+        values = np.asarray(values, dtype=np.float64)
+        a = self._prefilter_matrix()
+        if a is None:
+            return values.copy()
+        return np.linalg.solve(a, values.reshape(self.keys, -1)).reshape(values.shape)
+
+    def prefilter_vjp(self, grad_coefficients: np.ndarray) -> np.ndarray:
+        """Gradient by the keyed values from one by the coefficients (``prefilter`` transposed)."""
+        grad_coefficients = np.asarray(grad_coefficients, dtype=np.float64)
+        a = self._prefilter_matrix()
+        if a is None:
+            return grad_coefficients.copy()
+        flat = grad_coefficients.reshape(self.keys, -1)
+        return np.linalg.solve(a.T, flat).reshape(grad_coefficients.shape)
 
     def sample_times(self) -> np.ndarray:
         """Times that bracket the motion: every key and the midpoint between neighbours."""

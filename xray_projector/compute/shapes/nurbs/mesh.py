@@ -190,6 +190,17 @@ class MeshTopology:
         centers = np.array([base[c].mean(axis=0) for c in self.caps])
         return np.concatenate([base, centers])
 
+    def vertices_vjp(self, grad_vertices: np.ndarray) -> np.ndarray:
+        """Gradient (U, V, 3) by the grid samples from one (N, 3) by the output vertices
+        (``vertices`` transposed: a cap centre hands its share to every vertex it averages)."""
+        grad = np.asarray(grad_vertices, dtype=np.float64)
+        base = grad[: len(self.source)].copy()
+        for k, cap in enumerate(self.caps):
+            np.add.at(base, np.asarray(cap), grad[len(self.source) + k] / len(cap))
+        flat = np.zeros((self.shape[0] * self.shape[1], 3))
+        np.add.at(flat, self.source, base)
+        return flat.reshape(self.shape[0], self.shape[1], 3)
+
 
 def build_topology(
     grids, cyclic=(False, False), merge_tolerance: float | None = None, label: str = "surface"

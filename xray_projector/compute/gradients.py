@@ -1,0 +1,261 @@
+"""Exact vector-Jacobian products of rendered projections (docs/gradients.md).
+
+``vjp(scene, cotangent, wrt, views, output)`` returns the gradient of
+``sum(cotangent * render(scene)[output])`` by the scene's vertices, NURBS control
+points, rigid poses, attenuation coefficients and view times.
+
+A pixel's line integral is ``sum_k dmu_k t_k`` over the crossings k of its ray, where
+``t_k`` is the crossing's depth along the unit ray and ``dmu_k`` the resolved mu before
+the crossing minus the one after it (after priorities). The geometry enters only
+through the depths, and a depth moves with the three corners of its triangle as
+``dt / dv_i = b_i n / (n . d)`` (b_i the crossing's barycentric coordinates, n the
+triangle's normal, d the ray). The crossings come from the float64 reference ray caster
+(``reference.reference_fragments``), so the derivative is the one of the reference's
+model, exact wherever it exists (away from rays through a silhouette edge, a set of
+measure zero). From the vertices the chain goes through the tessellation to control
+points (``shapes.nurbs``), through a rigid motion to the pose and through the time
+B-spline to the keyed nets and to each view's time, all in numpy.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+
+from .errors import SceneError
+from .reference import reference_fragments
+from .scene.model import MeshObject
+from .shapes.nurbs.basis import rational_grid_vjp
+from .shapes.nurbs.surface import NurbsObject
+
+__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center"]
+
+WRT = ("vertices", "control_points", "pose", "mu", "time")
+OUTPUTS = ("line_integral", "intensity")
+
+
+def vjp(scene, cotangent, wrt=WRT, views=None, output="line_integral") -> dict:
+    """Gradients of ``sum(cotangent * render(scene, outputs=(output,))[output][views])``.
+
+    ``cotangent``: (views, H, W), one image per rendered view. ``wrt``: names of ``WRT``.
+    Returns float64 arrays: ``vertices.<object>`` (N, 3) for mesh objects;
+    ``control_points.<object>`` (keys, nu, nv, 4), points and weights of every keyed net,
+    for NURBS objects; ``pose.<object>`` (6,): translation (mm) and rotation vector (rad)
+    of a rigid motion about ``pose_center(object)``, at the identity; ``mu.<material>``
+    by the material's mu at the scene energy (with a spectrum its mu at every energy
+    scales with it: a density change); ``time`` (views,) by each view's time. An object
+    that no weighted ray crosses gets exact zeros. ``output``: ``line_integral`` or
+    ``intensity``, with imaging settings the noise-free expected signal of an
+    energy-integrating detector without blur.
+    """
+    wanted = _check_wrt(wrt)
+    views = _check_views(scene, views)
+    cotangent = _check_cotangent(scene, cotangent, len(views))
+    response = _Response(scene, output, "mu" in wanted)
+    result = _zeros(scene, wanted, len(views))
+    coefficient_grads = {}
+    for position, view in enumerate(views):
+        image = cotangent[position]
+        pixels = np.argwhere(image != 0)[:, ::-1]  # (i, j): only weighted rays matter
+        if not len(pixels):
+            continue
+        fragments = reference_fragments(scene, view, pixels)
+        weights = image[fragments["pixels"][:, 1], fragments["pixels"][:, 0]]
+        by_length, by_mu = response.sensitivities(fragments, weights)
+        if "mu" in wanted:
+            for name, lengths in fragments["path_length"].items():
+                result[f"mu.{name}"] += float(np.dot(by_mu[response.index[name]], lengths))
+        for k, grad_vertices in _vertex_gradients(scene, fragments, by_length, response).items():
+            obj = scene.objects[k]
+            _chain_object(obj, grad_vertices, fragments["time"], position, wanted, result, coefficient_grads)
+    for name, grad in coefficient_grads.items():
+        obj = next(o for o in scene.objects if o.name == name)
+        result[f"control_points.{name}"] = obj.surface.time.prefilter_vjp(grad)
+    return result
+
+
+def pose_center(obj) -> np.ndarray:
+    """The point a pose's rotation turns about: the centre of the object's bounds (a box
+    holding it at every time, so the same point for every view)."""
+    low, high = obj.bounds()
+    return 0.5 * (np.asarray(low, dtype=np.float64) + np.asarray(high, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- arguments
+
+
+def _check_wrt(wrt) -> tuple:
+    names = (wrt,) if isinstance(wrt, str) else tuple(wrt)
+    unknown = [name for name in names if name not in WRT]
+    if unknown or not names:
+        raise ValueError(f"wrt: {', '.join(map(repr, unknown)) or 'nothing'} given; choose from {', '.join(WRT)}")
+    return names
+
+
+def _check_views(scene, views) -> list:
+    count = scene.geometry.views
+    if views is None:
+        return list(range(count))
+    chosen = [operator.index(v) for v in views]
+    bad = [v for v in chosen if not 0 <= v < count]
+    if bad:
+        raise ValueError(f"views: {bad[0]} is out of range; the scene has {count} views")
+    return chosen
+
+
+def _check_cotangent(scene, cotangent, views: int) -> np.ndarray:
+    array = np.asarray(cotangent, dtype=np.float64)
+    shape = (views, scene.geometry.height, scene.geometry.width)
+    if array.shape != shape:
+        raise ValueError(f"cotangent: shape {array.shape}, the rendered output's is (views, H, W) = {shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError("cotangent: holds NaN or infinite values")
+    return array
+
+
+def _zeros(scene, wanted, views: int) -> dict:
+    result = {}
+    for obj in scene.objects:
+        if "vertices" in wanted and isinstance(obj, MeshObject):
+            result[f"vertices.{obj.name}"] = np.zeros(np.shape(obj.vertices))
+        if "control_points" in wanted and isinstance(obj, NurbsObject):
+            result[f"control_points.{obj.name}"] = np.zeros(obj.surface.keyed.shape)
+        if "pose" in wanted:
+            result[f"pose.{obj.name}"] = np.zeros(6)
+    if "mu" in wanted:
+        for name in scene.material_names():
+            result[f"mu.{name}"] = 0.0
+    if "time" in wanted:
+        result["time"] = np.zeros(views)
+    return result
+
+
+# --------------------------------------------------------------------------- the output per ray
+
+
+class _Response:
+    """How a pixel's output moves with its per-material path lengths."""
+
+    def __init__(self, scene, output: str, want_mu: bool):
+        if output not in OUTPUTS:
+            raise ValueError(f"output: {output!r}; choose from {', '.join(OUTPUTS)}")
+        if scene.rays_per_pixel != 1 or scene.focal_spot is not None:
+            field = "rays_per_pixel" if scene.rays_per_pixel != 1 else "focal_spot"
+            raise SceneError(f"{scene.source}: field {field!r}: gradients are made for one ray per pixel "
+                             "from a point source")
+        self.output = output
+        self.i0 = float(scene.i0)
+        self.names = scene.material_names()
+        self.index = {name: m for m, name in enumerate(self.names)}
+        self.mu = np.array([scene.materials[name].mu for name in self.names], dtype=np.float64)
+        self.spectrum = None
+        if scene.imaging is not None:
+            self._read_imaging(scene, want_mu)
+
+    def _read_imaging(self, scene, want_mu: bool) -> None:
+        from .physics.materials import attenuation_table
+
+        imaging = scene.imaging
+        detector = imaging.detector
+        if detector.channels != 1 or detector.psf_sigma_px > 0:
+            field = "thresholds_keV" if detector.channels != 1 else "psf_sigma_px"
+            raise SceneError(f"{scene.source}: detector: field {field!r}: gradients are made for an "
+                             "energy-integrating detector without blur")
+        self.spectrum = imaging.spectrum
+        response, _ = detector.response(imaging.spectrum)
+        self.photons = imaging.spectrum.fractions * response[0]  # detected signal per bin, unattenuated
+        self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
+                                       imaging.spectrum.energies_keV)
+        if want_mu and np.any(self.mu == 0):
+            name = self.names[int(np.argmax(self.mu == 0))]
+            raise SceneError(f"{scene.source}: material {name!r}: mu is 0 at the scene energy, so its "
+                             "gradient by mu is not defined")
+
+    def sensitivities(self, fragments, weights):
+        """(materials, rays) arrays: the weighted output's derivative by each material's path
+        length, and what multiplies the path length in the derivative by mu."""
+        lengths = np.stack([fragments["path_length"][name] for name in self.names])
+        if self.spectrum is None:
+            line = fragments["line_integral"]
+            per_line = weights * (-self.i0 * np.exp(-line) if self.output == "intensity" else 1.0)
+            return self.mu[:, None] * per_line[None, :], np.broadcast_to(per_line, lengths.shape)
+        per_bin = self.photons[:, None] * np.exp(-(self.table.T @ lengths))  # (bins, rays)
+        signal = per_bin.sum(axis=0)
+        by_length = -(self.table @ per_bin)  # d signal / d L_m
+        if self.output == "intensity":
+            by_length *= self.i0 / self.photons.sum()
+        else:
+            by_length /= -signal  # line integral -ln(signal / flat)
+        by_length *= weights[None, :]
+        # a density scale s_m multiplies mu_m(E): d/ds = L_m d/dL_m; per unit mu at the scene energy
+        return by_length, by_length / self.mu[:, None]
+
+
+# --------------------------------------------------------------------------- crossings to vertices
+
+
+def _vertex_gradients(scene, fragments, by_length, response) -> dict:
+    """{object index: (N, 3)}: each crossing's depth derivative, weighted by the jump of
+    the output's sensitivity across it, summed per vertex of the object's mesh at the
+    view's time. Sums are ``np.add.at`` in a fixed order: the result is deterministic."""
+    hits = fragments["hits"]
+    ray, owner = hits["ray"], hits["owner"]
+    if not len(ray):
+        return {}
+    first = np.r_[True, ray[1:] != ray[:-1]]
+    before = np.where(first, -1, np.r_[-1, owner[:-1]])
+    material = np.array([response.index[o.material] for o in scene.objects], dtype=np.int64)
+
+    def sensitivity(owners):
+        values = by_length[material[np.maximum(owners, 0)], ray]
+        return np.where(owners >= 0, values, 0.0)
+
+    jump = sensitivity(before) - sensitivity(owner)  # d output / d depth of each crossing
+    source = fragments["source"]
+    grads = {}
+    for k in np.unique(hits["object"]):
+        mine = hits["object"] == k
+        vertices, triangles = scene.objects[k].mesh_at(fragments["time"])
+        vertices = np.asarray(vertices, dtype=np.float64)
+        corners = vertices[np.asarray(triangles)[hits["triangle"][mine]]]  # (hits, 3, 3)
+        direction = fragments["direction"][ray[mine]]
+        point = source + hits["depth"][mine, None] * direction
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        area = np.einsum("ij,ij->i", normal, normal)
+        share = jump[mine] / np.einsum("ij,ij->i", normal, direction)
+        grad = np.zeros_like(vertices)
+        for i in range(3):
+            # barycentric coordinate of the crossing opposite corner i
+            b = np.einsum("ij,ij->i", normal, np.cross(corners[:, (i + 1) % 3] - point,
+                                                       corners[:, (i + 2) % 3] - point)) / area
+            np.add.at(grad, np.asarray(triangles)[hits["triangle"][mine], i], (share * b)[:, None] * normal)
+        grads[int(k)] = grad
+    return grads
+
+
+# --------------------------------------------------------------------------- vertices to parameters
+
+
+def _chain_object(obj, grad_vertices, time, position, wanted, result, coefficient_grads) -> None:
+    """Add one view's vertex gradient of ``obj`` to the requested parameters."""
+    if "vertices" in wanted and isinstance(obj, MeshObject):
+        result[f"vertices.{obj.name}"] += grad_vertices
+    if "pose" in wanted:
+        vertices, _ = obj.mesh_at(time)
+        arm = np.asarray(vertices, dtype=np.float64) - pose_center(obj)
+        result[f"pose.{obj.name}"] += np.concatenate([grad_vertices.sum(axis=0),
+                                                      np.cross(arm, grad_vertices).sum(axis=0)])
+    if isinstance(obj, NurbsObject) and ("control_points" in wanted or "time" in wanted):
+        surface = obj.surface
+        grid = obj.grid
+        grad_net = rational_grid_vjp(surface.net_at(time), surface.u.basis_matrix(grid.u),
+                                     surface.v.basis_matrix(grid.v), obj.topology.vertices_vjp(grad_vertices))
+        if "control_points" in wanted:
+            grad = coefficient_grads.setdefault(obj.name, np.zeros(surface.coefficients.shape))
+            idx, weights = surface.time.taps(time)
+            np.add.at(grad, idx, weights[:, None, None, None] * grad_net[None])
+        if "time" in wanted and not surface.is_static:
+            idx, rates = surface.time.tap_rates(time)
+            net_rate = np.einsum("k,kijc->ijc", rates, surface.coefficients[idx])
+            result["time"][position] += float(np.sum(grad_net * net_rate))
