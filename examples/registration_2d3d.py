@@ -27,7 +27,7 @@ from scipy.optimize import minimize
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.gradients import pose_center, vjp  # noqa: E402
+from xray_projector.compute.gradients import move_rigidly, pose_center, pose_vjp, vjp  # noqa: E402
 from xray_projector.compute.reference import reference_render  # noqa: E402
 from xray_projector.compute.scene.model import FORMAT_NAME, FORMAT_VERSION  # noqa: E402
 from xray_projector.compute.shapes import primitives  # noqa: E402
@@ -51,40 +51,19 @@ def phantom_scene(detector=(64, 64), pixel_mm=1.0) -> dict:
     }
 
 
-def rotation(vector) -> np.ndarray:
-    angle = float(np.linalg.norm(vector))
-    k = _skew(vector / angle) if angle > 0 else np.zeros((3, 3))
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
-def right_jacobian(vector) -> np.ndarray:
-    """J with R(r + dr) = R(r) exp([J dr]x) to first order."""
-    angle = float(np.linalg.norm(vector))
-    k = _skew(vector)
-    if angle < 1e-8:
-        return np.eye(3) - 0.5 * k
-    return np.eye(3) - (1 - np.cos(angle)) / angle**2 * k + (angle - np.sin(angle)) / angle**3 * k @ k
-
-
-def _skew(v) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 class Registration:
-    """The phantom's objects moved together by pose p = (t, r): x -> c0 + R(r)(x - c0) + t."""
+    """The phantom's objects moved together by one pose about the phantom's box centre c0."""
 
     def __init__(self, scene, measured):
         self.scene = scene
         self.measured = measured
-        self.originals = [obj.vertices for obj in scene.objects]
         boxes = np.stack([obj.bounds() for obj in scene.objects])
-        self.center = 0.5 * (boxes[:, 0].min(axis=0) + boxes[:, 1].max(axis=0))  # c0: the phantom's box centre
+        self.center = 0.5 * (boxes[:, 0].min(axis=0) + boxes[:, 1].max(axis=0))
         self.evaluations = 0
 
     def posed(self, pose) -> object:
-        turn = rotation(pose[3:])
-        objects = [dataclasses.replace(obj, vertices=(v - self.center) @ turn.T + self.center + pose[:3])
-                   for obj, v in zip(self.scene.objects, self.originals)]
+        objects = [dataclasses.replace(obj, vertices=move_rigidly(obj.vertices, pose, self.center))
+                   for obj in self.scene.objects]
         return dataclasses.replace(self.scene, objects=objects)
 
     def loss_and_gradient(self, x):
@@ -92,16 +71,9 @@ class Registration:
         scene = self.posed(pose)
         residual = reference_render(scene)["line_integral"] - self.measured
         grads = vjp(scene, residual, wrt="pose")
-        grad_t = np.zeros(3)
-        grad_w = np.zeros(3)  # by a turn omega about c0 + t applied after the pose
-        for obj in scene.objects:
-            g = grads[f"pose.{obj.name}"]
-            arm = pose_center(obj) - self.center - pose[:3]  # from the motion's centre to vjp's
-            grad_t += g[:3]
-            grad_w += g[3:] + np.cross(arm, g[:3])
-        grad_r = (rotation(pose[3:]) @ right_jacobian(pose[3:])).T @ grad_w
+        grad = sum(pose_vjp(pose, grads[f"pose.{obj.name}"], self.center, pose_center(obj)) for obj in scene.objects)
         self.evaluations += 1
-        return 0.5 * float(np.sum(residual**2)), np.concatenate([grad_t, grad_r / ROTATION_SCALE_MM])
+        return 0.5 * float(np.sum(residual**2)), np.concatenate([grad[:3], grad[3:] / ROTATION_SCALE_MM])
 
 
 def pose_error(pose) -> tuple[float, float]:

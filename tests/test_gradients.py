@@ -19,7 +19,7 @@ import pytest
 from analytic import circular_geometry, matrices_geometry, scene_dict
 from xray_projector.compute import load_scene
 from xray_projector.compute.geometry import circular_matrices
-from xray_projector.compute.gradients import pose_center, vjp
+from xray_projector.compute.gradients import move_rigidly, pose_center, pose_vjp, vjp
 from xray_projector.compute.physics.absorption import expected_signal, flat_signal
 from xray_projector.compute.physics.materials import attenuation_table
 from xray_projector.compute.reference import reference_fragments, reference_render
@@ -292,3 +292,31 @@ def test_views_subset_and_bad_arguments():
         vjp(scene, full, wrt="colour")
     with pytest.raises(ValueError, match="output"):
         vjp(scene, full, wrt="pose", output="path_length")
+
+
+def test_pose_vjp_away_from_the_identity():
+    """The gradient by a pose p of x -> c + R(p)(x - c) + t, carried from vjp's identity
+    gradient of the moved object, against central differences in p."""
+    scene = _mesh_scene(out_of_view=False)
+    ball = scene.objects[1]
+    center = np.array([1.0, -2.0, 0.5])
+    pose = np.array([2.0, -1.5, 1.0, 0.15, -0.1, 0.2])
+    moved = lambda p: _with_object(scene, 1, dataclasses.replace(ball, vertices=_rotate(ball.vertices, center, p[3:])
+                                                                  + p[:3]))
+    np.testing.assert_allclose(move_rigidly(ball.vertices, pose, center), moved(pose).objects[1].vertices, atol=1e-12)
+    cotangent = _cotangent(scene, 12)
+    at_pose = moved(pose)
+    grad = pose_vjp(pose, vjp(at_pose, cotangent, wrt="pose")["pose.ball"], center, pose_center(at_pose.objects[1]))
+    direction = np.array([0.2, 0.7, -0.4, 0.006, 0.004, -0.003])
+    _agree(float(grad @ direction), _central_difference(lambda h: moved(pose + h * direction), cotangent, range(2)))
+
+
+def test_with_control_points_keeps_the_triangles():
+    scene = _nurbs_scene()
+    shell = scene.objects[1]
+    keyed = shell.surface.keyed + np.random.default_rng(13).normal(scale=0.2, size=shell.surface.keyed.shape) * [1, 1, 1, 0]
+    moved = shell.with_control_points(keyed)
+    vertices, triangles = moved.mesh_at(0.0)
+    truth, truth_triangles = _Tessellated(shell, keyed).mesh_at(0.0)
+    np.testing.assert_array_equal(triangles, truth_triangles)
+    np.testing.assert_allclose(vertices, truth, rtol=0, atol=1e-12)

@@ -29,7 +29,7 @@ from .scene.model import MeshObject
 from .shapes.nurbs.basis import rational_grid_vjp
 from .shapes.nurbs.surface import NurbsObject
 
-__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center"]
+__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp"]
 
 WRT = ("vertices", "control_points", "pose", "mu", "time")
 OUTPUTS = ("line_integral", "intensity")
@@ -80,6 +80,51 @@ def pose_center(obj) -> np.ndarray:
     holding it at every time, so the same point for every view)."""
     low, high = obj.bounds()
     return 0.5 * (np.asarray(low, dtype=np.float64) + np.asarray(high, dtype=np.float64))
+
+
+def rotation_matrix(rotation_vector) -> np.ndarray:
+    """R(r) = exp([r]x): a turn by |r| radians about r (Rodrigues)."""
+    r = np.asarray(rotation_vector, dtype=np.float64)
+    angle = float(np.linalg.norm(r))
+    k = _skew(r / angle) if angle > 0 else np.zeros((3, 3))
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def move_rigidly(points, pose, center) -> np.ndarray:
+    """``points`` (N, 3) moved by ``pose`` (tx, ty, tz, rotation vector) about ``center``:
+    x -> c + R(r)(x - c) + t."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return (np.asarray(points, dtype=np.float64) - center) @ rotation_matrix(pose[3:]).T + center + pose[:3]
+
+
+def pose_vjp(pose, grad_at_identity, center, identity_center) -> np.ndarray:
+    """The gradient by ``pose`` of a motion ``move_rigidly(x, pose, center)``, from the
+    gradient ``vjp`` gives for the moved object (at the identity, about ``identity_center``,
+    its ``pose_center``).
+
+    A change dp moves a moved point x' by dt + w x (x' - c - t) with w = R J_r(r) dr (J_r the
+    rotation's right Jacobian); vjp's motion about c' is dt' + w x (x' - c') with the same w
+    and dt' = dt + w x (c' - c - t). Hence d/dt = g_t' and d/dr = (R J_r)^T (g_w + (c' - c - t) x g_t').
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    grad = np.asarray(grad_at_identity, dtype=np.float64)
+    arm = np.asarray(identity_center, dtype=np.float64) - center - pose[:3]
+    turn = rotation_matrix(pose[3:]) @ _right_jacobian(pose[3:])
+    return np.concatenate([grad[:3], turn.T @ (grad[3:] + np.cross(arm, grad[:3]))])
+
+
+def _right_jacobian(rotation_vector) -> np.ndarray:
+    """J with R(r + dr) = R(r) exp([J dr]x) to first order."""
+    r = np.asarray(rotation_vector, dtype=np.float64)
+    angle = float(np.linalg.norm(r))
+    k = _skew(r)
+    if angle < 1e-6:  # the series: I - k/2 + k^2/6, exact to rounding this close to 0
+        return np.eye(3) - 0.5 * k + (k @ k) / 6.0
+    return np.eye(3) - (1.0 - np.cos(angle)) / angle**2 * k + (angle - np.sin(angle)) / angle**3 * (k @ k)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 # --------------------------------------------------------------------------- arguments

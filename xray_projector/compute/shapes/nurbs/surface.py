@@ -178,6 +178,18 @@ class NurbsObject:
         points = self.surface.coefficients[..., :3].reshape(-1, 3)
         return np.stack([points.min(axis=0), points.max(axis=0)])
 
+    def with_control_points(self, control_points) -> "NurbsObject":
+        """The same object with other keyed control points ((keys, nu, nv, 4)) but this one's
+        grid and triangles: the tessellation as a fixed function of the control points (a
+        moved pole point must not change the mesh's connectivity), as gradients see it."""
+        surface = self.surface
+        moved = NurbsObject(self.name, self.material, self.priority,
+                            NurbsSurface(control_points, surface.u, surface.v, surface.time, name=surface.name),
+                            label=self.label)
+        moved._grid = self.grid
+        moved._topology = self.topology
+        return moved
+
     @property
     def triangle_count(self) -> int:
         return len(self.topology.triangles)
