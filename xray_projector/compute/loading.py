@@ -21,7 +21,7 @@ from .geometry import (Geometry, box_corners, check_circular_values, check_in_fr
                        check_scene_extent, check_views_finite, circular_angles, circular_matrices)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
-from .physics.materials import material_from_spec
+from .physics.materials import absorption_edges_keV, material_from_spec
 from .physics.spectrum import spectrum_from_spec
 from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
@@ -88,7 +88,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
     i0 = top.number("i0", positive=True)
     rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
-    imaging = _read_imaging(top, energy)
+    imaging = _read_imaging(top, energy, materials)
     focal_spot = focal_spot_from_spec(top.value("focal_spot"), top.label("focal_spot"))
     top.value("blender")  # the add-on's record of the Blender scene it came from: accepted, not read
     top.report_unused()
@@ -145,13 +145,15 @@ def _read_objects(objects_data: list, where: str, folder: DataFolder, materials:
     return objects
 
 
-def _read_imaging(top: Fields, energy_keV: float) -> Imaging | None:
-    """The optional spectrum, detector and noise fields (docs/physics.md)."""
+def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | None:
+    """The optional spectrum, detector and noise fields (docs/physics.md). A continuum's energy
+    bins are split at the materials' K and L edges and at the detector's thresholds."""
     if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed")):
         return None
-    spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
-    spectrum = spectrum_from_spec(spectrum_spec, top.folder, top.label("spectrum"))
     detector = detector_from_spec(top.value("detector"), f"{top.where}: detector")
+    spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
+    splits = absorption_edges_keV(materials) + tuple(detector.thresholds_keV)
+    spectrum = spectrum_from_spec(spectrum_spec, top.folder, top.label("spectrum"), splits)
     n0 = top.number("n0", positive=True, unit="photons per pixel")
     seed = top.integer("seed", minimum=0)
     return Imaging(spectrum, detector, n0, seed)

@@ -94,6 +94,13 @@ class MaterialSpec:
             return _loglog(self.table, energies, self.name)
         raise AssertionError(self.kind)
 
+    def edges_keV(self) -> tuple[float, ...]:
+        """The K and L1-L3 absorption edges (keV) of the material's elements, sorted; mu jumps
+        there, so an energy bin must not straddle one (compute/physics/spectrum.py splits bins)."""
+        if self.kind != "composition":
+            return ()  # a constant or a user table has no known elements
+        return _element_edges(self.elements)
+
 
 MATERIAL_FIELDS = FieldSet(
     "material",
@@ -171,6 +178,17 @@ def attenuation_table(materials: dict, energies_keV) -> np.ndarray:
     return np.stack(rows)
 
 
+def absorption_edges_keV(materials) -> tuple[float, ...]:
+    """The K and L1-L3 edges (keV) of every composition material among ``materials`` (a dict
+    of ``MaterialSpec`` or of the scene's ``Material`` carrying one as ``spec``), sorted."""
+    edges = set()
+    for material in materials.values():
+        spec = material if isinstance(material, MaterialSpec) else getattr(material, "spec", None)
+        if spec is not None:
+            edges.update(spec.edges_keV())
+    return tuple(sorted(edges))
+
+
 def database_names() -> list[str]:
     """Names accepted by ``{"database": ...}`` and ``"icru44:..."`` from the tissue table."""
     return sorted(_tissues()[0])
@@ -204,6 +222,22 @@ def _mass_attenuation(elements: tuple, fractions: tuple, energies: tuple, name: 
                 ) from None
     out.setflags(write=False)
     return out
+
+
+EDGE_SHELLS = ("K_SHELL", "L1_SHELL", "L2_SHELL", "L3_SHELL")
+
+
+@lru_cache(maxsize=256)
+def _element_edges(elements: tuple) -> tuple[float, ...]:
+    xrl = _xraylib()
+    edges = set()
+    for z in elements:
+        for shell in EDGE_SHELLS:
+            try:
+                edges.add(float(xrl.EdgeEnergy(int(z), getattr(xrl, shell))))
+            except ValueError:
+                pass  # light elements have no L2/L3 (hydrogen no L) shell
+    return tuple(sorted(edges))
 
 
 def _loglog(table: np.ndarray, energies: np.ndarray, name: str) -> np.ndarray:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array
+from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
 from ..errors import SceneError
 from .tube import tube_samples
 
@@ -82,8 +82,9 @@ class Spectrum:
         return float(np.dot(self.fractions, self.energies_keV))
 
 
-def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = None, source: str = "spectrum") -> Spectrum:
-    """A spectrum from samples, rebinned to ``bin_width_keV`` (None: used as given).
+def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = None, source: str = "spectrum",
+                          split_keV=()) -> Spectrum:
+    """A spectrum from samples of a continuum, rebinned to ``bin_width_keV`` (None: used as given).
 
     Sample ``i`` stands for the photons in the interval between the midpoints
     to its neighbours (the end samples get half a spacing on their outer
@@ -91,6 +92,10 @@ def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = N
     of ``bin_width_keV`` aligned to multiples of the width. Each output bin's
     energy is the photon-weighted mean energy of what fell into it; empty bins
     are dropped, so the total photon number is kept exactly.
+
+    ``split_keV``: energies no bin may straddle (absorption edges, where mu
+    jumps, and photon-counting thresholds, where a window starts): a bin that
+    holds one inside is split there into two bins.
     """
     energies = np.atleast_1d(np.asarray(energies_keV, dtype=np.float64))
     counts = np.atleast_1d(np.asarray(photons, dtype=np.float64))
@@ -118,15 +123,16 @@ def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = N
     lower = np.maximum(lower, 0.0)
     first = math.floor(lower[0] / width)
     last = math.ceil(upper[-1] / width)
-    edges = np.arange(first, last + 1) * width
+    edges = _split_edges(np.arange(first, last + 1) * width, split_keV, width)
     n_bins = len(edges) - 1
     binned = np.zeros(n_bins)
     moment = np.zeros(n_bins)
     for lo, hi, n in zip(lower, upper, counts):
         if n == 0 or hi <= lo:
             continue
-        k0 = max(int(math.floor(lo / width)) - first, 0)
-        k1 = min(int(math.ceil(hi / width)) - first, n_bins)
+        # one bin of margin on each side against rounding at an edge; empty overlaps are skipped below
+        k0 = max(int(np.searchsorted(edges, lo, side="right")) - 2, 0)
+        k1 = min(int(np.searchsorted(edges, hi, side="left")) + 1, n_bins)
         for k in range(k0, k1):
             a, b = max(lo, edges[k]), min(hi, edges[k + 1])
             if b > a:
@@ -139,6 +145,21 @@ def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = N
     return Spectrum(mean_energy, binned[keep], edges_keV=_edges(kept_edges), source=source)
 
 
+# A split closer than this fraction of the bin width to an existing edge is that edge: the
+# sliver bin it would make holds no photons worth a bin, and thresholds on whole keV stay as they were.
+SPLIT_MERGE_FRACTION = 1e-6
+
+
+def _split_edges(edges: np.ndarray, split_keV, width: float) -> np.ndarray:
+    """``edges`` with every energy of ``split_keV`` strictly inside the range added."""
+    splits = np.asarray(sorted(set(float(e) for e in split_keV)), dtype=np.float64)
+    inside = splits[(splits > edges[0]) & (splits < edges[-1])]
+    if inside.size == 0:
+        return edges
+    nearest = np.abs(inside[:, None] - edges[None, :]).min(axis=1)
+    return np.union1d(edges, inside[nearest > SPLIT_MERGE_FRACTION * width])
+
+
 def _edges(pairs: np.ndarray) -> np.ndarray:
     """Edges of the kept bins, (B+1,) when contiguous, else (B, 2) lower/upper pairs."""
     if len(pairs) and np.allclose(pairs[1:, 0], pairs[:-1, 1]):
@@ -149,9 +170,10 @@ def _edges(pairs: np.ndarray) -> np.ndarray:
 _SPLIT = re.compile(r"[,;\t ]+")
 
 
-def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
+def load_spectrum_csv(path, bin_width_keV: float | None = 1.0, split_keV=()) -> Spectrum:
     """Read ``keV, photons`` rows (comma, semicolon, tab or spaces; ``#`` comments;
-    an optional header line) and rebin them to ``bin_width_keV`` (None: as given)."""
+    an optional header line) and rebin them to ``bin_width_keV`` (None: as given),
+    split at ``split_keV`` (``spectrum_from_samples``)."""
     path = Path(path)
     label = str(path)
     try:
@@ -187,7 +209,7 @@ def load_spectrum_csv(path, bin_width_keV: float | None = 1.0) -> Spectrum:
         photons.append(values[1])
     if not energies:
         raise SceneError(f"{label}: the spectrum file has no data rows (expected 'keV, photons' per line)")
-    return spectrum_from_samples(energies, photons, bin_width_keV, source=label)
+    return spectrum_from_samples(energies, photons, bin_width_keV, source=label, split_keV=split_keV)
 
 
 SPECTRUM_FIELDS = FieldSet(
@@ -197,42 +219,67 @@ SPECTRUM_FIELDS = FieldSet(
     Field("energies_keV", "sample energies (keV), with `photons`"),
     Field("photons", "relative photon numbers of the `energies_keV` samples"),
     Field("tube", "a tube model ([Tube](#tube)), through the optional package spekpy (docs/physics.md)"),
-    Field("bin_width_keV", "width of the energy bins the samples are summed into (keV); null: the samples as given",
-          default=1.0),
+    Field("bin_width_keV", "width of the energy bins a continuum's samples are summed into (keV); null: the "
+                           "samples as given", default=1.0),
+    Field("continuum", "`true`: the samples sample a continuous spectrum, rebinned into `bin_width_keV` bins split "
+                       "at the materials' K and L edges and the detector's thresholds; `false`: every sample is a "
+                       "line at its exact energy. Default `true` for `csv` and `tube`; for `energies_keV` lists "
+                       "`true` only when `bin_width_keV` is given as a number"),
 )
 
 
-def spectrum_from_spec(spec, base_dir=None, where: str = "spectrum") -> Spectrum:
+def spectrum_from_spec(spec, base_dir=None, where: str = "spectrum", split_keV=()) -> Spectrum:
     """A spectrum from a scene field: a number (keV), ``{"energy_keV": 70}``,
-    ``{"csv": "tube.csv", "bin_width_keV": 1}``, ``{"energies_keV": [...], "photons": [...]}`` or
+    ``{"csv": "tube.csv", "bin_width_keV": 1}``, ``{"energies_keV": [...], "photons": [...]}`` (lines) or
     ``{"tube": {"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}}, "bin_width_keV": 1}``.
 
-    ``base_dir``: the folder of the CSV file (a ``DataFolder``, or a path allowing any file)."""
+    ``base_dir``: the folder of the CSV file (a ``DataFolder``, or a path allowing any file).
+    ``split_keV``: energies a continuum's bins are split at (``spectrum_from_samples``)."""
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
         return _mono(spec, where)
     fields = Fields(spec, where, SPECTRUM_FIELDS, DataFolder.of(base_dir),
                     example="a number of keV or {\"csv\": \"tube.csv\"}")
-    spectrum = _spectrum_of(fields)
+    spectrum = _spectrum_of(fields, split_keV)
     fields.report_unused()
     return spectrum
 
 
-def _spectrum_of(fields: Fields) -> Spectrum:
+def _spectrum_of(fields: Fields, split_keV) -> Spectrum:
     if fields.has("energy_keV"):
         return _mono(fields.value("energy_keV"), fields.label("energy_keV"))
-    width = fields.value("bin_width_keV")
-    if width is not None:
-        width = finite_number(width, fields.label("bin_width_keV"), positive=True, unit="keV")
+    inline = not (fields.has("csv") or fields.has("tube"))
+    width = _bin_width(fields, inline)
     if fields.has("csv"):
-        return load_spectrum_csv(fields.path("csv"), width)
+        return load_spectrum_csv(fields.path("csv"), width, split_keV)
     if fields.has("tube"):
         energies, photons, label = tube_samples(fields.value("tube"), fields.label("tube"))
-        return spectrum_from_samples(energies, photons, width, source=label)
+        return spectrum_from_samples(energies, photons, width, source=label, split_keV=split_keV)
     if fields.has("energies_keV") and fields.has("photons"):
         energies = numeric_array(fields.value("energies_keV"), fields.label("energies_keV"), "a list of numbers")
         photons = numeric_array(fields.value("photons"), fields.label("photons"), "a list of numbers")
-        return spectrum_from_samples(energies, photons, width, source=fields.where)
+        return spectrum_from_samples(energies, photons, width, source=fields.where, split_keV=split_keV)
     raise SceneError(f"{fields.where}: needs 'energy_keV', 'csv', 'tube', or 'energies_keV' with 'photons'")
+
+
+def _bin_width(fields: Fields, inline: bool) -> float | None:
+    """The continuum's bin width (keV), or None where every sample is a line (docs/scene-format.md's rule):
+    CSV files and tubes are continua, inline lists are lines unless they name a bin width;
+    ``continuum`` says it outright."""
+    width_given = fields.has("bin_width_keV") and fields.value("bin_width_keV") is not None
+    continuum = fields.value("continuum")
+    if continuum is None:
+        continuum = width_given or not inline
+    if not isinstance(continuum, bool):
+        raise SceneError(f"{fields.label('continuum')} must be true or false, found {shown(continuum)}")
+    if not continuum:
+        if width_given:
+            raise SceneError(f"{fields.label('bin_width_keV')} bins a continuum, but {fields.label('continuum')} is "
+                             "false (every sample a line): remove one of the two")
+        return None
+    width = fields.value("bin_width_keV")
+    if width is None:
+        return None  # a continuum's samples used as given, each its own bin
+    return finite_number(width, fields.label("bin_width_keV"), positive=True, unit="keV")
 
 
 def _mono(value, label) -> Spectrum:
