@@ -19,7 +19,7 @@ import pytest
 from analytic import circular_geometry, matrices_geometry, scene_dict
 from xray_projector.compute import load_scene
 from xray_projector.compute.geometry import circular_matrices
-from xray_projector.compute.gradients import move_rigidly, pose_center, pose_vjp, vjp
+from xray_projector.compute.gradients import ParameterisedScene, move_rigidly, pose_center, pose_vjp, vjp
 from xray_projector.compute.physics.absorption import expected_signal, flat_signal
 from xray_projector.compute.physics.materials import attenuation_table
 from xray_projector.compute.reference import reference_fragments, reference_render
@@ -320,3 +320,31 @@ def test_with_control_points_keeps_the_triangles():
     truth, truth_triangles = _Tessellated(shell, keyed).mesh_at(0.0)
     np.testing.assert_array_equal(triangles, truth_triangles)
     np.testing.assert_allclose(vertices, truth, rtol=0, atol=1e-12)
+
+
+def test_parameterised_scene_combines_shape_pose_and_mu():
+    """ParameterisedScene (what the torch binding calls): vertices and control points
+    moved by a pose on top, and mu, against central differences of its own scenes."""
+    scene = _nurbs_scene()
+    box, shell = scene.objects
+    rng = np.random.default_rng(14)
+    values = {("vertices", "box"): box.vertices + rng.normal(scale=0.3, size=box.vertices.shape),
+              ("pose", "box"): np.array([1.0, -0.5, 0.3, 0.05, 0.02, -0.04]),
+              ("control_points", "shell"): shell.surface.keyed * [1.02, 0.98, 1.0, 1.0],
+              ("pose", "shell"): np.array([-0.8, 0.4, 0.2, -0.03, 0.06, 0.01]),
+              ("mu", "bone"): np.array(0.045)}
+    parameters = ParameterisedScene(scene)
+    cotangent = _cotangent(scene, 15)
+    grads = parameters.gradients(values, cotangent)
+    assert set(grads) == set(values)
+    directions = {key: rng.normal(size=np.shape(value)) for key, value in values.items()}
+    directions[("control_points", "shell")][..., 3] *= 0.01
+    directions[("pose", "box")][3:] *= 0.01
+    directions[("pose", "shell")][3:] *= 0.01
+    for key, direction in directions.items():
+        moved = lambda h, key=key: parameters.scene_with({**values, key: values[key] + h * direction})
+        _agree(float(np.sum(grads[key] * direction)), _central_difference(moved, cotangent, range(2)))
+    with pytest.raises(ValueError, match=r"vertices\['shell'\]: not a mesh object"):
+        parameters.check("vertices", "shell", (3, 3))
+    with pytest.raises(ValueError, match=r"pose\['box'\]: shape \(3,\), expected \(6,\)"):
+        parameters.check("pose", "box", (3,))

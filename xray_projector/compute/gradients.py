@@ -19,6 +19,7 @@ B-spline to the keyed nets and to each view's time, all in numpy.
 
 from __future__ import annotations
 
+import dataclasses
 import operator
 
 import numpy as np
@@ -29,7 +30,7 @@ from .scene.model import MeshObject
 from .shapes.nurbs.basis import rational_grid_vjp
 from .shapes.nurbs.surface import NurbsObject
 
-__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp"]
+__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp", "ParameterisedScene"]
 
 WRT = ("vertices", "control_points", "pose", "mu", "time")
 OUTPUTS = ("line_integral", "intensity")
@@ -304,3 +305,96 @@ def _chain_object(obj, grad_vertices, time, position, wanted, result, coefficien
             idx, rates = surface.time.tap_rates(time)
             net_rate = np.einsum("k,kijc->ijc", rates, surface.coefficients[idx])
             result["time"][position] += float(np.sum(grad_net * net_rate))
+
+
+# --------------------------------------------------------------------------- scenes as functions
+
+
+class ParameterisedScene:
+    """A scene as a function of parameter values, and the gradients by those values: what
+    a binding to an autodiff framework needs (xray_projector/torch.py).
+
+    Values are ``{(kind, name): float64 array}``: ``("vertices", mesh object)`` (N, 3);
+    ``("control_points", NURBS object)`` (keys, nu, nv, 4), keeping the object's grid and
+    triangles; ``("pose", object)`` (6,), the object moved by ``move_rigidly`` about
+    ``pose_center`` of the scene's object, after its vertices or control points;
+    ``("mu", material)`` (scene without imaging settings).
+    """
+
+    KINDS = ("vertices", "control_points", "pose", "mu")
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.objects = {obj.name: obj for obj in scene.objects}
+        self.centers = {obj.name: pose_center(obj) for obj in scene.objects}
+
+    def check(self, kind: str, name: str, shape) -> None:
+        """A ValueError naming the parameter unless ``kind``/``name`` exists with ``shape``."""
+        if kind not in self.KINDS:
+            raise ValueError(f"{kind!r}: not a parameter kind; choose from {', '.join(self.KINDS)}")
+        if kind == "mu":
+            if name not in self.scene.materials:
+                raise ValueError(f"mu: no material {name!r} in the scene")
+            if self.scene.imaging is not None:
+                raise ValueError(f"mu[{name!r}]: a scene with imaging settings takes mu from the material's spectrum")
+            expected = ()
+        else:
+            obj = self.objects.get(name)
+            if obj is None:
+                raise ValueError(f"{kind}: no object {name!r} in the scene")
+            if kind == "vertices" and not isinstance(obj, MeshObject):
+                raise ValueError(f"vertices[{name!r}]: not a mesh object")
+            if kind == "control_points" and not isinstance(obj, NurbsObject):
+                raise ValueError(f"control_points[{name!r}]: not a NURBS object")
+            expected = {"vertices": lambda: np.shape(obj.vertices), "pose": lambda: (6,),
+                        "control_points": lambda: obj.surface.keyed.shape}[kind]()
+        if tuple(shape) != tuple(expected):
+            raise ValueError(f"{kind}[{name!r}]: shape {tuple(shape)}, expected {tuple(expected)}")
+
+    def scene_with(self, values: dict):
+        """The scene with ``values`` in place."""
+        objects = [self._object_with(obj, values) for obj in self.scene.objects]
+        materials = dict(self.scene.materials)
+        for (kind, name), value in values.items():
+            if kind == "mu":
+                materials[name] = dataclasses.replace(materials[name], mu=float(value))
+        return dataclasses.replace(self.scene, objects=objects, materials=materials)
+
+    def _object_with(self, obj, values):
+        pose = values.get(("pose", obj.name))
+        if isinstance(obj, MeshObject):
+            vertices = values.get(("vertices", obj.name), obj.vertices)
+            if pose is not None:
+                vertices = move_rigidly(vertices, pose, self.centers[obj.name])
+            return obj if vertices is obj.vertices else dataclasses.replace(obj, vertices=vertices)
+        if isinstance(obj, NurbsObject):
+            keyed = values.get(("control_points", obj.name), obj.surface.keyed)
+            if pose is not None:
+                keyed = np.array(keyed, dtype=np.float64)
+                keyed[..., :3] = move_rigidly(keyed[..., :3].reshape(-1, 3), pose,
+                                              self.centers[obj.name]).reshape(keyed[..., :3].shape)
+            return obj if keyed is obj.surface.keyed else obj.with_control_points(keyed)
+        if ("pose", obj.name) in values:
+            raise ValueError(f"pose[{obj.name!r}]: only mesh and NURBS objects can be moved")
+        return obj
+
+    def gradients(self, values: dict, cotangent, views=None, output="line_integral") -> dict:
+        """{(kind, name): gradient} of ``sum(cotangent * output)`` of ``scene_with(values)``."""
+        scene = self.scene_with(values)
+        kinds = {kind for kind, _ in values}
+        found = vjp(scene, cotangent, wrt=tuple(k for k in self.KINDS if k in kinds), views=views, output=output)
+        moved = {obj.name: obj for obj in scene.objects}
+        grads = {}
+        for kind, name in values:
+            pose = values.get(("pose", name))
+            if kind == "mu":
+                grads[(kind, name)] = np.asarray(found[f"mu.{name}"], dtype=np.float64)
+            elif kind == "pose":
+                grads[(kind, name)] = pose_vjp(pose, found[f"pose.{name}"], self.centers[name],
+                                               pose_center(moved[name]))
+            else:
+                grad = found[f"{kind}.{name}"].copy()
+                if pose is not None:  # x = c + R (v - c) + t: v's gradient is R^T g
+                    grad[..., :3] = grad[..., :3] @ rotation_matrix(pose[3:])
+                grads[(kind, name)] = grad
+        return grads
