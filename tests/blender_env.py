@@ -111,7 +111,6 @@ def small_geometry(scene, width=48, height=40, pixel_mm=4.0, views=4):
     props = scene.xray
     props.detector_width = width
     props.detector_height = height
-    mm = scene.unit_settings.scale_length * 1000.0
-    props.pixel_size = (pixel_mm / mm, pixel_mm / mm)
+    props.pixel_size = (pixel_mm, pixel_mm)  # mm whatever the unit scale
     props.views = views
     return props

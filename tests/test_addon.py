@@ -21,6 +21,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
 
+from xray_projector.compute.physics.materials import material_from_spec  # noqa: E402
+
 bpy = blender_env.bpy
 
 TOL = 1e-5
@@ -193,20 +195,21 @@ def test_defaults_need_no_setup(scene):
     sphere = blender_env.nurbs_sphere()
     bpy.ops.mesh.primitive_cube_add(size=0.04, location=(0.1, 0, 0))
     cube = bpy.context.object
-    bpy.ops.curve.primitive_nurbs_circle_add()  # a curve, not a surface: never included
+    bpy.ops.curve.primitive_nurbs_circle_add()  # a curve without bevel: included, but left out with a warning
+    circle = bpy.context.object
     hidden = blender_env.nurbs_sphere(name="Hidden")
     hidden.hide_render = True
     excluded = blender_env.nurbs_sphere(name="Excluded")
     excluded.xray.include = False
     extract = mod("addon.extract")
-    assert [o.name for o in extract.included_objects(scene)] == [sphere.name, cube.name]
+    assert [o.name for o in extract.included_objects(scene)] == [sphere.name, cube.name, circle.name]
 
     objects_before, curves_before = len(bpy.data.objects), len(bpy.data.curves)
     data = api.scene_dict(scene, views=2)
     assert len(bpy.data.objects) == objects_before and len(bpy.data.curves) == curves_before  # temporaries gone
     assert not any(o.name.startswith(extract.TMP_PREFIX) for o in bpy.data.objects)
     assert [o["name"] for o in data["objects"]] == [sphere.name, cube.name]  # each object once
-    assert data["materials"] == {"soft_tissue": {"mu": pytest.approx(0.01916)}}
+    assert data["materials"] == {"soft_tissue": {"database": "soft_tissue", "density": 1.0}}
     assert all(o["material"] == "soft_tissue" and o["priority"] == 0 for o in data["objects"])
     assert data["geometry"]["type"] == "circular" and data["geometry"]["sid"] == 800.0
 
@@ -262,7 +265,7 @@ def test_object_properties_are_keyframeable(scene):
     bone.xray.use_density_override = True
     bone.xray.density = 1.5
     data = api.scene_dict(scene, views=1)
-    assert data["materials"]["bone_rho1p5"]["mu"] == pytest.approx(0.2570 * 1.5 / 10)
+    assert data["materials"]["bone_rho1p5"] == {"database": "cortical_bone", "density": 1.5}
 
 
 # --------------------------------------------------------------------------- renders of animated surfaces
@@ -400,7 +403,8 @@ def test_exr_files_carry_the_engines_channels_and_metadata(scene, tmp_path):
     expected = mod("compute.geometry").circular_matrices(800.0, 1200.0, (48, 40), (4.0, 4.0), [90.0])[0]
     assert np.abs(np.asarray(header["projection_matrix"]) - expected).max() < 1e-9
     assert np.allclose(channels["intensity"], 1000.0 * np.exp(-channels["line_integral"]), rtol=1e-5)
-    assert np.allclose(channels["path_length.soft_tissue"] * 0.01916, channels["line_integral"], atol=1e-5)
+    soft_tissue = material_from_spec("soft_tissue", {"database": "soft_tissue", "density": 1.0}).mu([70.0])[0]
+    assert np.allclose(channels["path_length.soft_tissue"] * soft_tissue, channels["line_integral"], atol=1e-5)
     geometry = json.loads((tmp_path / "geometry.json").read_text())
     assert len(geometry["views"]) == 4
     assert (tmp_path / "preview_0003.png").exists()
@@ -502,9 +506,9 @@ def test_invalid_settings_are_clear_reports(scene, tmp_path, capfd):
     ob = blender_env.nurbs_sphere()
     props = blender_env.small_geometry(scene, views=2)
     props.output_dir = str(tmp_path)
-    props.sid = 1.5  # beyond the detector (SDD 1.2 m)
+    props.sid = 1500.0  # beyond the detector (SDD 1200 mm)
     cancelled(r"SID \(1500 mm\) must be less than SDD \(1200 mm\)")
-    props.sid = 0.8
+    props.sid = 800.0
 
     ob.data.splines[0].order_v = 4  # 8 cyclic Bezier points need a multiple of order - 1 = 3
     cancelled("object 'Sphere', spline 0 is Bezier and cyclic along V with order 4")
@@ -557,7 +561,7 @@ def test_import_export_round_trip_of_the_ellipsoid_phantom(scene, tmp_path):
     objects = importer.import_scene(root / "ellipsoid_phantom.json", scene)
     assert [o.type for o in objects] == ["SURFACE"] * 5
     blender_env.small_geometry(scene, views=2)
-    scene.xray.pixel_size = (0.006, 0.006)
+    scene.xray.pixel_size = (6.0, 6.0)
     api = mod("addon.api")
     path = api.export_scene(scene, tmp_path / "phantom.json")
     data = json.loads(path.read_text())

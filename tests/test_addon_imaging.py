@@ -19,6 +19,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
 
+from xray_projector.compute.physics.materials import material_from_spec  # noqa: E402
+
 bpy = blender_env.bpy
 
 IMAGING_KEYS = ("spectrum", "energy_keV", "detector", "n0", "seed", "rays_per_pixel", "focal_spot")
@@ -122,7 +124,7 @@ def test_tube_spectrum_focal_spot_and_rays_per_pixel_fields(scene):
     props = tiny(scene)
     props.rays_per_pixel = 3
     props.use_focal_spot = True
-    props.focal_spot_size = (0.0008, 0.0004)  # Blender units (m): 0.8 x 0.4 mm
+    props.focal_spot_size = (0.8, 0.4)  # mm
     props.focal_spot_shape = "GAUSSIAN"
     props.focal_spot_samples = 4
     assert imaging_fields(scene) == {
@@ -204,15 +206,23 @@ def test_photon_counting_windows_become_separate_images_and_exr_channels(scene, 
     props.spectrum_csv = str(write_csv(tmp_path / "tube.csv"))
     props.detector_kind = "PHOTON_COUNTING"
     props.thresholds_kev = "30, 32"
-    props.output_intensity = True
+    props.output_intensity = props.output_path_length = True
     props.output_dir = str(tmp_path / "out")
     assert bpy.ops.xray_projector.render() == {"FINISHED"}
-    names = {"line_integral.30-32keV", "line_integral.32keV+", "intensity.30-32keV", "intensity.32keV+"}
+    names = {"line_integral.30-32keV", "line_integral.32keV+", "intensity.30-32keV", "intensity.32keV+",
+             "path_length.soft_tissue"}
     assert names <= {image.name.removeprefix("X-ray ") for image in bpy.data.images}
     channels, _ = mod("compute.io.output").read_exr(tmp_path / "out" / "view_0000.exr")
     assert set(channels) == names and all(a.shape == (5, 6) for a in channels.values())
-    # materials have one mu at every energy, so every window sees the same line integral
-    assert np.abs(channels["line_integral.30-32keV"] - channels["line_integral.32keV+"]).max() < 1e-5
+    # the soft tissue preset's μ(E) from the physics module: window 32 keV+ holds the 32.5 keV bin alone,
+    # window 30-32 keV the 30.5 and 31.5 keV bins with 1 and 3 photons (write_csv)
+    tissue = material_from_spec("soft_tissue", {"database": "soft_tissue", "density": 1.0})
+    mu_30, mu_31, mu_32 = tissue.mu([30.5, 31.5, 32.5])
+    length = channels["path_length.soft_tissue"].astype(np.float64)
+    assert length.max() > 30  # the 2 cm sphere is seen
+    low = -np.log((np.exp(-mu_30 * length) + 3 * np.exp(-mu_31 * length)) / 4)
+    np.testing.assert_allclose(channels["line_integral.32keV+"], mu_32 * length, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(channels["line_integral.30-32keV"], low, rtol=1e-5, atol=1e-5)
 
     props.thresholds_kev = "30"  # one window keeps the plain names
     assert set(render(scene, outputs=("line_integral",))) == {"line_integral"}
@@ -293,7 +303,7 @@ def drawn(scene) -> list:
 
 def test_panel_shows_only_the_relevant_fields(scene):
     props = scene.xray
-    assert drawn(scene) == ["imaging", "rays_per_pixel", "use_focal_spot"]
+    assert drawn(scene) == ["imaging", "energy_kev", "rays_per_pixel", "use_focal_spot"]  # the materials' energy
     props.imaging = "DETECTOR"
     assert drawn(scene) == ["imaging", "spectrum_source", "energy_kev", "detector_kind", "detector_efficiency",
                             "psf_sigma", "use_noise", "rays_per_pixel", "use_focal_spot"]
@@ -346,7 +356,7 @@ def test_import_round_trip_tube_photon_counting_noise_focal_spot(scene, tmp_path
     props.n0, props.seed, props.electronic_noise = 5000.0, 11, 2.5
     props.rays_per_pixel = 3
     props.use_focal_spot = True
-    props.focal_spot_size = (0.0008, 0.0004)
+    props.focal_spot_size = (0.8, 0.4)
     props.focal_spot_shape = "GAUSSIAN"
     props.focal_spot_samples = 4
     exported, fresh = export_reset_import(scene, tmp_path / "tube.json")

@@ -22,8 +22,10 @@ import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
 bpy = blender_env.bpy
 
 # properties that hold no setting of their own: the start and end of the custom frame range (the setting
-# is None until it is switched on) and the view shown after a render
-PROPERTY_ONLY = {"frame_start", "frame_end", "preview_view"}
+# is None until it is switched on), the view shown after a render, the geometry overlay's switch
+# and the bookkeeping of addon.versioning and of the automatic fit
+PROPERTY_ONLY = {"frame_start", "frame_end", "preview_view", "lengths_version", "geometry_set_by_user",
+                 "show_geometry_overlay"}
 # settings that no scene property holds
 SETTING_ONLY = {"frame_step", "device", "strategy", "mm_per_unit", "extra"}
 
@@ -104,6 +106,9 @@ def test_every_property_holds_one_setting_and_every_setting_has_its_property(sce
     ob = bpy.data.objects.new("Empty", None)
     assert rna_names(ob.xray) == props_of(object_rows)
     assert {f.name for f in dataclasses.fields(settings.ObjectSettings)} == {row.name for row in object_rows}
+    material = bpy.data.materials.new("Bone")
+    assert rna_names(material.xray) == props_of(table().MATERIAL)
+    assert {f.name for f in dataclasses.fields(settings.MaterialSettings)} == {row.name for row in table().MATERIAL}
     assert len(scene_rows) == len(table().SCENE_ROWS) and len(object_rows) == len(table().OBJECT_ROWS)
 
 
@@ -116,8 +121,11 @@ def test_bpy_defaults_are_the_dataclass_defaults(scene):
         assert getattr(read, row.name) == getattr(defaults, row.name), row.name
     ob = bpy.data.objects.new("Empty", None)
     assert settings.object_settings(ob) == settings.ObjectSettings()
+    material = bpy.data.materials.new("Bone")
+    assert settings.material_settings(material) == settings.MaterialSettings()
     # and the declared defaults themselves, as Blender holds them (float32)
-    for group, cls in ((scene.xray, settings.Settings), (ob.xray, settings.ObjectSettings)):
+    for group, cls in ((scene.xray, settings.Settings), (ob.xray, settings.ObjectSettings),
+                       (material.xray, settings.MaterialSettings)):
         for name, default in settings.property_defaults(cls).items():
             rna = group.bl_rna.properties[name]
             if rna.type == "POINTER":
@@ -131,8 +139,9 @@ def test_bpy_defaults_are_the_dataclass_defaults(scene):
 
 
 def test_each_conversion_matches_its_property_unit(scene):
-    """Lengths are LENGTH properties (Blender units), angles ANGLE ones (radians), nothing else has a unit."""
-    units = {"length": ("LENGTH",), "length_pair": ("LENGTH",), "angle": ("ROTATION",)}
+    """Lengths are CAMERA properties (mm whatever the unit scale), angles ANGLE ones (radians), nothing else
+    has a unit."""
+    units = {"length": ("CAMERA",), "length_pair": ("CAMERA",), "angle": ("ROTATION",)}
     ob = bpy.data.objects.new("Empty", None)
     for group, rows in ((scene.xray, table().SCENE), (ob.xray, table().OBJECT)):
         for row in rows:
@@ -187,7 +196,7 @@ def test_each_geometry_setting_reaches_its_scene_file_field_and_comes_back(scene
             for prop, v in zip(row.prop, value):
                 setattr(scene.xray, prop, v)
         else:
-            setattr(scene.xray, row.prop, st.to_property(row.kind, value, 1000.0))
+            setattr(scene.xray, row.prop, st.to_property(row.kind, value))
     read = settings.scene_settings(scene)
     for name, value in GEOMETRY_EXAMPLES.items():
         assert getattr(read, name) == pytest.approx(value), name

@@ -56,7 +56,7 @@ bpy.ops.wm.read_homefile(use_empty=True)
 bpy.ops.surface.primitive_nurbs_surface_sphere_add(radius=0.05)
 props = bpy.context.scene.xray
 props.detector_width, props.detector_height, props.views = 32, 24, 2
-props.pixel_size = (0.006, 0.006)
+props.pixel_size = (6.0, 6.0)
 props.output_dir = out_dir
 addon = sys.modules["bl_ext.user_default.xray_projector.addon.preferences"]
 report["probe_error"] = addon.probe(force=True)[1]

@@ -74,3 +74,13 @@ def test_object_whose_box_but_not_mesh_crosses_the_source_plane_is_accepted():
     data = scene_dict([("pair", "water", 0, vertices, triangles)], {"water": 0.02},
                       circular_geometry(detector=(16, 12), views=1))
     assert load_scene(data).geometry.views == 1
+
+
+def test_matrices_may_carry_one_gantry_angle_per_view():
+    good = circular_matrices(800.0, 1200.0, (16, 12), (2.0, 2.0), [0.0, 90.0])
+    geometry = matrices_geometry(good, (16, 12), (2.0, 2.0))
+    assert load_scene(ball_scene(geometry)).geometry.angles is None
+    geometry["angles"] = [0.0, 90.0]
+    assert list(load_scene(ball_scene(geometry)).geometry.angles) == [0.0, 90.0]
+    geometry["angles"] = [0.0]
+    assert "field 'angles' must list one number per view (2)" in one_line_error(ball_scene(geometry))

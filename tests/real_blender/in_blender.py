@@ -59,9 +59,9 @@ def build(scenario: str, out: Path):
         objects["Cube"] = {"center_mm": [1000.0 * c for c in CUBE_CENTER_M], "size_mm": 1000.0 * CUBE_SIZE_M}
     props = scene.xray
     props.detector_width, props.detector_height = 48, 40
-    props.pixel_size = (0.004, 0.004)  # 4 mm at unit scale 1 (1 BU = 1 m)
+    props.pixel_size = (4.0, 4.0)  # mm
     props.views = 2
-    props.tolerance = TOLERANCE_M
+    props.tolerance = 1000.0 * TOLERANCE_M  # mm
     props.time_mode = "EVERY_FRAME"
     props.output_path_length = True
     props.output_line_integral = True

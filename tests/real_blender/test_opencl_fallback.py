@@ -62,7 +62,7 @@ if what == "render":
     bpy.ops.surface.primitive_nurbs_surface_sphere_add(radius=RADIUS_M)
     props = scene.xray
     props.detector_width, props.detector_height = 33, 25  # odd: the centre pixel is on the central ray
-    props.pixel_size = (0.006, 0.006)
+    props.pixel_size = (6.0, 6.0)
     result = api.render_scene(scene, views=2, write_files=False, update_images=False)
     li = result.arrays["line_integral"]
     h, w = li.shape[1:]

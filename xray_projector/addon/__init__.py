@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-_MODULES = ("preferences", "properties", "operators", "panels", "cli")
+_MODULES = ("preferences", "properties", "versioning", "operators", "panels", "engine", "overlay", "cli")
 
 
 def _modules():
@@ -18,11 +18,20 @@ def _modules():
     return [importlib.import_module(f"{__name__}.{name}") for name in _MODULES]
 
 
+def _readable_record(record: logging.LogRecord) -> bool:
+    """The engine's log lines as the add-on's reports read (``errors.readable``)."""
+    from .errors import readable
+
+    record.msg, record.args = readable(record.getMessage()), ()
+    return True
+
+
 def _setup_logging():
     root = logging.getLogger(__name__.rpartition(".")[0])
     if not any(getattr(h, "_xray_projector", False) for h in root.handlers):
         handler = logging.StreamHandler()
         handler.setFormatter(logging.Formatter("X-ray Projector: %(levelname)s: %(message)s"))
+        handler.addFilter(_readable_record)
         handler._xray_projector = True
         root.addHandler(handler)
         root.setLevel(logging.WARNING)

@@ -1,9 +1,11 @@
 """``blender -b file.blend -c xray_projector render --out DIR [--views N] [--frames A:B]``.
 
 Registered with ``bpy.utils.register_cli_command`` when the extension is
-enabled; ``main(argv)`` returns the exit status (0 success, 1 a render or
-output error, 2 a usage or scene error). Messages go to stderr as
-``xray_projector: error: ...``; no tracebacks.
+enabled; ``main(argv)`` returns the exit status (0 success, 1 a render,
+scene, device or output error, 2 bad arguments). Messages go to stderr as
+``xray_projector: error: ...``; no tracebacks. ``render`` first fits the
+geometry to the objects when the scene's geometry was never set (as the
+render button does, ``placement.auto_fit``).
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="{render,export,devices}")
     r = sub.add_parser("render", help="render the scene's X-ray views into EXR files")
     r.add_argument("--out", required=True, help="output folder")
-    r.add_argument("--views", type=int, help="number of views (default: the scene's setting)")
-    r.add_argument("--frames", help="frame range A:B (or one frame A); with time mode Current it renders every frame")
+    r.add_argument("--views", type=_positive, help="number of views (default: the scene's setting)")
+    r.add_argument("--frames", help="frame range A:B (or one frame A); a scene in time mode Current then renders "
+                                    "every frame (refused with --time-mode current)")
     r.add_argument("--time-mode", choices=("current", "sweep", "every-frame"), help="default: the scene's setting")
     r.add_argument("--outputs", help="comma-separated: line_integral,intensity,path_length")
     r.add_argument("--device", help="OpenCL device: P:D or part of its name")
@@ -38,12 +41,33 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--no-preview", action="store_true", help="skip the PNG previews")
     e = sub.add_parser("export", help="write the scene file (JSON + .npy) for rendering without Blender")
     e.add_argument("--out", required=True, help="scene file path (.json)")
-    e.add_argument("--views", type=int)
+    e.add_argument("--views", type=_positive)
     e.add_argument("--frames")
     e.add_argument("--time-mode", choices=("current", "sweep", "every-frame"))
     e.add_argument("--scene")
     sub.add_parser("devices", help="list OpenCL devices")
     return p
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of at least 1, found {text!r}")
+    return value
+
+
+def _outputs(text: str) -> tuple:
+    from .setting_table import OUTPUTS
+
+    names = tuple(o.strip() for o in text.split(",") if o.strip())
+    unknown = [name for name in names if name not in OUTPUTS]
+    if unknown or not names:
+        raise _Usage(f"--outputs: unknown output {unknown[0]!r} (known: {','.join(OUTPUTS)})" if unknown
+                     else f"--outputs: give at least one of {','.join(OUTPUTS)}")
+    return names
 
 
 def _err(message: str) -> None:
@@ -65,9 +89,16 @@ def _overrides(args, scene) -> dict:
             out["frames"] = parse_frames(args.frames)
         except SettingsError as exc:
             raise _Usage(str(exc)) from None
+        if out["frames"][1] < out["frames"][0]:
+            raise _Usage(f"--frames {args.frames}: the range ends before it starts")
+        if args.time_mode == "current":
+            raise _Usage("--frames needs --time-mode sweep or every-frame: time mode current renders the "
+                         "current frame only")
         current = getattr(getattr(scene, "xray", None), "time_mode", "CURRENT")
         if not args.time_mode and current == "CURRENT":
             out["time_mode"] = "EVERY_FRAME"
+            print(f"{COMMAND}: --frames with the scene's time mode Current Frame: rendering every frame "
+                  f"(time mode every-frame)", file=sys.stderr)
     return out
 
 
@@ -110,9 +141,13 @@ def main(argv=None) -> int:
             print(f"{COMMAND}: wrote {path}")
             return 0
         from .api import render_scene
+        from .placement import auto_fit
 
         if args.outputs:
-            overrides["outputs"] = tuple(o.strip() for o in args.outputs.split(",") if o.strip())
+            overrides["outputs"] = _outputs(args.outputs)
+        fitted = auto_fit(scene)
+        if fitted:
+            print(f"{COMMAND}: {fitted.removeprefix('X-ray: ')}", file=sys.stderr)
         if args.device:
             overrides["device"] = args.device
         from ..compute.cli import Progress
@@ -139,7 +174,7 @@ def main(argv=None) -> int:
         _err(str(exc))
         return 1
     except XrayError as exc:
-        _err(user_message(exc))
+        _err(user_message(exc, panel=False))
         return 1
     except Exception as exc:  # a bug: say what, without a traceback
         _err(f"{type(exc).__name__}: {exc}")

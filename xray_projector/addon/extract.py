@@ -16,7 +16,8 @@ the same for affine deformations and an approximation otherwise.
 Meshes: the evaluated, triangulated mesh in world space (modifiers and shape
 keys included).
 
-Lengths are converted to mm with the scene's unit scale (``settings.mm_per_unit``).
+Object coordinates are converted to mm with the scene's unit scale (``settings.mm_per_unit``);
+the settings' lengths are millimetres already.
 """
 
 from __future__ import annotations
@@ -31,7 +32,11 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
-from . import imaging, material_presets
+from . import imaging
+from .object_materials import MaterialTable, part_materials
+from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, has_faces, is_metaball_basis, no_surface_message,
+                           split_by_material, weld)
+from .camera import lens_of
 from .settings import Settings, object_settings
 
 TMP_PREFIX = "__xray_projector_tmp__"
@@ -75,12 +80,13 @@ def view_layer_of(scene):
 
 
 def candidate_objects(scene, view_layer=None) -> list:
-    """NURBS surface and mesh objects that are visible and renderable, each once."""
+    """Objects of a projectable type (NURBS surfaces, meshes, curves, text, metaballs: each metaball
+    family once) that are visible and renderable, each once."""
     view_layer = view_layer or view_layer_of(scene)
     found = []
     seen = set()
     for ob in view_layer.objects:
-        if ob.type not in {"SURFACE", "MESH"} or ob.name.startswith(TMP_PREFIX):
+        if ob.type not in ("SURFACE", *MESH_TYPES) or ob.name.startswith(TMP_PREFIX) or not is_metaball_basis(ob):
             continue
         if ob.hide_render or not ob.visible_get(view_layer=view_layer):
             continue
@@ -126,15 +132,6 @@ def _spline_label(ob, index: int) -> str:
     return f"object {ob.name!r}, spline {index}"
 
 
-def object_material(ob, settings=None):
-    """(scene-file material name, mu in 1/mm) of ``ob``."""
-    s = settings or object_settings(ob)
-    try:
-        return material_presets.resolve(s.material, s.custom_mu, s.use_density_override, s.density, ob.name, s.custom_name)
-    except KeyError:
-        raise ExtractError(f"object {ob.name!r}: unknown X-ray material {s.material!r}") from None
-
-
 # --------------------------------------------------------------------------- sampling
 
 
@@ -174,6 +171,7 @@ class Sampler:
                     "bezier": (bool(spline.use_bezier_u), bool(spline.use_bezier_v)),
                     "cyclic": (bool(spline.use_cyclic_u), bool(spline.use_cyclic_v)),
                     "resolution": (spline.resolution_u, spline.resolution_v),
+                    "material_index": spline.material_index,
                 }
             )
         self._splines[ob.name] = info
@@ -197,7 +195,8 @@ class Sampler:
         return self.view_layer.depsgraph
 
     def sample(self, time: float) -> dict:
-        """Per object name: ("nurbs", [nets (nu, nv, 4) per spline]) or ("mesh", vertices, triangles)."""
+        """Per object name: ("nurbs", [nets (nu, nv, 4) per spline]) or ("mesh", vertices, triangles,
+        each triangle's material index)."""
         depsgraph = self.set_time(time)
         out = {}
         for ob in self.objects:
@@ -251,6 +250,7 @@ class Sampler:
         return nets
 
     def _mesh(self, ob, depsgraph):
+        """The evaluated mesh (of a mesh, curve, text or metaball) in world mm; curves' pieces welded."""
         ob_eval = ob.evaluated_get(depsgraph)
         mesh = ob_eval.to_mesh()
         try:
@@ -259,16 +259,19 @@ class Sampler:
             nt = len(mesh.loop_triangles)
             co = np.empty(nv * 3, dtype=np.float64)
             mesh.vertices.foreach_get("co", co)
-            tris = np.empty(nt * 3, dtype=np.int64)
-            if nt:
-                tri32 = np.empty(nt * 3, dtype=np.int32)
-                mesh.loop_triangles.foreach_get("vertices", tri32)
-                tris = tri32.astype(np.int64)
+            tri32 = np.empty(nt * 3, dtype=np.int32)
+            mesh.loop_triangles.foreach_get("vertices", tri32)
+            slots = np.empty(nt, dtype=np.int32)
+            mesh.loop_triangles.foreach_get("material_index", slots)
         finally:
             ob_eval.to_mesh_clear()
         if nt == 0:
-            raise ExtractError(f"object {ob.name!r}: the mesh has no faces; x-ray path lengths need a closed surface")
-        return self._world(ob_eval.matrix_world, co.reshape(-1, 3)), tris.reshape(-1, 3)
+            raise ExtractError(no_surface_message(ob))
+        vertices = self._world(ob_eval.matrix_world, co.reshape(-1, 3))
+        triangles = tri32.astype(np.int64).reshape(-1, 3)
+        if ob.type in CURVE_TYPES:
+            return weld(vertices, triangles, slots)
+        return vertices, triangles, slots
 
     def object_matrix(self, ob, depsgraph) -> np.ndarray:
         return np.array(ob.evaluated_get(depsgraph).matrix_world, dtype=np.float64)
@@ -336,28 +339,22 @@ def view_angles(settings: Settings, count: int) -> np.ndarray:
     return circular_angles(count, settings.start_angle, settings.arc)
 
 
-def camera_matrix(world: np.ndarray, settings: Settings) -> np.ndarray:
-    """Projection matrix of a camera (its local -z is the view axis, +x the detector's u, -y its v)."""
-    rotation = np.array(world[:3, :3], dtype=np.float64)
-    # orthonormalise: cameras may be scaled or sheared
-    u, _, vt = np.linalg.svd(rotation)
-    rotation = u @ vt
-    if np.linalg.det(rotation) < 0:
-        rotation = -rotation
-    source = np.array(world[:3, 3], dtype=np.float64) * settings.mm_per_unit
-    e_u = rotation[:, 0]
-    e_v = -rotation[:, 1]
-    e_w = -rotation[:, 2]
-    r = np.stack([e_u, e_v, e_w])
-    return _intrinsics(settings) @ np.hstack([r, (-r @ source)[:, None]])
+def camera_raster(scene, settings: Settings):
+    """The detector of the "From Camera" geometry: the X-ray detector's pixels, the render's pixel aspect."""
+    from .camera import Raster
+
+    render = scene.render
+    return Raster(int(settings.detector[0]), int(settings.detector[1]),
+                  (float(render.pixel_aspect_x), float(render.pixel_aspect_y)))
 
 
-def _intrinsics(settings: Settings) -> np.ndarray:
-    width, height = settings.detector
-    du, dv = settings.pixel_size
-    u0 = (width - 1) / 2.0 + settings.principal_point[0]
-    v0 = (height - 1) / 2.0 + settings.principal_point[1]
-    return np.array([[settings.sdd / du, 0.0, u0], [0.0, settings.sdd / dv, v0], [0.0, 0.0, 1.0]])
+def camera_views(scene, settings: Settings, poses: list) -> tuple:
+    """(matrices (n, 3, 4), pixel size of the first) of a camera at each pose: (world matrix, lens)."""
+    from .camera import projection
+
+    raster = camera_raster(scene, settings)
+    views = [projection(world, lens, raster, settings.sdd, settings.mm_per_unit) for world, lens in poses]
+    return np.stack([matrix for matrix, _ in views]), views[0][1]
 
 
 def circular_view_matrices(settings: Settings, angles: np.ndarray, centers: np.ndarray) -> np.ndarray:
@@ -386,10 +383,11 @@ def auto_tolerance(settings: Settings, matrices: np.ndarray) -> float:
     return float(tolerance_for_geometry(geometry))
 
 
-def _nurbs_entries(name: str, nets_by_time: list, info: list, times: list, material: str, priority: int, settings: Settings) -> list:
-    """One scene object per spline."""
+def _nurbs_entries(name: str, nets_by_time: list, info: list, times: list, materials: list, priority: int,
+                   settings: Settings) -> list:
+    """One scene object per spline, of the material name ``materials[index]``."""
     entries = []
-    for index, spec in enumerate(info):
+    for index, (spec, material) in enumerate(zip(info, materials)):
         keyed = np.stack([nets[index] for nets in nets_by_time])  # (keys, nu, nv, 4)
         keys, key_times = _dedupe_keys(keyed, times)
         entry = {
@@ -451,32 +449,40 @@ def build_scene_dict(scene, settings: Settings, objects=None, progress=None) -> 
 
 def _build(scene, settings: Settings, objects, times, view_frames, base_views, progress=None) -> Extraction:
     view_layer = view_layer_of(scene)
-    objects = _objects_to_project(scene, view_layer, objects)
+    warnings: list = []
+    objects = _objects_to_project(scene, view_layer, objects, warnings)
     camera = _source_camera(scene, settings)
     distinct = sorted(set(float(t) for t in times))
-    materials_table, object_specs = _material_table(objects)
+    materials = MaterialTable()
     with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
         info = dict(sampler._splines)
         samples, cameras, centers = _sample_times(sampler, settings, camera, distinct, progress)
-    matrices = _view_matrices(settings, camera, times, distinct, cameras, centers, base_views)
+    matrices, settings = _view_matrices(scene, settings, camera, times, distinct, cameras, centers, base_views)
     if settings.sampling == "TOLERANCE" and not settings.tolerance > 0:
         settings = settings.replace(tolerance=auto_tolerance(settings, matrices))
-    warnings: list = []
-    scene_objects, names, mesh_poses = _scene_objects(object_specs, samples, info, distinct, settings, warnings)
-    geometry = _geometry_field(settings, camera, times, matrices)
-    data = _scene_data(scene, settings, materials_table, scene_objects, geometry)
+    scene_objects, names, mesh_poses = _scene_objects(objects, materials, samples, info, distinct, settings, warnings)
+    geometry = _geometry_field(settings, camera, times, matrices, base_views)
+    data = _scene_data(scene, settings, materials.specs, scene_objects, geometry)
     return Extraction(
         scene=data, view_frames=view_frames, base_views=base_views, warnings=warnings,
         object_names=names, mesh_poses=mesh_poses,
     )
 
 
-def _objects_to_project(scene, view_layer, objects) -> list:
-    """``objects``, or the included objects of the view layer; an error when there are none."""
+def _objects_to_project(scene, view_layer, objects, warnings: list) -> list:
+    """``objects``, or the included objects of the view layer, less the curves, text and metaballs
+    without a surface (each named in ``warnings``); an error when none is left."""
     objects = included_objects(scene, view_layer) if objects is None else list(objects)
+    depsgraph = view_layer.depsgraph
+    surfaceless = [ob for ob in objects if ob.type in CURVE_TYPES and not has_faces(ob, depsgraph)]
+    for ob in surfaceless:
+        warnings.append(f"{no_surface_message(ob)}: not projected")
+    objects = [ob for ob in objects if ob not in surfaceless]
     if not objects:
+        left_out = "".join(f"; {no_surface_message(ob)}" for ob in surfaceless)
         raise ExtractError(
-            "nothing to project: no visible, renderable NURBS surface or mesh object has X-ray \"Include\" on"
+            f"nothing to project: no visible, renderable object of a projectable type ({SUPPORTED}) "
+            f"has X-ray \"Include\" on{left_out}"
         )
     return objects
 
@@ -490,31 +496,12 @@ def _source_camera(scene, settings: Settings):
         raise ExtractError("geometry \"From Camera\" needs a camera: set the scene camera or pick one")
     if camera.type != "CAMERA":
         raise ExtractError(f"object {camera.name!r} is not a camera")
+    lens_of(camera)  # an orthographic or panoramic camera is refused before anything is sampled
     return camera
 
 
-def _material_table(objects) -> tuple[dict, list]:
-    """Scene-file material name -> mu, and (object, material name, priority) per object."""
-    materials_table: dict = {}
-    object_specs = []
-    for ob in objects:
-        s = object_settings(ob)
-        mat_name, mu = object_material(ob, s)
-        if mu < 0:
-            raise ExtractError(f"object {ob.name!r}: the attenuation must not be negative, found {mu:g} /mm")
-        if mat_name in materials_table and abs(materials_table[mat_name] - mu) > 1e-15:
-            other = next(o.name for o, m, _ in object_specs if m == mat_name)
-            raise ExtractError(
-                f"object {ob.name!r}: material {mat_name!r} has μ = {mu:g} /mm here but {materials_table[mat_name]:g} /mm "
-                f"on object {other!r}; give the custom materials different names"
-            )
-        materials_table[mat_name] = mu
-        object_specs.append((ob, mat_name, s.priority))
-    return materials_table, object_specs
-
-
 def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, progress) -> tuple:
-    """Per distinct time: the objects' samples, the camera's world matrix (if any) and the isocentre (mm)."""
+    """Per distinct time: the objects' samples, the camera's (world matrix, lens) (if any) and the isocentre (mm)."""
     samples = []
     cameras = []
     centers = []
@@ -524,7 +511,7 @@ def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, 
             progress(len(samples), len(distinct))
         depsgraph = sampler.view_layer.depsgraph
         if camera is not None:
-            cameras.append(sampler.object_matrix(camera, depsgraph))
+            cameras.append((sampler.object_matrix(camera, depsgraph), lens_of(camera.evaluated_get(depsgraph))))
         if settings.isocenter is not None:
             centers.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
         else:
@@ -532,55 +519,71 @@ def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, 
     return samples, cameras, centers
 
 
-def _view_matrices(settings: Settings, camera, times, distinct: list, cameras: list, centers: list,
-                   base_views: int) -> np.ndarray:
-    """One projection matrix per view, from the camera or the circular trajectory at the view's time."""
+def _view_matrices(scene, settings: Settings, camera, times, distinct: list, cameras: list, centers: list,
+                   base_views: int) -> tuple:
+    """One projection matrix per view, from the camera or the circular trajectory at the view's time,
+    and the settings (from a camera: with the pixel size its lens gives at the SDD)."""
     index_of_time = {t: k for k, t in enumerate(distinct)}
     view_time_index = [index_of_time[float(t)] for t in times]
     if camera is not None:
-        return np.stack([camera_matrix(cameras[k], settings) for k in view_time_index])
+        matrices, pixel_size = camera_views(scene, settings, [cameras[k] for k in view_time_index])
+        return matrices, settings.replace(pixel_size=pixel_size)
     per_set = view_angles(settings, base_views)
     angles = np.tile(per_set, len(times) // base_views)
-    return circular_view_matrices(settings, angles, np.stack([centers[k] for k in view_time_index]))
+    return circular_view_matrices(settings, angles, np.stack([centers[k] for k in view_time_index])), settings
 
 
-def _scene_objects(object_specs: list, samples: list, info: dict, distinct: list, settings: Settings,
-                   warnings: list) -> tuple[list, dict, dict]:
-    """The scene file's objects, scene-file name -> Blender name, and the poses of moving meshes."""
+def _scene_objects(objects: list, materials: MaterialTable, samples: list, info: dict, distinct: list,
+                   settings: Settings, warnings: list) -> tuple[list, dict, dict]:
+    """The scene file's objects, scene-file name -> Blender name, and the poses of moving meshes.
+
+    The X-ray materials (``addon.object_materials``) go into ``materials``.
+    """
     scene_objects = []
     names = {}
     mesh_poses: dict = {}
-    for ob, mat_name, priority in object_specs:
+    for ob in objects:
+        priority = object_settings(ob).priority
         if ob.type == "SURFACE":
             nets_by_time = [sample[ob.name][1] for sample in samples]
-            entries = _nurbs_entries(ob.name, nets_by_time, info[ob.name], distinct, mat_name, priority, settings)
+            spline_materials = part_materials(ob, [spec["material_index"] for spec in info[ob.name]], materials)
+            entries = _nurbs_entries(ob.name, nets_by_time, info[ob.name], distinct, list(spline_materials), priority,
+                                     settings)
         else:
-            entries = [_mesh_entry(ob, mat_name, priority, samples, distinct, mesh_poses, warnings)]
+            entries = _mesh_entries(ob, materials, priority, samples, distinct, mesh_poses, warnings)
         for entry in entries:
             names[entry["name"]] = ob.name
         scene_objects += entries
     return scene_objects, names, mesh_poses
 
 
-def _mesh_entry(ob, mat_name: str, priority: int, samples: list, distinct: list, mesh_poses: dict,
-                warnings: list) -> dict:
-    """The mesh at the first time; a moving mesh also adds its poses to ``mesh_poses`` and a warning."""
-    vertices, triangles = samples[0][ob.name][1], samples[0][ob.name][2]
-    if _mesh_moves(ob, vertices, triangles, samples, distinct):
-        for t, sample in zip(distinct, samples):
-            mesh_poses.setdefault(t, {})[ob.name] = sample[ob.name][1]
+def _mesh_entries(ob, materials: MaterialTable, priority: int, samples: list, distinct: list, mesh_poses: dict,
+                  warnings: list) -> list:
+    """The mesh at the first time, one scene object per X-ray material of its faces; a moving mesh
+    also adds its poses to ``mesh_poses`` and a warning."""
+    vertices, triangles, slots = samples[0][ob.name][1:]
+    parts = split_by_material(ob, vertices, triangles, part_materials(ob, slots, materials))
+    moves = _mesh_moves(ob, vertices, triangles, samples, distinct)
+    if moves:
         warnings.append(
             f"mesh {ob.name!r} moves or deforms between the view times: renders pose it at each view's "
             f"time, but an exported scene file holds it at frame {distinct[0]:g} only (scene files have static meshes)"
         )
-    return {
-        "name": ob.name,
-        "type": "mesh",
-        "material": mat_name,
-        "priority": priority,
-        "vertices": vertices,
-        "triangles": triangles,
-    }
+    entries = []
+    for material, used, part_triangles in parts:
+        name = ob.name if len(parts) == 1 else f"{ob.name}[{material}]"
+        if moves:
+            for t, sample in zip(distinct, samples):
+                mesh_poses.setdefault(t, {})[name] = sample[ob.name][1] if used is None else sample[ob.name][1][used]
+        entries.append({
+            "name": name,
+            "type": "mesh",
+            "material": material,
+            "priority": priority,
+            "vertices": vertices if used is None else vertices[used],
+            "triangles": part_triangles,
+        })
+    return entries
 
 
 def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:
@@ -598,8 +601,9 @@ def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:
     return moving
 
 
-def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray) -> dict:
-    """The scene file's ``geometry``: the circular trajectory where it describes the views, else the matrices."""
+def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray, base_views: int) -> dict:
+    """The scene file's ``geometry``: the circular trajectory where it describes the views, else the matrices
+    (with the gantry angle of each view when they come from the circular trajectory)."""
     circular = camera is None and settings.isocenter is None and settings.time_mode != "EVERY_FRAME"
     if circular:
         # the same matrices, but the file keeps the trajectory (and the angles in the metadata)
@@ -614,6 +618,8 @@ def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray) -> 
         }
     else:
         geometry = {"type": "matrices", "matrices": matrices.tolist()}
+        if camera is None:
+            geometry["angles"] = np.tile(view_angles(settings, base_views), len(times) // base_views).tolist()
     geometry.update(
         detector=[int(settings.detector[0]), int(settings.detector[1])],
         pixel_size=[float(settings.pixel_size[0]), float(settings.pixel_size[1])],
@@ -622,12 +628,12 @@ def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray) -> 
     return geometry
 
 
-def _scene_data(scene, settings: Settings, materials_table: dict, scene_objects: list, geometry: dict) -> dict:
+def _scene_data(scene, settings: Settings, materials: dict, scene_objects: list, geometry: dict) -> dict:
     """The scene dict: format, materials, objects, geometry, i0, the imaging fields and the Blender metadata."""
     return {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
-        "materials": {name: {"mu": float(mu)} for name, mu in materials_table.items()},
+        "materials": materials,
         "objects": scene_objects,
         "geometry": geometry,
         "i0": float(settings.i0),

@@ -4,7 +4,9 @@ NURBS objects given by knot modes become NURBS surface objects (explicit
 knot vectors have no Blender equivalent and are refused); keyed control nets
 become keyframes on the control points (a Cycles modifier repeats a
 ``"time_mode": "cyclic"`` surface with its period). Meshes become mesh
-objects. Materials become custom X-ray materials with the file's names; the
+objects. Materials become the objects' own X-ray materials (*Object Material* on): the add-on's
+presets (``{"database", "density"}``) as presets, ``{"mu"}`` materials as custom ones with the file's
+names; the
 geometry becomes the scene's X-ray settings, and the imaging fields (spectrum, detector, noise,
 rays per pixel, focal spot) its imaging settings; a field the panel cannot
 hold is left out with a warning (logged, and added to ``warnings``). Scene-file times map to frames
@@ -27,7 +29,7 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.shapes.nurbs.surface import KNOT_MODES
-from . import imaging, setting_table
+from . import imaging, material_presets, setting_table
 
 log = logging.getLogger(__name__)
 
@@ -74,13 +76,28 @@ def _grow_rows(ob, nv: int, view_layer):
         view_layer.objects.active = previous
 
 
-def _settings_material(ob, material: str, mu: float):
+def _panel_material(name: str, spec) -> dict:
+    """The object properties that give the file's material ``name``: a preset (the add-on's own
+    ``{"database", "density"}`` specs) or a custom μ; an error for other specs."""
+    preset = material_presets.preset_of(spec) if isinstance(spec, dict) else None
+    if preset is not None:
+        identifier, density = preset
+        return {"material": identifier, "use_density_override": density is not None, "density": density or 1.0}
+    if isinstance(spec, dict) and set(spec) <= {"mu", "note"} and "mu" in spec:
+        return {"material": material_presets.CUSTOM, "custom_mu": float(spec["mu"]), "custom_name": name}
+    raise SceneError(
+        f"material {name!r}: only {{'mu': ...}} materials and the add-on's presets ({{'database': ..., 'density': ...}} "
+        f"of {', '.join(sorted({p.database for p in material_presets.PRESETS}))}) can be imported, found {spec!r}"
+    )
+
+
+def _settings_material(ob, values: dict):
     props = getattr(ob, "xray", None)
     if props is None:
         return
-    props.material = "CUSTOM"
-    props.custom_mu = mu
-    props.custom_name = material
+    for name, value in values.items():
+        setattr(props, name, value)
+    props.use_object_material = True  # the file's material is the object's own
 
 
 def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, frame_offset=1.0,
@@ -96,14 +113,15 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
     scale = float(fps if time_scale is None else time_scale)
     collection = collection or scene.collection
     view_layer = scene.view_layers[0] if bpy.context.scene != scene else bpy.context.view_layer
-    materials = {name: float(spec["mu"]) for name, spec in data.get("materials", {}).items() if "mu" in spec}
+    materials = data.get("materials", {})
     created = []
     for index, obj in enumerate(data.get("objects", [])):
         name = obj.get("name", f"objects[{index}]")
         kind = obj.get("type", "mesh")
         material = obj.get("material")
         if material not in materials:
-            raise SceneError(f"object {name!r}: material {material!r} has no 'mu' (only mu materials can be imported)")
+            raise SceneError(f"object {name!r}: material {material!r} is not in the file's materials")
+        panel_material = _panel_material(material, materials[material])
         if kind == "mesh":
             vertices = _array(obj["vertices"], base) / mm
             triangles = _array(obj["triangles"], base).astype(np.int64)
@@ -116,28 +134,28 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
             ob = _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer)
         else:
             raise SceneError(f"object {name!r}: unknown type {kind!r}")
-        _settings_material(ob, material, materials[material])
+        _settings_material(ob, panel_material)
         if getattr(ob, "xray", None) is not None:
             ob.xray.priority = int(obj.get("priority", 0))
         created.append(ob)
     if set_geometry and getattr(scene, "xray", None) is not None and "geometry" in data:
-        _set_geometry(scene, data["geometry"], mm, scale, frame_offset)
+        _set_geometry(scene, data["geometry"], scale, frame_offset)
         scene.xray.i0 = float(data.get("i0", 1.0))
     if set_imaging and getattr(scene, "xray", None) is not None:
-        for message in _set_imaging(scene.xray, data, base, mm):
+        for message in _set_imaging(scene.xray, data, base):
             log.warning("%s", message)
             if warnings is not None:
                 warnings.append(message)
     return created
 
 
-def _set_imaging(props, data: dict, base: Path, mm: float) -> list:
+def _set_imaging(props, data: dict, base: Path) -> list:
     """Set the imaging properties from the file's imaging fields; return the warnings."""
     values, notes = imaging.imaging_settings(data, base)
     for name in imaging.IMAGING_SETTINGS:
         props.property_unset(name)  # what the file does not set is the default, as on export
     for name, value in values.items():
-        setting_table.write(props, setting_table.SCENE_ROWS[name], value, mm)  # mm -> Blender units, degrees -> radians
+        setting_table.write(props, setting_table.SCENE_ROWS[name], value)  # degrees -> radians
     return notes
 
 
@@ -202,7 +220,7 @@ def _keyframe_points(data, spline, nets, frames, cyclic):
         spline.points[p].keyframe_insert("co", frame=frames[0])
     action = data.animation_data.action
     curves = {}
-    for fc in _fcurves(action, data):
+    for fc in action_fcurves(action, data):
         if fc.data_path.startswith("splines[0].points["):
             point = int(fc.data_path.split("points[")[1].split("]")[0])
             curves[(point, fc.array_index)] = fc
@@ -220,7 +238,8 @@ def _keyframe_points(data, spline, nets, frames, cyclic):
         fc.update()
 
 
-def _fcurves(action, data):
+def action_fcurves(action, data) -> list:
+    """The F-curves of ``action`` animating ``data`` (Blender 5.0 keeps them in the slot's channel bag)."""
     fcurves = getattr(action, "fcurves", None)
     if fcurves is not None:
         return list(fcurves)
@@ -230,7 +249,7 @@ def _fcurves(action, data):
     return list(bag.fcurves) if bag is not None else []
 
 
-def _set_geometry(scene, geometry: dict, mm: float, scale: float, frame_offset: float):
+def _set_geometry(scene, geometry: dict, scale: float, frame_offset: float):
     props = scene.xray
     values = {"detector": geometry["detector"], "pixel_size": geometry["pixel_size"]}
     if geometry.get("type") == "circular":
@@ -244,7 +263,7 @@ def _set_geometry(scene, geometry: dict, mm: float, scale: float, frame_offset: 
             principal_point=geometry.get("principal_point_offset", (0.0, 0.0)),
         )
     for name, value in values.items():
-        setting_table.write(props, setting_table.SCENE_ROWS[name], value, mm)  # mm -> Blender units, degrees -> radians
+        setting_table.write(props, setting_table.SCENE_ROWS[name], value)  # degrees -> radians
     times = geometry.get("times")
     if times and len(set(times)) > 1:
         frames = [frame_offset + float(t) * scale for t in times]

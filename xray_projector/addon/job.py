@@ -28,14 +28,16 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import re
 from pathlib import Path
 
-import bpy
 import numpy as np
 
 from ..compute.errors import XrayError
 from . import images
+from .errors import SettingsError, for_panel, readable, scene_label
 from .extract import blend_path, build_scene_dict
+from .placement import check_placement, hulls_of
 from .settings import Settings, scene_settings
 
 log = logging.getLogger(__name__)
@@ -56,19 +58,22 @@ def user_errors() -> tuple:
     return (XrayError,)
 
 
-def user_message(exc: Exception) -> str:
-    """An engine error as a report: the Blender fix for a missing OpenCL platform, no ``<dict>:`` prefix."""
+def user_message(exc: Exception, panel: bool = True) -> str:
+    """An engine error as a report: the Blender fix for a missing OpenCL platform, no scene-file locations
+    (``errors.readable``); ``panel``: the panel's controls named instead of command-line flags."""
     from .preferences import friendly_device_error
 
-    text = str(exc)
-    if text.startswith("<dict>: "):
-        text = text[len("<dict>: "):]
-    return friendly_device_error(text)
+    text = friendly_device_error(str(exc))
+    return for_panel(text) if panel else readable(text)
 
 
-def resolve_output_dir(path: str) -> Path:
-    """``//`` is the .blend file's folder, or the current folder for an unsaved file."""
-    return blend_path(path)
+def resolve_output_dir(path: str, frame: int) -> Path:
+    """``//`` is the .blend file's folder, or the current folder for an unsaved file; each run of ``#``
+    is ``frame`` padded to that many digits, as in Blender's output paths. An empty folder is refused
+    rather than read as the current folder."""
+    if not path.strip():
+        raise SettingsError('the output "Folder" (Output panel) is empty: choose a folder, or turn "Write Files" off')
+    return blend_path(re.sub(r"#+", lambda run: f"{frame:0{len(run.group())}d}", path))
 
 
 class MemoryBudgetError(XrayError):
@@ -115,12 +120,17 @@ class RenderJob:
         compute = engine()
         s = self.settings.check()
         self.extraction = build_scene_dict(self.scene, s, progress=progress)
-        self.warnings += self.extraction.warnings
-        for message in self.extraction.warnings:
+        # cheap checks on the points before tessellation, which a misplaced object makes slow to no end
+        from ..compute.loading import read_geometry
+
+        geometry = read_geometry(self.extraction.scene["geometry"], f"{scene_label(self.scene)}: geometry")
+        found = self.extraction.warnings + check_placement(hulls_of(self.extraction), geometry, s)
+        self.warnings += found
+        for message in found:
             log.warning("%s", message)
         # the panel's CSV spectrum is any file the user picked, not one beside a scene file
-        self.compute_scene = compute.load_scene(self.extraction.scene, allow_outside_paths=True)
-        self.compute_scene.source = f"blender:{bpy.data.filepath or '<unsaved>'}:{self.scene.name}"
+        self.compute_scene = compute.load_scene(self.extraction.scene, allow_outside_paths=True,
+                                                name=scene_label(self.scene))
         self._variants = self._mesh_variants()
         from ..compute.io.output import scene_windows
 
@@ -128,7 +138,7 @@ class RenderJob:
         geometry = self.compute_scene.geometry
         self.total = geometry.views
         self.outputs = tuple(s.outputs)
-        self.out_dir = resolve_output_dir(s.output_dir) if s.write_files else None
+        self.out_dir = resolve_output_dir(s.output_dir, self.scene.frame_current) if s.write_files else None
         self.frame_sets = self._frame_sets()
         self._plans = self._plan_folders() if self.out_dir is not None else {}
         from ..compute.io.output import PreviewWindow

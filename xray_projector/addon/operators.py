@@ -50,9 +50,14 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
         return context.scene is not None and _running["job"] is None
 
     def _make_job(self, context):
+        from .placement import auto_fit
+
         overrides = {"views": self.views} if self.views > 0 else {}
-        job = RenderJob(context.scene, **overrides)
         try:
+            fitted = auto_fit(context.scene)  # the first click on a scene whose geometry nobody set
+            if fitted:
+                self.report({"INFO"}, fitted)
+            job = RenderJob(context.scene, **overrides)
             job.prepare()
         except Exception as exc:
             _report_error(self, exc, "X-ray render", " while preparing")
@@ -160,6 +165,28 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class XRAY_PROJECTOR_OT_fit_geometry(bpy.types.Operator):
+    bl_idname = "xray_projector.fit_geometry"
+    bl_label = "Fit to Objects"
+    bl_description = ("Set SID, SDD and the pixel size (and an isocenter at the objects) so every included object "
+                      "lies well in front of the source and on the detector at every view")
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and _running["job"] is None
+
+    def execute(self, context):
+        from .placement import fit_geometry
+
+        try:
+            self.report({"INFO"}, fit_geometry(context.scene))
+        except Exception as exc:
+            _report_error(self, exc, "X-ray Fit to Objects")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
 class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
     bl_idname = "xray_projector.export_scene"
     bl_label = "Export X-ray Scene"
@@ -180,7 +207,7 @@ class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_export_scene)
+CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_fit_geometry, XRAY_PROJECTOR_OT_export_scene)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -1,6 +1,7 @@
 """Panels in the Properties editor.
 
-Object tab: "X-ray Material" for NURBS surfaces and meshes. Output tab:
+Object tab: "X-ray Material" for the projectable objects (its own material, when it overrides its
+Blender materials', and the priority); Material tab: "X-ray", a Blender material's X-ray material. Output tab:
 "X-ray Projector" with the Render button and sub-panels Geometry, Time,
 Output, Imaging and Sampling.
 """
@@ -18,19 +19,44 @@ class _Properties:
     bl_region_type = "WINDOW"
 
 
+def _draw_material_fields(col, props, owner: str, energy_kev: float):
+    """The X-ray material fields of ``props`` (an object's or a Blender material's) and its μ at the energy."""
+    col.prop(props, "material")
+    if props.material == material_presets.CUSTOM:
+        col.prop(props, "custom_mu", text="μ (1/mm)")
+        col.prop(props, "custom_name")
+    else:
+        row = col.row(heading="Density Override")
+        row.prop(props, "use_density_override", text="")
+        sub = row.row()
+        sub.active = props.use_density_override
+        sub.prop(props, "density", text="")
+    try:
+        name, spec = material_presets.resolve(
+            props.material, props.custom_mu, props.use_density_override, props.density, owner, props.custom_name
+        )
+    except KeyError:
+        return
+    col.label(text=f"{material_presets.describe(spec, energy_kev)}  ({name})", icon="INFO")
+
+
 class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
     bl_label = "X-ray Material"
     bl_context = "object"
 
     @classmethod
     def poll(cls, context):
+        from .shape_meshes import MESH_TYPES
+
         ob = context.object
-        return ob is not None and ob.type in {"SURFACE", "MESH"}
+        return ob is not None and ob.type in ("SURFACE", *MESH_TYPES)
 
     def draw_header(self, context):
         self.layout.prop(context.object.xray, "include", text="")
 
     def draw(self, context):
+        from .imaging import material_energy
+
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = True
@@ -38,26 +64,35 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
         props = ob.xray
         layout.active = props.include
         col = layout.column()
-        col.prop(props, "material")
-        if props.material == material_presets.CUSTOM:
-            col.prop(props, "custom_mu", text="μ (1/mm)")
-            col.prop(props, "custom_name")
-        else:
-            row = col.row(heading="Density Override")
-            row.prop(props, "use_density_override", text="")
-            sub = row.row()
-            sub.active = props.use_density_override
-            sub.prop(props, "density", text="")
+        col.prop(props, "use_object_material")
+        sub = col.column()
+        sub.active = props.use_object_material
+        _draw_material_fields(sub, props, ob.name, material_energy(context.scene.xray))
+        if not props.use_object_material:
+            col.label(text="Off: the X-ray settings of the object's Blender materials", icon="MATERIAL")
         col.prop(props, "priority")
-        try:
-            name, mu = material_presets.resolve(
-                props.material, props.custom_mu, props.use_density_override, props.density, ob.name, props.custom_name
-            )
-        except KeyError:
-            return
-        col.label(text=f"μ = {mu:.5f} /mm  ({name})", icon="INFO")
         if ob.hide_render:
             col.label(text="Disabled in renders: not projected", icon="ERROR")
+
+
+class XRAY_PROJECTOR_PT_material(_Properties, bpy.types.Panel):
+    bl_label = "X-ray"
+    bl_context = "material"
+
+    @classmethod
+    def poll(cls, context):
+        return getattr(context, "material", None) is not None
+
+    def draw(self, context):
+        from .imaging import material_energy
+
+        layout = self.layout
+        layout.use_property_split = True
+        material = context.material
+        _draw_material_fields(layout.column(), material.xray, material.name, material_energy(context.scene.xray))
+        ob = getattr(context, "object", None)
+        if ob is not None and getattr(ob, "xray", None) is not None and ob.xray.use_object_material:
+            layout.label(text=f"Object {ob.name!r} overrides it (Object Material)", icon="INFO")
 
 
 class XRAY_PROJECTOR_PT_main(_Properties, bpy.types.Panel):
@@ -93,6 +128,10 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
         props = context.scene.xray
         col = layout.column()
         col.prop(props, "geometry")
+        if props.geometry == "CIRCULAR":
+            col.operator("xray_projector.fit_geometry", icon="SHADING_BBOX")
+            if not props.geometry_set_by_user:
+                col.label(text="Fitted to the objects at each render until set by hand", icon="INFO")
         if props.geometry == "CAMERA":
             col.prop(props, "camera")
             if props.camera is None and context.scene.camera is None:
@@ -103,14 +142,19 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
         sub = layout.column(align=True)
         sub.prop(props, "detector_width", text="Detector Width")
         sub.prop(props, "detector_height", text="Height")
-        layout.prop(props, "pixel_size")
-        layout.prop(props, "principal_point")
+        sub = layout.column(align=True)
+        sub.prop(props, "pixel_size", index=0, text="Pixel Size U")
+        sub.prop(props, "pixel_size", index=1, text="V")
+        sub = layout.column(align=True)
+        sub.prop(props, "principal_point", index=0, text="Principal Point U (px)")
+        sub.prop(props, "principal_point", index=1, text="V (px)")
         col = layout.column()
         col.prop(props, "views")
         if props.geometry == "CIRCULAR":
             col.prop(props, "arc")
             col.prop(props, "start_angle")
             col.prop(props, "isocenter")
+            layout.prop(props, "show_geometry_overlay")
 
 
 class XRAY_PROJECTOR_PT_time(_Sub, bpy.types.Panel):
@@ -230,7 +274,9 @@ class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
         layout.use_property_split = True
         props = context.scene.xray
         layout.prop(props, "imaging")
-        if props.imaging == "DETECTOR":
+        if props.imaging == "MONOCHROMATIC":
+            layout.prop(props, "energy_kev")  # the presets' μ follow it
+        else:
             _draw_spectrum(layout.column(), props)
             _draw_detector(layout.column(), props)
             _draw_noise(layout.column(), props)
@@ -246,6 +292,7 @@ class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
 
 CLASSES = (
     XRAY_PROJECTOR_PT_object,
+    XRAY_PROJECTOR_PT_material,
     XRAY_PROJECTOR_PT_main,
     XRAY_PROJECTOR_PT_geometry,
     XRAY_PROJECTOR_PT_time,

@@ -1,8 +1,10 @@
-"""Blender properties: per object (``ob.xray``) and per scene (``scene.xray``).
+"""Blender properties: per Blender material (``material.xray``), per object (``ob.xray``) and per
+scene (``scene.xray``).
 
-Lengths are stored in Blender units (subtype DISTANCE, unit LENGTH) so they
-display and edit in the scene's unit system; ``addon.settings`` converts them
-to millimetres with the scene's unit scale. Angles are stored in radians
+Lengths are stored in millimetres with unit CAMERA, as a camera's sensor size
+is: Blender shows and edits them in mm whatever the scene's unit system and
+scale, so the physical geometry never changes with the unit scale
+(``addon.versioning`` converts files that stored Blender units). Angles are stored in radians
 (subtype ANGLE). Every property is animatable (Blender's default). The defaults
 come from ``addon.settings`` (``_SCENE_DEFAULTS`` below); ``addon.setting_table``
 maps each property to its setting.
@@ -21,14 +23,15 @@ from bpy.props import (
     StringProperty,
 )
 
-from . import material_presets
-from .settings import ObjectSettings, Settings, property_defaults
+from . import material_presets, setting_table
+from .settings import MaterialSettings, ObjectSettings, Settings, property_defaults
 
-# The defaults are the dataclass defaults of addon.settings, converted to Blender units (at a 1 m
-# unit scale) and radians by addon.setting_table; the properties without a setting of their own
-# (the frame range's start and end, the shown view) declare theirs here.
+# The defaults are the dataclass defaults of addon.settings (lengths in mm), angles converted to
+# radians by addon.setting_table; the properties without a setting of their own
+# (the frame range's start and end, the shown view, the geometry overlay's switch) declare theirs here.
 _SCENE_DEFAULTS = property_defaults(Settings)
 _OBJECT_DEFAULTS = property_defaults(ObjectSettings)
+_MATERIAL_DEFAULTS = property_defaults(MaterialSettings)
 
 # Keep the enum item list alive: Blender keeps pointers into these strings.
 _MATERIAL_ITEMS = material_presets.enum_items()
@@ -38,62 +41,111 @@ _MATERIAL_ITEMS = material_presets.enum_items()
 _PATH_OPTIONS = {"ANIMATABLE", "PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (4, 5, 0) else {"ANIMATABLE"}
 
 
+def _length_set(self, context):
+    """A length set in this session is in mm: the file needs no conversion (``addon.versioning``)."""
+    self.lengths_version = setting_table.LENGTHS_VERSION
+
+
+def _mark_geometry_set(self, context):
+    """The user (or an import) chose the geometry: renders no longer fit it automatically."""
+    _length_set(self, context)
+    self.geometry_set_by_user = True
+
+
 def _camera_poll(self, obj):
     return obj.type == "CAMERA"
 
 
 def _preview_view_update(self, context):
-    from . import images
+    from . import images, overlay
 
     images.show_view(context.scene, self.preview_view)
+    overlay.redraw_viewports()  # the geometry overlay draws the shown view
+
+
+def _overlay_update(self, context):
+    from . import overlay
+
+    overlay.redraw_viewports()
+
+
+def _switch_object_material_on(self, context):
+    # editing an object's own material means it should win over its Blender materials'
+    if not self.use_object_material:
+        self.use_object_material = True
+
+
+def _material_properties(defaults: dict, update=None) -> dict:
+    """The X-ray material properties of a Blender material, and of an object that overrides its."""
+    return {
+        "material": EnumProperty(
+            name="Material",
+            description="X-ray material of the interior; the presets' μ follows the scene's energy or spectrum",
+            items=_MATERIAL_ITEMS,
+            default=defaults["material"],
+            update=update,
+        ),
+        "custom_mu": FloatProperty(
+            name="μ",
+            description="Linear attenuation coefficient of a custom material, in 1/mm, the same at every energy",
+            default=defaults["custom_mu"],
+            min=0.0,
+            soft_max=1.0,
+            precision=5,
+            step=0.1,
+            update=update,
+        ),
+        "custom_name": StringProperty(
+            name="Name",
+            description="Material name of a custom material (the same name is one material); "
+            "empty: custom_<object or material name>",
+            default=defaults["custom_name"],
+            update=update,
+        ),
+        "use_density_override": BoolProperty(
+            name="Density Override",
+            description="Replace the preset's density; μ scales with it",
+            default=defaults["use_density_override"],
+            update=update,
+        ),
+        "density": FloatProperty(
+            name="Density",
+            description="Density in g/cm³ replacing the preset's",
+            default=defaults["density"],
+            min=0.0,
+            soft_max=25.0,
+            precision=3,
+            update=update,
+        ),
+    }
+
+
+class XrayMaterialSettings(bpy.types.PropertyGroup):
+    __annotations__ = _material_properties(_MATERIAL_DEFAULTS)
 
 
 class XrayObjectSettings(bpy.types.PropertyGroup):
-    include: BoolProperty(
-        name="Include",
-        description="Project this object (NURBS surfaces and meshes; it must also be visible and renderable)",
-        default=_OBJECT_DEFAULTS["include"],
-    )
-    material: EnumProperty(
-        name="Material",
-        description="X-ray material of the object's interior",
-        items=_MATERIAL_ITEMS,
-        default=_OBJECT_DEFAULTS["material"],
-    )
-    custom_mu: FloatProperty(
-        name="μ",
-        description="Linear attenuation coefficient of a custom material, in 1/mm",
-        default=_OBJECT_DEFAULTS["custom_mu"],
-        min=0.0,
-        soft_max=1.0,
-        precision=5,
-        step=0.1,
-    )
-    custom_name: StringProperty(
-        name="Name",
-        description="Material name of a custom material (objects with the same name share it); "
-        "empty: custom_<object name>",
-        default=_OBJECT_DEFAULTS["custom_name"],
-    )
-    use_density_override: BoolProperty(
-        name="Density Override",
-        description="Replace the preset's density; μ scales with it",
-        default=_OBJECT_DEFAULTS["use_density_override"],
-    )
-    density: FloatProperty(
-        name="Density",
-        description="Density in g/cm³ replacing the preset's",
-        default=_OBJECT_DEFAULTS["density"],
-        min=0.0,
-        soft_max=25.0,
-        precision=3,
-    )
-    priority: IntProperty(
-        name="Priority",
-        description="Where objects overlap, the one of highest priority owns the segment "
-        "(equal priorities: the first listed wins)",
-        default=_OBJECT_DEFAULTS["priority"],
-    )
+    __annotations__ = {
+        "include": BoolProperty(
+            name="Include",
+            description="Project this object (NURBS surfaces, meshes, curves with a bevel or extrusion, "
+            "text and metaballs; it must also be visible and renderable)",
+            default=_OBJECT_DEFAULTS["include"],
+        ),
+        "use_object_material": BoolProperty(
+            name="Object Material",
+            description="Use the material below for the whole object instead of its Blender materials' "
+            "X-ray settings (editing the material below switches this on)",
+            default=_OBJECT_DEFAULTS["use_object_material"],
+        ),
+        **_material_properties(_OBJECT_DEFAULTS, update=_switch_object_material_on),
+        "priority": IntProperty(
+            name="Priority",
+            description="Where objects overlap, the one of highest priority owns the segment "
+            "(equal priorities: the first listed wins)",
+            default=_OBJECT_DEFAULTS["priority"],
+        ),
+    }
 
 
 class XraySceneSettings(bpy.types.PropertyGroup):
@@ -104,25 +156,30 @@ class XraySceneSettings(bpy.types.PropertyGroup):
             ("CIRCULAR", "Circular", "Source and detector turn about the world z axis (or the isocenter object)"),
             ("CAMERA", "From Camera", "A Blender camera is the source; the detector sits at SDD along its view axis"),
         ),
-        default=_SCENE_DEFAULTS["geometry"],
+        default=_SCENE_DEFAULTS["geometry"], update=_mark_geometry_set,
     )
     sid: FloatProperty(
-        name="SID", description="Source to isocenter (rotation axis) distance",
-        default=_SCENE_DEFAULTS["sid"], min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
+        name="SID", description="Source to isocenter (rotation axis) distance, in mm",
+        default=_SCENE_DEFAULTS["sid"], min=1e-6, subtype="DISTANCE_CAMERA", unit="CAMERA", precision=2,
+        update=_mark_geometry_set,
     )
     sdd: FloatProperty(
-        name="SDD", description="Source to detector distance",
-        default=_SCENE_DEFAULTS["sdd"], min=1e-6, subtype="DISTANCE", unit="LENGTH", precision=4,
+        name="SDD", description="Source to detector distance, in mm",
+        default=_SCENE_DEFAULTS["sdd"], min=1e-6, subtype="DISTANCE_CAMERA", unit="CAMERA", precision=2,
+        update=_mark_geometry_set,
     )
     detector_width: IntProperty(
         name="Width", description="Detector columns", default=_SCENE_DEFAULTS["detector_width"], min=1, soft_max=8192,
+        subtype="PIXEL",
     )
     detector_height: IntProperty(
         name="Height", description="Detector rows", default=_SCENE_DEFAULTS["detector_height"], min=1, soft_max=8192,
+        subtype="PIXEL",
     )
     pixel_size: FloatVectorProperty(
-        name="Pixel Size", description="Detector pixel width and height",
-        size=2, default=_SCENE_DEFAULTS["pixel_size"], min=1e-9, subtype="NONE", unit="LENGTH", precision=5,
+        name="Pixel Size", description="Detector pixel width (U) and height (V), in mm",
+        size=2, default=_SCENE_DEFAULTS["pixel_size"], min=1e-9, subtype="NONE", unit="CAMERA", precision=4,
+        update=_mark_geometry_set,
     )
     principal_point: FloatVectorProperty(
         name="Principal Point Offset", description="Shift of the principal point from the detector centre, in pixels",
@@ -142,6 +199,18 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     isocenter: PointerProperty(
         name="Isocenter", type=bpy.types.Object,
         description="Optional object whose location is the centre of rotation (default: the world origin)",
+        update=_mark_geometry_set,
+    )
+    geometry_set_by_user: BoolProperty(
+        name="Geometry Set",
+        description="The geometry was chosen by hand or imported; off, a render first fits it to the objects "
+        "(Fit to Objects)",
+        default=False, options={"HIDDEN"},
+    )
+    lengths_version: IntProperty(
+        name="Lengths Version",
+        description="How the lengths are stored: 0 in Blender units (files before millimetres), 1 in mm",
+        default=0, min=0, options={"HIDDEN"},
     )
     camera: PointerProperty(
         name="Camera", type=bpy.types.Object, poll=_camera_poll,
@@ -204,6 +273,12 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Shown View", description="View shown in the X-ray images after a render", default=0, min=0,
         update=_preview_view_update,
     )
+    show_geometry_overlay: BoolProperty(
+        name="Show Geometry",
+        description="Draw the source, the detector and field of view of the shown view and the source's "
+        "circular path in the 3D viewports (circular geometry)",
+        default=False, update=_overlay_update,
+    )
 
     # -- sampling ---------------------------------------------------------------
     sampling: EnumProperty(
@@ -218,7 +293,8 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Tolerance",
         description="Largest distance between the NURBS surface and its tessellation "
         "(0: automatic, a tenth of a detector pixel at the isocenter)",
-        default=_SCENE_DEFAULTS["tolerance"], min=0.0, subtype="DISTANCE", unit="LENGTH", precision=6,
+        default=_SCENE_DEFAULTS["tolerance"], min=0.0, subtype="DISTANCE_CAMERA", unit="CAMERA", precision=5,
+        update=_length_set,
     )
 
     # -- imaging (docs/scene-format.md, "Imaging settings"); the defaults write nothing, so a
@@ -324,7 +400,8 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Size",
         description="Focal spot size seen from the detector, along its u and v: full width (uniform) or FWHM "
         "(Gaussian); 0 along one axis: a line",
-        size=2, default=_SCENE_DEFAULTS["focal_spot_size"], min=0.0, subtype="NONE", unit="LENGTH", precision=5,
+        size=2, default=_SCENE_DEFAULTS["focal_spot_size"], min=0.0, subtype="NONE", unit="CAMERA", precision=3,
+        update=_length_set,
     )
     focal_spot_shape: EnumProperty(
         name="Shape",
@@ -340,7 +417,7 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     )
 
 
-CLASSES = (XrayObjectSettings, XraySceneSettings)
+CLASSES = (XrayMaterialSettings, XrayObjectSettings, XraySceneSettings)
 
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
@@ -349,10 +426,12 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLAS
 def register():
     _register_classes()
     bpy.types.Object.xray = PointerProperty(type=XrayObjectSettings, name="X-ray")
+    bpy.types.Material.xray = PointerProperty(type=XrayMaterialSettings, name="X-ray")
     bpy.types.Scene.xray = PointerProperty(type=XraySceneSettings, name="X-ray")
 
 
 def unregister():
     del bpy.types.Scene.xray
+    del bpy.types.Material.xray
     del bpy.types.Object.xray
     _unregister_classes()

@@ -1,18 +1,22 @@
 """Which Blender property holds each setting, how its value converts, and where the scene file keeps it.
 
-One row per setting of ``addon.settings.Settings`` (``SCENE``) and ``ObjectSettings``
-(``OBJECT``) that a property holds. The defaults are declared once, in those
+One row per setting of ``addon.settings.Settings`` (``SCENE``), ``ObjectSettings``
+(``OBJECT``) and ``MaterialSettings`` (``MATERIAL``: a Blender material's, which an object may
+override) that a property holds. The defaults are declared once, in those
 dataclasses (mm, degrees, keV); ``addon.properties`` takes its defaults from them
 through this table (``addon.settings.property_default``), ``scene_settings`` reads
 the properties with it (``read``) and ``import_scene`` writes them back with it (``write``). No ``bpy``
 here, and no add-on import: every add-on module may read it.
 
 ``kind`` says how a property value becomes a setting value (``to_setting``) and back
-(``to_property``); ``mm`` is millimetres per Blender unit:
+(``to_property``):
 
 - ``value``: as it is (enums, pointers); ``str``, ``bool``, ``int``: that type
 - ``float``: a float property rounded to float32's 7 digits (``float7``)
-- ``length``: Blender units -> mm; ``angle``: radians -> degrees
+- ``length``: millimetres as they are: the property has unit CAMERA (like a camera's sensor
+  size), which Blender shows in mm whatever the scene's unit scale, so the physical value
+  never depends on it (``addon.versioning`` converts files that stored Blender units);
+  ``angle``: radians -> degrees
 - ``float_pair``, ``length_pair``: a 2-vector property -> a pair
 - ``int_pair``: two int properties (``prop`` names both) -> a pair
 - ``outputs``: one bool property per output (``prop`` names them, ``OUTPUTS`` order) -> the names switched on
@@ -29,6 +33,10 @@ import math
 from typing import NamedTuple
 
 OUTPUTS = ("line_integral", "intensity", "path_length")
+# scene.xray.lengths_version of a scene whose lengths are mm (0: Blender units, addon.versioning)
+LENGTHS_VERSION = 1
+# the properties that Fit to Objects chooses (or keeps); one set by hand stops the fit before each render
+FITTED_PROPERTIES = ("geometry", "sid", "sdd", "pixel_size", "isocenter")
 
 
 class Row(NamedTuple):
@@ -88,13 +96,18 @@ SCENE = (
     Row("focal_spot_samples", "focal_spot_samples", "int", "focal_spot.samples", "imaging"),
 )
 
-OBJECT = (
-    Row("include", "include", "bool"),
-    Row("material", "material", "value", "objects[].material"),
+MATERIAL = (
+    Row("material", "material", "value", "objects[].material, materials.<name>.database"),
     Row("custom_mu", "custom_mu", "float", "materials.<name>.mu"),
     Row("custom_name", "custom_name", "str", "objects[].material"),
-    Row("use_density_override", "use_density_override", "bool", "materials.<name>.mu"),
-    Row("density", "density", "float", "materials.<name>.mu"),
+    Row("use_density_override", "use_density_override", "bool", "materials.<name>.density"),
+    Row("density", "density", "float", "materials.<name>.density"),
+)
+
+OBJECT = (
+    Row("include", "include", "bool"),
+    Row("use_object_material", "use_object_material", "bool", "objects[].material"),
+    *MATERIAL,
     Row("priority", "priority", "int", "objects[].priority"),
 )
 
@@ -106,12 +119,12 @@ IMAGING_PROPERTIES = tuple(row.prop for row in SCENE if row.group == "imaging")
 def float7(value: float, scale: float = 1.0) -> float:
     """A float property (stored as float32) times ``scale``, rounded to float32's 7 digits.
 
-    So 0.8 m shows as 800.0 mm, not 800.0000119, and a 360 degree arc stays a full circle.
+    So a pixel of 0.75 mm reads 0.75, not 0.75000000298, and a 360 degree arc stays a full circle.
     """
     return float(f"{float(value) * scale:.7g}")
 
 
-def read(props, row: Row, mm: float):
+def read(props, row: Row):
     """The setting of ``row`` from the property group ``props``."""
     if row.kind == "int_pair":
         return tuple(int(getattr(props, name)) for name in row.prop)
@@ -120,10 +133,10 @@ def read(props, row: Row, mm: float):
     if row.kind == "frame_range":
         use, start, end = (getattr(props, name) for name in row.prop)
         return (float7(start), float7(end)) if use else None
-    return to_setting(row.kind, getattr(props, row.prop), mm)
+    return to_setting(row.kind, getattr(props, row.prop))
 
 
-def write(props, row: Row, value, mm: float) -> None:
+def write(props, row: Row, value) -> None:
     """Set the property (properties, for a pair of ints) of ``row`` to the setting value ``value``."""
     if row.kind == "int_pair":
         for name, number in zip(row.prop, value):
@@ -131,43 +144,35 @@ def write(props, row: Row, value, mm: float) -> None:
         return
     if row.kind in ("outputs", "frame_range"):
         raise ValueError(f"setting {row.name!r} is written property by property")
-    setattr(props, row.prop, to_property(row.kind, value, mm))
+    setattr(props, row.prop, to_property(row.kind, value))
 
 
-def to_setting(kind: str, value, mm: float):
+def to_setting(kind: str, value):
     """A single property's value as a setting value (mm, degrees)."""
     if kind == "value":
         return value
     if kind in ("str", "bool", "int"):
         return {"str": str, "bool": bool, "int": int}[kind](value)
-    if kind == "float":
+    if kind in ("float", "length"):
         return float7(value)
-    if kind == "length":
-        return float7(value, mm)
     if kind == "angle":
         return float7(math.degrees(value))
-    if kind == "float_pair":
+    if kind in ("float_pair", "length_pair"):
         return (float7(value[0]), float7(value[1]))
-    if kind == "length_pair":
-        return (float7(value[0], mm), float7(value[1], mm))
     raise ValueError(f"setting kind {kind!r} has no single property")
 
 
-def to_property(kind: str, value, mm: float):
+def to_property(kind: str, value):
     """The inverse of ``to_setting``: a setting value as the property's value."""
-    if kind == "length":
-        return value / mm
     if kind == "angle":
         return math.radians(value)
-    if kind == "length_pair":
-        return tuple(v / mm for v in value)
-    if kind == "float_pair":
+    if kind in ("float_pair", "length_pair"):
         return tuple(value)
     return value
 
 
-def property_defaults(row: Row, default, mm: float = 1000.0) -> dict:
-    """Property name -> its default, from the setting's ``default`` (at the default unit scale, 1 m).
+def property_defaults(row: Row, default) -> dict:
+    """Property name -> its default, from the setting's ``default``.
 
     A frame range gives only its switch: the start and end of an unset range are the properties' own.
     """
@@ -177,4 +182,4 @@ def property_defaults(row: Row, default, mm: float = 1000.0) -> dict:
         return {prop: name in default for name, prop in zip(OUTPUTS, row.prop)}
     if row.kind == "frame_range":
         return {row.prop[0]: default is not None}
-    return {row.prop: to_property(row.kind, default, mm)}
+    return {row.prop: to_property(row.kind, default)}

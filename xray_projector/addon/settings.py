@@ -1,15 +1,17 @@
 """Render settings as plain values in millimetres and degrees.
 
 ``scene_settings(scene, **overrides)`` reads ``scene.xray`` (the add-on's
-properties) converting Blender units to mm with the scene's unit scale; when
+properties; lengths are held in mm whatever the scene's unit scale, which
+only converts object coordinates, ``mm_per_unit``); when
 the add-on is not registered (``bpy`` from PyPI without enabling it) the
 defaults below apply. Keyword overrides use the field names and mm/degrees.
-``object_settings(ob)`` does the same for ``ob.xray``.
+``object_settings(ob)`` does the same for ``ob.xray``, ``material_settings(material)``
+for a Blender material's ``material.xray``.
 
 The dataclass defaults below are the one declaration of each setting's default:
 ``addon.properties`` takes the properties' defaults from them (``property_defaults``)
 through ``addon.setting_table``, which also names each setting's property, its
-conversion (Blender units, radians) and where the scene file keeps it.
+conversion (radians) and where the scene file keeps it.
 """
 
 from __future__ import annotations
@@ -29,13 +31,21 @@ SAMPLINGS = ("TOLERANCE", "BLENDER")
 
 
 @dataclass
-class ObjectSettings:
-    include: bool = True
+class MaterialSettings:
+    """The X-ray material of a Blender material (``material.xray``), and of an object that overrides its."""
+
     material: str = material_presets.DEFAULT
     custom_mu: float = 0.01916  # 1/mm
     custom_name: str = ""
     use_density_override: bool = False
     density: float = 1.0  # g/cm^3
+
+
+@dataclass
+class ObjectSettings(MaterialSettings):
+    include: bool = True
+    # on: the material fields above for the whole object; off: its Blender materials' X-ray settings
+    use_object_material: bool = False
     priority: int = 0
 
 
@@ -152,13 +162,14 @@ def _defaults(cls) -> dict:
 
 
 def property_defaults(cls=None) -> dict:
-    """Property name -> default (Blender units at a 1 m unit scale, radians), from the dataclass defaults.
+    """Property name -> default (mm, radians), from the dataclass defaults.
 
-    ``cls``: ``Settings`` (the default) for ``scene.xray``, ``ObjectSettings`` for ``ob.xray``;
+    ``cls``: ``Settings`` (the default) for ``scene.xray``, ``ObjectSettings`` for ``ob.xray``,
+    ``MaterialSettings`` for ``material.xray``;
     ``addon.properties`` declares its defaults with these.
     """
     cls = cls or Settings
-    rows = setting_table.OBJECT if cls is ObjectSettings else setting_table.SCENE
+    rows = {ObjectSettings: setting_table.OBJECT, MaterialSettings: setting_table.MATERIAL}.get(cls, setting_table.SCENE)
     defaults = _defaults(cls)
     found: dict = {}
     for row in rows:
@@ -172,7 +183,7 @@ def scene_settings(scene, **overrides) -> Settings:
     values: dict = {"mm_per_unit": mm, "frame_step": int(scene.frame_step)}
     props = getattr(scene, "xray", None)
     if props is not None:
-        values.update({row.name: setting_table.read(props, row, mm) for row in setting_table.SCENE})
+        values.update({row.name: setting_table.read(props, row) for row in setting_table.SCENE})
     settings = Settings(**values)
     if settings.device is None:
         settings.device = preferred_device()
@@ -192,4 +203,22 @@ def object_settings(ob) -> ObjectSettings:
     props = getattr(ob, "xray", None)
     if props is None:
         return ObjectSettings()
-    return ObjectSettings(**{row.name: setting_table.read(props, row, 1.0) for row in setting_table.OBJECT})
+    values = {row.name: setting_table.read(props, row) for row in setting_table.OBJECT}
+    values["use_object_material"] = values["use_object_material"] or _set_before_the_switch(props)
+    return ObjectSettings(**values)
+
+
+def _set_before_the_switch(props) -> bool:
+    """Whether a file saved before "Object Material" existed set the object's material (it wins there,
+    so such files render as they did)."""
+    if props.is_property_set("use_object_material"):
+        return False
+    return any(props.is_property_set(row.prop) for row in setting_table.MATERIAL)
+
+
+def material_settings(material) -> MaterialSettings:
+    """The X-ray settings of a Blender material (``None``, or no add-on: the defaults)."""
+    props = getattr(material, "xray", None)
+    if props is None:
+        return MaterialSettings()
+    return MaterialSettings(**{row.name: setting_table.read(props, row) for row in setting_table.MATERIAL})

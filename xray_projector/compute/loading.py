@@ -62,14 +62,16 @@ IMAGING_FIELDS = FieldSet(
     Field("focal_spot", "a finite focal spot ([Focal spot](#focal-spot)); absent or of size 0: a point source"),
 )
 TOP_FIELDS = FieldSet("scene", *SCENE_FIELDS, *IMAGING_FIELDS)
-def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outside_paths: bool = False) -> Scene:
+def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outside_paths: bool = False,
+               name: str | None = None) -> Scene:
     """Read and check a scene file or dict; raise ``SceneError`` naming the fault.
 
     Data files (.npy, CSV) named by the scene are found relative to ``base_dir`` (default: the
     scene file's folder, for a dict the current folder) and must lie inside it unless
-    ``allow_outside_paths`` is true.
+    ``allow_outside_paths`` is true. Messages start with the file's path, or for a dict with
+    ``name`` (default ``<dict>``; the add-on gives the Blender scene's name).
     """
-    data, where, base = _scene_data(path_or_dict, base_dir)
+    data, where, base = _scene_data(path_or_dict, base_dir, name)
     top = Fields(data, where, TOP_FIELDS, DataFolder(base, allow_outside_paths))
     for name, expected in (("format", FORMAT_NAME), ("version", FORMAT_VERSION)):
         found = top.value(name)
@@ -83,7 +85,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     objects = _read_objects(objects_data, where, top.folder, materials)
     check_scene_extent(objects, where)
     geometry = read_geometry(top.items("geometry", dict), f"{where}: geometry")
-    if geometry.angles is None:  # given as matrices (a circular trajectory's are right by construction)
+    if geometry.description.get("type") == "matrices":  # a circular trajectory's are right by construction
         orient_views(geometry, objects, f"{where}: geometry")
     check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
     i0 = top.number("i0", positive=True)
@@ -100,10 +102,10 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     return scene
 
 
-def _scene_data(path_or_dict, base_dir) -> tuple[dict, str, Path]:
+def _scene_data(path_or_dict, base_dir, name: str | None = None) -> tuple[dict, str, Path]:
     """The scene's JSON object, the name messages use for it, and the folder of its data files."""
     if isinstance(path_or_dict, dict):
-        return path_or_dict, "<dict>", Path(base_dir) if base_dir is not None else Path.cwd()
+        return path_or_dict, name or "<dict>", Path(base_dir) if base_dir is not None else Path.cwd()
     path = Path(path_or_dict)
     where = str(path)
     try:
@@ -220,6 +222,8 @@ MATRICES_FIELDS = FieldSet(
     "matrices",
     Field("matrices", f"a list of 3x4 matrices, one per view (at most {MAX_VIEWS}), in the conventions above; "
                       "finite, with an invertible left 3x3 block", required=True),
+    Field("angles", "optional: the gantry angle of each view, degrees (a list of numbers, one per view); "
+                    "recorded in the output files, not used to project"),
     extends=GEOMETRY_FIELDS,
 )
 
@@ -237,7 +241,8 @@ def read_geometry(data: dict, where: str) -> Geometry:
     if min(pixel_size) <= 0:
         raise SceneError(f"{fields.label('pixel_size')} must be positive (mm), found {list(pixel_size)}")
     if kind == "matrices":
-        matrices, angles = _read_matrices(fields), None
+        matrices = _read_matrices(fields)
+        angles = _read_per_view(fields, "angles", len(matrices), None)
     else:
         sid = fields.number("sid")
         sdd = fields.number("sdd")
@@ -249,7 +254,7 @@ def read_geometry(data: dict, where: str) -> Geometry:
         check_circular_values(sid, sdd, pixel_size, offset, fields.label)
         matrices = circular_matrices(sid, sdd, detector, pixel_size, angles, offset)
     check_views_finite(matrices, where)
-    times = _read_times(fields, len(matrices))
+    times = _read_per_view(fields, "times", len(matrices), 0.0)
     fields.report_unused()
     return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data))
 
@@ -270,10 +275,11 @@ def _read_matrices(fields: Fields) -> np.ndarray:
     return matrices
 
 
-def _read_times(fields: Fields, views: int) -> np.ndarray:
-    times = fields.value("times")
-    if times is None:
-        return np.zeros(views)
-    if not isinstance(times, list) or len(times) != views:
-        raise SceneError(f"{fields.label('times')} must list one time per view ({views})")
-    return np.array([finite_number(t, fields.label("times")) for t in times])
+def _read_per_view(fields: Fields, name: str, views: int, absent: float | None) -> np.ndarray | None:
+    """A list of one number per view; absent: every view ``absent`` (None: no array)."""
+    values = fields.value(name)
+    if values is None:
+        return None if absent is None else np.full(views, absent)
+    if not isinstance(values, list) or len(values) != views:
+        raise SceneError(f"{fields.label(name)} must list one number per view ({views})")
+    return np.array([finite_number(t, fields.label(name)) for t in values])
