@@ -300,3 +300,25 @@ def test_the_angle_is_recorded_in_every_time_mode(scene, tmp_path, mode):
     assert [read_exr(tmp_path / f"view_{k:04d}.exr")[1]["angle"] for k in range(len(angles))] == pytest.approx(angles)
     image = bpy.data.images["X-ray line_integral"]
     assert image["xray_angle"] == pytest.approx(angles[scene.xray.preview_view])
+
+
+def test_hashes_in_the_output_folder_become_the_frame_and_an_empty_folder_is_refused(scene, tmp_path):
+    blender_env.nurbs_sphere()
+    props = blender_env.small_geometry(scene, views=1)
+    scene.frame_set(7)
+    props.output_dir = str(tmp_path / "xray_###")
+    bpy.ops.xray_projector.render()
+    assert (tmp_path / "xray_007" / "view_0000.exr").is_file()
+    props.output_dir = ""
+    with pytest.raises(RuntimeError, match=r'the output "Folder" \(Output panel\) is empty'):
+        bpy.ops.xray_projector.render()
+
+
+def test_the_status_bar_names_the_view_being_rendered(addon):
+    from types import SimpleNamespace
+
+    texts = []
+    operator = SimpleNamespace(_job=SimpleNamespace(done=3, total=360))  # 3 views done: the 4th is rendering
+    context = SimpleNamespace(workspace=SimpleNamespace(status_text_set=texts.append))
+    mod("addon.operators").XRAY_PROJECTOR_OT_render._status(operator, context)
+    assert texts == ["X-ray: rendering view 4 of 360  (Esc: cancel)"]

@@ -117,7 +117,8 @@ class XRAY_PROJECTOR_OT_render(bpy.types.Operator):
         job = self._job
         if context.workspace is not None:
             context.workspace.status_text_set(
-                text if text is not None or job is None else f"X-ray: view {job.done} of {job.total}  (Esc: cancel)"
+                text if text is not None or job is None
+                else f"X-ray: rendering view {min(job.done + 1, job.total)} of {job.total}  (Esc: cancel)"
             )
 
     def _cleanup(self, context):
