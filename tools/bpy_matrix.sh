@@ -21,7 +21,7 @@ cd "$root"
 cache="${XRAY_BPY_CACHE:-/var/cache/xray-projector}"
 python="${PYTHON:-python3.11}"
 tests=(tests/test_addon.py tests/test_addon_imaging.py tests/test_addon_zip.py
-       tests/test_addon_manifest.py tests/test_nurbs_blender.py)
+       tests/test_addon_manifest.py tests/test_nurbs_blender.py tests/test_addon_placement.py)
 
 die() { echo "bpy_matrix: $*" >&2; exit 1; }
 
