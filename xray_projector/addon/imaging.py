@@ -148,6 +148,8 @@ def scene_fields(s, resolve=str) -> dict:
     fields: dict = {}
     if s.imaging == "DETECTOR":
         fields.update(_detector_model_fields(s, resolve))
+    elif float(s.energy_kev) != DEFAULT_ENERGY_KEV:
+        fields["energy_keV"] = float(s.energy_kev)  # the energy of the preset materials' μ
     if int(s.rays_per_pixel) != 1:
         fields["rays_per_pixel"] = int(s.rays_per_pixel)
     if s.use_focal_spot:
@@ -172,6 +174,14 @@ def _detector_model_fields(s, resolve) -> dict:
         if int(s.seed) != 0:
             fields["seed"] = int(s.seed)
     return fields
+
+
+def material_energy(s) -> float:
+    """The energy (keV) at which the panels show the materials' μ: the monochromatic energy, or the
+    engine's default energy beside a CSV or tube spectrum (whose bins each use their own)."""
+    if s.imaging == "DETECTOR" and s.spectrum_source != "MONOCHROMATIC":
+        return DEFAULT_ENERGY_KEV
+    return float(s.energy_kev)
 
 
 def spectrum_field(s, resolve=str):
@@ -253,7 +263,8 @@ def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
 
 
 def _energy_settings(data: dict, values: dict, skip) -> None:
-    # The panel has one energy: the monochromatic spectrum's, which is also written as energy_keV.
+    # The panel has one energy: the monochromatic spectrum's or, without the detector model, the one at
+    # which the materials are evaluated; it is written as energy_keV.
     if "energy_keV" not in data:
         return
     try:
@@ -262,7 +273,7 @@ def _energy_settings(data: dict, values: dict, skip) -> None:
         skip("energy_keV", str(error))
         return
     if values.get("imaging") != "DETECTOR":
-        skip("energy_keV", "the panel uses an energy only with the detector model (no spectrum in the file)")
+        values["energy_kev"] = energy  # monochromatic imaging: the energy of the materials' μ
     elif values.get("spectrum_source", "MONOCHROMATIC") != "MONOCHROMATIC":
         skip("energy_keV", "the panel cannot set an energy besides a CSV or tube spectrum")
     elif "energy_kev" in values and values["energy_kev"] != energy:
