@@ -322,3 +322,15 @@ def test_the_status_bar_names_the_view_being_rendered(addon):
     context = SimpleNamespace(workspace=SimpleNamespace(status_text_set=texts.append))
     mod("addon.operators").XRAY_PROJECTOR_OT_render._status(operator, context)
     assert texts == ["X-ray: rendering view 4 of 360  (Esc: cancel)"]
+
+
+def test_the_log_shows_engine_lines_without_scene_file_locations(addon):
+    import logging
+
+    root = logging.getLogger(blender_env.ADDON_MODULE)
+    handler = next(h for h in root.handlers if getattr(h, "_xray_projector", False))  # the add-on's own
+    record = logging.LogRecord(f"{blender_env.ADDON_MODULE}.compute.loading", logging.WARNING, __file__, 1,
+                               "%s: chord tolerance %g mm not met",
+                               ("<dict>: object 'SurfSphere' (objects[0])", 5e-05), None)
+    assert handler.filter(record)
+    assert handler.format(record) == "X-ray Projector: WARNING: object 'SurfSphere': chord tolerance 5e-05 mm not met"
