@@ -17,7 +17,9 @@ set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 root="${XRAY_REAL_BLENDER_ROOT:-/var/cache/xray-projector/trixie-blender}"
 mirror="${XRAY_REAL_BLENDER_MIRROR:-http://deb.debian.org/debian}"
-packages="blender python3-numpy pocl-opencl-icd ocl-icd-libopencl1"
+# xvfb, xauth and mesa's software OpenGL (llvmpipe) run Blender's GUI for the viewport test
+# (tests/real_blender/test_viewport_gui.py); x11-apps gives it xwd, the screen grab.
+packages="blender python3-numpy pocl-opencl-icd ocl-icd-libopencl1 xvfb xauth libgl1-mesa-dri libegl-mesa0 x11-apps"
 stamp="$root/.xray-projector-ready"
 
 die() { echo "real_blender: $*" >&2; exit 1; }

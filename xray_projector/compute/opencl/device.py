@@ -146,10 +146,16 @@ def list_devices() -> list[DeviceInfo]:
     return infos
 
 
-def choose_device(spec: str | None = None):
-    """The pyopencl device named by ``spec``, the environment, or the default rule."""
+def is_gpu(device) -> bool:
+    """Whether a pyopencl device is a GPU (by its CL_DEVICE_TYPE): the automatic choice prefers
+    GPUs, and interactive callers size their work by it."""
     import pyopencl as cl
 
+    return bool(device.type & cl.device_type.GPU)
+
+
+def choose_device(spec: str | None = None):
+    """The pyopencl device named by ``spec``, the environment, or the default rule."""
     spec = spec if spec is not None else os.environ.get(ENV_VAR) or None
     candidates = _devices()
     if not candidates:
@@ -166,7 +172,7 @@ def choose_device(spec: str | None = None):
         device = chosen[0][2]
     else:
         usable = [c for c in candidates if _has_fp64(c[2])]
-        gpus = [c for c in usable if c[2].type & cl.device_type.GPU]
+        gpus = [c for c in usable if is_gpu(c[2])]
         if not (gpus or usable):
             raise DeviceError("no OpenCL device supports double precision (cl_khr_fp64), which the projector needs")
         device = (gpus or usable)[0][2]

@@ -1,0 +1,83 @@
+"""The live X-ray preview in Blender 4.3.2's GUI (Xvfb and mesa's llvmpipe in the chroot).
+
+A NURBS sphere seen through a camera; the 3D viewport switched to Rendered shading with the
+X-ray Projector engine from a startup script's timer (tests/real_blender/viewport_gui.py),
+the X screen grabbed with xwd. The truth: the chord of the sphere along each screen pixel's
+ray, from the region's own perspective matrix as Blender reports it. With the Standard view
+transform the grey on the screen is the transmission exp(-mu chord) in sRGB: air white, the
+sphere's centre darkest, every pixel within a few levels of 8 bits (the preview has 256
+pixels along the longer side on the chroot's CPU device and is stretched over the region).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+
+import numpy as np
+
+from real_blender_env import in_root, output  # tests/real_blender, on sys.path by conftest.py
+from xwd import crop_region, read_xwd
+
+SCRIPT = "/repo/tests/real_blender/viewport_gui.py"
+RADIUS_MM = 50.0
+MU = 0.01916  # 1/mm, the default soft tissue
+
+
+def screen_rays(matrix: np.ndarray, width: int, height: int):
+    """Origins and unit directions (H, W, 3), Blender units, of the rays through every screen
+    pixel centre of a region with this perspective matrix (row 0 the top)."""
+    x = (np.arange(width) + 0.5) / width * 2.0 - 1.0
+    y = 1.0 - (np.arange(height) + 0.5) / height * 2.0
+    ndc_x, ndc_y = np.meshgrid(x, y)
+    inverse = np.linalg.inv(matrix)
+
+    def unproject(depth):
+        clip = np.stack([ndc_x, ndc_y, np.full_like(ndc_x, depth), np.ones_like(ndc_x)], axis=-1)
+        world = clip @ inverse.T
+        return world[..., :3] / world[..., 3:]
+
+    near, far = unproject(-1.0), unproject(1.0)
+    directions = far - near
+    return near, directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+
+
+def sphere_chord_mm(origins, directions, radius_mm):
+    """Chords of the sphere at the origin (origins in metres)."""
+    origins_mm = origins * 1000.0
+    along = -np.einsum("...i,...i->...", origins_mm, directions)
+    miss2 = np.einsum("...i,...i->...", origins_mm, origins_mm) - along ** 2
+    return 2.0 * np.sqrt(np.clip(radius_mm ** 2 - miss2, 0.0, None))
+
+
+def srgb_levels(linear: np.ndarray) -> np.ndarray:
+    """8-bit sRGB levels of linear values in [0, 1] (the display's encoding of the Standard view)."""
+    encoded = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+    return 255.0 * encoded
+
+
+def test_rendered_viewport_shows_the_xray_preview_of_a_sphere(blender, work):
+    out = work / "viewport"
+    made = blender.python(SCRIPT, ["make", out.inside], timeout=300)
+    assert made.returncode == 0, output(made)
+    gui = shlex.join(["blender", f"{out.inside}/viewport.blend", "--python-exit-code", "1",
+                      "--python", SCRIPT, "--", "shoot", out.inside])
+    result = in_root(f"xvfb-run -a -s '-screen 0 1280x800x24' {gui}", timeout=400, env={"HOME": blender.home.inside})
+    assert result.returncode == 0 and "viewport_gui: grabbed" in result.stdout, output(result)
+    view = json.loads((out.host / "view.json").read_text())
+    assert view["blender"].startswith("4.3"), view
+    rect = view["region"]
+    grey = crop_region(read_xwd(out.host / "screen.xwd"), rect, view["screen_height"]).astype(np.float64).mean(axis=-1)
+    origins, directions = screen_rays(np.array(view["perspective_matrix"]), rect["width"], rect["height"])
+    chord = sphere_chord_mm(origins, directions, RADIUS_MM)
+    # the preview has fewer pixels than the screen: leave out a band around the silhouette
+    air = sphere_chord_mm(origins, directions, RADIUS_MM * 1.08) == 0
+    inside = sphere_chord_mm(origins, directions, RADIUS_MM * 0.92) > 0
+    assert air.sum() > 10000 and inside.sum() > 2000, (air.sum(), inside.sum())
+    assert grey[air].min() >= 253.0, grey[air].min()  # air is white
+    want = srgb_levels(np.exp(-MU * chord))
+    error = np.abs(grey - want)[inside]
+    assert error.max() <= 3.0, error.max()  # the grey follows the transmission across the sphere
+    center = chord > 0.97 * chord.max()
+    rim = inside & (chord < 0.45 * chord.max())
+    assert grey[center].mean() < grey[rim].mean() - 40.0, (grey[center].mean(), grey[rim].mean())
