@@ -70,7 +70,7 @@ class Registration:
         pose = np.concatenate([x[:3], x[3:] / ROTATION_SCALE_MM])
         scene = self.posed(pose)
         residual = reference_render(scene)["line_integral"] - self.measured
-        grads = vjp(scene, residual, wrt="pose")
+        grads = vjp(scene, residual, wrt="pose", device="reference")
         grad = sum(pose_vjp(pose, grads[f"pose.{obj.name}"], self.center, pose_center(obj)) for obj in scene.objects)
         self.evaluations += 1
         return 0.5 * float(np.sum(residual**2)), np.concatenate([grad[:3], grad[3:] / ROTATION_SCALE_MM])

@@ -30,6 +30,8 @@ from xray_projector.compute.shapes.nurbs.library import ellipsoid_net
 
 STEP = 1e-5
 TOLERANCE = 1e-3
+# the float64 reference on the host, and the OpenCL projector's backward kernel (PoCL here)
+DEVICES = pytest.mark.parametrize("device", ["reference", None], ids=["reference", "opencl"])
 
 
 # --------------------------------------------------------------------------- scenes
@@ -172,11 +174,12 @@ def _agree(analytic, finite):
 # --------------------------------------------------------------------------- tests
 
 
+@DEVICES
 @pytest.mark.parametrize("output", ["line_integral", "intensity"])
-def test_mesh_vertices_with_priorities(output):
+def test_mesh_vertices_with_priorities(output, device):
     scene = _mesh_scene()
     cotangent = _cotangent(scene, 1)
-    grads = vjp(scene, cotangent, wrt="vertices", output=output)
+    grads = vjp(scene, cotangent, wrt="vertices", output=output, device=device)
     views = range(scene.geometry.views)
     for index in (0, 1):
         obj = scene.objects[index]
@@ -188,10 +191,11 @@ def test_mesh_vertices_with_priorities(output):
     assert np.any(grads["vertices.box"]) and np.any(grads["vertices.ball"])
 
 
-def test_mesh_pose_and_mu():
+@DEVICES
+def test_mesh_pose_and_mu(device):
     scene = _mesh_scene()
     cotangent = _cotangent(scene, 3)
-    grads = vjp(scene, cotangent, wrt=("pose", "mu"))
+    grads = vjp(scene, cotangent, wrt=("pose", "mu"), device=device)
     views = range(scene.geometry.views)
     direction = np.array([0.3, -0.5, 0.8, 0.004, -0.007, 0.005])
     _agree(float(grads["pose.ball"] @ direction),
@@ -205,12 +209,13 @@ def test_mesh_pose_and_mu():
         _agree(grads[f"mu.{name}"], _central_difference(make, cotangent, views))
 
 
-def test_rational_nurbs_control_points_and_pose():
+@DEVICES
+def test_rational_nurbs_control_points_and_pose(device):
     scene = _nurbs_scene()
     shell = scene.objects[1]
     assert np.any(shell.surface.keyed[..., 3] != 1.0), "the surface is rational"
     cotangent = _cotangent(scene, 4)
-    grads = vjp(scene, cotangent, wrt=("control_points", "pose"))
+    grads = vjp(scene, cotangent, wrt=("control_points", "pose"), device=device)
     views = range(scene.geometry.views)
     keyed = shell.surface.keyed
     direction = np.random.default_rng(5).normal(size=keyed.shape)
@@ -226,11 +231,12 @@ def _moving_scene():
     return _nurbs_scene(keys=3, geometry=matrices_geometry(matrices, (26, 22), (2.0, 2.0), times=[0.3, 1.0, 1.65]))
 
 
-def test_time_variant_nurbs_control_points_and_time():
+@DEVICES
+def test_time_variant_nurbs_control_points_and_time(device):
     scene = _moving_scene()
     shell = scene.objects[1]
     cotangent = _cotangent(scene, 6)
-    grads = vjp(scene, cotangent, wrt=("control_points", "time"))
+    grads = vjp(scene, cotangent, wrt=("control_points", "time"), device=device)
     views = range(scene.geometry.views)
     keyed = shell.surface.keyed
     assert keyed.shape[0] == 3 and grads["control_points.shell"].shape == keyed.shape
@@ -258,14 +264,15 @@ def _imaging_scene():
     return load_scene(data)
 
 
+@DEVICES
 @pytest.mark.parametrize("output", ["intensity", "line_integral"])
-def test_polychromatic_vertices_and_mu(output):
+def test_polychromatic_vertices_and_mu(output, device):
     scene = _imaging_scene()
     names = scene.material_names()
     table = attenuation_table({n: scene.materials[n].spec for n in names}, scene.imaging.spectrum.energies_keV)
     assert np.ptp(table[0]) > 0, "mu depends on the energy"
     cotangent = _cotangent(scene, 8)
-    grads = vjp(scene, cotangent, wrt=("vertices", "mu"), output=output)
+    grads = vjp(scene, cotangent, wrt=("vertices", "mu"), output=output, device=device)
     views = range(scene.geometry.views)
     ball = scene.objects[1]
     direction = np.random.default_rng(9).normal(size=ball.vertices.shape)
@@ -282,10 +289,10 @@ def test_polychromatic_vertices_and_mu(output):
 def test_views_subset_and_bad_arguments():
     scene = _mesh_scene(out_of_view=False)
     full = _cotangent(scene, 10)
-    only_second = vjp(scene, full[1:], wrt="pose", views=[1])
+    only_second = vjp(scene, full[1:], wrt="pose", views=[1], device="reference")
     masked = full.copy()
     masked[0] = 0.0
-    np.testing.assert_allclose(only_second["pose.ball"], vjp(scene, masked, wrt="pose")["pose.ball"], rtol=1e-12)
+    np.testing.assert_allclose(only_second["pose.ball"], vjp(scene, masked, wrt="pose", device="reference")["pose.ball"], rtol=1e-12)
     with pytest.raises(ValueError, match="cotangent"):
         vjp(scene, full[:1], wrt="pose")
     with pytest.raises(ValueError, match="wrt"):
@@ -306,7 +313,8 @@ def test_pose_vjp_away_from_the_identity():
     np.testing.assert_allclose(move_rigidly(ball.vertices, pose, center), moved(pose).objects[1].vertices, atol=1e-12)
     cotangent = _cotangent(scene, 12)
     at_pose = moved(pose)
-    grad = pose_vjp(pose, vjp(at_pose, cotangent, wrt="pose")["pose.ball"], center, pose_center(at_pose.objects[1]))
+    grad = pose_vjp(pose, vjp(at_pose, cotangent, wrt="pose", device="reference")["pose.ball"], center,
+                    pose_center(at_pose.objects[1]))
     direction = np.array([0.2, 0.7, -0.4, 0.006, 0.004, -0.003])
     _agree(float(grad @ direction), _central_difference(lambda h: moved(pose + h * direction), cotangent, range(2)))
 
@@ -335,7 +343,7 @@ def test_parameterised_scene_combines_shape_pose_and_mu():
               ("mu", "bone"): np.array(0.045)}
     parameters = ParameterisedScene(scene)
     cotangent = _cotangent(scene, 15)
-    grads = parameters.gradients(values, cotangent)
+    grads = parameters.gradients(values, cotangent, device="reference")
     assert set(grads) == set(values)
     directions = {key: rng.normal(size=np.shape(value)) for key, value in values.items()}
     directions[("control_points", "shell")][..., 3] *= 0.01
@@ -348,3 +356,16 @@ def test_parameterised_scene_combines_shape_pose_and_mu():
         parameters.check("vertices", "shell", (3, 3))
     with pytest.raises(ValueError, match=r"pose\['box'\]: shape \(3,\), expected \(6,\)"):
         parameters.check("pose", "box", (3,))
+
+
+def test_device_gradients_are_deterministic_and_match_the_reference():
+    """The backward kernel's records summed in (triangle, pixel) order: two runs give the
+    same bits; and the device's crossings give the reference's gradients."""
+    scene = _moving_scene()
+    cotangent = _cotangent(scene, 16)
+    first = vjp(scene, cotangent, wrt=("control_points", "time", "pose"))
+    second = vjp(scene, cotangent, wrt=("control_points", "time", "pose"))
+    truth = vjp(scene, cotangent, wrt=("control_points", "time", "pose"), device="reference")
+    for key in first:
+        np.testing.assert_array_equal(first[key], second[key])
+        np.testing.assert_allclose(first[key], truth[key], rtol=1e-5, atol=1e-5 * np.max(np.abs(truth[key])))

@@ -10,7 +10,8 @@ imports it. ``Projection(scene)`` is called with tensors replacing parts of the 
 
 The forward renders with ``compute.render`` on an OpenCL device (float32), or, with
 ``reference=True``, with the float64 reference (what ``torch.autograd.gradcheck`` needs);
-the backward is ``compute.gradients.vjp`` of the same scene (docs/gradients.md).
+the backward is ``compute.gradients.vjp`` of the same scene on the same device, or on the
+reference (docs/gradients.md).
 Parameters, each a dict from object or material name to a tensor:
 
 * ``vertices``: a mesh object's (N, 3) vertices (mm);
@@ -27,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .compute.gradients import ParameterisedScene
+from .compute.gradients import REFERENCE, ParameterisedScene
 
 __all__ = ["Projection"]
 
@@ -82,6 +83,7 @@ class _ProjectionFunction(torch.autograd.Function):
     def backward(ctx, grad_output):
         cotangent = grad_output.detach().cpu().numpy().astype(np.float64)
         projection = ctx.projection
-        grads = projection.parameters.gradients(ctx.values, cotangent, projection.views, projection.output)
+        grads = projection.parameters.gradients(ctx.values, cotangent, projection.views, projection.output,
+                                                device=REFERENCE if projection.reference else projection.device)
         out = [torch.as_tensor(grads[key], dtype=dtype, device=device) for key, (dtype, device) in zip(ctx.keys, ctx.like)]
         return (None, None, *out)

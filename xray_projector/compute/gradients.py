@@ -9,12 +9,14 @@ A pixel's line integral is ``sum_k dmu_k t_k`` over the crossings k of its ray, 
 the crossing minus the one after it (after priorities). The geometry enters only
 through the depths, and a depth moves with the three corners of its triangle as
 ``dt / dv_i = b_i n / (n . d)`` (b_i the crossing's barycentric coordinates, n the
-triangle's normal, d the ray). The crossings come from the float64 reference ray caster
-(``reference.reference_fragments``), so the derivative is the one of the reference's
-model, exact wherever it exists (away from rays through a silhouette edge, a set of
-measure zero). From the vertices the chain goes through the tessellation to control
-points (``shapes.nurbs``), through a rigid motion to the pose and through the time
-B-spline to the keyed nets and to each view's time, all in numpy.
+triangle's normal, d the ray). The crossings, their weights and the per-vertex sums
+come from the device projector (``opencl.projector.GradientProjector``, whose backward
+kernel is kernels/gradient.cl) or from the float64 reference ray caster
+(``reference.reference_fragments``); the derivative is exact wherever it exists (away
+from rays through a silhouette edge, a set of measure zero). From the vertices the chain
+goes through the tessellation to control points (``shapes.nurbs``), through a rigid
+motion to the pose and through the time B-spline to the keyed nets and to each view's
+time, all in numpy.
 """
 
 from __future__ import annotations
@@ -25,18 +27,24 @@ import operator
 import numpy as np
 
 from .errors import SceneError
+from .opencl.cache import ContextCache
 from .reference import reference_fragments
 from .scene.model import MeshObject
 from .shapes.nurbs.basis import rational_grid_vjp
 from .shapes.nurbs.surface import NurbsObject
 
-__all__ = ["WRT", "OUTPUTS", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp", "ParameterisedScene"]
+__all__ = ["WRT", "OUTPUTS", "REFERENCE", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp", "ParameterisedScene"]
 
 WRT = ("vertices", "control_points", "pose", "mu", "time")
 OUTPUTS = ("line_integral", "intensity")
 
 
-def vjp(scene, cotangent, wrt=WRT, views=None, output="line_integral") -> dict:
+REFERENCE = "reference"  # vjp's device for the float64 host reference
+
+_projectors = ContextCache("gradient projectors")  # by device; opencl.cache.release() drops them
+
+
+def vjp(scene, cotangent, wrt=WRT, views=None, output="line_integral", device=None) -> dict:
     """Gradients of ``sum(cotangent * render(scene, outputs=(output,))[output][views])``.
 
     ``cotangent``: (views, H, W), one image per rendered view. ``wrt``: names of ``WRT``.
@@ -48,7 +56,10 @@ def vjp(scene, cotangent, wrt=WRT, views=None, output="line_integral") -> dict:
     scales with it: a density change); ``time`` (views,) by each view's time. An object
     that no weighted ray crosses gets exact zeros. ``output``: ``line_integral`` or
     ``intensity``, with imaging settings the noise-free expected signal of an
-    energy-integrating detector without blur.
+    energy-integrating detector without blur. ``device``: an OpenCL device (a spec as for
+    ``render``, or None for the default device) whose projector finds the crossings and
+    weighs them (``opencl.projector.GradientProjector``), or ``"reference"``: the float64
+    reference ray caster on the host.
     """
     wanted = _check_wrt(wrt)
     views = _check_views(scene, views)
@@ -56,24 +67,68 @@ def vjp(scene, cotangent, wrt=WRT, views=None, output="line_integral") -> dict:
     response = _Response(scene, output, "mu" in wanted)
     result = _zeros(scene, wanted, len(views))
     coefficient_grads = {}
+    crossings = _reference_view if device == REFERENCE else _DeviceViews(scene, device)
     for position, view in enumerate(views):
-        image = cotangent[position]
-        pixels = np.argwhere(image != 0)[:, ::-1]  # (i, j): only weighted rays matter
-        if not len(pixels):
+        if not np.any(cotangent[position]):
             continue
-        fragments = reference_fragments(scene, view, pixels)
-        weights = image[fragments["pixels"][:, 1], fragments["pixels"][:, 0]]
-        by_length, by_mu = response.sensitivities(fragments, weights)
+        found = crossings(scene, view, cotangent[position], response)
         if "mu" in wanted:
-            for name, lengths in fragments["path_length"].items():
-                result[f"mu.{name}"] += float(np.dot(by_mu[response.index[name]], lengths))
-        for k, grad_vertices in _vertex_gradients(scene, fragments, by_length, response).items():
-            obj = scene.objects[k]
-            _chain_object(obj, grad_vertices, fragments["time"], position, wanted, result, coefficient_grads)
+            for name, lengths in found.paths.items():
+                result[f"mu.{name}"] += float(np.sum(found.by_mu[response.index[name]] * lengths))
+        for k, grad_vertices in found.vertex_grads.items():
+            _chain_object(scene.objects[k], grad_vertices, found.time, position, wanted, result, coefficient_grads)
     for name, grad in coefficient_grads.items():
         obj = next(o for o in scene.objects if o.name == name)
         result[f"control_points.{name}"] = obj.surface.time.prefilter_vjp(grad)
     return result
+
+
+@dataclasses.dataclass
+class _ViewGradient:
+    """One view's share: path lengths per material and what multiplies them in the
+    derivative by mu (same shapes), the vertex gradients per object index, the view's time."""
+
+    paths: dict
+    by_mu: np.ndarray
+    vertex_grads: dict
+    time: float
+
+
+def _reference_view(scene, view, image, response) -> _ViewGradient:
+    pixels = np.argwhere(image != 0)[:, ::-1]  # (i, j): only weighted rays matter
+    fragments = reference_fragments(scene, view, pixels)
+    weights = image[fragments["pixels"][:, 1], fragments["pixels"][:, 0]]
+    by_length, by_mu = response.sensitivities(fragments["line_integral"], fragments["path_length"], weights)
+    return _ViewGradient(fragments["path_length"], by_mu, _vertex_gradients(scene, fragments, by_length, response),
+                         fragments["time"])
+
+
+class _DeviceViews:
+    """Views through the device projector: its forward gives the path lengths, its backward
+    kernel the per-vertex gradients of the packed meshes."""
+
+    def __init__(self, scene, device):
+        from .opencl.projector import GradientProjector
+
+        self.projector = _projectors.get(str(device) if device is not None else None, (),
+                                         lambda: GradientProjector(device=device, batch_views=1))
+        self.prepared = self.projector.prepare(scene)
+
+    def __call__(self, scene, view, image, response) -> _ViewGradient:
+        shape = image.shape
+        found = {}
+
+        def sensitivity(rendered):
+            line = rendered["line_integral"][0].astype(np.float64).ravel()
+            paths = {name: rendered[f"path_length.{name}"][0].astype(np.float64).ravel() for name in response.names}
+            found["paths"] = paths
+            by_length, found["by_mu"] = response.sensitivities(line, paths, image.ravel())
+            return by_length.reshape((-1, *shape))
+
+        _, packed_grad = self.projector.backward_view(scene, view, sensitivity, self.prepared)
+        grads = {int(k): packed_grad[first:first + count]
+                 for k, first, count in self.prepared.packed.vertex_runs if np.any(packed_grad[first:first + count])}
+        return _ViewGradient(found["paths"], found["by_mu"], grads, float(scene.geometry.times[view]))
 
 
 def pose_center(obj) -> np.ndarray:
@@ -218,12 +273,12 @@ class _Response:
             raise SceneError(f"{scene.source}: material {name!r}: mu is 0 at the scene energy, so its "
                              "gradient by mu is not defined")
 
-    def sensitivities(self, fragments, weights):
-        """(materials, rays) arrays: the weighted output's derivative by each material's path
+    def sensitivities(self, line, path_lengths: dict, weights):
+        """(materials, rays) arrays from the rays' line integrals, path lengths per material
+        and cotangent weights: the weighted output's derivative by each material's path
         length, and what multiplies the path length in the derivative by mu."""
-        lengths = np.stack([fragments["path_length"][name] for name in self.names])
+        lengths = np.stack([path_lengths[name] for name in self.names])
         if self.spectrum is None:
-            line = fragments["line_integral"]
             per_line = weights * (-self.i0 * np.exp(-line) if self.output == "intensity" else 1.0)
             return self.mu[:, None] * per_line[None, :], np.broadcast_to(per_line, lengths.shape)
         per_bin = self.photons[:, None] * np.exp(-(self.table.T @ lengths))  # (bins, rays)
@@ -378,11 +433,13 @@ class ParameterisedScene:
             raise ValueError(f"pose[{obj.name!r}]: only mesh and NURBS objects can be moved")
         return obj
 
-    def gradients(self, values: dict, cotangent, views=None, output="line_integral") -> dict:
-        """{(kind, name): gradient} of ``sum(cotangent * output)`` of ``scene_with(values)``."""
+    def gradients(self, values: dict, cotangent, views=None, output="line_integral", device=None) -> dict:
+        """{(kind, name): gradient} of ``sum(cotangent * output)`` of ``scene_with(values)``
+        (``device`` as for ``vjp``)."""
         scene = self.scene_with(values)
         kinds = {kind for kind, _ in values}
-        found = vjp(scene, cotangent, wrt=tuple(k for k in self.KINDS if k in kinds), views=views, output=output)
+        found = vjp(scene, cotangent, wrt=tuple(k for k in self.KINDS if k in kinds), views=views, output=output,
+                    device=device)
         moved = {obj.name: obj for obj in scene.objects}
         grads = {}
         for kind, name in values:

@@ -27,6 +27,9 @@ typedef struct {
     float depth;  /* mm along the ray, measured from the foot of the local origin */
     uint tag;     /* object index | EXIT_BIT */
     uint next;    /* previous node of the same pixel, or NULL_NODE */
+#ifdef FRAGMENT_TRIANGLE
+    uint triangle; /* the triangle drawn: only the gradient program (gradient.cl) keeps it */
+#endif
 } Fragment;
 
 /* Per-view counters, read back once per batch so the host can tell that

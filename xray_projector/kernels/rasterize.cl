@@ -40,6 +40,9 @@ typedef struct {
     int i0, i1, j0, j1;  /* pixel bounding box, clipped to the tile */
     double3 A, B, C;     /* corners relative to the local origin (mm) */
     uint tag;            /* object | EXIT_BIT */
+#ifdef FRAGMENT_TRIANGLE
+    uint index;          /* in the triangle buffer: the gradient program's fragments keep it */
+#endif
 } Triangle;
 
 /* Edge function of a->b at p, evaluated with the end points in canonical order
@@ -147,6 +150,9 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
      * sign(det M) is left by the ray (derivation in docs/projector.md). */
     double handed = view_params[24];
     t->tag = tri.w | ((t->orient * handed > 0.0) ? EXIT_BIT : 0u);
+#ifdef FRAGMENT_TRIANGLE
+    t->index = index;
+#endif
     return true;
 }
 
@@ -195,12 +201,16 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
 }
 
 inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,
-                           uint capacity, uint pixel, float depth, uint tag)
+                           uint capacity, uint pixel, float depth, const Triangle *t)
 {
     if (index >= capacity)
         return; /* counted in the tail; the host re-runs the view with more room */
     uint previous = atomic_xchg(&heads[pixel], index);
-    Fragment f = {depth, tag, previous};
+#ifdef FRAGMENT_TRIANGLE
+    Fragment f = {depth, t->tag, previous, t->index};
+#else
+    Fragment f = {depth, t->tag, previous};
+#endif
     nodes[index] = f;
 }
 
@@ -264,7 +274,7 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
             if (covers(&t, i, j)) {
                 uint slot = atomic_inc(&counters[COUNTER_TAIL]);
                 store_fragment(nodes, heads, slot, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), t.tag);
+                               fragment_depth(&t, p, i, j), &t);
             }
 }
 
@@ -312,7 +322,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
         for (int i = t.i0; i <= t.i1; ++i)
             if (covers(&t, i, j))
                 store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), t.tag);
+                               fragment_depth(&t, p, i, j), &t);
 }
 
 /* The large triangles: a work-group per triangle, its work-items striding over
@@ -337,7 +347,7 @@ inline void draw_large(__global const uint4 *triangles, __global const double4 *
                 int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
                 if (covers(&t, i, j))
                     store_fragment(nodes, heads, atomic_inc(&counters[COUNTER_TAIL]), capacity,
-                                   (uint)((j - y0) * tw + (i - x0)), fragment_depth(&t, p, i, j), t.tag);
+                                   (uint)((j - y0) * tw + (i - x0)), fragment_depth(&t, p, i, j), &t);
             }
             continue;
         }
@@ -357,7 +367,7 @@ inline void draw_large(__global const uint4 *triangles, __global const double4 *
             int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
             if (covers(&t, i, j))
                 store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), t.tag);
+                               fragment_depth(&t, p, i, j), &t);
         }
         barrier(CLK_LOCAL_MEM_FENCE);
     }

@@ -25,12 +25,15 @@ from ..geometry import box_corners, orientation_sign, reaching_behind, source_po
 log = logging.getLogger(__name__)
 
 FRAGMENT_BYTES = 12  # struct Fragment in kernels/fragments.h
+GRADIENT_FRAGMENT_BYTES = 16  # with -DFRAGMENT_TRIANGLE: the gradient program's fragments keep their triangle
+GRADIENT_RECORD_DOUBLES = 9  # per fragment, kernels/gradient.cl: the three corners' gradients
 VIEW_PARAMS = 32  # doubles per view, kernels/project.cl
 COUNTERS_PER_VIEW = 4
 COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(4)
 NULL_NODE = 0xFFFFFFFF
 STRATEGIES = ("local", "global")
 KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
+GRADIENT_FILES = KERNEL_FILES + ("gradient.cl",)
 
 
 @dataclass
@@ -48,6 +51,7 @@ class PackedMeshes:
     static_count: int
     moving: list[tuple[int, int, int]]
     runs: np.ndarray  # (objects, 3) int64 in packing order: object index, first triangle, triangle count
+    vertex_runs: np.ndarray  # (objects, 3) int64 in packing order: object index, first vertex, vertex count
 
     @property
     def moving_count(self) -> int:
@@ -144,7 +148,7 @@ def local_origin(scene) -> np.ndarray:
 def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
     order = [k for k, o in enumerate(scene.objects) if o.is_static]
     order += [k for k, o in enumerate(scene.objects) if not o.is_static]
-    vertex_blocks, triangle_blocks, moving, runs = [], [], [], []
+    vertex_blocks, triangle_blocks, moving, runs, vertex_runs = [], [], [], [], []
     offset = 0
     static_count = 0
     first_triangle = 0
@@ -161,6 +165,7 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
         tri[:, 3] = k
         triangle_blocks.append(tri)
         runs.append((k, first_triangle, len(tri)))
+        vertex_runs.append((k, offset, len(vertices)))
         first_triangle += len(tri)
         offset += len(vertices)
     if offset >= 2**31:
@@ -168,7 +173,7 @@ def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
     vertices = np.zeros((offset, 4), dtype=np.float64)
     vertices[:, :3] = np.concatenate(vertex_blocks)
     return PackedMeshes(vertices, np.concatenate(triangle_blocks), static_count, moving,
-                        np.array(runs, dtype=np.int64).reshape(-1, 3))
+                        np.array(runs, dtype=np.int64).reshape(-1, 3), np.array(vertex_runs, dtype=np.int64).reshape(-1, 3))
 
 
 def object_corners(scene) -> np.ndarray:
@@ -336,6 +341,8 @@ class _Tile:
 class Projector:
     """Holds the context, compiled programs and reusable device buffers."""
 
+    gradients = False  # GradientProjector: fragments keep their triangle, and the backward kernel
+
     def __init__(
         self,
         device=None,
@@ -372,14 +379,18 @@ class Projector:
         if depth_quantum_mm:
             # Only to reproduce the paper's integer-depth contrast (Tables 2 and 3).
             options.append(f"-DDEPTH_QUANTUM={float(depth_quantum_mm)!r}")
-        self.program = build_program(self.context, KERNEL_FILES, tuple(options))
-        self.kernels = {
-            name: getattr(self.program, name)
-            for name in ("project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "resolve")
-        }
+        # The gradient program's fragments keep their triangle (GradientProjector); the
+        # forward program's stay 12 bytes, so rendering without gradients costs what it did.
+        self.fragment_bytes = GRADIENT_FRAGMENT_BYTES if self.gradients else FRAGMENT_BYTES
+        if self.gradients:
+            options.append("-DFRAGMENT_TRIANGLE")
+        self.program = build_program(self.context, GRADIENT_FILES if self.gradients else KERNEL_FILES, tuple(options))
+        names = ["project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "resolve"]
+        self.kernels = {name: getattr(self.program, name)
+                        for name in names + (["resolve_gradient"] if self.gradients else [])}
         # The append buffer may take a quarter of the device memory (and no
         # more than one allocation allows); views needing more are tiled.
-        device_limit = min(self.device.max_mem_alloc_size, self.device.global_mem_size // 4) // FRAGMENT_BYTES
+        device_limit = min(self.device.max_mem_alloc_size, self.device.global_mem_size // 4) // self.fragment_bytes
         self.node_budget = int(min(max_fragments, device_limit) if max_fragments else device_limit)
         self.fragments_per_pixel = float(initial_fragments_per_pixel)
         self.min_fragments = int(min_fragments)
@@ -596,7 +607,7 @@ class Projector:
         tiled_fragments = [0] * n  # fragments of views drawn in tiles, summed over the tiles
         pending = list(range(n))
         while pending:
-            nodes = self._buffer("nodes", capacity * FRAGMENT_BYTES)
+            nodes = self._buffer("nodes", capacity * self.fragment_bytes)
             scratch = self._buffer("scratch", scratch_words * 8)
             pools = _Pools(nodes, capacity, scratch, scratch_words)
             for k in pending:
@@ -651,7 +662,7 @@ class Projector:
         """New capacities after an overflow; bands of rows if the budget is too small."""
         if scratch_used > scratch_words:
             scratch_words = int(scratch_used * 1.25) + 1024
-            if scratch_words * 8 > self.node_budget * FRAGMENT_BYTES:
+            if scratch_words * 8 > self.node_budget * self.fragment_bytes:
                 raise DeviceError(
                     f"a single view needs {scratch_words * 8 / 2**20:.0f} MiB of sort scratch for its longest "
                     f"pixel lists, over the memory budget; lower the scene complexity or raise the budget"
@@ -758,6 +769,67 @@ class Projector:
             self.stats.stage_ms.setdefault(stage, []).append((end - start) * 1e-6)
             self.stats.spans.append((start, end))
         self._events = []
+
+
+class GradientProjector(Projector):
+    """A projector whose fragments keep their triangle, with the backward pass of the
+    resolve (compute/gradients.py, docs/gradients.md)."""
+
+    gradients = True
+
+    def backward_view(self, scene, view: int, sensitivity, prepared: "PreparedScene") -> tuple[dict, np.ndarray]:
+        """One view's forward and the backward pass of its resolve (kernels/gradient.cl).
+
+        Renders ``view`` (line integral and path lengths), calls ``sensitivity(result)``
+        for the (materials, H, W) derivative of the weighted output by each material's
+        path length per pixel, and returns ``(result, gradient)``: the gradient (packed
+        vertices, 3) float64 of the weighted output by the packed vertices at the view's
+        time (``prepared.packed.vertex_runs`` says whose). Each fragment's record is summed
+        in (triangle, pixel) order, one fixed order: the result is deterministic.
+        """
+        result = self.render(scene, views=[view], outputs=("line_integral", "path_length"), prepared=prepared,
+                             warn_blank=False)
+        stat = self.stats.views[0]
+        if stat.tiles > 1:
+            raise DeviceError(f"{scene.source}: view {view}: {stat.fragments} fragments need the detector in tiles, "
+                              "which the device gradient does not follow; use device='reference'")
+        geometry, packed = scene.geometry, prepared.packed
+        gradient = np.zeros((len(packed.vertices), 3))
+        tail = stat.fragments
+        if tail == 0:
+            return result, gradient
+        pixels = geometry.width * geometry.height
+        weights = np.ascontiguousarray(sensitivity(result), dtype=np.float32).reshape(-1)
+        records = self._buffer("gradient records", tail * GRADIENT_RECORD_DOUBLES * 8)
+        record_pixels = self._buffer("gradient pixels", tail * 4)
+        counters = self._upload("gradient counters", np.zeros(4, dtype=np.uint32))
+        ev = self.kernels["resolve_gradient"](
+            self.queue, (_round_up(geometry.width, 16), _round_up(geometry.height, 4)), (16, 4),
+            self._buffer("nodes", 0), self._buffer("heads", 0), np.int32(0), np.int32(0), np.int32(geometry.width),
+            np.int32(geometry.height), np.int32(geometry.width), np.uint32(pixels), self._buffer("params", 0),
+            self._buffer("objects", 0), self._upload("sensitivity", weights), self._buffer("triangles", 0),
+            self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(0), records, record_pixels, counters,
+        )
+        self._timed("gradient", ev)
+        host = {"records": np.empty((tail, GRADIENT_RECORD_DOUBLES)), "pixels": np.empty(tail, dtype=np.uint32),
+                "nodes": np.empty((tail, GRADIENT_FRAGMENT_BYTES // 4), dtype=np.uint32),
+                "counters": np.empty(4, dtype=np.uint32)}
+        for name, buffer in (("records", records), ("pixels", record_pixels), ("nodes", self._buffer("nodes", 0)),
+                             ("counters", counters)):
+            enqueue_copy(self.queue, host[name], buffer)
+        self._collect_profile()
+        if host["counters"][1]:
+            raise DeviceError(f"{scene.source}: view {view}: {int(host['counters'][1])} pixels cross more surfaces "
+                              "than the device gradient holds per pixel (128); use device='reference'")
+        triangle = host["nodes"][:, 3].astype(np.int64)
+        order = np.argsort(triangle * pixels + host["pixels"], kind="stable")  # (triangle, pixel) is unique
+        corners = packed.triangles[triangle[order], :3].astype(np.int64)
+        records = host["records"][order]
+        for i in range(3):
+            for axis in range(3):
+                gradient[:, axis] += np.bincount(corners[:, i], weights=records[:, 3 * i + axis],
+                                                 minlength=len(gradient))
+        return result, gradient
 
 
 def _round_up(n: int, m: int) -> int:
