@@ -334,3 +334,15 @@ def test_the_log_shows_engine_lines_without_scene_file_locations(addon):
                                ("<dict>: object 'SurfSphere' (objects[0])", 5e-05), None)
     assert handler.filter(record)
     assert handler.format(record) == "X-ray Projector: WARNING: object 'SurfSphere': chord tolerance 5e-05 mm not met"
+
+
+def test_fit_of_a_tall_thin_object_keeps_it_on_the_detector_with_a_moderate_cone(scene):
+    bpy.ops.mesh.primitive_cylinder_add(radius=0.01, depth=2.0)  # 20 mm wide, 2 m tall
+    props = scene.xray
+    props.detector_width, props.detector_height = 32, 64
+    bpy.ops.xray_projector.fit_geometry()
+    assert props.isocenter is None  # centred on the origin already
+    u, v, w = projected(scene, scene_matrices(scene, views=8))
+    assert u.min() >= -0.5 and u.max() <= 31.5 and v.min() >= -0.5 and v.max() <= 63.5
+    assert w.min() > 0.9 * props.sid  # the source 4 half-heights away, not 4 radii
+    assert max(31.5 - v.min(), v.max() - 31.5) > 0.6 * 32

@@ -14,9 +14,9 @@ control points straddle the source plane is left to the engine's exact check aft
 from the included objects' evaluated bounding boxes over the render's frames, relative to the
 isocenter (an Empty is added at the boxes' centre when no Isocenter object is set and the
 objects lie off the world origin). It keeps the detector's pixel count (what the user chose for
-resolution and cost) and the SDD/SID ratio, puts the source ``SOURCE_DISTANCE`` times the
-objects' radius about the rotation axis away (the nearest point then lies 3 radii in front of
-it), and scales the pixel size so the objects fill the detector at every angle of any arc, with
+resolution and cost) and the SDD/SID ratio, puts the source ``SOURCE_DISTANCE`` times the larger
+of the objects' radius about the rotation axis and their half-height away (the nearest point then
+lies at least 3 radii in front of it), and scales the pixel size so the objects fill the detector at every angle of any arc, with
 ``MARGIN`` left free: the physical detector grows with the objects, which a fixed pixel size
 could not give for objects larger than the detector (Blender's 2 m default cube).
 """
@@ -189,9 +189,10 @@ def fitted_values(relative: np.ndarray, settings) -> dict:
     angle about the z axis (see the module docstring)."""
     radius = float(np.hypot(relative[:, 0], relative[:, 1]).max())
     height = float(np.abs(relative[:, 2]).max())
-    radius = max(radius, 1e-3 * height, 1e-6)  # a rod along the axis still gets a source distance
+    radius = max(radius, 1e-6)
     magnification = settings.sdd / settings.sid if settings.sdd > settings.sid else DEFAULT_MAGNIFICATION
-    sid = _round_up(SOURCE_DISTANCE * radius)
+    # from the larger of radius and half-height: a tall thin object keeps a moderate cone angle too
+    sid = _round_up(SOURCE_DISTANCE * max(radius, height))
     sdd = _round_up(magnification * sid)
     half_u = sdd * radius / math.sqrt(sid**2 - radius**2)  # the tangent from the source to the radius
     half_v = sdd * height / (sid - radius)  # the top at the nearest depth
