@@ -5,7 +5,7 @@ import pytest
 
 from analytic import box_chord, circular_geometry, matrices_geometry, scene_dict
 from xray_projector.compute import SceneError, load_scene, render
-from xray_projector.compute.physics.focal_spot import FWHM_PER_SIGMA, FocalSpot
+from xray_projector.compute.physics.focal_spot import FWHM_PER_SIGMA, FocalSpot, samples_for_penumbra
 from xray_projector.compute.geometry import (
     circular_matrices,
     detector_frame,
@@ -194,3 +194,52 @@ def test_cosine_weighted_output_for_a_general_camera():
     cosine = 1.0 / np.sqrt(1.0 + ((i - 37.0) / 1500.0) ** 2 + ((j - 21.0) / 1400.0) ** 2)
     assert out["line_integral"][0].max() > 1.0
     np.testing.assert_allclose(out["cosine_weighted"][0], out["line_integral"][0] * cosine, rtol=1e-6, atol=1e-9)
+
+
+def pixel_mean_of_edges(centres, edges, weights):
+    """Pixel-area mean (pixels 1 wide at ``centres``) of the bright side x > e of sharp edges at ``edges``."""
+    return (np.clip(centres[:, None] + 0.5 - edges[None, :], 0.0, 1.0) * weights[None, :]).sum(axis=1)
+
+
+def pixel_mean_of_ramp(centres, width, points=4000):
+    """Pixel-area mean of a continuous uniform spot's penumbra, a linear ramp ``width`` pixels wide
+    (a continuous function, so a dense midpoint rule converges as points^-2)."""
+    x = centres[:, None] + (np.arange(points) + 0.5) / points - 0.5
+    return np.clip(x / width + 0.5, 0.0, 1.0).mean(axis=1)
+
+
+@pytest.mark.parametrize("width_px", [0.3, 1.0, 2.7, 8.0, 20.0, 45.0])
+def test_auto_strip_count_keeps_the_pixel_integrated_penumbra_within_one_percent(width_px):
+    """Against the analytic penumbra of a continuous uniform spot, as pixels that integrate their
+    area see it, at every sub-pixel position of the edge."""
+    centres = np.linspace(-width_px - 2, width_px + 2, 2001)
+    reference = pixel_mean_of_ramp(centres, width_px)
+
+    def error(n):
+        spot = FocalSpot((width_px, width_px), "uniform", n)  # 1 mm of spot = 1 pixel of penumbra here
+        offsets, weights = spot.nodes(0)
+        return np.abs(pixel_mean_of_edges(centres, offsets, weights) - reference).max()
+
+    n = samples_for_penumbra(width_px)
+    assert error(n) <= 0.0101
+    if n > 1:
+        assert error(n - 1) > 0.0095  # one strip fewer is not enough: the rule takes the fewest
+    if width_px == 20.0:  # the issue's figures for 3 and 8 strips
+        assert error(3) == pytest.approx(0.14, abs=0.005) and error(8) == pytest.approx(0.038, abs=0.001)
+
+
+def test_auto_samples_follow_the_scene_penumbra():
+    # the box's nearest face is at y = -6, 594 mm from the source along the principal axis
+    magnification = (SDD - (SID - 6.0)) / (SID - 6.0)
+    for sizes in ([1.0, 0.25], [3.0, 0.0], [0.01, 0.01]):
+        spot = box_scene(focal_spot={"size_mm": sizes}).focal_spot
+        counts = tuple(max(1, int(np.ceil(np.sqrt(s * magnification / PIXEL / 0.08)))) for s in sizes)
+        if counts == (1, 1):
+            assert spot is None  # a spot too small to show is the point source
+        else:
+            assert spot.samples == counts
+    assert box_scene(focal_spot={"size_mm": 1.0}).focal_spot.samples == (5, 5)  # 1.37 pixels of penumbra
+    assert box_scene(focal_spot={"size_mm": 1.0, "shape": "gaussian"}).focal_spot.samples == (3, 3)
+    assert box_scene(focal_spot={"size_mm": 1.0, "samples": 4}).focal_spot.samples == (4, 4)
+    with pytest.raises(SceneError, match="samples"):
+        box_scene(focal_spot={"size_mm": 1.0, "samples": "many"})

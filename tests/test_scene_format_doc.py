@@ -37,3 +37,37 @@ def test_a_table_whose_markers_are_gone_is_reported(tmp_path):
     doc.write_text(DOC.read_text(encoding="utf-8").replace("<!-- fields: tube -->\n", ""), encoding="utf-8")
     result = check(doc)
     assert result.returncode == 1 and "tube" in result.stderr
+
+
+def test_the_70_kev_material_table_holds_xraylib_values_of_the_database_entries():
+    """Each database row against mu computed here from data/icru44_tissues.json and xraylib alone
+    (mass fractions normalised, or a formula through xraylib's parser), to the table's 5 digits."""
+    import json
+    import re
+
+    import xraylib
+
+    entries = json.loads((ROOT / "xray_projector" / "data" / "icru44_tissues.json").read_text())["materials"]
+    rows = re.findall(r'^\| [^|]+ \| `\{"database": "(\w+)"\}` \| ([\d.e+-]+) \| ([\d.e+-]+) \|$',
+                      DOC.read_text(encoding="utf-8"), re.M)
+    assert {name for name, _, _ in rows} == set(entries)
+    for name, density, mu in rows:
+        entry = entries[name]
+        if "formula" in entry:
+            compound = xraylib.CompoundParser(entry["formula"])
+            fractions = dict(zip(compound["Elements"], compound["massFractions"]))
+        else:
+            total = sum(entry["mass_fractions"].values())
+            fractions = {xraylib.SymbolToAtomicNumber(s): w / total for s, w in entry["mass_fractions"].items()}
+        expected = entry["density"] * sum(w * xraylib.CS_Total(z, 70.0) for z, w in fractions.items()) / 10.0
+        assert float(density) == entry["density"]
+        assert abs(float(mu) / expected - 1) < 1e-4, name
+
+
+def test_a_material_table_edited_by_hand_is_reported(tmp_path):
+    doc = tmp_path / "scene-format.md"
+    text = DOC.read_text(encoding="utf-8")
+    row = next(line for line in text.splitlines() if '`{"database": "lung_inflated"}`' in line)
+    doc.write_text(text.replace(row, row.replace("0.26 |", "0.3 |")), encoding="utf-8")
+    result = check(doc)
+    assert result.returncode == 1 and "materials at 70 keV" in result.stderr

@@ -1,9 +1,12 @@
-"""Rewrite the field tables of docs/scene-format.md from the readers' field declarations.
+"""Rewrite the field tables of docs/scene-format.md from the readers' field declarations, and its
+table of materials at 70 keV from the material database.
 
-Each table sits between ``<!-- fields: NAME -->`` and ``<!-- end fields -->``; NAME picks the
+Each field table sits between ``<!-- fields: NAME -->`` and ``<!-- end fields -->``; NAME picks the
 ``FieldSet`` of ``TABLES``, whose fields the reader reads through, so a field added, renamed or
-given another default in code shows up in the docs the next time this runs. The prose around
-the tables is left as it is.
+given another default in code shows up in the docs the next time this runs. The material table
+sits between ``<!-- materials at 70 keV -->`` and ``<!-- end materials -->``: mu of every
+database entry (data/icru44_tissues.json through xraylib) and of iodinated blood, as
+``material_from_spec`` evaluates them. The prose around the tables is left as it is.
 
     python tools/scene_format_tables.py            rewrite the tables in place
     python tools/scene_format_tables.py --check    exit 1 naming the tables that differ
@@ -23,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from xray_projector.compute.loading import CIRCULAR_FIELDS, GEOMETRY_FIELDS, IMAGING_FIELDS, MATRICES_FIELDS, SCENE_FIELDS  # noqa: E402
 from xray_projector.compute.physics.absorption import DETECTOR_FIELDS  # noqa: E402
 from xray_projector.compute.physics.focal_spot import FOCAL_SPOT_FIELDS  # noqa: E402
-from xray_projector.compute.physics.materials import MATERIAL_FIELDS  # noqa: E402
+from xray_projector.compute.physics.materials import MATERIAL_FIELDS, database_names, material_from_spec  # noqa: E402
 from xray_projector.compute.physics.spectrum import SPECTRUM_FIELDS  # noqa: E402
 from xray_projector.compute.physics.tube import TUBE_FIELDS  # noqa: E402
 from xray_projector.compute.shapes.mesh import MESH_FIELDS  # noqa: E402
@@ -48,6 +51,11 @@ TABLES = {
     "matrices": (MATRICES_FIELDS, True),
 }
 BLOCK = re.compile(r"(<!-- fields: (?P<name>[^>]+?) -->\n)(?P<table>.*?)(<!-- end fields -->)", re.S)
+MATERIALS_BLOCK = re.compile(r"(<!-- materials at 70 keV -->\n)(?P<table>.*?)(<!-- end materials -->)", re.S)
+MATERIALS_TABLE = "materials at 70 keV"
+TABLE_ENERGY_KEV = 70.0
+# specs beyond the database's own entries, as a scene would write them
+EXTRA_MATERIALS = {"10 mg/ml iodine in blood": {"iodine_mg_per_ml": 10, "base": "blood"}}
 
 
 def table(name: str) -> str:
@@ -62,9 +70,29 @@ def table(name: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def materials_table() -> str:
+    """mu at 70 keV of every database material, and of the extra specs, as the loader evaluates them."""
+    lines = ["| material | spec | density g/cm³ | mu at 70 keV, 1/mm |", "| --- | --- | --- | --- |"]
+    specs = {name: {"database": name} for name in database_names()}
+    specs.update(EXTRA_MATERIALS)
+    for name, spec in specs.items():
+        material = material_from_spec(name, spec)
+        written = ", ".join(f'"{k}": {v!r}'.replace("'", '"') for k, v in spec.items())
+        label = material.description.rsplit(",", 1)[0] if "database" in spec else name
+        mu = float(material.mu([TABLE_ENERGY_KEV])[0])
+        lines.append(f"| {label} | `{{{written}}}` | {material.density:g} | {mu:.5g} |")
+    return "\n".join(lines) + "\n"
+
+
 def regenerate(text: str) -> tuple[str, list[str]]:
     """``text`` with every marked table regenerated, and the names of those that changed."""
     changed = []
+
+    def replace_materials(match: re.Match) -> str:
+        new = materials_table()
+        if new != match["table"]:
+            changed.append(MATERIALS_TABLE)
+        return match[1] + new + match[3]
 
     def replace(match: re.Match) -> str:
         name = match["name"]
@@ -75,7 +103,7 @@ def regenerate(text: str) -> tuple[str, list[str]]:
             changed.append(name)
         return match[1] + new + match[4]
 
-    return BLOCK.sub(replace, text), changed
+    return MATERIALS_BLOCK.sub(replace_materials, BLOCK.sub(replace, text)), changed
 
 
 def main(argv=None) -> int:
@@ -85,8 +113,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     text = args.doc.read_text(encoding="utf-8")
     new, changed = regenerate(text)
-    found = {match["name"] for match in BLOCK.finditer(text)}
-    missing = [name for name in TABLES if name not in found]
+    found = {match["name"] for match in BLOCK.finditer(text)} | ({MATERIALS_TABLE} if MATERIALS_BLOCK.search(text) else set())
+    missing = [name for name in (*TABLES, MATERIALS_TABLE) if name not in found]
     if args.check:
         if changed or missing:
             print(f"{args.doc}: field tables out of date: {', '.join(changed + missing)}; "

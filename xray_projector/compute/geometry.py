@@ -255,6 +255,26 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     return np.where(pick[None], boxes[:, 1][:, None, :], boxes[:, 0][:, None, :])
 
 
+def penumbra_px_per_mm(objects, geometry: Geometry) -> tuple[float, float]:
+    """The widest edge penumbra on the detector, in pixels along u and v per mm of focal spot.
+
+    An edge at distance ``d`` from the source along the principal axis is blurred by a spot of
+    size ``s`` over ``s (sdd - d) / d`` mm of the detector; the nearest point of any object's box
+    in any view bounds it. Box corners behind the source plane are left out (the objects
+    themselves are in front: ``check_in_front_of_the_source``).
+    """
+    corners = box_corners(np.array([obj.bounds() for obj in objects], dtype=np.float64)).reshape(-1, 3)
+    widest = 0.0
+    for matrix in geometry.matrices:
+        frame = detector_frame(matrix, geometry.pixel_size)
+        depth = (corners - frame["source"]) @ frame["normal"]
+        depth = depth[depth > 0]
+        if depth.size:
+            nearest = float(depth.min())
+            widest = max(widest, (frame["sdd"] - nearest) / nearest)
+    return widest / geometry.pixel_size[0], widest / geometry.pixel_size[1]
+
+
 def reaching_behind(w: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Per triangle: some corners behind the source plane (``w <= 0``, one value per vertex),
     some in front. Its projection is unbounded, so the projector cannot draw it."""

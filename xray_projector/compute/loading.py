@@ -18,7 +18,8 @@ import numpy as np
 from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
 from .errors import SceneError
 from .geometry import (Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
-                       check_scene_extent, check_views_finite, circular_angles, circular_matrices)
+                       check_scene_extent, check_views_finite, circular_angles, circular_matrices,
+                       penumbra_px_per_mm)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
@@ -91,7 +92,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     i0 = top.number("i0", positive=True)
     rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
     imaging = _read_imaging(top, energy, materials)
-    focal_spot = focal_spot_from_spec(top.value("focal_spot"), top.label("focal_spot"))
+    focal_spot = _read_focal_spot(top, objects, geometry)
     top.value("blender")  # the add-on's record of the Blender scene it came from: accepted, not read
     top.report_unused()
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
@@ -159,6 +160,13 @@ def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | 
     n0 = top.number("n0", positive=True, unit="photons per pixel")
     seed = top.integer("seed", minimum=0)
     return Imaging(spectrum, detector, n0, seed)
+
+
+def _read_focal_spot(top: Fields, objects, geometry: Geometry):
+    """The optional focal spot; ``"samples": "auto"`` counts its strips from the scene's widest penumbra."""
+    spec = top.value("focal_spot")
+    scale = penumbra_px_per_mm(objects, geometry) if spec is not None else (0.0, 0.0)
+    return focal_spot_from_spec(spec, top.label("focal_spot"), scale)
 
 
 def _read_materials(data: dict, where: str, energy_keV: float, folder: DataFolder) -> dict[str, Material]:

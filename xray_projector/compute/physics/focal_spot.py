@@ -9,10 +9,18 @@ which integrates polynomials up to degree ``2n - 1`` against the Gaussian
 exactly. Every sample is one source position (``geometry.moved_source_geometry``)
 with the detector fixed; the detector signal is the weighted sum of the
 samples' expected signals, before noise (docs/physics.md).
+
+``"samples": "auto"`` (the default) takes, for a uniform spot, per detector axis
+the fewest strips ``n`` whose stepped edge penumbra is within 1 % of the edge
+contrast of the continuous spot's, as a pixel integrating its area detects it:
+an edge whose penumbra is ``w`` pixels wide is off by ``w / (8 n^2)`` of its
+contrast, so ``n = ceil(sqrt(w / 0.08))``, ``w`` the widest penumbra of the scene
+(``geometry.penumbra_px_per_mm`` times the spot size).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -22,18 +30,29 @@ from ..checks import Field, Fields, FieldSet, pair
 
 SHAPES = ("uniform", "gaussian")
 MAX_SAMPLES = 8
+AUTO = "auto"
+AUTO_MAX_SAMPLES = 24  # per axis: a penumbra up to 46 pixels wide converges
+AUTO_GAUSSIAN_SAMPLES = 3  # the Gauss-Hermite rule does not converge on edges (docs/physics.md)
+PENUMBRA_TOLERANCE = 0.01  # of an edge's contrast
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class FocalSpot:
     size_mm: tuple[float, float]  # full width (uniform) or FWHM (gaussian) along u and v
     shape: str = "uniform"
-    samples: int = 3  # n: n x n source positions
+    samples: int | tuple[int, int] = 3  # n (n x n source positions) or (n_u, n_v)
+
+    def __post_init__(self):
+        if isinstance(self.samples, int):
+            object.__setattr__(self, "samples", (self.samples, self.samples))
+        object.__setattr__(self, "samples", (int(self.samples[0]), int(self.samples[1])))
 
     def nodes(self, axis: int) -> tuple[np.ndarray, np.ndarray]:
         """1-D offsets (mm) and weights along detector axis ``axis`` (0: u, 1: v)."""
-        n, size = self.samples, self.size_mm[axis]
+        n, size = self.samples[axis], self.size_mm[axis]
         if size == 0 or n == 1:
             return np.zeros(1), np.ones(1)
         if self.shape == "uniform":
@@ -47,17 +66,32 @@ class FocalSpot:
         return [((float(a), float(b)), float(p * q)) for a, p in zip(xu, wu) for b, q in zip(xv, wv)]
 
 
+def samples_for_penumbra(width_px: float) -> int:
+    """Strips of a uniform spot for a penumbra ``width_px`` pixels wide: the fewest ``n`` with
+    ``w / (8 n^2) <= PENUMBRA_TOLERANCE``, the largest gap between the n-step penumbra and the
+    continuous ramp in a pixel that integrates its area (tests/test_focal_spot.py)."""
+    if width_px <= 0:
+        return 1
+    return max(1, math.ceil(math.sqrt(width_px / (8.0 * PENUMBRA_TOLERANCE))))
+
+
 FOCAL_SPOT_FIELDS = FieldSet(
     "focal spot",
     Field("size_mm", "the spot's size seen from the detector, a size or `[u, v]` in mm (`>= 0`): full width "
                      "(uniform) or FWHM (gaussian) along the detector axes", required=True),
     Field("shape", f"{' or '.join(f'`{shape}`' for shape in SHAPES)}", default="uniform"),
-    Field("samples", f"`n`, 1 to {MAX_SAMPLES}: the spot as `n × n` source positions", default=3),
+    Field("samples", f"`n`, 1 to {MAX_SAMPLES}: the spot as `n × n` source positions; `\"{AUTO}\"`: a uniform "
+                     "spot gets per detector axis the fewest strips that keep the widest edge penumbra in the "
+                     f"scene within 1 % of the edge contrast (at most {AUTO_MAX_SAMPLES}), a gaussian one "
+                     f"{AUTO_GAUSSIAN_SAMPLES} (docs/physics.md)", default=AUTO),
 )
 
 
-def focal_spot_from_spec(spec, where: str = "focal_spot") -> FocalSpot | None:
-    """``{"size_mm": [0.8, 0.8], "shape": "uniform", "samples": 3}``; ``None`` for a point source."""
+def focal_spot_from_spec(spec, where: str = "focal_spot", penumbra_px_per_mm=(0.0, 0.0)) -> FocalSpot | None:
+    """``{"size_mm": [0.8, 0.8], "shape": "uniform", "samples": 3}``; ``None`` for a point source.
+
+    ``penumbra_px_per_mm``: the widest edge penumbra in pixels per mm of spot, along u and v
+    (``geometry.penumbra_px_per_mm``), from which ``"samples": "auto"`` counts its strips."""
     if spec is None:
         return None
     fields = Fields(spec, where, FOCAL_SPOT_FIELDS, example="{\"size_mm\": [0.8, 0.8]}")
@@ -66,8 +100,22 @@ def focal_spot_from_spec(spec, where: str = "focal_spot") -> FocalSpot | None:
         size = [size, size]
     size = pair(size, f"{fields.label('size_mm')} (a size or a pair [u, v] of mm)", minimum=0)
     shape = fields.string("shape", SHAPES)
-    samples = fields.integer("samples", minimum=1, maximum=MAX_SAMPLES)
+    if fields.value("samples") == AUTO:
+        samples = _auto_samples(size, shape, penumbra_px_per_mm, fields.label("samples"))
+    else:
+        samples = (fields.integer("samples", minimum=1, maximum=MAX_SAMPLES),) * 2
     fields.report_unused()
-    if max(size) == 0 or samples == 1:
+    if max(size) == 0 or samples == (1, 1):
         return None  # one sample sits at the spot's centre: the point source
     return FocalSpot((float(size[0]), float(size[1])), shape, samples)
+
+
+def _auto_samples(size, shape: str, penumbra_px_per_mm, label: str) -> tuple[int, int]:
+    if shape != "uniform":
+        return (AUTO_GAUSSIAN_SAMPLES,) * 2
+    widths = [s * scale for s, scale in zip(size, penumbra_px_per_mm)]
+    counts = [samples_for_penumbra(w) for w in widths]
+    if max(counts) > AUTO_MAX_SAMPLES:
+        log.warning("%s: the widest penumbra is %.3g pixels; %d strips of the spot keep it within 1 %% of an edge's "
+                    "contrast, %d are taken (docs/physics.md)", label, max(widths), max(counts), AUTO_MAX_SAMPLES)
+    return tuple(min(n, AUTO_MAX_SAMPLES) for n in counts)
