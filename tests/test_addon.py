@@ -344,13 +344,19 @@ def test_every_frame_renders_a_full_set_per_frame(scene, tmp_path):
 
 
 def test_camera_geometry_matches_the_circular_one(scene):
+    """The camera's lens, sensor and shift are the intrinsics: a 1200 mm lens on a sensor 48 pixels
+    of 4 mm wide, shifted by (-1.5, -2) pixels, is the circular geometry with principal point (1.5, -2)."""
     blender_env.nurbs_sphere()
     props = blender_env.small_geometry(scene, views=1)
-    props.principal_point = (1.5, -2.0)
+    props.principal_point = (7.0, 7.0)  # the circular geometry's: From Camera takes the camera's shift
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
     scene.collection.objects.link(cam)
     cam.location = (0.0, -0.8, 0.0)
     cam.rotation_euler = (math.pi / 2, 0.0, 0.0)  # looks along +y, up is +z
+    cam.data.lens = 1200.0
+    cam.data.sensor_fit = "HORIZONTAL"
+    cam.data.sensor_width = 48 * 4.0
+    cam.data.shift_x, cam.data.shift_y = -1.5 / 48, -2.0 / 48  # in units of the fitted (48-pixel) side
     scene.camera = cam
     props.geometry = "CAMERA"
     api = mod("addon.api")
@@ -359,8 +365,10 @@ def test_camera_geometry_matches_the_circular_one(scene):
     got = np.array(data["geometry"]["matrices"][0])
     from_circular = mod("compute.geometry").circular_matrices(800.0, 1200.0, (48, 40), (4.0, 4.0), [0.0], (1.5, -2.0))[0]
     assert np.abs(got / got[2, 3] - from_circular / from_circular[2, 3]).max() < 1e-4  # float32 camera transform
+    assert data["geometry"]["pixel_size"] == pytest.approx([4.0, 4.0])  # the sensor's pixel seen at the SDD
     camera_image = api.render_scene(scene, write_files=False).arrays["line_integral"]
     props.geometry = "CIRCULAR"
+    props.principal_point = (1.5, -2.0)
     circular_image = api.render_scene(scene, write_files=False).arrays["line_integral"]
     assert np.abs(camera_image - circular_image).max() <= 1e-4
 
