@@ -346,3 +346,15 @@ def test_fit_of_a_tall_thin_object_keeps_it_on_the_detector_with_a_moderate_cone
     assert u.min() >= -0.5 and u.max() <= 31.5 and v.min() >= -0.5 and v.max() <= 63.5
     assert w.min() > 0.9 * props.sid  # the source 4 half-heights away, not 4 radii
     assert max(31.5 - v.min(), v.max() - 31.5) > 0.6 * 32
+
+
+def test_a_surface_around_the_source_is_left_to_the_engines_check_whose_report_names_the_controls(scene):
+    blender_env.nurbs_sphere(radius_m=0.05, location=(0.0, -0.8, 0.0))  # the source at its centre at view 0
+    props = scene.xray
+    props.sid = 800.0
+    props.detector_width, props.detector_height, props.views, props.pixel_size = 16, 12, 1, (8.0, 8.0)
+    with pytest.raises(RuntimeError) as caught:
+        bpy.ops.xray_projector.render()
+    message = str(caught.value).strip()  # Blender's "Error: " and a newline around the report
+    assert message.startswith("Error: scene 'Scene': geometry: view 0: object 'Sphere' reaches behind the source")
+    assert message.endswith("increase SID or use Fit to Objects (Geometry panel)")

@@ -31,11 +31,15 @@ def scene_label(scene) -> str:
 
 
 # The engine's folder messages name its command-line flags; the panel has the "Overwrite" checkbox
-# (Output) and no resume. The Blender command line keeps the flags, which it shares.
+# (Output) and no resume. The Blender command line keeps the flags, which it shares. Where the
+# engine says what to change in the scene file, the panel's controls are named too.
 _FLAGS_AS_CONTROLS = (
     (re.compile(r"use (?:overwrite / )?--overwrite"), 'tick "Overwrite" (Output panel)'),
     (re.compile(r", or --resume to complete it"), ""),
     (re.compile(r"or --overwrite"), 'or tick "Overwrite" (Output panel)'),
+    # the engine's exact check after tessellation (a surface the add-on's checks could not decide)
+    (re.compile(r"move it in front of the source$"),
+     "move it in front of the source, increase SID or use Fit to Objects (Geometry panel)"),
 )
 
 
