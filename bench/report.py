@@ -425,9 +425,33 @@ def reconstruction_section() -> list[str]:
     return lines
 
 
+def gradients_section() -> list[str]:
+    lines = [
+        "## Gradients (issue 15): the VJP against the forward",
+        "",
+        "One view of the heart phantom (23 time-variant NURBS surfaces, 640×480): the forward",
+        "(`Projector`), the device projector's backward (`GradientProjector.backward_view`: its own",
+        "forward with fragments that keep their triangle, then kernels/gradient.cl) and the whole",
+        "`gradients.vjp` by control points, poses and mu (the host's per-vertex sums and chain",
+        "included); and one iteration of examples/registration_2d3d.py (forward and pose VJP, 2 views",
+        "of 64×64). `python bench/gradients.py`; the issue asks for at most 3× the forward's device time",
+        "on a GPU and 5× on the CPU device.",
+        "",
+        *table_head("device", "host", "fragments", "forward device ms", "backward device ms", "device ratio",
+                    "forward wall ms", "vjp wall ms", "wall ratio", "registration iteration wall ms"),
+    ]
+    for record in load("gradients"):
+        m, h = record["machine"], record["heart_view"]
+        lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {h['fragments']} "
+                     f"| {h['forward_device_ms']:.1f} | {h['backward_view_device_ms']:.1f} | {h['device_ratio']:.2f} "
+                     f"| {h['forward_wall_ms']:.1f} | {h['vjp_wall_ms']:.1f} | {h['wall_ratio']:.2f} "
+                     f"| {record['registration_iteration']['forward_plus_vjp_wall_ms']:.1f} |")
+    return lines
+
+
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
-                targets_section(), host_section(), reconstruction_section()]
+                targets_section(), host_section(), reconstruction_section(), gradients_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
