@@ -252,3 +252,61 @@ def test_passes_are_listed_for_the_compositor(scene):
     node = next(n for n in tree.nodes if n.type == "R_LAYERS")
     sockets = {socket.name for socket in node.outputs if socket.enabled}
     assert {"Image", "Line Integral", "Intensity", "Path Length sphere_stuff"} <= sockets
+
+
+# --------------------------------------------------------------------------- seeing results
+
+
+def dense_sweep(scene):
+    """A dense sphere seen by the circular geometry: line integrals well above 1."""
+    sphere = add_sphere((0.0, 0.0, 0.0))
+    sphere.xray.custom_mu = 0.06  # 60 mm of it: a line integral of 3.6 at the centre
+    props = blender_env.small_geometry(scene, views=2)
+    props.write_files = False
+    return props
+
+
+def pixels_of(name: str) -> np.ndarray:
+    return mod("addon.images").image_array(bpy.data.images[name])
+
+
+def test_display_images_are_windowed_and_the_data_keep_true_values(scene):
+    props = dense_sweep(scene)
+    arrays = mod("addon.api").render_scene(scene).arrays["line_integral"]
+    data = pixels_of("X-ray line_integral")
+    assert np.array_equal(data, arrays[0]) and data.max() > 3.0  # true values, not clipped at 1
+    shown = pixels_of("X-ray line_integral display")
+    low, high = arrays[0].min(), arrays[0].max()
+    assert np.abs(shown - (arrays[0] - low) / (high - low)).max() < 1e-6  # auto: the view's range
+    props.display_auto = False
+    props.display_window = (1.0, 2.0)
+    shown = pixels_of("X-ray line_integral display")
+    assert np.abs(shown - np.clip(arrays[0] - 1.0, 0.0, 1.0)).max() < 1e-6
+    props.preview_view = 1  # stepping to another view windows it the same way
+    assert np.array_equal(pixels_of("X-ray line_integral"), arrays[1])
+    assert np.abs(pixels_of("X-ray line_integral display") - np.clip(arrays[1] - 1.0, 0.0, 1.0)).max() < 1e-6
+
+
+def test_results_survive_save_and_reopen(scene, tmp_path):
+    dense_sweep(scene)
+    arrays = mod("addon.api").render_scene(scene).arrays["line_integral"]
+    path = tmp_path / "saved.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert "X-ray line_integral" not in bpy.data.images
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    image = bpy.data.images["X-ray line_integral"]
+    assert image.packed_file is not None and image.use_fake_user
+    assert np.array_equal(pixels_of("X-ray line_integral"), arrays[0])  # float EXR: every bit kept
+    assert "X-ray line_integral display" in bpy.data.images
+
+
+def test_a_new_file_does_not_see_the_previous_files_results(scene):
+    dense_sweep(scene)
+    mod("addon.api").render_scene(scene)
+    images = mod("addon.images")
+    assert images.show_view(scene, 1)  # cached: stepping works in this file
+    first_name = scene.name
+    new_scene = blender_env.reset()
+    assert new_scene.name == first_name  # the same name, as in an unsaved new file
+    assert images.show_view(new_scene, 1) == []  # nothing of the previous file's render

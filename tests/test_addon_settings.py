@@ -22,10 +22,10 @@ import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
 bpy = blender_env.bpy
 
 # properties that hold no setting of their own: the start and end of the custom frame range (the setting
-# is None until it is switched on), the view shown after a render, the geometry overlay's switch
-# and the bookkeeping of addon.versioning and of the automatic fit
-PROPERTY_ONLY = {"frame_start", "frame_end", "preview_view", "lengths_version", "geometry_set_by_user",
-                 "show_geometry_overlay"}
+# is None until it is switched on), the view shown after a render and its display window, the geometry
+# overlay's switch and the bookkeeping of addon.versioning and of the automatic fit
+PROPERTY_ONLY = {"frame_start", "frame_end", "preview_view", "display_auto", "display_window", "lengths_version",
+                 "geometry_set_by_user", "show_geometry_overlay"}
 # settings that no scene property holds
 SETTING_ONLY = {"frame_step", "device", "strategy", "mm_per_unit", "extra"}
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-_MODULES = ("preferences", "properties", "versioning", "operators", "panels", "engine", "overlay", "cli")
+_MODULES = ("preferences", "properties", "versioning", "images", "operators", "panels", "presets", "menus", "engine", "overlay", "cli")
 
 
 def _modules():
@@ -45,11 +45,8 @@ def register():
 
 
 def unregister():
-    from . import images
-
     for module in reversed(_modules()):
         module.unregister()
-    images.forget()
 
 
 def __getattr__(name):

@@ -79,6 +79,11 @@ class XRAY_PROJECTOR_PT_material(_Properties, bpy.types.Panel):
     bl_label = "X-ray"
     bl_context = "material"
 
+    def draw_header_preset(self, context):
+        from .presets import XRAY_PROJECTOR_PT_material_presets
+
+        XRAY_PROJECTOR_PT_material_presets.draw_panel_header(self.layout)  # every material of the file, by name
+
     @classmethod
     def poll(cls, context):
         return getattr(context, "material", None) is not None
@@ -122,6 +127,11 @@ class _Sub(_Properties):
 class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
     bl_label = "Geometry"
 
+    def draw_header_preset(self, context):
+        from .presets import XRAY_PROJECTOR_PT_geometry_presets
+
+        XRAY_PROJECTOR_PT_geometry_presets.draw_panel_header(self.layout)
+
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
@@ -142,12 +152,15 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
         sub = layout.column(align=True)
         sub.prop(props, "detector_width", text="Detector Width")
         sub.prop(props, "detector_height", text="Height")
-        sub = layout.column(align=True)
-        sub.prop(props, "pixel_size", index=0, text="Pixel Size U")
-        sub.prop(props, "pixel_size", index=1, text="V")
-        sub = layout.column(align=True)
-        sub.prop(props, "principal_point", index=0, text="Principal Point U (px)")
-        sub.prop(props, "principal_point", index=1, text="V (px)")
+        if props.geometry == "CAMERA":  # the camera's focal length, sensor and shift set the pixels' rays
+            layout.label(text="Pixel size and principal point: the camera's lens, sensor and shift", icon="INFO")
+        else:
+            sub = layout.column(align=True)
+            sub.prop(props, "pixel_size", index=0, text="Pixel Size U")
+            sub.prop(props, "pixel_size", index=1, text="V")
+            sub = layout.column(align=True)
+            sub.prop(props, "principal_point", index=0, text="Principal Point U (px)")
+            sub.prop(props, "principal_point", index=1, text="V (px)")
         col = layout.column()
         col.prop(props, "views")
         if props.geometry == "CIRCULAR":
@@ -196,6 +209,11 @@ class XRAY_PROJECTOR_PT_output(_Sub, bpy.types.Panel):
         col.prop(props, "overwrite")
         col.prop(props, "previews")
         layout.prop(props, "preview_view")
+        col = layout.column(heading="Display")
+        col.prop(props, "display_auto")
+        sub = col.row()
+        sub.active = not props.display_auto
+        sub.prop(props, "display_window")
 
 
 class XRAY_PROJECTOR_PT_sampling(_Sub, bpy.types.Panel):

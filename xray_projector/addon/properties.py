@@ -63,6 +63,12 @@ def _preview_view_update(self, context):
     overlay.redraw_viewports()  # the geometry overlay draws the shown view
 
 
+def _display_update(self, context):
+    from . import images
+
+    images.redisplay(context.scene)
+
+
 def _overlay_update(self, context):
     from . import overlay
 
@@ -272,6 +278,16 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     preview_view: IntProperty(
         name="Shown View", description="View shown in the X-ray images after a render", default=0, min=0,
         update=_preview_view_update,
+    )
+    display_auto: BoolProperty(
+        name="Auto Window",
+        description="Show each view's display image from its own minimum (black) to maximum (white); "
+        "off: the Window below. The data images keep the true values",
+        default=True, update=_display_update,
+    )
+    display_window: FloatVectorProperty(
+        name="Window", description="Values shown as black and white in the display images (low, high)",
+        size=2, default=(0.0, 4.0), update=_display_update,
     )
     show_geometry_overlay: BoolProperty(
         name="Show Geometry",
