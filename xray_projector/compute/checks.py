@@ -243,6 +243,15 @@ class Fields:
         value = self.value(name)
         return None if self._unset(name, value) else whole_number(value, self.label(name), **limits)
 
+    def flag(self, name: str) -> bool | None:
+        """A JSON ``true`` or ``false`` (or the declared default)."""
+        value = self.value(name)
+        if self._unset(name, value):
+            return None
+        if not isinstance(value, bool):
+            raise SceneError(f"{self.label(name)} must be true or false, found {shown(value)}")
+        return value
+
     def string(self, name: str, choices=None) -> str | None:
         value = self.value(name)
         if self._unset(name, value):

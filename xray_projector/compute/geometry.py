@@ -151,6 +151,13 @@ def cosine_weights(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     return ray_directions(matrix, width, height) @ principal_axis(matrix)
 
 
+def beam_falloff(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Photons reaching each pixel relative to the principal point, (H, W): cos^3 of the ray's
+    angle to the principal ray, the inverse square of the distance from the source (cos^2)
+    times the pixel's area seen from the source (cos) of a flat detector."""
+    return cosine_weights(matrix, width, height) ** 3
+
+
 def detector_frame(matrix: np.ndarray, pixel_size: tuple[float, float]) -> dict:
     """The physical frame behind ``P``: source, unit detector axes, normal and distance.
 

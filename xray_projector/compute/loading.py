@@ -61,6 +61,11 @@ IMAGING_FIELDS = FieldSet(
                             "are means; with a spectrum or noise the rays' expected signals are averaged before noise "
                             "(docs/physics.md)", default=1),
     Field("focal_spot", "a finite focal spot ([Focal spot](#focal-spot)); absent or of size 0: a point source"),
+    Field("inverse_square", "with `n0`: `true` makes the unattenuated beam fall off across the detector as cos³θ "
+                            "(inverse square and obliquity; θ the ray's angle to the principal ray), `n0` being the "
+                            "photons at the principal point. The flat field falls off alike, so line integrals and "
+                            "intensities keep their expected values and only the noise grows towards the edges",
+          default=False),
 )
 TOP_FIELDS = FieldSet("scene", *SCENE_FIELDS, *IMAGING_FIELDS)
 def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outside_paths: bool = False,
@@ -151,7 +156,7 @@ def _read_objects(objects_data: list, where: str, folder: DataFolder, materials:
 def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | None:
     """The optional spectrum, detector and noise fields (docs/physics.md). A continuum's energy
     bins are split at the materials' K and L edges and at the detector's thresholds."""
-    if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed")):
+    if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed", "inverse_square")):
         return None
     detector = detector_from_spec(top.value("detector"), f"{top.where}: detector")
     spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
@@ -159,7 +164,11 @@ def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | 
     spectrum = spectrum_from_spec(spectrum_spec, top.folder, top.label("spectrum"), splits)
     n0 = top.number("n0", positive=True, unit="photons per pixel")
     seed = top.integer("seed", minimum=0)
-    return Imaging(spectrum, detector, n0, seed)
+    inverse_square = top.flag("inverse_square")
+    if inverse_square and n0 is None:
+        log.warning("%s: the beam's fall-off changes only the noise, and without 'n0' the images are noise-free",
+                    top.label("inverse_square"))
+    return Imaging(spectrum, detector, n0, seed, inverse_square)
 
 
 def _read_focal_spot(top: Fields, objects, geometry: Geometry):

@@ -243,13 +243,27 @@ class _DetectorModel:
                                                     self.kernels)))
         return np.stack(views)
 
+    def view_readout(self, view: int):
+        """The scan's readout, with the beam's fall-off across the detector in ``n0`` where asked for
+        (the flat field is computed from the same ``n0``, so it falls off alike)."""
+        from dataclasses import replace
+
+        from .geometry import beam_falloff
+
+        if not self.imaging.inverse_square or self.readout.n0 is None:
+            return self.readout
+        geometry = self.scene.geometry
+        return replace(self.readout, n0=self.readout.n0 * beam_falloff(geometry.matrices[view], geometry.width,
+                                                                        geometry.height))
+
     def detect(self, signal: np.ndarray, views, outputs) -> dict:
         from .physics.absorption import detect
 
         wanted = list(dict.fromkeys(["line_integral", *(o for o in outputs if o in ("intensity", "counts"))]))
         images = {key: [] for key in wanted}
         for k, view in enumerate(views):
-            result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.readout, view, self.kernels)
+            result = detect(signal[k, 0], signal[k, 1], self.imaging.spectrum, self.view_readout(view), view,
+                            self.kernels)
             for key in wanted:
                 images[key].append(result[key].astype(np.float32))
         return {key: np.stack(value) for key, value in images.items()}

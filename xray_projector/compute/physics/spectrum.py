@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
+from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array
 from ..errors import SceneError
 from .tube import tube_samples
 
@@ -266,11 +266,9 @@ def _bin_width(fields: Fields, inline: bool) -> float | None:
     CSV files and tubes are continua, inline lists are lines unless they name a bin width;
     ``continuum`` says it outright."""
     width_given = fields.has("bin_width_keV") and fields.value("bin_width_keV") is not None
-    continuum = fields.value("continuum")
+    continuum = fields.flag("continuum")
     if continuum is None:
         continuum = width_given or not inline
-    if not isinstance(continuum, bool):
-        raise SceneError(f"{fields.label('continuum')} must be true or false, found {shown(continuum)}")
     if not continuum:
         if width_given:
             raise SceneError(f"{fields.label('bin_width_keV')} bins a continuum, but {fields.label('continuum')} is "

@@ -65,6 +65,7 @@ class Imaging:
     detector: object  # compute.physics.absorption.Detector
     n0: float | None = None  # photons per pixel; None: noise-free
     seed: int = 0
+    inverse_square: bool = False  # n0 falls off as cos^3 of the ray's angle to the principal ray
 
 
 @dataclass
