@@ -449,9 +449,33 @@ def gradients_section() -> list[str]:
     return lines
 
 
+def spectral_binning_section() -> list[str]:
+    lines = [
+        "## Spectral binning error (issue 18): water, bone, iodine",
+        "",
+        "Line integral with energy bins of 0.5 to 5 keV minus an integration on a 0.01 keV grid, the sample",
+        "scenes' 120 kVp tube spectrum (SpekPy, W, 2.5 mm Al, 0.25 keV samples), an energy-integrating",
+        "detector; bins as read (`not split`) and split at the material's K and L edges (`split`, what",
+        "`load_scene` does). `python bench/spectral_binning.py`: numbers only, no timing.",
+        "",
+        *table_head("case", "reference", "edges inside the spectrum keV",
+                    *(f"{w:g} keV not split / split" for w in (0.5, 1.0, 2.0, 5.0))),
+    ]
+    for record in load("spectral_binning"):
+        for label, case in record["cases"].items():
+            cells = [f"{r['not_split']['error']:+.1e} / {r['split']['error']:+.1e}" for r in case["widths"]]
+            edges = ", ".join(f"{e:g}" for e in case["edges_in_spectrum_keV"]) or "none"
+            lines.append(f"| {label} | {case['reference_line_integral']:.5f} | {edges} | {' | '.join(cells)} |")
+        pair = record["two_lines_200mm_water"]
+        lines += ["", f"Two lines at 40 and 80 keV through 200 mm of water: {pair['lines']:.4f} read as lines (the "
+                      f"default for inline lists), {pair['continuum_1keV']:.4f} as a 1 keV continuum."]
+    return lines
+
+
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
-                targets_section(), host_section(), reconstruction_section(), gradients_section()]
+                targets_section(), host_section(), reconstruction_section(), gradients_section(),
+                spectral_binning_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
