@@ -131,6 +131,9 @@ def test_zip_contents(built_zip):
     assert "blender_manifest.toml" in names and "__init__.py" in names
     assert "addon/__init__.py" in names and "compute/__init__.py" in names
     assert any(n.startswith("kernels/") for n in names)
+    shipped_presets = {f"presets/xray_projector/{p.relative_to(be.PACKAGE / 'presets' / 'xray_projector').as_posix()}"
+                       for p in (be.PACKAGE / "presets").rglob("*.py")}
+    assert len(shipped_presets) == 4 and shipped_presets <= set(names)  # 3 geometries, 1 material set
     for excluded in ("tests/", "bench/", "tools/", "docs/", "sample_scenes/", ".whl/", ".git/", ".venv/"):
         assert not any(n.startswith(excluded) for n in names), excluded
     assert not any("__pycache__" in n or n.endswith(".pyc") for n in names)

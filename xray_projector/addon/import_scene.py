@@ -35,8 +35,14 @@ log = logging.getLogger(__name__)
 
 
 def _load(path_or_dict, base_dir=None) -> tuple[dict, Path]:
+    """The scene's JSON object and the folder of its data files, once the engine has read and checked it
+    (``compute.load_scene``: its one-line message for a missing, malformed or refused file, before any
+    object is created)."""
     import json
 
+    from ..compute.loading import load_scene
+
+    load_scene(path_or_dict, base_dir, allow_outside_paths=True)
     if isinstance(path_or_dict, dict):
         return path_or_dict, Path(base_dir) if base_dir else Path.cwd()
     path = Path(path_or_dict)
@@ -113,7 +119,8 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
     scale = float(fps if time_scale is None else time_scale)
     collection = collection or scene.collection
     view_layer = scene.view_layers[0] if bpy.context.scene != scene else bpy.context.view_layer
-    materials = data.get("materials", {})
+    # every material's panel form first, so that a file the panel cannot hold creates no object
+    materials = {name: _panel_material(name, spec) for name, spec in data.get("materials", {}).items()}
     created = []
     for index, obj in enumerate(data.get("objects", [])):
         name = obj.get("name", f"objects[{index}]")
@@ -121,7 +128,6 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
         material = obj.get("material")
         if material not in materials:
             raise SceneError(f"object {name!r}: material {material!r} is not in the file's materials")
-        panel_material = _panel_material(material, materials[material])
         if kind == "mesh":
             vertices = _array(obj["vertices"], base) / mm
             triangles = _array(obj["triangles"], base).astype(np.int64)
@@ -134,7 +140,7 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
             ob = _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer)
         else:
             raise SceneError(f"object {name!r}: unknown type {kind!r}")
-        _settings_material(ob, panel_material)
+        _settings_material(ob, materials[material])
         if getattr(ob, "xray", None) is not None:
             ob.xray.priority = int(obj.get("priority", 0))
         created.append(ob)

@@ -1,4 +1,4 @@
-"""Operators: render (modal from the UI, synchronous from scripts) and scene export.
+"""Operators: render (modal from the UI, synchronous from scripts), scene export and import.
 
 ``bpy.ops.xray_projector.render()`` from a script or in background mode runs
 ``execute``: the whole render, synchronously, with the window manager's
@@ -11,7 +11,7 @@ import logging
 
 import bpy
 from bpy.props import IntProperty, StringProperty
-from bpy_extras.io_utils import ExportHelper
+from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from .job import RenderJob, user_errors, user_message
 
@@ -208,7 +208,32 @@ class XRAY_PROJECTOR_OT_export_scene(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_fit_geometry, XRAY_PROJECTOR_OT_export_scene)
+class XRAY_PROJECTOR_OT_import_scene(bpy.types.Operator, ImportHelper):
+    bl_idname = "xray_projector.import_scene"
+    bl_label = "Import X-ray Scene"
+    bl_description = "Read an X-ray Projector scene file into this scene: its objects, geometry and imaging settings"
+    bl_options = {"REGISTER", "UNDO"}
+    filename_ext = ".json"
+
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def execute(self, context):
+        from .import_scene import import_scene
+
+        warnings: list = []
+        try:
+            created = import_scene(self.filepath, context.scene, warnings=warnings)
+        except Exception as exc:
+            _report_error(self, exc, "X-ray scene import")
+            return {"CANCELLED"}
+        for warning in warnings:
+            self.report({"WARNING"}, warning)
+        self.report({"INFO"}, f"X-ray: imported {len(created)} object(s) from {self.filepath}")
+        return {"FINISHED"}
+
+
+CLASSES = (XRAY_PROJECTOR_OT_render, XRAY_PROJECTOR_OT_fit_geometry, XRAY_PROJECTOR_OT_export_scene,
+           XRAY_PROJECTOR_OT_import_scene)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)
