@@ -7,6 +7,9 @@ ray, from the region's own perspective matrix as Blender reports it. With the St
 transform the grey on the screen is the transmission exp(-mu chord) in sRGB: air white, the
 sphere's centre darkest, every pixel within a few levels of 8 bits (the preview has 256
 pixels along the longer side on the chroot's CPU device and is stretched over the region).
+Then the geometry overlay (*Show Geometry*) must draw the detector frame where the circular
+geometry puts it (view 0: the detector plane 400 mm beyond the isocenter along +y) and the
+source's circle (700 mm about the z axis) where Blender's matrix projects them.
 """
 
 from __future__ import annotations
@@ -50,6 +53,23 @@ def sphere_chord_mm(origins, directions, radius_mm):
     return 2.0 * np.sqrt(np.clip(radius_mm ** 2 - miss2, 0.0, None))
 
 
+def project(matrix: np.ndarray, points_mm: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Screen pixels (x right, y down from the region's top) of world points in mm."""
+    homogeneous = np.column_stack([np.asarray(points_mm) / 1000.0, np.ones(len(points_mm))]) @ matrix.T
+    ndc = homogeneous[:, :2] / homogeneous[:, 3:]
+    return np.column_stack([(ndc[:, 0] + 1.0) / 2.0 * width, (1.0 - ndc[:, 1]) / 2.0 * height])
+
+
+def coloured_near(rgb: np.ndarray, pixels: np.ndarray, channel_excess, reach: int = 3) -> np.ndarray:
+    """Per pixel position: whether a pixel within ``reach`` has ``channel_excess(rgb) > 60`` (a colour
+    the grey preview never has)."""
+    found = []
+    for x, y in np.round(pixels).astype(int):
+        patch = rgb[max(y - reach, 0):y + reach + 1, max(x - reach, 0):x + reach + 1].astype(np.float64)
+        found.append(bool((channel_excess(patch) > 60.0).any()))
+    return np.array(found)
+
+
 def srgb_levels(linear: np.ndarray) -> np.ndarray:
     """8-bit sRGB levels of linear values in [0, 1] (the display's encoding of the Standard view)."""
     encoded = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
@@ -81,3 +101,17 @@ def test_rendered_viewport_shows_the_xray_preview_of_a_sphere(blender, work):
     center = chord > 0.97 * chord.max()
     rim = inside & (chord < 0.45 * chord.max())
     assert grey[center].mean() < grey[rim].mean() - 40.0, (grey[center].mean(), grey[rim].mean())
+
+    rgb = crop_region(read_xwd(out.host / "overlay.xwd"), rect, view["screen_height"])
+    matrix, size = np.array(view["perspective_matrix"]), (rect["width"], rect["height"])
+    corners = np.array([[-200.0, 400.0, 150.0], [200.0, 400.0, 150.0], [200.0, 400.0, -150.0], [-200.0, 400.0, -150.0]])
+    edges = np.concatenate([corners[k] + np.linspace(0.1, 0.9, 9)[:, None] * (corners[(k + 1) % 4] - corners[k])
+                            for k in range(4)])
+    cyan = coloured_near(rgb, project(matrix, edges, *size), lambda p: p[..., 2] - p[..., 0])
+    assert cyan.all(), cyan.reshape(4, -1)  # the detector frame
+    angles = np.radians(np.linspace(150.0, 210.0, 7))  # the circle's part the camera sees
+    circle = 700.0 * np.column_stack([np.sin(angles), -np.cos(angles), np.zeros_like(angles)])
+    orange = coloured_near(rgb, project(matrix, circle, *size), lambda p: p[..., 0] - p[..., 2])
+    assert orange.all(), orange  # the source's path
+    interior = rgb[200:380, 300:480].astype(np.float64)  # inside the frame, beside the sphere, above the circle
+    assert np.abs(interior[..., 2] - interior[..., 0]).max() < 3

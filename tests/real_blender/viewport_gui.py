@@ -9,7 +9,8 @@ hidden, looks through the camera in Rendered shading, then grabs the X screen wi
 each second until the region's middle is darker than its corners (the preview arrived) or 150 s have
 passed, and writes ``OUT/screen.xwd`` plus ``OUT/view.json``: the window region's rectangle
 (pixels from the bottom left), the screen's height and the region's perspective matrix
-(Blender's own, world units to clip space). Then it quits.
+(Blender's own, world units to clip space). Then it switches the X-ray geometry overlay on
+(every overlay of Blender's own hidden), grabs ``OUT/overlay.xwd`` and quits.
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ def make(out: Path):
     scene.render.resolution_x, scene.render.resolution_y = 1280, 800  # the frame fills the screen's region
     scene.render.engine = "XRAY_PROJECTOR"
     scene.view_settings.view_transform = "Standard"  # the display shows the transmission itself (sRGB)
+    xray = scene.xray  # the geometry the overlay draws (lengths in mm)
+    xray.sid, xray.sdd = 700.0, 1100.0
+    xray.detector_width, xray.detector_height = 400, 300
+    xray.pixel_size = (1.0, 1.0)
+    xray.views, xray.start_angle, xray.preview_view = 4, 0.0, 0
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "viewport.blend"))
 
 
@@ -69,8 +75,21 @@ def _window_region(area):
     return next(r for r in area.regions if r.type == "WINDOW")
 
 
-def grab(out: Path):
-    subprocess.run(f"xwd -root -silent -display {os.environ['DISPLAY']} > {out / 'screen.xwd'}", shell=True, check=True)
+def grab(out: Path, name: str = "screen.xwd"):
+    subprocess.run(f"xwd -root -silent -display {os.environ['DISPLAY']} > {out / name}", shell=True, check=True)
+
+
+def show_geometry_overlay():
+    """*Show Geometry* on, with Blender's own overlays on (Python draw handlers are among them) but
+    each of them hidden, so only the X-ray overlay is drawn over the preview."""
+    _, area = view3d()
+    overlay = area.spaces.active.overlay
+    overlay.show_overlays = True
+    for name in ("show_floor", "show_axis_x", "show_axis_y", "show_axis_z", "show_cursor", "show_text",
+                 "show_stats", "show_extras", "show_object_origins", "show_outline_selected",
+                 "show_relationship_lines", "show_annotation"):
+        setattr(overlay, name, False)
+    bpy.context.scene.xray.show_geometry_overlay = True
 
 
 def sphere_shown(out: Path, rect: dict, screen_height: int) -> bool:
@@ -107,12 +126,17 @@ def shoot(out: Path):
         for area in bpy.context.window_manager.windows[0].screen.areas:
             area.tag_redraw()
         rect, screen_height = record(out)
+        if state.get("overlay"):
+            grab(out, "overlay.xwd")
+            bpy.ops.wm.quit_blender()
+            return None
         grab(out)
         if not sphere_shown(out, rect, screen_height) and time.monotonic() - state["started"] < WAIT_S:
             return 1.0
         print("viewport_gui: grabbed after", round(time.monotonic() - state["started"], 1), "s", flush=True)
-        bpy.ops.wm.quit_blender()
-        return None
+        show_geometry_overlay()
+        state["overlay"] = True
+        return 1.0
 
     bpy.app.timers.register(step, first_interval=1.0)
 

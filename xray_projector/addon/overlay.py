@@ -29,6 +29,7 @@ from .extract import circular_view_matrices, view_angles
 log = logging.getLogger(__name__)
 
 TRAJECTORY_STEP_DEG = 2.0  # the drawn paths' step along the arc
+SOURCE_MARK = 0.03  # the source's cross: arms of this fraction of the source's distance to the detector
 COLORS = {
     "source": (1.0, 0.85, 0.2, 1.0),
     "detector": (0.3, 0.85, 1.0, 1.0),
@@ -92,13 +93,16 @@ def sweep_overlay(settings, center_mm, view: int) -> SweepOverlay:
 
 
 def overlay_segments(overlay: SweepOverlay) -> dict:
-    """Line segments (pairs of points, mm) by colour key: the detector frame, the field of view
-    and both paths."""
+    """Line segments (pairs of points, mm) by colour key: a cross on the source, the detector
+    frame, the field of view and both paths."""
     corners = overlay.detector
+    arm = SOURCE_MARK * np.linalg.norm(corners.mean(axis=0) - overlay.source)
+    cross = [overlay.source + sign * arm * axis for axis in np.eye(3) for sign in (-1.0, 1.0)]
     frame = [p for k in range(4) for p in (corners[k], corners[(k + 1) % 4])]
     field = [p for corner in corners for p in (overlay.source, corner)]
     paths = [p for path in (overlay.source_path, overlay.detector_path) for a, b in zip(path[:-1], path[1:]) for p in (a, b)]
-    return {"detector": np.array(frame), "field": np.array(field), "trajectory": np.array(paths)}
+    return {"source": np.array(cross), "detector": np.array(frame), "field": np.array(field),
+            "trajectory": np.array(paths)}
 
 
 # --------------------------------------------------------------------------- drawing
@@ -151,11 +155,6 @@ def _draw(overlay: SweepOverlay, mm_per_unit: float) -> None:
         if len(segments):
             lines.uniform_float("color", COLORS[key])
             batch_for_shader(lines, "LINES", {"pos": (segments / mm_per_unit).tolist()}).draw(lines)
-    points = gpu.shader.from_builtin("POINT_UNIFORM_COLOR")
-    points.uniform_float("color", COLORS["source"])
-    gpu.state.point_size_set(8.0)
-    batch_for_shader(points, "POINTS", {"pos": [(overlay.source / mm_per_unit).tolist()]}).draw(points)
-    gpu.state.point_size_set(1.0)
     gpu.state.blend_set("NONE")
 
 
