@@ -113,7 +113,8 @@ def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = N
         raise SceneError(f"{source}: the bin width must be positive (keV), found {bin_width_keV!r}")
     if width > RECOMMENDED_MAX_BIN_KEV:
         log.warning("%s: bin width %g keV is above the recommended %g keV; polychromatic projections lose accuracy "
-                    "(about 3e-4 in a line integral at 5 keV bins)", source, width, RECOMMENDED_MAX_BIN_KEV)
+                    "(about 1e-3 in the line integral of 200 mm of water at 5 keV bins, docs/benchmarks.md)",
+                    source, width, RECOMMENDED_MAX_BIN_KEV)
     if energies.size == 1:
         lo = math.floor(energies[0] / width) * width
         return Spectrum(energies, counts, edges_keV=np.array([lo, lo + width]), source=source)
