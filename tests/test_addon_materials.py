@@ -202,3 +202,16 @@ class RecordingLayout:
 
     def label(self, text="", **kwargs):
         self.log.append(text)
+
+
+def test_a_nurbs_spline_takes_the_material_of_its_slot(scene):
+    ob = blender_env.nurbs_sphere()
+    soft, bone = bpy.data.materials.new("Flesh"), bpy.data.materials.new("Bone")
+    bone.xray.material = "BONE"
+    ob.data.materials.append(soft)
+    ob.data.materials.append(bone)
+    one_view(scene)
+    assert mod("addon.api").scene_dict(scene)["objects"][0]["material"] == "soft_tissue"  # slot 0
+    ob.data.splines[0].material_index = 1
+    data = mod("addon.api").scene_dict(scene)
+    assert data["objects"][0]["material"] == "bone" and set(data["materials"]) == {"bone"}

@@ -158,3 +158,22 @@ def test_metaballs_and_text_match_the_reference_of_their_evaluated_mesh(scene, k
     reference = reference_view(truth, 0)["path_length.m"]
     assert reference.max() > 10.0  # the shape is seen
     np.testing.assert_allclose(images["path_length.soft_tissue"], reference, atol=2e-3)
+
+
+def test_an_animated_bevel_is_posed_at_each_view_time(scene):
+    ob = vessel()
+    curve = ob.data
+    curve.keyframe_insert("bevel_depth", frame=1)
+    curve.bevel_depth = 2 * RADIUS
+    curve.keyframe_insert("bevel_depth", frame=11)
+    props = one_view(scene)
+    props.views = 2
+    props.time_mode = "SWEEP"
+    props.use_frame_range = True
+    props.frame_start, props.frame_end = 1.0, 11.0
+    props.arc = 0.0  # both views from the same side: only the time differs
+    result = mod("addon.api").render_scene(scene, write_files=False, update_images=False)
+    assert any("moves or deforms" in w and "'Vessel'" in w for w in result.warnings)
+    widest = result.arrays["path_length.soft_tissue"].max(axis=(1, 2))
+    # the central ray crosses the tube across its diameter, near the axis: 2 r at each view's time
+    np.testing.assert_allclose(widest, [2000 * RADIUS, 4000 * RADIUS], rtol=0.02)

@@ -21,7 +21,8 @@ cd "$root"
 cache="${XRAY_BPY_CACHE:-/var/cache/xray-projector}"
 python="${PYTHON:-python3.11}"
 tests=(tests/test_addon.py tests/test_addon_imaging.py tests/test_addon_zip.py
-       tests/test_addon_manifest.py tests/test_nurbs_blender.py tests/test_addon_placement.py)
+       tests/test_addon_manifest.py tests/test_nurbs_blender.py tests/test_addon_placement.py
+       tests/test_addon_materials.py tests/test_addon_shapes.py tests/test_addon_presets.py)
 
 die() { echo "bpy_matrix: $*" >&2; exit 1; }
 
