@@ -177,3 +177,19 @@ def test_an_animated_bevel_is_posed_at_each_view_time(scene):
     widest = result.arrays["path_length.soft_tissue"].max(axis=(1, 2))
     # the central ray crosses the tube across its diameter, near the axis: 2 r at each view's time
     np.testing.assert_allclose(widest, [2000 * RADIUS, 4000 * RADIUS], rtol=0.02)
+
+
+def test_an_object_of_a_type_without_surface_is_named(scene):
+    smoke = bpy.data.objects.new("Smoke", bpy.data.volumes.new("Smoke"))
+    scene.collection.objects.link(smoke)
+    one_view(scene)
+    errors = mod("compute.errors")
+    with pytest.raises(errors.XrayError, match=r"nothing to project: .*; object 'Smoke' is a volume, which has no "
+                                               r"closed surface"):
+        mod("addon.api").scene_dict(scene)
+    blender_env.nurbs_sphere(radius_m=0.02)
+    _, compute_scene, warnings = render(scene)
+    assert [o.name for o in compute_scene.objects] == ["Sphere"]
+    assert [w for w in warnings if "Smoke" in w] == [
+        "object 'Smoke' is a volume, which has no closed surface (X-ray Projector projects NURBS surfaces, meshes, "
+        "curves with a bevel or extrusion, text and metaballs): not projected"]

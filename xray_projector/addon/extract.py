@@ -34,8 +34,8 @@ from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
 from . import imaging
 from .object_materials import MaterialTable, part_materials
-from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, has_faces, is_metaball_basis, no_surface_message,
-                           split_by_material, weld)
+from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, has_faces, is_metaball_basis,
+                           no_surface_message, split_by_material, unsupported_message, weld)
 from .camera import lens_of
 from .settings import Settings, object_settings
 
@@ -88,7 +88,7 @@ def candidate_objects(scene, view_layer=None) -> list:
     for ob in view_layer.objects:
         if ob.type not in ("SURFACE", *MESH_TYPES) or ob.name.startswith(TMP_PREFIX) or not is_metaball_basis(ob):
             continue
-        if ob.hide_render or not ob.visible_get(view_layer=view_layer):
+        if not _rendered(ob, view_layer):
             continue
         key = ob.name_full
         if key in seen:
@@ -96,6 +96,10 @@ def candidate_objects(scene, view_layer=None) -> list:
         seen.add(key)
         found.append(ob)
     return found
+
+
+def _rendered(ob, view_layer) -> bool:
+    return not ob.hide_render and ob.visible_get(view_layer=view_layer)
 
 
 def included_objects(scene, view_layer=None) -> list:
@@ -471,15 +475,19 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
 
 def _objects_to_project(scene, view_layer, objects, warnings: list) -> list:
     """``objects``, or the included objects of the view layer, less the curves, text and metaballs
-    without a surface (each named in ``warnings``); an error when none is left."""
+    without a surface; those and the view layer's rendered objects of a type that has no surface
+    (volumes, point clouds, hair, grease pencil) are named in ``warnings``; an error when none is left."""
+    unsupported = [] if objects is not None else [
+        unsupported_message(ob) for ob in view_layer.objects if ob.type in UNSUPPORTED_TYPES and _rendered(ob, view_layer)
+    ]
     objects = included_objects(scene, view_layer) if objects is None else list(objects)
     depsgraph = view_layer.depsgraph
     surfaceless = [ob for ob in objects if ob.type in CURVE_TYPES and not has_faces(ob, depsgraph)]
-    for ob in surfaceless:
-        warnings.append(f"{no_surface_message(ob)}: not projected")
+    left_out = [no_surface_message(ob) for ob in surfaceless] + unsupported
+    warnings += [f"{message}: not projected" for message in left_out]
     objects = [ob for ob in objects if ob not in surfaceless]
     if not objects:
-        left_out = "".join(f"; {no_surface_message(ob)}" for ob in surfaceless)
+        left_out = "".join(f"; {message}" for message in left_out)
         raise ExtractError(
             f"nothing to project: no visible, renderable object of a projectable type ({SUPPORTED}) "
             f"has X-ray \"Include\" on{left_out}"

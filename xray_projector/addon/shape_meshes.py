@@ -23,6 +23,9 @@ from ..compute.shapes.mesh import orient_closed_mesh
 MESH_TYPES = ("MESH", "CURVE", "FONT", "META")
 CURVE_TYPES = ("CURVE", "FONT", "META")  # meshes that Blender builds from pieces: welded
 SUPPORTED = "NURBS surfaces, meshes, curves with a bevel or extrusion, text and metaballs"
+# object types that render in Blender but enclose no volume the projector could cross
+UNSUPPORTED_TYPES = {"VOLUME": "a volume", "POINTCLOUD": "a point cloud", "CURVES": "hair curves",
+                     "GPENCIL": "grease pencil", "GREASEPENCIL": "grease pencil"}
 
 
 class ShapeError(SceneError):
@@ -59,6 +62,12 @@ def has_faces(ob, depsgraph) -> bool:
         return len(mesh.polygons) > 0
     finally:
         ob_eval.to_mesh_clear()
+
+
+def unsupported_message(ob) -> str:
+    """Why an object of a type without a closed surface is not projected."""
+    return (f"object {ob.name!r} is {UNSUPPORTED_TYPES[ob.type]}, which has no closed surface "
+            f"(X-ray Projector projects {SUPPORTED})")
 
 
 def no_surface_message(ob) -> str:
