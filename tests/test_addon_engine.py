@@ -243,6 +243,23 @@ def test_no_camera_is_a_one_line_error(scene, tmp_path):
     assert str(caught.value).strip() == "Error: Cannot render, no camera"
 
 
+def test_detector_model_adds_the_counts_pass(scene, tmp_path):
+    add_sphere((0.0, 0.0, 0.0))
+    camera_scene(scene, size=(32, 24), percentage=100, aspect=(1.0, 1.0))
+    scene.xray.imaging = "DETECTOR"
+    path = tmp_path / "counts.exr"
+    multilayer_exr(scene, str(path))
+    assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    passes = read_layers(path)[0]
+    assert {"Counts", "Line Integral", "Path Length sphere_stuff"} <= set(passes)
+    counts, line_integral = passes["Counts"].astype(np.float64), passes["Line Integral"].astype(np.float64)
+    assert line_integral.max() > 0.5
+    # Lambert-Beer, noise-free: every pixel's counts are the unattenuated counts times exp(-line integral)
+    flat = counts * np.exp(line_integral)
+    assert np.abs(flat / flat.mean() - 1.0).max() < 1e-5
+    assert np.abs(line_integral - SPHERE_MU * passes["Path Length sphere_stuff"]).max() < 1e-4
+
+
 def test_passes_are_listed_for_the_compositor(scene):
     add_sphere((0.0, 0.0, 0.0))
     camera_scene(scene)

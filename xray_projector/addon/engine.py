@@ -55,15 +55,19 @@ def frame_settings(scene):
     settings = scene_settings(scene)
     return settings.replace(
         geometry="CAMERA", camera=scene.camera, time_mode="CURRENT", views=1,
-        detector=(raster.width, raster.height), write_files=False, outputs=frame_outputs(settings),
+        detector=(raster.width, raster.height), write_files=False,
     )
 
 
+def extra_outputs(settings) -> tuple:
+    """What the engine renders beyond the selected outputs (the line integral comes always, for
+    Combined): the detected counts with the detector model."""
+    return ("counts",) if settings.imaging == "DETECTOR" else ()
+
+
 def frame_outputs(settings) -> tuple:
-    """The engine's outputs: the line integral (for Combined) and the selected ones; counts with
-    the detector model."""
-    counts = ("counts",) if settings.imaging == "DETECTOR" else ()
-    return tuple(dict.fromkeys(("line_integral", *settings.outputs, *counts)))
+    """Every output of a frame, in pass order."""
+    return tuple(dict.fromkeys(("line_integral", *settings.outputs, *extra_outputs(settings))))
 
 
 def expected_channels(scene) -> list:
@@ -151,7 +155,8 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
 
     def _render_frame(self, scene):
-        job = RenderJob(scene, frame_settings(scene), update_images=False)
+        settings = frame_settings(scene)
+        job = RenderJob(scene, settings, update_images=False, extra_outputs=extra_outputs(settings))
         self.update_stats("X-ray Projector", "reading the scene")
         job.prepare()
         if self.test_break():

@@ -99,9 +99,11 @@ class RenderJob:
     """One render of ``scene`` with ``settings`` (see ``settings.scene_settings``)."""
 
     def __init__(self, scene, settings: Settings | None = None, update_images: bool = True,
-                 keep_arrays: bool = True, **overrides):
-        """``keep_arrays=False`` (files written) keeps no image of a view once its files are written."""
+                 keep_arrays: bool = True, extra_outputs: tuple = (), **overrides):
+        """``keep_arrays=False`` (files written) keeps no image of a view once its files are written;
+        ``extra_outputs``: engine outputs beyond the settings' (the render engine's ``counts``)."""
         self.scene = scene
+        self.extra_outputs = tuple(extra_outputs)
         base = settings if settings is not None else scene_settings(scene)
         self.settings = base.replace(**overrides) if overrides else base
         self.update_images = update_images
@@ -137,7 +139,7 @@ class RenderJob:
         self._windows = scene_windows(self.compute_scene)
         geometry = self.compute_scene.geometry
         self.total = geometry.views
-        self.outputs = tuple(s.outputs)
+        self.outputs = tuple(dict.fromkeys((*s.outputs, *self.extra_outputs)))
         self.out_dir = resolve_output_dir(s.output_dir, self.scene.frame_current) if s.write_files else None
         self.frame_sets = self._frame_sets()
         self._plans = self._plan_folders() if self.out_dir is not None else {}
