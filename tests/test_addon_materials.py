@@ -215,3 +215,18 @@ def test_a_nurbs_spline_takes_the_material_of_its_slot(scene):
     ob.data.splines[0].material_index = 1
     data = mod("addon.api").scene_dict(scene)
     assert data["objects"][0]["material"] == "bone" and set(data["materials"]) == {"bone"}
+
+
+def test_a_file_from_before_the_switch_keeps_its_object_material(scene):
+    """Files saved before "Object Material" existed hold the object's material but no switch: the object's
+    material wins there, over Blender materials the object may have."""
+    ob = two_box_mesh()
+    bone_and_soft(ob)
+    one_view(scene)
+    ob.xray.material = "WATER"
+    ob.xray.property_unset("use_object_material")  # as such a file holds it
+    assert not ob.xray.is_property_set("use_object_material") and not ob.xray.use_object_material
+    data = mod("addon.api").scene_dict(scene)
+    assert [(o["name"], o["material"]) for o in data["objects"]] == [("Boxes", "water")]
+    ob.xray.property_unset("material")  # an object whose material was never set: its Blender materials
+    assert set(mod("addon.api").scene_dict(scene)["materials"]) == {"bone", "custom_Soft"}
