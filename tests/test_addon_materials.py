@@ -230,3 +230,16 @@ def test_a_file_from_before_the_switch_keeps_its_object_material(scene):
     assert [(o["name"], o["material"]) for o in data["objects"]] == [("Boxes", "water")]
     ob.xray.property_unset("material")  # an object whose material was never set: its Blender materials
     assert set(mod("addon.api").scene_dict(scene)["materials"]) == {"bone", "custom_Soft"}
+
+
+def test_the_render_engine_lists_the_path_length_passes_a_render_gives(scene):
+    ob = two_box_mesh()
+    bone_and_soft(ob)
+    unused = bpy.data.materials.new("Paint")  # a slot no face uses: no pass
+    unused.xray.material = "CUSTOM"
+    ob.data.materials.append(unused)
+    one_view(scene)
+    images, _ = render(scene)
+    listed = [name for name in mod("addon.engine").expected_channels(scene) if name.startswith("path_length.")]
+    assert listed == [name for name in images if name.startswith("path_length.")] == [
+        "path_length.bone", "path_length.custom_Soft"]

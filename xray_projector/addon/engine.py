@@ -96,11 +96,11 @@ def expected_channels(scene) -> list:
 
 
 def _material_names(ob) -> list:
-    """The X-ray materials of ``ob``'s material slots (addon.object_materials)."""
-    from .object_materials import slot_materials
+    """The X-ray materials ``ob``'s faces or splines use (addon.object_materials)."""
+    from .object_materials import used_materials
 
     try:
-        return [name for name, _ in slot_materials(ob)]
+        return used_materials(ob)
     except SettingsError:
         return []  # the render itself reports it
 

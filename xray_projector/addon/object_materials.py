@@ -52,14 +52,34 @@ def slot_materials(ob) -> list[tuple[str, dict]]:
 
 
 def part_materials(ob, material_indices, table: "MaterialTable") -> np.ndarray:
-    """Each face's or spline's scene-file material name (an object array), from its material index
-    (indices past the slots take the last slot, as Blender draws them); the materials used go into ``table``."""
+    """Each face's or spline's scene-file material name (an object array), from its material index;
+    the materials used go into ``table``."""
     slots = slot_materials(ob)
-    index = np.clip(np.asarray(material_indices, dtype=np.int64), 0, len(slots) - 1)
+    index = _slot_index(material_indices, len(slots))
     names = np.empty(len(slots), dtype=object)
     for k in np.unique(index):
         names[k] = table.add(*slots[k], f"object {ob.name!r}")
     return names[index]
+
+
+def used_materials(ob) -> list[str]:
+    """The scene-file names of the X-ray materials that ``ob``'s faces or splines use, from its data as
+    stored (before modifiers; text and metaballs: every slot), to list render passes before a render."""
+    slots = slot_materials(ob)
+    data = ob.data
+    if ob.type == "MESH":
+        indices = np.empty(len(data.polygons), dtype=np.int32)
+        data.polygons.foreach_get("material_index", indices)
+    elif ob.type in ("SURFACE", "CURVE"):
+        indices = [spline.material_index for spline in data.splines]
+    else:
+        indices = range(len(slots))
+    return list(dict.fromkeys(slots[k][0] for k in np.unique(_slot_index(indices, len(slots)))))
+
+
+def _slot_index(material_indices, slot_count: int) -> np.ndarray:
+    # indices past the slots take the last slot, as Blender draws them
+    return np.clip(np.asarray(material_indices, dtype=np.int64), 0, slot_count - 1)
 
 
 class MaterialTable:
