@@ -7,6 +7,8 @@ ray, from the region's own perspective matrix as Blender reports it. With the St
 transform the grey on the screen is the transmission exp(-mu chord) in sRGB: air white, the
 sphere's centre darkest, every pixel within a few levels of 8 bits (the preview has 256
 pixels along the longer side on the chroot's CPU device and is stretched over the region).
+An idle viewport does not read the scene again; moving the sphere reads it once, and the
+preview then shows the sphere where it moved to.
 Then the geometry overlay (*Show Geometry*) must draw the detector frame where the circular
 geometry puts it (view 0: the detector plane 400 mm beyond the isocenter along +y) and the
 source's circle (700 mm about the z axis) where Blender's matrix projects them.
@@ -45,9 +47,9 @@ def screen_rays(matrix: np.ndarray, width: int, height: int):
     return near, directions / np.linalg.norm(directions, axis=-1, keepdims=True)
 
 
-def sphere_chord_mm(origins, directions, radius_mm):
-    """Chords of the sphere at the origin (origins in metres)."""
-    origins_mm = origins * 1000.0
+def sphere_chord_mm(origins, directions, radius_mm, center_m=(0.0, 0.0, 0.0)):
+    """Chords of the sphere about ``center_m`` (origins in metres)."""
+    origins_mm = (origins - np.asarray(center_m)) * 1000.0
     along = -np.einsum("...i,...i->...", origins_mm, directions)
     miss2 = np.einsum("...i,...i->...", origins_mm, origins_mm) - along ** 2
     return 2.0 * np.sqrt(np.clip(radius_mm ** 2 - miss2, 0.0, None))
@@ -76,6 +78,21 @@ def srgb_levels(linear: np.ndarray) -> np.ndarray:
     return 255.0 * encoded
 
 
+def assert_transmission(grey: np.ndarray, origins, directions, center_m):
+    """The screen's grey is 8-bit sRGB of exp(-mu chord) of the sphere about ``center_m``, air white."""
+    chord = sphere_chord_mm(origins, directions, RADIUS_MM, center_m)
+    # the preview has fewer pixels than the screen: leave out a band around the silhouette
+    air = sphere_chord_mm(origins, directions, RADIUS_MM * 1.08, center_m) == 0
+    inside = sphere_chord_mm(origins, directions, RADIUS_MM * 0.92, center_m) > 0
+    assert air.sum() > 10000 and inside.sum() > 2000, (air.sum(), inside.sum())
+    assert grey[air].min() >= 253.0, grey[air].min()  # air is white
+    error = np.abs(grey - srgb_levels(np.exp(-MU * chord)))[inside]
+    assert error.max() <= 3.0, error.max()  # the grey follows the transmission across the sphere
+    center = chord > 0.97 * chord.max()
+    rim = inside & (chord < 0.45 * chord.max())
+    assert grey[center].mean() < grey[rim].mean() - 40.0, (grey[center].mean(), grey[rim].mean())
+
+
 def test_rendered_viewport_shows_the_xray_preview_of_a_sphere(blender, work):
     out = work / "viewport"
     made = blender.python(SCRIPT, ["make", out.inside], timeout=300)
@@ -83,24 +100,18 @@ def test_rendered_viewport_shows_the_xray_preview_of_a_sphere(blender, work):
     gui = shlex.join(["blender", f"{out.inside}/viewport.blend", "--python-exit-code", "1",
                       "--python", SCRIPT, "--", "shoot", out.inside])
     result = in_root(f"xvfb-run -a -s '-screen 0 1280x800x24' {gui}", timeout=400, env={"HOME": blender.home.inside})
-    assert result.returncode == 0 and "viewport_gui: grabbed" in result.stdout, output(result)
+    assert result.returncode == 0 and "viewport_gui: moved" in result.stdout, output(result)
     view = json.loads((out.host / "view.json").read_text())
     assert view["blender"].startswith("4.3"), view
     rect = view["region"]
     grey = crop_region(read_xwd(out.host / "screen.xwd"), rect, view["screen_height"]).astype(np.float64).mean(axis=-1)
     origins, directions = screen_rays(np.array(view["perspective_matrix"]), rect["width"], rect["height"])
-    chord = sphere_chord_mm(origins, directions, RADIUS_MM)
-    # the preview has fewer pixels than the screen: leave out a band around the silhouette
-    air = sphere_chord_mm(origins, directions, RADIUS_MM * 1.08) == 0
-    inside = sphere_chord_mm(origins, directions, RADIUS_MM * 0.92) > 0
-    assert air.sum() > 10000 and inside.sum() > 2000, (air.sum(), inside.sum())
-    assert grey[air].min() >= 253.0, grey[air].min()  # air is white
-    want = srgb_levels(np.exp(-MU * chord))
-    error = np.abs(grey - want)[inside]
-    assert error.max() <= 3.0, error.max()  # the grey follows the transmission across the sphere
-    center = chord > 0.97 * chord.max()
-    rim = inside & (chord < 0.45 * chord.max())
-    assert grey[center].mean() < grey[rim].mean() - 40.0, (grey[center].mean(), grey[rim].mean())
+    assert_transmission(grey, origins, directions, (0.0, 0.0, 0.0))
+    # idle: no second reading of the scene; the move: one, and the preview follows it
+    assert view["reads_at_preview"] == view["reads_when_idle"] == 1, view
+    assert view["reads_after_move"] == view["reads_at_end"] == 2, view
+    moved = crop_region(read_xwd(out.host / "moved.xwd"), rect, view["screen_height"]).astype(np.float64).mean(axis=-1)
+    assert_transmission(moved, origins, directions, (0.1, 0.0, 0.0))
 
     rgb = crop_region(read_xwd(out.host / "overlay.xwd"), rect, view["screen_height"])
     matrix, size = np.array(view["perspective_matrix"]), (rect["width"], rect["height"])

@@ -164,7 +164,6 @@ class Preview:
         self.error: str | None = None
         self.stale = True  # the scene must be read again
         self.reading = False  # updates while the scene is read are the reading's own (frame_set, copies)
-        self.echo = False  # and so is the next update after it
         self.timer = None
         self.image_key = None
         self.image: np.ndarray | None = None
@@ -176,12 +175,11 @@ class Preview:
 
         if self.reading:
             return
-        echo, self.echo = self.echo, False
         if self.scene is not None and _scene_time(scene) != self.scene.time:
             self.stale = True
         elif self.scene is not None and _settings_changed(scene, self.scene.settings):
             self.stale = True
-        elif not echo and any(_touches_objects(update, TMP_PREFIX) for update in depsgraph.updates):
+        elif any(_touches_objects(update, TMP_PREFIX) for update in depsgraph.updates):
             self.stale = True
 
     def refresh(self, scene) -> None:
@@ -196,7 +194,7 @@ class Preview:
             log.exception("X-ray preview: reading the scene failed")
             self.scene, self.error = None, f"X-ray preview failed: {type(exc).__name__}: {exc}"
         finally:
-            self.reading, self.stale, self.echo = False, False, True
+            self.reading, self.stale = False, False
 
     def view_image(self, perspective, region_size: tuple, mm_per_unit: float) -> np.ndarray:
         """The line integral of the region's view (cached while view and scene stay); ``XrayError``
