@@ -243,3 +243,27 @@ def test_the_overlay_switch_and_its_handler_register_cleanly(scene):
     finally:
         blender_env.enable()
     assert mod("addon.overlay")._handle is not None
+
+
+def test_from_camera_the_overlay_is_the_cameras_source_and_the_detector_at_sdd(scene):
+    overlay = mod("addon.overlay")
+    extract = mod("addon.extract")
+    settings_module = mod("addon.settings")
+    _, cam = sphere_through_camera(scene)
+    scene.xray.geometry = "CAMERA"
+    scene.xray.sdd = 900.0  # mm
+    scene.xray.detector_width, scene.xray.detector_height = 50, 40
+    bpy.context.view_layer.update()  # the camera's world matrix, as it is when a viewport draws
+    drawn = overlay.scene_overlay(scene)
+    # the engine's own matrix for this camera, from the render's extraction
+    settings = settings_module.scene_settings(scene)
+    (matrix,) = np.array(extract.build_scene_dict(scene, settings.replace(views=1)).scene["geometry"]["matrices"])
+    assert np.allclose(drawn.source, np.array(cam.location) * UNIT_MM)
+    assert np.allclose(matrix @ np.append(drawn.source, 1.0), 0.0, atol=1e-9)
+    projected = np.column_stack([drawn.detector, np.ones(4)]) @ matrix.T
+    assert np.allclose(projected[:, :2] / projected[:, 2:], [[-0.5, -0.5], [49.5, -0.5], [49.5, 39.5], [-0.5, 39.5]])
+    # at SDD along the camera's view axis (its local -z)
+    axis = -np.array(cam.matrix_world)[:3, 2]
+    axis /= np.linalg.norm(axis)
+    assert np.allclose((drawn.detector - drawn.source) @ axis, 900.0)
+    assert len(drawn.source_path) == 0 and len(overlay.overlay_segments(drawn)["trajectory"]) == 0

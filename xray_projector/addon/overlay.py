@@ -11,7 +11,8 @@ matrices renders use (``extract.circular_view_matrices``): the source is a matri
 and the detector corners are the outer corners of its first and last pixels, (-1/2, -1/2) and
 (W - 1/2, H - 1/2) in the engine's pixel convention, at the SDD from the source. The handler
 only converts to Blender units and draws with the ``gpu`` module's builtin shaders; invalid
-settings (or the camera geometry, which Blender's camera already shows) draw nothing.
+settings draw nothing. With the *From Camera* geometry it draws the camera's source and the
+detector at the SDD (``camera_overlay``, from ``extract.camera_views``), without a path.
 """
 
 from __future__ import annotations
@@ -108,17 +109,34 @@ def overlay_segments(overlay: SweepOverlay) -> dict:
 # --------------------------------------------------------------------------- drawing
 
 
+def camera_overlay(matrix: np.ndarray, detector: tuple, sdd: float) -> SweepOverlay:
+    """The overlay of one view from a camera: its source and detector; it has no path."""
+    no_path = np.zeros((0, 3))
+    return SweepOverlay(source_position(matrix), detector_corners(matrix, detector, sdd), no_path, no_path)
+
+
 def scene_overlay(scene) -> SweepOverlay | None:
-    """The overlay of ``scene``'s X-ray settings; None for the camera geometry."""
+    """The overlay of ``scene``'s X-ray settings; None for the camera geometry without a camera."""
     from .settings import scene_settings
 
     settings = scene_settings(scene).check()
-    if settings.geometry != "CIRCULAR":
-        return None
+    if settings.geometry == "CAMERA":
+        return _scene_camera_overlay(scene, settings)
     center = np.zeros(3)
     if settings.isocenter is not None:
         center = np.array(settings.isocenter.matrix_world.translation, dtype=np.float64) * settings.mm_per_unit
     return sweep_overlay(settings, center, scene.xray.preview_view)
+
+
+def _scene_camera_overlay(scene, settings) -> SweepOverlay | None:
+    from .camera import lens_of
+    from .extract import camera_views
+
+    camera = settings.camera or scene.camera
+    if camera is None or camera.type != "CAMERA":
+        return None  # the panel says what is missing
+    matrices, _ = camera_views(scene, settings, [(np.array(camera.matrix_world, dtype=np.float64), lens_of(camera))])
+    return camera_overlay(matrices[0], settings.detector, settings.sdd)
 
 
 def draw_overlay() -> None:

@@ -167,7 +167,7 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
             col.prop(props, "arc")
             col.prop(props, "start_angle")
             col.prop(props, "isocenter")
-            layout.prop(props, "show_geometry_overlay")
+        layout.prop(props, "show_geometry_overlay")
 
 
 class XRAY_PROJECTOR_PT_time(_Sub, bpy.types.Panel):

@@ -291,8 +291,8 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     )
     show_geometry_overlay: BoolProperty(
         name="Show Geometry",
-        description="Draw the source, the detector and field of view of the shown view and the source's "
-        "circular path in the 3D viewports (circular geometry)",
+        description="Draw the source, the detector and field of view of the shown view and, for the circular "
+        "geometry, the source's path in the 3D viewports",
         default=False, update=_overlay_update,
     )
 
