@@ -181,6 +181,22 @@ def detector_frame(matrix: np.ndarray, pixel_size: tuple[float, float]) -> dict:
             "sdd": 0.5 * (sdd_u + sdd_v)}
 
 
+def detector_offsets_mm(geometry: Geometry, axis: int, where: str) -> tuple[np.ndarray, float]:
+    """Pixel centres' offsets (mm) from the principal point along detector axis ``axis`` (0: u,
+    columns; 1: v, rows) and the source-to-detector distance, which every view must share."""
+    frames = [detector_frame(m, geometry.pixel_size) for m in geometry.matrices]
+    points = []
+    for matrix, frame in zip(geometry.matrices, frames):
+        h = matrix @ np.r_[frame["source"] + frame["normal"], 1.0]
+        points.append((h[0] / h[2], h[1] / h[2], frame["sdd"]))
+    points = np.array(points)
+    if np.ptp(points, axis=0).max() > 1e-6 * max(1.0, points[:, 2].max()):
+        raise SceneError(f"{where}: the heel effect needs the same principal point and source-to-detector distance "
+                         "in every view")
+    count = geometry.width if axis == 0 else geometry.height
+    return (np.arange(count) - points[0, axis]) * geometry.pixel_size[axis], float(points[0, 2])
+
+
 def moved_source_matrix(matrix: np.ndarray, pixel_size: tuple[float, float], offset_mm: tuple[float, float]) -> np.ndarray:
     """``P`` for the source moved by ``offset_mm`` along the detector's u and v axes,
     the detector staying where it is (a focal spot sample).

@@ -19,11 +19,11 @@ from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_
 from .errors import SceneError
 from .geometry import (Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
                        check_scene_extent, check_views_finite, circular_angles, circular_matrices,
-                       penumbra_px_per_mm)
+                       detector_offsets_mm, penumbra_px_per_mm)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
-from .physics.spectrum import spectrum_from_spec
+from .physics.spectrum import heel_weights, spectrum_from_spec
 from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
 from .shapes.nurbs.surface import NurbsObject, apply_default_tolerance, read_nurbs_object
@@ -96,7 +96,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
     i0 = top.number("i0", positive=True)
     rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
-    imaging = _read_imaging(top, energy, materials)
+    imaging = _read_imaging(top, energy, materials, geometry)
     focal_spot = _read_focal_spot(top, objects, geometry)
     top.value("blender")  # the add-on's record of the Blender scene it came from: accepted, not read
     top.report_unused()
@@ -153,7 +153,7 @@ def _read_objects(objects_data: list, where: str, folder: DataFolder, materials:
     return objects
 
 
-def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | None:
+def _read_imaging(top: Fields, energy_keV: float, materials: dict, geometry: Geometry) -> Imaging | None:
     """The optional spectrum, detector and noise fields (docs/physics.md). A continuum's energy
     bins are split at the materials' K and L edges and at the detector's thresholds."""
     if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed", "inverse_square")):
@@ -168,7 +168,18 @@ def _read_imaging(top: Fields, energy_keV: float, materials: dict) -> Imaging | 
     if inverse_square and n0 is None:
         log.warning("%s: the beam's fall-off changes only the noise, and without 'n0' the images are noise-free",
                     top.label("inverse_square"))
-    return Imaging(spectrum, detector, n0, seed, inverse_square)
+    return Imaging(spectrum, detector, n0, seed, inverse_square, _heel_weights(spectrum, geometry, top.label("spectrum")))
+
+
+def _heel_weights(spectrum, geometry: Geometry, where: str):
+    """(bins, H, 1) or (bins, 1, W) factors of the heel effect along the tube's cathode side, or None."""
+    tube = spectrum.heel
+    if tube is None:
+        return None
+    axis = 0 if tube.cathode_side[1] == "u" else 1
+    offsets, sdd = detector_offsets_mm(geometry, axis, where)
+    weights = heel_weights(spectrum, offsets if tube.cathode_side[0] == "+" else -offsets, sdd)
+    return weights[:, None, :] if axis == 0 else weights[:, :, None]
 
 
 def _read_focal_spot(top: Fields, objects, geometry: Geometry):

@@ -227,7 +227,8 @@ class _DetectorModel:
         self.scene = scene
         self.kernels = DetectorKernels(queue) if queue is not None else None
         self.imaging = scene.imaging
-        self.readout = Readout(self.imaging.detector, self.imaging.n0, self.imaging.seed, i0=scene.i0)
+        self.readout = Readout(self.imaging.detector, self.imaging.n0, self.imaging.seed, i0=scene.i0,
+                               spectral_weights=self.imaging.spectral_weights)
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
                                        self.imaging.spectrum.energies_keV)
@@ -240,8 +241,19 @@ class _DetectorModel:
         for k in range(len(rays["line_integral"])):
             stack = np.stack([rays[f"path_length.{n}"][k] for n in self.names])
             views.append(np.stack(signal_per_photon(stack, self.table, self.imaging.spectrum, self.imaging.detector,
-                                                    self.kernels)))
+                                                    self.kernels, self.weights_for(stack.shape[1:]))))
         return np.stack(views)
+
+    def weights_for(self, shape):
+        """The heel effect's spectral weights for rays on a detector of ``shape`` (an n x n
+        sub-pixel detector repeats each pixel's weights n times along each axis), or None."""
+        weights = self.imaging.spectral_weights
+        if weights is None:
+            return None
+        for axis, size in ((1, shape[0]), (2, shape[1])):
+            if weights.shape[axis] > 1 and weights.shape[axis] != size:
+                weights = np.repeat(weights, size // weights.shape[axis], axis=axis)
+        return weights
 
     def view_readout(self, view: int):
         """The scan's readout, with the beam's fall-off across the detector in ``n0`` where asked for

@@ -221,18 +221,21 @@ def bin_transmission(path_lengths, attenuation) -> np.ndarray:
     return np.exp(-np.tensordot(mu, lengths, axes=(0, 0)))
 
 
-def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0):
-    """(mean, variance) of every channel, each (channels, H, W) float64, before noise and blur."""
+def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0, spectral_weights=None):
+    """(mean, variance) of every channel, each (channels, H, W) float64, before noise and blur.
+
+    ``spectral_weights``: (bins, H, W)-broadcastable factors on each bin's photons per pixel, for
+    a beam whose spectrum changes across the detector (the heel effect, ``Readout``)."""
     detector = detector or Detector()
     lengths, mu = _check_inputs(path_lengths, attenuation, spectrum)
     r, q = detector.response(spectrum)
-    fractions = spectrum.fractions
+    fractions = spectrum.fractions if spectral_weights is None else _weighted_fractions(spectrum, spectral_weights)
     shape = lengths.shape[1:]
     mean = np.zeros((detector.channels, *shape))
     var = np.zeros((detector.channels, *shape))
     lengths64 = lengths.astype(np.float64, copy=False)
     for b in range(spectrum.bins):
-        if fractions[b] == 0 or not np.any(r[:, b]):
+        if not np.any(fractions[b]) or not np.any(r[:, b]):
             continue
         line = np.tensordot(mu[:, b], lengths64, axes=(0, 0)) if mu.shape[0] else np.zeros(shape)
         photons = fractions[b] * np.exp(-line)
@@ -244,19 +247,30 @@ def expected_signal(path_lengths, attenuation, spectrum, detector=None, n0=1.0):
     return mean * n0, var * n0
 
 
-def signal_per_photon(path_lengths, attenuation, spectrum, detector=None, kernels=None):
+def signal_per_photon(path_lengths, attenuation, spectrum, detector=None, kernels=None, spectral_weights=None):
     """``expected_signal`` with ``n0 = 1``: with ``kernels`` (see ``absorb``) on their OpenCL device,
-    or numpy without."""
-    if kernels is None:
-        return expected_signal(path_lengths, attenuation, spectrum, detector)
+    or numpy without (always with ``spectral_weights``: the device's energy loop takes one spectrum)."""
+    if kernels is None or spectral_weights is not None:
+        return expected_signal(path_lengths, attenuation, spectrum, detector, spectral_weights=spectral_weights)
     return kernels.expected_signal(path_lengths, attenuation, spectrum, detector)
 
 
-def flat_signal(spectrum, detector=None) -> np.ndarray:
-    """Expected flat-field counts per incident photon, one per channel."""
+def _weighted_fractions(spectrum, spectral_weights) -> np.ndarray:
+    """(bins, ...) photon fractions per pixel: the spectrum's times the weights."""
+    weights = np.asarray(spectral_weights, dtype=np.float64)
+    if weights.shape[0] != spectrum.bins:
+        raise SceneError(f"spectral weights have {weights.shape[0]} bins, the spectrum {spectrum.bins}")
+    return spectrum.fractions.reshape((-1,) + (1,) * (weights.ndim - 1)) * weights
+
+
+def flat_signal(spectrum, detector=None, spectral_weights=None) -> np.ndarray:
+    """Expected flat-field counts per incident photon, one per channel: (channels,), or with
+    ``spectral_weights`` of shape (bins, ...) one per pixel, (channels, ...)."""
     detector = detector or Detector()
     r, _ = detector.response(spectrum)
-    return r @ spectrum.fractions
+    if spectral_weights is None:
+        return r @ spectrum.fractions
+    return np.tensordot(r, _weighted_fractions(spectrum, spectral_weights), axes=(1, 0))
 
 
 @dataclass(frozen=True)
@@ -273,6 +287,9 @@ class Readout:
         mean of ``k`` simulated noisy flat frames.
     min_counts: with noise, counts below this (in photon equivalents) are
         raised to it before the log, so no pixel gives an infinite line integral.
+    spectral_weights: ``None``, or (bins, H or 1, W or 1) factors on each bin's
+        photons per pixel relative to the spectrum's (a beam whose spectrum
+        changes across the detector: the heel effect); the flat field has them too.
     """
 
     detector: Detector | None = None
@@ -281,6 +298,7 @@ class Readout:
     i0: float = 1.0
     flat_frames: int | None = None
     min_counts: float = 0.5
+    spectral_weights: np.ndarray | None = None
 
     def __post_init__(self):
         if self.detector is None:
@@ -308,7 +326,8 @@ def absorb(path_lengths, attenuation, spectrum, readout: Readout | None = None, 
     (noise-free, blurred) and ``flat``.
     """
     readout = readout or Readout()
-    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, readout.detector, kernels)
+    mean, var = signal_per_photon(path_lengths, attenuation, spectrum, readout.detector, kernels,
+                                  readout.spectral_weights)
     return detect(mean, var, spectrum, readout, view, kernels)
 
 
@@ -327,12 +346,11 @@ def detect(mean, var, spectrum, readout: Readout | None = None, view: int = 0, k
     else:
         draw_poisson, draw_normal = kernels.compound_poisson, kernels.normal
     shape = mean.shape[1:]
-    per_photon_flat = flat_signal(spectrum, detector)
     n0_map = np.broadcast_to(np.asarray(1.0 if n0 is None else n0, dtype=np.float64), shape)
     if noisy and (np.any(n0_map < 0) or not np.all(np.isfinite(n0_map))):
         raise SceneError(f"n0 (photons per pixel) must be finite and non-negative, found {n0!r}")
     mean, var = mean * n0_map[None], var * n0_map[None]
-    flat_mean = per_photon_flat[:, None, None] * n0_map[None]
+    flat_mean = _per_pixel(flat_signal(spectrum, detector, readout.spectral_weights), shape) * n0_map[None]
     expected = blur(mean, detector)
     if noisy:
         counts = draw_poisson(mean, var, seed, view, STREAM_COUNTS)
@@ -343,7 +361,9 @@ def detect(mean, var, spectrum, readout: Readout | None = None, view: int = 0, k
         counts = expected
     if noisy and readout.flat_frames:
         k = int(readout.flat_frames)
-        flat_var = (detector.response(spectrum)[1] @ spectrum.fractions)[:, None, None] * n0_map[None]
+        fractions = spectrum.fractions if readout.spectral_weights is None else _weighted_fractions(
+            spectrum, readout.spectral_weights)
+        flat_var = _per_pixel(np.tensordot(detector.response(spectrum)[1], fractions, axes=(1, 0)), shape) * n0_map[None]
         flat = draw_poisson(flat_mean * k, flat_var * k, seed, view, STREAM_FLAT) / k
         flat = blur(flat, detector)
         if detector.electronic_noise > 0:
@@ -363,6 +383,12 @@ def detect(mean, var, spectrum, readout: Readout | None = None, view: int = 0, k
     if detector.kind == ENERGY_INTEGRATING:
         out = {k: v[0] for k, v in out.items()}
     return out
+
+
+def _per_pixel(per_channel: np.ndarray, shape) -> np.ndarray:
+    """(channels,) or (channels, ...) broadcast to (channels, H, W)."""
+    values = per_channel.reshape(per_channel.shape + (1,) * (3 - per_channel.ndim))
+    return np.broadcast_to(values, (per_channel.shape[0], *shape))
 
 
 def stack_path_lengths(outputs: dict, names) -> np.ndarray:

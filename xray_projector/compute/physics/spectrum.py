@@ -16,14 +16,14 @@ from __future__ import annotations
 import logging
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array
 from ..errors import SceneError
-from .tube import tube_samples
+from .tube import read_tube
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,7 @@ class Spectrum:
     photons: np.ndarray
     edges_keV: np.ndarray | None = None
     source: str = ""
+    heel: object = None  # a physics.tube.TubeModel whose spectrum changes across the field, or None
 
     def __post_init__(self):
         energies = np.atleast_1d(np.asarray(self.energies_keV, dtype=np.float64))
@@ -118,32 +119,76 @@ def spectrum_from_samples(energies_keV, photons, bin_width_keV: float | None = N
     if energies.size == 1:
         lo = math.floor(energies[0] / width) * width
         return Spectrum(energies, counts, edges_keV=np.array([lo, lo + width]), source=source)
-    mids = 0.5 * (energies[1:] + energies[:-1])
-    lower = np.concatenate([[energies[0] - (mids[0] - energies[0])], mids])
-    upper = np.concatenate([mids, [energies[-1] + (energies[-1] - mids[-1])]])
-    lower = np.maximum(lower, 0.0)
+    lower, upper = _sample_intervals(energies)
     first = math.floor(lower[0] / width)
     last = math.ceil(upper[-1] / width)
     edges = _split_edges(np.arange(first, last + 1) * width, split_keV, width)
-    n_bins = len(edges) - 1
+    pairs = np.stack([edges[:-1], edges[1:]], axis=1)
+    binned, moment = _bin_counts(lower, upper, counts, pairs)
+    keep = binned > 0
+    mean_energy = moment[keep] / binned[keep]
+    return Spectrum(mean_energy, binned[keep], edges_keV=_edges(pairs[keep]), source=source)
+
+
+def photons_in_bins(spectrum: Spectrum, energies_keV, photons) -> np.ndarray:
+    """The photons of samples (read as ``spectrum_from_samples`` reads them) that fall into each
+    bin of ``spectrum`` (which must come from a continuum: it has ``edges_keV``), (B,)."""
+    edges = np.asarray(spectrum.edges_keV, dtype=np.float64)
+    pairs = edges if edges.ndim == 2 else np.stack([edges[:-1], edges[1:]], axis=1)
+    energies = np.asarray(energies_keV, dtype=np.float64)
+    lower, upper = _sample_intervals(energies)
+    return _bin_counts(lower, upper, np.asarray(photons, dtype=np.float64), pairs)[0]
+
+
+HEEL_POSITIONS = 7  # off-axis tube spectra per field (SpekPy: seconds each); pixels between are interpolated
+
+
+def heel_weights(spectrum: Spectrum, offsets_mm, sdd_mm: float) -> np.ndarray:
+    """(bins, positions): each bin's photons at detector positions ``offsets_mm`` towards the
+    cathode of ``spectrum.heel`` (a ``tube.TubeModel``) relative to the central ray's, with
+    SpekPy's inverse square taken out (that fall-off is the scene's ``inverse_square``); positions
+    between ``HEEL_POSITIONS`` off-axis spectra are linear interpolations."""
+    tube = spectrum.heel
+    offsets = np.asarray(offsets_mm, dtype=np.float64)
+    nodes = np.unique(offsets)
+    if nodes.size > HEEL_POSITIONS:
+        nodes = np.linspace(offsets.min(), offsets.max(), HEEL_POSITIONS)
+    central = photons_in_bins(spectrum, *tube.samples(0.0, sdd_mm))
+    relative = []
+    for x in nodes:
+        photons = photons_in_bins(spectrum, *tube.samples(float(x), sdd_mm)) * (1.0 + (x / sdd_mm) ** 2)
+        relative.append(np.divide(photons, central, out=np.zeros_like(central), where=central > 0))
+    relative = np.stack(relative, axis=1)  # (bins, nodes)
+    return np.stack([np.interp(offsets, nodes, row) for row in relative])
+
+
+def _sample_intervals(energies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample i's interval: between the midpoints to its neighbours, half a spacing outside the ends."""
+    mids = 0.5 * (energies[1:] + energies[:-1])
+    lower = np.concatenate([[energies[0] - (mids[0] - energies[0])], mids])
+    upper = np.concatenate([mids, [energies[-1] + (energies[-1] - mids[-1])]])
+    return np.maximum(lower, 0.0), upper
+
+
+def _bin_counts(lower, upper, counts, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Photons and photon-weighted energy sums per bin (``pairs``: sorted (B, 2) lower/upper edges)
+    of samples spread uniformly over their intervals."""
+    n_bins = len(pairs)
     binned = np.zeros(n_bins)
     moment = np.zeros(n_bins)
     for lo, hi, n in zip(lower, upper, counts):
         if n == 0 or hi <= lo:
             continue
         # one bin of margin on each side against rounding at an edge; empty overlaps are skipped below
-        k0 = max(int(np.searchsorted(edges, lo, side="right")) - 2, 0)
-        k1 = min(int(np.searchsorted(edges, hi, side="left")) + 1, n_bins)
+        k0 = max(int(np.searchsorted(pairs[:, 0], lo, side="right")) - 2, 0)
+        k1 = min(int(np.searchsorted(pairs[:, 1], hi, side="left")) + 2, n_bins)
         for k in range(k0, k1):
-            a, b = max(lo, edges[k]), min(hi, edges[k + 1])
+            a, b = max(lo, pairs[k, 0]), min(hi, pairs[k, 1])
             if b > a:
                 share = n * (b - a) / (hi - lo)
                 binned[k] += share
                 moment[k] += share * 0.5 * (a + b)
-    keep = binned > 0
-    mean_energy = moment[keep] / binned[keep]
-    kept_edges = np.stack([edges[:-1][keep], edges[1:][keep]], axis=1)
-    return Spectrum(mean_energy, binned[keep], edges_keV=_edges(kept_edges), source=source)
+    return binned, moment
 
 
 # A split closer than this fraction of the bin width to an existing edge is that edge: the
@@ -253,8 +298,14 @@ def _spectrum_of(fields: Fields, split_keV) -> Spectrum:
     if fields.has("csv"):
         return load_spectrum_csv(fields.path("csv"), width, split_keV)
     if fields.has("tube"):
-        energies, photons, label = tube_samples(fields.value("tube"), fields.label("tube"))
-        return spectrum_from_samples(energies, photons, width, source=label, split_keV=split_keV)
+        tube = read_tube(fields.value("tube"), fields.label("tube"))
+        spectrum = spectrum_from_samples(*tube.samples(), width, source=tube.label, split_keV=split_keV)
+        if tube.cathode_side is None:
+            return spectrum
+        if spectrum.edges_keV is None:
+            raise SceneError(f"{fields.label('tube')}: the heel effect ('cathode_side') needs the samples binned; "
+                             f"give {fields.label('bin_width_keV')} a number")
+        return replace(spectrum, heel=tube)
     if fields.has("energies_keV") and fields.has("photons"):
         energies = numeric_array(fields.value("energies_keV"), fields.label("energies_keV"), "a list of numbers")
         photons = numeric_array(fields.value("photons"), fields.label("photons"), "a list of numbers")

@@ -14,6 +14,7 @@ the photon total is kept exactly.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -23,15 +24,36 @@ from ..errors import SceneError
 
 SAMPLE_KEV = 0.25  # SpekPy's energy step; fine enough for 0.5 keV bins and up
 TARGETS = ("W", "Mo", "Rh")
+CATHODE_SIDES = ("+u", "-u", "+v", "-v")
 
 
-def tube_samples(spec: dict, where: str = "spectrum: field 'tube'") -> tuple[np.ndarray, np.ndarray, str]:
-    """(energies in keV, photons, a label) of ``{"kvp": 120, "anode_angle_deg": 12,
-    "filtration_mm": {"Al": 2.5}, "target": "W"}``; ``spectrum.spectrum_from_spec`` bins them."""
-    kvp, angle, filtration, target = _read_tube(spec, where)
-    energies, photons = _spekpy_samples(kvp, angle, filtration, target)
-    label = f"tube {kvp:g} kVp, {angle:g} deg {target} anode" + "".join(f", {t:g} mm {m}" for m, t in filtration)
-    return energies, photons, label
+@dataclass(frozen=True)
+class TubeModel:
+    """A tube as SpekPy models it; ``cathode_side``: the detector direction from the anode
+    towards the cathode, along which the spectrum changes (the heel effect), or None."""
+
+    kvp: float
+    angle: float
+    filtration: tuple
+    target: str
+    cathode_side: str | None = None
+
+    @property
+    def label(self) -> str:
+        return (f"tube {self.kvp:g} kVp, {self.angle:g} deg {self.target} anode"
+                + "".join(f", {t:g} mm {m}" for m, t in self.filtration))
+
+    def samples(self, offset_mm: float = 0.0, distance_mm: float = 1000.0) -> tuple[np.ndarray, np.ndarray]:
+        """Energies (keV) and photons per sample at ``offset_mm`` from the central ray towards the
+        cathode, ``distance_mm`` from the focus (SpekPy's x and z)."""
+        return _spekpy_samples(self.kvp, self.angle, self.filtration, self.target, offset_mm / 10.0,
+                               distance_mm / 10.0)
+
+
+def read_tube(spec: dict, where: str = "spectrum: field 'tube'") -> TubeModel:
+    """``{"kvp": 120, "anode_angle_deg": 12, "filtration_mm": {"Al": 2.5}, "target": "W"}``, optionally
+    with ``"cathode_side"``; ``spectrum.spectrum_from_spec`` bins its samples."""
+    return TubeModel(*_read_tube(spec, where))
 
 
 TUBE_FIELDS = FieldSet(
@@ -41,10 +63,13 @@ TUBE_FIELDS = FieldSet(
     Field("filtration_mm", 'an object of filter materials and thicknesses in mm (`{"Al": 2.5}`): element symbols '
                            "or SpekPy material names", default={}),
     Field("target", f"the anode: {', '.join(f'`{t}`' for t in TARGETS)}", default="W"),
+    Field("cathode_side", f"the heel effect: {', '.join(f'`{c}`' for c in CATHODE_SIDES)}, the detector direction "
+                          "from the anode towards the cathode, along which SpekPy's off-axis spectra change "
+                          "(intensity and hardness); absent: the central ray's spectrum everywhere"),
 )
 
 
-def _read_tube(spec, where: str) -> tuple[float, float, tuple, str]:
+def _read_tube(spec, where: str) -> tuple[float, float, tuple, str, str | None]:
     fields = Fields(spec, where, TUBE_FIELDS, example="{\"kvp\": 120, \"filtration_mm\": {\"Al\": 2.5}}")
     kvp = fields.number("kvp", positive=True, unit="tube voltage, kV")
     angle = fields.number("anode_angle_deg", positive=True)
@@ -54,13 +79,16 @@ def _read_tube(spec, where: str) -> tuple[float, float, tuple, str]:
     raw = fields.items("filtration_mm", dict)
     filtration = tuple((str(material), finite_number(thickness, f"{where}: filtration_mm[{material!r}]", minimum=0, unit="mm"))
                        for material, thickness in raw.items())
+    cathode_side = fields.string("cathode_side", CATHODE_SIDES)
     fields.report_unused()
-    return kvp, angle, filtration, target
+    return kvp, angle, filtration, target, cathode_side
 
 
-@lru_cache(maxsize=32)
-def _spekpy_samples(kvp: float, angle: float, filtration: tuple, target: str) -> tuple[np.ndarray, np.ndarray]:
-    """Photons per ``SAMPLE_KEV`` interval at its centre energy (SpekPy's fluence times the step)."""
+@lru_cache(maxsize=64)
+def _spekpy_samples(kvp: float, angle: float, filtration: tuple, target: str, x_cm: float = 0.0,
+                    z_cm: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+    """Photons per ``SAMPLE_KEV`` interval at its centre energy (SpekPy's fluence times the step),
+    ``x_cm`` off the central ray towards the cathode at ``z_cm`` from the focus."""
     try:
         import spekpy
     except ImportError:
@@ -69,7 +97,7 @@ def _spekpy_samples(kvp: float, angle: float, filtration: tuple, target: str) ->
             "into Blender's Python); or give the spectrum as a CSV file of 'keV, photons' rows"
         ) from None
     try:
-        tube = spekpy.Spek(kvp=kvp, th=angle, dk=SAMPLE_KEV, targ=target)
+        tube = spekpy.Spek(kvp=kvp, th=angle, dk=SAMPLE_KEV, targ=target, x=x_cm, z=z_cm)
     except Exception as exc:  # SpekPy raises bare Exceptions with a readable message
         raise SceneError(f"spectrum: the tube model rejected {kvp:g} kVp, {angle:g} deg, target {target}: {exc}") from None
     for material, thickness in filtration:
@@ -84,6 +112,6 @@ def _spekpy_samples(kvp: float, angle: float, filtration: tuple, target: str) ->
             ) from None
     energies, fluence = tube.get_spectrum()
     photons = np.asarray(fluence, dtype=np.float64) * SAMPLE_KEV
-    if not np.any(photons > 0):
+    if x_cm == 0.0 and not np.any(photons > 0):  # off the axis, beyond the anode's shadow, none is right
         raise SceneError(f"spectrum: the filtration {dict(filtration)} absorbs the whole {kvp:g} kVp spectrum")
     return np.asarray(energies, dtype=np.float64), photons

@@ -66,6 +66,7 @@ class Imaging:
     n0: float | None = None  # photons per pixel; None: noise-free
     seed: int = 0
     inverse_square: bool = False  # n0 falls off as cos^3 of the ray's angle to the principal ray
+    spectral_weights: object = None  # (bins, H or 1, W or 1) heel-effect factors per bin, or None
 
 
 @dataclass
