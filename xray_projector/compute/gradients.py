@@ -31,6 +31,7 @@ from .opencl.cache import ContextCache
 from .reference import reference_fragments
 from .scene.model import MeshObject
 from .shapes.nurbs.basis import rational_grid_vjp
+from .shapes.primitives import rotation_about
 from .shapes.nurbs.surface import NurbsObject
 
 __all__ = ["WRT", "OUTPUTS", "REFERENCE", "vjp", "pose_center", "rotation_matrix", "move_rigidly", "pose_vjp", "ParameterisedScene"]
@@ -139,11 +140,10 @@ def pose_center(obj) -> np.ndarray:
 
 
 def rotation_matrix(rotation_vector) -> np.ndarray:
-    """R(r) = exp([r]x): a turn by |r| radians about r (Rodrigues)."""
+    """R(r) = exp([r]x): a turn by |r| radians about r."""
     r = np.asarray(rotation_vector, dtype=np.float64)
     angle = float(np.linalg.norm(r))
-    k = _skew(r / angle) if angle > 0 else np.zeros((3, 3))
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+    return rotation_about(r, np.degrees(angle)) if angle > 0 else np.eye(3)
 
 
 def move_rigidly(points, pose, center) -> np.ndarray:
