@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from analytic import circular_geometry, matrices_geometry, scene_dict
-from xray_projector.compute import load_scene
+from xray_projector.compute import SceneError, load_scene
 from xray_projector.compute.geometry import circular_matrices
 from xray_projector.compute.gradients import ParameterisedScene, move_rigidly, pose_center, pose_vjp, vjp
 from xray_projector.compute.physics.absorption import expected_signal, flat_signal
@@ -369,3 +369,13 @@ def test_device_gradients_are_deterministic_and_match_the_reference():
     for key in first:
         np.testing.assert_array_equal(first[key], second[key])
         np.testing.assert_allclose(first[key], truth[key], rtol=1e-5, atol=1e-5 * np.max(np.abs(truth[key])))
+
+
+def test_unsupported_imaging_is_refused_naming_the_field():
+    scene = _imaging_scene()
+    cotangent = _cotangent(scene, 17)
+    with pytest.raises(SceneError, match="field 'rays_per_pixel'"):
+        vjp(dataclasses.replace(scene, rays_per_pixel=2), cotangent, wrt="mu", device="reference")
+    blurred = dataclasses.replace(scene.imaging, detector=dataclasses.replace(scene.imaging.detector, psf_sigma_px=1.0))
+    with pytest.raises(SceneError, match="field 'psf_sigma_px'"):
+        vjp(dataclasses.replace(scene, imaging=blurred), cotangent, wrt="mu", device="reference")
