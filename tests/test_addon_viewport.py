@@ -267,3 +267,18 @@ def test_from_camera_the_overlay_is_the_cameras_source_and_the_detector_at_sdd(s
     axis /= np.linalg.norm(axis)
     assert np.allclose((drawn.detector - drawn.source) @ axis, 900.0)
     assert len(drawn.source_path) == 0 and len(overlay.overlay_segments(drawn)["trajectory"]) == 0
+
+
+def test_after_a_failed_reading_any_change_reads_the_scene_again(scene):
+    sphere, cam = sphere_through_camera(scene)
+    sphere.xray.include = False
+    preview = mod("addon.viewport").Preview()
+    preview.refresh(scene)
+    assert preview.scene is None and not preview.stale
+    sphere.xray.include = True  # the fix
+    preview.note_updates(scene, bpy.context.evaluated_depsgraph_get())
+    assert preview.stale
+    preview.refresh(scene)
+    line_integral = preview.view_image(camera_view_perspective(cam), SIZE, UNIT_MM)
+    origins, directions = frame_rays(scene, cam)
+    assert_sphere_chords(line_integral / soft_tissue_mu(preview), origins, directions, sphere.location)

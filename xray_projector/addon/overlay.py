@@ -47,7 +47,8 @@ class SweepOverlay:
     """What the overlay draws, in mm."""
 
     source: np.ndarray  # (3,) the shown view's source
-    detector: np.ndarray  # (4, 3) its detector's corners: pixel corners (-1/2, -1/2), (W-1/2, -1/2), (W-1/2, H-1/2), (-1/2, H-1/2)
+    # (4, 3) its detector's corners, those of the pixels: (-1/2, -1/2), (W-1/2, -1/2), (W-1/2, H-1/2), (-1/2, H-1/2)
+    detector: np.ndarray
     source_path: np.ndarray  # (n, 3) the source over the arc
     detector_path: np.ndarray  # (n, 3) the detector's middle over the arc
 
@@ -101,7 +102,8 @@ def overlay_segments(overlay: SweepOverlay) -> dict:
     cross = [overlay.source + sign * arm * axis for axis in np.eye(3) for sign in (-1.0, 1.0)]
     frame = [p for k in range(4) for p in (corners[k], corners[(k + 1) % 4])]
     field = [p for corner in corners for p in (overlay.source, corner)]
-    paths = [p for path in (overlay.source_path, overlay.detector_path) for a, b in zip(path[:-1], path[1:]) for p in (a, b)]
+    paths = [p for path in (overlay.source_path, overlay.detector_path)
+             for a, b in zip(path[:-1], path[1:]) for p in (a, b)]
     return {"source": np.array(cross), "detector": np.array(frame), "field": np.array(field),
             "trajectory": np.array(paths)}
 

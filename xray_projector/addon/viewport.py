@@ -170,16 +170,15 @@ class Preview:
         self.texture = None
 
     def note_updates(self, scene, depsgraph) -> None:
-        """Mark the scene stale when an object, the frame or the X-ray settings changed."""
+        """Mark the scene stale when an object, the frame or the X-ray settings changed; after a
+        failed reading, at any change (it may be the fix)."""
         from .extract import TMP_PREFIX
 
         if self.reading:
             return
-        if self.scene is not None and _scene_time(scene) != self.scene.time:
-            self.stale = True
-        elif self.scene is not None and _settings_changed(scene, self.scene.settings):
-            self.stale = True
-        elif any(_touches_objects(update, TMP_PREFIX) for update in depsgraph.updates):
+        if (self.scene is None or _scene_time(scene) != self.scene.time
+                or _settings_changed(scene, self.scene.settings)
+                or any(_touches_objects(update, TMP_PREFIX) for update in depsgraph.updates)):
             self.stale = True
 
     def refresh(self, scene) -> None:
@@ -224,7 +223,7 @@ def _settings_changed(scene, settings) -> bool:
 
 # data blocks whose edits can change the projected objects (materials: their X-ray settings), and
 # object types that never do (the view comes from the region, not from a camera)
-_PROJECTED_KINDS = {"Object", "Mesh", "Curve", "SurfaceCurve", "Collection", "Key", "Material"}
+_PROJECTED_KINDS = {"Object", "Mesh", "Curve", "SurfaceCurve", "TextCurve", "MetaBall", "Collection", "Key", "Material"}
 _UNPROJECTED_OBJECT_TYPES = {"CAMERA", "LIGHT", "LIGHT_PROBE", "SPEAKER"}
 
 
