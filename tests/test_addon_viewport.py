@@ -282,3 +282,30 @@ def test_after_a_failed_reading_any_change_reads_the_scene_again(scene):
     line_integral = preview.view_image(camera_view_perspective(cam), SIZE, UNIT_MM)
     origins, directions = frame_rays(scene, cam)
     assert_sphere_chords(line_integral / soft_tissue_mu(preview), origins, directions, sphere.location)
+
+
+class StatsEngine:
+    """The engine's side of ``view_draw``'s error path: what it writes into the viewport's status."""
+
+    def __init__(self):
+        self.stats = []
+
+    def update_stats(self, stats, info):
+        self.stats.append((stats, info))
+
+
+def test_view_draw_shows_a_problem_as_one_status_line_and_draws_nothing(scene):
+    from types import SimpleNamespace
+
+    viewport = mod("addon.viewport")
+    sphere, cam = sphere_through_camera(scene)
+    engine = StatsEngine()
+    viewport.preview_of(engine).refresh(scene)
+    cam.data.type = "ORTHO"
+    context = SimpleNamespace(region=SimpleNamespace(width=SIZE[0], height=SIZE[1]),
+                              region_data=SimpleNamespace(perspective_matrix=camera_view_perspective(cam)))
+    depsgraph = SimpleNamespace(scene=scene)
+    viewport.view_draw(engine, context, depsgraph)
+    # one status line and no drawing (a texture in background bpy would fail and say so in a second line)
+    ((stats, info),) = engine.stats
+    assert stats == "" and "orthographic" in info and "\n" not in info
