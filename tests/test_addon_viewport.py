@@ -309,3 +309,22 @@ def test_view_draw_shows_a_problem_as_one_status_line_and_draws_nothing(scene):
     # one status line and no drawing (a texture in background bpy would fail and say so in a second line)
     ((stats, info),) = engine.stats
     assert stats == "" and "orthographic" in info and "\n" not in info
+
+
+def test_looking_away_shows_air_without_a_warning_at_each_redraw(scene):
+    import logging
+
+    _, cam = sphere_through_camera(scene)
+    preview = preview_of(scene)
+    cam.rotation_euler.z += math.pi  # the sphere behind the viewer
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger(blender_env.ADDON_MODULE)
+    logger.addHandler(handler)
+    try:
+        line_integral = preview.view_image(camera_view_perspective(cam), SIZE, UNIT_MM)
+    finally:
+        logger.removeHandler(handler)
+    assert line_integral.shape == (SIZE[1], SIZE[0]) and not line_integral.any()
+    assert records == []

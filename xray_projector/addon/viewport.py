@@ -149,7 +149,9 @@ def render_view(preview: PreviewScene, matrix: np.ndarray, image_size: tuple) ->
                         times=np.array([preview.time]))
     check_in_front_of_the_source(preview.scene.objects, geometry, VIEW_SOURCE)
     scene = dataclasses.replace(preview.scene, geometry=geometry)
-    return render_on(preview.projector, scene, [0], ("line_integral",), prepared=preview.prepared)["line_integral"][0]
+    # looking away from every object shows air, no fault: no warning at each redraw
+    return render_on(preview.projector, scene, [0], ("line_integral",), prepared=preview.prepared,
+                     warn_blank=False)["line_integral"][0]
 
 
 # --------------------------------------------------------------------------- the engine's callbacks

@@ -104,17 +104,20 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
 
 
 def render_on(projector: Projector, scene, views=None, outputs=("line_integral",), progress=None,
-              prepared=None) -> dict:
+              prepared=None, warn_blank: bool = True) -> dict:
     """``render`` on a given projector (for callers that hold one per device); ``prepared``:
-    ``projector.prepare(scene)``, for callers that render one scene in several calls."""
+    ``projector.prepare(scene)``, for callers that render one scene in several calls;
+    ``warn_blank=False``: no warning for views that draw no triangle (an interactive view
+    looking away from every object is no fault)."""
+    quiet = {} if warn_blank else {"warn_blank": False}
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
     wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED)
     if COSINE_WEIGHTED in outputs and "line_integral" not in wanted:
         wanted = ("line_integral", *wanted)
     if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None:
-        out = projector.render(scene, views=views, outputs=wanted, progress=progress, prepared=prepared)
+        out = projector.render(scene, views=views, outputs=wanted, progress=progress, prepared=prepared, **quiet)
     else:
-        out = _integrated(projector, scene, views, wanted, progress, prepared or projector.prepare(scene))
+        out = _integrated(projector, scene, views, wanted, progress, prepared or projector.prepare(scene), warn_blank)
     if COSINE_WEIGHTED in outputs:
         out[COSINE_WEIGHTED] = _cosine_weighted(scene.geometry, views, out["line_integral"])
     return out
@@ -144,7 +147,7 @@ def ray_sets(scene) -> list[tuple[object, float]]:
     return sets
 
 
-def _integrated(projector: Projector, scene, views, outputs, progress, prepared) -> dict:
+def _integrated(projector: Projector, scene, views, outputs, progress, prepared, warn_blank: bool = True) -> dict:
     """Pixels that integrate several rays (sub-pixel rays, focal spot samples), a detector
     model, or both.
 
@@ -189,7 +192,8 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared)
         blank += chunk_blank
         if progress is not None:
             progress(min(len(views), (number + 1) * VIEW_CHUNK), len(views))
-    warn_blank_views(scene.source, blank)
+    if warn_blank:
+        warn_blank_views(scene.source, blank)
     return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
 
 
