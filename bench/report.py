@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import os
+
+import numpy as np
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -472,10 +474,33 @@ def spectral_binning_section() -> list[str]:
     return lines
 
 
+def scatter_reference_section() -> list[str]:
+    lines = [
+        "## Scatter reference (issue 18): Monte Carlo scatter-to-primary ratios",
+        "",
+        "The numpy photon-transport Monte Carlo of tests/scatter_reference.py (Compton with Klein–Nishina",
+        "and S(q), Rayleigh with F(q)², photoelectric absorption, xraylib): a 200 mm water cylinder, 200 mm",
+        "long, SID 1000, SDD 1500 mm (300 mm air gap), 512×384 mm detector, no grid, energy-integrating;",
+        "SPR in the central 64×64 mm, ± the standard deviation of the mean over 4 batches; the primary is",
+        "Lambert–Beer. `python bench/scatter_reference.py`: numbers only, no timing. The engine has no scatter",
+        "model yet; this is the reference one will be checked against.",
+        "",
+        *table_head("spectrum", "photons", "SPR at the centre", "SPR 100 mm off the centre", "SPR 200 mm off"),
+    ]
+    for record in load("scatter_reference"):
+        for label, r in record["results"].items():
+            columns = np.asarray(r["column_mm"])
+            row = np.asarray(r["spr_row"])
+            at = [row[np.argmin(np.abs(columns - x))] for x in (100.0, 200.0)]
+            lines.append(f"| {label} | {record['photons']:.0e} | {r['spr_centre']:.3f} ± {r['spr_centre_std_of_mean']:.3f} "
+                         f"| {at[0]:.3f} | {at[1]:.3f} |")
+    return lines
+
+
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), reconstruction_section(), gradients_section(),
-                spectral_binning_section()]
+                spectral_binning_section(), scatter_reference_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
