@@ -819,7 +819,7 @@ class GradientProjector(Projector):
             enqueue_copy(self.queue, host[name], buffer)
         self._collect_profile()
         if host["counters"][1]:
-            raise DeviceError(f"{scene.source}: view {view}: {int(host['counters'][1])} pixels cross more surfaces "
+            raise DeviceError(f"{scene.source}: view {view}: {int(host['counters'][1])} pixels have more crossings "
                               "than the device gradient holds per pixel (128); use device='reference'")
         triangle = host["nodes"][:, 3].astype(np.int64)
         order = np.argsort(triangle * pixels + host["pixels"], kind="stable")  # (triangle, pixel) is unique
