@@ -5,14 +5,16 @@ path-length pass equals the chords of the sphere along the rays of Blender's cam
 from __future__ import annotations
 
 import json
+import shlex
 
 import numpy as np
 
 from xray_projector.compute.io import exr_codec
 
-from real_blender_env import output  # tests/real_blender, on sys.path by conftest.py
+from real_blender_env import in_root, output  # tests/real_blender, on sys.path by conftest.py
 
 SCENE_SCRIPT = "/repo/tests/real_blender/engine_scene.py"
+GUI_SCRIPT = "/repo/tests/real_blender/engine_gui.py"
 
 
 def frame_rays(frame: dict, width: int, height: int):
@@ -70,3 +72,20 @@ def test_engine_renders_a_frame_and_an_animation_into_blenders_files(blender, wo
     assert names == ["xray_001.exr", "xray_003.exr", "xray_005.exr"], output(result)
     for frame in (1, 3, 5):
         check_frame(out.host / "frames" / f"xray_{frame:03d}.exr", truth, frame)
+
+
+def test_f12_in_the_interface_renders_in_blenders_render_thread(blender, work):
+    """F12 with a window (Xvfb): Blender runs the engine in its render job's thread, while the
+    interface stays live; the file written is the same as in background."""
+    out = work / "engine_gui"
+    result = blender.python(SCENE_SCRIPT, [out.inside], timeout=300)
+    assert result.returncode == 0, output(result)
+    truth = json.loads((out.host / "engine.json").read_text())
+    gui = shlex.join(["blender", f"{out.inside}/engine.blend", "--python-exit-code", "1", "--python", GUI_SCRIPT,
+                      "--", out.inside])
+    result = in_root(f"xvfb-run -a -s '-screen 0 1280x800x24' {gui}", timeout=400, env={"HOME": blender.home.inside})
+    assert result.returncode == 0, output(result)
+    report = json.loads((out.host / "gui.json").read_text())
+    assert report["operator"] == ["RUNNING_MODAL"] and not report.get("timed_out"), report
+    assert report["files"] == ["xray_###.exr"], report  # write_still keeps the # (Blender's rule for stills)
+    check_frame(out.host / "frames" / "xray_###.exr", truth, 1)
