@@ -379,3 +379,15 @@ def test_unsupported_imaging_is_refused_naming_the_field():
     blurred = dataclasses.replace(scene.imaging, detector=dataclasses.replace(scene.imaging.detector, psf_sigma_px=1.0))
     with pytest.raises(SceneError, match="field 'psf_sigma_px'"):
         vjp(dataclasses.replace(scene, imaging=blurred), cotangent, wrt="mu", device="reference")
+
+
+def test_device_gradient_refuses_a_view_drawn_in_tiles():
+    """A view whose fragments exceed the append buffer's budget is drawn in tiles, which the
+    backward kernel does not follow: a one-line DeviceError naming the view, not a wrong gradient."""
+    from xray_projector.compute import DeviceError
+    from xray_projector.compute.opencl.projector import GradientProjector
+
+    scene = _mesh_scene(out_of_view=False)
+    projector = GradientProjector(batch_views=1, max_fragments=256, min_fragments=64)
+    with pytest.raises(DeviceError, match="view 1: .* tiles"):
+        projector.backward_view(scene, 1, lambda rendered: np.zeros((2, 22, 26)), projector.prepare(scene))
