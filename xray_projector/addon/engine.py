@@ -147,14 +147,14 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
     def render(self, depsgraph):
         scene = depsgraph.scene
         try:
-            self._render_frame(scene)
+            self._render_frame(scene, depsgraph.view_layer.name)
         except user_errors() as exc:
             self.report({"ERROR"}, user_message(exc))
         except Exception as exc:  # a bug: the log keeps the traceback, the report one line
             log.exception("X-ray render of frame %d failed", scene.frame_current)
             self.report({"ERROR"}, f"X-ray render failed: {type(exc).__name__}: {exc}")
 
-    def _render_frame(self, scene):
+    def _render_frame(self, scene, layer: str):
         settings = frame_settings(scene)
         job = RenderJob(scene, settings, update_images=False, extra_outputs=extra_outputs(settings))
         self.update_stats("X-ray Projector", "reading the scene")
@@ -167,14 +167,14 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
         job.run(progress=lambda done, total: self.update_progress(done / max(total, 1)))
         if self.test_break():
             return
-        self._fill_result(job)
+        self._fill_result(job, layer)
 
-    def _fill_result(self, job):
+    def _fill_result(self, job, layer: str):
         channels = {name: array[0] for name, array in job.results.items()}
         for name in channels:
             self.add_pass(pass_name(name), 1, "X")
         width, height = job.compute_scene.geometry.detector
-        result = self.begin_result(0, 0, width, height)
+        result = self.begin_result(0, 0, width, height, layer=layer)  # Blender renders each view layer apart
         try:
             passes = result.layers[0].passes
             passes[COMBINED].rect = result_rect(combined_pixels(channels))
