@@ -203,6 +203,22 @@ def test_animation_writes_each_frame_of_a_stepped_range(scene, tmp_path):
         assert float(header["X-ray Time"]) == frame
 
 
+def test_blenders_overwrite_setting_keeps_existing_frames(scene, tmp_path):
+    """Blender's own output rules apply to the engine's frames: Overwrite off skips a frame whose file exists."""
+    add_sphere((0.0, 0.0, 0.0))
+    camera_scene(scene, size=(16, 12), percentage=100, aspect=(1.0, 1.0))
+    scene.xray.tolerance = 0.0  # automatic: this test checks files, not values
+    scene.frame_start, scene.frame_end, scene.frame_step = 1, 3, 1
+    multilayer_exr(scene, str(tmp_path / "keep_#"))
+    scene.render.use_overwrite = False
+    kept = tmp_path / "keep_2.exr"
+    kept.write_bytes(b"an earlier render")
+    assert bpy.ops.render.render(animation=True) == {"FINISHED"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep_1.exr", "keep_2.exr", "keep_3.exr"]
+    assert kept.read_bytes() == b"an earlier render"
+    assert read_layers(tmp_path / "keep_3.exr")[0]["Line Integral"].max() > 0.5
+
+
 def test_single_layer_exr_and_png_hold_the_combined_image(scene, tmp_path):
     add_sphere((0.0, 0.0, 0.0))
     camera_scene(scene, size=(32, 24), percentage=100, aspect=(1.0, 1.0))
