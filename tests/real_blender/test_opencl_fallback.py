@@ -41,9 +41,12 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import build_extension as be  # noqa: E402
 
+from xray_projector.compute.physics.materials import material_from_spec  # noqa: E402
+
 ADDON = "bl_ext.user_default.xray_projector"
 RADIUS_MM = 50.0
-SOFT_TISSUE_MU = 0.01916  # 1/mm, the default material
+# 1/mm: the default material, the soft tissue preset, as compute/physics evaluates it at 70 keV
+SOFT_TISSUE_MU = float(material_from_spec("soft_tissue", {"database": "soft_tissue", "density": 1.0}).mu([70.0])[0])
 
 # Run inside Blender: what the process has loaded, what the add-on decided, and
 # (with "render") a NURBS sphere's two views, written nowhere.
