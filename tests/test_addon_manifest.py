@@ -56,11 +56,11 @@ def test_manifest_passes_blenders_own_validation(manifest):
 def test_wheels_cover_every_platform_and_python(manifest):
     wheels = manifest["wheels"]
     names = {be.wheel_tags(w)["name"].lower() for w in wheels}
-    assert names == {"pyopencl", "pytools", "platformdirs", "typing_extensions", "siphash24", "openexr"}
+    assert names == {"pyopencl", "pytools", "platformdirs", "typing_extensions", "siphash24", "openexr", "xraylib"}
     assert not any(be.wheel_tags(w)["name"].lower() == "numpy" for w in wheels)
     for platform in PLATFORMS:
         chosen = be.wheels_for_platform(wheels, platform)
-        for package in ("pyopencl", "siphash24", "openexr"):
+        for package in ("pyopencl", "siphash24", "openexr", "xraylib"):
             pythons = {be.wheel_tags(w)["python"] for w in chosen if be.wheel_tags(w)["name"].lower() == package}
             assert pythons == {"cp311", "cp313"}, (platform, package, pythons)
         for package in ("pytools", "platformdirs", "typing_extensions"):
