@@ -123,12 +123,12 @@ def test_a_curve_without_bevel_is_named_and_left_out(scene):
     one_view(scene)
     errors = mod("compute.errors")
     with pytest.raises(errors.XrayError, match=r"nothing to project: .*curves with a bevel or extrusion.*"
-                                               r"object 'Path': the curve has no surface .*Bevel Depth"):
+                                               r"object 'Path': the curve encloses no volume .*Bevel Depth"):
         mod("addon.api").scene_dict(scene)
     blender_env.nurbs_sphere(radius_m=0.02)
     _, compute_scene, warnings = render(scene)
     assert [o.name for o in compute_scene.objects] == ["Sphere"]
-    assert any(w.startswith("object 'Path': the curve has no surface") and "not projected" in w for w in warnings)
+    assert any(w.startswith("object 'Path': the curve encloses no volume") and "not projected" in w for w in warnings)
 
 
 @pytest.mark.parametrize("kind", ["metaball", "text"])
@@ -193,3 +193,16 @@ def test_an_object_of_a_type_without_surface_is_named(scene):
     assert [w for w in warnings if "Smoke" in w] == [
         "object 'Smoke' is a volume, which has no closed surface (X-ray Projector projects NURBS surfaces, meshes, "
         "curves with a bevel or extrusion, text and metaballs): not projected"]
+
+
+def test_flat_text_is_named_and_left_out(scene):
+    label = bpy.data.curves.new("Label", "FONT")
+    label.body = "L"
+    label.size = 0.02
+    scene.collection.objects.link(bpy.data.objects.new("Label", label))
+    blender_env.nurbs_sphere(radius_m=0.02)
+    one_view(scene)
+    _, compute_scene, warnings = render(scene)
+    assert [o.name for o in compute_scene.objects] == ["Sphere"]
+    assert "object 'Label': the text is flat; give it an Extrude (Object Data > Geometry) to project it: " \
+           "not projected" in warnings

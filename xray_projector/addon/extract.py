@@ -34,7 +34,7 @@ from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
 from . import imaging
 from .object_materials import MaterialTable, part_materials
-from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, has_faces, is_metaball_basis,
+from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, encloses_volume, is_metaball_basis,
                            no_surface_message, split_by_material, unsupported_message, weld)
 from .camera import lens_of
 from .settings import Settings, object_settings
@@ -475,14 +475,16 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
 
 def _objects_to_project(scene, view_layer, objects, warnings: list) -> list:
     """``objects``, or the included objects of the view layer, less the curves, text and metaballs
-    without a surface; those and the view layer's rendered objects of a type that has no surface
-    (volumes, point clouds, hair, grease pencil) are named in ``warnings``; an error when none is left."""
+    that enclose no volume (flat or without faces); those and the view layer's rendered objects of a
+    type without a surface (volumes, point clouds, hair, grease pencil) are named in ``warnings``;
+    an error when none is left."""
     unsupported = [] if objects is not None else [
-        unsupported_message(ob) for ob in view_layer.objects if ob.type in UNSUPPORTED_TYPES and _rendered(ob, view_layer)
+        unsupported_message(ob) for ob in view_layer.objects
+        if ob.type in UNSUPPORTED_TYPES and _rendered(ob, view_layer)
     ]
     objects = included_objects(scene, view_layer) if objects is None else list(objects)
     depsgraph = view_layer.depsgraph
-    surfaceless = [ob for ob in objects if ob.type in CURVE_TYPES and not has_faces(ob, depsgraph)]
+    surfaceless = [ob for ob in objects if ob.type in CURVE_TYPES and not encloses_volume(ob, depsgraph)]
     left_out = [no_surface_message(ob) for ob in surfaceless] + unsupported
     warnings += [f"{message}: not projected" for message in left_out]
     objects = [ob for ob in objects if ob not in surfaceless]

@@ -54,8 +54,11 @@ def weld(vertices: np.ndarray, triangles: np.ndarray, material_indices: np.ndarr
     return unique, welded[keep], material_indices[keep]
 
 
-def has_faces(ob, depsgraph) -> bool:
-    """Whether the object's evaluated mesh has faces (a curve without bevel or extrusion has none)."""
+def encloses_volume(ob, depsgraph) -> bool:
+    """Whether a curve, text or metaball can enclose a volume: a curve or text needs a bevel or an
+    extrusion (flat, its faces are a sheet), and each needs faces in its evaluated mesh."""
+    if ob.type in ("CURVE", "FONT") and ob.data.extrude <= 0 and not _bevelled(ob.data):
+        return False
     ob_eval = ob.evaluated_get(depsgraph)
     mesh = ob_eval.to_mesh()
     try:
@@ -70,28 +73,30 @@ def unsupported_message(ob) -> str:
             f"(X-ray Projector projects {SUPPORTED})")
 
 
+def _bevelled(curve) -> bool:
+    return curve.bevel_object is not None if curve.bevel_mode == "OBJECT" else curve.bevel_depth > 0
+
+
 def no_surface_message(ob) -> str:
-    """Why an object's evaluated mesh has no faces, and what to change."""
+    """Why an object encloses no volume (``encloses_volume``) or its mesh has no faces, and what to change."""
     label = f"object {ob.name!r}"
     if ob.type == "CURVE":
-        return (f"{label}: the curve has no surface (no faces); give it a Bevel Depth or an Extrude "
-                "(Object Data > Geometry) to project it")
+        return (f"{label}: the curve encloses no volume (no bevel or extrusion); give it a Bevel Depth or an "
+                "Extrude (Object Data > Geometry) to project it")
     if ob.type == "FONT":
-        return f"{label}: the text has no faces; give it an Extrude (Object Data > Geometry)"
+        return f"{label}: the text is flat; give it an Extrude (Object Data > Geometry) to project it"
     if ob.type == "META":
         return f"{label}: the metaball gives no surface (its elements may be too small or negative)"
     return f"{label}: the mesh has no faces; x-ray path lengths need a closed surface"
 
 
 def open_surface_hint(ob) -> str:
-    """What closes an open curve or text mesh, '' for other objects."""
-    data = getattr(ob, "data", None)
-    if ob.type == "CURVE" and data is not None and (data.bevel_depth > 0 or data.bevel_object is not None):
-        if not data.use_fill_caps:
-            return "; enable Fill Caps (Object Data > Geometry > Bevel) to close the ends"
-    if ob.type in ("CURVE", "FONT") and data is not None and data.extrude <= 0 and data.bevel_depth <= 0:
-        return "; a flat curve or text needs an Extrude (Object Data > Geometry) to enclose a volume"
-    return ""
+    """What closes an open curve's mesh, '' for other objects."""
+    if ob.type != "CURVE":
+        return ""
+    if _bevelled(ob.data):
+        return "" if ob.data.use_fill_caps else "; enable Fill Caps (Object Data > Geometry > Bevel) to close its ends"
+    return "; an extruded curve encloses a volume only when closed (Cyclic) and filled (Fill Mode Both)"
 
 
 def split_by_material(ob, vertices: np.ndarray, triangles: np.ndarray, materials: list) -> list:
@@ -119,5 +124,7 @@ def _check_closed(ob, material: str, vertices: np.ndarray, triangles: np.ndarray
     try:
         orient_closed_mesh(vertices, triangles, label)
     except SceneError as exc:
-        hint = open_surface_hint(ob) or ("; each X-ray material's faces must enclose a volume of their own" if several else "")
+        hint = open_surface_hint(ob)
+        if not hint and several:
+            hint = "; each X-ray material's faces must enclose a volume of their own"
         raise ShapeError(f"{exc}{hint}") from None
