@@ -76,7 +76,8 @@ def test_engine_renders_a_frame_and_an_animation_into_blenders_files(blender, wo
 
 def test_f12_in_the_interface_renders_in_blenders_render_thread(blender, work):
     """F12 with a window (Xvfb): Blender runs the engine in its render job's thread, while the
-    interface stays live; the file written is the same as in background."""
+    interface stays live; the file written is the same as in background. Before it, the sweep
+    button switches an open Image Editor to its result."""
     out = work / "engine_gui"
     result = blender.python(SCENE_SCRIPT, [out.inside], timeout=300)
     assert result.returncode == 0, output(result)
@@ -86,6 +87,8 @@ def test_f12_in_the_interface_renders_in_blenders_render_thread(blender, work):
     result = in_root(f"xvfb-run -a -s '-screen 0 1280x800x24' {gui}", timeout=400, env={"HOME": blender.home.inside})
     assert result.returncode == 0, output(result)
     report = json.loads((out.host / "gui.json").read_text())
+    # the sweep button switched the open Image Editor to its windowed line-integral image
+    assert report["sweep"] == ["FINISHED"] and report["image_editor"] == "X-ray line_integral display", report
     assert report["operator"] == ["RUNNING_MODAL"] and not report.get("timed_out"), report
     assert report["files"] == ["xray_###.exr"], report  # write_still keeps the # (Blender's rule for stills)
     check_frame(out.host / "frames" / "xray_###.exr", truth, 1)
