@@ -126,6 +126,7 @@ def test_tube_spectrum_focal_spot_and_rays_per_pixel_fields(scene):
     props.use_focal_spot = True
     props.focal_spot_size = (0.8, 0.4)  # mm
     props.focal_spot_shape = "GAUSSIAN"
+    props.focal_spot_auto_samples = False
     props.focal_spot_samples = 4
     assert imaging_fields(scene) == {
         "rays_per_pixel": 3,
@@ -269,7 +270,8 @@ def test_other_bad_values_name_their_setting(scene, tmp_path):
     with pytest.raises(errors.XrayError, match="rays per pixel must be an integer from 1 to 16"):
         api.scene_dict(scene, rays_per_pixel=17)
     with pytest.raises(errors.XrayError, match="focal spot samples must be an integer from 1 to 8"):
-        api.scene_dict(scene, use_focal_spot=True, focal_spot_samples=9)
+        api.scene_dict(scene, use_focal_spot=True, focal_spot_auto_samples=False, focal_spot_samples=9)
+    api.scene_dict(scene, use_focal_spot=True, focal_spot_samples=9)  # Auto Samples: the count is not read
 
 
 # --------------------------------------------------------------------------- the panel
@@ -313,7 +315,8 @@ def test_panel_shows_only_the_relevant_fields(scene):
     props.use_focal_spot = True
     shown = drawn(scene)
     assert {"spectrum_csv", "bin_width_kev", "thresholds_kev", "n0", "seed", "electronic_noise",
-            "focal_spot_size", "focal_spot_shape", "focal_spot_samples"} <= set(shown)
+            "focal_spot_size", "focal_spot_shape", "focal_spot_auto_samples"} <= set(shown)
+    assert "focal_spot_samples" not in shown  # Auto Samples (the default) chooses the count
     assert "energy_kev" not in shown and "tube_kvp" not in shown
     props.spectrum_source = "TUBE"
     props.thresholds_kev = "40,abc"
@@ -358,11 +361,35 @@ def test_import_round_trip_tube_photon_counting_noise_focal_spot(scene, tmp_path
     props.use_focal_spot = True
     props.focal_spot_size = (0.8, 0.4)
     props.focal_spot_shape = "GAUSSIAN"
+    props.focal_spot_auto_samples = False
     props.focal_spot_samples = 4
     exported, fresh = export_reset_import(scene, tmp_path / "tube.json")
     assert set(exported) == set(IMAGING_KEYS) - {"energy_keV"}  # every field is exercised
     assert imported_fields(fresh) == exported
     assert fresh.xray.imaging == "DETECTOR" and fresh.xray.spectrum_source == "TUBE"
+
+
+def test_focal_spot_samples_follow_the_compute_default_and_auto_imports(scene, tmp_path):
+    props = tiny(scene)
+    props.use_focal_spot = True
+    props.focal_spot_size = (2.0, 0.5)  # mm: a wide uniform spot, so the engine's count is above 1 x 1
+    data = mod("addon.api").scene_dict(scene)
+    assert data["focal_spot"]["samples"] == "auto"
+    without_samples = {**data, "focal_spot": {k: v for k, v in data["focal_spot"].items() if k != "samples"}}  # the compute engine's own default
+    load_scene = mod("compute").load_scene
+    engine_default = load_scene(without_samples).focal_spot.samples
+    assert load_scene(data).focal_spot.samples == engine_default
+    assert max(engine_default) > 1
+
+    exported, fresh = export_reset_import(scene, tmp_path / "auto.json")
+    assert exported["focal_spot"]["samples"] == "auto"
+    assert fresh.xray.focal_spot_auto_samples and imported_fields(fresh) == exported
+    document = json.loads((tmp_path / "auto.json").read_text(encoding="utf-8"))
+    document["focal_spot"]["samples"] = 5
+    (tmp_path / "five.json").write_text(json.dumps(document), encoding="utf-8")
+    fresh = blender_env.reset()
+    mod("addon.import_scene").import_scene(tmp_path / "five.json", fresh)
+    assert not fresh.xray.focal_spot_auto_samples and fresh.xray.focal_spot_samples == 5
 
 
 def test_import_round_trip_monochromatic_energy_and_noise(scene, tmp_path):

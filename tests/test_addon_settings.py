@@ -54,10 +54,11 @@ IMAGING_EXAMPLES = {
     "seed": (4, NOISE, {"seed": 4}),
     "electronic_noise": (2.0, NOISE, {"detector.electronic_noise": 2.0}),
     "rays_per_pixel": (2, {}, {"rays_per_pixel": 2}),
-    "use_focal_spot": (True, {}, {"focal_spot.size_mm": [0.8, 0.8], "focal_spot.samples": 3}),
+    "use_focal_spot": (True, {}, {"focal_spot.size_mm": [0.8, 0.8], "focal_spot.samples": "auto"}),
     "focal_spot_size": ((0.5, 0.25), SPOT, {"focal_spot.size_mm": [0.5, 0.25]}),
     "focal_spot_shape": ("GAUSSIAN", SPOT, {"focal_spot.shape": "gaussian"}),
-    "focal_spot_samples": (5, SPOT, {"focal_spot.samples": 5}),
+    "focal_spot_samples": (5, {**SPOT, "focal_spot_auto_samples": False}, {"focal_spot.samples": 5}),
+    "focal_spot_auto_samples": (False, SPOT, {"focal_spot.samples": 3}),
 }
 # geometry settings -> a value other than the default (mm, degrees)
 GEOMETRY_EXAMPLES = {

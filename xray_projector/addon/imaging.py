@@ -15,6 +15,7 @@ import re
 from pathlib import Path
 
 from ..compute.checks import finite_number, whole_number
+from ..compute.physics.focal_spot import AUTO as AUTO_SAMPLES
 from ..compute.scene.model import DEFAULT_ENERGY_KEV
 from .errors import SettingsError
 from .setting_table import IMAGING_PROPERTIES
@@ -101,7 +102,8 @@ def check_imaging(s) -> None:
         _choice(s.focal_spot_shape, tuple(FOCAL_SPOT_SHAPES), "focal spot shape")
         for size in s.focal_spot_size:
             _number_setting(size, "focal spot size (mm)", minimum=0)  # 0 along one axis is a line focus
-        _integer_setting(s.focal_spot_samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)
+        if not s.focal_spot_auto_samples:
+            _integer_setting(s.focal_spot_samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)
     if s.imaging != "DETECTOR":
         return
     _check_spectrum(s)
@@ -156,7 +158,7 @@ def scene_fields(s, resolve=str) -> dict:
         fields["focal_spot"] = {
             "size_mm": [float(s.focal_spot_size[0]), float(s.focal_spot_size[1])],
             "shape": FOCAL_SPOT_SHAPES[s.focal_spot_shape],
-            "samples": int(s.focal_spot_samples),
+            "samples": AUTO_SAMPLES if s.focal_spot_auto_samples else int(s.focal_spot_samples),
         }
     return fields
 
@@ -370,5 +372,13 @@ def _focal_spot_settings(value, skip) -> dict:
         "use_focal_spot": True,
         "focal_spot_size": tuple(_number_setting(mm, "focal spot size (mm)", minimum=0) for mm in size),
         "focal_spot_shape": shapes[_choice(spec.get("shape", "uniform"), tuple(shapes), "focal spot shape")],
-        "focal_spot_samples": _integer_setting(spec.get("samples", 3), "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES),
+        **_focal_spot_samples_settings(spec.get("samples", AUTO_SAMPLES)),
     }
+
+
+def _focal_spot_samples_settings(samples) -> dict:
+    """``"auto"`` (the engine's default) or a count n (n x n source positions)."""
+    if samples == AUTO_SAMPLES:
+        return {"focal_spot_auto_samples": True}
+    return {"focal_spot_auto_samples": False,
+            "focal_spot_samples": _integer_setting(samples, "focal spot samples", 1, MAX_FOCAL_SPOT_SAMPLES)}

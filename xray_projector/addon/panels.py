@@ -305,7 +305,9 @@ class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
             sub = col.column()
             sub.prop(props, "focal_spot_size")
             sub.prop(props, "focal_spot_shape")
-            sub.prop(props, "focal_spot_samples")
+            sub.prop(props, "focal_spot_auto_samples")
+            if not props.focal_spot_auto_samples:
+                sub.prop(props, "focal_spot_samples")
 
 
 CLASSES = (

@@ -431,6 +431,12 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Samples", description="n: n × n source positions across the spot",
         default=_SCENE_DEFAULTS["focal_spot_samples"], min=1, max=8,
     )
+    focal_spot_auto_samples: BoolProperty(
+        name="Auto Samples",
+        description="As many source positions as keep the edges' penumbra converged (the compute engine's "
+        "\"samples\": \"auto\"); off: the Samples count",
+        default=_SCENE_DEFAULTS["focal_spot_auto_samples"],
+    )
 
 
 CLASSES = (XrayMaterialSettings, XrayObjectSettings, XraySceneSettings)

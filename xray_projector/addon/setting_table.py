@@ -94,6 +94,7 @@ SCENE = (
     Row("focal_spot_size", "focal_spot_size", "length_pair", "focal_spot.size_mm", "imaging"),
     Row("focal_spot_shape", "focal_spot_shape", "value", "focal_spot.shape", "imaging"),
     Row("focal_spot_samples", "focal_spot_samples", "int", "focal_spot.samples", "imaging"),
+    Row("focal_spot_auto_samples", "focal_spot_auto_samples", "bool", "focal_spot.samples", "imaging"),
 )
 
 MATERIAL = (

@@ -75,7 +75,7 @@ class Settings:
     previews: bool = True
     write_files: bool = True
     device: str | None = None  # compute.opencl.device spec; None: preferences, environment, default rule
-    strategy: str = "local"
+    strategy: str = "auto"  # compute.opencl.device.rasterize_strategy picks per device
     # imaging (addon/imaging.py turns these into scene-file fields); the defaults add none
     imaging: str = "MONOCHROMATIC"  # or "DETECTOR": spectrum, detector model, optional noise
     spectrum_source: str = "MONOCHROMATIC"  # or "CSV", "TUBE"
@@ -98,7 +98,9 @@ class Settings:
     use_focal_spot: bool = False
     focal_spot_size: tuple = (0.8, 0.8)  # mm along u and v: full width (uniform) or FWHM (Gaussian)
     focal_spot_shape: str = "UNIFORM"  # or "GAUSSIAN"
-    focal_spot_samples: int = 3
+    focal_spot_samples: int = 3  # n x n source positions when not automatic
+    # the compute engine's default ("samples": "auto"): the fewest strips that converge the penumbra
+    focal_spot_auto_samples: bool = True
     mm_per_unit: float = 1000.0  # scene unit scale * 1000
     extra: dict = field(default_factory=dict)
 
