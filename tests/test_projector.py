@@ -256,6 +256,25 @@ def test_global_and_local_strategies_agree_and_are_deterministic():
         np.testing.assert_array_equal(b[key], c[key])  # bit-identical across runs
 
 
+def test_auto_strategy_is_the_devices_own_and_draws_the_same_images():
+    """strategy="auto" (the default) is local on a GPU, global on a CPU (device.rasterize_strategy,
+    by CL_DEVICE_TYPE), and every strategy gives bit-identical images: the resolve sorts each
+    pixel's list, so the order the rasterizer appended in does not matter."""
+    import pyopencl as cl
+
+    auto = Projector()
+    kind_is_gpu = bool(auto.device.type & cl.device_type.GPU)
+    assert auto.strategy == ("local" if kind_is_gpu else "global")
+    scene = organ_like_scene()
+    outputs = ("line_integral", "path_length")
+    images = {s: Projector(auto.device, strategy=s).render(scene, outputs=outputs) for s in ("local", "global")}
+    drawn = auto.render(scene, outputs=outputs)
+    assert drawn["line_integral"].max() > 1.0  # the organs are drawn, not a blank image
+    for strategy, other in images.items():
+        for key in drawn:
+            np.testing.assert_array_equal(drawn[key], other[key], err_msg=f"{strategy}: {key}")
+
+
 def test_organ_scene_matches_reference():
     scene = organ_like_scene(views=1)
     out = render(scene, outputs=("line_integral", "intensity", "path_length"))

@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument(
         "--views", metavar="A:B", default=None, help="render views A to B-1 (Python slice, e.g. 0:4, 5, 3:, :2, 0:8:2)"
     )
-    render.add_argument("--strategy", choices=("local", "global"), default="local", help="work distribution on the device")
+    render.add_argument("--strategy", choices=("auto", "local", "global"), default="auto",
+                        help="work distribution on the device (auto: local on a GPU, global on a CPU; same images)")
     render.add_argument(
         "--outputs",
         metavar="LIST",

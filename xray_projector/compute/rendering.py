@@ -25,7 +25,7 @@ VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
 _projectors = ContextCache("projectors")  # by device, then strategy and options; opencl.cache.release() drops them
 
 
-def get_projector(device=None, strategy: str = "local", **options) -> Projector:
+def get_projector(device=None, strategy: str = "auto", **options) -> Projector:
     """The projector of ``device`` (a spec or a pyopencl device), made at the first call."""
     rest = (strategy, tuple(sorted(options.items())))
     return _projectors.get(str(device) if device is not None else None, rest,
@@ -84,7 +84,7 @@ def check_render_memory(scene, outputs, host_views: int, device_views: int, devi
             f"at most {_gigabytes(device.max_mem_alloc_size)} in one buffer); use a smaller detector")
 
 
-def render(scene, device=None, outputs=("line_integral",), views=None, strategy="local", progress=None, **options):
+def render(scene, device=None, outputs=("line_integral",), views=None, strategy="auto", progress=None, **options):
     """Project ``scene``; returns float32 arrays of shape (views, H, W).
 
     ``outputs`` may name ``line_integral`` (always returned), ``intensity``,

@@ -154,6 +154,16 @@ def is_gpu(device) -> bool:
     return bool(device.type & cl.device_type.GPU)
 
 
+def rasterize_strategy(device) -> str:
+    """The rasterizer's strategy for ``strategy="auto"`` on this device (both give the same
+    images: the resolve sorts each pixel's list). ``local``, one reservation of the append
+    buffer per work-group, spares a GPU thousands of contended atomics on the tail; on a CPU
+    (PoCL) the tail's atomic is cheap, while ``local`` runs the inclusion test twice (count,
+    then write) and its barriers make PoCL keep every work-item's triangle across the
+    work-group loop: ``global`` rasterizes about a third faster there (docs/benchmarks.md)."""
+    return "local" if is_gpu(device) else "global"
+
+
 def choose_device(spec: str | None = None):
     """The pyopencl device named by ``spec``, the environment, or the default rule."""
     spec = spec if spec is not None else os.environ.get(ENV_VAR) or None

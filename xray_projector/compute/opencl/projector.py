@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .device import build_program, choose_device, enqueue_copy
+from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, orientation_sign, reaching_behind, source_position
 
@@ -31,7 +31,7 @@ VIEW_PARAMS = 32  # doubles per view, kernels/project.cl
 COUNTERS_PER_VIEW = 4
 COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(4)
 NULL_NODE = 0xFFFFFFFF
-STRATEGIES = ("local", "global")
+STRATEGIES = ("auto", "local", "global")  # auto: the device's own (device.rasterize_strategy)
 KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
 GRADIENT_FILES = KERNEL_FILES + ("gradient.cl",)
 
@@ -346,7 +346,7 @@ class Projector:
     def __init__(
         self,
         device=None,
-        strategy: str = "local",
+        strategy: str = "auto",
         batch_views: int = 8,
         private_capacity: int = 64,
         max_fragments: int | None = None,
@@ -368,7 +368,7 @@ class Projector:
         props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
         self.queue = cl.CommandQueue(self.context, properties=props)
         self.profile = profile
-        self.strategy = strategy
+        self.strategy = rasterize_strategy(self.device) if strategy == "auto" else strategy
         self.batch_views = max(1, int(batch_views))
         self.private_capacity = int(private_capacity)
         if depth_precision not in ("float", "double"):
@@ -401,8 +401,7 @@ class Projector:
         self._buffers: dict[str, tuple[int, object]] = {}
         # Moving NURBS surfaces are tessellated on a GPU (float32, no host round
         # trip); on a CPU device the float64 host evaluation is as fast.
-        is_gpu = bool(self.device.type & cl.device_type.GPU)
-        self.device_tessellation = is_gpu if device_tessellation is None else bool(device_tessellation)
+        self.device_tessellation = is_gpu(self.device) if device_tessellation is None else bool(device_tessellation)
         self.cull_objects = bool(cull_objects)
         self.stats = RenderStats()
         self._i0 = 1.0

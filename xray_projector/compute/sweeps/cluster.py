@@ -275,7 +275,7 @@ def render_sweep_dask(
     chunk_views: int = DEFAULT_CHUNK_VIEWS,
     outputs=("line_integral",),
     device=None,
-    strategy: str = "local",
+    strategy: str = "auto",
     overwrite: bool = False,
     previews: bool = True,
     resume: bool = False,

@@ -446,7 +446,7 @@ def render_sweep(
     outputs=("line_integral",),
     views=None,
     chunk_views: int | None = DEFAULT_CHUNK_VIEWS,
-    strategy: str = "local",
+    strategy: str = "auto",
     overwrite: bool = False,
     previews: bool = True,
     progress=None,
