@@ -15,7 +15,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "xray_projector"
 # inside its own folder (shapes/ and physics/ share a layer but not each other).
 LAYERS = [
     ("xray_projector._version", "xray_projector.compute.errors", "xray_projector.compute.geometry",
-     "xray_projector.compute.checks"),
+     "xray_projector.compute.checks", "xray_projector.compute.toolkit_geometry"),
     ("xray_projector.compute.scene",),
     ("xray_projector.compute.shapes", "xray_projector.compute.physics"),
     ("xray_projector.compute.loading",),

@@ -23,7 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from xray_projector.compute.loading import CIRCULAR_FIELDS, GEOMETRY_FIELDS, IMAGING_FIELDS, MATRICES_FIELDS, SCENE_FIELDS  # noqa: E402
+from xray_projector.compute.loading import (CIRCULAR_FIELDS, CONE_VEC_FIELDS, GEOMETRY_FIELDS, HELICAL_FIELDS,  # noqa: E402
+                                            IMAGING_FIELDS, MATRICES_FIELDS, RTK_FIELDS, SCENE_FIELDS)
 from xray_projector.compute.physics.absorption import DETECTOR_FIELDS  # noqa: E402
 from xray_projector.compute.physics.focal_spot import FOCAL_SPOT_FIELDS  # noqa: E402
 from xray_projector.compute.physics.materials import MATERIAL_FIELDS, database_names, material_from_spec  # noqa: E402
@@ -48,7 +49,10 @@ TABLES = {
     "nurbs_surface": (NURBS_FIELDS, True),
     "geometry": (GEOMETRY_FIELDS, False),
     "circular": (CIRCULAR_FIELDS, True),
+    "helical": (HELICAL_FIELDS, True),
     "matrices": (MATRICES_FIELDS, True),
+    "cone_vec": (CONE_VEC_FIELDS, True),
+    "rtk": (RTK_FIELDS, True),
 }
 BLOCK = re.compile(r"(<!-- fields: (?P<name>[^>]+?) -->\n)(?P<table>.*?)(<!-- end fields -->)", re.S)
 MATERIALS_BLOCK = re.compile(r"(<!-- materials at 70 keV -->\n)(?P<table>.*?)(<!-- end materials -->)", re.S)

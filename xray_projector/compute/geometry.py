@@ -17,6 +17,9 @@ front view); the detector's u axis (columns) is +x and its v axis (rows) is
 turn source and detector counter-clockwise about +z (right-hand rule).
 The principal point is the detector centre ``((W-1)/2, (H-1)/2)`` plus
 ``principal_point_offset`` in pixels.
+
+Helical trajectory: each view of the circular one with source and detector raised along +z
+by the view's ``source_z``.
 """
 
 from __future__ import annotations
@@ -83,6 +86,30 @@ def circular_matrices(
         extrinsics = np.hstack([rotation, (-rotation @ source)[:, None]])
         matrices.append(intrinsics @ extrinsics)
     return np.array(matrices).reshape(-1, 3, 4)
+
+
+def helical_matrices(
+    sid: float,
+    sdd: float,
+    detector: tuple[int, int],
+    pixel_size: tuple[float, float],
+    angles_deg: np.ndarray,
+    source_z: np.ndarray,
+    principal_point_offset: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """Projection matrices of a helix: each view of the circular trajectory with source and
+    detector raised by its ``source_z`` (mm) along the rotation axis, ``P_circ T(-z)``."""
+    circular = circular_matrices(sid, sdd, detector, pixel_size, angles_deg, principal_point_offset)
+    raise_by = np.tile(np.eye(4), (len(circular), 1, 1))
+    raise_by[:, 2, 3] = -np.asarray(source_z, dtype=np.float64)
+    return circular @ raise_by
+
+
+def helical_source_z(angles_deg: np.ndarray, start_z: float, table_feed: float) -> np.ndarray:
+    """Height (mm) of the source of each view: ``start_z`` at the first, ``table_feed`` more per
+    turn travelled, in whichever direction the angles run."""
+    angles = np.asarray(angles_deg, dtype=np.float64)
+    return start_z + table_feed * np.abs(angles - angles[0]) / 360.0
 
 
 def circular_angles(views: int, start_angle: float = 0.0, arc: float = 360.0) -> np.ndarray:

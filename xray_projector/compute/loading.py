@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, shown
+from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, rows, shown
 from .errors import SceneError
-from .geometry import (Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
+from .geometry import (LENGTH_RANGE_MM, Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
                        check_scene_extent, check_views_finite, circular_angles, circular_matrices,
-                       detector_offsets_mm, penumbra_px_per_mm)
+                       detector_offsets_mm, helical_matrices, helical_source_z, penumbra_px_per_mm)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
@@ -27,6 +27,7 @@ from .physics.spectrum import heel_weights, spectrum_from_spec
 from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
 from .shapes.nurbs.surface import NurbsObject, apply_default_tolerance, read_nurbs_object
+from .toolkit_geometry import CONE_VEC_COLUMNS, check_cone_vec_pixel_size, cone_vec_matrices, read_vector_table, rtk_matrices
 
 # "type" of a scene object -> reader(obj, label, data folder, materials) -> scene object
 OBJECT_READERS = {"mesh": read_mesh_object, "nurbs_surface": read_nurbs_object}
@@ -90,7 +91,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
         raise SceneError(f"{top.label('objects')} is empty: the scene has nothing to project")
     objects = _read_objects(objects_data, where, top.folder, materials)
     check_scene_extent(objects, where)
-    geometry = read_geometry(top.items("geometry", dict), f"{where}: geometry")
+    geometry = read_geometry(top.items("geometry", dict), f"{where}: geometry", top.folder)
     if geometry.description.get("type") == "matrices":  # a circular trajectory's are right by construction
         orient_views(geometry, objects, f"{where}: geometry")
     check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
@@ -228,7 +229,7 @@ MAX_VIEWS = 100_000
 MAX_DETECTOR_SIDE = 32_768  # pixels along a row or a column; real flat panels have at most a few thousand
 GEOMETRY_FIELDS = FieldSet(
     "geometry",
-    Field("type", '`"circular"` or `"matrices"`', required=True),
+    Field("type", '`"circular"`, `"helical"`, `"matrices"`, `"cone_vec"` or `"rtk"`', required=True),
     Field("detector", f"`[W, H]`: pixel columns and rows, integers from 1 to {MAX_DETECTOR_SIDE}", required=True),
     Field("pixel_size", "`[du, dv]`: pixel pitch along a row (u) and a column (v), mm, positive", required=True),
     Field("times", "one scene time per view (a list of numbers); default all `0`. Objects that move are posed at "
@@ -246,6 +247,15 @@ CIRCULAR_FIELDS = FieldSet(
                                     "detector", default=[0.0, 0.0]),
     extends=GEOMETRY_FIELDS,
 )
+HELICAL_FIELDS = FieldSet(
+    "helical",
+    Field("table_feed", "mm the source and detector rise along +z per turn (360 degrees) travelled, either sign; "
+                        "give this or `pitch`", need="one of two"),
+    Field("pitch", "the table feed over the detector's height at the isocentre (`H dv sid / sdd`), either sign; "
+                   "give this or `table_feed`", need="one of two"),
+    Field("start_z", "height of the source (and the central ray) at the first view, mm", default=0.0),
+    extends=CIRCULAR_FIELDS,
+)
 MATRICES_FIELDS = FieldSet(
     "matrices",
     Field("matrices", f"a list of 3x4 matrices, one per view (at most {MAX_VIEWS}), in the conventions above; "
@@ -254,37 +264,118 @@ MATRICES_FIELDS = FieldSet(
                     "recorded in the output files, not used to project"),
     extends=GEOMETRY_FIELDS,
 )
+CONE_VEC_FIELDS = FieldSet(
+    "cone_vec",
+    Field("vectors", f"ASTRA `cone_vec` rows of 12 numbers, one per view (at most {MAX_VIEWS}): source, detector "
+                     "centre, `u` (one column to the next), `v` (one row to the next); inline, or the name of a "
+                     ".npy file or of a text file of rows (spaces or commas, `#` comments)", required=True),
+    Field("unit_mm", "length in mm of one unit of `vectors` (ASTRA geometries in voxel units: the voxel size); "
+                     "`|u|` and `|v|` times it must equal `pixel_size`", default=1.0),
+    Field("angles", "optional: the gantry angle of each view, degrees (one per view); recorded in the output "
+                    "files, not used to project"),
+    extends=GEOMETRY_FIELDS,
+)
+RTK_FIELDS = FieldSet(
+    "rtk",
+    Field("file", "an RTK `ThreeDCircularProjectionGeometry` XML file (as RTK's XML writer and "
+                  "`rtksimulatedgeometry` write them), beside the scene", required=True),
+    Field("detector_origin", "`[x, y]` mm: RTK's detector coordinates of its projection image's pixel (0, 0) "
+                             "(the image origin); default the detector centred, `[-(W-1) du / 2, -(H-1) dv / 2]`"),
+    extends=GEOMETRY_FIELDS,
+)
 
 
-def read_geometry(data: dict, where: str) -> Geometry:
+def read_geometry(data: dict, where: str, folder: DataFolder | str | Path | None = None) -> Geometry:
+    """The geometry of a scene file; data files it names are found in ``folder`` (default the
+    current folder, any path allowed: ``DataFolder.of``)."""
     kind = data.get("type") if isinstance(data, dict) else None
-    fieldset = {"circular": CIRCULAR_FIELDS, "matrices": MATRICES_FIELDS}.get(kind if isinstance(kind, str) else "",
-                                                                               GEOMETRY_FIELDS)
-    fields = Fields(data, where, fieldset)
-    if fieldset is GEOMETRY_FIELDS:
-        raise SceneError(f"{fields.label('type')} must be 'matrices' or 'circular', found {shown(kind)}")
+    fieldset, read_views = GEOMETRY_READERS.get(kind if isinstance(kind, str) else "", (GEOMETRY_FIELDS, None))
+    fields = Fields(data, where, fieldset, DataFolder.of(folder))
+    if read_views is None:
+        raise SceneError(f"{fields.label('type')} must be one of {', '.join(map(repr, GEOMETRY_READERS))}, "
+                         f"found {shown(kind)}")
     fields.value("type")
     detector = fields.pair("detector", int, minimum=1, maximum=MAX_DETECTOR_SIDE)
     pixel_size = fields.pair("pixel_size")
     if min(pixel_size) <= 0:
         raise SceneError(f"{fields.label('pixel_size')} must be positive (mm), found {list(pixel_size)}")
-    if kind == "matrices":
-        matrices = _read_matrices(fields)
-        angles = _read_per_view(fields, "angles", len(matrices), None)
-    else:
-        sid = fields.number("sid")
-        sdd = fields.number("sdd")
-        if not 0 < sid < sdd:
-            raise SceneError(f"{where}: need 0 < sid < sdd, found sid={sid}, sdd={sdd}")
-        views = fields.integer("views", minimum=1, maximum=MAX_VIEWS)
-        angles = circular_angles(views, fields.number("start_angle"), fields.number("arc"))
-        offset = fields.pair("principal_point_offset")
-        check_circular_values(sid, sdd, pixel_size, offset, fields.label)
-        matrices = circular_matrices(sid, sdd, detector, pixel_size, angles, offset)
+    matrices, angles = read_views(fields, detector, pixel_size)
     check_views_finite(matrices, where)
     times = _read_per_view(fields, "times", len(matrices), 0.0)
     fields.report_unused()
     return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data))
+
+
+def _read_matrix_views(fields: Fields, detector, pixel_size):
+    matrices = _read_matrices(fields)
+    return matrices, _read_per_view(fields, "angles", len(matrices), None)
+
+
+def _read_circle(fields: Fields, pixel_size) -> tuple:
+    """sid, sdd, the view angles and the principal point offset of a circular or helical trajectory."""
+    sid = fields.number("sid")
+    sdd = fields.number("sdd")
+    if not 0 < sid < sdd:
+        raise SceneError(f"{fields.where}: need 0 < sid < sdd, found sid={sid}, sdd={sdd}")
+    views = fields.integer("views", minimum=1, maximum=MAX_VIEWS)
+    angles = circular_angles(views, fields.number("start_angle"), fields.number("arc"))
+    offset = fields.pair("principal_point_offset")
+    check_circular_values(sid, sdd, pixel_size, offset, fields.label)
+    return sid, sdd, angles, offset
+
+
+def _read_circular_views(fields: Fields, detector, pixel_size):
+    sid, sdd, angles, offset = _read_circle(fields, pixel_size)
+    return circular_matrices(sid, sdd, detector, pixel_size, angles, offset), angles
+
+
+def _read_helical_views(fields: Fields, detector, pixel_size):
+    sid, sdd, angles, offset = _read_circle(fields, pixel_size)
+    given = [name for name in ("table_feed", "pitch") if fields.value(name) is not None]
+    if len(given) != 1:
+        raise SceneError(f"{fields.where}: give exactly one of 'table_feed' and 'pitch' (mm per turn, or per "
+                         f"detector height at the isocentre), found {given or 'neither'}")
+    high = LENGTH_RANGE_MM[1]
+    feed = fields.number("table_feed", minimum=-high, maximum=high)
+    if feed is None:
+        feed = fields.number("pitch", minimum=-high, maximum=high) * detector[1] * pixel_size[1] * sid / sdd
+    start_z = fields.number("start_z", minimum=-high, maximum=high)
+    source_z = helical_source_z(angles, start_z, feed)
+    return helical_matrices(sid, sdd, detector, pixel_size, angles, source_z, offset), angles
+
+
+def _read_cone_vec_views(fields: Fields, detector, pixel_size):
+    label = fields.label("vectors")
+    raw = fields.value("vectors")
+    table = read_vector_table(fields.path("vectors"), label) if isinstance(raw, str) else \
+        numeric_array(raw, label, f"a list of rows of {CONE_VEC_COLUMNS} numbers")
+    vectors = rows(table, label, np.float64, CONE_VEC_COLUMNS)
+    if len(vectors) > MAX_VIEWS:
+        raise SceneError(f"{label} holds {len(vectors)} views, more than the {MAX_VIEWS} a scene may have")
+    vectors = vectors * fields.number("unit_mm", positive=True)
+    check_cone_vec_pixel_size(vectors, pixel_size, fields.where)
+    return cone_vec_matrices(vectors, detector, fields.where), _read_per_view(fields, "angles", len(vectors), None)
+
+
+def _read_rtk_views(fields: Fields, detector, pixel_size):
+    width, height = detector
+    centred = (-(width - 1) / 2.0 * pixel_size[0], -(height - 1) / 2.0 * pixel_size[1])
+    origin = fields.pair("detector_origin") or centred
+    matrices, angles = rtk_matrices(fields.path("file"), detector, pixel_size, origin, fields.label("file"))
+    if len(matrices) > MAX_VIEWS:
+        raise SceneError(f"{fields.label('file')} holds {len(matrices)} views, more than the {MAX_VIEWS} a scene "
+                         "may have")
+    return matrices, angles
+
+
+# geometry "type" -> (its fields, reader(fields, detector, pixel_size) -> (matrices, angles or None))
+GEOMETRY_READERS = {
+    "circular": (CIRCULAR_FIELDS, _read_circular_views),
+    "helical": (HELICAL_FIELDS, _read_helical_views),
+    "matrices": (MATRICES_FIELDS, _read_matrix_views),
+    "cone_vec": (CONE_VEC_FIELDS, _read_cone_vec_views),
+    "rtk": (RTK_FIELDS, _read_rtk_views),
+}
 
 
 def _read_matrices(fields: Fields) -> np.ndarray:

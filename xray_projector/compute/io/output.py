@@ -493,7 +493,7 @@ def geometry_document(geometry, views=None, files=None, extra: dict | None = Non
         if files is not None:
             entry["file"] = files[position]
         listed.append(entry)
-    trajectory = {k: v for k, v in geometry.description.items() if k not in ("matrices", "times")}
+    trajectory = {k: v for k, v in geometry.description.items() if k not in ("matrices", "vectors", "times")}
     document = {
         "format": GEOMETRY_FORMAT,
         "version": GEOMETRY_VERSION,

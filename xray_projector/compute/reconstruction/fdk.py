@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DeviceError, OutputError, SceneError
+from ..toolkit_geometry import TO_RTK
 from ..opencl.device import default_queue
 from ..opencl.device import kernel as program_kernel
 
@@ -427,9 +428,8 @@ def calibration_from_volume(volume, water_mask, air_mask=None) -> Calibration:
 
 # --------------------------------------------------------------------------- export
 
-# RTK's fixed frame has the rotation axis along y and the source at angle 0 on +z.
-# Ours maps to it by the proper rotation (x, y, z) -> (x, z, -y):
-TO_RTK = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# RTK's fixed frame has the rotation axis along y and the source at angle 0 on +z; ours maps to
+# it by TO_RTK (toolkit_geometry, which reads RTK's files back).
 
 
 def rtk_parameters(geometry) -> dict:

@@ -401,13 +401,13 @@ def paper_rule_grid(surface: NurbsSurface, voxel_mm: float = 1.0, times=None) ->
 def isocenter_pixel_mm(geometry) -> float:
     """Detector pixel size projected to the isocentre (mm).
 
-    Circular geometries: ``pixel_size * sid / sdd`` (the smaller pixel side).
+    Circular and helical geometries: ``pixel_size * sid / sdd`` (the smaller pixel side).
     Matrix geometries: the footprint of one pixel at the world origin seen in
     the first view.
     """
     desc = getattr(geometry, "description", {}) or {}
     du, dv = geometry.pixel_size
-    if desc.get("type") == "circular" and "sid" in desc and "sdd" in desc:
+    if desc.get("type") in ("circular", "helical") and "sid" in desc and "sdd" in desc:
         return float(min(du, dv) * float(desc["sid"]) / float(desc["sdd"]))
     m = np.asarray(geometry.matrices[0], dtype=np.float64)
     source = -np.linalg.solve(m[:, :3], m[:, 3])
