@@ -8,6 +8,7 @@ matrix), independent of addon/camera.py's matrix.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
@@ -343,3 +344,54 @@ def test_a_new_file_does_not_see_the_previous_files_results(scene):
     new_scene = blender_env.reset()
     assert new_scene.name == first_name  # the same name, as in an unsaved new file
     assert images.show_view(new_scene, 1) == []  # nothing of the previous file's render
+
+
+# --------------------------------------------------------------------------- the placement checks (addon/placement.py)
+def test_an_object_around_the_camera_is_refused_naming_the_camera(scene, tmp_path):
+    add_sphere((0.0, 0.0, 0.0))
+    cam = camera_scene(scene)
+    add_box(tuple(cam.location), 0.2)  # the source inside the box
+    multilayer_exr(scene, str(tmp_path / "refused.exr"))
+    with pytest.raises(RuntimeError) as caught:
+        bpy.ops.render.render(write_still=True)
+    message = str(caught.value).strip()
+    assert len(message.splitlines()) == 1 and "Traceback" not in message
+    assert "object 'Box' reaches behind the source at frame 1 of camera 'Cam'" in message
+    assert "move camera 'Cam' back" in message
+    assert not (tmp_path / "refused.exr").exists()
+
+
+def test_an_object_outside_the_camera_view_is_named_and_the_rest_renders(scene, tmp_path, caplog):
+    sphere_at = (0.0, 0.0, 0.0)
+    add_sphere(sphere_at)
+    add_box((0.5, 0.0, 0.0), 0.06)  # 0.5 m to the side: the view is about 0.15 m wide there
+    cam = camera_scene(scene)
+    path = tmp_path / "partial.exr"
+    multilayer_exr(scene, str(path))
+    with caplog.at_level(logging.WARNING):
+        assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    assert "object 'Box' lies off the detector or behind the source in 1 of 1 views (first: frame 1 of camera " \
+           "'Cam')" in caplog.text
+    passes, _ = read_layers(path)
+    low, high = sphere_bounds(*pixel_rays(scene, cam), sphere_at)
+    sphere = passes["Path Length sphere_stuff"]
+    assert (low > 10).sum() > 30 and np.all(sphere >= low - 2e-3) and np.all(sphere <= high + 2e-3)
+    assert not passes["Path Length box_stuff"].any()
+
+
+def test_nothing_in_the_camera_view_warns_and_renders_air(scene, tmp_path, caplog):
+    add_sphere((0.0, -1.5, 0.0))  # wholly behind the camera at y = -0.8, which looks along +y
+    camera_scene(scene)
+    path = tmp_path / "air.exr"
+    multilayer_exr(scene, str(path))
+    with caplog.at_level(logging.WARNING):
+        assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    assert "nothing reaches the detector: 'Sphere' lie(s) off it or behind the source in every view; point " \
+           "camera 'Cam' at them" in caplog.text
+    passes, _ = read_layers(path)
+    assert not passes["Line Integral"].any() and (passes["Combined"] == 1.0).all()
+    # a sweep From Camera is refused by the same check: its images would all be blank
+    scene.xray.geometry = "CAMERA"
+    scene.xray.camera = scene.camera
+    with pytest.raises(mod("addon.placement").PlacementError, match="point camera 'Cam' at them"):
+        mod("addon.api").render_scene(scene, write_files=False)

@@ -156,7 +156,9 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
 
     def _render_frame(self, scene, layer: str):
         settings = frame_settings(scene)
-        job = RenderJob(scene, settings, update_images=False, extra_outputs=extra_outputs(settings))
+        # an animation's frame whose objects have left the view renders air, with a warning
+        job = RenderJob(scene, settings, update_images=False, extra_outputs=extra_outputs(settings),
+                        blank_allowed=True)
         self.update_stats("X-ray Projector", "reading the scene")
         job.prepare()
         if self.test_break():

@@ -99,11 +99,13 @@ class RenderJob:
     """One render of ``scene`` with ``settings`` (see ``settings.scene_settings``)."""
 
     def __init__(self, scene, settings: Settings | None = None, update_images: bool = True,
-                 keep_arrays: bool = True, extra_outputs: tuple = (), **overrides):
+                 keep_arrays: bool = True, extra_outputs: tuple = (), blank_allowed: bool = False, **overrides):
         """``keep_arrays=False`` (files written) keeps no image of a view once its files are written;
-        ``extra_outputs``: engine outputs beyond the settings' (the render engine's ``counts``)."""
+        ``extra_outputs``: engine outputs beyond the settings' (the render engine's ``counts``);
+        ``blank_allowed``: nothing in view is a warning, not an error (``placement.check_placement``)."""
         self.scene = scene
         self.extra_outputs = tuple(extra_outputs)
+        self.blank_allowed = blank_allowed
         base = settings if settings is not None else scene_settings(scene)
         self.settings = base.replace(**overrides) if overrides else base
         self.update_images = update_images
@@ -126,13 +128,18 @@ class RenderJob:
         from ..compute.loading import read_geometry
 
         geometry = read_geometry(self.extraction.scene["geometry"], f"{scene_label(self.scene)}: geometry")
-        found = self.extraction.warnings + check_placement(hulls_of(self.extraction), geometry, s)
+        found = self.extraction.warnings + check_placement(hulls_of(self.extraction), geometry, s,
+                                                           self.blank_allowed)
         self.warnings += found
         for message in found:
             log.warning("%s", message)
         # the panel's CSV spectrum is any file the user picked, not one beside a scene file
         self.compute_scene = compute.load_scene(self.extraction.scene, allow_outside_paths=True,
                                                 name=scene_label(self.scene))
+        if s.geometry == "CAMERA":
+            # a camera's matrices are oriented (w is the depth along its view axis): the engine's sign guess
+            # for matrices (loading.orient_views) would image objects wholly behind the camera as if in front
+            self.compute_scene.geometry.matrices[:] = geometry.matrices
         self._variants = self._mesh_variants()
         from ..compute.io.output import scene_windows
 

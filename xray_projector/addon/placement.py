@@ -91,10 +91,16 @@ def hulls_of(extraction) -> list:
     return hulls
 
 
-def _view_label(geometry, view: int) -> str:
+def _view_label(geometry, view: int, settings) -> str:
+    if settings.geometry == "CAMERA":  # the camera's views are frames (F12: the current one)
+        return f"frame {float(geometry.times[view]):g} of camera {_camera_name(settings)!r}"
     if geometry.angles is None:
         return f"view {view}"
     return f"view {view} (angle {float(geometry.angles[view]):g}°)"
+
+
+def _camera_name(settings) -> str:
+    return getattr(settings.camera, "name", "the scene camera")
 
 
 def _behind_message(hull: Hull, geometry, view: int, settings) -> str:
@@ -104,8 +110,18 @@ def _behind_message(hull: Hull, geometry, view: int, settings) -> str:
         needed = settings.sid - float(depth.min())  # the circular matrices' w is the depth in mm
         fix = f"increase SID above {needed:.4g} mm (SDD with it) {FIT_HINT}"
     else:
-        fix = "move the camera back or the object in front of it"
-    return f"object {hull.name!r} reaches behind the source at {_view_label(geometry, view)}: {fix}"
+        fix = (f"the camera is the X-ray source: move camera {_camera_name(settings)!r} back (Object > Transform "
+               "> Location) or the object wholly in front of it")
+    return f"object {hull.name!r} reaches behind the source at {_view_label(geometry, view, settings)}: {fix}"
+
+
+def _nothing_seen_message(names: str, settings) -> str:
+    if settings.geometry == "CAMERA":
+        fix = (f"point camera {_camera_name(settings)!r} at them (Object > Transform > Location, Rotation) or widen "
+               "its view (Camera > Lens > Focal Length: shorter)")
+    else:
+        fix = f"move them into the field of view, enlarge the detector (Width, Height, Pixel Size) {FIT_HINT}"
+    return f"nothing reaches the detector: {names} lie(s) off it or behind the source in every view; {fix}"
 
 
 def _misses_detector(points: np.ndarray, matrix: np.ndarray, detector) -> bool:
@@ -121,9 +137,11 @@ def _misses_detector(points: np.ndarray, matrix: np.ndarray, detector) -> bool:
     return bool(u.max() < -0.5 or u.min() > width - 0.5 or v.max() < -0.5 or v.min() > height - 0.5)
 
 
-def check_placement(hulls: list, geometry, settings) -> list:
-    """Raise ``PlacementError`` for a mesh reaching behind the source or nothing on the detector at all;
-    return warnings for objects off the detector (or wholly behind the source) in some views."""
+def check_placement(hulls: list, geometry, settings, blank_allowed: bool = False) -> list:
+    """Raise ``PlacementError`` for a mesh reaching behind the source or, unless ``blank_allowed``, nothing on
+    the detector at all; return warnings for objects off the detector (or wholly behind the source) in some
+    views, and with ``blank_allowed`` for an image of nothing (the render engine: a frame of an animation
+    whose objects have left the camera's view is air, not a failed render)."""
     meshes = [hull for hull in hulls if hull.triangles is not None]
     found = find_object_behind_the_source(meshes, geometry) if meshes else None
     if found is not None:
@@ -135,12 +153,12 @@ def check_placement(hulls: list, geometry, settings) -> list:
                 off[hull.name].append(view)
     views = len(geometry.matrices)
     if all(len(missed) == views for missed in off.values()):
-        names = ", ".join(repr(name) for name in off)
-        raise PlacementError(f"nothing reaches the detector: {names} lie(s) off it or behind the source in every "
-                             f"view; move them into the field of view, enlarge the detector (Width, Height, "
-                             f"Pixel Size) {FIT_HINT}")
+        message = _nothing_seen_message(", ".join(repr(name) for name in off), settings)
+        if not blank_allowed:
+            raise PlacementError(message)
+        return [f"{message}; the image shows air only"]
     return [f"object {name!r} lies off the detector or behind the source in {len(missed)} of {views} views "
-            f"(first: {_view_label(geometry, missed[0])}); it is missing from those images"
+            f"(first: {_view_label(geometry, missed[0], settings)}); it is missing from those images"
             for name, missed in off.items() if missed]
 
 
