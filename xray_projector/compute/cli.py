@@ -99,6 +99,17 @@ def build_parser() -> argparse.ArgumentParser:
                           "a whole file; geometry.json and the previews then cover the recorded views and --views")
     render.add_argument("--no-preview", action="store_true", help="do not write PNG previews")
     render.set_defaults(handler=_cmd_render)
+
+    export = commands.add_parser(
+        "export-geometry",
+        help="write the scene's geometry for reconstruction toolkits (ASTRA, LEAP, RTK)",
+        description="Write into DIR what ASTRA (astra_cone_vec.txt), LEAP (leap_modular_beam.npz) and, for a "
+        "circular sweep, RTK (rtk_geometry.xml) need to reconstruct the views of SCENE.json (docs/scene-format.md).",
+    )
+    export.add_argument("scene", metavar="SCENE.json", help="scene file (docs/scene-format.md)")
+    export.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    export.add_argument("--overwrite", action="store_true", help="replace files of those names in DIR")
+    export.set_defaults(handler=_cmd_export_geometry)
     return parser
 
 
@@ -316,6 +327,22 @@ def _cmd_render(args) -> int:
                          "or seed; docs/physics.md), so there is no detector model to count photons")
     views = parse_views(args.views, scene.geometry.views)
     return _render_and_write(args, scene, views, outputs, not args.no_preview)
+
+
+def _cmd_export_geometry(args) -> int:
+    from .io.files import atomic_write, bytes_writer, check_output_targets
+    from .loading import load_scene
+    from .reconstruction.toolkits import toolkit_files
+
+    scene = load_scene(args.scene)
+    files, left_out = toolkit_files(scene.geometry)
+    folder = check_output_targets(args.out, list(files), overwrite=args.overwrite, create=True)
+    for name, data in files.items():
+        atomic_write(folder / name, bytes_writer(data), overwrite=args.overwrite)
+    for name, why in left_out.items():
+        logging.getLogger(PROG).warning("%s not written: %s", name, why)
+    print(f"{PROG}: wrote {', '.join(files)} into {args.out}", file=sys.stderr)
+    return EXIT_OK
 
 
 def parse_device_option(text: str | None) -> list:

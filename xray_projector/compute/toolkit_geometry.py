@@ -23,6 +23,7 @@ import numpy as np
 
 from .checks import load_npy
 from .errors import SceneError
+from .geometry import source_position
 
 # Ours maps to RTK's fixed frame by the proper rotation (x, y, z) -> (x, z, -y).
 TO_RTK = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -54,6 +55,24 @@ def cone_vec_matrices(vectors: np.ndarray, detector: tuple[int, int], where: str
         inverse = np.linalg.inv(basis)
         matrices.append(np.hstack([inverse, (-inverse @ source)[:, None]]))
     return np.array(matrices).reshape(-1, 3, 4)
+
+
+def cone_vec_rows(matrices: np.ndarray, detector: tuple[int, int], pixel_size) -> np.ndarray:
+    """ASTRA ``cone_vec`` rows (V, 12), mm, of our matrices: the inverse of ``cone_vec_matrices``.
+
+    ``P`` fixes each pixel's ray, not where the detector plane lies along the rays: with
+    ``B = t M^-1`` (``t > 0``, so ``w = t`` on the detector) the plane is placed where ``|u|``
+    is ``pixel_size[0]``.
+    """
+    width, height = detector
+    rows = []
+    for matrix in np.asarray(matrices, dtype=np.float64).reshape(-1, 3, 4):
+        inverse = np.linalg.inv(matrix[:, :3])
+        basis = inverse * (pixel_size[0] / np.linalg.norm(inverse[:, 0]))
+        source = source_position(matrix)
+        centre = source + basis @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0])
+        rows.append(np.concatenate([source, centre, basis[:, 0], basis[:, 1]]))
+    return np.array(rows).reshape(-1, CONE_VEC_COLUMNS)
 
 
 def check_cone_vec_pixel_size(vectors: np.ndarray, pixel_size, where: str, tolerance: float = 1e-6) -> None:

@@ -53,7 +53,8 @@ from .files import (  # noqa: F401  (check_output_targets: part of this module's
     stage_file,
 )
 from ..errors import OutputError
-from ..geometry import source_position
+from ..geometry import principal_axis
+from ..toolkit_geometry import cone_vec_rows
 from .folder import FolderPlan, plan_folder
 
 UNITS = ("line_integral: dimensionless (sum mu*L); cosine_weighted: line_integral times cos(ray, principal ray); "
@@ -452,17 +453,12 @@ GEOMETRY_CONVENTIONS = {
 
 
 def detector_vectors(matrix, detector, pixel_size) -> dict:
-    """Source, detector centre and pixel step vectors of one view, recovered from its matrix."""
-    m = np.asarray(matrix, dtype=np.float64)[:, :3]
-    source = source_position(matrix)
-    scale = np.linalg.norm(m[2])
-    m_inv = np.linalg.inv(m / scale)  # w is now the depth along the detector normal, in mm
-    width, height = detector
-    du, dv = pixel_size
-    distance = du / np.linalg.norm(m_inv[:, 0])  # source-to-detector-plane distance
-    u_step = distance * m_inv[:, 0]
-    v_step = distance * m_inv[:, 1]
-    center = source + distance * (m_inv @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0]))
+    """Source, detector centre and pixel step vectors of one view, recovered from its matrix
+    (``toolkit_geometry.cone_vec_rows``: the detector plane where ``|u_step|`` is ``du``)."""
+    row = cone_vec_rows(np.asarray(matrix, dtype=np.float64)[None], detector, pixel_size)[0]
+    source, center, u_step, v_step = row[0:3], row[3:6], row[6:9], row[9:12]
+    distance = float((center - source) @ principal_axis(matrix))  # source-to-detector-plane distance
+    dv = pixel_size[1]
     return {
         "source_position": source,
         "detector_center": center,

@@ -470,7 +470,15 @@ def rtk_matrices(geometry) -> np.ndarray:
 
 
 def write_rtk_geometry(path, geometry) -> None:
-    """Write an RTK ThreeDCircularProjectionGeometry XML file (version 3).
+    """Write ``rtk_geometry_xml(geometry)`` to ``path``."""
+    try:
+        Path(path).write_text(rtk_geometry_xml(geometry), encoding="utf-8")
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write RTK geometry: {exc.strerror or exc}") from None
+
+
+def rtk_geometry_xml(geometry) -> str:
+    """An RTK ThreeDCircularProjectionGeometry XML file (version 3) of a circular sweep.
 
     RTK's frame is ours rotated by ``TO_RTK``: RTK (x, y, z) = ours (x, z, -y),
     so RTK's rotation axis y is our z, and GantryAngle equals our view angle.
@@ -502,10 +510,7 @@ def write_rtk_geometry(path, geometry) -> None:
         lines.append("    </Matrix>")
         lines.append("  </Projection>")
     lines.append("</RTKThreeDCircularGeometry>")
-    try:
-        Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot write RTK geometry: {exc.strerror or exc}") from None
+    return "\n".join(lines) + "\n"
 
 
 def _num(x: float) -> str:
