@@ -285,6 +285,23 @@ class _Targets:
 
 
 @dataclass
+class _HostBatch:
+    """The host's part of one batch, worked out while the device draws the batch before it
+    (``Projector._host_batch``): scene views, their rows in the render's arrays, one slice of
+    the moving block per distinct time (``slices``: time -> slice), the moving vertices the
+    host evaluates (``blocks``: (vertex offset, (count, 4) float64)), view parameters and each
+    view's visible runs (``visible_runs``)."""
+
+    views: list[int]
+    slots: list[int]
+    slices: dict
+    shifts: list[int]
+    blocks: list[tuple[int, np.ndarray]]
+    params: np.ndarray
+    run_tables: list[tuple[np.ndarray, int]]
+
+
+@dataclass
 class _Batch:
     """One batch of views: scene view indices, their rows in the render's arrays, the
     vertex shift of each view's moving block, view parameters and visible runs
@@ -409,6 +426,7 @@ class Projector:
         self._resident = None  # the PreparedScene whose tables and meshes the device holds
         self._origin = np.zeros(3)
         self._events = []
+        self._reads = []  # the running render's non-blocking image read-backs
 
     # -- device memory -------------------------------------------------
 
@@ -473,7 +491,7 @@ class Projector:
         elif prepared.objects is not scene.objects or not np.array_equal(prepared.times, geometry.times):
             raise ValueError("prepared belongs to another scene (other objects or view times)")
         materials, origin, packed = prepared.materials, prepared.origin, prepared.packed
-        tessellators, corners = prepared.tessellators, prepared.corners
+        tessellators = prepared.tessellators
         self._origin = origin
         self.stats = RenderStats(views=[ViewStats(view=v) for v in views])
         self._events = []
@@ -491,25 +509,23 @@ class Projector:
             self._resident = prepared
         objects_buf, mu_buf = self._buffer("objects", 0), self._buffer("mu", 0)
         targets = _Targets(width, height, len(materials), line, inten, paths)
-        done = 0
-        for start in range(0, len(views), self.batch_views):
-            batch = views[start : start + self.batch_views]
-            times = [float(geometry.times[v]) for v in batch]
-            # One copy of the moving objects' vertices per distinct time of the batch.
-            slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
+        self._reads = []
+        host = self._host_batch(scene, prepared, views, 0)
+        while host is not None:
             if packed.moving:
-                self._place_moving(scene, packed, tessellators, slices)
-            shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
-            visible = [visible_objects(corners, geometry.matrices[v], width, height) for v in batch]
-            params = np.stack([view_parameters(geometry.matrices[v], origin, (width, height),
-                                               depth_reference(corners, seen, origin))
-                               for v, seen in zip(batch, visible)])
-            runs = self._upload_runs(packed, visible)
-            slots = list(range(start, start + len(batch)))
-            self._render_group(scene, packed, _Batch(batch, slots, shifts, params, runs), targets, objects_buf, mu_buf)
-            done += len(batch)
+                self._place_moving(packed, tessellators, host)
+            runs = self._upload_runs(host.run_tables)
+            following = host.slots[-1] + 1
+            batch = _Batch(host.views, host.slots, host.shifts, host.params, runs)
+            # The next batch's host work (NURBS evaluation, culling, view parameters) runs
+            # while the device draws this one.
+            host = self._render_group(scene, packed, batch, targets, objects_buf, mu_buf,
+                                      meanwhile=lambda start=following: self._host_batch(scene, prepared, views, start))
             if progress is not None:
-                progress(done, len(views))
+                progress(following, len(views))
+        for event in self._reads:
+            event.wait()
+        self._reads = []
         results = {"line_integral": line}
         if want_intensity:
             results["intensity"] = inten
@@ -527,12 +543,29 @@ class Projector:
             warn_blank_views(scene.source, self.stats.blank_views)
         return results
 
-    def _upload_runs(self, packed, visible: list[np.ndarray]) -> list[tuple[int, int, int]]:
-        """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
+    def _host_batch(self, scene, prepared: PreparedScene, views: list[int], start: int) -> "_HostBatch | None":
+        """The host's part of the batch of ``views`` beginning at ``start`` (None past the end)."""
+        batch = views[start : start + self.batch_views]
+        if not batch:
+            return None
+        geometry, packed, corners, origin = scene.geometry, prepared.packed, prepared.corners, prepared.origin
+        detector = (geometry.width, geometry.height)
+        times = [float(geometry.times[v]) for v in batch]
+        # One copy of the moving objects' vertices per distinct time of the batch.
+        slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
+        shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
+        visible = [visible_objects(corners, geometry.matrices[v], *detector) for v in batch]
+        params = np.stack([view_parameters(geometry.matrices[v], origin, detector, depth_reference(corners, seen, origin))
+                           for v, seen in zip(batch, visible)])
         if not self.cull_objects:
             tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
             tables = [visible_runs(packed, keep) for keep, _ in visible]
+        blocks = self._moving_blocks(scene, packed, prepared.tessellators, slices, origin)
+        return _HostBatch(batch, list(range(start, start + len(batch))), slices, shifts, blocks, params, tables)
+
+    def _upload_runs(self, tables: list[tuple[np.ndarray, int]]) -> list[tuple[int, int, int]]:
+        """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
         offsets = np.cumsum([0] + [len(t) for t, _ in tables])
         self._upload("runs", np.concatenate([t for t, _ in tables]))
         return [(int(offsets[k]), len(t), items) for k, (t, items) in enumerate(tables)]
@@ -558,36 +591,48 @@ class Projector:
             batch.prepare_times(np.asarray(scene.geometry.times, dtype=np.float64))
         return {"batch": batch, "objects": frozenset(k for k, _ in chosen)}
 
-    def _place_moving(self, scene, packed, tessellators, slices: dict):
-        """Fill one copy of the moving objects' vertices per scene time.
-
-        NURBS surfaces are tessellated on the device straight into the vertex
-        buffer, all of them in one batch (three launches per time); other
-        moving objects are evaluated on the host and uploaded. (With no static
-        object the static block is empty: enqueue_copy then copies nothing.)
-        """
-        vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(slices)) * 32)
-        if vertices is not self._vertex_buffer:
-            # A larger buffer was allocated: the static block must be uploaded again.
-            enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
-            self._vertex_buffer = vertices
-        batch = tessellators.get("batch")
+    @staticmethod
+    def _moving_blocks(scene, packed, tessellators, slices: dict, origin) -> list[tuple[int, np.ndarray]]:
+        """The moving vertices the host evaluates (all but the device-tessellated NURBS
+        surfaces), per time slice: (vertex offset in the buffer, (count, 4) float64 block)."""
         on_device = tessellators.get("objects", frozenset())
+        blocks = []
         for time, k_slice in slices.items():
             base = packed.static_count + k_slice * packed.moving_count
-            if batch is not None:
-                for ev in batch.vertices_into(vertices, time, base):
-                    self._timed("tessellate", ev)
             for index, offset, count in packed.moving:
                 if index in on_device:
                     continue
                 mesh, _ = scene.objects[index].mesh_at(time)
                 block = np.zeros((count, 4), dtype=np.float64)
-                block[:, :3] = mesh - self._origin
-                enqueue_copy(self.queue, vertices, block, dst_offset=(base + offset) * 32, is_blocking=False)
+                block[:, :3] = mesh - origin
+                blocks.append((base + offset, block))
+        return blocks
 
-    def _render_group(self, scene, packed, batch: _Batch, targets: _Targets, objects_buf, mu_buf):
-        """Render a batch of views into ``targets``; re-run any that overflowed."""
+    def _place_moving(self, packed, tessellators, host: _HostBatch):
+        """Fill one copy of the moving objects' vertices per scene time of ``host``'s batch.
+
+        NURBS surfaces are tessellated on the device straight into the vertex
+        buffer, all of them in one batch (three launches per time); the other
+        moving objects' blocks (``_moving_blocks``) are uploaded. (With no static
+        object the static block is empty: enqueue_copy then copies nothing.)
+        """
+        vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(host.slices)) * 32)
+        if vertices is not self._vertex_buffer:
+            # A larger buffer was allocated: the static block must be uploaded again.
+            enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
+            self._vertex_buffer = vertices
+        batch = tessellators.get("batch")
+        if batch is not None:
+            for time, k_slice in host.slices.items():
+                for ev in batch.vertices_into(vertices, time, packed.static_count + k_slice * packed.moving_count):
+                    self._timed("tessellate", ev)
+        for first, block in host.blocks:
+            enqueue_copy(self.queue, vertices, block, dst_offset=first * 32, is_blocking=False)
+
+    def _render_group(self, scene, packed, batch: _Batch, targets: _Targets, objects_buf, mu_buf, meanwhile):
+        """Render a batch of views into ``targets``; re-run any that overflowed. Calls
+        ``meanwhile()`` once the first pass is enqueued, before waiting for its counters, and
+        returns its result; the images are read back without waiting (``self._reads``)."""
         cl = self.cl
         params, views, shifts, slots, runs = batch.params, batch.views, batch.shifts, batch.slots, batch.runs
         width, height, pixels, n_materials = targets.width, targets.height, targets.pixels, targets.n_materials
@@ -605,6 +650,7 @@ class Projector:
         tiles = {k: [(0, height)] for k in range(n)}
         tiled_fragments = [0] * n  # fragments of views drawn in tiles, summed over the tiles
         pending = list(range(n))
+        after = None
         while pending:
             nodes = self._buffer("nodes", capacity * self.fragment_bytes)
             scratch = self._buffer("scratch", scratch_words * 8)
@@ -621,6 +667,9 @@ class Projector:
                     self._draw_tile(packed, targets, bufs, pools,
                                     _Tile(k, shifts[k], 0, y0, width, rows, len(tiles[k]) > 1, runs[k]))
                     for y0, rows in tiles[k])
+            if after is None:
+                self.queue.flush()  # the device starts on this batch while the host works
+                after = (meanwhile(),)
             enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
             retry = []
@@ -645,17 +694,16 @@ class Projector:
             pending = retry
         self.fragments_per_pixel = max(self.fragments_per_pixel, max(s.fragments for s in
                                        (self.stats.views[i] for i in slots)) * 1.25 / pixels)
-        idx = np.array(slots)
-        out = np.empty((n, height, width), dtype=np.float32)
-        self._timed("read back", enqueue_copy(self.queue, out, line_buf))
-        targets.line[idx] = out
-        if want_intensity:
-            self._timed("read back", enqueue_copy(self.queue, out, inten_buf))
-            targets.inten[idx] = out
-        if want_paths:
-            out_paths = np.empty((n, n_materials, height, width), dtype=np.float32)
-            self._timed("read back", enqueue_copy(self.queue, out_paths, paths_buf))
-            targets.paths[idx] = out_paths
+        # Straight into the render's arrays (the batch's rows are consecutive), without waiting:
+        # render waits for every read once the last batch is enqueued.
+        rows = slice(slots[0], slots[0] + n)
+        wanted = [(targets.line, line_buf), (targets.inten, inten_buf), (targets.paths, paths_buf)]
+        for array, buffer in wanted:
+            if array is not None:
+                event = enqueue_copy(self.queue, array[rows], buffer, is_blocking=False)
+                self._timed("read back", event)
+                self._reads.append(event)
+        return after[0]
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
         """New capacities after an overflow; bands of rows if the budget is too small."""
