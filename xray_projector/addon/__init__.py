@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-_MODULES = ("preferences", "properties", "versioning", "images", "operators", "panels", "presets", "menus", "engine", "overlay", "cli")
+_MODULES = ("preferences", "properties", "versioning", "images", "timeline", "operators", "panels", "presets", "menus", "engine", "overlay", "cli")
 
 
 def _modules():

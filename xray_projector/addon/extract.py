@@ -38,6 +38,7 @@ from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES
                            no_surface_message, split_by_material, unsupported_message, weld)
 from .camera import lens_of
 from .settings import Settings, object_settings
+from .timeline import set_frame
 
 TMP_PREFIX = "__xray_projector_tmp__"
 
@@ -194,8 +195,7 @@ class Sampler:
         self.scene.collection.objects.link(tmp)
 
     def set_time(self, time: float):
-        frame = math.floor(time)
-        self.scene.frame_set(int(frame), subframe=float(time - frame))
+        set_frame(self.scene, time)
         return self.view_layer.depsgraph
 
     def sample(self, time: float) -> dict:
@@ -293,7 +293,7 @@ class Sampler:
                 pass
         self._temps.clear()
         frame, subframe = self._frame
-        self.scene.frame_set(frame, subframe=subframe)
+        set_frame(self.scene, frame + subframe)
 
     def __enter__(self):
         return self
@@ -445,10 +445,10 @@ def build_scene_dict(scene, settings: Settings, objects=None, progress=None) -> 
     original = (scene.frame_current, scene.frame_subframe)
     first = float(np.min(times))
     try:
-        scene.frame_set(int(math.floor(first)), subframe=first - math.floor(first))
+        set_frame(scene, first)
         return _build(scene, settings, objects, times, view_frames, base_views, progress)
     finally:
-        scene.frame_set(original[0], subframe=original[1])
+        set_frame(scene, original[0] + original[1])
 
 
 def _build(scene, settings: Settings, objects, times, view_frames, base_views, progress=None) -> Extraction:

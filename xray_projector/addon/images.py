@@ -110,6 +110,12 @@ def store_results(scene, results: dict, metadata: list, view: int | None = None)
     return images
 
 
+def render_metadata(scene) -> list:
+    """Per-view metadata (``time``, ``projection_matrix``, ...) of the scene's last render; empty if none."""
+    stored = _last_results.get(scene.session_uid)
+    return stored[1] if stored else []
+
+
 def show_view(scene, view: int) -> list:
     """Show view ``view`` (clamped to the last render's views) in the X-ray images."""
     stored = _last_results.get(scene.session_uid)

@@ -34,6 +34,7 @@ from ..compute.geometry import find_object_behind_the_source
 from .errors import SettingsError
 from .extract import included_objects, view_layer_of, view_schedule
 from .settings import scene_settings
+from .timeline import set_frame
 
 MARGIN = 0.1  # of the detector's half-size left free around the fitted objects
 SOURCE_DISTANCE = 4.0  # SID in radii of the objects about the rotation axis
@@ -179,7 +180,7 @@ def _corners_and_centers(scene, settings, objects) -> tuple:
     corners, centers = [], []
     try:
         for time in _sample_times(scene, settings):
-            scene.frame_set(int(math.floor(time)), subframe=time - math.floor(time))
+            set_frame(scene, time)
             depsgraph = view_layer.depsgraph
             center = np.zeros(3)
             if settings.isocenter is not None:
@@ -191,7 +192,7 @@ def _corners_and_centers(scene, settings, objects) -> tuple:
                 corners.append(box @ world[:3, :3].T + world[:3, 3])
                 centers.append(np.broadcast_to(center, (8, 3)))
     finally:
-        scene.frame_set(original[0], subframe=original[1])
+        set_frame(scene, original[0] + original[1])
     mm = settings.mm_per_unit
     return np.concatenate(corners) * mm, np.concatenate(centers) * mm
 
