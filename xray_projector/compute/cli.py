@@ -25,7 +25,7 @@ from .errors import DeviceError, SceneError, XrayError
 
 PROG = "xray_projector"
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
-OUTPUT_KINDS = ("line_integral", "intensity", "path_length", "cosine_weighted", "counts")
+OUTPUT_KINDS = ("line_integral", "intensity", "path_length", "cosine_weighted", "object_path_length", "label", "counts")
 IMAGING_ONLY = ("counts",)  # outputs of the detector model: scenes with imaging settings only
 
 

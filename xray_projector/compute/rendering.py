@@ -20,6 +20,11 @@ from .opencl.detector import DetectorKernels
 from .opencl.projector import Projector, warn_blank_views
 
 COSINE_WEIGHTED = "cosine_weighted"
+# label layers: the path length inside each object (one array per object, named by it) and the
+# number (1-based, in the scene's order; 0: none) of the object with the longest path per pixel
+OBJECT_PATH_LENGTH = "object_path_length"
+LABEL = "label"
+LABEL_OUTPUTS = (OBJECT_PATH_LENGTH, LABEL)
 VIEW_CHUNK = 16  # views per projector call when pixels integrate several rays
 
 _projectors = ContextCache("projectors")  # by device, then strategy and options; opencl.cache.release() drops them
@@ -49,7 +54,8 @@ def _gigabytes(count: int) -> str:
 def channels_per_pixel(scene, outputs) -> int:
     """float32 arrays per view that ``render`` returns for ``outputs`` (path lengths: one per
     material; a photon-counting detector: one per energy window)."""
-    per_output = {"path_length": len(scene.material_names()) or 1}
+    per_output = {"path_length": len(scene.material_names()) or 1, OBJECT_PATH_LENGTH: len(scene.objects),
+                  LABEL: len(scene.objects)}  # the label is found from every object's path length
     count = sum(per_output.get(name, 1) for name in dict.fromkeys(("line_integral", *outputs)))
     detector = getattr(getattr(scene, "imaging", None), "detector", None)
     return count * max(1, len(getattr(detector, "thresholds_keV", ()) or ()))
@@ -90,8 +96,10 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     ``outputs`` may name ``line_integral`` (always returned), ``intensity``,
     ``path_length`` (one array ``path_length.<material>`` in mm per material)
     ``cosine_weighted`` (the line integral times the cosine of the ray's angle
-    to the principal ray, the paper's option) and, for scenes with imaging
-    settings, ``counts``. Without imaging
+    to the principal ray, the paper's option), the label layers
+    ``object_path_length`` (``object_path_length.<object>`` in mm per object) and
+    ``label`` (the 1-based number of the object with the longest path, 0 where
+    none) and, for scenes with imaging settings, ``counts``. Without imaging
     settings the line integral is sum(mu * L) and the intensity
     i0 * exp(-line_integral); with them both come from the detector model,
     the line integral as -ln(I / I_flat). ``device`` is a spec for
@@ -111,7 +119,7 @@ def render_on(projector: Projector, scene, views=None, outputs=("line_integral",
     looking away from every object is no fault)."""
     quiet = {} if warn_blank else {"warn_blank": False}
     views = list(range(scene.geometry.views)) if views is None else [int(v) for v in views]
-    wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED)
+    wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED and o not in LABEL_OUTPUTS)
     if COSINE_WEIGHTED in outputs and "line_integral" not in wanted:
         wanted = ("line_integral", *wanted)
     if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None:
@@ -120,7 +128,37 @@ def render_on(projector: Projector, scene, views=None, outputs=("line_integral",
         out = _integrated(projector, scene, views, wanted, progress, prepared or projector.prepare(scene), warn_blank)
     if COSINE_WEIGHTED in outputs:
         out[COSINE_WEIGHTED] = _cosine_weighted(scene.geometry, views, out["line_integral"])
+    if any(o in LABEL_OUTPUTS for o in outputs):
+        out.update(_label_layers(projector, scene, views, outputs, warn_blank))
     return out
+
+
+def _per_object_scene(scene):
+    """The scene with a material of its own for each object (of the same mu): the resolve
+    kernel's per-material path lengths are then per object, priorities deciding overlaps as they
+    do between materials. Path lengths are geometry alone, so imaging settings are dropped."""
+    import copy
+    from dataclasses import replace
+
+    objects, materials = [], {}
+    for k, obj in enumerate(scene.objects):
+        own = copy.copy(obj)
+        own.material = f"object{k}"
+        materials[own.material] = scene.materials[obj.material]
+        objects.append(own)
+    return replace(scene, objects=objects, materials=materials, imaging=None)
+
+
+def _label_layers(projector: Projector, scene, views, outputs, warn_blank: bool) -> dict:
+    """``object_path_length.<object>`` (mm) and ``label`` (float32 object numbers) of ``views``."""
+    paths = render_on(projector, _per_object_scene(scene), views, ("path_length",), warn_blank=warn_blank)
+    stack = np.stack([paths[f"path_length.object{k}"] for k in range(len(scene.objects))])  # (objects, V, H, W)
+    layers = {}
+    if OBJECT_PATH_LENGTH in outputs:
+        layers.update({f"{OBJECT_PATH_LENGTH}.{obj.name}": stack[k] for k, obj in enumerate(scene.objects)})
+    if LABEL in outputs:
+        layers[LABEL] = np.where(stack.max(axis=0) > 0, stack.argmax(axis=0) + 1, 0).astype(np.float32)
+    return layers
 
 
 def _cosine_weighted(geometry, views, line_integral) -> np.ndarray:

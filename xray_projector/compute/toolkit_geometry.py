@@ -228,7 +228,8 @@ def rtk_to_pixel_matrix(rtk_matrix: np.ndarray, detector: tuple[int, int], pixel
     return -(to_pixels @ rtk_matrix @ world)
 
 
-def rtk_matrices(path: Path, detector: tuple[int, int], pixel_size, origin, label: str) -> tuple[np.ndarray, np.ndarray]:
+def rtk_matrices(path: Path, detector: tuple[int, int], pixel_size, origin,
+                 label: str) -> tuple[np.ndarray, np.ndarray]:
     """Our matrices and the gantry angles (degrees) of an RTK geometry file; a written
     ``Matrix`` that disagrees with its projection's parameters is refused naming it."""
     matrices, angles = [], []
