@@ -1,6 +1,6 @@
 """Where a sweep's wall time goes: host profile and device timeline side by side (issue 17).
 
-    python bench/profile_sweep.py [--device SPEC] [--scene heart|mesh] [--views 360] [--batch 8]
+    python bench/profile_sweep.py [--device SPEC] [--scene heart|mesh] [--views 360] [--batch 8] [--tag TEXT]
 
 Renders a whole sweep through ``rendering.render_on`` twice after a warm-up render:
 
@@ -19,13 +19,16 @@ Scenes: ``heart`` is sample_scenes/heart_phantom.json (23 time-variant NURBS sur
 every view at its own time); ``mesh`` is bench/scenes.py's 455,400-triangle static
 heart of meshes on the same geometry.
 
-Writes bench/results/profile-<scene>-<device>.json and prints the breakdown.
+Writes bench/results/profile-<scene>-<device>[-<tag>].json and prints the breakdown; ``--tag``
+names the code measured (e.g. ``before`` for an older checkout on PYTHONPATH) and the machine's
+load average is recorded beside the times (a shared CPU's figures depend on it).
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import sys
 import time
@@ -121,6 +124,7 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=8, help="views per batch (the projector's batch_views)")
     parser.add_argument("--repeats", type=int, default=3, help="plain sweeps timed (the best is kept)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    parser.add_argument("--tag", default="", help="a label of the code measured, kept in the record and file name")
     args = parser.parse_args(argv)
 
     scene = sweep_scene(args.scene, args.views)
@@ -147,12 +151,13 @@ def main(argv=None):
 
     record = {
         "machine": machine_info(plain.device),
-        "scene": args.scene, "views": args.views, "batch_views": args.batch,
+        "scene": args.scene, "views": args.views, "batch_views": args.batch, "tag": args.tag,
+        "strategy": plain.strategy, "load_average": list(os.getloadavg()),
         "wall_s": min(walls), "wall_s_all": walls,
         "profiled_wall_s": profiled_wall, "host_groups_s": groups, "host_top": top,
         "device": device,
     }
-    name = f"profile-{args.scene}-{slug(plain.device.name)}"
+    name = f"profile-{args.scene}-{slug(plain.device.name)}" + (f"-{slug(args.tag)}" if args.tag else "")
     print(f"wrote {write_result(args.out, name, record)}")
     print_breakdown(record)
 
@@ -160,7 +165,8 @@ def main(argv=None):
 def print_breakdown(record: dict) -> None:
     views = record["views"]
     device = record["device"]
-    print(f"{record['scene']}: {views} views on {record['machine']['device']}")
+    print(f"{record['scene']} {record['tag']}: {views} views on {record['machine']['device']}, "
+          f"load average {record['load_average'][0]:.2f}")
     print(f"  wall {record['wall_s'] * 1e3:.1f} ms ({record['wall_s'] * 1e3 / views:.3f} ms/view); "
           f"device summed {device['summed_ms']:.1f} ms ({device['summed_ms'] / views:.3f} ms/view)"
           f", busy {device['busy_ms']:.1f} ms of a {device['device_span_ms']:.1f} ms device span")

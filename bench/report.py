@@ -497,9 +497,67 @@ def scatter_reference_section() -> list[str]:
     return lines
 
 
+def sweep_wall_section() -> list[str]:
+    """Issue 17: where a sweep's wall time goes (bench/profile_sweep.py) and how cost grows (bench/scaling.py)."""
+    lines = ["## Sweep wall time against device time (issue 17)", "",
+             "`python bench/profile_sweep.py --scene heart|mesh --views N [--tag T]`: a whole sweep through",
+             "`rendering.render_on` (batches of 8). Wall: the best plain sweep; device: the summed profiling",
+             "events of a profiled sweep and the union of their busy intervals; device idle: the share of",
+             "that sweep's device span (first start to last end) when no profiled command ran, about the",
+             "time the device waited for the host; host: cProfile own time per group, in shares of the",
+             "profiled sweep (the enqueue-and-wait group is mostly the host waiting for the device). Tags:",
+             "`before` the code before issue 17, `strategy` with the per-device rasterizer only, `after`",
+             "with the host's next batch prepared while the device draws and non-blocking read-back.",
+             "Figures on a shared 2-core CPU depend on its load (other processes running): the load average",
+             "is beside them, and the plain, profiled and timed sweeps of one row ran minutes apart; the",
+             "device idle share, measured within one sweep, is the figure that load disturbs least.", "",
+             *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
+                         "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
+    for record in load("profile"):
+        device, views = record["device"], record["views"]
+        stages = ", ".join(f"{k} {v / views:.1f}" for k, v in sorted(device["stage_ms"].items(), key=lambda kv: -kv[1]))
+        shares = sorted(record["host_groups_s"].items(), key=lambda kv: -kv[1])[:4]
+        host = ", ".join(f"{name} {100 * own / record['profiled_wall_s']:.1f} %" for name, own in shares)
+        load_average = record.get("load_average", ["?"])[0]
+        lines.append(f"| {device_label(record['machine'])} | {record['scene']} | {record.get('tag') or '-'} | {views} "
+                     f"| {load_average if isinstance(load_average, str) else f'{load_average:.1f}'} "
+                     f"| {record['wall_s'] * 1e3 / views:.2f} | {device['summed_ms'] / views:.2f} "
+                     f"| {device['busy_ms'] / views:.2f} | {100 * (1 - device['busy_ms'] / device['device_span_ms']):.1f} % "
+                     f"| {stages} | {host} |")
+    records = load("profile") + load("scaling")
+    if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
+        lines += ["", "No GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open."]
+    return lines + [""] + scaling_table()
+
+
+def scaling_table() -> list[str]:
+    records = load("scaling")
+    if not records:
+        return []
+    lines = ["### Scaling: triangles, pixels, views", "",
+             "`python bench/scaling.py [--preset cpu|gpu]`: the heart of meshes (static), one size varied at",
+             "a time (pixels: square detectors over the same field of view). Exponent b of time ~ size^b,",
+             "least squares in log-log; ns per fragment: device time over fragments drawn.", "",
+             *table_head("device", "sweep", "sizes", "fragments", "device ms", "wall ms", "ns/fragment (device)",
+                         "b device", "b wall", "b fragments")]
+    for record in records:
+        for name, sweep in record["sweeps"].items():
+            rows, b = sweep["rows"], sweep["exponents"]
+            lines.append(f"| {device_label(record['machine'])} | {name} | "
+                         f"{', '.join(str(r[name]) for r in rows)} | {', '.join(str(r['fragments']) for r in rows)} "
+                         f"| {joined(rows, 'device_ms', '.1f')} | {joined(rows, 'wall_ms', '.1f')} "
+                         f"| {joined(rows, 'ns_per_fragment_device', '.0f')} "
+                         f"| {b['device_ms']:.2f} | {b['wall_ms']:.2f} | {b['fragments']:.2f} |")
+    return lines + [""]
+
+
+def joined(rows: list[dict], key: str, spec: str) -> str:
+    return ", ".join(format(r[key], spec) for r in rows)
+
+
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
-                targets_section(), host_section(), reconstruction_section(), gradients_section(),
+                targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 spectral_binning_section(), scatter_reference_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
