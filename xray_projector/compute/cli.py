@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
@@ -110,6 +111,19 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     export.add_argument("--overwrite", action="store_true", help="replace files of those names in DIR")
     export.set_defaults(handler=_cmd_export_geometry)
+
+    dicom = commands.add_parser(
+        "dicom", help="write a finished render folder's views as one multi-frame DICOM XA file (needs pydicom)",
+        description="Write the views of render folder DIR (its geometry.json and view EXRs) as one multi-frame "
+        "DICOM X-ray angiographic file with the geometry in the standard tags and the 3x4 matrices in a private "
+        "block (docs/scene-format.md, DICOM).")
+    dicom.add_argument("folder", metavar="DIR", help="a finished render folder")
+    dicom.add_argument("--out", required=True, metavar="FILE.dcm", help="the DICOM file to write")
+    dicom.add_argument("--channel", default="line_integral", help="the EXR channel to store (default: line_integral)")
+    dicom.add_argument("--frame-time", type=float, default=100.0, metavar="MS",
+                       help="Frame Time, ms between frames (default: 100)")
+    dicom.add_argument("--overwrite", action="store_true", help="replace FILE.dcm if it exists")
+    dicom.set_defaults(handler=_cmd_dicom)
     return parser
 
 
@@ -342,6 +356,18 @@ def _cmd_export_geometry(args) -> int:
     for name, why in left_out.items():
         logging.getLogger(PROG).warning("%s not written: %s", name, why)
     print(f"{PROG}: wrote {', '.join(files)} into {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_dicom(args) -> int:
+    from .io.dicom import render_folder_frames, write_dicom
+
+    if not (args.frame_time > 0 and math.isfinite(args.frame_time)):
+        raise UsageError(f"--frame-time must be a positive number of ms, found {args.frame_time}")
+    geometry, frames, scene_views = render_folder_frames(args.folder, args.channel)
+    write_dicom(args.out, geometry, frames, output=args.channel, frame_time_ms=args.frame_time,
+                overwrite=args.overwrite, scene_views=scene_views)
+    print(f"{PROG}: wrote {len(frames)} frames of {args.channel} into {args.out}", file=sys.stderr)
     return EXIT_OK
 
 
