@@ -41,6 +41,8 @@ class Geometry:
     times: np.ndarray = None  # (views,) scene time of each view
     angles: np.ndarray | None = None  # (views,) degrees, circular trajectories only
     description: dict = field(default_factory=dict)  # the geometry as given, for metadata
+    exposure_time: float = 0.0  # scene time units each view integrates over, centred on its time
+    exposure_samples: int | None = 1  # sub-frame times the exposure is sampled at (None: not yet chosen, 1)
 
     def __post_init__(self):
         self.matrices = np.asarray(self.matrices, dtype=np.float64).reshape(-1, 3, 4)
@@ -165,6 +167,35 @@ def subpixel_geometry(geometry: Geometry, n: int) -> Geometry:
         None if geometry.angles is None else geometry.angles.copy(),
         description=dict(geometry.description, rays_per_pixel=n),
     )
+
+
+def exposure_offsets(geometry: Geometry) -> np.ndarray:
+    """Sub-frame time offsets of every view: the midpoints of ``exposure_samples`` equal parts of
+    an exposure centred on the view's time (one offset, 0, without an exposure)."""
+    n = max(1, int(geometry.exposure_samples or 1))
+    return geometry.exposure_time * ((np.arange(n) + 0.5) / n - 0.5)
+
+
+def time_shifted_geometry(geometry: Geometry, offset: float) -> Geometry:
+    """The same views ``offset`` scene time units later (a sub-frame of the exposure)."""
+    return Geometry(geometry.matrices, geometry.detector, geometry.pixel_size, geometry.times + offset,
+                    None if geometry.angles is None else geometry.angles.copy(),
+                    description=dict(geometry.description, time_offset=float(offset)))
+
+
+def motion_pixels(objects, geometry: Geometry) -> float:
+    """The largest distance in pixels that a vertex of a moving object travels on the detector
+    during any view's exposure (from the exposure's start to its end)."""
+    half = 0.5 * geometry.exposure_time
+    widest = 0.0
+    for obj in (o for o in objects if not o.is_static):
+        for matrix, time in zip(geometry.matrices, geometry.times):
+            (start, _), (end, _) = obj.mesh_at(float(time) - half), obj.mesh_at(float(time) + half)
+            if start.shape != end.shape:  # another tessellation: its box corners stand in
+                start, end = (box_corners(np.stack([v.min(axis=0), v.max(axis=0)])[None])[0] for v in (start, end))
+            pixels = [(h[:, :2] / h[:, 2:]) for h in (np.c_[p, np.ones(len(p))] @ matrix.T for p in (start, end))]
+            widest = max(widest, float(np.max(np.linalg.norm(pixels[1] - pixels[0], axis=1))))
+    return widest
 
 
 def principal_axis(matrix: np.ndarray) -> np.ndarray:

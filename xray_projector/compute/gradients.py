@@ -245,6 +245,9 @@ class _Response:
             field = "rays_per_pixel" if scene.rays_per_pixel != 1 else "focal_spot"
             raise SceneError(f"{scene.source}: field {field!r}: gradients are made for one ray per pixel "
                              "from a point source")
+        if scene.geometry.exposure_time > 0:
+            raise SceneError(f"{scene.source}: geometry: field 'exposure_time': gradients are made for views at "
+                             "one time each (no motion blur)")
         self.output = output
         self.i0 = float(scene.i0)
         self.names = scene.material_names()

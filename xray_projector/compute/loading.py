@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_
 from .errors import SceneError
 from .geometry import (LENGTH_RANGE_MM, Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
                        check_scene_extent, check_views_finite, circular_angles, circular_matrices,
-                       detector_offsets_mm, helical_matrices, helical_source_z, penumbra_px_per_mm)
+                       detector_offsets_mm, helical_matrices, helical_source_z, motion_pixels, penumbra_px_per_mm)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
@@ -96,6 +97,7 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     if geometry.description.get("type") == "matrices":  # a circular trajectory's are right by construction
         orient_views(geometry, objects, f"{where}: geometry")
     check_in_front_of_the_source(objects, geometry, f"{where}: geometry")
+    choose_exposure_samples(objects, geometry)
     i0 = top.number("i0", positive=True)
     rays = top.integer("rays_per_pixel", minimum=1, maximum=MAX_RAYS_PER_PIXEL)
     imaging = _read_imaging(top, energy, materials, geometry)
@@ -227,6 +229,7 @@ def orient_views(geometry: Geometry, objects, where: str) -> list[int]:
 
 
 MAX_VIEWS = 100_000
+MAX_EXPOSURE_SAMPLES = 64
 MAX_DETECTOR_SIDE = 32_768  # pixels along a row or a column; real flat panels have at most a few thousand
 GEOMETRY_FIELDS = FieldSet(
     "geometry",
@@ -235,6 +238,11 @@ GEOMETRY_FIELDS = FieldSet(
     Field("pixel_size", "`[du, dv]`: pixel pitch along a row (u) and a column (v), mm, positive", required=True),
     Field("times", "one scene time per view (a list of numbers); default all `0`. Objects that move are posed at "
                    "their view's time; static meshes ignore it"),
+    Field("exposure_time", "scene time each view integrates over, centred on its time (motion blur); `>= 0`",
+          default=0.0),
+    Field("exposure_samples", f"sub-frame times sampled over the exposure (1 to {MAX_EXPOSURE_SAMPLES}), their signals "
+                              "averaged; default one per pixel the farthest-moving vertex travels on the detector "
+                              "during an exposure"),
 )
 CIRCULAR_FIELDS = FieldSet(
     "circular",
@@ -286,6 +294,16 @@ RTK_FIELDS = FieldSet(
 )
 
 
+def choose_exposure_samples(objects, geometry: Geometry) -> None:
+    """An exposure without a sample count gets one sample per pixel that the farthest-moving
+    vertex travels on the detector during it (``motion_pixels``), 1 to ``MAX_EXPOSURE_SAMPLES``."""
+    if geometry.exposure_samples is None:
+        travel = motion_pixels(objects, geometry)
+        geometry.exposure_samples = int(min(MAX_EXPOSURE_SAMPLES, max(1, math.ceil(travel))))
+        log.info("motion blur: %d sub-frame samples (the objects move up to %.3g pixels in an exposure)",
+                 geometry.exposure_samples, travel)
+
+
 def read_geometry(data: dict, where: str, folder: DataFolder | str | Path | None = None) -> Geometry:
     """The geometry of a scene file; data files it names are found in ``folder`` (default the
     current folder, any path allowed: ``DataFolder.of``)."""
@@ -303,8 +321,11 @@ def read_geometry(data: dict, where: str, folder: DataFolder | str | Path | None
     matrices, angles = read_views(fields, detector, pixel_size)
     check_views_finite(matrices, where)
     times = _read_per_view(fields, "times", len(matrices), 0.0)
+    exposure = fields.number("exposure_time", minimum=0.0, maximum=LENGTH_RANGE_MM[1])
+    samples = fields.integer("exposure_samples", minimum=1, maximum=MAX_EXPOSURE_SAMPLES)
     fields.report_unused()
-    return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data))
+    return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data), exposure_time=exposure,
+                    exposure_samples=samples if exposure > 0 else 1)
 
 
 def _read_matrix_views(fields: Fields, detector, pixel_size):

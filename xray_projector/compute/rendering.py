@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import SceneError
+from .geometry import exposure_offsets
 from .opencl.cache import ContextCache
 from .opencl.detector import DetectorKernels
 from .opencl.projector import Projector, warn_blank_views
@@ -122,7 +123,8 @@ def render_on(projector: Projector, scene, views=None, outputs=("line_integral",
     wanted = tuple(o for o in outputs if o != COSINE_WEIGHTED and o not in LABEL_OUTPUTS)
     if COSINE_WEIGHTED in outputs and "line_integral" not in wanted:
         wanted = ("line_integral", *wanted)
-    if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None:
+    instantaneous = len(exposure_offsets(scene.geometry)) == 1  # one sample: the view's own time
+    if scene.rays_per_pixel == 1 and scene.focal_spot is None and scene.imaging is None and instantaneous:
         out = projector.render(scene, views=views, outputs=wanted, progress=progress, prepared=prepared, **quiet)
     else:
         out = _integrated(projector, scene, views, wanted, progress, prepared or projector.prepare(scene), warn_blank)
@@ -172,16 +174,20 @@ def _cosine_weighted(geometry, views, line_integral) -> np.ndarray:
 
 def ray_sets(scene) -> list[tuple[object, float]]:
     """The geometries whose rays make up each pixel, with weights summing to 1:
-    one per focal spot sample, each on the ``n x n`` sub-pixel detector."""
-    from .geometry import moved_source_geometry, subpixel_geometry
+    one per focal spot sample and sub-frame time of the exposure, each on the ``n x n``
+    sub-pixel detector."""
+    from .geometry import moved_source_geometry, subpixel_geometry, time_shifted_geometry
 
     spots = scene.focal_spot.positions() if scene.focal_spot is not None else [((0.0, 0.0), 1.0)]
+    shifts = exposure_offsets(scene.geometry)
     sets = []
     for offset, weight in spots:
         geometry = scene.geometry if offset == (0.0, 0.0) else moved_source_geometry(scene.geometry, offset)
         if scene.rays_per_pixel > 1:
             geometry = subpixel_geometry(geometry, scene.rays_per_pixel)
-        sets.append((geometry, weight))
+        for shift in shifts:
+            shifted = geometry if shift == 0.0 else time_shifted_geometry(geometry, float(shift))
+            sets.append((shifted, weight / len(shifts)))
     return sets
 
 
@@ -212,12 +218,16 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared,
     # (a stand-in for the projector, such as bench/pareto.py's reference, renders without the stats)
     own = isinstance(projector, Projector)
     quiet = {"warn_blank": False} if own else {}
+    preparations = {scene.geometry.times.tobytes(): prepared}  # by view times: one per sub-frame of an exposure
     for number, chunk in enumerate(chunks):
         signal, paths = None, {}
         chunk_blank = set(chunk)
         for geometry, weight in sets:
-            rays = projector.render(replace(ray_scene, geometry=geometry), views=chunk, outputs=wanted, prepared=prepared,
-                                    **quiet)
+            set_scene = replace(ray_scene, geometry=geometry)
+            times = geometry.times.tobytes()
+            if times not in preparations:
+                preparations[times] = projector.prepare(set_scene) if own else None
+            rays = projector.render(set_scene, views=chunk, outputs=wanted, prepared=preparations[times], **quiet)
             chunk_blank &= set(projector.stats.blank_views) if own else set()
             part = model.expected(rays) if model else rays["intensity"][:, None]
             signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
