@@ -150,15 +150,17 @@ def exr_codec_table() -> list[str]:
     if not records:
         return []
     lines = ["### EXR files inside and outside Blender", "",
-             "`python bench/exr_codec.py`: one heart phantom view (640x480, five float32 channels, RLE) written",
-             "(fsync and the check of the staged file included) and read, ms per view, best of the repeats and",
-             "median over the views. `builtin` is the numpy codec used inside Blender (docs/blender.md),",
-             "`openexr` the OpenEXR package used elsewhere.", "",
-             *table_head("host", "backend", "write ms", "read ms", "MB per view")]
+             "`python bench/exr_codec.py --compressions NO,RLE,ZIPS,ZIP`: one heart phantom view (640x480, five",
+             "float32 channels) written (fsync and the check of the staged file included) and read, ms per",
+             "view, best of the repeats and median over the views, per compression (RLE is the default:",
+             "`compute/io/output.EXR_COMPRESSION`). `builtin` is the numpy codec used inside Blender",
+             "(docs/blender.md), `openexr` the OpenEXR package used elsewhere.", "",
+             *table_head("host", "backend", "compression", "write ms", "read ms", "MB per view")]
     for record in records:
         m = record["machine"]
         for r in record["results"]:
-            lines.append(f"| {m['host_cpu']}, {m['host_cores']} cores | {r['backend']} | {r['write_ms_per_view']:.1f} | "
+            lines.append(f"| {m['host_cpu']}, {m['host_cores']} cores | {r['backend']} | {r.get('compression', 'RLE')} "
+                         f"| {r['write_ms_per_view']:.1f} | "
                          f"{r['read_ms_per_view']:.1f} | {r['bytes_per_view'] / 1e6:.2f} |")
     return lines + [""]
 

@@ -112,7 +112,10 @@ def matrix_from_string(text: str) -> np.ndarray:
     return np.array([float(x) for x in text.split()], dtype=np.float64).reshape(3, 4)
 
 
-EXR_COMPRESSION = "RLE"  # on heart phantom views 2.2x faster to write than ZIP for 8 % more bytes (docs/benchmarks.md)
+# The fastest to write on heart phantom views, fsync included (bench/exr_codec.py, docs/benchmarks.md:
+# 45 ms a view against 66 uncompressed and 69-76 for ZIPS/ZIP with OpenEXR on the 2-core CPU), at a
+# quarter of the uncompressed bytes.
+EXR_COMPRESSION = "RLE"
 EXR_BACKEND_VARIABLE = "XRAY_PROJECTOR_EXR"  # "builtin" or "openexr" overrides exr_backend()
 
 
