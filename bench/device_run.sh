@@ -28,6 +28,10 @@ for step in "$@"; do
     # figure beside the JSON in $out; copy it to docs/figures/ (or redraw: bench/pareto.py --replot)
     pareto) python3 bench/pareto.py --repeats 20 --views 360 --error-views 8 --workers 14 --out "$out" \
               --figure-dir "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    # issue 17: where a sweep's wall time goes, and how cost grows with triangles, pixels and views
+    profile) for scene in heart mesh; do python3 bench/profile_sweep.py --scene "$scene" --views 360 --out "$out"; done \
+               2>&1 | tee -a "$out/log.txt" ;;
+    scaling) python3 bench/scaling.py --preset gpu --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     absorption) python3 bench/absorption.py --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
