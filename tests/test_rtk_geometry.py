@@ -3,7 +3,9 @@ dependency): a geometry built with RTK's ``AddProjection`` (every parameter non-
 projection different) and written by RTK's own XML writer is read back to matrices that put
 every world point on the pixel RTK's ``GetMatrix`` puts it on, with the source where RTK's
 ``GetSourcePosition`` says, through the frame change and row order documented there. A circular
-sweep exported by ``fdk.write_rtk_geometry`` reads back to its own matrices.
+sweep exported by ``fdk.write_rtk_geometry`` reads back to its own matrices, and a helical one,
+read by RTK's own XML reader (which checks each written matrix against its parameters), gives
+RTK's matrices that put points on our pixels.
 """
 
 import numpy as np
@@ -87,3 +89,30 @@ def test_a_matrix_that_disagrees_with_its_parameters_is_refused_naming_the_proje
     with pytest.raises(SceneError, match="rtk.xml projection 1: its <Matrix> disagrees with its parameters"):
         read_geometry({"type": "rtk", "file": "rtk.xml", "detector": list(DETECTOR), "pixel_size": list(PIXEL)},
                       "scene.json: geometry", tmp_path)
+
+
+def test_a_helical_export_is_read_by_rtk_to_our_matrices(tmp_path):
+    helix = read_geometry({"type": "helical", "sid": 800.0, "sdd": 1200.0, "detector": list(DETECTOR),
+                           "pixel_size": list(PIXEL), "views": 9, "start_angle": 15.0, "arc": 720.0,
+                           "table_feed": 36.0, "start_z": -20.0, "principal_point_offset": [0.5, -1.5]}, "t")
+    write_rtk_geometry(tmp_path / "helix.xml", helix)
+    reader = rtk.ThreeDCircularProjectionGeometryXMLFileReader.New()
+    reader.SetFilename(str(tmp_path / "helix.xml"))
+    reader.GenerateOutputInformation()
+    theirs = reader.GetOutputObject()
+    to_rtk = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    origin = (-(DETECTOR[0] - 1) / 2 * PIXEL[0], -(DETECTOR[1] - 1) / 2 * PIXEL[1])  # fdk.rtk_projection_origin
+    points = np.random.default_rng(4).uniform(-60.0, 60.0, (40, 3))
+    for k, matrix in enumerate(helix.matrices):
+        source = np.array(theirs.GetSourcePosition(k))[:3] @ to_rtk
+        np.testing.assert_allclose(source_position(matrix), source, atol=1e-6)
+        rtk_h = np.c_[points @ to_rtk.T, np.ones(len(points))] @ vnl(theirs.GetMatrix(k)).T
+        detector_mm = rtk_h[:, :2] / rtk_h[:, 2:]
+        h = np.c_[points, np.ones(len(points))] @ matrix.T
+        np.testing.assert_allclose(h[:, 0] / h[:, 2], (detector_mm[:, 0] - origin[0]) / PIXEL[0], atol=1e-6)
+        np.testing.assert_allclose(h[:, 1] / h[:, 2], DETECTOR[1] - 1 - (detector_mm[:, 1] - origin[1]) / PIXEL[1],
+                                   atol=1e-6)
+    back = read_geometry({"type": "rtk", "file": "helix.xml", "detector": list(DETECTOR), "pixel_size": list(PIXEL)},
+                         "t", tmp_path)
+    for ours, read in zip(helix.matrices, back.matrices):
+        np.testing.assert_allclose(read / np.linalg.norm(read[2, :3]), ours / np.linalg.norm(ours[2, :3]), atol=1e-9)

@@ -59,7 +59,7 @@ def test_leap_modular_beam_puts_points_on_our_pixels_by_leaps_definition(name):
 def test_astra_text_reads_back_to_the_same_matrices(name, tmp_path):
     geometry = read_geometry(GEOMETRIES[name], "t")
     files, left_out = toolkit_files(geometry)
-    assert (RTK_FILE in left_out) == (name != "circular")
+    assert (RTK_FILE in left_out) == (name == "tilted cone_vec")  # RTK's detector turns with the gantry
     (tmp_path / ASTRA_FILE).write_bytes(files[ASTRA_FILE])
     back = read_geometry(cone_vec(ASTRA_FILE), "t", tmp_path)
     for ours, theirs in zip(geometry.matrices, back.matrices):
@@ -79,12 +79,12 @@ def test_skewed_pixels_leave_leap_out_naming_the_view():
 
 def test_export_geometry_writes_the_files_and_refuses_to_replace_them(tmp_path):
     scene = tmp_path / "scene.json"
-    scene.write_text(json.dumps(cube_scene_dict(GEOMETRIES["helical"])))
+    scene.write_text(json.dumps(cube_scene_dict(GEOMETRIES["tilted cone_vec"])))
     command = [sys.executable, "-m", "xray_projector", "export-geometry", str(scene), "--out", str(tmp_path / "out")]
     first = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [ASTRA_FILE, LEAP_FILE]
-    assert f"WARNING: {RTK_FILE} not written: geometry export: needs a circular trajectory" in first.stderr
+    assert f"WARNING: {RTK_FILE} not written: geometry export: needs a circular or helical trajectory" in first.stderr
     again = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert again.returncode == 1 and "already exists" in again.stderr and "Traceback" not in again.stderr
     assert subprocess.run(command + ["--overwrite"], capture_output=True, text=True, timeout=300).returncode == 0

@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
         "export-geometry",
         help="write the scene's geometry for reconstruction toolkits (ASTRA, LEAP, RTK)",
         description="Write into DIR what ASTRA (astra_cone_vec.txt), LEAP (leap_modular_beam.npz) and, for a "
-        "circular sweep, RTK (rtk_geometry.xml) need to reconstruct the views of SCENE.json (docs/scene-format.md).",
+        "circular or helical sweep, RTK (rtk_geometry.xml) need to reconstruct the views of SCENE.json (docs/scene-format.md).",
     )
     export.add_argument("scene", metavar="SCENE.json", help="scene file (docs/scene-format.md)")
     export.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DeviceError, OutputError, SceneError
-from ..toolkit_geometry import TO_RTK
+from ..toolkit_geometry import RTK_DEFAULTS, TO_RTK, cone_vec_rows, rtk_projection_matrix
 from ..opencl.device import default_queue
 from ..opencl.device import kernel as program_kernel
 
@@ -127,18 +127,18 @@ def _analyse(geometry) -> _Views:
 
 
 def _check_circular(views: _Views, tol: float = 1e-6) -> None:
-    """Raise unless every view is the circular trajectory of compute.geometry."""
+    """Raise unless every view is the circular trajectory of compute.geometry, or a helix: the
+    same views raised along z."""
     z = np.array([0.0, 0.0, 1.0])
     ok = (
-        np.all(np.abs(views.sources[:, 2]) <= tol * views.distance)
-        and np.all(np.abs(views.e_v @ z + 1.0) <= tol)
+        np.all(np.abs(views.e_v @ z + 1.0) <= tol)
         and np.all(np.abs(views.e_w @ z) <= tol)
         and np.allclose(np.linalg.norm(views.sources[:, :2], axis=1), views.distance, rtol=tol)
     )
     if not ok:
         raise SceneError(
-            "geometry export: needs a circular trajectory about +z (source in the plane z = 0 aimed at the origin, "
-            "detector rows along -z), as made by geometry type 'circular'"
+            "geometry export: needs a circular or helical trajectory about +z (source aimed at the z axis, "
+            "detector rows along -z), as made by geometry types 'circular' and 'helical'"
         )
 
 
@@ -433,7 +433,9 @@ def calibration_from_volume(volume, water_mask, air_mask=None) -> Calibration:
 
 
 def rtk_parameters(geometry) -> dict:
-    """Per-view RTK ThreeDCircularProjectionGeometry parameters (mm, degrees)."""
+    """Per-view RTK ThreeDCircularProjectionGeometry parameters (mm, degrees). A helix raises
+    source and detector together: SourceOffsetY (RTK's y is our z) and the same added to
+    ProjectionOffsetY, which leaves RTK's detector shift ``so - po`` as on the circle."""
     views = _analyse(geometry)
     _check_circular(views)
     width, height = int(geometry.detector[0]), int(geometry.detector[1])
@@ -449,7 +451,8 @@ def rtk_parameters(geometry) -> dict:
         "sid": np.round(views.distance, 9),
         "sdd": np.round(sdd, 9),
         "projection_offset_x": np.round(-off_u * du, 9) + 0.0,
-        "projection_offset_y": np.round(off_v * dv, 9) + 0.0,
+        "projection_offset_y": np.round(off_v * dv + views.sources[:, 2], 9) + 0.0,
+        "source_offset_y": np.round(views.sources[:, 2], 9) + 0.0,
     }
     return params
 
@@ -457,16 +460,12 @@ def rtk_parameters(geometry) -> dict:
 def rtk_matrices(geometry) -> np.ndarray:
     """RTK's 3x4 matrices (RTK frame, detector coordinates in mm), as RTK would compute them."""
     p = rtk_parameters(geometry)
-    out = []
-    for angle, sid, sdd, pox, poy in zip(np.radians(p["gantry_angle"]), p["sid"], p["sdd"],
-                                         p["projection_offset_x"], p["projection_offset_y"]):
-        c, s = math.cos(angle), math.sin(angle)
-        rotation = np.eye(4)
-        rotation[:3, :3] = [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]  # Ry(-angle)
-        offset = np.array([[1.0, 0.0, -pox], [0.0, 1.0, -poy], [0.0, 0.0, 1.0]])
-        project = np.array([[-sdd, 0.0, 0.0, 0.0], [0.0, -sdd, 0.0, 0.0], [0.0, 0.0, 1.0, -sid]])
-        out.append(offset @ project @ rotation)
-    return np.array(out)
+    return np.array([rtk_projection_matrix({**RTK_DEFAULTS, "SourceToIsocenterDistance": sid,
+                                            "SourceToDetectorDistance": sdd, "GantryAngle": angle,
+                                            "ProjectionOffsetX": pox, "ProjectionOffsetY": poy, "SourceOffsetY": soy})
+                     for angle, sid, sdd, pox, poy, soy in zip(p["gantry_angle"], p["sid"], p["sdd"],
+                                                               p["projection_offset_x"], p["projection_offset_y"],
+                                                               p["source_offset_y"])])
 
 
 def write_rtk_geometry(path, geometry) -> None:
@@ -478,7 +477,7 @@ def write_rtk_geometry(path, geometry) -> None:
 
 
 def rtk_geometry_xml(geometry) -> str:
-    """An RTK ThreeDCircularProjectionGeometry XML file (version 3) of a circular sweep.
+    """An RTK ThreeDCircularProjectionGeometry XML file (version 3) of a circular or helical sweep.
 
     RTK's frame is ours rotated by ``TO_RTK``: RTK (x, y, z) = ours (x, z, -y),
     so RTK's rotation axis y is our z, and GantryAngle equals our view angle.
@@ -490,7 +489,8 @@ def rtk_geometry_xml(geometry) -> str:
     matrices = rtk_matrices(geometry)
     lines = ['<?xml version="1.0"?>', "<!DOCTYPE RTKGEOMETRY>", '<RTKThreeDCircularGeometry version="3">']
     names = [("sid", "SourceToIsocenterDistance"), ("sdd", "SourceToDetectorDistance"),
-             ("projection_offset_x", "ProjectionOffsetX"), ("projection_offset_y", "ProjectionOffsetY")]
+             ("projection_offset_x", "ProjectionOffsetX"), ("projection_offset_y", "ProjectionOffsetY"),
+             ("source_offset_y", "SourceOffsetY")]
     global_names = set()
     for key, tag in names:
         values = p[key]
@@ -539,17 +539,10 @@ def astra_cone_vec(geometry, voxel_size: float = 1.0) -> np.ndarray:
     unless the volume geometry is given in mm with its min/max arguments).
     ``u`` steps one detector column, ``v`` one row (row 0 on top, so ``v``
     points along -z): pass projections as ``stack.transpose(1, 0, 2)``
-    (rows, views, columns) without flipping.
+    (rows, views, columns) without flipping. The rows are
+    ``toolkit_geometry.cone_vec_rows``; the pixel size must match the matrices.
     """
-    views = _analyse(geometry)
-    width, height = int(geometry.detector[0]), int(geometry.detector[1])
-    du, dv = (float(p) for p in geometry.pixel_size)
-    sdd = views.fu * du
-    if not np.allclose(views.fv * dv, sdd, rtol=1e-6):
+    vectors = cone_vec_rows(geometry.matrices, geometry.detector, geometry.pixel_size)
+    if not np.allclose(np.linalg.norm(vectors[:, 9:12], axis=1), float(geometry.pixel_size[1]), rtol=1e-6):
         raise SceneError("geometry export: the pixel size does not match the projection matrices")
-    center_u = (width - 1) / 2.0 - views.u0
-    center_v = (height - 1) / 2.0 - views.v0
-    detector = (views.sources + sdd[:, None] * views.e_w
-                + (center_u * du)[:, None] * views.e_u + (center_v * dv)[:, None] * views.e_v)
-    vectors = np.hstack([views.sources, detector, du * views.e_u, dv * views.e_v])
     return vectors / float(voxel_size)

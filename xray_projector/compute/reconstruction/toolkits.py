@@ -1,6 +1,6 @@
 """What reconstruction toolkits need to reconstruct our sweeps, from the projection matrices alone
 (docs/scene-format.md, "Geometry for reconstruction toolkits"): ASTRA ``cone_vec`` rows, LEAP's
-modular-beam parameters and, for circular sweeps, RTK's geometry XML. ``toolkit_files`` gives them
+modular-beam parameters and, for circular and helical sweeps, RTK's geometry XML. ``toolkit_files`` gives them
 as file contents; the command line's ``export-geometry`` writes them.
 """
 
@@ -78,7 +78,7 @@ EXPORTS = {
 
 def toolkit_files(geometry) -> tuple[dict[str, bytes], dict[str, str]]:
     """File name -> contents of every toolkit geometry that fits ``geometry``, and file name ->
-    why for those left out (RTK's XML needs a circular sweep, LEAP perpendicular pixel axes)."""
+    why for those left out (RTK's XML needs a circular or helical sweep, LEAP perpendicular pixel axes)."""
     files, left_out = {}, {}
     for name, export in EXPORTS.items():
         try:
