@@ -138,6 +138,9 @@ def test_cone_vec_refuses_a_pixel_size_other_than_its_vectors_and_a_degenerate_v
     (tmp_path / "bad.txt").write_text("1 2 3\n4 five 6\n")
     with pytest.raises(SceneError, match="field 'vectors': bad.txt line 2 holds something other than numbers"):
         read_geometry(cone_vec("bad.txt"), "scene.json: geometry", tmp_path)
+    (tmp_path / "empty.txt").write_text("# nothing but a comment\n")
+    with pytest.raises(SceneError, match="empty.txt holds no rows of numbers"):
+        read_geometry(cone_vec("empty.txt"), "scene.json: geometry", tmp_path)
     (tmp_path / "short.txt").write_text("1 2 3 4 5 6 7 8 9 10 11 12\n1 2 3\n")
     with pytest.raises(SceneError, match="rows of different lengths"):
         read_geometry(cone_vec("short.txt"), "scene.json: geometry", tmp_path)
@@ -224,3 +227,19 @@ def test_a_hand_written_rtk_file_of_shared_values_is_the_circular_sweep(tmp_path
 def test_rtk_files_it_cannot_read_are_refused_in_one_line_naming_the_file(tmp_path, xml, message):
     with pytest.raises(SceneError, match=f"scene.json: geometry: field 'file': .*{message}"):
         rtk_geometry(tmp_path, xml)
+
+
+def test_geometry_files_are_found_beside_the_scene_and_only_there(tmp_path):
+    import json
+
+    (tmp_path / "scans").mkdir()
+    np.save(tmp_path / "scans" / "vectors.npy", tilted_vectors())
+    np.save(tmp_path / "outside.npy", tilted_vectors())
+    for name, error in (("vectors.npy", None), ("../outside.npy", "lies outside the scene's folder")):
+        scene = tmp_path / "scans" / "scene.json"
+        scene.write_text(json.dumps(sphere_scene(cone_vec(name))))
+        if error is None:
+            assert load_scene(scene).geometry.views == 2
+        else:
+            with pytest.raises(SceneError, match=f"scene.json: geometry: field 'vectors': .*{error}"):
+                load_scene(scene)

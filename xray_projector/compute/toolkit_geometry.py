@@ -105,9 +105,11 @@ def read_vector_table(path: Path, label: str) -> np.ndarray:
                 table.append([float(x) for x in line])
             except ValueError:
                 raise SceneError(f"{label}: {path.name} line {number} holds something other than numbers") from None
+    if not table:
+        raise SceneError(f"{label}: {path.name} holds no rows of numbers")
     if len({len(row) for row in table}) > 1:
         raise SceneError(f"{label}: {path.name} has rows of different lengths")
-    return np.array(table, dtype=np.float64).reshape(len(table), -1)
+    return np.array(table, dtype=np.float64)
 
 
 # --------------------------------------------------------------------------- RTK XML
