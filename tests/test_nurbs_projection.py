@@ -86,3 +86,25 @@ def test_device_tessellation_feeds_the_projector_like_the_host_path():
         # float32 vertices (about 2e-5 mm off) move grazing chords by up to a few microns
         assert np.max(np.abs(a[f"path_length.{name}"] - b[f"path_length.{name}"])) < 1e-2
         assert np.mean(np.abs(a[f"path_length.{name}"] - b[f"path_length.{name}"])) < 1e-5
+
+
+def test_moving_surfaces_in_overlapped_batches_render_as_one_view_at_a_time():
+    """The projector works out the next batch's moving meshes while the device draws the
+    current one (issue 17): batches of two, the last one short, give the images of one view
+    per batch bit for bit, report progress per batch, and match the float64 reference."""
+    from xray_projector.compute.opencl.projector import Projector
+
+    scene = load_scene(SAMPLES / "heart_phantom.json")
+    views = [0, 45, 90, 135, 180]
+    progress = []
+    batched = Projector(batch_views=2).render(scene, views=views, outputs=("line_integral", "path_length"),
+                                              progress=lambda done, total: progress.append((done, total)))
+    single = Projector(batch_views=1).render(scene, views=views, outputs=("line_integral", "path_length"))
+    assert progress == [(2, 5), (4, 5), (5, 5)]
+    for key in single:
+        np.testing.assert_array_equal(batched[key], single[key], err_msg=key)
+    pixels = pixel_subset(scene.geometry, 10)
+    expected = reference.reference_view(scene, 90, pixels)["line_integral"]
+    got = batched["line_integral"][2][pixels[:, 1], pixels[:, 0]]
+    assert expected.max() > 1.0
+    np.testing.assert_allclose(got, expected, atol=1e-3)
