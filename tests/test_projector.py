@@ -358,3 +358,24 @@ def test_prepared_scene_renders_chunks_like_one_call_and_refuses_another_scene()
                                   {"water": 0.02}, geometry))
     with pytest.raises(ValueError, match="another scene"):
         projector.render(other, views=[0], prepared=prepared)
+
+
+def test_batched_inverses_and_sources_equal_one_solve_per_view():
+    """The projector inverts a batch's matrices in one call (issue 17): the values must be
+    those of one call per view bit for bit, or the images would change with the batch size."""
+    from xray_projector.compute.geometry import source_position
+    from xray_projector.compute.opencl.projector import inverses_and_sources
+
+    rng = np.random.default_rng(7)
+    circular = organ_like_scene(views=16).geometry.matrices
+    scaled = rng.normal(size=(16, 3, 4)) * 10.0 ** rng.uniform(-3, 3, (16, 1, 1))
+    for matrices in (circular, scaled):
+        inverses, sources = inverses_and_sources(matrices)
+        for k, matrix in enumerate(matrices):
+            assert np.array_equal(inverses[k], np.linalg.inv(matrix[:, :3]))
+            assert np.array_equal(sources[k], source_position(matrix))
+    inverses, sources = inverses_and_sources(circular)
+    np.testing.assert_allclose(np.einsum("nij,njk->nik", inverses, circular[:, :, :3]),
+                               np.broadcast_to(np.eye(3), (16, 3, 3)), atol=1e-12)
+    # the circular orbit's sources: SID 800 mm from the isocenter (tests/analytic.py's default)
+    np.testing.assert_allclose(np.linalg.norm(sources, axis=1), 800.0, rtol=1e-9)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy
 from ..errors import DeviceError, SceneError
-from ..geometry import box_corners, orientation_sign, reaching_behind, source_position
+from ..geometry import box_corners, orientation_sign, reaching_behind
 
 log = logging.getLogger(__name__)
 
@@ -237,20 +237,30 @@ def visible_runs(packed: PackedMeshes, keep: np.ndarray):
     return table, items
 
 
+def inverses_and_sources(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``inv(M)`` and the source position (``geometry.source_position``) of each of a batch's
+    (n, 3, 4) matrices, in one LAPACK call each: called per view, these two small solves
+    were most of the host's per-view work. The same routine (LU with partial pivoting) per
+    matrix, so the values are those of one call per view, bit for bit."""
+    m = np.asarray(matrices, dtype=np.float64)
+    return np.linalg.inv(m[:, :, :3]), -np.linalg.solve(m[:, :, :3], m[:, :, 3:])[..., 0]
+
+
 def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int, int],
-                    reference: np.ndarray) -> np.ndarray:
+                    reference: np.ndarray, inverse: np.ndarray, source: np.ndarray) -> np.ndarray:
     """The VIEW_PARAMS doubles of one view, relative to the local origin; depths measured
-    from ``reference`` (``depth_reference``)."""
+    from ``reference`` (``depth_reference``); ``inverse`` and ``source`` from
+    ``inverses_and_sources``."""
     p = np.asarray(matrix, dtype=np.float64)
     shifted = p.copy()
     shifted[:, 3] = p[:, :3] @ origin + p[:, 3]
     params = np.zeros(VIEW_PARAMS, dtype=np.float64)
     params[0:12] = shifted.ravel()
-    params[12:21] = np.linalg.inv(p[:, :3]).ravel()
-    params[21:24] = source_position(p) - origin
+    params[12:21] = inverse.ravel()
+    params[21:24] = source - origin
     params[24] = orientation_sign(p)
     params[25] = float(sum(detector))  # scales the rasterizer's edge rounding tolerance
-    params[26:29] = np.asarray(reference, dtype=np.float64) - source_position(p)
+    params[26:29] = np.asarray(reference, dtype=np.float64) - source
     return params
 
 
@@ -554,9 +564,10 @@ class Projector:
         # One copy of the moving objects' vertices per distinct time of the batch.
         slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
         shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
-        visible = [visible_objects(corners, geometry.matrices[v], *detector) for v in batch]
-        params = np.stack([view_parameters(geometry.matrices[v], origin, detector, depth_reference(corners, seen, origin))
-                           for v, seen in zip(batch, visible)])
+        matrices = geometry.matrices[batch]
+        visible = [visible_objects(corners, matrix, *detector) for matrix in matrices]
+        params = np.stack([view_parameters(matrix, origin, detector, depth_reference(corners, seen, origin), *solved)
+                           for matrix, seen, *solved in zip(matrices, visible, *inverses_and_sources(matrices))])
         if not self.cull_objects:
             tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
