@@ -185,9 +185,12 @@ def object_corners(scene) -> np.ndarray:
     return box_corners(boxes)
 
 
-def visible_objects(corners: np.ndarray, matrix: np.ndarray, width: int, height: int):
-    """Per object: may it draw a pixel of this view (``keep``), and is its box wholly in front
-    of the source (``in_front``)? Two boolean arrays.
+def visible_objects(corners: np.ndarray, matrices: np.ndarray, width: int, height: int):
+    """Per view of a batch ((n, 3, 4) matrices) and object: may it draw a pixel of the view
+    (``keep``), and is its box wholly in front of the source (``in_front``)? Two (n, objects)
+    boolean arrays, worked out for the whole batch at once (per view, the reductions' calls
+    cost more than their arithmetic); each view's corners are projected by the same (8, 3) @
+    (3, 3) products as alone.
 
     Not kept when its box lies entirely behind the source plane, or entirely
     in front of it and projecting beyond one detector edge: a box wholly in
@@ -195,14 +198,15 @@ def visible_objects(corners: np.ndarray, matrix: np.ndarray, width: int, height:
     pixel centre can be hit. Boxes crossing the source plane are kept (the
     kernel reports straddling triangles).
     """
-    h = corners @ matrix[:, :3].T + matrix[:, 3]  # (objects, 8, 3)
+    m = np.asarray(matrices, dtype=np.float64)
+    h = corners[None] @ np.swapaxes(m[:, None, :, :3], -1, -2) + m[:, None, None, :, 3]  # (n, objects, 8, 3)
     w = h[..., 2]
-    in_front = np.all(w > 0, axis=1)
+    in_front = np.all(w > 0, axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = h[..., 0] / w, h[..., 1] / w
-    off_detector = in_front & (np.all(u < 0, axis=1) | np.all(u > width - 1, axis=1)
-                               | np.all(v < 0, axis=1) | np.all(v > height - 1, axis=1))
-    return ~(off_detector | np.all(w <= 0, axis=1)), in_front
+    off_detector = in_front & (np.all(u < 0, axis=-1) | np.all(u > width - 1, axis=-1)
+                               | np.all(v < 0, axis=-1) | np.all(v > height - 1, axis=-1))
+    return ~(off_detector | np.all(w <= 0, axis=-1)), in_front
 
 
 def depth_reference(corners: np.ndarray, visible, origin: np.ndarray) -> np.ndarray:
@@ -565,7 +569,7 @@ class Projector:
         slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
         shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
         matrices = geometry.matrices[batch]
-        visible = [visible_objects(corners, matrix, *detector) for matrix in matrices]
+        visible = list(zip(*visible_objects(corners, matrices, *detector)))  # per view (keep, in_front)
         params = np.stack([view_parameters(matrix, origin, detector, depth_reference(corners, seen, origin), *solved)
                            for matrix, seen, *solved in zip(matrices, visible, *inverses_and_sources(matrices))])
         if not self.cull_objects:
