@@ -180,7 +180,8 @@ def shot_sweep():
     return "ct_sweep", area
 
 
-SHOTS = [properties_editor, shot_engine, output_tab, shot_panels, shot_material, shot_render_result, shot_viewport, shot_sweep]
+SHOTS = [properties_editor, shot_engine, output_tab, shot_panels, shot_material, shot_render_result, shot_viewport,
+         shot_sweep]
 
 
 def shoot():
