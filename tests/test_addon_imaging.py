@@ -457,3 +457,20 @@ def test_import_warns_about_fields_the_panel_cannot_hold(scene, tmp_path):
     mod("addon.import_scene").import_scene(document, blender_env.reset(), base_dir=tmp_path, warnings=warnings)
     assert warnings[0].startswith("spectrum not carried over: the panel takes a spectrum as a CSV file")
     assert imported_fields(bpy.context.scene)["spectrum"] == 70.0
+
+
+def test_a_file_from_before_auto_samples_keeps_its_focal_spot_count(scene, tmp_path):
+    props = tiny(scene)
+    props.use_focal_spot = True
+    props.focal_spot_samples = 5
+    props.property_unset("focal_spot_auto_samples")  # as a file saved before the switch existed
+    path = tmp_path / "old.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    reopened = bpy.context.scene
+    assert not reopened.xray.focal_spot_auto_samples
+    assert imaging_fields(reopened)["focal_spot"]["samples"] == 5
+    reopened.xray.focal_spot_auto_samples = True  # switched on again: it stays on
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert imaging_fields(bpy.context.scene)["focal_spot"]["samples"] == "auto"

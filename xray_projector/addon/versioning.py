@@ -9,6 +9,10 @@ by the scene's millimetres per Blender unit; a value never set is the default, i
 scene that stored any geometry setting counts as set by the user (no automatic Fit to Objects).
 Before saving (``save_pre``) every scene is stamped with the current version, so a file
 saved by this code is never converted twice.
+
+A file that stored a focal spot's *Samples* but no *Auto Samples* (saved before the switch
+existed; the panel shows *Samples* only with the switch off, which stores it) keeps its count:
+*Auto Samples* is switched off after loading.
 """
 
 from __future__ import annotations
@@ -66,9 +70,22 @@ def _scale_keyframes(scene, factor: float) -> set:
     return animated
 
 
+def keep_focal_spot_count(scene) -> bool:
+    """A file saved before *Auto Samples* existed keeps the focal spot's sample count it stored (the
+    switch, new and on by default, would replace it by the engine's automatic count); True if kept."""
+    props = getattr(scene, "xray", None)
+    if props is None or not props.is_property_set("focal_spot_samples"):
+        return False
+    if props.is_property_set("focal_spot_auto_samples"):
+        return False
+    props.focal_spot_auto_samples = False
+    return True
+
+
 def migrate_all() -> None:
     for scene in bpy.data.scenes:
         migrate_scene(scene)
+        keep_focal_spot_count(scene)
 
 
 @bpy.app.handlers.persistent
