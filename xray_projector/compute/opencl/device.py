@@ -105,10 +105,11 @@ def _platforms():
 
 def _devices() -> list[tuple]:
     """(spec "P:D", platform, device) of every device; a platform that cannot list its devices is skipped."""
+    platforms = _platforms()  # first: it turns a missing pyopencl into a DeviceError
     import pyopencl as cl
 
     found = []
-    for p, platform in enumerate(_platforms()):
+    for p, platform in enumerate(platforms):
         try:
             devices = platform.get_devices()
         except cl.Error:
@@ -128,6 +129,7 @@ def _has_fp64(device) -> bool:
 
 
 def list_devices() -> list[DeviceInfo]:
+    devices = _devices()  # first: it turns a missing pyopencl into a DeviceError
     import pyopencl as cl
 
     infos = [
@@ -139,7 +141,7 @@ def list_devices() -> list[DeviceInfo]:
             fp64=_has_fp64(device),
             memory_mb=device.global_mem_size // 2**20,
         )
-        for spec, platform, device in _devices()
+        for spec, platform, device in devices
     ]
     if not infos:
         raise DeviceError(INSTALL_HINT)
