@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import statistics
 import sys
 import time
@@ -33,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "examples"))
 
-from machine import machine_info  # noqa: E402
+from machine import machine_info, slug, write_result  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
 from xray_projector.compute.gradients import vjp  # noqa: E402
 from xray_projector.compute.opencl.projector import GradientProjector, Projector  # noqa: E402
@@ -110,15 +109,12 @@ def registration_iteration(device, repeats: int) -> dict:
             "forward_plus_vjp_wall_ms": _median_ms(iteration, repeats)}
 
 
-def slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", help="an OpenCL device spec (as for render's device=)")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", help="output JSON (default bench/results/gradients-<device>.json)")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results"),
+                        help="folder of the result, gradients-<device>.json (default bench/results)")
     args = parser.parse_args(argv)
     from xray_projector.compute.opencl.device import choose_device
 
@@ -130,10 +126,7 @@ def main(argv=None) -> int:
         "registration_iteration": registration_iteration(device, args.repeats),
     }
     print(json.dumps(result, indent=1))
-    out = Path(args.out) if args.out else ROOT / "bench" / "results" / f"gradients-{slug(device.name)}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
-    print(f"wrote {out}")
+    print(f"wrote {write_result(args.out, f'gradients-{slug(device.name)}', result)}")
     return 0
 
 
