@@ -11,8 +11,10 @@ import subprocess
 import sys
 
 import numpy as np
-import pydicom
 import pytest
+
+# pinned in requirements.txt; absent in the Debian 13 root of tools/test_pocl6.sh (its python3-pydicom is 2.4)
+pydicom = pytest.importorskip("pydicom", reason="pydicom is not installed (pip install pydicom==3.0.2)")
 
 from analytic import circular_geometry, cube_scene_dict
 from xray_projector.compute.io.dicom import PRIVATE_CREATOR, XA_SOP_CLASS, read_private_geometry, write_dicom
