@@ -1,5 +1,7 @@
 """Finite focal spot (compute/physics/focal_spot.py, geometry.moved_source_matrix) and cosine-weighted output."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -75,10 +77,16 @@ def test_spot_rules_have_unit_weight_and_the_stated_moments():
     gauss = FocalSpot((1.0, 2.0), "gaussian", 4)
     sigma = 2.0 / FWHM_PER_SIGMA
     x, w = gauss.nodes(1)
-    assert w.sum() == pytest.approx(1.0, abs=1e-15)
-    # Gauss-Hermite with 4 nodes is exact up to degree 7: E[x^2] = s^2, E[x^4] = 3 s^4, E[x^6] = 15 s^6
-    for power, moment in ((1, 0.0), (2, sigma**2), (4, 3 * sigma**4), (6, 15 * sigma**6)):
-        assert np.dot(w, x**power) == pytest.approx(moment, abs=1e-12)
+    assert w.sum() == pytest.approx(1.0, abs=1e-15) and np.dot(w, x) == pytest.approx(0.0, abs=1e-15)
+    # each cell, between quantiles k/4 of N(0, 2 s^2), against a dense midpoint integration of the density
+    # (its grid cuts the cell bounds to within 4e-5 sigma, hence the tolerances)
+    bounds = np.sqrt(2.0) * sigma * np.array([-np.inf, -0.6744897501960817, 0.0, 0.6744897501960817, np.inf])
+    grid = (np.arange(400000) + 0.5) * (16 * sigma / 400000) - 8 * sigma
+    density = np.exp(-grid**2 / (2 * sigma**2)) / (sigma * np.sqrt(2 * np.pi)) * (16 * sigma / 400000)
+    for k in range(4):
+        inside = (grid > bounds[k]) & (grid < bounds[k + 1])
+        assert w[k] == pytest.approx(density[inside].sum(), abs=2e-5)
+        assert x[k] == pytest.approx(np.dot(density[inside], grid[inside]) / density[inside].sum(), abs=1e-4 * sigma)
     positions = gauss.positions()
     assert len(positions) == 16 and sum(p for _, p in positions) == pytest.approx(1.0, abs=1e-15)
 
@@ -228,6 +236,38 @@ def test_auto_strip_count_keeps_the_pixel_integrated_penumbra_within_one_percent
         assert error(3) == pytest.approx(0.14, abs=0.005) and error(8) == pytest.approx(0.038, abs=0.001)
 
 
+def pixel_mean_of_gaussian_edge(centres, sigma):
+    """Pixel-area mean of an edge blurred by a Gaussian of ``sigma`` pixels, Phi(x / sigma), in
+    closed form: the antiderivative of Phi(x / s) is s (z Phi(z) + phi(z)), z = x / s."""
+    def antiderivative(x):
+        z = x / sigma
+        phi = np.exp(-z**2 / 2) / np.sqrt(2 * np.pi)
+        cdf = 0.5 * (1 + np.vectorize(math.erf)(z / np.sqrt(2)))
+        return sigma * (z * cdf + phi)
+    return antiderivative(centres + 0.5) - antiderivative(centres - 0.5)
+
+
+@pytest.mark.parametrize("fwhm_px", [0.05, 0.3, 1.0, 2.0, 5.0, 12.0, 21.0])
+def test_auto_gaussian_samples_keep_the_pixel_integrated_penumbra_within_one_percent(fwhm_px):
+    """A Gaussian spot's samples against the error-function penumbra of the continuous spot, at
+    every sub-pixel position of the edge; the old 3-point Gauss-Hermite rule as a counter-check."""
+    sigma = fwhm_px / FWHM_PER_SIGMA
+    centres = np.linspace(-6 * sigma - 2, 6 * sigma + 2, 3001)
+    reference = pixel_mean_of_gaussian_edge(centres, sigma)
+
+    def error(offsets, weights):
+        return np.abs(pixel_mean_of_edges(centres, offsets, weights) - reference).max()
+
+    n = samples_for_penumbra(fwhm_px, "gaussian")
+    assert n <= 24
+    assert error(*FocalSpot((fwhm_px, fwhm_px), "gaussian", n).nodes(0)) <= 0.01
+    if n > 2:  # fewer samples than the rule takes are not enough (within the rule's estimate)
+        assert error(*FocalSpot((fwhm_px, fwhm_px), "gaussian", n - 2).nodes(0)) > 0.01
+    if fwhm_px == 5.0:  # what a 3-point Gauss-Hermite rule (the former default) leaves
+        x, w = np.polynomial.hermite_e.hermegauss(3)
+        assert error(x * sigma, w / w.sum()) > 0.2  # 0.24
+
+
 def test_auto_samples_follow_the_scene_penumbra():
     # the box's nearest face is at y = -6, 594 mm from the source along the principal axis
     magnification = (SDD - (SID - 6.0)) / (SID - 6.0)
@@ -239,7 +279,8 @@ def test_auto_samples_follow_the_scene_penumbra():
         else:
             assert spot.samples == counts
     assert box_scene(focal_spot={"size_mm": 1.0}).focal_spot.samples == (5, 5)  # 1.37 pixels of penumbra
-    assert box_scene(focal_spot={"size_mm": 1.0, "shape": "gaussian"}).focal_spot.samples == (3, 3)
+    # FWHM 1.37 pixels: sigma 0.58, ceil(sqrt(sqrt(2 pi) 0.58 / 0.04)) = 7
+    assert box_scene(focal_spot={"size_mm": 1.0, "shape": "gaussian"}).focal_spot.samples == (7, 7)
     assert box_scene(focal_spot={"size_mm": 1.0, "samples": 4}).focal_spot.samples == (4, 4)
     with pytest.raises(SceneError, match="samples"):
         box_scene(focal_spot={"size_mm": 1.0, "samples": "many"})

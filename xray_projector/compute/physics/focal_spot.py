@@ -4,18 +4,23 @@ The spot is given as its size seen from the detector (the anode's emitting
 area projected along the central ray), along the detector's u and v axes.
 It is sampled by an ``n x n`` product rule: for a ``uniform`` spot the
 midpoints of ``n`` equal strips of its width (weights ``1/n``), for a
-``gaussian`` spot of the given FWHM the ``n``-point Gauss-Hermite rule,
-which integrates polynomials up to degree ``2n - 1`` against the Gaussian
-exactly. Every sample is one source position (``geometry.moved_source_geometry``)
-with the detector fixed; the detector signal is the weighted sum of the
-samples' expected signals, before noise (docs/physics.md).
+``gaussian`` spot of the given FWHM ``n`` cells bounded by the quantiles
+``k/n`` of a Gaussian of twice the variance (cells narrow where the spot is
+bright, wide in its tails), each sampled at its conditional mean with its
+probability as weight. Every sample is one source position
+(``geometry.moved_source_geometry``) with the detector fixed; the detector
+signal is the weighted sum of the samples' expected signals, before noise
+(docs/physics.md).
 
-``"samples": "auto"`` (the default) takes, for a uniform spot, per detector axis
-the fewest strips ``n`` whose stepped edge penumbra is within 1 % of the edge
-contrast of the continuous spot's, as a pixel integrating its area detects it:
-an edge whose penumbra is ``w`` pixels wide is off by ``w / (8 n^2)`` of its
-contrast, so ``n = ceil(sqrt(w / 0.08))``, ``w`` the widest penumbra of the scene
-(``geometry.penumbra_px_per_mm`` times the spot size).
+``"samples": "auto"`` (the default) takes per detector axis the fewest samples
+``n`` whose stepped edge penumbra is within 1 % of the edge contrast of the
+continuous spot's, as a pixel integrating its area detects it. A uniform spot
+whose penumbra is ``w`` pixels wide is off by ``w / (8 n^2)`` of the contrast,
+so ``n = ceil(sqrt(w / 0.08))``; a Gaussian one of standard deviation ``s``
+pixels by ``sqrt(2 pi) s / (4 n^2)`` (a cell of mass ``m`` and width ``h`` is off by
+``m h / 8``, and these cells make ``m h`` the same everywhere), so
+``n = ceil(sqrt(sqrt(2 pi) s / 0.04))``; ``w`` (or the FWHM) is the widest penumbra
+of the scene (``geometry.penumbra_px_per_mm`` times the spot size).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -31,8 +37,7 @@ from ..checks import Field, Fields, FieldSet, pair
 SHAPES = ("uniform", "gaussian")
 MAX_SAMPLES = 8
 AUTO = "auto"
-AUTO_MAX_SAMPLES = 24  # per axis: a penumbra up to 46 pixels wide converges
-AUTO_GAUSSIAN_SAMPLES = 3  # the Gauss-Hermite rule does not converge on edges (docs/physics.md)
+AUTO_MAX_SAMPLES = 24  # per axis: a uniform penumbra up to 46 pixels wide converges, a Gaussian one of FWHM 21
 PENUMBRA_TOLERANCE = 0.01  # of an edge's contrast
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 
@@ -57,8 +62,7 @@ class FocalSpot:
             return np.zeros(1), np.ones(1)
         if self.shape == "uniform":
             return ((np.arange(n) + 0.5) / n - 0.5) * size, np.full(n, 1.0 / n)
-        x, w = np.polynomial.hermite_e.hermegauss(n)
-        return x * (size / FWHM_PER_SIGMA), w / w.sum()
+        return gaussian_cells(n, size / FWHM_PER_SIGMA)
 
     def positions(self) -> list[tuple[tuple[float, float], float]]:
         """Source offsets ``(du, dv)`` in mm with their weights (summing to 1)."""
@@ -66,13 +70,31 @@ class FocalSpot:
         return [((float(a), float(b)), float(p * q)) for a, p in zip(xu, wu) for b, q in zip(xv, wv)]
 
 
-def samples_for_penumbra(width_px: float) -> int:
-    """Strips of a uniform spot for a penumbra ``width_px`` pixels wide: the fewest ``n`` with
-    ``w / (8 n^2) <= PENUMBRA_TOLERANCE``, the largest gap between the n-step penumbra and the
-    continuous ramp in a pixel that integrates its area (tests/test_focal_spot.py)."""
+def gaussian_cells(n: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` samples of a Gaussian of standard deviation ``sigma``: cells between the quantiles
+    ``k/n`` of N(0, 2 sigma^2), each at its conditional mean, weighted by its probability.
+
+    Cell ``i`` of probability ``m`` and width ``h`` puts a step where the continuous spot's
+    edge penumbra rises over ``h``; the area-integrated gap is about ``m h / 8``, and with
+    cells spaced by the square root of the density, ``m h`` is the same for every cell."""
+    unit = NormalDist()
+    bounds = np.array([-math.inf] + [math.sqrt(2.0) * unit.inv_cdf(k / n) for k in range(1, n)] + [math.inf])
+    cdf = np.array([0.0] + [unit.cdf(z) for z in bounds[1:-1]] + [1.0])
+    pdf = np.array([0.0] + [unit.pdf(z) for z in bounds[1:-1]] + [0.0])
+    weights = np.diff(cdf)
+    return sigma * (pdf[:-1] - pdf[1:]) / weights, weights
+
+
+def samples_for_penumbra(width_px: float, shape: str = "uniform") -> int:
+    """Samples of a spot whose edge penumbra is ``width_px`` pixels wide (full width of a uniform
+    spot, FWHM of a Gaussian): the fewest ``n`` whose estimated gap between the n-step penumbra
+    and the continuous one, in a pixel that integrates its area, is within
+    ``PENUMBRA_TOLERANCE``: ``w / (8 n^2)`` (uniform) or ``sqrt(2 pi) s / (4 n^2)`` with
+    ``s = w / FWHM_PER_SIGMA`` (gaussian; tests/test_focal_spot.py)."""
     if width_px <= 0:
         return 1
-    return max(1, math.ceil(math.sqrt(width_px / (8.0 * PENUMBRA_TOLERANCE))))
+    gap_at_one_sample = width_px / 8.0 if shape == "uniform" else math.sqrt(2.0 * math.pi) * width_px / FWHM_PER_SIGMA / 4.0
+    return max(1, math.ceil(math.sqrt(gap_at_one_sample / PENUMBRA_TOLERANCE)))
 
 
 FOCAL_SPOT_FIELDS = FieldSet(
@@ -80,10 +102,10 @@ FOCAL_SPOT_FIELDS = FieldSet(
     Field("size_mm", "the spot's size seen from the detector, a size or `[u, v]` in mm (`>= 0`): full width "
                      "(uniform) or FWHM (gaussian) along the detector axes", required=True),
     Field("shape", f"{' or '.join(f'`{shape}`' for shape in SHAPES)}", default="uniform"),
-    Field("samples", f"`n`, 1 to {MAX_SAMPLES}: the spot as `n × n` source positions; `\"{AUTO}\"`: a uniform "
-                     "spot gets per detector axis the fewest strips that keep the widest edge penumbra in the "
-                     f"scene within 1 % of the edge contrast (at most {AUTO_MAX_SAMPLES}), a gaussian one "
-                     f"{AUTO_GAUSSIAN_SAMPLES} (docs/physics.md)", default=AUTO),
+    Field("samples", f"`n`, 1 to {MAX_SAMPLES}: the spot as `n × n` source positions; `\"{AUTO}\"`: per detector "
+                     "axis the fewest samples that keep the widest edge penumbra in the scene within 1 % of the "
+                     f"edge contrast of the continuous spot (at most {AUTO_MAX_SAMPLES}; docs/physics.md)",
+          default=AUTO),
 )
 
 
@@ -111,11 +133,9 @@ def focal_spot_from_spec(spec, where: str = "focal_spot", penumbra_px_per_mm=(0.
 
 
 def _auto_samples(size, shape: str, penumbra_px_per_mm, label: str) -> tuple[int, int]:
-    if shape != "uniform":
-        return (AUTO_GAUSSIAN_SAMPLES,) * 2
     widths = [s * scale for s, scale in zip(size, penumbra_px_per_mm)]
-    counts = [samples_for_penumbra(w) for w in widths]
+    counts = [samples_for_penumbra(w, shape) for w in widths]
     if max(counts) > AUTO_MAX_SAMPLES:
-        log.warning("%s: the widest penumbra is %.3g pixels; %d strips of the spot keep it within 1 %% of an edge's "
+        log.warning("%s: the widest penumbra is %.3g pixels; %d samples of the spot keep it within 1 %% of an edge's "
                     "contrast, %d are taken (docs/physics.md)", label, max(widths), max(counts), AUTO_MAX_SAMPLES)
     return tuple(min(n, AUTO_MAX_SAMPLES) for n in counts)
