@@ -20,6 +20,13 @@ The principal point is the detector centre ``((W-1)/2, (H-1)/2)`` plus
 
 Helical trajectory: each view of the circular one with source and detector raised along +z
 by the view's ``source_z``.
+
+Cylindrical detector (``detector_shape`` "cylindrical"): the detector is a cylinder of radius
+``detector_radius`` whose axis passes through the source along the detector's v axis; column
+``i`` lies at the fan angle ``gamma_i = (i - u0) * du / radius`` (``du`` the arc length of a
+pixel), rows as on a flat detector. ``matrices`` then hold each view's flat detector tangent to
+the cylinder at ``gamma = 0``; ``column_matrices`` gives the tangent plane of every column,
+which touches the cylinder along that column's pixel centres, so its rays are the exact rays.
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import SceneError
+
+
+DETECTOR_SHAPES = ("flat", "cylindrical")
 
 
 @dataclass
@@ -43,6 +53,8 @@ class Geometry:
     description: dict = field(default_factory=dict)  # the geometry as given, for metadata
     exposure_time: float = 0.0  # scene time units each view integrates over, centred on its time
     exposure_samples: int | None = 1  # sub-frame times the exposure is sampled at (None: not yet chosen, 1)
+    detector_shape: str = "flat"  # or "cylindrical" (module docstring)
+    detector_radius: float | None = None  # mm, cylindrical detectors only
 
     def __post_init__(self):
         self.matrices = np.asarray(self.matrices, dtype=np.float64).reshape(-1, 3, 4)
@@ -61,6 +73,58 @@ class Geometry:
     @property
     def height(self) -> int:
         return int(self.detector[1])
+
+    @property
+    def cylindrical(self) -> bool:
+        return self.detector_shape == "cylindrical"
+
+
+def column_matrices(matrix: np.ndarray, width: int, pixel_size: tuple[float, float], radius: float) -> np.ndarray:
+    """(W, 3, 4): per column of a cylindrical detector, a one-column flat detector whose plane
+    holds the column's line of pixel centres, those at ``u = 0`` and the rows as in ``matrix``
+    (the flat detector tangent to the cylinder at ``gamma = 0``, the detector's centre).
+
+    The cylinder's axis runs along the detector's v axis at ``radius`` in front of the detector
+    centre (through the source when ``radius`` is the source-to-detector distance). Each
+    column's plane is perpendicular to the ray towards its line, so it touches the cylinder
+    along the line when the axis passes through the source; either way every pixel centre keeps
+    its place, the rays are exact, and each pixel belongs to exactly one of these views.
+    """
+    frame = detector_frame(matrix, pixel_size)
+    axes = np.stack([frame["e_u"], frame["e_v"], frame["normal"]])
+    intrinsics = np.asarray(matrix, dtype=np.float64)[:, :3] @ axes.T
+    intrinsics = intrinsics / intrinsics[2, 2]
+    gammas = (np.arange(width) - intrinsics[0, 2]) * pixel_size[0] / radius
+    # each column's line in the detector frame: (across, depth) from the source, along e_u and the normal
+    across, depth = radius * np.sin(gammas), frame["sdd"] - radius + radius * np.cos(gammas)
+    distance = np.hypot(across, depth)
+    c, s = (depth / distance)[:, None], (across / distance)[:, None]
+    e_u = c * frame["e_u"] - s * frame["normal"]
+    normal = s * frame["e_u"] + c * frame["normal"]
+    rotations = np.stack([e_u, np.broadcast_to(frame["e_v"], e_u.shape), normal], axis=1)  # (W, 3, 3)
+    extrinsics = np.concatenate([rotations, -(rotations @ frame["source"])[:, :, None]], axis=2)
+    own = np.repeat(intrinsics[None], width, axis=0)
+    own[:, :2, :2] *= (distance / frame["sdd"])[:, None, None]  # the line lies at its own distance
+    own[:, 0, 2] = 0.0  # the column's pixel centres sit on the principal line u = 0
+    return own @ extrinsics
+
+
+def view_columns(geometry: Geometry, views) -> Geometry:
+    """A flat geometry of ``len(views) * W`` one-column views: view ``k``'s column ``i`` is view
+    ``k * W + i``, at view ``views[k]``'s time (``column_matrices``)."""
+    views = [int(v) for v in views]
+    matrices = np.concatenate([column_matrices(geometry.matrices[v], geometry.width, geometry.pixel_size,
+                                               geometry.detector_radius) for v in views]) if views else np.zeros((0, 3, 4))
+    return Geometry(matrices, (1, geometry.height), geometry.pixel_size, np.repeat(geometry.times[views], geometry.width),
+                    description=dict(geometry.description, columns_of_views=views))
+
+
+def pixel_matrices(geometry: Geometry, view: int) -> list[np.ndarray]:
+    """The flat matrices whose pixels make up ``view``'s image, with the columns each covers:
+    the view's own matrix for a flat detector, one per column for a cylindrical one."""
+    if not geometry.cylindrical:
+        return [geometry.matrices[view]]
+    return list(column_matrices(geometry.matrices[view], geometry.width, geometry.pixel_size, geometry.detector_radius))
 
 
 def circular_matrices(
@@ -151,6 +215,11 @@ def ray_directions(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
+def detector_shape_of(geometry: Geometry) -> dict:
+    """The detector shape fields of ``geometry``, for geometries derived from it."""
+    return {"detector_shape": geometry.detector_shape, "detector_radius": geometry.detector_radius}
+
+
 def subpixel_geometry(geometry: Geometry, n: int) -> Geometry:
     """The same views on a detector with ``n x n`` sub-pixels per pixel.
 
@@ -166,6 +235,8 @@ def subpixel_geometry(geometry: Geometry, n: int) -> Geometry:
         geometry.times.copy(),
         None if geometry.angles is None else geometry.angles.copy(),
         description=dict(geometry.description, rays_per_pixel=n),
+        # on a cylinder the sub-columns then lie at their own fan angles: u0 and radius / du scale alike
+        **detector_shape_of(geometry),
     )
 
 
@@ -180,7 +251,7 @@ def time_shifted_geometry(geometry: Geometry, offset: float) -> Geometry:
     """The same views ``offset`` scene time units later (a sub-frame of the exposure)."""
     return Geometry(geometry.matrices, geometry.detector, geometry.pixel_size, geometry.times + offset,
                     None if geometry.angles is None else geometry.angles.copy(),
-                    description=dict(geometry.description, time_offset=float(offset)))
+                    description=dict(geometry.description, time_offset=float(offset)), **detector_shape_of(geometry))
 
 
 def motion_pixels(objects, geometry: Geometry) -> float:
@@ -209,11 +280,26 @@ def cosine_weights(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     return ray_directions(matrix, width, height) @ principal_axis(matrix)
 
 
+def view_cosine_weights(geometry: Geometry, view: int) -> np.ndarray:
+    """``cosine_weights`` of a view, (H, W); on a cylindrical detector the cosine of each ray's
+    angle to its column's radial direction (the cone angle), the detector facing every column."""
+    columns = pixel_matrices(geometry, view)
+    width = geometry.width if len(columns) == 1 else 1
+    return np.concatenate([cosine_weights(m, width, geometry.height) for m in columns], axis=1)
+
+
 def beam_falloff(matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     """Photons reaching each pixel relative to the principal point, (H, W): cos^3 of the ray's
     angle to the principal ray, the inverse square of the distance from the source (cos^2)
     times the pixel's area seen from the source (cos) of a flat detector."""
     return cosine_weights(matrix, width, height) ** 3
+
+
+def view_beam_falloff(geometry: Geometry, view: int) -> np.ndarray:
+    """``beam_falloff`` of a view, (H, W); on a cylindrical detector every pixel faces the axis
+    at the radius, so only the cone angle counts: cos^3 of the ray's angle to its column's
+    radial direction, which is its one-column tangent view's own falloff."""
+    return view_cosine_weights(geometry, view) ** 3
 
 
 def detector_frame(matrix: np.ndarray, pixel_size: tuple[float, float]) -> dict:

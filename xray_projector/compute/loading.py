@@ -18,9 +18,10 @@ import numpy as np
 
 from .checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array, rows, shown
 from .errors import SceneError
-from .geometry import (LENGTH_RANGE_MM, Geometry, box_corners, check_circular_values, check_in_front_of_the_source,
-                       check_scene_extent, check_views_finite, circular_angles, circular_matrices,
-                       detector_offsets_mm, helical_matrices, helical_source_z, motion_pixels, penumbra_px_per_mm)
+from .geometry import (DETECTOR_SHAPES, LENGTH_RANGE_MM, Geometry, box_corners, check_circular_values,
+                       check_in_front_of_the_source, check_scene_extent, check_views_finite, circular_angles,
+                       circular_matrices, detector_offsets_mm, helical_matrices, helical_source_z, motion_pixels,
+                       penumbra_px_per_mm)
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
@@ -189,6 +190,9 @@ def _heel_weights(spectrum, geometry: Geometry, where: str):
 def _read_focal_spot(top: Fields, objects, geometry: Geometry):
     """The optional focal spot; ``"samples": "auto"`` counts its strips from the scene's widest penumbra."""
     spec = top.value("focal_spot")
+    if spec is not None and geometry.cylindrical:
+        raise SceneError(f"{top.label('focal_spot')}: a focal spot on a cylindrical detector is not supported yet "
+                         "(its samples move the source off the cylinder's axis); use a flat detector or a point source")
     scale = penumbra_px_per_mm(objects, geometry) if spec is not None else (0.0, 0.0)
     return focal_spot_from_spec(spec, top.label("focal_spot"), scale)
 
@@ -254,6 +258,12 @@ CIRCULAR_FIELDS = FieldSet(
                  "`arc / views`. A shorter arc includes both ends: step `arc / (views - 1)`", default=360.0),
     Field("principal_point_offset", "`[du, dv]` in pixels: shift of the point where the central ray meets the "
                                     "detector", default=[0.0, 0.0]),
+    Field("detector_shape", "`\"flat\"` or `\"cylindrical\"`: a curved detector as on clinical CT, its axis "
+                            "parallel to the rotation axis through the source; column `i` at the fan angle `(i - u0) du / radius` "
+                            "(`du` a pixel's arc length, `u0` the principal point's column), rows as on a flat one",
+          default="flat"),
+    Field("detector_radius", "cylindrical detectors: the cylinder's radius, mm; its axis lies `detector_radius` in "
+                             "front of the detector's centre, through the source at the default, `sdd`"),
     extends=GEOMETRY_FIELDS,
 )
 HELICAL_FIELDS = FieldSet(
@@ -320,12 +330,29 @@ def read_geometry(data: dict, where: str, folder: DataFolder | str | Path | None
         raise SceneError(f"{fields.label('pixel_size')} must be positive (mm), found {list(pixel_size)}")
     matrices, angles = read_views(fields, detector, pixel_size)
     check_views_finite(matrices, where)
+    shape = _read_detector_shape(fields) if fieldset.name in ("circular", "helical") else {}
     times = _read_per_view(fields, "times", len(matrices), 0.0)
     exposure = fields.number("exposure_time", minimum=0.0, maximum=LENGTH_RANGE_MM[1])
     samples = fields.integer("exposure_samples", minimum=1, maximum=MAX_EXPOSURE_SAMPLES)
     fields.report_unused()
     return Geometry(matrices, detector, pixel_size, times, angles, description=dict(data), exposure_time=exposure,
-                    exposure_samples=samples if exposure > 0 else 1)
+                    exposure_samples=samples if exposure > 0 else 1, **shape)
+
+
+def _read_detector_shape(fields: Fields) -> dict:
+    """``detector_shape`` and ``detector_radius`` (mm, cylindrical only; default ``sdd``)."""
+    shape = fields.string("detector_shape", choices=DETECTOR_SHAPES)
+    radius = fields.number("detector_radius", minimum=LENGTH_RANGE_MM[0], maximum=LENGTH_RANGE_MM[1])
+    if shape != "cylindrical":
+        if radius is not None:
+            raise SceneError(f"{fields.label('detector_radius')} needs \"detector_shape\": \"cylindrical\"")
+        return {}
+    sdd = fields.number("sdd")
+    radius = sdd if radius is None else radius
+    if radius < 0.5 * sdd:  # the axis would lie behind the source: the detector cannot face it
+        raise SceneError(f"{fields.label('detector_radius')} must be at least sdd / 2 ({0.5 * sdd:g} mm), "
+                         f"found {radius:g}")
+    return {"detector_shape": shape, "detector_radius": radius}
 
 
 def _read_matrix_views(fields: Fields, detector, pixel_size):

@@ -165,10 +165,11 @@ def _label_layers(projector: Projector, scene, views, outputs, warn_blank: bool)
 
 def _cosine_weighted(geometry, views, line_integral) -> np.ndarray:
     """The paper's cosine-weighted projections: line integrals times cos of the ray's
-    angle to the principal ray (depth along the principal axis instead of the ray)."""
-    from .geometry import cosine_weights
+    angle to the principal ray (depth along the principal axis instead of the ray; on a
+    cylindrical detector along the column's radial direction)."""
+    from .geometry import view_cosine_weights
 
-    weights = [cosine_weights(geometry.matrices[v], geometry.width, geometry.height) for v in views]
+    weights = [view_cosine_weights(geometry, v) for v in views]
     return (line_integral * np.stack(weights)).astype(np.float32)
 
 
@@ -312,13 +313,12 @@ class _DetectorModel:
         (the flat field is computed from the same ``n0``, so it falls off alike)."""
         from dataclasses import replace
 
-        from .geometry import beam_falloff
+        from .geometry import view_beam_falloff
 
         if not self.imaging.inverse_square or self.readout.n0 is None:
             return self.readout
         geometry = self.scene.geometry
-        return replace(self.readout, n0=self.readout.n0 * beam_falloff(geometry.matrices[view], geometry.width,
-                                                                        geometry.height))
+        return replace(self.readout, n0=self.readout.n0 * view_beam_falloff(geometry, view))
 
     def detect(self, signal: np.ndarray, views, outputs) -> dict:
         from .physics.absorption import detect

@@ -500,6 +500,10 @@ def geometry_document(geometry, views=None, files=None, extra: dict | None = Non
         "conventions": GEOMETRY_CONVENTIONS,
         "detector": detector,
         "pixel_size": pixel_size,
+        # on a cylindrical detector the matrices are the flat detector tangent at its centre
+        # (compute/geometry.py): the rays need the shape and radius too
+        "detector_shape": geometry.detector_shape,
+        **({"detector_radius": float(geometry.detector_radius)} if geometry.cylindrical else {}),
         "trajectory": _jsonable(trajectory),
         "views": listed,
     }

@@ -86,6 +86,19 @@ class RenderStats:
         return [v.view for v in self.views if v.fragments == 0]
 
 
+def column_stats(stats: RenderStats, views: list[int], width: int) -> RenderStats:
+    """The statistics of a render of one-column views (``Projector._render_columns``), per scene
+    view: its columns' counts summed, its most tiles."""
+    merged = []
+    for k, view in enumerate(views):
+        own = stats.views[k * width:(k + 1) * width]
+        merged.append(ViewStats(fragments=sum(c.fragments for c in own), scratch_words=max(c.scratch_words for c in own),
+                                unpaired_pixels=sum(c.unpaired_pixels for c in own), tiles=max(c.tiles for c in own),
+                                reruns=sum(c.reruns for c in own), drawn_triangles=sum(c.drawn_triangles for c in own),
+                                view=view))
+    return RenderStats(views=merged, stage_ms=stats.stage_ms, spans=stats.spans)
+
+
 def warn_blank_views(source: str, views) -> None:
     """One warning naming the views that drew no triangle (their images are empty)."""
     views = sorted(views)
@@ -494,6 +507,8 @@ class Projector:
         for v in views:
             if not 0 <= v < geometry.views:
                 raise SceneError(f"{scene.source}: view {v} does not exist (the scene has {geometry.views})")
+        if geometry.cylindrical:
+            return self._render_columns(scene, views, outputs, progress, prepared, warn_blank)
         width, height = geometry.width, geometry.height
         want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
         want_intensity = "intensity" in outputs
@@ -556,6 +571,37 @@ class Projector:
         if warn_blank:
             warn_blank_views(scene.source, self.stats.blank_views)
         return results
+
+    def _render_columns(self, scene, views, outputs, progress, prepared, warn_blank: bool) -> dict[str, np.ndarray]:
+        """A cylindrical detector's views, each as W one-column flat views (``geometry.view_columns``:
+        exact rays, every pixel in one view only, so the flat rasteriser's watertight inclusion
+        holds), drawn W times as many to a batch and put back side by side."""
+        from dataclasses import replace
+
+        from ..geometry import view_columns
+
+        geometry, width = scene.geometry, scene.geometry.width
+        if prepared is None:
+            prepared = self.prepare(scene)
+        elif prepared.objects is not scene.objects or not np.array_equal(prepared.times, geometry.times):
+            raise ValueError("prepared belongs to another scene (other objects or view times)")
+        columns = replace(scene, geometry=view_columns(geometry, views))
+        by_column = replace(prepared, times=columns.geometry.times)
+        if self._resident is prepared:
+            self._resident = by_column  # the same tables and meshes: no second upload
+        per_view = None if progress is None else (lambda done, _total: progress(done // width, len(views)))
+        batch_views = self.batch_views
+        self.batch_views = batch_views * width  # one batch draws as many pixels as batch_views flat views
+        try:
+            images = self.render(columns, None, outputs, per_view, by_column, warn_blank=False)
+        finally:
+            self.batch_views = batch_views
+        self.stats = column_stats(self.stats, views, width)
+        if warn_blank:
+            warn_blank_views(scene.source, self.stats.blank_views)
+        # (views * W, ..., H, 1) -> (views, ..., H, W)
+        return {key: np.ascontiguousarray(np.moveaxis(image.reshape(len(views), width, *image.shape[1:-1]), 1, -1))
+                for key, image in images.items()}
 
     def _host_batch(self, scene, prepared: PreparedScene, views: list[int], start: int) -> "_HostBatch | None":
         """The host's part of the batch of ``views`` beginning at ``start`` (None past the end)."""

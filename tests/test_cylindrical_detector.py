@@ -1,0 +1,214 @@
+"""Cylindrical detectors (``"detector_shape": "cylindrical"``, docs/scene-format.md) against
+constructions by hand: pixel centres placed on the cylinder in closed form (fan angle
+``(i - (W-1)/2) du / radius``, rows as on a flat detector), rays from the source through them,
+and rendered line integrals against float64 chords along those rays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analytic import circular_geometry, scene_dict, sphere_chord
+from xray_projector.compute import SceneError, load_scene, render
+from xray_projector.compute.geometry import column_matrices, view_cosine_weights
+from xray_projector.compute.loading import read_geometry
+from xray_projector.compute.shapes.primitives import uv_sphere
+
+SID, SDD = 500.0, 1000.0
+DETECTOR = (48, 20)
+PIXEL = (12.0, 3.0)  # a wide fan (+-16 degrees), so curved and flat rays part by many pixels at the edges
+
+
+def cylindrical(views=1, **extra) -> dict:
+    return circular_geometry(DETECTOR, PIXEL, SID, SDD, views, detector_shape="cylindrical", **extra)
+
+
+def pixel_centres(angle_deg: float, radius: float = SDD, z: float = 0.0):
+    """Source (3,) and pixel centres (H, W, 3) on the cylinder, built from the definition: the
+    cylinder's axis ``radius`` in front of the detector centre along the rotation axis."""
+    a = np.radians(angle_deg)
+    source = np.array([SID * np.sin(a), -SID * np.cos(a), z])
+    e_u, e_v, e_w = np.array([np.cos(a), np.sin(a), 0.0]), np.array([0.0, 0.0, -1.0]), np.array([-np.sin(a), np.cos(a), 0.0])
+    width, height = DETECTOR
+    j, i = np.mgrid[0:height, 0:width]
+    gamma = (i - (width - 1) / 2) * PIXEL[0] / radius
+    axis = source + (SDD - radius) * e_w
+    centres = (axis + (radius * np.sin(gamma))[..., None] * e_u + (radius * np.cos(gamma))[..., None] * e_w
+               + ((j - (height - 1) / 2) * PIXEL[1])[..., None] * e_v)
+    return source, centres
+
+
+def rays(source, centres):
+    directions = centres - source
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    return np.broadcast_to(source, directions.shape), directions
+
+
+@pytest.mark.parametrize("radius", [None, 1400.0])
+def test_every_column_view_puts_its_pixel_centres_where_the_cylinder_has_them(radius):
+    extra = {} if radius is None else {"detector_radius": radius}
+    geometry = read_geometry(cylindrical(views=3, start_angle=20.0, **extra), "t")
+    assert geometry.cylindrical and geometry.detector_radius == (radius or SDD)
+    for k, angle in enumerate([20.0, 140.0, 260.0]):
+        source, centres = pixel_centres(angle, radius or SDD)
+        columns = column_matrices(geometry.matrices[k], DETECTOR[0], PIXEL, geometry.detector_radius)
+        for i, matrix in enumerate(columns):
+            h = np.c_[centres[:, i], np.ones(DETECTOR[1])] @ matrix.T
+            assert np.all(h[:, 2] > 0)
+            np.testing.assert_allclose(h[:, 0] / h[:, 2], 0.0, atol=1e-9)  # the column's own pixel centres
+            np.testing.assert_allclose(h[:, 1] / h[:, 2], np.arange(DETECTOR[1]), atol=1e-9)
+            np.testing.assert_allclose(np.linalg.solve(matrix[:, :3], -matrix[:, 3]), source, atol=1e-9)
+
+
+BALL_CENTRE, BALL_RADIUS = np.array([60.0, 25.0, -6.0]), 55.0
+
+
+def sphere_bounds(source, centres, subdivisions=(48, 96)):
+    """Chords of the tessellation's inscribed ball and of the sphere along the exact rays."""
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, *subdivisions)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    inner = float(np.min(np.abs(np.einsum("ij,ij->i", a - BALL_CENTRE, normals))))
+    origins, directions = rays(source, centres)
+    return sphere_chord(origins, directions, BALL_CENTRE, inner), sphere_chord(origins, directions, BALL_CENTRE,
+                                                                                BALL_RADIUS)
+
+
+def sphere_scene(geometry: dict) -> dict:
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 48, 96)
+    return scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0}, geometry)
+
+
+@pytest.mark.parametrize("radius", [None, 1400.0])
+def test_a_sphere_on_a_cylindrical_detector_has_its_chords_along_the_exact_rays(radius):
+    extra = {} if radius is None else {"detector_radius": radius}
+    scene = load_scene(sphere_scene(cylindrical(views=2, start_angle=-35.0, **extra)))
+    out = render(scene, outputs=("line_integral",))["line_integral"]
+    for k, angle in enumerate([-35.0, 145.0]):
+        source, centres = pixel_centres(angle, radius or SDD)
+        low, high = sphere_bounds(source, centres)
+        assert np.count_nonzero(low > 20.0) > 100  # well in view, reaching the detector's outer columns
+        assert np.all(out[k] <= high + 1e-3) and np.all(out[k] >= low - 1e-3)
+        # the flat detector's rays through the same columns miss these bounds: the test tells the shapes apart
+        flat = scene.geometry.matrices[k]
+        flat_low, flat_high = sphere_bounds(source, flat_pixel_centres(flat))
+        assert np.abs(flat_high - high).max() > 10.0
+
+
+def flat_pixel_centres(matrix):
+    """Points along the flat detector's pixel rays (any point on a ray will do for its direction)."""
+    inverse = np.linalg.inv(matrix[:, :3])
+    j, i = np.mgrid[0:DETECTOR[1], 0:DETECTOR[0]]
+    source = np.linalg.solve(matrix[:, :3], -matrix[:, 3])
+    return source + np.stack([i, j, np.ones_like(i)], axis=-1).astype(float) @ inverse.T
+
+
+def convex_chord(origins, directions, planes):
+    """Length of each ray inside a convex polyhedron given as planes ``n . x <= d`` (float64)."""
+    normals, offsets = planes[:, :3], planes[:, 3]
+    along = directions @ normals.T  # (..., faces)
+    start = offsets - origins @ normals.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = start / along
+    enter = np.max(np.where(along < 0, t, -np.inf), axis=-1)
+    leave = np.min(np.where(along > 0, t, np.inf), axis=-1)
+    return np.clip(leave - np.maximum(enter, 0.0), 0.0, None)
+
+
+def box_on_a_column(column: int, angle_deg: float):
+    """A box turned so its vertical edge nearest the source lies in the plane of ``column``'s rays,
+    the two faces meeting there both facing the source: those pixels' rays enter through the edge."""
+    source, centres = pixel_centres(angle_deg)
+    towards = centres[0, column] - source
+    towards[2] = 0.0
+    towards /= np.linalg.norm(towards)
+    edge = source + (SID - 30.0) * towards
+    across = np.array([-towards[1], towards[0], 0.0])
+    axes = [(towards + across) / np.sqrt(2), (towards - across) / np.sqrt(2)]  # the faces' inward directions
+    half = 30.0
+    centre = edge + half * (axes[0] + axes[1])
+    corners = np.array([centre + sx * half * axes[0] + sy * half * axes[1] + [0.0, 0.0, sz * 20.0]
+                        for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)])
+    triangles = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                          [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]])
+    planes = []
+    for axis in axes:
+        planes += [np.r_[axis, axis @ centre + half], np.r_[-axis, -axis @ centre + half]]
+    planes += [np.r_[0.0, 0.0, 1.0, centre[2] + 20.0], np.r_[0.0, 0.0, -1.0, -centre[2] + 20.0]]
+    return corners, triangles, np.array(planes), (source, centres)
+
+
+def orient_outward(vertices, triangles):
+    centre = vertices.mean(axis=0)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    flip = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - centre) < 0
+    triangles = triangles.copy()
+    triangles[flip] = triangles[flip][:, ::-1]
+    return triangles
+
+
+def test_pixels_on_a_shared_edge_of_a_closed_mesh_count_once_and_every_pixel_matches_its_chord():
+    column = 31
+    vertices, triangles, planes, (source, centres) = box_on_a_column(column, 0.0)
+    triangles = orient_outward(vertices, triangles)
+    scene = load_scene(scene_dict([("box", "water", 0, vertices, triangles)], {"water": 1.0}, cylindrical()))
+    paths = render(scene, outputs=("path_length",))["path_length.water"][0]
+    truth = convex_chord(*rays(source, centres), planes)
+    on_edge = truth[:, column]
+    assert np.count_nonzero(on_edge > 20.0) >= 8  # the column's rays cross the box through the shared edge
+    np.testing.assert_allclose(paths, truth, atol=2e-3)
+
+
+def test_a_coarse_closed_mesh_matches_its_exact_chords_on_every_pixel_of_a_curved_view():
+    # an icosahedron-like coarse ball: few, large triangles whose edges cross many pixel rays
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0},
+                                  cylindrical(views=3, start_angle=10.0)))
+    paths = render(scene, outputs=("path_length",))["path_length.water"]
+    for k, angle in enumerate([10.0, 130.0, 250.0]):
+        truth = convex_chord(*rays(*pixel_centres(angle)), planes)
+        assert np.count_nonzero(truth > 0) > 150
+        np.testing.assert_allclose(paths[k], truth, atol=2e-3)
+
+
+def test_a_helical_sweep_takes_a_cylindrical_detector_too():
+    geometry = circular_geometry(DETECTOR, PIXEL, SID, SDD, 2, detector_shape="cylindrical", start_angle=-35.0,
+                                 table_feed=24.0, start_z=-8.0)
+    geometry["type"] = "helical"
+    out = render(load_scene(sphere_scene(geometry)), outputs=("line_integral",))["line_integral"]
+    for k, (angle, z) in enumerate([(-35.0, -8.0), (145.0, 4.0)]):
+        low, high = sphere_bounds(*pixel_centres(angle, z=z))
+        assert np.count_nonzero(low > 20.0) > 100
+        assert np.all(out[k] <= high + 1e-3) and np.all(out[k] >= low - 1e-3)
+
+
+def test_cosine_weights_of_a_cylindrical_view_are_the_cone_angle_cosines():
+    geometry = read_geometry(cylindrical(start_angle=70.0), "t")
+    source, centres = pixel_centres(70.0)
+    offset = centres - source
+    cone = np.hypot(offset[..., 0], offset[..., 1]) / np.linalg.norm(offset, axis=-1)
+    np.testing.assert_allclose(view_cosine_weights(geometry, 0), cone, atol=1e-12)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"detector_shape": "spherical"}, "field 'detector_shape' must be one of 'flat', 'cylindrical', found 'spherical'"),
+    ({"detector_radius": 900.0}, "field 'detector_radius' needs \"detector_shape\": \"cylindrical\""),
+    ({"detector_shape": "cylindrical", "detector_radius": 300.0}, r"field 'detector_radius' must be at least sdd / 2"),
+    ({"detector_shape": "cylindrical", "detector_radius": -1.0}, "field 'detector_radius' must"),
+])
+def test_bad_detector_shape_fields_are_refused_naming_the_field(change, message):
+    with pytest.raises(SceneError, match=message):
+        read_geometry(dict(circular_geometry(DETECTOR, PIXEL, SID, SDD), **change), "scene.json: geometry")
+
+
+def test_a_geometry_of_matrices_has_no_detector_shape_field():
+    geometry = {"type": "matrices", "detector": [2, 2], "pixel_size": [1.0, 1.0], "detector_shape": "cylindrical",
+                "matrices": [[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 10.0]]]}
+    with pytest.raises(SceneError, match="detector_shape"):
+        read_geometry(geometry, "scene.json: geometry")
