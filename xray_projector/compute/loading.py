@@ -349,7 +349,9 @@ def _read_detector_shape(fields: Fields) -> dict:
         return {}
     sdd = fields.number("sdd")
     radius = sdd if radius is None else radius
-    if radius < 0.5 * sdd:  # the axis would lie behind the source: the detector cannot face it
+    # a tighter cylinder's axis lies nearer the detector than the source, where the outer columns
+    # of a wide detector curl round towards the objects
+    if radius < 0.5 * sdd:
         raise SceneError(f"{fields.label('detector_radius')} must be at least sdd / 2 ({0.5 * sdd:g} mm), "
                          f"found {radius:g}")
     return {"detector_shape": shape, "detector_radius": radius}
