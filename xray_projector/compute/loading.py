@@ -160,12 +160,12 @@ def _read_objects(objects_data: list, where: str, folder: DataFolder, materials:
 
 def _read_imaging(top: Fields, energy_keV: float, materials: dict, geometry: Geometry) -> Imaging | None:
     """The optional spectrum, detector and noise fields (docs/physics.md). A continuum's energy
-    bins are split at the materials' K and L edges and at the detector's thresholds."""
+    bins are split at the materials' and the detector converter's K and L edges and at its thresholds."""
     if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed", "inverse_square")):
         return None
     detector = detector_from_spec(top.value("detector"), f"{top.where}: detector")
     spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
-    splits = absorption_edges_keV(materials) + tuple(detector.thresholds_keV)
+    splits = absorption_edges_keV(materials) + detector.split_keV()
     spectrum = spectrum_from_spec(spectrum_spec, top.folder, top.label("spectrum"), splits)
     n0 = top.number("n0", positive=True, unit="photons per pixel")
     seed = top.integer("seed", minimum=0)

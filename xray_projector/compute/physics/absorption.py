@@ -33,6 +33,8 @@ import numpy as np
 
 from ..checks import Field, Fields, FieldSet, finite_number, numeric_array, rows
 from ..errors import SceneError
+from .converter import CONVERTER_NAMES, ConverterLayer
+from .materials import material_from_spec
 
 ENERGY_INTEGRATING = "energy_integrating"
 PHOTON_COUNTING = "photon_counting"
@@ -62,6 +64,9 @@ class Detector:
         over ``psf_sigma_px``.
     electronic_noise: standard deviation of additive Gaussian noise, in counts
         (photon equivalents).
+    converter: a ``ConverterLayer`` (material and thickness): eta is its absorption and
+        the signal the energy it keeps, K-fluorescence escape included (physics/converter.py);
+        excludes ``efficiency``.
     """
 
     kind: str = ENERGY_INTEGRATING
@@ -70,8 +75,12 @@ class Detector:
     psf_sigma_px: float = 0.0
     psf_kernel: np.ndarray | None = None
     electronic_noise: float = 0.0
+    converter: ConverterLayer | None = None
 
     def __post_init__(self):
+        if self.converter is not None and self.efficiency is not None:
+            raise SceneError("detector: fields 'material' and 'efficiency' exclude each other (a converter layer's "
+                             "efficiency is its absorption); give one")
         if self.kind not in (ENERGY_INTEGRATING, PHOTON_COUNTING):
             raise SceneError(f"detector: field 'kind' must be {ENERGY_INTEGRATING!r} or {PHOTON_COUNTING!r}, found {self.kind!r}")
         thresholds = tuple(float(t) for t in self.thresholds_keV)
@@ -113,6 +122,8 @@ class Detector:
     def eta(self, energies_keV) -> np.ndarray:
         energies = np.asarray(energies_keV, dtype=np.float64)
         eff = self.efficiency
+        if self.converter is not None:
+            return self.converter.efficiency(energies)
         if eff is None:
             return np.ones_like(energies)
         if isinstance(eff, np.ndarray):
@@ -127,19 +138,40 @@ class Detector:
     def response(self, spectrum) -> tuple[np.ndarray, np.ndarray]:
         """(R, Q), each (channels, bins): mean and variance weight per incident photon."""
         energies = spectrum.energies_keV
-        eta = self.eta(energies)
         if self.kind == ENERGY_INTEGRATING:
+            eta, deposit, second = self.deposited_moments(energies)
             detected = float(np.dot(spectrum.fractions, eta))
             if detected <= 0:
                 raise SceneError("detector: the efficiency is zero over the whole spectrum")
-            e_flat = float(np.dot(spectrum.fractions, eta * energies)) / detected
-            r = (energies * eta / e_flat)[None, :]
-            q = (energies**2 * eta / e_flat**2)[None, :]
-            return r, q
-        edges = list(self.thresholds_keV) + [np.inf]
-        window = np.stack([(energies >= lo) & (energies < hi) for lo, hi in zip(edges[:-1], edges[1:])]).astype(np.float64)
-        r = window * eta[None, :]
+            e_flat = float(np.dot(spectrum.fractions, deposit)) / detected
+            return (deposit / e_flat)[None, :], (second / e_flat**2)[None, :]
+        r = self._windows(energies) * self.eta(energies)[None, :]
+        if self.converter is not None:  # an escaping K line leaves E - E_line, counted in that window
+            probability, lines = self.converter.escape(energies)
+            r -= self._windows(energies) * probability.sum(axis=0)[None, :]
+            for p, line in zip(probability, lines):
+                r += self._windows(energies - line) * p[None, :]
         return r, r.copy()
+
+    def split_keV(self) -> tuple[float, ...]:
+        """Energies no spectrum bin may straddle: the photon-counting thresholds and the
+        converter's absorption edges (``spectrum.spectrum_from_samples`` splits bins there)."""
+        edges = self.converter.material.edges_keV() if self.converter is not None else ()
+        return tuple(self.thresholds_keV) + edges
+
+    def deposited_moments(self, energies_keV) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(eta, mean, second moment) of the energy (keV) a photon of each energy leaves: with a
+        converter its absorbed energy, else the whole photon energy of every detected photon."""
+        energies = np.asarray(energies_keV, dtype=np.float64)
+        if self.converter is not None:
+            return self.converter.deposited_moments(energies)
+        eta = self.eta(energies)
+        return eta, energies * eta, energies**2 * eta
+
+    def _windows(self, energies) -> np.ndarray:
+        """(channels, bins): 1 where an energy lies in a photon-counting window."""
+        edges = list(self.thresholds_keV) + [np.inf]
+        return np.stack([(energies >= lo) & (energies < hi) for lo, hi in zip(edges[:-1], edges[1:])]).astype(np.float64)
 
 
 DETECTOR_FIELDS = FieldSet(
@@ -153,6 +185,11 @@ DETECTOR_FIELDS = FieldSet(
     Field("psf_kernel", "an explicit blur kernel, a 2-D list of odd sizes, normalised to sum 1; wins over "
                         "`psf_sigma_px`"),
     Field("electronic_noise", "standard deviation of additive Gaussian noise, counts, `>= 0`", default=0.0),
+    Field("material", f"a converter layer: {' or '.join(f'`{name}`' for name in CONVERTER_NAMES)} (xraylib's NIST "
+                      "compounds, 4.51 and 7.44 g/cm³) or a material spec with a composition "
+                      "([Materials](#materials)); the signal is the energy the layer absorbs, K-fluorescence "
+                      "escape included (docs/physics.md); excludes `efficiency`"),
+    Field("thickness_mm", "with `material`: the layer's thickness, mm, positive"),
 )
 
 
@@ -171,6 +208,7 @@ def detector_from_spec(spec, scene: str = "") -> Detector:
         psf_sigma_px=fields.number("psf_sigma_px", minimum=0),
         psf_kernel=None if kernel is None else numeric_array(kernel, fields.label("psf_kernel"), "a 2-D list of numbers"),
         electronic_noise=fields.number("electronic_noise", minimum=0),
+        converter=_converter(fields),
     )
     fields.report_unused()
     try:
@@ -186,6 +224,24 @@ def _efficiency(fields: Fields):
     label = fields.label("efficiency")
     # a list, as Detector sorts and range-checks the rows of a list
     return rows(numeric_array(value, label, "[keV, eta] rows"), label, np.float64, 2).tolist()
+
+
+def _converter(fields: Fields) -> ConverterLayer | None:
+    spec = fields.value("material")
+    thickness = fields.number("thickness_mm", positive=True, unit="mm")
+    if spec is None:
+        if thickness is not None:
+            raise SceneError(f"{fields.label('thickness_mm')} needs a 'material' (the converter layer's)")
+        return None
+    if thickness is None:
+        raise SceneError(f"{fields.label('material')} needs the layer's 'thickness_mm'")
+    if isinstance(spec, str):
+        spec = {"database": CONVERTER_NAMES.get(spec, spec)}
+    material = material_from_spec("converter", spec, fields.label("material"))
+    try:
+        return ConverterLayer(material, thickness)
+    except SceneError as exc:
+        raise SceneError(f"{fields.where}: {str(exc).removeprefix('detector: ')}") from None
 
 
 def layer_efficiency(material, thickness_mm: float):
