@@ -103,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     export = commands.add_parser(
         "export-geometry",
-        help="write the scene's geometry for reconstruction toolkits (ASTRA, LEAP, RTK)",
-        description="Write into DIR what ASTRA (astra_cone_vec.txt), LEAP (leap_modular_beam.npz) and, for a "
-        "circular or helical sweep, RTK (rtk_geometry.xml) need to reconstruct the views of SCENE.json (docs/scene-format.md).",
+        help="write the scene's geometry for reconstruction toolkits (ASTRA, LEAP, TIGRE, CIL, RTK)",
+        description="Write into DIR what ASTRA (astra_cone_vec.txt), LEAP (leap_modular_beam.npz), TIGRE "
+        "(tigre_geometry.json), CIL (cil_geometry.json) and, for a circular or helical sweep, RTK (rtk_geometry.xml) "
+        "need to reconstruct the views of SCENE.json (docs/scene-format.md).",
     )
     export.add_argument("scene", metavar="SCENE.json", help="scene file (docs/scene-format.md)")
     export.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
