@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import SettingsError
 from .job import RenderJob, user_errors, user_message
+from .setting_table import LABEL_OUTPUTS
 
 log = logging.getLogger(__name__)
 
@@ -53,9 +54,12 @@ def frame_settings(scene):
 
     raster = raster_of(scene.render)
     settings = scene_settings(scene)
+    # the label layers are per object, which Blender's passes (listed before a render) do not know
+    outputs = tuple(name for name in settings.outputs if name not in LABEL_OUTPUTS) or ("line_integral",)
     return settings.replace(
         geometry="CAMERA", camera=scene.camera, time_mode="CURRENT", views=1,
-        detector=(raster.width, raster.height), write_files=False,
+        detector=(raster.width, raster.height), write_files=False, write_dicom=False, export_toolkit_geometry=False,
+        outputs=outputs,
     )
 
 

@@ -26,6 +26,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import bpy
 import numpy as np
@@ -37,10 +38,13 @@ from .object_materials import MaterialTable, part_materials
 from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, encloses_volume, is_metaball_basis,
                            no_surface_message, split_by_material, unsupported_message, weld)
 from .camera import lens_of
-from .settings import Settings, object_settings
+from .setting_table import GEOMETRY_TYPE_ROWS, applies, geometry_key
+from .settings import FILE_GEOMETRIES, TRAJECTORIES, Settings, object_settings
 from .timeline import set_frame
 
 TMP_PREFIX = "__xray_projector_tmp__"
+# with automatic exposure samples, the sub-frame times per view at which moving objects are keyed
+EXPOSURE_KEYS = 8
 
 
 class ExtractError(SceneError):
@@ -316,7 +320,7 @@ def view_schedule(scene, settings: Settings) -> tuple[np.ndarray, list, int]:
 
     Camera geometry with the current frame gives one view (all would be equal).
     """
-    views = int(settings.views)
+    views = set_geometry(settings).views if settings.geometry in FILE_GEOMETRIES else int(settings.views)
     if settings.geometry == "CAMERA" and settings.time_mode == "CURRENT":
         views = 1
     if settings.time_mode == "CURRENT":
@@ -369,9 +373,64 @@ def circular_view_matrices(settings: Settings, angles: np.ndarray, centers: np.n
         settings.sid, settings.sdd, tuple(settings.detector), tuple(settings.pixel_size), angles,
         tuple(settings.principal_point),
     )
+    return about_centers(matrices, centers)
+
+
+def about_centers(matrices: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Matrices of a trajectory about the world origin moved to turn about each view's centre (mm)."""
     shifted = matrices.copy()
     shifted[:, :, 3] = matrices[:, :, 3] - np.einsum("vij,vj->vi", matrices[:, :, :3], centers)
     return shifted
+
+
+def resolved_path(path: str) -> str:
+    """A path setting as the scene dict holds it: absolute, so the dict loads from any working folder."""
+    return str(blend_path(path).absolute())
+
+
+def type_fields(settings: Settings, resolve=resolved_path) -> dict:
+    """The scene file's geometry fields of a trajectory or file geometry: its type and the fields that
+    describe one set of views (without detector, pixel size and times)."""
+    if settings.geometry in TRAJECTORIES:
+        fields = {
+            "type": settings.geometry.lower(),
+            "sid": float(settings.sid),
+            "sdd": float(settings.sdd),
+            "views": int(settings.views),
+            "start_angle": float(settings.start_angle),
+            "arc": float(settings.arc),
+            "principal_point_offset": [float(settings.principal_point[0]), float(settings.principal_point[1])],
+        }
+    else:
+        fields = {"type": settings.geometry.lower()}
+    for row in GEOMETRY_TYPE_ROWS:
+        key = geometry_key(row)
+        if key is not None and applies(row, settings):
+            value = getattr(settings, row.name)
+            fields[key] = resolve(value) if row.kind == "path" else value
+    return fields
+
+
+def set_geometry(settings: Settings):
+    """One set of views of a trajectory or file geometry, read by the engine from ``type_fields``
+    (its rules and messages); a missing file is refused naming its control."""
+    from ..compute.loading import read_geometry
+
+    for row in GEOMETRY_TYPE_ROWS:
+        if row.kind == "path" and applies(row, settings):
+            path = Path(resolved_path(getattr(settings, row.name)))
+            if not getattr(settings, row.name).strip() or not path.is_file():
+                found = f"{path} does not exist" if getattr(settings, row.name).strip() else "none is chosen"
+                raise ExtractError(f'geometry {settings.geometry}: the file of "{property_label(row)}" '
+                                   f"(Geometry panel) is missing: {found}")
+    data = {**type_fields(settings), "detector": [int(n) for n in settings.detector],
+            "pixel_size": [float(d) for d in settings.pixel_size]}
+    return read_geometry(data, f"geometry {settings.geometry}")
+
+
+def property_label(row) -> str:
+    """The panel's name of the scene property of ``row``."""
+    return bpy.types.Scene.bl_rna.properties["xray"].fixed_type.properties[row.prop].name
 
 
 # --------------------------------------------------------------------------- the scene dict
@@ -382,7 +441,7 @@ def auto_tolerance(settings: Settings, matrices: np.ndarray) -> float:
     from ..compute.geometry import Geometry
     from ..compute.shapes.nurbs.grid import tolerance_for_geometry
 
-    description = {"type": "circular", "sid": settings.sid, "sdd": settings.sdd} if settings.geometry == "CIRCULAR" else {}
+    description = {"type": "circular", "sid": settings.sid, "sdd": settings.sdd} if settings.geometry in TRAJECTORIES else {}
     geometry = Geometry(matrices, tuple(settings.detector), tuple(settings.pixel_size), description=description)
     return float(tolerance_for_geometry(geometry))
 
@@ -456,7 +515,7 @@ def _build(scene, settings: Settings, objects, times, view_frames, base_views, p
     warnings: list = []
     objects = _objects_to_project(scene, view_layer, objects, warnings)
     camera = _source_camera(scene, settings)
-    distinct = sorted(set(float(t) for t in times))
+    distinct = sorted(set(float(t) for t in times) | exposure_key_times(settings, times))
     materials = MaterialTable()
     with Sampler(scene, objects, settings.mm_per_unit, view_layer) as sampler:
         info = dict(sampler._splines)
@@ -522,7 +581,7 @@ def _sample_times(sampler: Sampler, settings: Settings, camera, distinct: list, 
         depsgraph = sampler.view_layer.depsgraph
         if camera is not None:
             cameras.append((sampler.object_matrix(camera, depsgraph), lens_of(camera.evaluated_get(depsgraph))))
-        if settings.isocenter is not None:
+        if settings.isocenter is not None and settings.geometry in TRAJECTORIES:
             centers.append(sampler.object_matrix(settings.isocenter, depsgraph)[:3, 3] * settings.mm_per_unit)
         else:
             centers.append(np.zeros(3))
@@ -538,9 +597,9 @@ def _view_matrices(scene, settings: Settings, camera, times, distinct: list, cam
     if camera is not None:
         matrices, pixel_size = camera_views(scene, settings, [cameras[k] for k in view_time_index])
         return matrices, settings.replace(pixel_size=pixel_size)
-    per_set = view_angles(settings, base_views)
-    angles = np.tile(per_set, len(times) // base_views)
-    return circular_view_matrices(settings, angles, np.stack([centers[k] for k in view_time_index])), settings
+    per_set = set_geometry(settings).matrices
+    matrices = np.tile(per_set, (len(times) // base_views, 1, 1))
+    return about_centers(matrices, np.stack([centers[k] for k in view_time_index])), settings
 
 
 def _scene_objects(objects: list, materials: MaterialTable, samples: list, info: dict, distinct: list,
@@ -614,28 +673,47 @@ def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:
 def _geometry_field(settings: Settings, camera, times, matrices: np.ndarray, base_views: int) -> dict:
     """The scene file's ``geometry``: the circular trajectory where it describes the views, else the matrices
     (with the gantry angle of each view when they come from the circular trajectory)."""
-    circular = camera is None and settings.isocenter is None and settings.time_mode != "EVERY_FRAME"
-    if circular:
-        # the same matrices, but the file keeps the trajectory (and the angles in the metadata)
-        geometry = {
-            "type": "circular",
-            "sid": float(settings.sid),
-            "sdd": float(settings.sdd),
-            "views": int(len(times)),
-            "start_angle": float(settings.start_angle),
-            "arc": float(settings.arc),
-            "principal_point_offset": [float(settings.principal_point[0]), float(settings.principal_point[1])],
-        }
+    turns_about_origin = settings.isocenter is None or settings.geometry in FILE_GEOMETRIES
+    if camera is None and turns_about_origin and settings.time_mode != "EVERY_FRAME":
+        # the same matrices, but the file keeps the trajectory or file (and the angles in the metadata)
+        geometry = type_fields(settings)
     else:
         geometry = {"type": "matrices", "matrices": matrices.tolist()}
-        if camera is None:
-            geometry["angles"] = np.tile(view_angles(settings, base_views), len(times) // base_views).tolist()
+        angles = None if camera is not None else set_geometry(settings).angles
+        if angles is not None:
+            geometry["angles"] = np.tile(angles, len(times) // base_views).tolist()
     geometry.update(
         detector=[int(settings.detector[0]), int(settings.detector[1])],
         pixel_size=[float(settings.pixel_size[0]), float(settings.pixel_size[1])],
         times=[float(t) for t in times],
+        **exposure_fields(settings),
     )
     return geometry
+
+
+def exposure_key_times(settings: Settings, times) -> set:
+    """The times, besides the views', at which the objects are sampled for motion blur: the exposure's
+    ends and the engine's sub-frame times (with automatic samples, those of ``EXPOSURE_KEYS``), so
+    the surfaces' time keys hold their poses over the exposure (between keys the engine interpolates)."""
+    if not settings.exposure_time > 0:
+        return set()
+    from ..compute.geometry import exposure_offsets
+
+    count = EXPOSURE_KEYS if settings.exposure_auto_samples else int(settings.exposure_samples)
+    # exposure_offsets reads only these two of a Geometry: the engine's sub-frame rule, not a copy
+    offsets = exposure_offsets(SimpleNamespace(exposure_time=settings.exposure_time, exposure_samples=count))
+    offsets = np.concatenate([offsets, [-settings.exposure_time / 2, settings.exposure_time / 2]])
+    return {float(t + offset) for t in set(float(t) for t in times) for offset in offsets}
+
+
+def exposure_fields(settings: Settings) -> dict:
+    """Motion blur within a view: the exposure in frames (scene time) and, unless automatic, its sub-frames."""
+    if not settings.exposure_time > 0:
+        return {}
+    fields = {"exposure_time": float(settings.exposure_time)}
+    if not settings.exposure_auto_samples:
+        fields["exposure_samples"] = int(settings.exposure_samples)
+    return fields
 
 
 def _scene_data(scene, settings: Settings, materials: dict, scene_objects: list, geometry: dict) -> dict:
@@ -648,7 +726,7 @@ def _scene_data(scene, settings: Settings, materials: dict, scene_objects: list,
         "geometry": geometry,
         "i0": float(settings.i0),
         # the CSV path is made absolute so the dict loads from any working folder
-        **imaging.scene_fields(settings, resolve=lambda path: str(blend_path(path).absolute())),
+        **imaging.scene_fields(settings, resolve=resolved_path),
         "blender": {
             "scene": scene.name,
             "file": bpy.data.filepath,

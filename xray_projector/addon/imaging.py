@@ -3,7 +3,7 @@
 ``check_imaging`` refuses values the engine would refuse, with the name of
 the setting at fault, before anything is extracted; ``scene_fields`` gives
 the top-level scene-file fields (``spectrum``, ``energy_keV``, ``detector``,
-``n0``, ``seed``, ``rays_per_pixel``, ``focal_spot``). At the defaults it
+``n0``, ``seed``, ``inverse_square``, ``rays_per_pixel``, ``focal_spot``). At the defaults it
 gives none, so a scene renders exactly as before these settings existed.
 No ``bpy`` here: paths are resolved by the caller's ``resolve``.
 """
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ..compute.checks import finite_number, whole_number
 from ..compute.physics.focal_spot import AUTO as AUTO_SAMPLES
+from ..compute.physics.tube import CATHODE_SIDES as ENGINE_CATHODE_SIDES
 from ..compute.scene.model import DEFAULT_ENERGY_KEV
 from .errors import SettingsError
 from .setting_table import IMAGING_PROPERTIES
@@ -24,6 +25,8 @@ IMAGING_MODES = ("MONOCHROMATIC", "DETECTOR")
 SPECTRUM_SOURCES = ("MONOCHROMATIC", "CSV", "TUBE")
 DETECTOR_KINDS = {"ENERGY_INTEGRATING": "energy_integrating", "PHOTON_COUNTING": "photon_counting"}
 FOCAL_SPOT_SHAPES = {"UNIFORM": "uniform", "GAUSSIAN": "gaussian"}
+NO_HEEL = "NONE"  # the tube's cathode side when the heel effect is off
+CATHODE_SIDES = tuple(side.upper() for side in ENGINE_CATHODE_SIDES)  # the engine's sides, as enum items
 MAX_RAYS_PER_PIXEL = 16
 MAX_FOCAL_SPOT_SAMPLES = 8
 
@@ -44,6 +47,12 @@ def _number_setting(value, label: str, **limits) -> float:
 
 def _integer_setting(value, label: str, low: int, high: int | None = None) -> int:
     return whole_number(value, label, minimum=low, maximum=high, error=SettingsError)
+
+
+def _flag_setting(value, label: str) -> bool:
+    if not isinstance(value, bool):
+        _fail(f"{label} must be true or false, found {value!r}")
+    return value
 
 
 def _choice(value, allowed, label: str) -> str:
@@ -136,6 +145,7 @@ def _check_spectrum(s) -> None:
         _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
     _number_setting(s.tube_filter_al, "aluminium filtration (mm)", minimum=0)
     _number_setting(s.tube_filter_cu, "copper filtration (mm)", minimum=0)
+    _choice(s.tube_cathode_side, (NO_HEEL, *CATHODE_SIDES), "tube cathode side")
 
 
 # --------------------------------------------------------------------------- scene-file fields
@@ -175,6 +185,8 @@ def _detector_model_fields(s, resolve) -> dict:
         fields["n0"] = float(s.n0)
         if int(s.seed) != 0:
             fields["seed"] = int(s.seed)
+        if s.inverse_square:  # the fall-off changes only the noise, so it is written only with it
+            fields["inverse_square"] = True
     return fields
 
 
@@ -197,6 +209,8 @@ def spectrum_field(s, resolve=str):
         return {"csv": str(path), "bin_width_keV": float(s.bin_width_kev)}
     filtration = {name: float(mm) for name, mm in (("Al", s.tube_filter_al), ("Cu", s.tube_filter_cu)) if mm > 0}
     tube = {"kvp": float(s.tube_kvp), "anode_angle_deg": float(s.tube_anode_angle), "filtration_mm": filtration}
+    if s.tube_cathode_side != NO_HEEL:
+        tube["cathode_side"] = s.tube_cathode_side.lower()
     return {"tube": tube, "bin_width_keV": float(s.bin_width_kev)}
 
 
@@ -243,6 +257,7 @@ def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
         ("spectrum", lambda v: _spectrum_settings(v, Path(base_dir), skip)),
         ("detector", lambda v: _detector_settings(v, skip)),
         ("n0", lambda v: {"use_noise": True, "n0": _number_setting(v, "photons per pixel (n0)", positive=True)}),
+        ("inverse_square", lambda v: {"inverse_square": True} if _flag_setting(v, "inverse_square") else {}),
         ("seed", lambda v: {"seed": _integer_setting(v, "noise seed", 0)}),
         ("rays_per_pixel", lambda v: {"rays_per_pixel": _integer_setting(v, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)}),
         ("focal_spot", lambda v: _focal_spot_settings(v, skip)),
@@ -258,7 +273,8 @@ def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
     _energy_settings(data, values, skip)
     # the panel writes these only with photon noise, as the engine draws them only then
     if not values.get("use_noise"):
-        for field, key in (("seed", "seed"), ("detector.electronic_noise", "electronic_noise")):
+        for field, key in (("seed", "seed"), ("detector.electronic_noise", "electronic_noise"),
+                           ("inverse_square", "inverse_square")):
             if values.pop(key, None) is not None:
                 skip(field, "it takes effect only with photon noise (n0), which the file does not set")
     return values, notes
@@ -316,13 +332,15 @@ def _spectrum_settings(value, base_dir: Path, skip) -> dict:
 
 
 def _tube_settings(tube: dict, skip) -> dict:
-    _unknown_keys(tube, ("kvp", "anode_angle_deg", "filtration_mm", "target"), "spectrum.tube", skip)
+    _unknown_keys(tube, ("kvp", "anode_angle_deg", "filtration_mm", "target", "cathode_side"), "spectrum.tube", skip)
     if str(tube.get("target", "W")).upper() != "W":
         skip("spectrum.tube.target", "the panel's tube has a tungsten (W) target")
     angle = _number_setting(tube.get("anode_angle_deg", 12.0), "anode angle (degrees)")
     if not 0 < angle < 90:
         _fail(f"anode angle must lie between 0 and 90 degrees, found {angle:g}")
     values = {"tube_kvp": _number_setting(tube.get("kvp"), "tube voltage (kVp)", positive=True), "tube_anode_angle": angle}
+    if "cathode_side" in tube:
+        values["tube_cathode_side"] = _choice(str(tube["cathode_side"]).upper(), CATHODE_SIDES, "tube cathode side")
     # a metal missing from the file means no filter of it, not the panel's default 2.5 mm Al
     filtration = _object(tube.get("filtration_mm", {}), "spectrum.tube.filtration_mm")
     for name, mm in filtration.items():

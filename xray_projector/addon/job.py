@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 CHUNK_VIEWS = 8  # views per engine call: progress, files and transient memory come per chunk
 MEMORY_SHARE = 0.8  # of the memory available, what the kept images may take
+DICOM_FILE = "projections.dcm"  # in each written folder, with "DICOM" on
 
 
 def engine():
@@ -345,10 +346,32 @@ class RenderJob:
             for folder, views in self.frame_sets:
                 if folder not in self._written_sets:
                     self._write_set(folder, views)
+        if self.out_dir is not None:
+            for folder, views in self.frame_sets:
+                self.written += self._files_of_folder(self._folder(folder), views)
         if self.update_images and self.results:
             images.store_results(self.scene, self.results, self.view_metadata())
         self.finished = True
         return self.written
+
+    def _files_of_folder(self, folder: Path, views: list) -> list[Path]:
+        """What the engine's CLI makes from a finished render folder (``export-geometry``, ``dicom``),
+        as the Output panel asks."""
+        s = self.settings
+        written = []
+        if s.export_toolkit_geometry:
+            from ..compute.cli import write_toolkit_files
+
+            scene = self.compute_scene if len(views) == self.total else self._subscene(views)
+            written += write_toolkit_files(scene.geometry, folder, overwrite=s.overwrite)
+        if s.write_dicom:
+            from ..compute.io.dicom import render_folder_frames, write_dicom
+
+            geometry, frames, scene_views = render_folder_frames(folder, s.dicom_channel)
+            written.append(write_dicom(folder / DICOM_FILE, geometry, frames, output=s.dicom_channel,
+                                       frame_time_ms=s.dicom_frame_time, overwrite=s.overwrite,
+                                       scene_views=scene_views))
+        return written
 
     def view_metadata(self) -> list:
         g = self.compute_scene.geometry

@@ -11,6 +11,8 @@ from __future__ import annotations
 import bpy
 
 from . import material_presets
+from .setting_table import GEOMETRY_TYPE_ROWS, applies
+from .settings import FILE_GEOMETRIES, TRAJECTORIES
 from .preferences import draw_opencl_check
 
 
@@ -146,9 +148,10 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
             col.prop(props, "camera")
             if props.camera is None and context.scene.camera is None:
                 col.label(text="The scene has no camera", icon="ERROR")
-        else:
+        elif props.geometry in TRAJECTORIES:
             col.prop(props, "sid")
-        col.prop(props, "sdd")
+        if props.geometry not in FILE_GEOMETRIES:  # the file holds the distances
+            col.prop(props, "sdd")
         sub = layout.column(align=True)
         sub.prop(props, "detector_width", text="Detector Width")
         sub.prop(props, "detector_height", text="Height")
@@ -158,15 +161,20 @@ class XRAY_PROJECTOR_PT_geometry(_Sub, bpy.types.Panel):
             sub = layout.column(align=True)
             sub.prop(props, "pixel_size", index=0, text="Pixel Size U")
             sub.prop(props, "pixel_size", index=1, text="V")
-            sub = layout.column(align=True)
-            sub.prop(props, "principal_point", index=0, text="Principal Point U (px)")
-            sub.prop(props, "principal_point", index=1, text="V (px)")
+            if props.geometry in TRAJECTORIES:
+                sub = layout.column(align=True)
+                sub.prop(props, "principal_point", index=0, text="Principal Point U (px)")
+                sub.prop(props, "principal_point", index=1, text="V (px)")
         col = layout.column()
-        col.prop(props, "views")
-        if props.geometry == "CIRCULAR":
+        if props.geometry not in FILE_GEOMETRIES:  # a file brings its own views
+            col.prop(props, "views")
+        if props.geometry in TRAJECTORIES:
             col.prop(props, "arc")
             col.prop(props, "start_angle")
             col.prop(props, "isocenter")
+        for row in GEOMETRY_TYPE_ROWS:  # the fields of the chosen type only (setting_table.applies)
+            if applies(row, props):
+                col.prop(props, row.prop)
         layout.prop(props, "show_geometry_overlay")
 
 
@@ -186,6 +194,12 @@ class XRAY_PROJECTOR_PT_time(_Sub, bpy.types.Panel):
                 col.prop(props, "frame_end", text="End")
             else:
                 col.label(text=f"Scene frames {context.scene.frame_start}–{context.scene.frame_end}")
+        col = layout.column(heading="Motion Blur")
+        col.prop(props, "exposure_time")
+        if props.exposure_time > 0:
+            col.prop(props, "exposure_auto_samples")
+            if not props.exposure_auto_samples:
+                col.prop(props, "exposure_samples")
 
 
 class XRAY_PROJECTOR_PT_output(_Sub, bpy.types.Panel):
@@ -199,6 +213,9 @@ class XRAY_PROJECTOR_PT_output(_Sub, bpy.types.Panel):
         col.prop(props, "output_line_integral")
         col.prop(props, "output_intensity")
         col.prop(props, "output_path_length")
+        col = layout.column(heading="Label Layers", align=True)
+        col.prop(props, "output_object_path_length")
+        col.prop(props, "output_label")
         if props.output_intensity:
             layout.prop(props, "i0")
         layout.prop(props, "write_files")
@@ -208,6 +225,11 @@ class XRAY_PROJECTOR_PT_output(_Sub, bpy.types.Panel):
         col.prop(props, "file_naming")
         col.prop(props, "overwrite")
         col.prop(props, "previews")
+        col.prop(props, "export_toolkit_geometry")
+        col.prop(props, "write_dicom")
+        if props.write_dicom:
+            col.prop(props, "dicom_channel")
+            col.prop(props, "dicom_frame_time")
         layout.prop(props, "preview_view")
         col = layout.column(heading="Display")
         col.prop(props, "display_auto")
@@ -255,6 +277,7 @@ def _draw_spectrum(col, props):
         sub = col.column(align=True)
         sub.prop(props, "tube_filter_al")
         sub.prop(props, "tube_filter_cu")
+        col.prop(props, "tube_cathode_side")
         if not spekpy_available():
             col.label(text="Needs the Python package spekpy", icon="ERROR")
     col.prop(props, "bin_width_kev")
@@ -281,6 +304,7 @@ def _draw_noise(col, props):
         col.prop(props, "n0")
         col.prop(props, "seed")
         col.prop(props, "electronic_noise")
+        col.prop(props, "inverse_square")
 
 
 class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):

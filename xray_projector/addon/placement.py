@@ -33,7 +33,7 @@ from ..compute.errors import SceneError
 from ..compute.geometry import find_object_behind_the_source
 from .errors import SettingsError
 from .extract import included_objects, view_layer_of, view_schedule
-from .settings import scene_settings
+from .settings import FILE_GEOMETRIES, TRAJECTORIES, scene_settings
 from .timeline import set_frame
 
 MARGIN = 0.1  # of the detector's half-size left free around the fitted objects
@@ -107,9 +107,11 @@ def _camera_name(settings) -> str:
 def _behind_message(hull: Hull, geometry, view: int, settings) -> str:
     matrix = geometry.matrices[view]
     depth = hull.at(float(geometry.times[view])) @ matrix[2, :3] + matrix[2, 3]
-    if settings.geometry == "CIRCULAR":
+    if settings.geometry in TRAJECTORIES:
         needed = settings.sid - float(depth.min())  # the circular matrices' w is the depth in mm
         fix = f"increase SID above {needed:.4g} mm (SDD with it) {FIT_HINT}"
+    elif settings.geometry in FILE_GEOMETRIES:
+        fix = "the geometry file places the source: move the object away from it"
     else:
         fix = (f"the camera is the X-ray source: move camera {_camera_name(settings)!r} back (Object > Transform "
                "> Location) or the object wholly in front of it")

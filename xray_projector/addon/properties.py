@@ -161,6 +161,12 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         items=(
             ("CIRCULAR", "Circular", "Source and detector turn about the world z axis (or the isocenter object)"),
             ("CAMERA", "From Camera", "A Blender camera is the source; the detector sits at SDD along its view axis"),
+            # new items go last: a saved file stores an enum by its item's number
+            ("HELICAL", "Helical", "The circular trajectory with source and detector rising along z (pitch or "
+             "table feed per turn)"),
+            ("CONE_VEC", "ASTRA Vectors", "Per-view source, detector centre and pixel vectors from an ASTRA "
+             "cone_vec file (.npy or text)"),
+            ("RTK", "RTK Geometry", "The projections of an RTK ThreeDCircularProjectionGeometry XML file"),
         ),
         default=_SCENE_DEFAULTS["geometry"], update=_mark_geometry_set,
     )
@@ -207,6 +213,42 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         description="Optional object whose location is the centre of rotation (default: the world origin)",
         update=_mark_geometry_set,
     )
+    helical_feed: EnumProperty(
+        name="Feed",
+        items=(
+            ("PITCH", "Pitch", "Table feed per turn in detector heights at the isocenter"),
+            ("TABLE_FEED", "Table Feed", "Table feed per turn in mm"),
+        ),
+        default=_SCENE_DEFAULTS["helical_feed"],
+    )
+    pitch: FloatProperty(
+        name="Pitch", description="Rise per turn over the detector's height at the isocenter (either sign)",
+        default=_SCENE_DEFAULTS["pitch"], soft_min=-2.0, soft_max=2.0, precision=3,
+    )
+    table_feed: FloatProperty(
+        name="Table Feed", description="Rise of source and detector along +z per turn, in mm (either sign)",
+        default=_SCENE_DEFAULTS["table_feed"], subtype="DISTANCE_CAMERA", unit="CAMERA", precision=2,
+        update=_length_set,
+    )
+    start_z: FloatProperty(
+        name="Start Z", description="Height of the source and the central ray at the first view, in mm",
+        default=_SCENE_DEFAULTS["start_z"], subtype="DISTANCE_CAMERA", unit="CAMERA", precision=2,
+        update=_length_set,
+    )
+    cone_vec_file: StringProperty(
+        name="Vectors File",
+        description="ASTRA cone_vec rows, one per view: source, detector centre, u and v (a .npy file or text "
+        "rows; // is the .blend file's folder)",
+        default=_SCENE_DEFAULTS["cone_vec_file"], subtype="FILE_PATH", options=_PATH_OPTIONS,
+    )
+    cone_vec_unit: FloatProperty(
+        name="Unit (mm)", description="Millimetres per unit of the vectors (ASTRA in voxel units: the voxel size)",
+        default=_SCENE_DEFAULTS["cone_vec_unit"], min=1e-9, soft_max=10.0, precision=4,
+    )
+    rtk_file: StringProperty(
+        name="RTK File", description="An RTK ThreeDCircularProjectionGeometry XML file (// is the .blend file's folder)",
+        default=_SCENE_DEFAULTS["rtk_file"], subtype="FILE_PATH", options=_PATH_OPTIONS,
+    )
     geometry_set_by_user: BoolProperty(
         name="Geometry Set",
         description="The geometry was chosen by hand or imported; off, a render first fits it to the objects "
@@ -239,6 +281,21 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     )
     frame_start: FloatProperty(name="Start", description="First frame (sub-frames allowed)", default=1.0, precision=3)
     frame_end: FloatProperty(name="End", description="Last frame (sub-frames allowed)", default=250.0, precision=3)
+    exposure_time: FloatProperty(
+        name="Exposure", description="Frames each view integrates over, centred on its time: motion blur of "
+        "moving NURBS surfaces (0: none)",
+        default=_SCENE_DEFAULTS["exposure_time"], min=0.0, soft_max=10.0, precision=3,
+    )
+    exposure_auto_samples: BoolProperty(
+        name="Auto Exposure Samples",
+        description="One sub-frame per pixel the fastest point travels on the detector during the exposure "
+        "(the compute engine's default); off: the Exposure Samples count",
+        default=_SCENE_DEFAULTS["exposure_auto_samples"],
+    )
+    exposure_samples: IntProperty(
+        name="Exposure Samples", description="Sub-frame times over the exposure, their signals averaged",
+        default=_SCENE_DEFAULTS["exposure_samples"], min=1, max=64,
+    )
 
     # -- output -----------------------------------------------------------------
     output_line_integral: BoolProperty(
@@ -250,6 +307,14 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     output_path_length: BoolProperty(
         name="Path Lengths", description="Path length through each material, in mm",
         default=_SCENE_DEFAULTS["output_path_length"],
+    )
+    output_object_path_length: BoolProperty(
+        name="Object Path Lengths", description="Label layer: path length inside each object where it wins by "
+        "priority, in mm", default=_SCENE_DEFAULTS["output_object_path_length"],
+    )
+    output_label: BoolProperty(
+        name="Label", description="Label layer: the number (1, 2, ... in the objects' order) of the object with "
+        "the longest path in the pixel, 0 where none", default=_SCENE_DEFAULTS["output_label"],
     )
     i0: FloatProperty(name="I0", description="Unattenuated intensity", default=_SCENE_DEFAULTS["i0"], min=1e-30)
     output_dir: StringProperty(
@@ -274,6 +339,28 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     write_files: BoolProperty(
         name="Write Files", description="Write EXR files (else only Blender images)",
         default=_SCENE_DEFAULTS["write_files"],
+    )
+    write_dicom: BoolProperty(
+        name="DICOM", description="Also write the views as one multi-frame DICOM XA file, projections.dcm, with "
+        "the geometry in its tags", default=_SCENE_DEFAULTS["write_dicom"],
+    )
+    dicom_channel: EnumProperty(
+        name="DICOM Output",
+        items=(
+            ("line_integral", "Line Integral", "Store the line integrals"),
+            ("intensity", "Intensity", "Store the intensities"),
+        ),
+        default=_SCENE_DEFAULTS["dicom_channel"],
+    )
+    dicom_frame_time: FloatProperty(
+        name="Frame Time (ms)", description="DICOM Frame Time of each view", default=_SCENE_DEFAULTS["dicom_frame_time"],
+        min=1e-3, soft_max=1000.0, precision=1,
+    )
+    export_toolkit_geometry: BoolProperty(
+        name="Toolkit Geometry",
+        description="Also write the sweep's geometry for ASTRA (astra_cone_vec.txt), LEAP (leap_modular_beam.npz) "
+        "and RTK (rtk_geometry.xml, circular and helical sweeps)",
+        default=_SCENE_DEFAULTS["export_toolkit_geometry"],
     )
     preview_view: IntProperty(
         name="Shown View", description="View shown in the X-ray images after a render", default=0, min=0,
@@ -363,6 +450,19 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Copper (mm)", description="Copper filtration of the beam, in mm (0: none)",
         default=_SCENE_DEFAULTS["tube_filter_cu"], min=0.0, soft_max=2.0, precision=2,
     )
+    tube_cathode_side: EnumProperty(
+        name="Cathode Side",
+        description="Heel effect: the detector direction from the anode towards the cathode, along which the "
+        "spectrum's intensity and hardness change",
+        items=(
+            ("NONE", "None", "The central ray's spectrum everywhere"),
+            ("+U", "+U", "Cathode towards the detector's last column"),
+            ("-U", "-U", "Cathode towards the detector's first column"),
+            ("+V", "+V", "Cathode towards the detector's last row"),
+            ("-V", "-V", "Cathode towards the detector's first row"),
+        ),
+        default=_SCENE_DEFAULTS["tube_cathode_side"],
+    )
     detector_kind: EnumProperty(
         name="Detector",
         items=(
@@ -401,6 +501,12 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Electronic Noise",
         description="Standard deviation of additive Gaussian noise, in counts (photon equivalents)",
         default=_SCENE_DEFAULTS["electronic_noise"], min=0.0, soft_max=100.0, precision=2,
+    )
+    inverse_square: BoolProperty(
+        name="Inverse Square",
+        description="The unattenuated beam falls off across the detector as cos³ of the ray's angle (inverse "
+        "square and obliquity); the photons per pixel are those at the principal point",
+        default=_SCENE_DEFAULTS["inverse_square"],
     )
     rays_per_pixel: IntProperty(
         name="Rays per Pixel",

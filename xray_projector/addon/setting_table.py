@@ -21,10 +21,15 @@ here, and no add-on import: every add-on module may read it.
 - ``int_pair``: two int properties (``prop`` names both) -> a pair
 - ``outputs``: one bool property per output (``prop`` names them, ``OUTPUTS`` order) -> the names switched on
 - ``frame_range``: (use, start, end) properties -> (start, end) or None
+- ``path``: a file path as text; ``//`` is the .blend file's folder, resolved when the scene dict is built
 
 ``field`` is where the scene file holds the setting (docs/scene-format.md; ``objects[]``:
 in every object; ``blender.``: the metadata only); empty: nowhere.
-``group`` is ``imaging`` for the settings ``addon.imaging`` turns into scene-file fields.
+``group`` is ``imaging`` for the settings ``addon.imaging`` turns into scene-file fields, and
+``geometry`` for the fields of one geometry type: ``types`` names the types (the ``geometry``
+setting's values) it applies to, and ``addon.extract`` writes each such setting as the geometry
+field ``field`` names (``geometry.<key>``), the Geometry panel shows it, for those types only
+(``applies``). A new field of a geometry type is one row here (and its property and default).
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-OUTPUTS = ("line_integral", "intensity", "path_length")
+OUTPUTS = ("line_integral", "intensity", "path_length", "object_path_length", "label")
+# the label layers: per object, not per material; Blender's render passes (F12) leave them out (addon.engine)
+LABEL_OUTPUTS = ("object_path_length", "label")
 # scene.xray.lengths_version of a scene whose lengths are mm (0: Blender units, addon.versioning)
 LENGTHS_VERSION = 1
 # the properties that Fit to Objects chooses (or keeps); one set by hand stops the fit before each render
@@ -45,6 +52,7 @@ class Row(NamedTuple):
     kind: str
     field: str = ""
     group: str = ""
+    types: tuple = ()  # group "geometry": the geometry types the setting belongs to
 
 
 SCENE = (
@@ -58,6 +66,18 @@ SCENE = (
     Row("arc", "arc", "angle", "geometry.arc"),
     Row("start_angle", "start_angle", "angle", "geometry.start_angle"),
     Row("isocenter", "isocenter", "value", "geometry.matrices"),
+    # the fields of one geometry type (written by addon.extract.type_fields, shown by the Geometry panel)
+    Row("helical_feed", "helical_feed", "value", "geometry.pitch or geometry.table_feed", "geometry", ("HELICAL",)),
+    Row("pitch", "pitch", "float", "geometry.pitch", "geometry", ("HELICAL",)),
+    Row("table_feed", "table_feed", "length", "geometry.table_feed", "geometry", ("HELICAL",)),
+    Row("start_z", "start_z", "length", "geometry.start_z", "geometry", ("HELICAL",)),
+    Row("cone_vec_file", "cone_vec_file", "path", "geometry.vectors", "geometry", ("CONE_VEC",)),
+    Row("cone_vec_unit", "cone_vec_unit", "float", "geometry.unit_mm", "geometry", ("CONE_VEC",)),
+    Row("rtk_file", "rtk_file", "path", "geometry.file", "geometry", ("RTK",)),
+    # motion blur within a view, for every geometry type
+    Row("exposure_time", "exposure_time", "float", "geometry.exposure_time"),
+    Row("exposure_auto_samples", "exposure_auto_samples", "bool", "geometry.exposure_samples"),
+    Row("exposure_samples", "exposure_samples", "int", "geometry.exposure_samples"),
     Row("camera", "camera", "value", "geometry.matrices"),
     Row("time_mode", "time_mode", "value", "geometry.times, blender.time_mode"),
     Row("frame_range", ("use_frame_range", "frame_start", "frame_end"), "frame_range", "geometry.times"),
@@ -70,6 +90,11 @@ SCENE = (
     Row("overwrite", "overwrite", "bool"),
     Row("previews", "previews", "bool"),
     Row("write_files", "write_files", "bool"),
+    # files made from a finished render folder (the engine's CLI commands dicom and export-geometry)
+    Row("write_dicom", "write_dicom", "bool"),
+    Row("dicom_channel", "dicom_channel", "value"),
+    Row("dicom_frame_time", "dicom_frame_time", "float"),
+    Row("export_toolkit_geometry", "export_toolkit_geometry", "bool"),
     # imaging: addon.imaging.scene_fields writes these, imaging_settings reads them back
     Row("imaging", "imaging", "value", "spectrum", "imaging"),
     Row("spectrum_source", "spectrum_source", "value", "spectrum", "imaging"),
@@ -80,6 +105,7 @@ SCENE = (
     Row("tube_anode_angle", "tube_anode_angle", "angle", "spectrum.tube.anode_angle_deg", "imaging"),
     Row("tube_filter_al", "tube_filter_al", "float", "spectrum.tube.filtration_mm.Al", "imaging"),
     Row("tube_filter_cu", "tube_filter_cu", "float", "spectrum.tube.filtration_mm.Cu", "imaging"),
+    Row("tube_cathode_side", "tube_cathode_side", "value", "spectrum.tube.cathode_side", "imaging"),
     Row("detector_kind", "detector_kind", "value", "detector.kind", "imaging"),
     # a string: parsed by check(), so a typo is a report, not a crash when the settings are read
     Row("thresholds_kev", "thresholds_kev", "str", "detector.thresholds_keV", "imaging"),
@@ -89,6 +115,7 @@ SCENE = (
     Row("n0", "n0", "float", "n0", "imaging"),
     Row("seed", "seed", "int", "seed", "imaging"),
     Row("electronic_noise", "electronic_noise", "float", "detector.electronic_noise", "imaging"),
+    Row("inverse_square", "inverse_square", "bool", "inverse_square", "imaging"),
     Row("rays_per_pixel", "rays_per_pixel", "int", "rays_per_pixel", "imaging"),
     Row("use_focal_spot", "use_focal_spot", "bool", "focal_spot", "imaging"),
     Row("focal_spot_size", "focal_spot_size", "length_pair", "focal_spot.size_mm", "imaging"),
@@ -115,6 +142,23 @@ OBJECT = (
 SCENE_ROWS = {row.name: row for row in SCENE}
 OBJECT_ROWS = {row.name: row for row in OBJECT}
 IMAGING_PROPERTIES = tuple(row.prop for row in SCENE if row.group == "imaging")
+GEOMETRY_TYPE_ROWS = tuple(row for row in SCENE if row.group == "geometry")
+# the helical feed is given one way: the row of the other is not written (nor shown)
+HELICAL_FEEDS = {"PITCH": "pitch", "TABLE_FEED": "table_feed"}
+
+
+def geometry_key(row: Row) -> str | None:
+    """The geometry field a geometry-type row writes (``geometry.<key>``); None for a choice between fields."""
+    prefix, _, key = row.field.partition(".")
+    return key if prefix == "geometry" and key.isidentifier() else None
+
+
+def applies(row: Row, settings) -> bool:
+    """Whether the geometry-type setting ``row`` belongs to the geometry of ``settings`` (a ``Settings``
+    or the scene's properties: the names are the same)."""
+    if settings.geometry not in row.types:
+        return False
+    return row.name not in HELICAL_FEEDS.values() or HELICAL_FEEDS[settings.helical_feed] == row.name
 
 
 def float7(value: float, scale: float = 1.0) -> float:
@@ -152,8 +196,8 @@ def to_setting(kind: str, value):
     """A single property's value as a setting value (mm, degrees)."""
     if kind == "value":
         return value
-    if kind in ("str", "bool", "int"):
-        return {"str": str, "bool": bool, "int": int}[kind](value)
+    if kind in ("str", "path", "bool", "int"):
+        return {"str": str, "path": str, "bool": bool, "int": int}[kind](value)
     if kind in ("float", "length"):
         return float7(value)
     if kind == "angle":

@@ -17,14 +17,20 @@ conversion (radians) and where the scene file keeps it.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
+from ..compute.checks import whole_number
+from ..compute.loading import MAX_EXPOSURE_SAMPLES
 from . import material_presets, setting_table
 from .errors import SettingsError
 from .imaging import check_imaging
 from .setting_table import OUTPUTS, float7
 
-GEOMETRIES = ("CIRCULAR", "CAMERA")
+GEOMETRIES = ("CIRCULAR", "CAMERA", "HELICAL", "CONE_VEC", "RTK")
+# the geometries that turn about the isocenter with SID and SDD; those of a file bring their own views
+TRAJECTORIES = ("CIRCULAR", "HELICAL")
+FILE_GEOMETRIES = ("CONE_VEC", "RTK")
 TIME_MODES = ("CURRENT", "SWEEP", "EVERY_FRAME")
 NAMINGS = ("VIEWS", "FRAME_FOLDERS")
 SAMPLINGS = ("TOLERANCE", "BLENDER")
@@ -61,6 +67,16 @@ class Settings:
     arc: float = 360.0  # degrees
     start_angle: float = 0.0  # degrees
     isocenter: object = None  # bpy Object or None (world origin)
+    helical_feed: str = "PITCH"  # or "TABLE_FEED": how the helix's rise per turn is given
+    pitch: float = 1.0  # table feed per turn over the detector's height at the isocentre
+    table_feed: float = 10.0  # mm per turn
+    start_z: float = 0.0  # mm: the source's height at the first view
+    cone_vec_file: str = ""  # ASTRA cone_vec rows (.npy or text); // is the .blend file's folder
+    cone_vec_unit: float = 1.0  # mm per unit of the vectors
+    rtk_file: str = ""  # RTK geometry XML; // is the .blend file's folder
+    exposure_time: float = 0.0  # frames each view integrates over, centred on its time (0: no motion blur)
+    exposure_auto_samples: bool = True  # the engine's default: one sub-frame per pixel of motion
+    exposure_samples: int = 4  # sub-frames when not automatic
     camera: object = None  # bpy Object or None (scene camera)
     time_mode: str = "CURRENT"
     frame_range: tuple | None = None  # (start, end) frames (floats allowed), None: the scene's
@@ -74,6 +90,10 @@ class Settings:
     overwrite: bool = False
     previews: bool = True
     write_files: bool = True
+    write_dicom: bool = False  # projections.dcm in each written folder (compute.io.dicom)
+    dicom_channel: str = "line_integral"  # the output it stores
+    dicom_frame_time: float = 100.0  # ms
+    export_toolkit_geometry: bool = False  # ASTRA, LEAP and RTK geometry files (compute.reconstruction.toolkits)
     device: str | None = None  # compute.opencl.device spec; None: preferences, environment, default rule
     strategy: str = "auto"  # compute.opencl.device.rasterize_strategy picks per device
     # imaging (addon/imaging.py turns these into scene-file fields); the defaults add none
@@ -86,6 +106,7 @@ class Settings:
     tube_anode_angle: float = 12.0  # degrees
     tube_filter_al: float = 2.5  # mm
     tube_filter_cu: float = 0.0  # mm
+    tube_cathode_side: str = "NONE"  # the heel effect's direction on the detector: "+U", "-U", "+V", "-V"
     detector_kind: str = "ENERGY_INTEGRATING"  # or "PHOTON_COUNTING"
     thresholds_kev: object = "20, 50"  # keV: "a, b, ..." or a sequence of numbers; photon counting only
     detector_efficiency: float = 1.0
@@ -94,6 +115,7 @@ class Settings:
     n0: float = 1e5  # photons per pixel of the unattenuated beam
     seed: int = 0
     electronic_noise: float = 0.0  # counts
+    inverse_square: bool = False  # with noise: the beam falls off as cos^3 across the detector
     rays_per_pixel: int = 1
     use_focal_spot: bool = False
     focal_spot_size: tuple = (0.8, 0.8)  # mm along u and v: full width (uniform) or FWHM (Gaussian)
@@ -119,7 +141,7 @@ class Settings:
             raise SettingsError(f"time mode must be one of {', '.join(TIME_MODES)}, found {self.time_mode!r}")
         if not (self.sid > 0 and self.sdd > 0):
             raise SettingsError(f"SID and SDD must be positive, found SID {self.sid:g} mm, SDD {self.sdd:g} mm")
-        if self.geometry == "CIRCULAR" and not self.sid < self.sdd:
+        if self.geometry in TRAJECTORIES and not self.sid < self.sdd:
             raise SettingsError(
                 f"SID ({self.sid:g} mm) must be less than SDD ({self.sdd:g} mm): the isocenter lies between "
                 "source and detector"
@@ -149,8 +171,29 @@ class Settings:
                 raise SettingsError(f"the frame range {a}:{b} ends before it starts")
         if int(self.frame_step) < 1:
             raise SettingsError(f"the frame step must be at least 1, found {self.frame_step}")
+        self._check_exposure()
+        self._check_files_of_a_render()
         check_imaging(self)
         return self
+
+    def _check_exposure(self) -> None:
+        if not (math.isfinite(self.exposure_time) and self.exposure_time >= 0):
+            raise SettingsError(f"the exposure time must be 0 or more frames, found {self.exposure_time:g}")
+        if self.exposure_time > 0 and not self.exposure_auto_samples:
+            whole_number(self.exposure_samples, "exposure samples", minimum=1, maximum=MAX_EXPOSURE_SAMPLES,
+                         error=SettingsError)
+
+    def _check_files_of_a_render(self) -> None:
+        """DICOM and toolkit files are made from the written folder."""
+        wanted = [name for name, on in (("DICOM", self.write_dicom), ("Toolkit Geometry", self.export_toolkit_geometry))
+                  if on]
+        if wanted and not self.write_files:
+            raise SettingsError(f'"{wanted[0]}" (Output panel) is made from the written files: turn "Write Files" on')
+        if self.write_dicom and self.dicom_channel not in self.outputs:
+            raise SettingsError(f'the DICOM output {self.dicom_channel!r} (Output panel, "DICOM Output") is not a '
+                                f"selected quantity (selected: {', '.join(self.outputs)})")
+        if self.write_dicom and not (math.isfinite(self.dicom_frame_time) and self.dicom_frame_time > 0):
+            raise SettingsError(f"the DICOM frame time must be a positive number of ms, found {self.dicom_frame_time:g}")
 
 
 def mm_per_unit(scene) -> float:

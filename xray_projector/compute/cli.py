@@ -345,19 +345,25 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_export_geometry(args) -> int:
-    from .io.files import atomic_write, bytes_writer, check_output_targets
     from .loading import load_scene
+
+    written = write_toolkit_files(load_scene(args.scene).geometry, args.out, args.overwrite)
+    print(f"{PROG}: wrote {', '.join(path.name for path in written)} into {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def write_toolkit_files(geometry, out, overwrite: bool = False) -> list:
+    """Every toolkit geometry file that fits ``geometry`` into the folder ``out`` (made if missing),
+    atomically, after checking every target; a warning for each left out. Returns the paths."""
+    from .io.files import atomic_write, bytes_writer, check_output_targets
     from .reconstruction.toolkits import toolkit_files
 
-    scene = load_scene(args.scene)
-    files, left_out = toolkit_files(scene.geometry)
-    folder = check_output_targets(args.out, list(files), overwrite=args.overwrite, create=True)
-    for name, data in files.items():
-        atomic_write(folder / name, bytes_writer(data), overwrite=args.overwrite)
+    files, left_out = toolkit_files(geometry)
+    folder = check_output_targets(out, list(files), overwrite=overwrite, create=True)
+    written = [atomic_write(folder / name, bytes_writer(data), overwrite=overwrite) for name, data in files.items()]
     for name, why in left_out.items():
         logging.getLogger(PROG).warning("%s not written: %s", name, why)
-    print(f"{PROG}: wrote {', '.join(files)} into {args.out}", file=sys.stderr)
-    return EXIT_OK
+    return written
 
 
 def _cmd_dicom(args) -> int:

@@ -1,0 +1,308 @@
+"""The add-on's controls for the helical, ASTRA-vector and RTK geometries, motion blur, label layers,
+DICOM and toolkit geometry outputs, and the inverse-square and heel-effect physics.
+
+Each control is held to the engine input it must give (the scene dict), and renders through the
+operator to what ``compute.render`` gives for the equivalent scene dict written here by hand; the
+helix's source heights against the closed form, the DICOM file read back with pydicom. bpy from
+PyPI with the add-on enabled (tests/blender_env.py); a 12 x 10 detector keeps renders quick.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
+
+bpy = blender_env.bpy
+
+W, H, PIXEL_MM, VIEWS = 12, 10, 8.0, 4
+SID, SDD = 800.0, 1200.0
+# a helix of two turns in four views (180 degrees apart), one detector height of feed per turn
+HELIX = {"type": "helical", "sid": SID, "sdd": SDD, "views": VIEWS, "arc": 720.0, "start_angle": 0.0,
+         "pitch": 1.0, "start_z": -10.0, "detector": [W, H], "pixel_size": [PIXEL_MM, PIXEL_MM]}
+LABEL_OUTPUTS = ("line_integral", "object_path_length", "label")
+
+
+def mod(name):
+    return blender_env.addon_module(name)
+
+
+def helical_scene(scene, out_dir=None):
+    """A 2 cm NURBS sphere under the helix of ``HELIX``, set through the panel's properties."""
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=VIEWS)
+    props.geometry = "HELICAL"
+    props.arc = np.radians(HELIX["arc"])
+    props.pitch = HELIX["pitch"]
+    props.start_z = HELIX["start_z"]
+    if out_dir is not None:
+        props.output_dir = str(out_dir)
+    return props
+
+
+def by_hand(scene, geometry: dict) -> dict:
+    """The scene dict with ``geometry`` written here instead of the add-on's."""
+    data = mod("addon.api").scene_dict(scene)
+    return {**data, "geometry": geometry}
+
+
+def compute_render(data: dict, outputs=("line_integral",)) -> dict:
+    compute = mod("compute")
+    return compute.render(compute.load_scene(data, allow_outside_paths=True), outputs=outputs)
+
+
+def read_channels(folder, views=VIEWS) -> dict:
+    read_exr = mod("compute.io.output").read_exr
+    per_view = [read_exr(folder / f"view_{k:04d}.exr")[0] for k in range(views)]
+    return {name: np.stack([channels[name] for channels in per_view]) for name in per_view[0]}
+
+
+def geometry_of(scene) -> dict:
+    return mod("addon.api").scene_dict(scene)["geometry"]
+
+
+# --------------------------------------------------------------------------- engine input
+
+
+def test_helical_controls_give_the_helical_fields(scene):
+    props = helical_scene(scene)
+    geometry = geometry_of(scene)
+    assert geometry["type"] == "helical"
+    assert geometry["pitch"] == 1.0 and geometry["start_z"] == -10.0 and "table_feed" not in geometry
+    assert (geometry["sid"], geometry["sdd"], geometry["views"], geometry["arc"]) == (SID, SDD, VIEWS, 720.0)
+    props.helical_feed = "TABLE_FEED"
+    props.table_feed = 25.0
+    geometry = geometry_of(scene)
+    assert geometry["table_feed"] == 25.0 and "pitch" not in geometry
+    props.isocenter = bpy.data.objects.new("Iso", None)  # about an object: the matrices, with the angles
+    geometry = geometry_of(scene)
+    assert geometry["type"] == "matrices" and geometry["angles"] == [0.0, 180.0, 360.0, 540.0]
+
+
+def test_exposure_controls_give_the_motion_blur_fields(scene):
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    assert "exposure_time" not in geometry_of(scene)
+    props.exposure_time = 2.5
+    geometry = geometry_of(scene)
+    assert geometry["exposure_time"] == 2.5 and "exposure_samples" not in geometry  # the engine's choice
+    props.exposure_auto_samples = False
+    props.exposure_samples = 6
+    assert geometry_of(scene)["exposure_samples"] == 6
+
+
+def test_inverse_square_and_cathode_side_reach_the_imaging_fields(scene):
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.inverse_square = True
+    props.tube_cathode_side = "+U"
+    data = mod("addon.api").scene_dict(scene)
+    assert "inverse_square" not in data and "spectrum" not in data  # they act only with the detector model
+    props.imaging, props.use_noise, props.spectrum_source = "DETECTOR", True, "TUBE"
+    data = mod("addon.api").scene_dict(scene)
+    assert data["inverse_square"] is True
+    assert data["spectrum"]["tube"]["cathode_side"] == "+u"
+    loaded = mod("compute").load_scene(data)
+    assert loaded.imaging.inverse_square
+    assert loaded.imaging.spectral_weights.shape[1:] == (1, W)  # along u, one factor per column
+
+
+# --------------------------------------------------------------------------- renders
+
+
+def test_helical_render_with_label_layers_dicom_and_toolkit_files(scene, tmp_path):
+    props = helical_scene(scene, tmp_path / "op")
+    props.output_object_path_length = True
+    props.output_label = True
+    props.write_dicom = True
+    props.export_toolkit_geometry = True
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    rendered = read_channels(tmp_path / "op")
+    expected = compute_render(by_hand(scene, HELIX), outputs=LABEL_OUTPUTS)
+    assert set(rendered) == set(expected) == {"line_integral", "object_path_length.Sphere", "label"}
+    for name, array in expected.items():
+        assert np.array_equal(rendered[name], array), name
+    inside = rendered["object_path_length.Sphere"] > 0
+    assert inside.any() and (~inside).any()
+    assert np.array_equal(rendered["label"], inside.astype(np.float32))  # the one object where its path is
+
+    views = json.loads((tmp_path / "op" / "geometry.json").read_text())["views"]
+    feed = HELIX["pitch"] * H * PIXEL_MM * SID / SDD  # mm per turn: one detector height at the isocentre
+    heights = [HELIX["start_z"] + feed * k * 180.0 / 360.0 for k in range(VIEWS)]
+    assert [view["source_position"][2] for view in views] == pytest.approx(heights, abs=1e-9)
+
+    pydicom = pytest.importorskip("pydicom", reason="pydicom (requirements.txt) is not installed")
+    ds = pydicom.dcmread(tmp_path / "op" / "projections.dcm")
+    assert int(ds.NumberOfFrames) == VIEWS
+    assert float(ds.DistanceSourceToDetector) == pytest.approx(SDD)
+    assert float(ds.DistanceSourceToPatient) == pytest.approx(SID)
+    assert [float(v) for v in ds.ImagerPixelSpacing] == [PIXEL_MM, PIXEL_MM]
+    assert float(ds.FrameTime) == 100.0
+    private = mod("compute.io.dicom").read_private_geometry(ds)
+    assert np.array_equal(private["matrices"], np.array([view["matrix"] for view in views]))
+    values = ds.pixel_array * float(ds.RescaleSlope) + float(ds.RescaleIntercept)
+    assert np.abs(values - rendered["line_integral"]).max() <= float(ds.RescaleSlope) / 2 + 1e-6
+
+    for name in ("astra_cone_vec.txt", "leap_modular_beam.npz", "rtk_geometry.xml"):
+        assert (tmp_path / "op" / name).is_file(), name
+
+
+def test_astra_vectors_and_rtk_files_replay_the_helix(scene, tmp_path):
+    props = helical_scene(scene, tmp_path / "helix")
+    props.export_toolkit_geometry = True
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    helix = read_channels(tmp_path / "helix")["line_integral"]
+    for kind, prop, name in (("CONE_VEC", "cone_vec_file", "astra_cone_vec.txt"),
+                             ("RTK", "rtk_file", "rtk_geometry.xml")):
+        props.geometry = kind
+        setattr(props, prop, str(tmp_path / "helix" / name))
+        props.views = 1  # a file brings its own views
+        geometry = geometry_of(scene)
+        assert geometry["type"] == kind.lower() and len(geometry["times"]) == VIEWS
+        props.output_dir = str(tmp_path / kind)
+        assert bpy.ops.xray_projector.render() == {"FINISHED"}
+        replayed = read_channels(tmp_path / kind)["line_integral"]
+        # the same rays from rescaled matrices: float32 rounding apart
+        assert np.abs(replayed - helix).max() < 1e-4, kind
+        assert np.array_equal(replayed, compute_render(by_hand(scene, geometry))["line_integral"]), kind
+
+
+def test_exposure_of_a_moving_sphere_renders_as_the_engine_does(scene, tmp_path):
+    ob = blender_env.nurbs_sphere(radius_m=0.02)
+    for point in ob.data.splines[0].points:
+        point.keyframe_insert("co", frame=1)
+    for point in ob.data.splines[0].points:
+        x, y, z, w = point.co
+        point.co = (x + 0.03, y, z, w)
+        point.keyframe_insert("co", frame=11)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    scene.frame_set(6)
+    props.output_dir = str(tmp_path / "blur")
+    props.exposure_time = 4.0
+    props.exposure_auto_samples = False
+    props.exposure_samples = 5
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    blurred = read_channels(tmp_path / "blur", views=1)["line_integral"]
+    data = mod("addon.api").scene_dict(scene)
+    geometry = {**data["geometry"], "exposure_time": 4.0, "exposure_samples": 5}
+    assert np.array_equal(blurred, compute_render(by_hand(scene, geometry))["line_integral"])
+    sharp = compute_render(by_hand(scene, {k: v for k, v in geometry.items() if not k.startswith("exposure")}))
+    assert np.abs(blurred - sharp["line_integral"]).max() > 0.01  # the sphere moves 12 mm in the exposure
+
+
+# --------------------------------------------------------------------------- errors and panels
+
+
+def render_report(scene) -> str:
+    """The one-line report of a render refused by the operator."""
+    with pytest.raises(RuntimeError) as caught:
+        bpy.ops.xray_projector.render()
+    message = str(caught.value)
+    assert "Traceback" not in message
+    return message
+
+
+def test_bad_controls_are_one_line_errors_naming_them(scene, tmp_path):
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.output_dir = str(tmp_path / "out")
+    props.geometry = "CONE_VEC"
+    assert '"Vectors File"' in render_report(scene) and "none is chosen" in render_report(scene)
+    props.cone_vec_file = str(tmp_path / "missing.npy")
+    assert "missing.npy does not exist" in render_report(scene)
+    props.geometry = "CIRCULAR"
+    props.write_dicom = True
+    props.dicom_channel = "intensity"
+    assert '"DICOM Output"' in render_report(scene)
+    props.output_intensity = True
+    props.write_files = False
+    assert '"DICOM" (Output panel)' in render_report(scene) and "Write Files" in render_report(scene)
+
+
+class FakeLayout:
+    """Records the properties a panel draws."""
+
+    def __init__(self, log):
+        self.log = log
+        self.use_property_split = False
+        self.active = True
+        self.enabled = True
+        self.scale_y = 1.0
+
+    def column(self, **kwargs):
+        return self
+
+    row = column
+
+    def prop(self, _props, name, **kwargs):
+        self.log.append(name)
+
+    def operator(self, *args, **kwargs):
+        pass
+
+    def label(self, **kwargs):
+        pass
+
+
+def drawn(scene, panel: str) -> list:
+    log = []
+    getattr(bpy.types, panel).draw(SimpleNamespace(layout=FakeLayout(log)), SimpleNamespace(scene=scene))
+    return log
+
+
+def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
+    props = scene.xray
+    type_props = {"helical_feed", "pitch", "table_feed", "start_z", "cone_vec_file", "cone_vec_unit", "rtk_file"}
+    shown = {"CIRCULAR": set(), "HELICAL": {"helical_feed", "pitch", "start_z"},
+             "CONE_VEC": {"cone_vec_file", "cone_vec_unit"}, "RTK": {"rtk_file"}}
+    for kind, expected in shown.items():
+        props.geometry = kind
+        assert set(drawn(scene, "XRAY_PROJECTOR_PT_geometry")) & type_props == expected, kind
+    props.geometry = "HELICAL"
+    props.helical_feed = "TABLE_FEED"
+    assert {"table_feed", "start_z"} <= set(drawn(scene, "XRAY_PROJECTOR_PT_geometry"))
+    assert "pitch" not in drawn(scene, "XRAY_PROJECTOR_PT_geometry")
+    props.geometry = "RTK"
+    assert not {"sid", "sdd", "views"} & set(drawn(scene, "XRAY_PROJECTOR_PT_geometry"))  # the file holds them
+    output = drawn(scene, "XRAY_PROJECTOR_PT_output")
+    assert {"output_object_path_length", "output_label", "write_dicom", "export_toolkit_geometry"} <= set(output)
+    assert "dicom_channel" not in output
+    props.write_dicom = True
+    assert "dicom_channel" in drawn(scene, "XRAY_PROJECTOR_PT_output")
+
+
+# --------------------------------------------------------------------------- files saved before these controls
+
+NEW_PROPERTIES = ("helical_feed", "pitch", "table_feed", "start_z", "cone_vec_file", "cone_vec_unit", "rtk_file",
+                  "exposure_time", "exposure_auto_samples", "exposure_samples", "output_object_path_length",
+                  "output_label", "write_dicom", "dicom_channel", "dicom_frame_time", "export_toolkit_geometry",
+                  "tube_cathode_side", "inverse_square")
+
+
+def test_a_file_saved_before_these_controls_renders_as_before(scene, tmp_path):
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=2)
+    props.imaging, props.use_noise, props.spectrum_source = "DETECTOR", True, "TUBE"
+    before = mod("addon.api").scene_dict(scene)
+    for name in NEW_PROPERTIES:
+        props.property_unset(name)  # as a file saved before these properties existed
+    path = tmp_path / "old.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    reopened = bpy.context.scene
+    after = mod("addon.api").scene_dict(reopened)
+    for data in (before, after):
+        data["blender"].pop("file")
+    as_text = [json.dumps(data, default=lambda array: np.asarray(array).tolist(), sort_keys=True)
+               for data in (before, after)]
+    assert as_text[1] == as_text[0]
+    assert "inverse_square" not in after and "cathode_side" not in after["spectrum"]["tube"]
+    assert after["geometry"]["type"] == "circular" and "exposure_time" not in after["geometry"]
