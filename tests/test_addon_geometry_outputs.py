@@ -175,6 +175,31 @@ def test_astra_vectors_and_rtk_files_replay_the_helix(scene, tmp_path):
         assert np.array_equal(replayed, compute_render(by_hand(scene, geometry))["line_integral"]), kind
 
 
+def test_cylindrical_detector_renders_as_the_engine_does(scene, tmp_path):
+    blender_env.nurbs_sphere(radius_m=0.02, location=(0.03, 0.0, 0.0))
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=2)
+    props.output_dir = str(tmp_path / "flat")
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    flat = read_channels(tmp_path / "flat", views=2)["line_integral"]
+    props.detector_shape = "cylindrical"
+    assert geometry_of(scene)["detector_shape"] == "cylindrical" and "detector_radius" not in geometry_of(scene)
+    props.output_dir = str(tmp_path / "curved")
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    curved = read_channels(tmp_path / "curved", views=2)["line_integral"]
+    circle = {"type": "circular", "sid": SID, "sdd": SDD, "views": 2, "detector": [W, H],
+              "pixel_size": [PIXEL_MM, PIXEL_MM], "detector_shape": "cylindrical"}
+    assert np.array_equal(curved, compute_render(by_hand(scene, circle))["line_integral"])
+    # the fan is narrow (+-2.3 degrees), so the sphere's edge moves by a fraction of a pixel: the shape is used
+    assert np.abs(curved - flat).max() > 1e-4
+    props.detector_radius = 900.0
+    assert geometry_of(scene)["detector_radius"] == 900.0
+    props.detector_radius = 100.0  # below SDD / 2: the engine's rule, naming the field
+    assert "detector_radius" in render_report(scene)
+    props.detector_radius = 0.0
+    props.isocenter = bpy.data.objects.new("Iso", None)
+    assert '"Detector Shape"' in render_report(scene)
+
+
 def test_exposure_of_a_moving_sphere_renders_as_the_engine_does(scene, tmp_path):
     ob = blender_env.nurbs_sphere(radius_m=0.02)
     for point in ob.data.splines[0].points:
@@ -260,8 +285,9 @@ def drawn(scene, panel: str) -> list:
 
 def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
     props = scene.xray
-    type_props = {"helical_feed", "pitch", "table_feed", "start_z", "cone_vec_file", "cone_vec_unit", "rtk_file"}
-    shown = {"CIRCULAR": set(), "HELICAL": {"helical_feed", "pitch", "start_z"},
+    type_props = {"helical_feed", "pitch", "table_feed", "start_z", "cone_vec_file", "cone_vec_unit", "rtk_file",
+                  "detector_shape", "detector_radius"}
+    shown = {"CIRCULAR": {"detector_shape"}, "HELICAL": {"detector_shape", "helical_feed", "pitch", "start_z"},
              "CONE_VEC": {"cone_vec_file", "cone_vec_unit"}, "RTK": {"rtk_file"}}
     for kind, expected in shown.items():
         props.geometry = kind
@@ -270,6 +296,8 @@ def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
     props.helical_feed = "TABLE_FEED"
     assert {"table_feed", "start_z"} <= set(drawn(scene, "XRAY_PROJECTOR_PT_geometry"))
     assert "pitch" not in drawn(scene, "XRAY_PROJECTOR_PT_geometry")
+    props.detector_shape = "cylindrical"
+    assert "detector_radius" in drawn(scene, "XRAY_PROJECTOR_PT_geometry")
     props.geometry = "RTK"
     assert not {"sid", "sdd", "views"} & set(drawn(scene, "XRAY_PROJECTOR_PT_geometry"))  # the file holds them
     output = drawn(scene, "XRAY_PROJECTOR_PT_output")

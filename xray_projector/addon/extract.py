@@ -405,8 +405,8 @@ def type_fields(settings: Settings, resolve=resolved_path) -> dict:
         fields = {"type": settings.geometry.lower()}
     for row in GEOMETRY_TYPE_ROWS:
         key = geometry_key(row)
-        if key is not None and applies(row, settings):
-            value = getattr(settings, row.name)
+        value = getattr(settings, row.name)
+        if key is not None and applies(row, settings) and value != row.omit:
             fields[key] = resolve(value) if row.kind == "path" else value
     return fields
 

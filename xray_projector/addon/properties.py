@@ -213,6 +213,21 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         description="Optional object whose location is the centre of rotation (default: the world origin)",
         update=_mark_geometry_set,
     )
+    detector_shape: EnumProperty(
+        name="Detector Shape",
+        items=(
+            ("flat", "Flat", "A flat panel perpendicular to the central ray"),
+            ("cylindrical", "Cylindrical", "Curved as on clinical CT: columns on a cylinder about an axis parallel "
+             "to the rotation axis; a pixel's width is its arc length"),
+        ),
+        default=_SCENE_DEFAULTS["detector_shape"], update=_mark_geometry_set,
+    )
+    detector_radius: FloatProperty(
+        name="Detector Radius",
+        description="Radius of the cylindrical detector, in mm (0: the SDD, its axis through the source)",
+        default=_SCENE_DEFAULTS["detector_radius"], min=0.0, subtype="DISTANCE_CAMERA", unit="CAMERA", precision=2,
+        update=_mark_geometry_set,
+    )
     helical_feed: EnumProperty(
         name="Feed",
         items=(

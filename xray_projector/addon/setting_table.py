@@ -27,8 +27,9 @@ here, and no add-on import: every add-on module may read it.
 in every object; ``blender.``: the metadata only); empty: nowhere.
 ``group`` is ``imaging`` for the settings ``addon.imaging`` turns into scene-file fields, and
 ``geometry`` for the fields of one geometry type: ``types`` names the types (the ``geometry``
-setting's values) it applies to, and ``addon.extract`` writes each such setting as the geometry
-field ``field`` names (``geometry.<key>``), the Geometry panel shows it, for those types only
+setting's values) it applies to, ``when`` another setting's value it also needs, and
+``addon.extract`` writes each such setting as the geometry field ``field`` names
+(``geometry.<key>``), unless it is ``omit``; the Geometry panel shows it, for those types only
 (``applies``). A new field of a geometry type is one row here (and its property and default).
 """
 
@@ -53,6 +54,8 @@ class Row(NamedTuple):
     field: str = ""
     group: str = ""
     types: tuple = ()  # group "geometry": the geometry types the setting belongs to
+    when: tuple = ()  # group "geometry": (setting, value) that the setting needs besides its type
+    omit: object = None  # group "geometry": the value that writes no field (the engine's default)
 
 
 SCENE = (
@@ -67,9 +70,14 @@ SCENE = (
     Row("start_angle", "start_angle", "angle", "geometry.start_angle"),
     Row("isocenter", "isocenter", "value", "geometry.matrices"),
     # the fields of one geometry type (written by addon.extract.type_fields, shown by the Geometry panel)
+    Row("detector_shape", "detector_shape", "value", "geometry.detector_shape", "geometry", ("CIRCULAR", "HELICAL"),
+        omit="flat"),
+    Row("detector_radius", "detector_radius", "length", "geometry.detector_radius", "geometry", ("CIRCULAR", "HELICAL"),
+        when=("detector_shape", "cylindrical"), omit=0.0),
     Row("helical_feed", "helical_feed", "value", "geometry.pitch or geometry.table_feed", "geometry", ("HELICAL",)),
-    Row("pitch", "pitch", "float", "geometry.pitch", "geometry", ("HELICAL",)),
-    Row("table_feed", "table_feed", "length", "geometry.table_feed", "geometry", ("HELICAL",)),
+    Row("pitch", "pitch", "float", "geometry.pitch", "geometry", ("HELICAL",), when=("helical_feed", "PITCH")),
+    Row("table_feed", "table_feed", "length", "geometry.table_feed", "geometry", ("HELICAL",),
+        when=("helical_feed", "TABLE_FEED")),
     Row("start_z", "start_z", "length", "geometry.start_z", "geometry", ("HELICAL",)),
     Row("cone_vec_file", "cone_vec_file", "path", "geometry.vectors", "geometry", ("CONE_VEC",)),
     Row("cone_vec_unit", "cone_vec_unit", "float", "geometry.unit_mm", "geometry", ("CONE_VEC",)),
@@ -143,8 +151,6 @@ SCENE_ROWS = {row.name: row for row in SCENE}
 OBJECT_ROWS = {row.name: row for row in OBJECT}
 IMAGING_PROPERTIES = tuple(row.prop for row in SCENE if row.group == "imaging")
 GEOMETRY_TYPE_ROWS = tuple(row for row in SCENE if row.group == "geometry")
-# the helical feed is given one way: the row of the other is not written (nor shown)
-HELICAL_FEEDS = {"PITCH": "pitch", "TABLE_FEED": "table_feed"}
 
 
 def geometry_key(row: Row) -> str | None:
@@ -158,7 +164,7 @@ def applies(row: Row, settings) -> bool:
     or the scene's properties: the names are the same)."""
     if settings.geometry not in row.types:
         return False
-    return row.name not in HELICAL_FEEDS.values() or HELICAL_FEEDS[settings.helical_feed] == row.name
+    return not row.when or getattr(settings, row.when[0]) == row.when[1]
 
 
 def float7(value: float, scale: float = 1.0) -> float:

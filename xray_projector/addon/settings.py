@@ -67,6 +67,8 @@ class Settings:
     arc: float = 360.0  # degrees
     start_angle: float = 0.0  # degrees
     isocenter: object = None  # bpy Object or None (world origin)
+    detector_shape: str = "flat"  # or "cylindrical" (circular and helical geometries; the engine's names)
+    detector_radius: float = 0.0  # mm, cylindrical only; 0: the SDD (the cylinder's axis through the source)
     helical_feed: str = "PITCH"  # or "TABLE_FEED": how the helix's rise per turn is given
     pitch: float = 1.0  # table feed per turn over the detector's height at the isocentre
     table_feed: float = 10.0  # mm per turn
@@ -171,10 +173,19 @@ class Settings:
                 raise SettingsError(f"the frame range {a}:{b} ends before it starts")
         if int(self.frame_step) < 1:
             raise SettingsError(f"the frame step must be at least 1, found {self.frame_step}")
+        self._check_detector_shape()
         self._check_exposure()
         self._check_files_of_a_render()
         check_imaging(self)
         return self
+
+    def _check_detector_shape(self) -> None:
+        if self.geometry not in TRAJECTORIES or self.detector_shape == "flat":
+            return
+        if self.isocenter is not None or self.time_mode == "EVERY_FRAME":
+            # those are written as matrices, which know no curved detector
+            raise SettingsError('a cylindrical detector (Geometry panel, "Detector Shape") turns about the world '
+                                'origin: clear "Isocenter" and use a Time other than Every Frame')
 
     def _check_exposure(self) -> None:
         if not (math.isfinite(self.exposure_time) and self.exposure_time >= 0):
