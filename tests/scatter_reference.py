@@ -148,9 +148,11 @@ class Setup:
     pixel_mm: float = 8.0
 
 
-def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int = 0, water: Water | None = None):
+def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int = 0, water: Water | None = None,
+              first_order: bool = False):
     """(primary, scatter): energy-weighted detector images (H, W) of ``count`` photons drawn from
-    the spectrum (``energies_keV`` with relative ``photons_weights``), per photon emitted."""
+    the spectrum (``energies_keV`` with relative ``photons_weights``), per photon emitted.
+    ``first_order``: photons are dropped at their second interaction (single scatter only)."""
     water = water or Water()
     rng = np.random.default_rng(seed)
     width, height = setup.detector
@@ -174,11 +176,11 @@ def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int
     _score(primary, setup, points[~inside], directions[~inside], energies[~inside] * weights[~inside])
     state = (points[inside], directions[inside], energies[inside], weights[inside], np.zeros(inside.sum(), bool))
     while state[0].shape[0]:
-        state = _step(state, setup, water, rng, primary, scatter)
+        state = _step(state, setup, water, rng, primary, scatter, first_order)
     return primary, scatter
 
 
-def _step(state, setup: Setup, water: Water, rng, primary, scatter):
+def _step(state, setup: Setup, water: Water, rng, primary, scatter, first_order: bool = False):
     """One flight inside the water: leave (scored) or interact; returns the photons still inside."""
     points, directions, energies, weights, scattered = state
     partial = {kind: water.mu(kind, energies) for kind in ("photo", "compton", "rayleigh")}
@@ -201,7 +203,7 @@ def _step(state, setup: Setup, water: Water, rng, primary, scatter):
     cos = np.ones(energies.size)
     cos[compton], energies[compton] = sample_compton(energies[compton], element[compton], water, rng)
     cos[rayleigh] = sample_rayleigh(energies[rayleigh], element[rayleigh], water, rng)
-    alive = kind > 0
+    alive = (kind > 0) & ~(first_order & scattered[stay])
     directions = rotate(directions[alive], cos[alive], rng)
     return points[alive], directions, energies[alive], weights[alive], np.ones(alive.sum(), bool)
 

@@ -28,10 +28,12 @@ from xray_projector.compute.loading import (CIRCULAR_FIELDS, CONE_VEC_FIELDS, GE
 from xray_projector.compute.physics.absorption import DETECTOR_FIELDS  # noqa: E402
 from xray_projector.compute.physics.focal_spot import FOCAL_SPOT_FIELDS  # noqa: E402
 from xray_projector.compute.physics.materials import MATERIAL_FIELDS, database_names, material_from_spec  # noqa: E402
+from xray_projector.compute.physics.scatter import GRID_FIELDS, SCATTER_FIELDS  # noqa: E402
 from xray_projector.compute.physics.spectrum import SPECTRUM_FIELDS  # noqa: E402
 from xray_projector.compute.physics.tube import TUBE_FIELDS  # noqa: E402
 from xray_projector.compute.shapes.mesh import MESH_FIELDS  # noqa: E402
 from xray_projector.compute.shapes.nurbs.surface import NURBS_FIELDS  # noqa: E402
+from xray_projector.compute.shapes.volume import VOLUME_FIELDS  # noqa: E402
 
 DOC = ROOT / "docs" / "scene-format.md"
 COMMAND = "python tools/scene_format_tables.py"
@@ -45,8 +47,11 @@ TABLES = {
     "tube": (TUBE_FIELDS, False),
     "detector": (DETECTOR_FIELDS, False),
     "focal spot": (FOCAL_SPOT_FIELDS, False),
+    "scatter": (SCATTER_FIELDS, False),
+    "grid": (GRID_FIELDS, False),
     "object": (MESH_FIELDS, False),
     "nurbs_surface": (NURBS_FIELDS, True),
+    "volume": (VOLUME_FIELDS, True),
     "geometry": (GEOMETRY_FIELDS, False),
     "circular": (CIRCULAR_FIELDS, True),
     "helical": (HELICAL_FIELDS, True),

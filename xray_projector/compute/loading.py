@@ -25,6 +25,7 @@ from .geometry import (DETECTOR_SHAPES, LENGTH_RANGE_MM, Geometry, box_corners, 
 from .physics.absorption import detector_from_spec
 from .physics.focal_spot import focal_spot_from_spec
 from .physics.materials import absorption_edges_keV, material_from_spec
+from .physics.scatter import check_scatter_materials, scatter_from_spec
 from .physics.spectrum import heel_weights, spectrum_from_spec
 from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
@@ -70,6 +71,7 @@ IMAGING_FIELDS = FieldSet(
                             "photons at the principal point. The flat field falls off alike, so line integrals and "
                             "intensities keep their expected values and only the noise grows towards the edges",
           default=False),
+    Field("scatter", "a scatter estimate added to the primary before noise ([Scatter](#scatter)); absent: none"),
 )
 TOP_FIELDS = FieldSet("scene", *SCENE_FIELDS, *IMAGING_FIELDS)
 def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outside_paths: bool = False,
@@ -107,6 +109,9 @@ def load_scene(path_or_dict, base_dir: str | Path | None = None, *, allow_outsid
     top.report_unused()
     scene = Scene(materials=materials, objects=objects, geometry=geometry, i0=i0, source=where,
                   energy_keV=energy, imaging=imaging, rays_per_pixel=rays, focal_spot=focal_spot)
+    if imaging is not None and imaging.scatter is not None:
+        check_scatter_materials({n: materials[n] for n in scene.material_names()}, imaging.detector,
+                                top.label("scatter"))
     if any(isinstance(obj, NurbsObject) for obj in objects):
         # Surfaces without their own tolerance get a tenth of a detector pixel at the isocentre.
         apply_default_tolerance(scene)
@@ -161,7 +166,7 @@ def _read_objects(objects_data: list, where: str, folder: DataFolder, materials:
 def _read_imaging(top: Fields, energy_keV: float, materials: dict, geometry: Geometry) -> Imaging | None:
     """The optional spectrum, detector and noise fields (docs/physics.md). A continuum's energy
     bins are split at the materials' and the detector converter's K and L edges and at its thresholds."""
-    if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed", "inverse_square")):
+    if not any(top.has(key) for key in ("spectrum", "detector", "n0", "seed", "inverse_square", "scatter")):
         return None
     detector = detector_from_spec(top.value("detector"), f"{top.where}: detector")
     spectrum_spec = top.value("spectrum") if top.has("spectrum") else energy_keV
@@ -173,7 +178,9 @@ def _read_imaging(top: Fields, energy_keV: float, materials: dict, geometry: Geo
     if inverse_square and n0 is None:
         log.warning("%s: the beam's fall-off changes only the noise, and without 'n0' the images are noise-free",
                     top.label("inverse_square"))
-    return Imaging(spectrum, detector, n0, seed, inverse_square, _heel_weights(spectrum, geometry, top.label("spectrum")))
+    scatter = scatter_from_spec(top.value("scatter"), top.label("scatter"))
+    return Imaging(spectrum, detector, n0, seed, inverse_square, _heel_weights(spectrum, geometry, top.label("spectrum")),
+                   scatter)
 
 
 def _heel_weights(spectrum, geometry: Geometry, where: str):

@@ -207,6 +207,8 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared,
     want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
     sets = ray_sets(scene)
     model = _DetectorModel(scene, getattr(projector, "queue", None)) if scene.imaging is not None else None
+    scatter = model is not None and model.scatter is not None
+    keep_paths = want_paths or scatter  # the scatter estimate starts from the pixels' path lengths
     # Without a detector model the projector's own intensity output, with i0 = 1, is the
     # rays' transmission, computed on the device.
     ray_scene = replace(scene, rays_per_pixel=1, focal_spot=None, i0=1.0)
@@ -233,10 +235,13 @@ def _integrated(projector: Projector, scene, views, outputs, progress, prepared,
             part = model.expected(rays) if model else rays["intensity"][:, None]
             signal = _accumulate(signal, part, weight, scene.rays_per_pixel)
             for key, value in rays.items():
-                if want_paths and key.startswith("path_length."):
+                if keep_paths and key.startswith("path_length."):
                     paths[key] = _accumulate(paths.get(key), value, weight, scene.rays_per_pixel)
+        scattered = model.add_scatter(signal, paths, chunk) if scatter else {}
         images = model.detect(signal, chunk, outputs) if model else _transmission_images(signal[:, 0], scene.i0, outputs)
-        images.update({key: value.astype(np.float32) for key, value in paths.items()})
+        images.update(scattered)
+        if want_paths:
+            images.update({key: value.astype(np.float32) for key, value in paths.items()})
         parts.append(images)
         blank += chunk_blank
         if progress is not None:
@@ -278,13 +283,48 @@ class _DetectorModel:
         from .physics.materials import attenuation_table
 
         self.scene = scene
+        self.queue = queue
         self.kernels = DetectorKernels(queue) if queue is not None else None
         self.imaging = scene.imaging
-        self.readout = Readout(self.imaging.detector, self.imaging.n0, self.imaging.seed, i0=scene.i0,
+        self.scatter = self.imaging.scatter
+        n0 = self.imaging.n0
+        if n0 is not None and self.scatter is not None:
+            # the grid absorbs a share of the primary, of the flat field's photons too
+            n0 = n0 * self.scatter.primary_transmission
+        self.readout = Readout(self.imaging.detector, n0, self.imaging.seed, i0=scene.i0,
                                spectral_weights=self.imaging.spectral_weights)
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
                                        self.imaging.spectrum.energies_keV)
+        self.scatter_tables = None
+        if self.scatter is not None:
+            from .physics.scatter import scatter_tables
+
+            self.scatter_tables = scatter_tables([scene.materials[n].spec for n in self.names],
+                                                 self.imaging.spectrum, self.imaging.detector)
+
+    def add_scatter(self, signal: np.ndarray, paths: dict, views) -> dict:
+        """Add each view's scatter estimate to ``signal`` (views, 2, 1, H, W), per incident photon
+        relative to the grid's primary transmission as the readout's ``n0`` carries it; returns the
+        ``scatter`` output, its share of ``intensity``."""
+        from .opencl.device import default_queue
+        from .opencl.scatter import scatter_view
+        from .physics.absorption import flat_signal
+
+        queue = self.queue or default_queue()
+        geometry, transmission = self.scene.geometry, self.scatter.primary_transmission
+        boxes = np.stack([obj.bounds() for obj in self.scene.objects])
+        centre = 0.5 * (boxes[:, 0].min(axis=0) + boxes[:, 1].max(axis=0))
+        flat = flat_signal(self.imaging.spectrum, self.imaging.detector, self.imaging.spectral_weights)[0]
+        shares = []
+        for k, view in enumerate(views):
+            stack = np.stack([paths[f"path_length.{n}"][k] for n in self.names])
+            mean, var = scatter_view(queue, stack, self.scatter_tables, self.scatter, geometry.matrices[view],
+                                     geometry.pixel_size, centre)
+            signal[k, 0, 0] += mean / transmission
+            signal[k, 1, 0] += var / transmission
+            shares.append((self.scene.i0 * mean / transmission / flat).astype(np.float32))
+        return {"scatter": np.stack(shares)}
 
     def expected(self, rays: dict) -> np.ndarray:
         """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""

@@ -67,6 +67,7 @@ class Imaging:
     seed: int = 0
     inverse_square: bool = False  # n0 falls off as cos^3 of the ray's angle to the principal ray
     spectral_weights: object = None  # (bins, H or 1, W or 1) heel-effect factors per bin, or None
+    scatter: object = None  # compute.physics.scatter.ScatterSettings: the scatter estimate, or None (off)
 
 
 @dataclass

@@ -1,0 +1,80 @@
+"""The scatter estimate of a view on an OpenCL device (kernels/scatter.cl); the model and its
+tables are compute/physics/scatter.py's."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import detector_frame
+from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, coarse_cells, gauss_depths,
+                               upsample)
+from .device import enqueue_copy, new_buffer
+from .device import kernel as program_kernel
+
+KERNEL_FILE = "scatter.cl"
+
+
+def _kernel(context, groups: int):
+    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}")
+    return program_kernel(context, (KERNEL_FILE,), "scatter_sum", options)
+
+
+def _float4(xyz: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return np.concatenate([xyz, w[:, None]], axis=1).astype(np.float32)
+
+
+def cell_rays(matrix: np.ndarray, pixel_size, centres: np.ndarray, centre_point: np.ndarray):
+    """Directions (P, 3) of the rays through cell centres (pixel coordinates (2, P)), their
+    points on the detector (P, 3), where they cross the plane through ``centre_point`` normal to
+    the principal axis (P,), and the detector frame."""
+    frame = detector_frame(matrix, pixel_size)
+    pixels = np.stack([centres[0], centres[1], np.ones(centres.shape[1])], axis=1)
+    d = pixels @ np.linalg.inv(matrix[:, :3]).T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d *= np.sign(d @ frame["normal"])[:, None]
+    along = d @ frame["normal"]
+    on_detector = frame["source"] + (frame["sdd"] / along)[:, None] * d
+    middle = ((centre_point - frame["source"]) @ frame["normal"]) / along
+    return d, on_detector, middle, frame
+
+
+def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: ScatterSettings, matrix: np.ndarray,
+                 pixel_size, centre_point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
+    grid, for path lengths ``paths`` (M, H, W) mm of one view."""
+    import pyopencl as cl
+
+    materials, height, width = paths.shape
+    lengths, counts, centres = coarse_cells(paths, settings.cell_for(width, height))
+    grid_shape = counts.shape
+    lengths, counts, flat_centres = lengths.reshape(materials, -1).T, counts.ravel(), centres.reshape(2, -1)
+    thickness = lengths.sum(axis=1)
+    fractions = lengths / np.where(thickness > 0, thickness, 1.0)[:, None]
+    d, on_detector, middle, frame = cell_rays(np.asarray(matrix, np.float64), pixel_size, flat_centres, centre_point)
+    entry = frame["source"] + (middle - thickness / 2)[:, None] * d
+    depths, weights = gauss_depths(np.ones(1))
+    mf = cl.mem_flags
+
+    def upload(array):
+        return new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                          hostbuf=np.ascontiguousarray(array, dtype=np.float32).reshape(-1))
+
+    receivers, emitters = len(counts), len(counts)
+    mean, var = np.empty(receivers, np.float32), np.empty(receivers, np.float32)
+    mean_buf, var_buf = (new_buffer(queue.context, mf.WRITE_ONLY, mean.nbytes) for _ in range(2))
+    vector = lambda v: np.array([*v, 0.0], dtype=np.float32)  # noqa: E731 - a float4 argument
+    groups = tables.mu.shape[1]
+    _kernel(queue.context, groups)(
+        queue, (receivers,), None, mean_buf, var_buf,
+        upload(_float4(on_detector, thickness)), upload(_float4(entry, thickness)),
+        upload(_float4(d, counts)), upload(fractions), upload(fractions @ tables.mu),
+        upload(tables.incoherent), upload(tables.coherent), upload(tables.mu_compton), upload(tables.response),
+        upload(tables.response_coherent), upload(tables.photons), upload(np.concatenate([depths[0], weights[0]])),
+        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]),
+        np.float32(pixel_size[0] * pixel_size[1]), np.float32(settings.grid.ratio if settings.grid else 0.0),
+        np.uint32(receivers), np.uint32(emitters), np.uint32(materials))
+    enqueue_copy(queue, mean, mean_buf)
+    enqueue_copy(queue, var, var_buf)
+    behind_grid = settings.primary_transmission  # the interspace passes scatter as it passes the primary
+    return tuple(behind_grid * upsample(a.reshape(grid_shape).astype(np.float64), centres, width, height)
+                 for a in (mean, var))

@@ -1,0 +1,221 @@
+"""Scatter estimate from per-material path-length maps (issue 18; docs/physics.md, "Scatter").
+
+The model, per view (the device sum in kernels/scatter.cl, driven by compute/opencl/scatter.py):
+
+* The detector is cut into coarse cells (``cell_px`` pixels a side). Each cell's primary ray
+  carries the photons of its pixels; along it the object is taken as a slab of thickness
+  ``T = sum_m L_m`` with its materials mixed in the proportions ``L_m / T``, centred on the plane
+  through the objects' centre normal to the principal axis (so the air gap to the detector comes
+  from the geometry).
+* Single scatter: at ``DEPTH_SAMPLES`` Gauss-Legendre depths ``z`` the photons still unscattered,
+  ``exp(-mu(E) z)``, scatter into the solid angle of every receiving cell's pixel with the
+  materials' differential cross sections from xraylib (``DCS_Compt``: Klein-Nishina times the
+  incoherent scattering function; ``DCS_Rayl``: Thomson times the squared form factor), Compton
+  photons at the Compton energy; they leave through the rest of the slab, ``(T - z) / cos(theta)``,
+  attenuated at their new energy, and are weighted by the detector's response at that energy.
+* Multiple scatter (second and higher orders) is not modelled: the estimate is first-order scatter,
+  about half of all scatter behind 200 mm of water (docs/physics.md's table).
+* An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
+  ``primary_transmission`` and a photon arriving at angle ``alpha`` to the focal direction, in the
+  plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``.
+
+Only energy-integrating detectors; the heel effect's spectral weights and the beam's fall-off
+(``inverse_square``) change the primary only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..checks import Field, Fields, FieldSet
+from ..errors import SceneError
+
+DEPTH_SAMPLES = 4  # Gauss-Legendre depths along each cell's primary ray
+COS_SAMPLES = 256  # the angular tables' samples of theta in [0, pi] (cos_grid)
+ENERGY_GROUPS = 16  # the spectrum's bins merged into this many for the scatter sum
+ELECTRON_REST_KEV = 510.998950
+HC_KEV_ANGSTROM = 12.398419843320026  # xraylib's momentum transfer q = sin(theta / 2) E / hc, per Angstrom
+Q_TABLE_START = 1e-3
+
+SCATTER_FIELDS = FieldSet(
+    "scatter",
+    Field("enabled", "`true` computes the scatter estimate (docs/physics.md, \"Scatter\")", default=True),
+    Field("cell_px", "coarse cell size in pixels a side (scatter varies slowly), a whole number `>= 1`; "
+                     "default: the detector cut into at most 32 cells along its longer side"),
+    Field("grid", "an anti-scatter grid ([Anti-scatter grid](#anti-scatter-grid)); absent: none"),
+)
+GRID_FIELDS = FieldSet(
+    "grid",
+    Field("ratio", "strip height over interspace width, `> 0`", required=True),
+    Field("lines_per_cm", "strip density (lines per cm), `> 0`; with the transmission it fixes the interspace",
+          required=True),
+    Field("primary_transmission", "fraction of the primary passing the grid, in (0, 1]", default=0.7),
+)
+
+
+@dataclass(frozen=True)
+class Grid:
+    ratio: float
+    lines_per_cm: float
+    primary_transmission: float = 0.7
+
+    @property
+    def interspace_mm(self) -> float:
+        """Interspace width: the period times the primary's geometric transmission."""
+        return 10.0 / self.lines_per_cm * self.primary_transmission
+
+
+@dataclass(frozen=True)
+class ScatterSettings:
+    cell_px: int | None = None
+    grid: Grid | None = None
+
+    @property
+    def primary_transmission(self) -> float:
+        return 1.0 if self.grid is None else self.grid.primary_transmission
+
+    def cell_for(self, width: int, height: int) -> int:
+        return self.cell_px or max(1, math.ceil(max(width, height) / 32))
+
+
+def scatter_from_spec(spec, where: str) -> ScatterSettings | None:
+    """The imaging settings' ``"scatter"`` object (``None`` or ``enabled: false``: no scatter)."""
+    if spec is None:
+        return None
+    fields = Fields(spec, where, SCATTER_FIELDS)
+    enabled = fields.flag("enabled")
+    cell = fields.integer("cell_px", minimum=1) if fields.has("cell_px") else None
+    grid = _grid_from_spec(fields.value("grid"), fields.label("grid")) if fields.has("grid") else None
+    fields.report_unused()
+    return ScatterSettings(cell, grid) if enabled else None
+
+
+def _grid_from_spec(spec, where: str) -> Grid:
+    fields = Fields(spec, where, GRID_FIELDS)
+    ratio = fields.number("ratio", positive=True)
+    lines = fields.number("lines_per_cm", positive=True)
+    transmission = fields.number("primary_transmission", positive=True)
+    if transmission > 1:
+        raise SceneError(f"{fields.label('primary_transmission')}: must lie in (0, 1], found {transmission}")
+    fields.report_unused()
+    return Grid(ratio, lines, transmission)
+
+
+def check_scatter_materials(materials: dict, detector, where: str) -> None:
+    """Scatter needs each material's elements (cross sections) and an energy-integrating detector."""
+    if detector.kind != "energy_integrating":
+        raise SceneError(f"{where}: scatter is modelled for energy-integrating detectors only, found {detector.kind!r}")
+    for name, material in materials.items():
+        spec = material.spec
+        if spec is None or spec.kind != "composition":
+            raise SceneError(f"{where}: scatter needs materials given by composition or database name; material "
+                             f"{name!r} has no composition")
+
+
+@dataclass(frozen=True)
+class ScatterTables:
+    """What the device sum reads: per energy group ``b`` and material ``m``, at cos(theta) samples ``c``."""
+
+    photons: np.ndarray  # (B,) photon fraction of each group
+    mu: np.ndarray  # (M, B) total attenuation, 1/mm
+    incoherent: np.ndarray  # (M, B, C) d mu_incoh / d Omega, 1/(mm sr)
+    coherent: np.ndarray  # (M, B, C) d mu_coh / d Omega
+    mu_compton: np.ndarray  # (M, B, C) attenuation at the Compton energy
+    response: np.ndarray  # (2, B, C): detector mean and variance weights of Compton photons
+    response_coherent: np.ndarray  # (2, B): the same at the group energy
+
+
+def cos_grid() -> np.ndarray:
+    """cos(theta) at uniform steps of sin(theta / 2), the momentum transfer over energy: the form
+    factors' forward peak gets as many samples as the rest of the sphere's slow change."""
+    return 1.0 - 2.0 * np.linspace(0.0, 1.0, COS_SAMPLES) ** 2
+
+
+def energy_groups(spectrum) -> tuple[np.ndarray, np.ndarray]:
+    """(energies, photon fractions) of ``ENERGY_GROUPS`` groups of consecutive bins, each at its
+    photon-weighted mean energy."""
+    fractions, energies = spectrum.fractions, spectrum.energies_keV
+    groups = np.array_split(np.arange(len(energies)), min(ENERGY_GROUPS, len(energies)))
+    weight = np.array([fractions[g].sum() for g in groups])
+    mean = np.array([np.dot(fractions[g], energies[g]) / w if w > 0 else energies[g].mean()
+                     for g, w in zip(groups, weight)])
+    return mean, weight
+
+
+def compton_energy(energies, cos_theta):
+    return energies / (1.0 + energies / ELECTRON_REST_KEV * (1.0 - cos_theta))
+
+
+def scatter_tables(specs: list, spectrum, detector) -> ScatterTables:
+    """The xraylib cross sections of ``specs`` (composition ``MaterialSpec``s) at the energy groups."""
+    import xraylib
+
+    energies, photons = energy_groups(spectrum)
+    cos = cos_grid()
+    theta = np.arccos(cos)
+    shape = (len(specs), len(energies), len(cos))
+    incoherent, coherent, mu_compton = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+    mu = np.zeros(shape[:2])
+    for m, spec in enumerate(specs):
+        per_cm = spec.density / 10.0  # cm^2/g -> 1/mm
+        for b, energy in enumerate(energies):
+            for z, w in zip(spec.elements, spec.mass_fractions):
+                incoherent[m, b] += per_cm * w * _differential(xraylib.DCS_Compt, int(z), energy, theta, forward=0.0)
+                coherent[m, b] += per_cm * w * _differential(xraylib.DCS_Rayl, int(z), energy, theta, forward=None)
+            mu_compton[m, b] = spec.mu(compton_energy(energy, cos))
+        mu[m] = spec.mu(energies)
+    return ScatterTables(photons, mu, incoherent, coherent, mu_compton, _responses(detector, spectrum, compton_energy(
+        energies[:, None], cos[None, :])), _responses(detector, spectrum, energies))
+
+
+def _differential(function, z: int, energy: float, theta: np.ndarray, forward) -> np.ndarray:
+    """xraylib's ``function(z, energy, theta)`` (cm^2/g/sr). Its S(q) and F(q) tables start at
+    q = 1e-3 per Angstrom: closer to the beam, ``forward`` (``None``: the value at that q)."""
+    smallest = 2.0 * np.arcsin(min(1.0, Q_TABLE_START * HC_KEV_ANGSTROM / energy))
+    edge = function(z, float(energy), float(smallest))
+    return np.array([function(z, float(energy), float(t)) if t >= smallest else (edge if forward is None else forward)
+                     for t in theta])
+
+
+def _responses(detector, spectrum, energies) -> np.ndarray:
+    """(2, ...) mean and variance weights of photons of ``energies`` on the energy-integrating
+    ``detector``, in the flat field's photon equivalents (as ``Detector.response``)."""
+    r, _ = detector.response(spectrum)
+    b = int(np.argmax(r[0]))  # Detector.response's r_b = E_b eta_b / E_flat: E_flat from any bin it detects
+    e_flat = float(spectrum.energies_keV[b] * detector.eta(spectrum.energies_keV[b:b + 1])[0] / r[0, b])
+    eta = detector.eta(energies)
+    return np.stack([energies * eta / e_flat, energies**2 * eta / e_flat**2])
+
+
+def gauss_depths(thickness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, K) depths and weights (mm) of Gauss-Legendre quadrature over each slab [0, T]."""
+    nodes, weights = np.polynomial.legendre.leggauss(DEPTH_SAMPLES)
+    t = np.asarray(thickness, dtype=np.float64)[:, None]
+    return 0.5 * t * (nodes[None, :] + 1.0), 0.5 * t * weights[None, :]
+
+
+def coarse_cells(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cells of ``cell`` x ``cell`` pixels of (M, H, W) path lengths: their mean path lengths
+    (M, Hc, Wc), pixel counts (Hc, Wc) and centres in pixel coordinates (2, Hc, Wc) as (u, v)."""
+    materials, height, width = paths.shape
+    hc, wc = -(-height // cell), -(-width // cell)
+    padded = np.zeros((materials, hc * cell, wc * cell))
+    padded[:, :height, :width] = paths
+    mask = np.zeros((hc * cell, wc * cell))
+    mask[:height, :width] = 1.0
+    counts = mask.reshape(hc, cell, wc, cell).sum(axis=(1, 3))
+    means = padded.reshape(materials, hc, cell, wc, cell).sum(axis=(2, 4)) / counts
+    j, i = np.mgrid[0:hc * cell, 0:wc * cell].astype(np.float64)
+    centres = np.stack([(i * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3)),
+                        (j * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3))]) / counts
+    return means, counts, centres
+
+
+def upsample(coarse: np.ndarray, centres: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(Hc, Wc) values at cell centres -> (H, W), bilinear between centres, constant beyond."""
+    u, v = centres[0, 0], centres[1, :, 0]
+    rows = np.stack([np.interp(np.arange(width), u, row) for row in coarse])  # (Hc, W)
+    return np.stack([np.interp(np.arange(height), v, column) for column in rows.T], axis=1)
