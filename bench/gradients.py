@@ -19,7 +19,6 @@ Medians after one warm-up. Writes bench/results/gradients-<device>.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -32,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "examples"))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import benchmark_arguments, machine_info, slug, write_result  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
 from xray_projector.compute.gradients import vjp  # noqa: E402
 from xray_projector.compute.opencl.projector import GradientProjector, Projector  # noqa: E402
@@ -110,12 +109,7 @@ def registration_iteration(device, repeats: int) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", help="an OpenCL device spec (as for render's device=)")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", default=str(ROOT / "bench" / "results"),
-                        help="folder of the result, gradients-<device>.json (default bench/results)")
-    args = parser.parse_args(argv)
+    args = benchmark_arguments(__doc__, "gradients", argv)
     from xray_projector.compute.opencl.device import choose_device
 
     device = choose_device(args.device)

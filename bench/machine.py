@@ -45,6 +45,20 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]
 
 
+def benchmark_arguments(doc: str, name: str, argv=None):
+    """``--device``, ``--repeats`` and ``--out`` (the result folder, bench/results by default) of a
+    benchmark whose result is ``<name>-<device>.json``; ``doc``'s first line describes it."""
+    import argparse
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--device", help="an OpenCL device spec (as for render's device=)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
+                        help=f"folder of the result, {name}-<device>.json (default bench/results)")
+    return parser.parse_args(argv)
+
+
 def write_result(out_dir, name: str, record: dict):
     """Write ``record`` as ``out_dir/name.json`` atomically; returns the path."""
     import json

@@ -453,6 +453,44 @@ def gradients_section() -> list[str]:
     return lines
 
 
+def trajectories_section() -> list[str]:
+    lines = [
+        "## New geometries and outputs (issue 16): helical and cone_vec sweeps, label layers, motion blur",
+        "",
+        "`python bench/trajectories.py`. Three overlapping UV spheres of two materials (27 072 triangles,",
+        "256×192 pixels of 1 mm, SID 800, SDD 1200 mm, 24 views): device ms per view (the kernels of every",
+        "render a view takes) and the line integral's error against the float64 reference of the same",
+        "triangles on two views; the circular sweep with and without the label layers (`object_path_length`",
+        "and `label`: a second render with one material per object); a NURBS ball moving 20 mm during each",
+        "exposure with 1 to 16 exposure samples (one sample renders the view directly; more average the",
+        "sub-frames' transmissions). The CPU host is shared with other jobs: the circular row and the label",
+        "table's first row are the same render, measured minutes apart. GPU rows: unmeasured (no GPU here).",
+        "",
+        *table_head("device", "host", "geometry", "device ms/view", "wall ms/view", "max error", "RMS error"),
+    ]
+    records = load("trajectories")
+    lines += host_rows(records, "geometries", lambda r: (
+        r["geometry"], f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
+        f"{r['line_integral_max_error']:.1e}", f"{r['line_integral_rms_error']:.1e}"))
+    lines += ["| GPU | - | circular, helical, cone_vec | unmeasured | unmeasured | unmeasured | unmeasured |", "",
+              *table_head("device", "host", "outputs", "device ms/view", "wall ms/view")]
+    lines += host_rows(records, "label_layers", lambda r: (
+        ", ".join(r["outputs"]), f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}"))
+    lines += ["| GPU | - | with and without label layers | unmeasured | unmeasured |", "",
+              *table_head("device", "host", "exposure samples", "device ms/view", "wall ms/view",
+                          "device ms per sample (fit)")]
+    lines += host_rows(records, "motion_blur", lambda r: (
+        str(r["exposure_samples"]), f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
+        f"{r['device_ms_per_sample_fit']:.1f}"))
+    return lines + ["| GPU | - | 1 to 16 | unmeasured | unmeasured | unmeasured |"]
+
+
+def host_rows(records: list[dict], key: str, cells) -> list[str]:
+    """One table row per entry of every record's ``key``: its device and host, then ``cells(entry)``."""
+    return [f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | " + " | ".join(cells(row)) + " |"
+            for m, rows in ((record["machine"], record[key]) for record in records) for row in rows]
+
+
 def spectral_binning_section() -> list[str]:
     lines = [
         "## Spectral binning error (issue 18): water, bone, iodine",
@@ -560,7 +598,7 @@ def joined(rows: list[dict], key: str, spec: str) -> str:
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
-                spectral_binning_section(), scatter_reference_section()]
+                trajectories_section(), spectral_binning_section(), scatter_reference_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
