@@ -115,6 +115,25 @@ def test_inverse_square_and_cathode_side_reach_the_imaging_fields(scene):
     assert loaded.imaging.spectral_weights.shape[1:] == (1, W)  # along u, one factor per column
 
 
+def test_csv_rows_as_lines_keep_their_energies(scene, tmp_path):
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    csv = tmp_path / "lines.csv"
+    csv.write_text("keV, photons\n40.0, 1\n80.0, 3\n", encoding="utf-8")
+    props.imaging, props.spectrum_source, props.spectrum_csv = "DETECTOR", "CSV", str(csv)
+    def load_scene(data):
+        return mod("compute").load_scene(data, allow_outside_paths=True)
+
+    binned = load_scene(mod("addon.api").scene_dict(scene)).imaging.spectrum
+    assert len(binned.energies_keV) > 2  # a continuum sampled by the two rows, spread over 1 keV bins
+    props.spectrum_lines = True
+    data = mod("addon.api").scene_dict(scene)
+    assert data["spectrum"] == {"csv": str(csv.absolute()), "continuum": False}
+    lines = load_scene(data).imaging.spectrum
+    assert lines.energies_keV.tolist() == [40.0, 80.0]
+    assert lines.photons.tolist() == pytest.approx([1.0, 3.0])  # the rows as written
+
+
 # --------------------------------------------------------------------------- renders
 
 

@@ -39,6 +39,7 @@ IMAGING_EXAMPLES = {
     "spectrum_source": ("TUBE", DETECTOR, {"spectrum.tube.kvp": 120.0, "spectrum.bin_width_keV": 1.0}),
     "energy_kev": (60.0, DETECTOR, {"spectrum": 60.0, "energy_keV": 60.0}),
     "spectrum_csv": (None, {"imaging": "DETECTOR", "spectrum_source": "CSV"}, {"spectrum.csv": None}),
+    "spectrum_lines": (True, {"imaging": "DETECTOR", "spectrum_source": "CSV"}, {"spectrum.continuum": False}),
     "bin_width_kev": (0.5, TUBE, {"spectrum.bin_width_keV": 0.5}),
     "tube_kvp": (90.0, TUBE, {"spectrum.tube.kvp": 90.0}),
     "tube_anode_angle": (15.0, TUBE, {"spectrum.tube.anode_angle_deg": 15.0}),
@@ -164,10 +165,12 @@ def test_default_imaging_settings_write_no_field():
 def test_each_imaging_setting_reaches_its_scene_file_field_and_comes_back(name, tmp_path):
     settings, imaging = mod("addon.settings"), mod("addon.imaging")
     value, context, expected = IMAGING_EXAMPLES[name]
+    path = tmp_path / "spectrum.csv"
+    path.write_text("keV, photons\n30.5, 1\n31.5, 3\n", encoding="utf-8")
     if name == "spectrum_csv":
-        path = tmp_path / "spectrum.csv"
-        path.write_text("keV, photons\n30.5, 1\n31.5, 3\n", encoding="utf-8")
         value, expected = str(path.absolute()), {"spectrum.csv": str(path.absolute())}
+    elif context.get("spectrum_source") == "CSV":
+        context = {**context, "spectrum_csv": str(path.absolute())}
     row = table().SCENE_ROWS[name]
     assert row.group == "imaging"
     for path in row.field.split(", "):

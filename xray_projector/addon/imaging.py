@@ -206,6 +206,8 @@ def spectrum_field(s, resolve=str):
         path = Path(resolve(str(s.spectrum_csv)))
         if not path.is_file():
             _fail(f"spectrum: CSV file {path} does not exist")
+        if s.spectrum_lines:  # lines are not binned: the engine refuses a bin width beside them
+            return {"csv": str(path), "continuum": False}
         return {"csv": str(path), "bin_width_keV": float(s.bin_width_kev)}
     filtration = {name: float(mm) for name, mm in (("Al", s.tube_filter_al), ("Cu", s.tube_filter_cu)) if mm > 0}
     tube = {"kvp": float(s.tube_kvp), "anode_angle_deg": float(s.tube_anode_angle), "filtration_mm": filtration}
@@ -319,12 +321,16 @@ def _spectrum_settings(value, base_dir: Path, skip) -> dict:
     if "energies_keV" in value or "photons" in value:
         _fail("the panel takes a spectrum as a CSV file, not inline energies and photons; "
               "write them to a CSV file of 'keV, photons' rows")
-    width = {"bin_width_kev": _number_setting(value.get("bin_width_keV", 1.0), "spectrum bin width (keV)", positive=True)}
+    binned = value.get("bin_width_keV", 1.0)
+    width = {"bin_width_kev": _number_setting(1.0 if binned is None else binned, "spectrum bin width (keV)",
+                                              positive=True)}
     if "csv" in value:
-        _unknown_keys(value, ("csv", "bin_width_keV"), "spectrum", skip)
+        _unknown_keys(value, ("csv", "bin_width_keV", "continuum"), "spectrum", skip)
         path = Path(str(value["csv"])).expanduser()
         path = path if path.is_absolute() else base_dir / path
-        return {"spectrum_source": "CSV", "spectrum_csv": str(path.absolute()), **width}
+        lines = value.get("continuum") is False or ("bin_width_keV" in value and value["bin_width_keV"] is None)
+        return {"spectrum_source": "CSV", "spectrum_csv": str(path.absolute()), "spectrum_lines": lines,
+                **({} if lines else width)}
     if "tube" in value:
         _unknown_keys(value, ("tube", "bin_width_keV"), "spectrum", skip)
         return {"spectrum_source": "TUBE", **_tube_settings(_object(value["tube"], "spectrum.tube"), skip), **width}

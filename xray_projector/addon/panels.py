@@ -271,6 +271,9 @@ def _draw_spectrum(col, props):
         return
     if source == "CSV":
         col.prop(props, "spectrum_csv")
+        col.prop(props, "spectrum_lines")
+        if props.spectrum_lines:
+            return  # lines keep their energies: no bins
     else:
         col.prop(props, "tube_kvp")
         col.prop(props, "tube_anode_angle")

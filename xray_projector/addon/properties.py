@@ -444,6 +444,12 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="CSV File", description="Spectrum file of 'keV, photons' rows (// is the .blend file's folder)",
         default=_SCENE_DEFAULTS["spectrum_csv"], subtype="FILE_PATH", options=_PATH_OPTIONS,
     )
+    spectrum_lines: BoolProperty(
+        name="Rows as Lines",
+        description="Each CSV row is a line at its exact energy (a measured line spectrum); off: the rows sample a "
+        "continuum, summed into bins of the bin width split at the materials' absorption edges",
+        default=_SCENE_DEFAULTS["spectrum_lines"],
+    )
     bin_width_kev: FloatProperty(
         name="Bin Width (keV)",
         description="Width of the energy bins the spectrum is summed into (above 2 keV loses accuracy)",

@@ -108,6 +108,7 @@ SCENE = (
     Row("spectrum_source", "spectrum_source", "value", "spectrum", "imaging"),
     Row("energy_kev", "energy_kev", "float", "spectrum, energy_keV", "imaging"),
     Row("spectrum_csv", "spectrum_csv", "str", "spectrum.csv", "imaging"),
+    Row("spectrum_lines", "spectrum_lines", "bool", "spectrum.continuum", "imaging"),
     Row("bin_width_kev", "bin_width_kev", "float", "spectrum.bin_width_keV", "imaging"),
     Row("tube_kvp", "tube_kvp", "float", "spectrum.tube.kvp", "imaging"),
     Row("tube_anode_angle", "tube_anode_angle", "angle", "spectrum.tube.anode_angle_deg", "imaging"),

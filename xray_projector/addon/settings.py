@@ -103,6 +103,7 @@ class Settings:
     spectrum_source: str = "MONOCHROMATIC"  # or "CSV", "TUBE"
     energy_kev: float = 70.0
     spectrum_csv: str = ""  # path; // is the .blend file's folder
+    spectrum_lines: bool = False  # the CSV rows as lines at their exact energies, not a continuum binned
     bin_width_kev: float = 1.0
     tube_kvp: float = 120.0
     tube_anode_angle: float = 12.0  # degrees
