@@ -212,3 +212,29 @@ def test_a_geometry_of_matrices_has_no_detector_shape_field():
                 "matrices": [[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 10.0]]]}
     with pytest.raises(SceneError, match="detector_shape"):
         read_geometry(geometry, "scene.json: geometry")
+
+
+def test_fdk_of_a_sphere_seen_by_a_cylindrical_detector_gives_back_its_mu_at_its_place():
+    from xray_projector.compute.reconstruction.fdk import VolumeGrid, fdk
+
+    # a wide fan (+-14 degrees) and a ball far off the axis: read as a flat detector, the same
+    # projections put the ball's mu 1 % high and its centre 0.2 mm off
+    centre, radius, mu = np.array([40.0, -12.0, 2.0]), 18.0, 0.02
+    vertices, triangles = uv_sphere(tuple(centre), radius, 48, 96)
+    geometry = circular_geometry((96, 32), (3.0, 3.0), 300.0, 600.0, 72, detector_shape="cylindrical")
+    scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": mu}, geometry))
+    projections = render(scene, outputs=("line_integral",))["line_integral"]
+    grid = VolumeGrid((40, 40, 40), (3.0, 3.0, 3.0))
+    volume = fdk(projections, scene.geometry, grid, backend="numpy")
+    xs, ys, zs = grid.axes()
+    distance = np.sqrt((xs[None, None, :] - centre[0]) ** 2 + (ys[None, :, None] - centre[1]) ** 2
+                       + (zs[:, None, None] - centre[2]) ** 2)
+    near_mid_plane = np.broadcast_to((np.abs(zs) <= 9.0)[:, None, None], volume.shape)
+    core = volume[(distance < radius - 6.0) & near_mid_plane]
+    assert abs(core.mean() / mu - 1.0) < 0.003, core.mean()
+    outside = volume[(distance > radius + 6.0) & near_mid_plane]
+    # the views' streaks (about 1.5 % of mu, as with a flat detector) average out
+    assert abs(outside.mean()) < 0.002 * mu and np.abs(outside).mean() < 0.025 * mu
+    weights = np.where(volume > 0.5 * mu, volume, 0.0)
+    found = [(weights * axis).sum() / weights.sum() for axis in (xs[None, None, :], ys[None, :, None])]
+    np.testing.assert_allclose(found, centre[:2], atol=0.1)

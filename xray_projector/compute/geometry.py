@@ -90,13 +90,8 @@ def column_matrices(matrix: np.ndarray, width: int, pixel_size: tuple[float, flo
     along the line when the axis passes through the source; either way every pixel centre keeps
     its place, the rays are exact, and each pixel belongs to exactly one of these views.
     """
-    frame = detector_frame(matrix, pixel_size)
-    axes = np.stack([frame["e_u"], frame["e_v"], frame["normal"]])
-    intrinsics = np.asarray(matrix, dtype=np.float64)[:, :3] @ axes.T
-    intrinsics = intrinsics / intrinsics[2, 2]
-    gammas = (np.arange(width) - intrinsics[0, 2]) * pixel_size[0] / radius
-    # each column's line in the detector frame: (across, depth) from the source, along e_u and the normal
-    across, depth = radius * np.sin(gammas), frame["sdd"] - radius + radius * np.cos(gammas)
+    frame, intrinsics = detector_intrinsics(matrix, pixel_size)
+    across, depth = cylinder_points(np.arange(width) - intrinsics[0, 2], pixel_size[0], radius, frame["sdd"])
     distance = np.hypot(across, depth)
     c, s = (depth / distance)[:, None], (across / distance)[:, None]
     e_u = c * frame["e_u"] - s * frame["normal"]
@@ -107,6 +102,22 @@ def column_matrices(matrix: np.ndarray, width: int, pixel_size: tuple[float, flo
     own[:, :2, :2] *= (distance / frame["sdd"])[:, None, None]  # the line lies at its own distance
     own[:, 0, 2] = 0.0  # the column's pixel centres sit on the principal line u = 0
     return own @ extrinsics
+
+
+def detector_intrinsics(matrix: np.ndarray, pixel_size: tuple[float, float]) -> tuple[dict, np.ndarray]:
+    """``detector_frame`` of ``matrix`` and its intrinsics ``K`` (``M = K R``, ``K[2, 2] = 1``):
+    ``K[0, 2]``, ``K[1, 2]`` are the principal point's column and row."""
+    frame = detector_frame(matrix, pixel_size)
+    axes = np.stack([frame["e_u"], frame["e_v"], frame["normal"]])
+    intrinsics = np.asarray(matrix, dtype=np.float64)[:, :3] @ axes.T
+    return frame, intrinsics / intrinsics[2, 2]
+
+
+def cylinder_points(columns, du: float, radius: float, sdd: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where a cylindrical detector's columns ``columns`` (from the principal point, in pixels)
+    lie, from the source: (across along e_u, depth along the normal) in mm."""
+    gammas = np.asarray(columns, dtype=np.float64) * du / radius
+    return radius * np.sin(gammas), sdd - radius + radius * np.cos(gammas)
 
 
 def view_columns(geometry: Geometry, views) -> Geometry:

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DeviceError, OutputError, SceneError
+from ..geometry import Geometry, cylinder_points, detector_intrinsics
 from ..toolkit_geometry import RTK_DEFAULTS, TO_RTK, cone_vec_rows, rtk_projection_matrix
 from ..opencl.device import default_queue
 from ..opencl.device import kernel as program_kernel
@@ -368,11 +369,40 @@ def fdk(projections, geometry, grid: VolumeGrid, filter: str = "shepp-logan", sh
     """
     if backend not in ("opencl", "numpy"):
         raise SceneError(f"FDK: unknown backend {backend!r} (known: opencl, numpy)")
+    if geometry.cylindrical:
+        projections, geometry = flat_equivalent(projections, geometry)
     q = filter_projections(projections, geometry, filter, short_scan,
                            dtype=np.float32 if backend == "opencl" else np.float64)
     if backend == "opencl":
         return backproject_opencl(q, geometry, grid, queue)
     return backproject_numpy(q, geometry, grid)
+
+
+def flat_equivalent(projections, geometry) -> tuple[np.ndarray, Geometry]:
+    """Projections of a cylindrical detector (V, H, W) resampled onto the flat detector tangent at
+    its centre, widened to take in its outer columns, and that flat geometry: FDK's cosine weight,
+    ramp filter and backprojection then hold as they are. Each flat pixel's ray meets the
+    cylinder at a fan angle and height, where the curved projection is read bilinearly; a ray's
+    line integral is the same wherever it meets a detector, so only the interpolation differs."""
+    frame, intrinsics = detector_intrinsics(geometry.matrices[0], geometry.pixel_size)
+    (du, dv), radius, sdd = geometry.pixel_size, geometry.detector_radius, frame["sdd"]
+    u0, v0 = intrinsics[0, 2], intrinsics[1, 2]
+    across, depth = cylinder_points(np.array([-u0, geometry.width - 1 - u0]), du, radius, sdd)
+    reach = np.abs(sdd * across / depth) / du  # the outer columns' place on the flat plane, in pixels
+    pad = int(np.ceil(max(reach[0] - u0, reach[1] - (geometry.width - 1 - u0), 0.0)))
+    width = geometry.width + 2 * pad
+    j, i = np.mgrid[0:geometry.height, 0:width]
+    x, y = (i - u0 - pad) * du, (j - v0) * dv  # flat pixel offsets at distance sdd
+    # the ray (x, y, sdd) meets the cylinder about the axis (0, *, sdd - radius) at t (x, y, sdd)
+    centre = sdd - radius
+    ray = x * x + sdd * sdd
+    t = (sdd * centre + np.sqrt((sdd * centre) ** 2 - ray * (centre * centre - radius * radius))) / ray
+    column = u0 + radius * np.arctan2(t * x, t * sdd - centre) / du
+    row = v0 + t * y / dv
+    flat = np.stack([_bilinear(np.asarray(view, dtype=np.float64), column, row) for view in projections])
+    shift = np.array([[1.0, 0.0, pad], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return flat, Geometry(shift @ geometry.matrices, (width, geometry.height), geometry.pixel_size,
+                          geometry.times.copy(), None if geometry.angles is None else geometry.angles.copy())
 
 
 # --------------------------------------------------------------------------- HU
