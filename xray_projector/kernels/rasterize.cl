@@ -45,9 +45,24 @@ typedef struct {
 #endif
 } Triangle;
 
+/* PoCL 3.0, the CPU runtime, calls this file's helpers and the built-ins fabs, fmin, fmax,
+ * ceil, floor and isnan out of line: per triangle those calls cost more than the arithmetic
+ * around them (the rasterize stage took about twice as long). So the helpers are inlined
+ * (GPU compilers do so anyway) and the per-triangle set-up and the inclusion test use the
+ * replacements below. They equal the built-ins on the values they get here: NaN corners
+ * are refused before any of them, and where a min or max may get +0 and -0 the next step
+ * (a sum with a margin, an integer conversion) maps both to the same value. */
+#define INLINE inline __attribute__((always_inline))
+INLINE double abs_d(double x) { return as_double(as_ulong(x) & 0x7fffffffffffffffUL); }
+INLINE double max_d(double a, double b) { return a < b ? b : a; }
+INLINE double min_d(double a, double b) { return b < a ? b : a; }
+/* ceil and floor to int of a value already clipped to the tile's range (plus one). */
+INLINE int ceil_int(double x) { int k = (int)x; return k + ((double)k < x); }
+INLINE int floor_int(double x) { int k = (int)x; return k - ((double)k > x); }
+
 /* Edge function of a->b at p, evaluated with the end points in canonical order
  * and returned for the a->b direction. */
-inline double edge_value(double2 a, double2 b, double px, double py)
+INLINE double edge_value(double2 a, double2 b, double px, double py)
 {
     bool swap = (a.x > b.x) || (a.x == b.x && a.y > b.y);
     double2 p0 = swap ? b : a;
@@ -66,35 +81,35 @@ inline double edge_value(double2 a, double2 b, double px, double py)
 
 /* Edge values of a->b below this count as 0. Symmetric in a and b, so both
  * triangles of an edge agree; `span` bounds the pixel coordinates. */
-inline double edge_tolerance(double2 a, double2 b, double span)
+INLINE double edge_tolerance(double2 a, double2 b, double span)
 {
-    double reach = fmax(fmax(fabs(a.x), fabs(a.y)), fmax(fabs(b.x), fabs(b.y)));
-    return EDGE_ROUNDING * (fabs(b.x - a.x) + fabs(b.y - a.y)) * (1.0 + reach + span);
+    double reach = max_d(max_d(abs_d(a.x), abs_d(a.y)), max_d(abs_d(b.x), abs_d(b.y)));
+    return EDGE_ROUNDING * (abs_d(b.x - a.x) + abs_d(b.y - a.y)) * (1.0 + reach + span);
 }
 
 /* The tie of edge a->b, the same for every centre on it: does the interior
  * normal of the edge (pointing into the triangle) point towards +x, or
  * along the edge's normal towards +y for a horizontal edge? */
-inline bool edge_tie(double2 a, double2 b, double orient)
+INLINE bool edge_tie(double2 a, double2 b, double orient)
 {
     double dy = b.y - a.y;
     double dx = b.x - a.x;
-    double nx = fabs(dy) <= FLAT_SLOPE * fabs(dx) ? 0.0 : -dy * orient;
+    double nx = abs_d(dy) <= FLAT_SLOPE * abs_d(dx) ? 0.0 : -dy * orient;
     double ny = dx * orient;
     return nx > 0.0 || (nx == 0.0 && ny > 0.0);
 }
 
 /* `tolerance` is the edge's, worked out once per triangle: evaluated per
  * pixel it made the rasterize stage 40% slower on PoCL. */
-inline bool inside_edge(double2 a, double2 b, double orient, double tolerance, double px, double py)
+INLINE bool inside_edge(double2 a, double2 b, double orient, double tolerance, double px, double py)
 {
     double side = edge_value(a, b, px, py) * orient;
-    if (fabs(side) > tolerance)
+    if (abs_d(side) > tolerance)
         return side > 0.0;
     return edge_tie(a, b, orient);
 }
 
-inline bool covers(const Triangle *t, int i, int j)
+INLINE bool covers(const Triangle *t, int i, int j)
 {
     double px = (double)i, py = (double)j;
     return inside_edge(t->a, t->b, t->orient, t->tolerance.x, px, py) &&
@@ -103,7 +118,7 @@ inline bool covers(const Triangle *t, int i, int j)
 }
 
 /* Returns false if the triangle draws nothing in this tile. */
-inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
+INLINE bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
                            __global const double4 *vertices, uint static_count, uint shift,
                            __global const double2 *screen,
                            __constant double *view_params, int x0, int y0, int tw, int th,
@@ -113,7 +128,7 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     t->a = screen[tri.x];
     t->b = screen[tri.y];
     t->c = screen[tri.z];
-    int behind = isnan(t->a.x) + isnan(t->b.x) + isnan(t->c.x);
+    int behind = (t->a.x != t->a.x) + (t->b.x != t->b.x) + (t->c.x != t->c.x); /* NaN marks */
     if (behind) {
         /* Entirely behind the source: no ray reaches it. Partly behind: its
          * projection is unbounded; the host reports the object. */
@@ -121,19 +136,20 @@ inline bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
             atomic_inc(&counters[COUNTER_STRADDLING]);
         return false;
     }
-    double lo_x = fmin(t->a.x, fmin(t->b.x, t->c.x)), hi_x = fmax(t->a.x, fmax(t->b.x, t->c.x));
-    double lo_y = fmin(t->a.y, fmin(t->b.y, t->c.y)), hi_y = fmax(t->a.y, fmax(t->b.y, t->c.y));
+    double lo_x = min_d(t->a.x, min_d(t->b.x, t->c.x)), hi_x = max_d(t->a.x, max_d(t->b.x, t->c.x));
+    double lo_y = min_d(t->a.y, min_d(t->b.y, t->c.y)), hi_y = max_d(t->a.y, max_d(t->b.y, t->c.y));
     /* Widened by the distance within which an edge value counts as 0, so a
      * centre that rounding put just outside the box still meets the tie. */
     double span = view_params[25];
-    double reach = fmax(fmax(fabs(lo_x), fabs(hi_x)), fmax(fabs(lo_y), fabs(hi_y)));
+    double reach = max_d(max_d(abs_d(lo_x), abs_d(hi_x)), max_d(abs_d(lo_y), abs_d(hi_y)));
     double margin = 4.0 * EDGE_ROUNDING * (1.0 + reach + span);
     lo_x -= margin, hi_x += margin, lo_y -= margin, hi_y += margin;
-    /* Clip in double before converting: far-away corners would overflow int. */
-    t->i0 = (int)ceil(fmax(lo_x, (double)x0));
-    t->i1 = (int)floor(fmin(hi_x, (double)(x0 + tw - 1)));
-    t->j0 = (int)ceil(fmax(lo_y, (double)y0));
-    t->j1 = (int)floor(fmin(hi_y, (double)(y0 + th - 1)));
+    /* Clip in double before converting, to one past the tile on the far side (a box
+     * there is empty all the same): far-away corners would overflow int. */
+    t->i0 = ceil_int(min_d(max_d(lo_x, (double)x0), (double)(x0 + tw)));
+    t->i1 = floor_int(max_d(min_d(hi_x, (double)(x0 + tw - 1)), (double)(x0 - 1)));
+    t->j0 = ceil_int(min_d(max_d(lo_y, (double)y0), (double)(y0 + th)));
+    t->j1 = floor_int(max_d(min_d(hi_y, (double)(y0 + th - 1)), (double)(y0 - 1)));
     if (t->i0 > t->i1 || t->j0 > t->j1)
         return false;
     /* Winding from the same canonical edge function the inclusion test uses. */
@@ -200,7 +216,7 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
     return (float)depth;
 }
 
-inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,
+INLINE void store_fragment(__global Fragment *nodes, __global uint *heads, uint index,
                            uint capacity, uint pixel, float depth, const Triangle *t)
 {
     if (index >= capacity)
@@ -223,7 +239,7 @@ inline void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
 #define LARGE_TRIANGLE_PIXELS 256
 #endif
 
-inline bool defer_if_large(const Triangle *t, uint index, __global uint *large)
+INLINE bool defer_if_large(const Triangle *t, uint index, __global uint *large)
 {
     uint area = (uint)(t->i1 - t->i0 + 1) * (uint)(t->j1 - t->j0 + 1);
     if (area <= LARGE_TRIANGLE_PIXELS)
@@ -237,7 +253,7 @@ inline bool defer_if_large(const Triangle *t, uint index, __global uint *large)
  * objects left; they form runs of consecutive triangles, ranges[r] = (first
  * triangle of run r, work-items before it), so a binary search over the few
  * runs finds the triangle. With nothing culled there is one run, (0, 0). */
-inline uint visible_triangle(uint item, __global const uint2 *ranges, uint count)
+INLINE uint visible_triangle(uint item, __global const uint2 *ranges, uint count)
 {
     uint lo = 0, hi = count - 1;
     while (lo < hi) {
@@ -328,7 +344,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
 /* The large triangles: a work-group per triangle, its work-items striding over
  * the bounding box. `local_reserve` selects the local strategy: the group
  * counts the triangle's fragments, reserves one chunk, then writes. */
-inline void draw_large(__global const uint4 *triangles, __global const double4 *vertices, uint static_count,
+INLINE void draw_large(__global const uint4 *triangles, __global const double4 *vertices, uint static_count,
                        uint shift, __global const double2 *screen, __constant double *p,
                        int x0, int y0, int tw, int th, __global Fragment *nodes, uint capacity,
                        __global uint *heads, __global uint *counters, __global const uint *large,
