@@ -242,6 +242,26 @@ def test_exposure_of_a_moving_sphere_renders_as_the_engine_does(scene, tmp_path)
     assert np.abs(blurred - sharp["line_integral"]).max() > 0.01  # the sphere moves 12 mm in the exposure
 
 
+def test_import_sets_the_controls_of_each_geometry_type(scene, tmp_path):
+    props = helical_scene(scene)
+    props.helical_feed, props.table_feed = "TABLE_FEED", 30.0
+    props.detector_shape, props.detector_radius = "cylindrical", 1000.0
+    props.exposure_time, props.exposure_auto_samples, props.exposure_samples = 2.0, False, 3
+    exported = mod("addon.api").scene_dict(scene)
+    fresh = blender_env.reset()
+    mod("addon.import_scene").import_scene(exported, fresh, time_scale=1.0, frame_offset=0.0)  # times are frames
+    assert geometry_of(fresh) == exported["geometry"]
+    vectors = tmp_path / "views.npy"
+    np.save(vectors, np.array([[0.0, -SID, 0.0, 0.0, SDD - SID, 0.0, PIXEL_MM, 0, 0, 0, 0, -PIXEL_MM]]))
+    data = {**exported, "geometry": {"type": "cone_vec", "vectors": "views.npy", "detector": [W, H],
+                                     "pixel_size": [PIXEL_MM, PIXEL_MM]}}
+    (tmp_path / "scene.json").write_text(json.dumps(data, default=lambda a: np.asarray(a).tolist()))
+    fresh = blender_env.reset()
+    mod("addon.import_scene").import_scene(tmp_path / "scene.json", fresh)
+    assert fresh.xray.geometry == "CONE_VEC"
+    assert geometry_of(fresh)["vectors"] == str(vectors.absolute())
+
+
 # --------------------------------------------------------------------------- errors and panels
 
 

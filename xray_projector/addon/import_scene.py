@@ -145,7 +145,7 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
             ob.xray.priority = int(obj.get("priority", 0))
         created.append(ob)
     if set_geometry and getattr(scene, "xray", None) is not None and "geometry" in data:
-        _set_geometry(scene, data["geometry"], scale, frame_offset)
+        _set_geometry(scene, data["geometry"], scale, frame_offset, base)
         scene.xray.i0 = float(data.get("i0", 1.0))
     if set_imaging and getattr(scene, "xray", None) is not None:
         for message in _set_imaging(scene.xray, data, base):
@@ -244,6 +244,23 @@ def _keyframe_points(data, spline, nets, frames, cyclic):
         fc.update()
 
 
+def _type_settings(geometry: dict, base: Path) -> dict:
+    """The settings of a geometry type's own fields (the table's ``geometry`` rows), files found beside
+    the scene file; each row's setting is that of the field it writes."""
+    values = {"geometry": geometry["type"].upper()}
+    if values["geometry"] == "HELICAL":
+        values["helical_feed"] = "TABLE_FEED" if "table_feed" in geometry else "PITCH"
+    for row in setting_table.GEOMETRY_TYPE_ROWS:
+        key = setting_table.geometry_key(row)
+        if key in geometry and values["geometry"] in row.types:
+            value = geometry[key]
+            if row.kind == "path" and not isinstance(value, str):
+                raise SceneError(f"geometry.{key}: the panel takes a file, not inline values; save them as a .npy "
+                                 "file beside the scene")
+            values[row.name] = str((base / value).absolute()) if row.kind == "path" else value
+    return values
+
+
 def action_fcurves(action, data) -> list:
     """The F-curves of ``action`` animating ``data`` (Blender 5.0 keeps them in the slot's channel bag)."""
     fcurves = getattr(action, "fcurves", None)
@@ -255,12 +272,11 @@ def action_fcurves(action, data) -> list:
     return list(bag.fcurves) if bag is not None else []
 
 
-def _set_geometry(scene, geometry: dict, scale: float, frame_offset: float):
+def _set_geometry(scene, geometry: dict, scale: float, frame_offset: float, base: Path):
     props = scene.xray
     values = {"detector": geometry["detector"], "pixel_size": geometry["pixel_size"]}
-    if geometry.get("type") == "circular":
+    if geometry.get("type") in ("circular", "helical"):
         values.update(
-            geometry="CIRCULAR",
             sid=geometry["sid"],
             sdd=geometry["sdd"],
             views=int(geometry.get("views", 1)),
@@ -268,6 +284,13 @@ def _set_geometry(scene, geometry: dict, scale: float, frame_offset: float):
             start_angle=geometry.get("start_angle", 0.0),
             principal_point=geometry.get("principal_point_offset", (0.0, 0.0)),
         )
+    if geometry.get("type") in ("circular", "helical", "cone_vec", "rtk"):
+        values.update(_type_settings(geometry, base))
+    if float(geometry.get("exposure_time", 0.0)) > 0:
+        values.update(exposure_time=float(geometry["exposure_time"]) * scale,
+                      exposure_auto_samples="exposure_samples" not in geometry)
+        if "exposure_samples" in geometry:
+            values["exposure_samples"] = int(geometry["exposure_samples"])
     for name, value in values.items():
         setting_table.write(props, setting_table.SCENE_ROWS[name], value)  # degrees -> radians
     times = geometry.get("times")
