@@ -242,6 +242,18 @@ def test_exposure_of_a_moving_sphere_renders_as_the_engine_does(scene, tmp_path)
     assert np.abs(blurred - sharp["line_integral"]).max() > 0.01  # the sphere moves 12 mm in the exposure
 
 
+def test_geometry_overlay_follows_the_helix(scene):
+    helical_scene(scene)
+    settings = mod("addon.settings").scene_settings(scene)
+    drawn = mod("addon.overlay").sweep_overlay(settings, np.zeros(3), view=1)
+    feed = HELIX["pitch"] * H * PIXEL_MM * SID / SDD
+    heights = HELIX["start_z"] + feed * np.arange(VIEWS) / 2.0  # views 180 degrees apart
+    assert drawn.source == pytest.approx([0.0, SID, heights[1]], abs=1e-9)  # at 180 degrees: +y
+    assert drawn.source_path[:, 2] == pytest.approx(heights, abs=1e-9)
+    middle = drawn.detector.mean(axis=0)
+    assert np.linalg.norm(middle - drawn.source) == pytest.approx(SDD, rel=1e-9)
+
+
 def test_import_sets_the_controls_of_each_geometry_type(scene, tmp_path):
     props = helical_scene(scene)
     props.helical_feed, props.table_feed = "TABLE_FEED", 30.0

@@ -12,7 +12,10 @@ and the detector corners are the outer corners of its first and last pixels, (-1
 (W - 1/2, H - 1/2) in the engine's pixel convention, at the SDD from the source. The handler
 only converts to Blender units and draws with the ``gpu`` module's builtin shaders; invalid
 settings draw nothing. With the *From Camera* geometry it draws the camera's source and the
-detector at the SDD (``camera_overlay``, from ``extract.camera_views``), without a path.
+detector at the SDD (``camera_overlay``, from ``extract.camera_views``), without a path. A helix
+or a file's views (*ASTRA Vectors*, *RTK Geometry*) are drawn from the engine's matrices of the
+views (``extract.set_geometry``), the paths through every view's source and detector middle; a
+file's detector, whose distance its matrices do not fix, at 1.5 times the world origin's depth.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ import numpy as np
 
 from ..compute.errors import XrayError
 from ..compute.geometry import principal_axis, source_position
-from .extract import circular_view_matrices, view_angles
+from .extract import about_centers, circular_view_matrices, set_geometry, view_angles
+from .settings import TRAJECTORIES, Settings
 
 log = logging.getLogger(__name__)
 
@@ -77,20 +81,41 @@ def trajectory_angles(settings) -> np.ndarray:
 
 
 def sweep_overlay(settings, center_mm, view: int) -> SweepOverlay:
-    """The overlay of a circular geometry about ``center_mm`` (the isocenter), ``view`` shown
-    (taken modulo the views of a set)."""
+    """The overlay of a circular, helical or file geometry (the first two about ``center_mm``, the
+    isocenter), ``view`` shown (taken modulo the views of a set)."""
+    if settings.geometry != "CIRCULAR":
+        return _views_overlay(settings, center_mm, view)
     center = np.asarray(center_mm, dtype=np.float64)
     angles = view_angles(settings, int(settings.views))
     shown = circular_view_matrices(settings, angles[[int(view) % len(angles)]], center[None])[0]
     path_angles = trajectory_angles(settings)
     path = circular_view_matrices(settings, path_angles, np.repeat(center[None], len(path_angles), axis=0))
+    return _overlay_of(settings, shown, path, settings.sdd)
+
+
+def _views_overlay(settings, center_mm, view: int) -> SweepOverlay:
+    """A helix or a file's views from the engine's matrices (``extract.set_geometry``), the paths
+    through every view's source and detector middle."""
+    center = np.asarray(center_mm, dtype=np.float64) if settings.geometry in TRAJECTORIES else np.zeros(3)
+    views = set_geometry(settings).matrices
+    views = about_centers(views, np.repeat(center[None], len(views), axis=0))
+    shown = views[int(view) % len(views)]
+    if settings.geometry in TRAJECTORIES:
+        return _overlay_of(settings, shown, views, settings.sdd)
+    # a file's matrices fix the rays, not where the detector lies: drawn as far beyond the world origin
+    # as the default SDD lies beyond the default SID
+    origin_depth = float(-source_position(shown) @ principal_axis(shown))
+    return _overlay_of(settings, shown, views, origin_depth * Settings.sdd / Settings.sid)
+
+
+def _overlay_of(settings, shown: np.ndarray, path: np.ndarray, sdd: float) -> SweepOverlay:
     width, height = settings.detector
     middle = np.array([[(width - 1) / 2.0, (height - 1) / 2.0]])
     return SweepOverlay(
         source=source_position(shown),
-        detector=detector_corners(shown, settings.detector, settings.sdd),
+        detector=detector_corners(shown, settings.detector, sdd),
         source_path=np.array([source_position(m) for m in path]),
-        detector_path=np.array([detector_points(m, middle, settings.sdd)[0] for m in path]),
+        detector_path=np.array([detector_points(m, middle, sdd)[0] for m in path]),
     )
 
 
