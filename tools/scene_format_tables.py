@@ -33,6 +33,7 @@ from xray_projector.compute.physics.spectrum import SPECTRUM_FIELDS  # noqa: E40
 from xray_projector.compute.physics.tube import TUBE_FIELDS  # noqa: E402
 from xray_projector.compute.shapes.mesh import MESH_FIELDS  # noqa: E402
 from xray_projector.compute.shapes.nurbs.surface import NURBS_FIELDS  # noqa: E402
+from xray_projector.compute.shapes.volume import VOLUME_FIELDS  # noqa: E402
 
 DOC = ROOT / "docs" / "scene-format.md"
 COMMAND = "python tools/scene_format_tables.py"
@@ -50,6 +51,7 @@ TABLES = {
     "grid": (GRID_FIELDS, False),
     "object": (MESH_FIELDS, False),
     "nurbs_surface": (NURBS_FIELDS, True),
+    "volume": (VOLUME_FIELDS, True),
     "geometry": (GEOMETRY_FIELDS, False),
     "circular": (CIRCULAR_FIELDS, True),
     "helical": (HELICAL_FIELDS, True),

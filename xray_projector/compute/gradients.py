@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import SceneError
 from .opencl.cache import ContextCache
-from .reference import reference_fragments
+from .reference import reference_fragments, refuse_volumes
 from .scene.model import MeshObject
 from .shapes.nurbs.basis import rational_grid_vjp
 from .shapes.primitives import rotation_about
@@ -248,6 +248,7 @@ class _Response:
         if scene.geometry.exposure_time > 0:
             raise SceneError(f"{scene.source}: geometry: field 'exposure_time': gradients are made for views at "
                              "one time each (no motion blur)")
+        refuse_volumes(scene, "the gradient")
         self.output = output
         self.i0 = float(scene.i0)
         self.names = scene.material_names()

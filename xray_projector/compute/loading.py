@@ -30,11 +30,12 @@ from .physics.spectrum import heel_weights, spectrum_from_spec
 from .scene.model import DEFAULT_ENERGY_KEV, FORMAT_NAME, FORMAT_VERSION, OBJECT_FIELDS, Imaging, Material, Scene
 from .shapes.mesh import read_mesh_object
 from .shapes.nurbs.surface import NurbsObject, apply_default_tolerance, read_nurbs_object
+from .shapes.volume import read_volume_object
 from .toolkit_geometry import (CONE_VEC_COLUMNS, check_cone_vec_pixel_size, cone_vec_matrices, read_vector_table,
                                rtk_matrices)
 
 # "type" of a scene object -> reader(obj, label, data folder, materials) -> scene object
-OBJECT_READERS = {"mesh": read_mesh_object, "nurbs_surface": read_nurbs_object}
+OBJECT_READERS = {"mesh": read_mesh_object, "nurbs_surface": read_nurbs_object, "volume": read_volume_object}
 
 log = logging.getLogger(__name__)
 

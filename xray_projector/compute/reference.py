@@ -52,7 +52,9 @@ import operator
 
 import numpy as np
 
+from .errors import SceneError
 from .geometry import source_position
+from .shapes.volume import VolumeObject
 
 __all__ = ["reference_fragments", "reference_render", "reference_view"]
 
@@ -68,6 +70,14 @@ _PAIR_BUDGET = 1 << 19  # ray-triangle candidate pairs held at once
 _WALK_BUDGET = 1 << 22  # hits x objects in the inside-count walk at once
 _CULL_MARGIN = 1e-6  # pixels added around every projected bounding box
 _COINCIDENT = 1e-9  # relative distance under which two hits count as one point
+
+
+def refuse_volumes(scene, what: str) -> None:
+    """A one-line error naming the first voxel volume of ``scene``: ``what`` traces triangles only."""
+    volume = next((obj for obj in scene.objects if isinstance(obj, VolumeObject)), None)
+    if volume is not None:
+        raise SceneError(f"{scene.source}: object {volume.name!r} is a voxel volume, which {what} does not "
+                         "project (volumes are integrated on an OpenCL device only)")
 
 
 def reference_view(scene, view_index: int, pixels=None) -> dict:
@@ -184,6 +194,7 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     distance: ``ray``, ``object``, ``triangle`` (of the object's ``mesh_at(time)``),
     ``depth`` (mm from the source) and ``owner`` (the object owning the segment after
     the crossing, -1 for none); ``direction`` the rays' unit vectors, ``source``."""
+    refuse_volumes(scene, "the float64 reference")
     n_rays = len(rays)
     names = scene.material_names()
     if n_rays == 0:

@@ -19,6 +19,8 @@ from .geometry import exposure_offsets
 from .opencl.cache import ContextCache
 from .opencl.detector import DetectorKernels
 from .opencl.projector import Projector, warn_blank_views
+from .scene.model import MeshObject
+from .shapes.volume import VolumeObject
 
 COSINE_WEIGHTED = "cosine_weighted"
 # label layers: the path length inside each object (one array per object, named by it) and the
@@ -144,7 +146,9 @@ def _per_object_scene(scene):
 
     objects, materials = [], {}
     for k, obj in enumerate(scene.objects):
-        own = copy.copy(obj)
+        # a volume's own path length is the length of its box where it wins, whatever its voxels hold
+        own = MeshObject(obj.name, obj.material, obj.priority, *obj.mesh_at(0.0)) if isinstance(obj, VolumeObject) \
+            else copy.copy(obj)
         own.material = f"object{k}"
         materials[own.material] = scene.materials[obj.material]
         objects.append(own)

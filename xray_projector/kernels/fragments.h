@@ -39,3 +39,20 @@ typedef struct {
 #define COUNTER_UNPAIRED 2      /* pixels whose entries and exits did not pair up */
 #define COUNTER_STRADDLING 3    /* triangles crossing the plane through the source */
 #define COUNTERS_PER_VIEW 4
+
+/* Pixel (i, j)'s ray relative to the local origin, from its view parameters
+ * (project.cl): the unit direction d and the foot, the point of the ray closest
+ * to the view's depth reference. Fragment depths are distances from the foot
+ * along d: the rasterizer measures them, the resolve kernel's volume marching
+ * turns them back into points. */
+inline void pixel_ray(__constant double *p, int i, int j, double3 *d, double3 *foot)
+{
+    double dx = p[12] * i + p[13] * j + p[14];
+    double dy = p[15] * i + p[16] * j + p[17];
+    double dz = p[18] * i + p[19] * j + p[20];
+    double inv = rsqrt(dx * dx + dy * dy + dz * dz);
+    *d = (double3)(dx * inv, dy * inv, dz * inv);
+    double3 source = (double3)(p[21], p[22], p[23]);
+    double3 reference = (double3)(p[26], p[27], p[28]);  /* the view's depth reference, from the source */
+    *foot = source + dot(reference, *d) * *d;
+}

@@ -188,17 +188,11 @@ typedef float3 depth3_t;
 
 inline float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
 {
-    double dx = p[12] * i + p[13] * j + p[14];
-    double dy = p[15] * i + p[16] * j + p[17];
-    double dz = p[18] * i + p[19] * j + p[20];
-    double inv = rsqrt(dx * dx + dy * dy + dz * dz);
-    double3 d = (double3)(dx * inv, dy * inv, dz * inv);
-    double3 source = (double3)(p[21], p[22], p[23]);
-    double3 reference = (double3)(p[26], p[27], p[28]);  /* the view's depth reference, from the source */
+    double3 d, foot;
     /* The closest point of the ray to the depth reference; the corners are
      * taken relative to it in double, so float32 depths keep the digits of
      * the objects this view draws, wherever the local origin lies. */
-    double3 foot = source + dot(reference, d) * d;
+    pixel_ray(p, i, j, &d, &foot);
     depth3_t df = convert_depth3(d);
     depth3_t ra = convert_depth3(t->A - foot), rb = convert_depth3(t->B - foot), rc = convert_depth3(t->C - foot);
     depth3_t n = cross(rb - ra, rc - ra);

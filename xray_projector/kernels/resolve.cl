@@ -33,6 +33,76 @@ inline float key_depth(ulong key)
     return as_float(bits);
 }
 
+/* Volumes (compute/shapes/volume.py, compute/opencl/volumes.py). An object whose
+ * material index has VOLUME_BIT set is a voxel volume (the rest of the index
+ * numbers it): its box is drawn like a mesh, and a segment it owns is integrated
+ * through its voxels instead of taking one mu. Per volume, VOLUME_FLOATS floats:
+ * [0..11] local world mm -> continuous voxel index (3 x 4 rows), [12] the
+ * marching step (mm), [13] scale_a, [14] offset_a, [15] scale_b; VOLUME_UINTS
+ * uints: voxel counts (ni, nj, nk), the first voxel's offset in the data,
+ * material_a, material_b (NO_MATERIAL: none). A segment of length L over which
+ * the values integrate to V adds scale_a V + offset_a L mm of material_a and
+ * scale_b V of material_b (HU: water and air; mu: its material). */
+#define VOLUME_BIT 0x80000000u
+#define NO_MATERIAL 0xffffffffu
+#define VOLUME_FLOATS 16
+#define VOLUME_UINTS 8
+
+typedef struct {
+    __global const float *params;
+    __global const uint *dims;
+    __global const float *data;
+    float3 foot, dir;  /* the pixel's ray relative to the local origin (pixel_ray) */
+} VolumeSet;
+
+/* Trilinear interpolation between voxel centres, the value of the nearest face
+ * voxel beyond them: the volume fills its box up to the outer voxel faces. */
+inline float trilinear(__global const float *data, __global const uint *n, float3 q)
+{
+    q = clamp(q, (float3)(0.0f), (float3)((float)(n[0] - 1), (float)(n[1] - 1), (float)(n[2] - 1)));
+    float3 base = floor(q);
+    float3 f = q - base;
+    uint i0 = (uint)base.x, j0 = (uint)base.y, k0 = (uint)base.z;
+    uint i1 = min(i0 + 1, n[0] - 1), j1 = min(j0 + 1, n[1] - 1), k1 = min(k0 + 1, n[2] - 1);
+    ulong nj = n[1], nk = n[2];
+#define VOXEL(i, j, k) data[((ulong)(i) * nj + (j)) * nk + (k)]
+    float c00 = mix(VOXEL(i0, j0, k0), VOXEL(i0, j0, k1), f.z), c01 = mix(VOXEL(i0, j1, k0), VOXEL(i0, j1, k1), f.z);
+    float c10 = mix(VOXEL(i1, j0, k0), VOXEL(i1, j0, k1), f.z), c11 = mix(VOXEL(i1, j1, k0), VOXEL(i1, j1, k1), f.z);
+#undef VOXEL
+    return mix(mix(c00, c01, f.y), mix(c10, c11, f.y), f.x);
+}
+
+/* mu * L of the ray's segment from depth s0 to s1 through `volume`, by the
+ * midpoint rule on equal steps no longer than the volume's marching step;
+ * adds its path lengths to `paths`. */
+inline float volume_segment(const VolumeSet *v, uint volume, float s0, float s1, __constant float *mu,
+                            __global float *paths, uint material_stride, uint pixel, int want_paths)
+{
+    __global const float *m = v->params + volume * VOLUME_FLOATS;
+    __global const uint *n = v->dims + volume * VOLUME_UINTS;
+    float3 row0 = (float3)(m[0], m[1], m[2]), row1 = (float3)(m[4], m[5], m[6]), row2 = (float3)(m[8], m[9], m[10]);
+    float3 q0 = (float3)(dot(row0, v->foot) + m[3], dot(row1, v->foot) + m[7], dot(row2, v->foot) + m[11]);
+    float3 dq = (float3)(dot(row0, v->dir), dot(row1, v->dir), dot(row2, v->dir));
+    float length = s1 - s0;
+    uint steps = max(1u, (uint)ceil(length / m[12]));
+    float h = length / (float)steps;
+    float sum = 0.0f;
+    for (uint k = 0; k < steps; ++k)
+        sum += trilinear(v->data + n[3], n, q0 + (s0 + ((float)k + 0.5f) * h) * dq);
+    float values = sum * h;
+    float path_a = m[13] * values + m[14] * length;
+    float integral = mu[n[4]] * path_a;
+    if (want_paths)
+        paths[n[4] * material_stride + pixel] += path_a;
+    if (n[5] != NO_MATERIAL) {
+        float path_b = m[15] * values;
+        integral += mu[n[5]] * path_b;
+        if (want_paths)
+            paths[n[5] * material_stride + pixel] += path_b;
+    }
+    return integral;
+}
+
 #define SPACE __private
 #define WITH_SPACE(name) name##_private
 #include "resolve_list.h"
@@ -52,7 +122,9 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
                       __global float *line_integral, __global float *intensity, int want_intensity,
                       __global float *paths, int want_paths,
                       __global ulong *scratch, uint scratch_capacity,
-                      __global uint *counters_all)
+                      __global uint *counters_all, __constant double *params,
+                      __global const float *volume_params, __global const uint *volume_dims,
+                      __global const float *volume_data)
 {
     int tx = get_global_id(0), ty = get_global_id(1);
     if (tx >= tw || ty >= th)
@@ -64,6 +136,10 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
     if (want_paths)
         for (uint m = 0; m < material_count; ++m)
             view_paths[m * pixels_per_view + pixel] = 0.0f;
+
+    double3 dir, foot;
+    pixel_ray(params + view * VIEW_PARAMS, x0 + tx, y0 + ty, &dir, &foot);
+    VolumeSet volumes = {volume_params, volume_dims, volume_data, convert_float3(foot), convert_float3(dir)};
 
     uint head = heads[ty * tw + tx];
     uint n = 0;
@@ -82,7 +158,7 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
             keys[k++] = depth_key(nodes[node].depth, nodes[node].tag);
         sort_keys_private(keys, n);
         integral = walk_segments_private(keys, active, n, objects, mu, view_paths,
-                                         pixels_per_view, pixel, want_paths, &unpaired);
+                                         pixels_per_view, pixel, want_paths, &volumes, &unpaired);
     } else {
         uint base = atomic_add(&counters[COUNTER_SCRATCH], 2 * n);
         if (base + 2 * n > scratch_capacity || base + 2 * n < base) {
@@ -96,7 +172,7 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
             keys[k++] = depth_key(nodes[node].depth, nodes[node].tag);
         sort_keys_global(keys, n);
         integral = walk_segments_global(keys, active, n, objects, mu, view_paths,
-                                        pixels_per_view, pixel, want_paths, &unpaired);
+                                        pixels_per_view, pixel, want_paths, &volumes, &unpaired);
     }
     if (unpaired)
         atomic_inc(&counters[COUNTER_UNPAIRED]);

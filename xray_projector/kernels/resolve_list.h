@@ -32,12 +32,14 @@ inline void WITH_SPACE(sort_keys)(SPACE ulong *keys, uint n)
 /* Walk the sorted crossings with an inside count per object and give every
  * segment to the highest-ranked object containing it. `active` has room for
  * n entries (object, count): a list of n crossings touches at most n objects.
- * Returns the sum of mu * length; adds per-material lengths to `paths`.
+ * Returns the sum of mu * length; adds per-material lengths to `paths`. A
+ * segment owned by a volume is integrated through it (volume_segment).
  * Sets *unpaired where a count ends away from zero or lasts below zero. */
 inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, uint n,
                                        __global const uint2 *objects, __constant float *mu,
                                        __global float *paths, uint material_stride,
-                                       uint pixel, int want_paths, bool *unpaired)
+                                       uint pixel, int want_paths, const VolumeSet *volumes,
+                                       bool *unpaired)
 {
     uint n_active = 0;
     float integral = 0.0f;
@@ -57,7 +59,10 @@ inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, u
                     owner_rank = rank;
                 }
             }
-            if (owner != NO_OWNER) {
+            if (owner != NO_OWNER && (objects[owner].x & VOLUME_BIT)) {
+                integral += volume_segment(volumes, objects[owner].x & ~VOLUME_BIT, previous, depth, mu,
+                                           paths, material_stride, pixel, want_paths);
+            } else if (owner != NO_OWNER) {
                 float length = depth - previous;
                 uint material = objects[owner].x;
                 integral += mu[material] * length;

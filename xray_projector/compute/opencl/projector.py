@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy
+from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, orientation_sign, reaching_behind
 
@@ -123,20 +124,24 @@ class PreparedScene:
     packed: PackedMeshes
     tessellators: dict
     corners: np.ndarray  # (objects, 8, 3): boxes for culling and each view's depth reference
+    volumes: VolumeTables  # the voxel volumes' tables (kernels/resolve.cl)
 
 
 def object_table(scene) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Per object (material index, rank); mu per material; material names.
 
     Ranks are unique: higher priority wins, among equals the object listed
-    first. The resolve kernel compares ranks only.
+    first. The resolve kernel compares ranks only. A volume's material index is its number
+    among the volumes with VOLUME_BIT set (its materials are in its volume table).
     """
     materials = scene.material_names()
     index = {name: k for k, name in enumerate(materials)}
     order = sorted(range(len(scene.objects)), key=lambda k: (-scene.objects[k].priority, k))
     rank = np.empty(len(scene.objects), dtype=np.uint32)
     rank[order] = np.arange(len(order), 0, -1, dtype=np.uint32)
-    table = np.array([[index[o.material], rank[k]] for k, o in enumerate(scene.objects)], dtype=np.uint32)
+    volumes = volume_numbers(scene.objects)
+    material = [VOLUME_BIT | volumes[k] if k in volumes else index[o.material] for k, o in enumerate(scene.objects)]
+    table = np.array([[material[k], rank[k]] for k in range(len(scene.objects))], dtype=np.uint32)
     mu = np.array([scene.materials[m].mu for m in materials], dtype=np.float32)
     return table.reshape(-1, 2), mu, materials
 
@@ -493,7 +498,7 @@ class Projector:
         packed = pack_meshes(scene, float(times[0]) if len(times) else 0.0, origin)
         return PreparedScene(scene.objects, times.copy(), objects, mu, materials, origin, packed,
                              self._tessellators(scene, packed, origin),
-                             object_corners(scene))
+                             object_corners(scene), volume_tables(scene, origin, {m: k for k, m in enumerate(materials)}))
 
     def render(self, scene, views=None, outputs=("line_integral",), progress=None,
                prepared: "PreparedScene | None" = None, warn_blank: bool = True) -> dict[str, np.ndarray]:
@@ -535,6 +540,9 @@ class Projector:
             self._upload("mu", prepared.mu)
             self._upload("triangles", packed.triangles)
             self._vertex_buffer = self._upload("vertices", packed.vertices)
+            self._upload("volume params", prepared.volumes.params)
+            self._upload("volume dims", prepared.volumes.dims)
+            self._upload("volume data", prepared.volumes.data)
             self._resident = prepared
         objects_buf, mu_buf = self._buffer("objects", 0), self._buffer("mu", 0)
         targets = _Targets(width, height, len(materials), line, inten, paths)
@@ -845,7 +853,8 @@ class Projector:
                 nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),
                 np.uint32(pixels), np.uint32(k), objects_buf, mu_buf, np.uint32(n_materials),
                 np.float32(self._i0), line_buf, inten_buf, np.int32(want_intensity), paths_buf,
-                np.int32(want_paths), scratch, np.uint32(scratch_words), counters_buf,
+                np.int32(want_paths), scratch, np.uint32(scratch_words), counters_buf, params_buf,
+                self._buffer("volume params", 0), self._buffer("volume dims", 0), self._buffer("volume data", 0),
             )
             self._timed("resolve", ev)
             if checked:

@@ -109,15 +109,18 @@ class Scene:
         """Materials used by at least one object, in first-use order."""
         names: list[str] = []
         for obj in self.objects:
-            if obj.material not in names:
-                names.append(obj.material)
+            # a volume's HU also go to its air material (shapes/volume.py)
+            for name in (obj.material, *getattr(obj, "extra_materials", ())):
+                if name not in names:
+                    names.append(name)
         return names
 
 
 OBJECT_FIELDS = FieldSet(
     "object",
     Field("name", "a non-empty string, unique in the scene; default `objects[<index>]`. Messages and outputs use it"),
-    Field("type", '`"mesh"` or `"nurbs_surface"` (see [NURBS surfaces](#nurbs-surfaces))', default="mesh"),
+    Field("type", '`"mesh"`, `"nurbs_surface"` (see [NURBS surfaces](#nurbs-surfaces)) or `"volume"` (see '
+                 '[Volumes](#volumes))', default="mesh"),
     Field("material", "a key of `materials`", required=True),
     Field("priority", "an integer (may be negative); see [Overlaps](#overlaps-and-priorities)", default=0),
 )

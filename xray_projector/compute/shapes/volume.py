@@ -1,0 +1,191 @@
+"""Voxel volumes (CT) as scene objects: the reader of ``"type": "volume"``.
+
+A volume is a 3-D array of mu (1/mm) or HU over a voxel grid placed by an affine
+(voxel index -> world mm). To the rasterizer it is the closed box of its voxels
+(index -0.5 to n - 0.5 on each axis), so it takes part in the priorities like any
+surface; where it owns a pixel's segment the resolve kernel integrates its values
+along the ray (docs/projector.md, "Volumes").
+
+Its values reach the detector as path lengths of scene materials (``path_terms``), so
+spectral imaging needs nothing of its own: a ``"mu"`` volume is that much of its
+material (mu at the scene's energy, scaled by the material across energies); a
+``"hu"`` volume is ``mu = mu_water + HU / 1000 (mu_water - mu_air)`` at every energy,
+i.e. ``1 + HU/1000`` mm of water and ``-HU/1000`` mm of air per mm of ray.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..checks import DataFolder, Field, Fields, FieldSet, load_npy, shown
+from ..errors import SceneError
+from ..scene.model import OBJECT_FIELDS, read_material_and_priority
+from .primitives import box
+
+UNITS = ("mu", "hu")
+HU_SCALE = 1e-3  # HU per unit contrast against water: mu = mu_w + HU * 1e-3 * (mu_w - mu_air)
+
+VOLUME_FIELDS = FieldSet(
+    "volume",
+    Field("values", "the voxel values: a `.npy` file of a 3-D array indexed `[i, j, k]`, or a NIfTI file "
+                    "(`.nii`, `.nii.gz`; needs the nibabel package)", need="volume: yes"),
+    Field("unit", '`"mu"` (1/mm at the scene\'s `energy_keV`, scaled across energies as `material`) or `"hu"` '
+                  "(Hounsfield units: `material` is the water of HU 0, `air` the air of HU -1000)",
+          need="volume: yes"),
+    Field("air", 'with `"unit": "hu"`: the material of HU -1000 (a key of `materials`); absent: vacuum (mu 0)'),
+    Field("affine", "`4 x 4` rows mapping voxel `(i, j, k, 1)` to world mm (last row `0 0 0 1`); or give "
+                    "`origin` and `spacing`; default for NIfTI the file's affine"),
+    Field("origin", "world mm of voxel `(0, 0, 0)`'s centre (with `spacing`, instead of `affine`)",
+          default=[0.0, 0.0, 0.0]),
+    Field("spacing", "`[di, dj, dk]` voxel size in mm along the world axes (instead of `affine`)"),
+    Field("step_voxels", "ray-marching step as a fraction of the smallest voxel size, in (0, 1]", default=0.5),
+    extends=OBJECT_FIELDS,
+)
+
+
+@dataclass
+class VolumeObject:
+    """A voxel volume: ``values`` (i, j, k) float32 in ``unit``, placed by ``affine``."""
+
+    name: str
+    material: str
+    priority: int
+    values: np.ndarray  # (ni, nj, nk) float32
+    affine: np.ndarray  # (4, 4) float64: voxel index -> world mm
+    unit: str
+    air: str | None = None
+    step_voxels: float = 0.5
+
+    @property
+    def extra_materials(self) -> tuple[str, ...]:
+        """Materials besides ``material`` that the volume's path lengths go to (``Scene.material_names``)."""
+        return (self.air,) if self.air else ()
+
+    @property
+    def is_static(self) -> bool:
+        return True
+
+    def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """The box of the voxels (their outer faces), outward."""
+        vertices, triangles = box(np.full(3, -0.5), np.array(self.values.shape, dtype=np.float64) - 0.5)
+        world = vertices @ self.affine[:3, :3].T + self.affine[:3, 3]
+        if np.linalg.det(self.affine[:3, :3]) < 0:
+            triangles = triangles[:, ::-1]
+        return world, np.ascontiguousarray(triangles)
+
+    def bounds(self) -> np.ndarray:
+        vertices, _ = self.mesh_at(0.0)
+        return np.stack([vertices.min(axis=0), vertices.max(axis=0)])
+
+    @property
+    def step_mm(self) -> float:
+        return self.step_voxels * float(np.linalg.norm(self.affine[:3, :3], axis=0).min())
+
+    def path_terms(self, materials: dict) -> list[tuple[str, float, float]]:
+        """(material, scale, offset): per mm of ray owned by the volume, ``scale * value + offset``
+        mm of that material (one or two terms)."""
+        if self.unit == "mu":
+            return [(self.material, 1.0 / materials[self.material].mu, 0.0)]
+        terms = [(self.material, HU_SCALE, 1.0)]
+        return terms + [(self.air, -HU_SCALE, 0.0)] if self.air else terms
+
+
+def read_volume_object(obj: dict, label: str, folder: DataFolder, materials: dict) -> VolumeObject:
+    """A ``"type": "volume"`` object of a scene file."""
+    fields = Fields(obj, label, VOLUME_FIELDS, folder)
+    for key in ("material", "values", "unit"):
+        if not fields.has(key):
+            raise SceneError(f"{label}: missing field {key!r}")
+    material, priority = read_material_and_priority(fields, materials)
+    unit = fields.string("unit", UNITS)
+    air = _air_material(fields, unit, materials)
+    if unit == "mu" and not materials[material].mu > 0:
+        raise SceneError(f"{fields.label('material')}: a \"mu\" volume's material needs mu > 0 at the scene's "
+                         f"energy (it scales the values across energies), {shown(material)} has {materials[material].mu}")
+    values, file_affine = _read_values(fields)
+    affine = _read_affine(fields, file_affine)
+    step = fields.number("step_voxels", minimum=0.0, maximum=1.0)
+    if step <= 0:
+        raise SceneError(f"{fields.label('step_voxels')} must be above 0, found {step}")
+    fields.report_unused()
+    return VolumeObject(obj.get("name"), material, priority, values, affine, unit, air, step)
+
+
+def _air_material(fields: Fields, unit: str, materials: dict) -> str | None:
+    air = fields.value("air")
+    if air is None:
+        return None
+    if unit != "hu":
+        raise SceneError(f"{fields.label('air')} applies to \"unit\": \"hu\" volumes only")
+    if not isinstance(air, str) or air not in materials:
+        raise SceneError(f"{fields.label('air')}: unknown material {shown(air)} (known: {', '.join(sorted(materials))})")
+    return air
+
+
+def _read_values(fields: Fields) -> tuple[np.ndarray, np.ndarray | None]:
+    """The voxel array as float32 (i, j, k), and a NIfTI file's affine (None for .npy)."""
+    label = fields.label("values")
+    value = fields.value("values")
+    if not isinstance(value, str):
+        raise SceneError(f"{label} must be the path of a .npy or NIfTI file, found {shown(value)}")
+    path = fields.folder.resolve(value, label)
+    if path.name.lower().endswith((".nii", ".nii.gz")):
+        values, affine = _read_nifti(path, label)
+    else:
+        values, affine = load_npy(path, label), None
+    if values.ndim != 3 or min(values.shape) < 1:
+        raise SceneError(f"{label}: {path.name} must hold a 3-D array, found shape {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise SceneError(f"{label}: {path.name} holds values that are not finite (NaN or infinity)")
+    return np.ascontiguousarray(values, dtype=np.float32), affine
+
+
+def _read_nifti(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        import nibabel
+    except ImportError:
+        raise SceneError(f"{label}: reading {path.name} needs the nibabel package (pip install nibabel), "
+                         "or save the array as .npy") from None
+    try:
+        image = nibabel.load(str(path))
+        return np.asarray(image.get_fdata(dtype=np.float32)), np.asarray(image.affine, dtype=np.float64)
+    except Exception as exc:  # nibabel raises many kinds for a bad file: each is the file's fault
+        raise SceneError(f"{label}: cannot read {path.name} as NIfTI: {exc}") from None
+
+
+def _read_affine(fields: Fields, file_affine: np.ndarray | None) -> np.ndarray:
+    """voxel -> world (4, 4): the ``affine`` field, else ``origin`` + ``spacing``, else the file's."""
+    if fields.has("affine"):
+        if fields.has("spacing") or fields.has("origin"):
+            raise SceneError(f"{fields.where}: give either 'affine' or 'origin' and 'spacing', not both")
+        affine = fields.array("affine", np.float64, 4)
+        if affine.shape != (4, 4) or not np.array_equal(affine[3], [0.0, 0.0, 0.0, 1.0]):
+            raise SceneError(f"{fields.label('affine')} must be 4 x 4 rows ending in [0, 0, 0, 1]")
+    elif fields.has("spacing") or file_affine is None:
+        spacing = _vector(fields, "spacing", positive=True)
+        affine = np.diag([*spacing, 1.0])
+        affine[:3, 3] = _vector(fields, "origin")
+    else:
+        fields.value("origin")
+        affine = file_affine
+    if not abs(np.linalg.det(affine[:3, :3])) > 0:
+        raise SceneError(f"{fields.where}: the volume's affine is singular (voxels of no volume)")
+    return affine
+
+
+def _vector(fields: Fields, name: str, positive: bool = False) -> np.ndarray:
+    label = fields.label(name)
+    value = fields.value(name)
+    if value is None:
+        raise SceneError(f"{fields.where}: missing field {name!r} (or give 'affine')")
+    try:
+        vector = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        vector = np.zeros(0)
+    if vector.shape != (3,) or not np.all(np.isfinite(vector)) or (positive and not np.all(vector > 0)):
+        kind = "positive numbers" if positive else "numbers"
+        raise SceneError(f"{label} must be three {kind}, found {shown(value)}")
+    return vector
