@@ -299,6 +299,10 @@ def test_bad_controls_are_one_line_errors_naming_them(scene, tmp_path):
     props.dicom_channel = "intensity"
     assert '"DICOM Output"' in render_report(scene)
     props.output_intensity = True
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "projections.dcm").write_bytes(b"")  # refused before anything is rendered
+    assert "projections.dcm already exists" in render_report(scene)
+    assert not (tmp_path / "out" / "view_0000.exr").exists()
     props.write_files = False
     assert '"DICOM" (Output panel)' in render_report(scene) and "Write Files" in render_report(scene)
 

@@ -151,6 +151,8 @@ class RenderJob:
         self.out_dir = resolve_output_dir(s.output_dir, self.scene.frame_current) if s.write_files else None
         self.frame_sets = self._frame_sets()
         self._plans = self._plan_folders() if self.out_dir is not None else {}
+        if self.out_dir is not None:
+            self._check_files_of_folders()
         from ..compute.io.output import PreviewWindow
         from ..compute.opencl.device import choose_device
 
@@ -354,6 +356,23 @@ class RenderJob:
         self.finished = True
         return self.written
 
+    def _check_files_of_folders(self) -> None:
+        """Before anything is rendered: the DICOM and toolkit files can be written (none is there
+        unless Overwrite), so a long render does not end in a refusal."""
+        from ..compute.io.files import check_output_targets
+        from ..compute.reconstruction.toolkits import toolkit_files
+
+        s = self.settings
+        for folder, views in self.frame_sets:
+            names = [DICOM_FILE] if s.write_dicom else []
+            if s.export_toolkit_geometry:
+                names += list(toolkit_files(self._geometry_of(views))[0])
+            check_output_targets(self._folder(folder), names, overwrite=s.overwrite)
+
+    def _geometry_of(self, views: list):
+        """The geometry of a folder's views (all of them: the scene's own)."""
+        return (self.compute_scene if len(views) == self.total else self._subscene(views)).geometry
+
     def _files_of_folder(self, folder: Path, views: list) -> list[Path]:
         """What the engine's CLI makes from a finished render folder (``export-geometry``, ``dicom``),
         as the Output panel asks."""
@@ -362,8 +381,7 @@ class RenderJob:
         if s.export_toolkit_geometry:
             from ..compute.cli import write_toolkit_files
 
-            scene = self.compute_scene if len(views) == self.total else self._subscene(views)
-            written += write_toolkit_files(scene.geometry, folder, overwrite=s.overwrite)
+            written += write_toolkit_files(self._geometry_of(views), folder, overwrite=s.overwrite)
         if s.write_dicom:
             from ..compute.io.dicom import render_folder_frames, write_dicom
 
