@@ -27,7 +27,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import SceneError
-from .materials import MaterialSpec, _xraylib
+from .materials import MaterialSpec, _xraylib, mean_transmission
 
 # Shorthands for the usual scintillators: their NIST compound names in xraylib (density 4.51 and 7.44 g/cm^3)
 CONVERTER_NAMES = {"CsI": "Cesium Iodide", "Gd2O2S": "Gadolinium Oxysulfide"}
@@ -110,22 +110,16 @@ def escape_integral(mu, mu_line, thickness_mm) -> np.ndarray:
     """int_0^t mu exp(-mu x) P(x) dx for the slab escape probability P of the module docstring.
 
     For one direction cosine ``c`` and ``b = mu_line / c``, the front face gives
-    ``mu (1 - exp(-(mu + b) t)) / (mu + b)`` and the back face
+    ``mu (1 - exp(-(mu + b) t)) / (mu + b) = mu t g((mu + b) t)`` and the back face
     ``mu (exp(-mu t) - exp(-b t)) / (b - mu) = mu t exp(-min(mu, b) t) g(|b - mu| t)``,
-    ``g(a) = (1 - exp(-a)) / a``, which stays finite where ``b = mu``."""
+    ``g(a) = (1 - exp(-a)) / a`` (``materials.mean_transmission``), finite where ``b = mu``."""
     mu = np.asarray(mu, dtype=np.float64)[..., None]
     c, weights = _direction_rule()
     b = mu_line / c
     t = thickness_mm
-    front = mu * -np.expm1(-(mu + b) * t) / (mu + b)
-    back = mu * t * np.exp(-np.minimum(mu, b) * t) * _one_minus_exp_over(np.abs(b - mu) * t)
+    front = mu * t * mean_transmission((mu + b) * t)
+    back = mu * t * np.exp(-np.minimum(mu, b) * t) * mean_transmission(np.abs(b - mu) * t)
     return 0.5 * ((front + back) @ weights)
-
-
-def _one_minus_exp_over(a: np.ndarray) -> np.ndarray:
-    """(1 - exp(-a)) / a, 1 at a = 0."""
-    safe = np.where(a > 0, a, 1.0)
-    return np.where(a > 1e-12, -np.expm1(-safe) / safe, 1.0 - a / 2)
 
 
 @lru_cache(maxsize=1)

@@ -157,6 +157,14 @@ def _composition_spec(name: str, fields: Fields) -> MaterialSpec:
     return _composition_material(name, fields.value("composition"), density, fields.where)
 
 
+def mean_transmission(a) -> np.ndarray:
+    """(1 - exp(-a)) / a, 1 at a = 0: the transmission exp(-a u) of a layer of optical thickness
+    ``a`` averaged over a uniform depth u in [0, 1] (a converter's escape, an anode's heel)."""
+    a = np.asarray(a, dtype=np.float64)
+    safe = np.where(a > 0, a, 1.0)
+    return np.where(a > 1e-12, -np.expm1(-safe) / safe, 1.0 - a / 2)
+
+
 def attenuation_table(materials: dict, energies_keV) -> np.ndarray:
     """mu in 1/mm, shape (n_materials, n_energies), rows in ``materials`` order.
 

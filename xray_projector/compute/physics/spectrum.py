@@ -23,7 +23,7 @@ import numpy as np
 
 from ..checks import DataFolder, Field, Fields, FieldSet, finite_number, numeric_array
 from ..errors import SceneError
-from .tube import read_tube
+from .tube import CATHODE_SIDES, AnodeHeel, anode_edges_keV, read_tube
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ class Spectrum:
     photons: np.ndarray
     edges_keV: np.ndarray | None = None
     source: str = ""
-    heel: object = None  # a physics.tube.TubeModel whose spectrum changes across the field, or None
+    heel: object = None  # a tube.TubeModel or tube.AnodeHeel: the spectrum changes across the field; or None
 
     def __post_init__(self):
         energies = np.atleast_1d(np.asarray(self.energies_keV, dtype=np.float64))
@@ -145,11 +145,14 @@ HEEL_POSITIONS = 7  # off-axis tube spectra per field (SpekPy: seconds each); pi
 
 def heel_weights(spectrum: Spectrum, offsets_mm, sdd_mm: float) -> np.ndarray:
     """(bins, positions): each bin's photons at detector positions ``offsets_mm`` towards the
-    cathode of ``spectrum.heel`` (a ``tube.TubeModel``) relative to the central ray's, with
-    SpekPy's inverse square taken out (that fall-off is the scene's ``inverse_square``); positions
-    between ``HEEL_POSITIONS`` off-axis spectra are linear interpolations."""
+    cathode of ``spectrum.heel`` relative to the central ray's. A ``tube.AnodeHeel`` computes them
+    from the anode's self-filtration; a ``tube.TubeModel`` from SpekPy's off-axis spectra, with
+    SpekPy's inverse square taken out (that fall-off is the scene's ``inverse_square``), positions
+    between ``HEEL_POSITIONS`` of them linear interpolations."""
     tube = spectrum.heel
     offsets = np.asarray(offsets_mm, dtype=np.float64)
+    if isinstance(tube, AnodeHeel):
+        return tube.relative_photons(spectrum.energies_keV, offsets, sdd_mm)
     nodes = np.unique(offsets)
     if nodes.size > HEEL_POSITIONS:
         nodes = np.linspace(offsets.min(), offsets.max(), HEEL_POSITIONS)
@@ -271,6 +274,11 @@ SPECTRUM_FIELDS = FieldSet(
                        "at the materials' K and L edges and the detector's thresholds; `false`: every sample is a "
                        "line at its exact energy. Default `true` for `csv` and `tube`; for `energies_keV` lists "
                        "`true` only when `bin_width_keV` is given as a number"),
+    Field("cathode_side", f"with `csv` or `energies_keV`: the heel effect of a tungsten anode, "
+                          f"{', '.join(f'`{c}`' for c in CATHODE_SIDES)}, the detector direction from the anode "
+                          "towards the cathode; approximated from the anode's self-filtration, the kVp taken as the "
+                          "spectrum's highest energy (docs/physics.md). A `tube` has its own"),
+    Field("anode_angle_deg", "with `cathode_side`: the anode angle, degrees, between 0 and 90", default=12.0),
 )
 
 
@@ -291,12 +299,18 @@ def spectrum_from_spec(spec, base_dir=None, where: str = "spectrum", split_keV=(
 
 
 def _spectrum_of(fields: Fields, split_keV) -> Spectrum:
+    heel_asked = fields.has("cathode_side") or fields.has("anode_angle_deg")
+    if heel_asked and not (fields.has("csv") or fields.has("energies_keV")):
+        where = "the tube's own 'cathode_side'" if fields.has("tube") else "a spectrum with a kVp ('csv' or 'energies_keV')"
+        raise SceneError(f"{fields.label('cathode_side')} and 'anode_angle_deg': the heel effect here needs {where}")
     if fields.has("energy_keV"):
         return _mono(fields.value("energy_keV"), fields.label("energy_keV"))
     inline = not (fields.has("csv") or fields.has("tube"))
     width = _bin_width(fields, inline)
+    if fields.has("cathode_side"):
+        split_keV = tuple(split_keV) + anode_edges_keV()  # mu of the anode jumps there
     if fields.has("csv"):
-        return load_spectrum_csv(fields.path("csv"), width, split_keV)
+        return _with_anode_heel(load_spectrum_csv(fields.path("csv"), width, split_keV), fields)
     if fields.has("tube"):
         tube = read_tube(fields.value("tube"), fields.label("tube"))
         spectrum = spectrum_from_samples(*tube.samples(), width, source=tube.label, split_keV=split_keV)
@@ -309,8 +323,24 @@ def _spectrum_of(fields: Fields, split_keV) -> Spectrum:
     if fields.has("energies_keV") and fields.has("photons"):
         energies = numeric_array(fields.value("energies_keV"), fields.label("energies_keV"), "a list of numbers")
         photons = numeric_array(fields.value("photons"), fields.label("photons"), "a list of numbers")
-        return spectrum_from_samples(energies, photons, width, source=fields.where, split_keV=split_keV)
+        return _with_anode_heel(spectrum_from_samples(energies, photons, width, source=fields.where,
+                                                      split_keV=split_keV), fields)
     raise SceneError(f"{fields.where}: needs 'energy_keV', 'csv', 'tube', or 'energies_keV' with 'photons'")
+
+
+def _with_anode_heel(spectrum: Spectrum, fields: Fields) -> Spectrum:
+    """The spectrum with the ``tube.AnodeHeel`` its ``cathode_side`` asks for (kVp: its highest energy)."""
+    side = fields.string("cathode_side", CATHODE_SIDES)
+    angle = fields.number("anode_angle_deg", positive=True)
+    if side is None:
+        if fields.has("anode_angle_deg"):
+            raise SceneError(f"{fields.label('anode_angle_deg')} needs {fields.label('cathode_side')} (the heel effect's direction)")
+        return spectrum
+    if angle >= 90:
+        raise SceneError(f"{fields.label('anode_angle_deg')} must lie between 0 and 90 degrees, found {angle:g}")
+    edges = spectrum.edges_keV
+    kvp = float(np.max(edges)) if edges is not None else float(spectrum.energies_keV[spectrum.photons > 0].max())
+    return replace(spectrum, heel=AnodeHeel(angle, side, kvp))
 
 
 def _bin_width(fields: Fields, inline: bool) -> float | None:

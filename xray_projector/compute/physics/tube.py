@@ -10,6 +10,10 @@ Blender installation needs it installed into Blender's Python to use
 The spectrum is sampled at ``SAMPLE_KEV`` spacing and then rebinned to the
 scene's ``bin_width_keV`` by ``physics.spectrum.spectrum_from_samples``, so
 the photon total is kept exactly.
+
+A spectrum that does not come from SpekPy (a CSV file, inline samples) gets its heel
+effect from ``AnodeHeel``: the self-filtration of the photons in the tungsten anode, whose
+path out of the anode grows as the take-off angle shrinks towards the anode side.
 """
 
 from __future__ import annotations
@@ -21,10 +25,17 @@ import numpy as np
 
 from ..checks import Field, Fields, FieldSet, finite_number
 from ..errors import SceneError
+from .materials import material_from_spec, mean_transmission
 
 SAMPLE_KEV = 0.25  # SpekPy's energy step; fine enough for 0.5 keV bins and up
 TARGETS = ("W", "Mo", "Rh")
 CATHODE_SIDES = ("+u", "-u", "+v", "-v")
+TUNGSTEN = {"composition": "W", "density": 19.3}
+# Photons of energy E come from depths up to the fraction of the Kanaya-Okayama electron range in
+# tungsten at which Thomson-Whiddington slowing leaves the electrons E: x_E = f R (1 - (E/kVp)^2).
+# f was fitted to SpekPy's off-axis spectra (80-150 kVp, 10 and 16 degrees, 7 degrees either side;
+# docs/physics.md): 1/3 of the range, 4.1 um at 100 kVp.
+PRODUCTION_RANGE_FRACTION = 0.33
 
 
 @dataclass(frozen=True)
@@ -115,3 +126,38 @@ def _spekpy_samples(kvp: float, angle: float, filtration: tuple, target: str, x_
     if x_cm == 0.0 and not np.any(photons > 0):  # off the axis, beyond the anode's shadow, none is right
         raise SceneError(f"spectrum: the filtration {dict(filtration)} absorbs the whole {kvp:g} kVp spectrum")
     return np.asarray(energies, dtype=np.float64), photons
+
+
+def kanaya_okayama_range_mm(kvp: float) -> float:
+    """Electron range in tungsten (Kanaya and Okayama, J. Phys. D 5 (1972) 43):
+    0.0276 A E^1.67 / (Z^0.889 rho) um, E in keV, A = 183.84, Z = 74, rho = 19.3 g/cm^3."""
+    return 0.0276 * 183.84 * kvp**1.67 / (74**0.889 * TUNGSTEN["density"]) * 1e-3
+
+
+@dataclass(frozen=True)
+class AnodeHeel:
+    """The heel effect of a tungsten anode of ``angle`` degrees without SpekPy: photons of energy E
+    are made uniformly over depths 0 to ``x_E`` (``PRODUCTION_RANGE_FRACTION``) below the anode's
+    face and leave it at the take-off angle ``angle + atan(offset / sdd)``, through
+    ``depth / sin(take-off)`` of tungsten. ``cathode_side`` as for a ``TubeModel``."""
+
+    angle: float
+    cathode_side: str
+    kvp: float
+
+    def relative_photons(self, energies_keV, offsets_mm, sdd_mm: float) -> np.ndarray:
+        """(bins, positions): each energy's photons at ``offsets_mm`` towards the cathode relative
+        to the central ray's; zero where the take-off angle is not positive (the anode's shadow)."""
+        energies = np.asarray(energies_keV, dtype=np.float64)[:, None]
+        depth = PRODUCTION_RANGE_FRACTION * kanaya_okayama_range_mm(self.kvp) * np.clip(1.0 - (energies / self.kvp) ** 2, 0.0, None)
+        thickness = material_from_spec("anode", TUNGSTEN).mu(energies) * depth  # mu x_E, along the face's normal
+        central = mean_transmission(thickness / np.sin(np.radians(self.angle)))
+        take_off = np.radians(self.angle) + np.arctan(np.asarray(offsets_mm, dtype=np.float64) / sdd_mm)[None, :]
+        shadowed = take_off <= 0
+        outward = mean_transmission(thickness / np.where(shadowed, 1.0, np.sin(take_off)))
+        return np.where(shadowed, 0.0, outward / central)
+
+
+def anode_edges_keV() -> tuple[float, ...]:
+    """Tungsten's absorption edges: a spectrum whose heel is ``AnodeHeel``'s is split there."""
+    return material_from_spec("anode", TUNGSTEN).edges_keV()
