@@ -528,6 +528,8 @@ def rtk_geometry_xml(geometry) -> str:
             global_names.add(key)
             if key in ("sid", "sdd") or values[0] != 0.0:
                 lines.append(f"  <{tag}>{_num(values[0])}</{tag}>")
+    if geometry.cylindrical:  # RTK's curved detector: columns by arc length, the matrices as for the flat one
+        lines.append(f"  <RadiusCylindricalDetector>{_num(geometry.detector_radius)}</RadiusCylindricalDetector>")
     for k in range(len(matrices)):
         lines.append("  <Projection>")
         lines.append(f"    <GantryAngle>{_num(p['gantry_angle'][k])}</GantryAngle>")
