@@ -238,3 +238,15 @@ def test_fdk_of_a_sphere_seen_by_a_cylindrical_detector_gives_back_its_mu_at_its
     weights = np.where(volume > 0.5 * mu, volume, 0.0)
     found = [(weights * axis).sum() / weights.sum() for axis in (xs[None, None, :], ys[None, :, None])]
     np.testing.assert_allclose(found, centre[:2], atol=0.1)
+
+
+def test_toolkit_exports_for_flat_detectors_leave_a_cylindrical_sweep_out_naming_why():
+    from xray_projector.compute.reconstruction.fdk import astra_cone_vec
+    from xray_projector.compute.reconstruction.toolkits import RTK_FILE, toolkit_files
+
+    geometry = read_geometry(cylindrical(views=4), "t")
+    files, left_out = toolkit_files(geometry)
+    assert list(files) == [RTK_FILE] and b"<RadiusCylindricalDetector>1000.0</RadiusCylindricalDetector>" in files[RTK_FILE]
+    assert left_out and all("detector is cylindrical" in why for why in left_out.values())
+    with pytest.raises(SceneError, match="ASTRA cone_vec: .* cylindrical"):
+        astra_cone_vec(geometry)

@@ -574,6 +574,8 @@ def astra_cone_vec(geometry, voxel_size: float = 1.0) -> np.ndarray:
     (rows, views, columns) without flipping. The rows are
     ``toolkit_geometry.cone_vec_rows``; the pixel size must match the matrices.
     """
+    if geometry.cylindrical:
+        raise SceneError("ASTRA cone_vec: the rows describe a flat detector; this sweep's detector is cylindrical")
     vectors = cone_vec_rows(geometry.matrices, geometry.detector, geometry.pixel_size)
     if not np.allclose(np.linalg.norm(vectors[:, 9:12], axis=1), float(geometry.pixel_size[1]), rtol=1e-6):
         raise SceneError("geometry export: the pixel size does not match the projection matrices")

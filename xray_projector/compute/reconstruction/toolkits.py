@@ -193,12 +193,19 @@ EXPORTS = {
 }
 
 
+# the exports that describe a cylindrical detector (the others' files would put its columns on a plane)
+CURVED_EXPORTS = {RTK_FILE}
+
+
 def toolkit_files(geometry) -> tuple[dict[str, bytes], dict[str, str]]:
     """File name -> contents of every toolkit geometry that fits ``geometry``, and file name ->
     why for those left out (RTK's XML needs a circular or helical sweep; LEAP, TIGRE and CIL perpendicular
     pixel axes of one size)."""
     files, left_out = {}, {}
     for name, export in EXPORTS.items():
+        if geometry.cylindrical and name not in CURVED_EXPORTS:
+            left_out[name] = f"{name} describes a flat detector; this sweep's detector is cylindrical"
+            continue
         try:
             files[name] = export(geometry)
         except SceneError as exc:
