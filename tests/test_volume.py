@@ -195,6 +195,7 @@ def test_a_spectral_render_of_hounsfield_units_takes_each_bins_mu(tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
+    ({"unit": None}, "missing field 'unit'"),
     ({"unit": "kelvin"}, "field 'unit' must be one of 'mu', 'hu'"),
     ({"air": "water"}, "field 'air' applies to \"unit\": \"hu\" volumes only"),
     ({"unit": "hu", "air": "lead"}, "field 'air': unknown material 'lead'"),

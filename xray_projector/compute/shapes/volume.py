@@ -31,10 +31,10 @@ HU_SCALE = 1e-3  # HU per unit contrast against water: mu = mu_w + HU * 1e-3 * (
 VOLUME_FIELDS = FieldSet(
     "volume",
     Field("values", "the voxel values: a `.npy` file of a 3-D array indexed `[i, j, k]`, or a NIfTI file "
-                    "(`.nii`, `.nii.gz`; needs the nibabel package)", need="volume: yes"),
+                    "(`.nii`, `.nii.gz`; needs the nibabel package)", required=True),
     Field("unit", '`"mu"` (1/mm at the scene\'s `energy_keV`, scaled across energies as `material`) or `"hu"` '
                   "(Hounsfield units: `material` is the water of HU 0, `air` the air of HU -1000)",
-          need="volume: yes"),
+          required=True),
     Field("air", 'with `"unit": "hu"`: the material of HU -1000 (a key of `materials`); absent: vacuum (mu 0)'),
     Field("affine", "`4 x 4` rows mapping voxel `(i, j, k, 1)` to world mm (last row `0 0 0 1`); or give "
                     "`origin` and `spacing`; default for NIfTI the file's affine"),
@@ -95,10 +95,7 @@ class VolumeObject:
 
 def read_volume_object(obj: dict, label: str, folder: DataFolder, materials: dict) -> VolumeObject:
     """A ``"type": "volume"`` object of a scene file."""
-    fields = Fields(obj, label, VOLUME_FIELDS, folder)
-    for key in ("material", "values", "unit"):
-        if not fields.has(key):
-            raise SceneError(f"{label}: missing field {key!r}")
+    fields = Fields(obj, label, VOLUME_FIELDS, folder)  # a required field missing is an error naming it
     material, priority = read_material_and_priority(fields, materials)
     unit = fields.string("unit", UNITS)
     air = _air_material(fields, unit, materials)
