@@ -20,6 +20,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
+from test_addon_materials import RecordingLayout  # noqa: E402  (records what a panel draws)
 
 bpy = blender_env.bpy
 
@@ -307,34 +308,9 @@ def test_bad_controls_are_one_line_errors_naming_them(scene, tmp_path):
     assert '"DICOM" (Output panel)' in render_report(scene) and "Write Files" in render_report(scene)
 
 
-class FakeLayout:
-    """Records the properties a panel draws."""
-
-    def __init__(self, log):
-        self.log = log
-        self.use_property_split = False
-        self.active = True
-        self.enabled = True
-        self.scale_y = 1.0
-
-    def column(self, **kwargs):
-        return self
-
-    row = column
-
-    def prop(self, _props, name, **kwargs):
-        self.log.append(name)
-
-    def operator(self, *args, **kwargs):
-        pass
-
-    def label(self, **kwargs):
-        pass
-
-
 def drawn(scene, panel: str) -> list:
     log = []
-    getattr(bpy.types, panel).draw(SimpleNamespace(layout=FakeLayout(log)), SimpleNamespace(scene=scene))
+    getattr(bpy.types, panel).draw(SimpleNamespace(layout=RecordingLayout(log)), SimpleNamespace(scene=scene))
     return log
 
 

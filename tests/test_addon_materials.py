@@ -203,6 +203,9 @@ class RecordingLayout:
     def label(self, text="", **kwargs):
         self.log.append(text)
 
+    def operator(self, idname, **kwargs):
+        self.log.append(idname)
+
 
 def test_a_nurbs_spline_takes_the_material_of_its_slot(scene):
     ob = blender_env.nurbs_sphere()
