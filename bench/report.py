@@ -537,6 +537,31 @@ def scatter_reference_section() -> list[str]:
     return lines
 
 
+def focal_spot_section() -> list[str]:
+    lines = [
+        "## Focal spot cost (issue 18): \"auto\" sample counts",
+        "",
+        "One view of a water ball (radius 40 mm, 600 mm from the source at its near side, sdd 1000 mm, 256×192",
+        "pixels of 0.5 mm, 1.3 pixels of penumbra per mm of spot), a 1 mm spot, noise-free line integrals:",
+        "every spot sample is one projection. The Gaussian spot's `\"auto\"` count keeps its pixel-integrated",
+        "penumbra within 1 % of the continuous spot's (docs/physics.md); the former 3×3 Gauss–Hermite default",
+        "left 5.4 % at this width (auto: 0.92 %). `python bench/focal_spot.py`: medians of wall ms after one",
+        "warm-up.",
+        "",
+        *table_head("device", "host", *(f"{name} ms (samples)" for name in FOCAL_SPOTS)),
+    ]
+    for record in load("focal-spot"):
+        m, spots = record["machine"], record["spots"]
+        cells = " | ".join(f"{spots[name]['wall_ms']:.0f} ({spots[name]['samples'][0]}×{spots[name]['samples'][1]})"
+                           for name in FOCAL_SPOTS)
+        lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {cells} |")
+    lines.append("| GPU | - | " + " | ".join("unmeasured" for _ in FOCAL_SPOTS) + " |")
+    return lines
+
+
+FOCAL_SPOTS = ("point source", "uniform, auto", "gaussian 3x3 (the former default)", "gaussian, auto")
+
+
 def sweep_wall_section() -> list[str]:
     """Issue 17: where a sweep's wall time goes (bench/profile_sweep.py) and how cost grows (bench/scaling.py)."""
     lines = ["## Sweep wall time against device time (issue 17)", "",
@@ -598,7 +623,8 @@ def joined(rows: list[dict], key: str, spec: str) -> str:
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
-                trajectories_section(), spectral_binning_section(), scatter_reference_section()]
+                trajectories_section(), spectral_binning_section(), scatter_reference_section(),
+                focal_spot_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
