@@ -250,3 +250,21 @@ def test_toolkit_exports_for_flat_detectors_leave_a_cylindrical_sweep_out_naming
     assert left_out and all("detector is cylindrical" in why for why in left_out.values())
     with pytest.raises(SceneError, match="ASTRA cone_vec: .* cylindrical"):
         astra_cone_vec(geometry)
+
+
+def test_the_float64_reference_traces_a_cylindrical_view_along_the_curved_rays():
+    from xray_projector.compute.reference import reference_view
+
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0},
+                                  cylindrical(start_angle=40.0, detector_radius=1300.0)))
+    full = convex_chord(*rays(*pixel_centres(40.0, 1300.0)), planes)
+    pixels = np.argwhere(full >= 0)[::23][:, ::-1]  # (i, j) of every 23rd pixel, in the ball and beside it
+    traced = reference_view(scene, 0, pixels)
+    truth = full[pixels[:, 1], pixels[:, 0]]
+    assert np.count_nonzero(truth > 10.0) >= 10 and np.count_nonzero(truth == 0) >= 10
+    np.testing.assert_allclose(traced["path_length.water"], truth, atol=1e-9)

@@ -248,6 +248,9 @@ class _Response:
         if scene.geometry.exposure_time > 0:
             raise SceneError(f"{scene.source}: geometry: field 'exposure_time': gradients are made for views at "
                              "one time each (no motion blur)")
+        if scene.geometry.cylindrical:
+            raise SceneError(f"{scene.source}: geometry: field 'detector_shape': gradients are made for flat "
+                             "detectors (one matrix per view)")
         refuse_volumes(scene, "the gradient")
         self.output = output
         self.i0 = float(scene.i0)

@@ -9,7 +9,8 @@ compare the OpenCL engine against it.
 Method, per view:
 
 1. Every ray leaves the source ``S`` (null vector of ``P``) along
-   ``d = M^-1 (i, j, 1)``; distances use ``d / |d|``.
+   ``d = M^-1 (i, j, 1)``; distances use ``d / |d|``. On a cylindrical detector each
+   column is traced through its own one-column view (``geometry.column_matrices``).
 2. Ray/triangle candidates are culled by the triangle's bounding box on the
    detector (triangles with a vertex at or behind the source plane are
    tested against every ray). Culling is conservative; the test below decides.
@@ -53,7 +54,7 @@ import operator
 import numpy as np
 
 from .errors import SceneError
-from .geometry import source_position
+from .geometry import column_matrices, source_position
 from .shapes.volume import VolumeObject
 
 __all__ = ["reference_fragments", "reference_render", "reference_view"]
@@ -110,7 +111,10 @@ def reference_view(scene, view_index: int, pixels=None) -> dict:
     time = float(geometry.times[index])
     rays, inverse = np.unique(requested, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    traced = _trace(scene, matrix, time, rays, width, height)
+    if geometry.cylindrical:
+        traced = _trace_columns(scene, index, time, rays)
+    else:
+        traced = _trace(scene, matrix, time, rays, width, height)
 
     line_integral = traced["line_integral"][inverse].reshape(shape)
     result = {"line_integral": line_integral, "intensity": scene.i0 * np.exp(-line_integral)}
@@ -160,6 +164,8 @@ def reference_fragments(scene, view_index: int, pixels) -> dict:
     none).
     """
     geometry = scene.geometry
+    if geometry.cylindrical:  # its callers (gradients) take one matrix per view
+        raise SceneError(f"{scene.source}: reference_fragments: flat detectors only")
     index = operator.index(view_index) % geometry.views
     rays = np.unique(_check_pixels(pixels, geometry.width, geometry.height), axis=0)
     time = float(geometry.times[index])
@@ -249,6 +255,26 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
         "direction": d_unit,
         "source": source,
     }
+
+
+def _trace_columns(scene, view: int, time: float, rays) -> dict:
+    """``_trace``'s per-ray results on a cylindrical detector: each column's rays traced through
+    its own one-column flat view (``geometry.column_matrices``), whose rays are the exact ones."""
+    geometry = scene.geometry
+    columns = column_matrices(geometry.matrices[view], geometry.width, geometry.pixel_size, geometry.detector_radius)
+    names = scene.material_names()
+    out = {"line_integral": np.zeros(len(rays)), "path_length": {name: np.zeros(len(rays)) for name in names},
+           "unpaired": np.zeros(len(rays), bool), "ties": 0}
+    for column in np.unique(rays[:, 0]):
+        pick = rays[:, 0] == column
+        own = rays[pick] * [0, 1]  # the column's pixels sit at u = 0 of its view
+        traced = _trace(scene, columns[column], time, own, 1, geometry.height)
+        out["line_integral"][pick] = traced["line_integral"]
+        out["unpaired"][pick] = traced["unpaired"]
+        out["ties"] += traced["ties"]
+        for name in names:
+            out["path_length"][name][pick] = traced["path_length"][name]
+    return out
 
 
 class _RayGrid:
