@@ -55,6 +55,8 @@ class ConverterLayer:
     material: MaterialSpec
     thickness_mm: float
     lines: tuple = field(default=(), compare=False)
+    # escape probabilities by energy grid: Detector.response asks for the same bins once per view
+    _escapes: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self):
         if self.material.kind != "composition":
@@ -71,6 +73,13 @@ class ConverterLayer:
         """(lines, energies) arrays: per incident photon of each energy, the probability that
         each K line escapes, and the lines' energies (keV)."""
         energies = np.atleast_1d(np.asarray(energies_keV, dtype=np.float64))
+        key = energies.tobytes()
+        if key not in self._escapes:
+            self._escapes[key] = self._escape(energies)
+        probability, line_energies = self._escapes[key]
+        return probability.copy(), line_energies.copy()
+
+    def _escape(self, energies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mu = self.material.mu(energies)
         line_energies = np.array([line.energy_keV for line in self.lines])
         probability = np.zeros((len(self.lines), energies.size))
