@@ -244,3 +244,52 @@ def test_the_reference_and_the_gradients_refuse_a_volume_naming_it(tmp_path):
         reference_render(scene)
     with pytest.raises(SceneError, match="object 'ct' is a voxel volume, which the gradient does not"):
         vjp(scene, np.ones((2, DETECTOR[1], DETECTOR[0])), wrt=("mu",))
+
+
+def write_ct_series(folder, hu, origin, spacing, rotation):
+    """``hu`` [i, j, k] as a DICOM CT series (int16 with slope 1, intercept -1024), one file a slice k,
+    written in shuffled order: column i along rotation's first axis, row j along its second."""
+    pydicom = pytest.importorskip("pydicom", reason="pydicom not installed (pinned in requirements.txt)")
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    folder.mkdir()
+    for k in np.random.default_rng(3).permutation(hu.shape[2]):
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2"  # CT Image Storage
+        meta.MediaStorageSOPInstanceUID = generate_uid()
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds = FileDataset(None, {}, file_meta=meta, preamble=b"\0" * 128)
+        ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
+        ds.Modality = "CT"
+        ds.ImageOrientationPatient = [*rotation[:, 0], *rotation[:, 1]]
+        ds.ImagePositionPatient = list(origin + k * spacing[2] * rotation[:, 2])
+        ds.PixelSpacing = [spacing[1], spacing[0]]  # between rows (j), between columns (i)
+        ds.Rows, ds.Columns = hu.shape[1], hu.shape[0]
+        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+        ds.RescaleSlope, ds.RescaleIntercept = 1, -1024
+        ds.PixelData = np.ascontiguousarray((hu[:, :, k].T + 1024).astype(np.int16)).tobytes()
+        ds.save_as(str(folder / f"slice{k:03d}.dcm"), enforce_file_format=True)
+    return pydicom
+
+
+def test_a_dicom_series_reads_as_the_array_and_affine_it_was_written_from(tmp_path):
+    rotation = rotation_about((0.0, 0.0, 1.0), 30.0)
+    hu = np.random.default_rng(1).integers(-1000, 1500, SHAPE).astype(np.float64)
+    write_ct_series(tmp_path / "series", hu, ORIGIN, SPACING, rotation)
+    from_dicom = volume_scene(tmp_path, np.zeros(SHAPE), {"values": "series", "unit": "hu", "origin": None, "spacing": None})
+    volume = from_dicom.objects[0]
+    np.testing.assert_array_equal(volume.values, hu)
+    expected = np.eye(4)
+    expected[:3, :3], expected[:3, 3] = rotation @ np.diag(SPACING), ORIGIN
+    np.testing.assert_allclose(volume.affine, expected, atol=1e-9)
+    as_array = volume_scene(tmp_path, hu, {"unit": "hu", "affine": expected.tolist(), "origin": None, "spacing": None})
+    np.testing.assert_array_equal(render(from_dicom)["line_integral"], render(as_array)["line_integral"])
+
+
+def test_a_dicom_folder_with_unequal_slice_gaps_is_refused(tmp_path):
+    write_ct_series(tmp_path / "series", np.zeros(SHAPE), ORIGIN, SPACING, np.eye(3))
+    (tmp_path / "series" / "slice005.dcm").unlink()
+    with pytest.raises(SceneError, match=r"field 'values': the slices of series are not equally spaced"):
+        volume_scene(tmp_path, np.zeros(SHAPE), {"values": "series", "unit": "hu", "origin": None, "spacing": None})

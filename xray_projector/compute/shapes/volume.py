@@ -30,14 +30,15 @@ HU_SCALE = 1e-3  # HU per unit contrast against water: mu = mu_w + HU * 1e-3 * (
 
 VOLUME_FIELDS = FieldSet(
     "volume",
-    Field("values", "the voxel values: a `.npy` file of a 3-D array indexed `[i, j, k]`, or a NIfTI file "
-                    "(`.nii`, `.nii.gz`; needs the nibabel package)", required=True),
+    Field("values", "the voxel values: a `.npy` file of a 3-D array indexed `[i, j, k]`, a NIfTI file "
+                    "(`.nii`, `.nii.gz`; needs the nibabel package) or a folder of one DICOM series (one slice a "
+                    "file, rescaled to HU or whatever the modality's unit is; pydicom)", required=True),
     Field("unit", '`"mu"` (1/mm at the scene\'s `energy_keV`, scaled across energies as `material`) or `"hu"` '
                   "(Hounsfield units: `material` is the water of HU 0, `air` the air of HU -1000)",
           required=True),
     Field("air", 'with `"unit": "hu"`: the material of HU -1000 (a key of `materials`); absent: vacuum (mu 0)'),
     Field("affine", "`4 x 4` rows mapping voxel `(i, j, k, 1)` to world mm (last row `0 0 0 1`); or give "
-                    "`origin` and `spacing`; default for NIfTI the file's affine"),
+                    "`origin` and `spacing`; default for NIfTI and DICOM the files' own (patient mm)"),
     Field("origin", "world mm of voxel `(0, 0, 0)`'s centre (with `spacing`, instead of `affine`)",
           default=[0.0, 0.0, 0.0]),
     Field("spacing", "`[di, dj, dk]` voxel size in mm along the world axes (instead of `affine`)"),
@@ -129,7 +130,9 @@ def _read_values(fields: Fields) -> tuple[np.ndarray, np.ndarray | None]:
     if not isinstance(value, str):
         raise SceneError(f"{label} must be the path of a .npy or NIfTI file, found {shown(value)}")
     path = fields.folder.resolve(value, label)
-    if path.name.lower().endswith((".nii", ".nii.gz")):
+    if path.is_dir():
+        values, affine = _read_dicom_series(path, label)
+    elif path.name.lower().endswith((".nii", ".nii.gz")):
         values, affine = _read_nifti(path, label)
     else:
         values, affine = load_npy(path, label), None
@@ -151,6 +154,45 @@ def _read_nifti(path: Path, label: str) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(image.get_fdata(dtype=np.float32)), np.asarray(image.affine, dtype=np.float64)
     except Exception as exc:  # nibabel raises many kinds for a bad file: each is the file's fault
         raise SceneError(f"{label}: cannot read {path.name} as NIfTI: {exc}") from None
+
+
+def _read_dicom_series(folder: Path, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """A folder of one DICOM series: its slices sorted along their normal, stacked as
+    ``[column, row, slice]``, rescaled (slope, intercept); the affine from the slices' position,
+    orientation and pixel spacing (patient mm)."""
+    try:
+        import pydicom
+    except ImportError:
+        raise SceneError(f"{label}: reading the DICOM series {folder.name} needs the pydicom package "
+                         "(pip install pydicom), or save the array as .npy") from None
+    files = sorted(p for p in folder.iterdir() if p.is_file())
+    try:
+        slices = [pydicom.dcmread(str(p)) for p in files]
+        geometry = [(np.array(d.ImageOrientationPatient, dtype=np.float64), np.array(d.ImagePositionPatient, dtype=np.float64),
+                     np.array(d.PixelSpacing, dtype=np.float64)) for d in slices]
+        pixels = [d.pixel_array * float(getattr(d, "RescaleSlope", 1.0)) + float(getattr(d, "RescaleIntercept", 0.0))
+                  for d in slices]
+    except Exception as exc:  # pydicom raises many kinds for a bad file or a missing tag: each is the data's fault
+        raise SceneError(f"{label}: cannot read {folder.name} as a DICOM series: {exc}") from None
+    if not slices:
+        raise SceneError(f"{label}: the folder {folder.name} holds no DICOM files")
+    orientation, _, spacing = geometry[0]
+    if any(not np.allclose(o, orientation) or not np.allclose(s, spacing) or p.shape != pixels[0].shape
+           for (o, _, s), p in zip(geometry, pixels)):
+        raise SceneError(f"{label}: the slices of {folder.name} differ in orientation, pixel spacing or size "
+                         "(one series a folder)")
+    along_row, along_column = orientation[:3], orientation[3:]
+    normal = np.cross(along_row, along_column)
+    order = np.argsort([position @ normal for _, position, _ in geometry])
+    positions = np.array([geometry[k][1] for k in order])
+    step = (positions[-1] - positions[0]) / max(1, len(positions) - 1) if len(positions) > 1 else normal * spacing[0]
+    if len(positions) > 2 and not np.allclose(np.diff(positions, axis=0), step, atol=1e-3 * np.linalg.norm(step)):
+        raise SceneError(f"{label}: the slices of {folder.name} are not equally spaced")
+    affine = np.eye(4)
+    # PixelSpacing is (between rows, between columns); a slice's pixel_array is [row, column]
+    affine[:3, 0], affine[:3, 1], affine[:3, 2] = along_row * spacing[1], along_column * spacing[0], step
+    affine[:3, 3] = positions[0]
+    return np.stack([pixels[k].T for k in order], axis=-1), affine
 
 
 def _read_affine(fields: Fields, file_affine: np.ndarray | None) -> np.ndarray:
