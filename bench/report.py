@@ -616,6 +616,26 @@ def scaling_table() -> list[str]:
     return lines + [""]
 
 
+def cylindrical_section() -> list[str]:
+    lines = [
+        "## Cylindrical detectors (issue 16)",
+        "",
+        "`python bench/cylindrical_detector.py`. A ball of 9,024 triangles (60 mm, off the axis), SID 500,",
+        "SDD 1000 mm, pixels of 2 mm (of arc on the cylinder, radius SDD), 4 views; device ms per view",
+        "(kernels, median of 3 after a warm-up), wall ms per view, and the line integral's error against",
+        "the float64 reference along the exact rays on every 7th pixel. A cylindrical view is drawn as one",
+        "flat view per column (docs/projector.md, \"Cylindrical detectors\"): the error stays at float32",
+        "rounding, the cost grows with the columns, and on this PoCL CPU (load average 5 while measured)",
+        "the host's enqueues dominate the wall time. GPU rows: unmeasured (no GPU here).",
+        "",
+        *table_head("device", "host", "detector", "shape", "device ms/view", "wall ms/view", "max error", "RMS error"),
+    ]
+    lines += host_rows(load("cylindrical-detector"), "rows", lambda r: (
+        "×".join(map(str, r["detector"])), r["shape"], f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
+        f"{r['max_abs_error']:.1e}", f"{r['rms_error']:.1e}"))
+    return lines + ["| GPU | - | 128×32, 256×64 | flat, cylindrical | unmeasured | unmeasured | unmeasured | unmeasured |"]
+
+
 def joined(rows: list[dict], key: str, spec: str) -> str:
     return ", ".join(format(r[key], spec) for r in rows)
 
@@ -624,7 +644,7 @@ def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 trajectories_section(), spectral_binning_section(), scatter_reference_section(),
-                focal_spot_section()]
+                focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
