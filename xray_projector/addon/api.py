@@ -91,7 +91,7 @@ def render_scene(scene=None, *, progress=None, update_images: bool = True, write
 
     Keyword arguments: ``views``, ``frames`` ((A, B) or "A:B"), ``time_mode``
     ("CURRENT", "SWEEP", "EVERY_FRAME"), ``outputs`` (names from
-    line_integral, intensity, path_length), ``out_dir`` (files are written
+    line_integral, intensity, path_length, object_path_length, label), ``out_dir`` (files are written
     when it is given, or with ``write_files=True`` into the scene's output
     folder), ``device``, ``overwrite``, and any field
     of ``addon.settings.Settings`` (mm and degrees). ``progress(done, total)``

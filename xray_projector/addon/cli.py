@@ -34,7 +34,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", help="frame range A:B (or one frame A); a scene in time mode Current then renders "
                                     "every frame (refused with --time-mode current)")
     r.add_argument("--time-mode", choices=("current", "sweep", "every-frame"), help="default: the scene's setting")
-    r.add_argument("--outputs", help="comma-separated: line_integral,intensity,path_length")
+    r.add_argument("--outputs", help="comma-separated: line_integral,intensity,path_length,object_path_length,label")
     r.add_argument("--device", help="OpenCL device: P:D or part of its name")
     r.add_argument("--scene", help="scene name (default: the active scene)")
     r.add_argument("--overwrite", action="store_true", help="replace existing files")
