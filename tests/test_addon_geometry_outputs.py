@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -253,6 +254,19 @@ def test_geometry_overlay_follows_the_helix(scene):
     assert drawn.source_path[:, 2] == pytest.approx(heights, abs=1e-9)
     middle = drawn.detector.mean(axis=0)
     assert np.linalg.norm(middle - drawn.source) == pytest.approx(SDD, rel=1e-9)
+
+
+def test_a_user_geometry_preset_keeps_the_helix(scene):
+    props = helical_scene(scene)
+    props.helical_feed, props.table_feed, props.detector_shape = "TABLE_FEED", 42.0, "cylindrical"
+    expected = geometry_of(scene)
+    assert bpy.ops.xray_projector.geometry_preset_add(name="Helix Rig") == {"FINISHED"}
+    path = Path(bpy.utils.user_resource("SCRIPTS", path="presets/xray_projector/geometry")) / "Helix_Rig.py"
+    props.geometry, props.table_feed, props.start_z, props.detector_shape = "CIRCULAR", 1.0, 0.0, "flat"
+    assert bpy.ops.script.execute_preset(filepath=str(path), menu_idname="XRAY_PROJECTOR_PT_geometry_presets") \
+        == {"FINISHED"}
+    assert geometry_of(scene) == expected
+    assert bpy.ops.xray_projector.geometry_preset_add(name="Helix_Rig", remove_name=True) == {"FINISHED"}
 
 
 def test_import_sets_the_controls_of_each_geometry_type(scene, tmp_path):

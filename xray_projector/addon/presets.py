@@ -17,14 +17,15 @@ import bpy
 from bl_operators.presets import AddPresetBase
 from bl_ui.utils import PresetPanel
 
-from .setting_table import MATERIAL, SCENE_ROWS
+from .setting_table import GEOMETRY_TYPE_ROWS, MATERIAL, SCENE_ROWS
 
 # not resolved: inside the extension repository, so Blender treats the shipped presets as read-only
 PACKAGE = Path(__file__).parent.parent
 GEOMETRY_SUBDIR = "xray_projector/geometry"
 MATERIALS_SUBDIR = "xray_projector/materials"
+# with every geometry type's own fields, so a helical or file geometry's preset keeps them
 GEOMETRY_SETTINGS = ("geometry", "sid", "sdd", "detector", "pixel_size", "principal_point", "views", "arc",
-                     "start_angle")
+                     "start_angle", *(row.name for row in GEOMETRY_TYPE_ROWS))
 
 
 def _properties(names) -> list:
