@@ -24,14 +24,15 @@ def cylindrical(views=1, **extra) -> dict:
     return circular_geometry(DETECTOR, PIXEL, SID, SDD, views, detector_shape="cylindrical", **extra)
 
 
-def pixel_centres(angle_deg: float, radius: float = SDD, z: float = 0.0):
+def pixel_centres(angle_deg: float, radius: float = SDD, z: float = 0.0, shift=(0.0, 0.0)):
     """Source (3,) and pixel centres (H, W, 3) on the cylinder, built from the definition: the
-    cylinder's axis ``radius`` in front of the detector centre along the rotation axis."""
+    cylinder's axis ``radius`` in front of the detector centre along the rotation axis; ``shift``
+    moves every point by that fraction of a pixel along the columns and rows."""
     a = np.radians(angle_deg)
     source = np.array([SID * np.sin(a), -SID * np.cos(a), z])
     e_u, e_v, e_w = np.array([np.cos(a), np.sin(a), 0.0]), np.array([0.0, 0.0, -1.0]), np.array([-np.sin(a), np.cos(a), 0.0])
     width, height = DETECTOR
-    j, i = np.mgrid[0:height, 0:width]
+    j, i = np.mgrid[0:height, 0:width] + np.array(shift)[::-1, None, None]
     gamma = (i - (width - 1) / 2) * PIXEL[0] / radius
     axis = source + (SDD - radius) * e_w
     centres = (axis + (radius * np.sin(gamma))[..., None] * e_u + (radius * np.cos(gamma))[..., None] * e_w
@@ -175,6 +176,31 @@ def test_a_coarse_closed_mesh_matches_its_exact_chords_on_every_pixel_of_a_curve
         truth = convex_chord(*rays(*pixel_centres(angle)), planes)
         assert np.count_nonzero(truth > 0) > 150
         np.testing.assert_allclose(paths[k], truth, atol=2e-3)
+
+
+def test_sub_pixel_rays_of_a_cylindrical_pixel_sample_its_arc():
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    data = scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 0.05}, cylindrical(start_angle=25.0))
+    data["rays_per_pixel"] = 2
+    line = render(load_scene(data), outputs=("line_integral",))["line_integral"][0]
+    offsets = [-0.25, 0.25]  # the 2 x 2 sub-pixel centres, in pixels
+    transmission = np.mean([np.exp(-0.05 * convex_chord(*rays(*pixel_centres(25.0, shift=(du, dv))), planes))
+                            for du in offsets for dv in offsets], axis=0)
+    np.testing.assert_allclose(line, -np.log(transmission), atol=2e-4)
+    edge = np.abs(line - 0.05 * convex_chord(*rays(*pixel_centres(25.0)), planes))
+    assert edge.max() > 0.05  # pixels on the ball's outline: the sub-pixel rays do differ from the centre's
+
+
+def test_geometry_json_records_the_detector_shape_and_radius():
+    from xray_projector.compute.io.output import geometry_document
+
+    document = geometry_document(read_geometry(cylindrical(detector_radius=1250.0), "t"))
+    assert document["detector_shape"] == "cylindrical" and document["detector_radius"] == 1250.0
+    assert "detector_radius" not in geometry_document(read_geometry(circular_geometry(DETECTOR, PIXEL, SID, SDD), "t"))
 
 
 def test_a_helical_sweep_takes_a_cylindrical_detector_too():
