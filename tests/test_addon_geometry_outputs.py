@@ -219,6 +219,7 @@ def test_cylindrical_detector_renders_as_the_engine_does(scene, tmp_path):
     props.detector_radius = 0.0
     props.isocenter = bpy.data.objects.new("Iso", None)
     assert '"Detector Shape"' in render_report(scene)
+    assert mod("addon.viewport").preview_settings(scene).check().detector_shape == "flat"  # its own pinhole
 
 
 def test_exposure_of_a_moving_sphere_renders_as_the_engine_does(scene, tmp_path):

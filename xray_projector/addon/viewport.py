@@ -107,8 +107,9 @@ def preview_settings(scene):
     from .settings import Settings, scene_settings
 
     settings = scene_settings(scene)
-    overrides = dict(geometry="CIRCULAR", time_mode="CURRENT", views=1, write_files=False, write_dicom=False,
-                     export_toolkit_geometry=False, outputs=("line_integral",))
+    # the viewport's own pinhole view: no curved detector, no files
+    overrides = dict(geometry="CIRCULAR", detector_shape="flat", time_mode="CURRENT", views=1, write_files=False,
+                     write_dicom=False, export_toolkit_geometry=False, outputs=("line_integral",))
     if not settings.sid < settings.sdd:
         overrides["sid"] = settings.sdd * Settings.sid / Settings.sdd
     return settings.replace(**overrides)
