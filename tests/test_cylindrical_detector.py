@@ -141,6 +141,16 @@ def box_on_a_column(column: int, angle_deg: float):
     return corners, triangles, np.array(planes), (source, centres)
 
 
+def coarse_ball():
+    """A coarse convex ball (few, large triangles whose edges cross many pixel rays) and the
+    planes of its faces, ``n . x <= d``, for ``convex_chord``."""
+    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return vertices, triangles, np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+
+
 def orient_outward(vertices, triangles):
     centre = vertices.mean(axis=0)
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
@@ -163,12 +173,7 @@ def test_pixels_on_a_shared_edge_of_a_closed_mesh_count_once_and_every_pixel_mat
 
 
 def test_a_coarse_closed_mesh_matches_its_exact_chords_on_every_pixel_of_a_curved_view():
-    # an icosahedron-like coarse ball: few, large triangles whose edges cross many pixel rays
-    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
-    a, b, c = (vertices[triangles[:, k]] for k in range(3))
-    normals = np.cross(b - a, c - a)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    vertices, triangles, planes = coarse_ball()
     scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0},
                                   cylindrical(views=3, start_angle=10.0)))
     paths = render(scene, outputs=("path_length",))["path_length.water"]
@@ -179,11 +184,7 @@ def test_a_coarse_closed_mesh_matches_its_exact_chords_on_every_pixel_of_a_curve
 
 
 def test_sub_pixel_rays_of_a_cylindrical_pixel_sample_its_arc():
-    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
-    a, b, c = (vertices[triangles[:, k]] for k in range(3))
-    normals = np.cross(b - a, c - a)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    vertices, triangles, planes = coarse_ball()
     data = scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 0.05}, cylindrical(start_angle=25.0))
     data["rays_per_pixel"] = 2
     line = render(load_scene(data), outputs=("line_integral",))["line_integral"][0]
@@ -281,11 +282,7 @@ def test_toolkit_exports_for_flat_detectors_leave_a_cylindrical_sweep_out_naming
 def test_the_float64_reference_traces_a_cylindrical_view_along_the_curved_rays():
     from xray_projector.compute.reference import reference_view
 
-    vertices, triangles = uv_sphere(tuple(BALL_CENTRE), BALL_RADIUS, 5, 7)
-    a, b, c = (vertices[triangles[:, k]] for k in range(3))
-    normals = np.cross(b - a, c - a)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    planes = np.c_[normals, np.einsum("ij,ij->i", normals, a)]
+    vertices, triangles, planes = coarse_ball()
     scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0},
                                   cylindrical(start_angle=40.0, detector_radius=1300.0)))
     full = convex_chord(*rays(*pixel_centres(40.0, 1300.0)), planes)
