@@ -485,6 +485,33 @@ def trajectories_section() -> list[str]:
     return lines + ["| GPU | - | 1 to 16 | unmeasured | unmeasured | unmeasured |"]
 
 
+def volume_section() -> list[str]:
+    lines = [
+        "## CT volumes beside surfaces (issue 16)",
+        "",
+        "`python bench/volume.py`. A 256³ volume of 1 mm voxels (two Gaussian blobs, mu), 640×480 pixels of",
+        "0.8 mm, SID 800, SDD 1200 mm, 4 views; alone and with an icosphere implant (1280 triangles,",
+        "priority 1) inside. Device ms per view: every kernel's profiling events (the resolve kernel marches",
+        "the volume in half-voxel steps); error against RTK's Joseph forward projector (itk-rtk) on the same",
+        "voxels and views, relative to the peak line integral (in tests/test_rtk_volume.py's smaller volume the",
+        "largest differences lie on rays through the faces, where RTK treats the border half-voxel",
+        "differently; here the wide blob is still 3 % of its peak at the faces). The CPU host is shared with",
+        "other jobs (load average 5 to 6 on its 2 cores during the run; the rows ran a minute apart under",
+        "that changing load, so their difference says little about the implant's cost). GPU rows:",
+        "unmeasured (no GPU here).",
+        "",
+        *table_head("device", "host", "scene", "device ms/view", "wall ms/view", "RTK Joseph wall ms/view",
+                    "RMS error vs RTK", "max error vs RTK"),
+    ]
+    lines += host_rows(load("volume"), "rows", lambda r: (
+        r["scene"], f"{r['device_ms_per_view']:.0f}", f"{r['wall_ms_per_view']:.0f}",
+        f"{r['rtk_wall_ms_per_view']:.0f}" if "rtk_wall_ms_per_view" in r else "-",
+        f"{r['rms_error_vs_rtk']:.1e}" if "rms_error_vs_rtk" in r else "-",
+        f"{r['max_error_vs_rtk']:.1e}" if "max_error_vs_rtk" in r else "-"))
+    return lines + ["| GPU | - | 256³ volume, with and without implant | unmeasured | unmeasured | unmeasured | "
+                    "unmeasured | unmeasured |"]
+
+
 def host_rows(records: list[dict], key: str, cells) -> list[str]:
     """One table row per entry of every record's ``key``: its device and host, then ``cells(entry)``."""
     return [f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | " + " | ".join(cells(row)) + " |"
@@ -643,7 +670,7 @@ def joined(rows: list[dict], key: str, spec: str) -> str:
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
-                trajectories_section(), spectral_binning_section(), scatter_reference_section(),
+                trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(),
                 focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")

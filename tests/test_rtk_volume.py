@@ -50,14 +50,15 @@ def smooth_volume(origin) -> np.ndarray:
     return values.astype(np.float32)
 
 
-def rtk_joseph(values, origin, geometry):
-    """RTK's Joseph projections of our (i, j, k) volume, as our (V, H, W) stack."""
+def rtk_joseph(values, origin, spacing, geometry):
+    """RTK's Joseph projections of our (i, j, k) volume (voxel (0, 0, 0)'s centre at ``origin``,
+    ``spacing`` mm), as our (V, H, W) stack (bench/volume.py uses it too)."""
     image_type = itk.Image[itk.F, 3]
     # RTK's array is [Z, Y, X] = [-y, z, x]: ours [i, j, k] -> [j reversed, k, i]
     array = np.ascontiguousarray(np.asarray(values).transpose(1, 2, 0)[::-1])
     volume = itk.image_from_array(array)
-    volume.SetSpacing([SPACING[0], SPACING[2], SPACING[1]])
-    y_last = origin[1] + (SHAPE[1] - 1) * SPACING[1]
+    volume.SetSpacing([float(spacing[0]), float(spacing[2]), float(spacing[1])])
+    y_last = origin[1] + (values.shape[1] - 1) * spacing[1]
     volume.SetOrigin([float(origin[0]), float(origin[2]), float(-y_last)])
     params = rtk_parameters(geometry)
     rtk_geometry = rtk.ThreeDCircularProjectionGeometry.New()
@@ -66,8 +67,8 @@ def rtk_joseph(values, origin, geometry):
         rtk_geometry.AddProjection(float(sid), float(sdd), float(angle), float(offset_x), float(offset_y))
     source = rtk.ConstantImageSource[image_type].New()
     source.SetOrigin([*rtk_projection_origin(geometry), 0.0])
-    source.SetSpacing([PIXEL[0], PIXEL[1], 1.0])
-    source.SetSize([DETECTOR[0], DETECTOR[1], geometry.views])
+    source.SetSpacing([float(geometry.pixel_size[0]), float(geometry.pixel_size[1]), 1.0])
+    source.SetSize([int(geometry.detector[0]), int(geometry.detector[1]), geometry.views])
     source.SetConstant(0.0)
     joseph = rtk.JosephForwardProjectionImageFilter[image_type, image_type].New()
     joseph.SetInput(0, source.GetOutput())
@@ -93,7 +94,7 @@ def both(tmp_path_factory):
     origin = -(np.array(SHAPE) - 1) / 2 * np.array(SPACING)
     values = smooth_volume(origin)
     scene, ours = our_projections(tmp_path_factory.mktemp("rtk_volume"), values, origin)
-    return values, origin, scene, ours, rtk_joseph(values, origin, scene.geometry)
+    return values, origin, scene, ours, rtk_joseph(values, origin, SPACING, scene.geometry)
 
 
 def test_our_volume_projection_equals_rtks_joseph_projection(both):
@@ -108,6 +109,6 @@ def test_our_volume_projection_equals_rtks_joseph_projection(both):
 
 def test_the_comparison_sees_a_volume_moved_by_one_voxel(both, tmp_path):
     values, origin, scene, ours, theirs = both
-    moved = rtk_joseph(values, origin + np.array([SPACING[0], 0.0, 0.0]), scene.geometry)
+    moved = rtk_joseph(values, origin + np.array([SPACING[0], 0.0, 0.0]), SPACING, scene.geometry)
     rms = np.sqrt(np.mean((ours - moved) ** 2)) / theirs.max()
     assert rms > 1e-2
