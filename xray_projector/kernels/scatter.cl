@@ -11,8 +11,51 @@ static float table(__global const float *row, float position)
     return row[c] + f * (row[c + 1] - row[c]);
 }
 
+// The thickness (mm) of the body along the rays near the one through x: bilinear between the
+// cells' centres (their rays), 0 beyond the grid's outer centres.
+static float cell_thickness(__global const float4 *emitters, int i, int j, int columns, int lines)
+{
+    return (i < 0 || j < 0 || i >= columns || j >= lines) ? 0.0f : emitters[j * columns + i].w;
+}
+
+static float thickness_at(float3 x, __global const float4 *emitters, const float4 *rows, int cell, int columns,
+                          int lines)
+{
+    const float4 h = (float4)(x, 1.0f);
+    const float w = dot(rows[2], h);
+    // cell k's centre lies at pixel k * cell + (cell - 1) / 2 (inner cells)
+    const float a = (dot(rows[0], h) / w - 0.5f * (float)(cell - 1)) / (float)cell;
+    const float b = (dot(rows[1], h) / w - 0.5f * (float)(cell - 1)) / (float)cell;
+    const int i = (int)floor(a), j = (int)floor(b);
+    const float fa = a - (float)i, fb = b - (float)j;
+    return (1.0f - fb) * ((1.0f - fa) * cell_thickness(emitters, i, j, columns, lines)
+                          + fa * cell_thickness(emitters, i + 1, j, columns, lines))
+         + fb * ((1.0f - fa) * cell_thickness(emitters, i, j + 1, columns, lines)
+                 + fa * cell_thickness(emitters, i + 1, j + 1, columns, lines));
+}
+
+// Path (mm) from x0, inside the body, towards target until it leaves the body: the body holds the
+// points within half the local thickness of the mid-plane (each ray's object centred on it, as the
+// emitters are), found by marching MARCH steps and interpolating the crossing.
+static float exit_path(float3 x0, float3 target, __global const float4 *emitters, const float4 *rows,
+                       float3 centre, float3 normal, float slant, int cell, int columns, int lines)
+{
+    const float3 step = (target - x0) / (float)MARCH;
+    float before = fabs(dot(x0 - centre, normal)) - 0.5f * slant * thickness_at(x0, emitters, rows, cell, columns, lines);
+    for (int s = 1; s <= MARCH; ++s) {
+        const float3 x = x0 + (float)s * step;
+        const float excess = fabs(dot(x - centre, normal)) - 0.5f * slant * thickness_at(x, emitters, rows, cell, columns, lines);
+        if (excess >= 0.0f) {
+            const float crossing = (float)(s - 1) + fmin(1.0f, fmax(0.0f, -before / (excess - before)));
+            return crossing * length(step);
+        }
+        before = excess;
+    }
+    return length(target - x0);
+}
+
 __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
-                          __global const float4 *receivers,   // (Q) cell centres on the detector (xyz), mm, thickness there (w)
+                          __global const float4 *receivers,   // (Q) cell centres on the detector (xyz), mm
                           __global const float4 *emitters,    // (P) slab entry point (xyz) and thickness (w)
                           __global const float4 *directions,  // (P) primary ray direction (xyz), photons (w)
                           __global const float *fractions,    // (P, M) L_m / T
@@ -24,10 +67,13 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                           __global const float *response_coh, // (2, B)
                           __global const float *spectrum,     // (B) photon fractions
                           __global const float *depths,       // (2, K) Gauss nodes and weights on [0, 1]
-                          const float4 source, const float4 e_u, const float4 normal,
+                          const float4 source, const float4 e_u, const float4 normal, const float4 centre,
+                          const float4 row0, const float4 row1, const float4 row2, // the view's matrix
+                          const int cell, const int columns, const int lines,     // the coarse grid
                           const float pixel_area, const float grid_ratio,
                           const uint receivers_count, const uint emitters_count, const uint materials)
 {
+    const float4 rows[3] = {row0, row1, row2};
     const uint q = get_global_id(0);
     if (q >= receivers_count)
         return;
@@ -55,10 +101,8 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
             const float geometric = directions[p].w * depths[DEPTHS + k] * thickness * pixel_area * cos_in / r2 * pass;
             if (geometric <= 0.0f)
                 continue;
-            // The body's exit surface along the scattered ray: halfway between the emitter's and the
-            // receiver's (each ray's object centred on the mid-plane), so a photon scattered in a thin
-            // edge towards a thick centre crosses the centre's back half.
-            const float exit = fmax(0.0f, 0.25f * (thickness + receivers[q].w) - (z - 0.5f * thickness)) / cos_theta;
+            const float exit = exit_path(emitters[p].xyz + z * d, target, emitters, rows, centre.xyz, normal.xyz,
+                                         dot(d, normal.xyz), cell, columns, lines);
             const float position = sqrt(fmax(0.0f, 0.5f * (1.0f - cos_theta))) * (float)(COS - 1);
             for (int b = 0; b < ENERGY; ++b) {
                 float incoh = 0.0f, coh = 0.0f, mu_after = 0.0f;

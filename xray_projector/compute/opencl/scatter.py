@@ -12,10 +12,11 @@ from .device import enqueue_copy, new_buffer
 from .device import kernel as program_kernel
 
 KERNEL_FILE = "scatter.cl"
+MARCH_STEPS = 32  # steps of a scattered ray's search for where it leaves the body
 
 
 def _kernel(context, groups: int):
-    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}")
+    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}")
     return program_kernel(context, (KERNEL_FILE,), "scatter_sum", options)
 
 
@@ -45,7 +46,8 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     import pyopencl as cl
 
     materials, height, width = paths.shape
-    lengths, counts, centres = coarse_cells(paths, settings.cell_for(width, height))
+    cell = settings.cell_for(width, height)
+    lengths, counts, centres = coarse_cells(paths, cell)
     grid_shape = counts.shape
     lengths, counts, flat_centres = lengths.reshape(materials, -1).T, counts.ravel(), centres.reshape(2, -1)
     thickness = lengths.sum(axis=1)
@@ -66,11 +68,13 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     groups = tables.mu.shape[1]
     _kernel(queue.context, groups)(
         queue, (receivers,), None, mean_buf, var_buf,
-        upload(_float4(on_detector, thickness)), upload(_float4(entry, thickness)),
+        upload(_float4(on_detector, np.zeros(receivers))), upload(_float4(entry, thickness)),
         upload(_float4(d, counts)), upload(fractions), upload(fractions @ tables.mu),
         upload(tables.incoherent), upload(tables.coherent), upload(tables.mu_compton), upload(tables.response),
         upload(tables.response_coherent), upload(tables.photons), upload(np.concatenate([depths[0], weights[0]])),
-        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]),
+        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(centre_point),
+        *(np.asarray(row, np.float32) for row in np.asarray(matrix, np.float64)),
+        np.int32(cell), np.int32(grid_shape[1]), np.int32(grid_shape[0]),
         np.float32(pixel_size[0] * pixel_size[1]), np.float32(settings.grid.ratio if settings.grid else 0.0),
         np.uint32(receivers), np.uint32(emitters), np.uint32(materials))
     enqueue_copy(queue, mean, mean_buf)
