@@ -293,3 +293,26 @@ def test_a_dicom_folder_with_unequal_slice_gaps_is_refused(tmp_path):
     (tmp_path / "series" / "slice005.dcm").unlink()
     with pytest.raises(SceneError, match=r"field 'values': the slices of series are not equally spaced"):
         volume_scene(tmp_path, np.zeros(SHAPE), {"values": "series", "unit": "hu", "origin": None, "spacing": None})
+
+
+def test_two_overlapping_volumes_resolve_by_priority(tmp_path):
+    """A small volume of higher priority inside the first: its own values inside its box, the
+    first's outside it (each volume's voxels found at its own offset in the kernel's data)."""
+    inner_shape, inner_origin, inner_spacing = (6, 5, 4), np.array([-4.0, -3.0, -2.5]), np.array([1.6, 1.5, 1.7])
+    np.save(tmp_path / "inner.npy", np.full(inner_shape, 0.07, dtype=np.float32))
+    inner = {"name": "inner", "type": "volume", "material": "water", "values": "inner.npy", "unit": "mu",
+             "origin": inner_origin.tolist(), "spacing": inner_spacing.tolist(), "priority": 2}
+    np.save(tmp_path / "values.npy", np.full(SHAPE, 0.02, dtype=np.float32))
+    scene_data = scene_dict([], {"water": 0.02},
+                            circular_geometry(detector=DETECTOR, pixel_size=PIXEL, views=2, start_angle=20.0))
+    outer = {"name": "ct", "type": "volume", "material": "water", "values": "values.npy", "unit": "mu",
+             "origin": ORIGIN.tolist(), "spacing": SPACING.tolist()}
+    scene_data["objects"] = [outer, inner]
+    scene = load_scene(scene_data, base_dir=tmp_path)
+    out = render(scene)["line_integral"]
+    for view in range(2):
+        o, d = pixel_rays(scene.geometry.matrices[view], *DETECTOR)
+        length = box_chord(o, d, ORIGIN - SPACING / 2, ORIGIN + (np.array(SHAPE) - 0.5) * SPACING)
+        small = box_chord(o, d, inner_origin - inner_spacing / 2, inner_origin + (np.array(inner_shape) - 0.5) * inner_spacing)
+        assert np.count_nonzero(small > 3.0) > 20
+        np.testing.assert_allclose(out[view], 0.07 * small + 0.02 * (length - small), atol=3e-5)
