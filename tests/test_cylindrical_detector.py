@@ -6,6 +6,8 @@ and rendered line integrals against float64 chords along those rays.
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 
@@ -269,11 +271,13 @@ def test_fdk_of_a_sphere_seen_by_a_cylindrical_detector_gives_back_its_mu_at_its
 
 def test_toolkit_exports_for_flat_detectors_leave_a_cylindrical_sweep_out_naming_why():
     from xray_projector.compute.reconstruction.fdk import astra_cone_vec
-    from xray_projector.compute.reconstruction.toolkits import RTK_FILE, toolkit_files
+    from xray_projector.compute.reconstruction.toolkits import ASTRA_CYL_FILE, RTK_FILE, toolkit_files
 
     geometry = read_geometry(cylindrical(views=4), "t")
     files, left_out = toolkit_files(geometry)
-    assert list(files) == [RTK_FILE] and b"<RadiusCylindricalDetector>1000.0</RadiusCylindricalDetector>" in files[RTK_FILE]
+    assert sorted(files) == [ASTRA_CYL_FILE, RTK_FILE]
+    assert b"<RadiusCylindricalDetector>1000.0</RadiusCylindricalDetector>" in files[RTK_FILE]
+    assert np.loadtxt(io.BytesIO(files[ASTRA_CYL_FILE])).shape == (4, 13)
     assert left_out and all("detector is cylindrical" in why for why in left_out.values())
     with pytest.raises(SceneError, match="ASTRA cone_vec: .* cylindrical"):
         astra_cone_vec(geometry)
@@ -291,3 +295,25 @@ def test_the_float64_reference_traces_a_cylindrical_view_along_the_curved_rays()
     truth = full[pixels[:, 1], pixels[:, 0]]
     assert np.count_nonzero(truth > 10.0) >= 10 and np.count_nonzero(truth == 0) >= 10
     np.testing.assert_allclose(traced["path_length.water"], truth, atol=1e-9)
+
+
+@pytest.mark.parametrize("radius", [None, 1400.0])
+def test_astra_cyl_cone_vec_rows_put_astras_pixels_on_ours(radius):
+    from xray_projector.compute.reconstruction.toolkits import astra_cyl_cone_vec_rows
+
+    extra = {} if radius is None else {"detector_radius": radius}
+    angles = [15.0, 135.0, 255.0]
+    geometry = read_geometry(cylindrical(views=3, start_angle=15.0, principal_point_offset=[1.5, -2.0], **extra), "t")
+    width, height = DETECTOR
+    for row, angle in zip(astra_cyl_cone_vec_rows(geometry), angles):
+        source, d, u, v, r = row[0:3], row[3:6], row[6:9], row[9:12], row[12]
+        # ASTRA's pixel (row, column), as its documentation and kernels define it
+        radial = -np.cross(u, v) * r / (np.linalg.norm(u) * np.linalg.norm(v))
+        axis, tangent = d - radial, u * r / np.linalg.norm(u)
+        rows, columns = np.mgrid[0:height, 0:width]
+        theta = (columns - (width - 1) / 2) * np.linalg.norm(u) / r
+        astra = (axis + np.cos(theta)[..., None] * radial + np.sin(theta)[..., None] * tangent
+                 + (rows - (height - 1) / 2)[..., None] * v)
+        ours_source, ours = pixel_centres(angle, radius or SDD, shift=(-1.5, 2.0))  # the principal point moved
+        np.testing.assert_allclose(source, ours_source, atol=1e-9)
+        np.testing.assert_allclose(astra[::-1], ours, atol=1e-9)  # ASTRA's row 0 is our last

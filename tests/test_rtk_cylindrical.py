@@ -49,15 +49,17 @@ def rtk_ball_projections(path, geometry) -> np.ndarray:
     return rtk_projections(itk.array_from_image(ball.GetOutput()))  # its rows reversed back to ours
 
 
-@pytest.mark.parametrize("radius", [None, 1500.0])
-def test_rtk_projects_a_ball_on_our_exported_cylinder_along_our_rays(tmp_path, radius):
+@pytest.mark.parametrize("radius, offset", [(None, (0.0, 0.0)), (1500.0, (2.5, -1.5))])
+def test_rtk_projects_a_ball_on_our_exported_cylinder_along_our_rays(tmp_path, radius, offset):
     extra = {} if radius is None else {"detector_radius": radius}
-    geometry = read_geometry(cylindrical(views=len(ANGLES), start_angle=ANGLES[0], **extra), "t")
+    geometry = read_geometry(cylindrical(views=len(ANGLES), start_angle=ANGLES[0], principal_point_offset=list(offset),
+                                         **extra), "t")
     write_rtk_geometry(tmp_path / "cylinder.xml", geometry)
     assert f"<RadiusCylindricalDetector>{radius or SDD:g}</RadiusCylindricalDetector>" in \
         (tmp_path / "cylinder.xml").read_text().replace(".0<", "<")
     theirs = rtk_ball_projections(tmp_path / "cylinder.xml", geometry)
     for k, angle in enumerate(ANGLES):
-        ours = sphere_chord(*rays(*pixel_centres(angle, radius or SDD)), CENTRE, RADIUS)
+        # a principal point moved by +offset puts every pixel -offset along the arc and the rows
+        ours = sphere_chord(*rays(*pixel_centres(angle, radius or SDD, shift=(-offset[0], -offset[1]))), CENTRE, RADIUS)
         assert np.count_nonzero(ours > 10.0) > 50
         np.testing.assert_allclose(theirs[k], ours, atol=1e-3)

@@ -13,10 +13,12 @@ import json
 import numpy as np
 
 from ..errors import SceneError
+from ..geometry import cylinder_points, detector_intrinsics
 from ..toolkit_geometry import cone_vec_rows
 from .fdk import rtk_geometry_xml
 
 ASTRA_FILE = "astra_cone_vec.txt"
+ASTRA_CYL_FILE = "astra_cyl_cone_vec.txt"  # cylindrical detectors
 LEAP_FILE = "leap_modular_beam.npz"
 RTK_FILE = "rtk_geometry.xml"
 TIGRE_FILE = "tigre_geometry.json"
@@ -172,6 +174,37 @@ def astra_cone_vec_text(geometry) -> str:
     return buffer.getvalue()
 
 
+def astra_cyl_cone_vec_rows(geometry) -> np.ndarray:
+    """ASTRA ``cyl_cone_vec`` rows (V, 13), mm, of a cylindrical sweep: source, the detector's centre
+    on the cylinder, ``u`` (the arc of one column, tangent there), ``v`` (one ASTRA row) and the
+    radius. ASTRA puts its cylinder's axis at ``d + (u x v) R / (|u| |v|)``, so ``v`` points
+    against our rows: ASTRA's row 0 is our last."""
+    (du, dv), radius, width, height = geometry.pixel_size, geometry.detector_radius, geometry.width, geometry.height
+    rows = []
+    for matrix in geometry.matrices:
+        frame, intrinsics = detector_intrinsics(matrix, geometry.pixel_size)
+        column = (width - 1) / 2.0 - intrinsics[0, 2]  # ASTRA's centre column, from our principal point
+        across, depth = cylinder_points(column, du, radius, frame["sdd"])
+        gamma = column * du / radius
+        centre = (frame["source"] + across * frame["e_u"] + depth * frame["normal"]
+                  + ((height - 1) / 2.0 - intrinsics[1, 2]) * dv * frame["e_v"])
+        tangent = du * (np.cos(gamma) * frame["e_u"] - np.sin(gamma) * frame["normal"])
+        rows.append(np.concatenate([frame["source"], centre, tangent, -dv * frame["e_v"], [radius]]))
+    return np.array(rows).reshape(-1, 13)
+
+
+def astra_cyl_cone_vec_text(geometry) -> str:
+    """``astra_cyl_cone_vec_rows`` as text (17 digits), with a header saying how to hand ASTRA the
+    projections."""
+    buffer = io.StringIO()
+    np.savetxt(buffer, astra_cyl_cone_vec_rows(geometry), fmt="%.17g", header=(
+        f"ASTRA cyl_cone_vec (ASTRA 2.4+), mm, {geometry.views} views of a {geometry.width} x {geometry.height} "
+        "cylindrical detector: source, detector centre, u (column + 1, tangent), v (ASTRA row + 1), radius.\n"
+        "Projections for ASTRA: stack[:, ::-1].transpose(1, 0, 2) (rows reversed, views, columns); volume "
+        "geometry in mm."))
+    return buffer.getvalue()
+
+
 def _leap_npz(geometry) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, **leap_modular_beam(geometry))
@@ -193,19 +226,22 @@ EXPORTS = {
 }
 
 
-# the exports that describe a cylindrical detector (the others' files would put its columns on a plane)
-CURVED_EXPORTS = {RTK_FILE}
+# a cylindrical sweep's exports (the others' files would put its columns on a plane)
+CURVED_EXPORTS = {
+    ASTRA_CYL_FILE: lambda geometry: astra_cyl_cone_vec_text(geometry).encode("utf-8"),
+    RTK_FILE: EXPORTS[RTK_FILE],
+}
 
 
 def toolkit_files(geometry) -> tuple[dict[str, bytes], dict[str, str]]:
     """File name -> contents of every toolkit geometry that fits ``geometry``, and file name ->
     why for those left out (RTK's XML needs a circular or helical sweep; LEAP, TIGRE and CIL perpendicular
-    pixel axes of one size)."""
+    pixel axes of one size; a cylindrical detector gets ASTRA's cyl_cone_vec and RTK's XML only)."""
     files, left_out = {}, {}
-    for name, export in EXPORTS.items():
-        if geometry.cylindrical and name not in CURVED_EXPORTS:
-            left_out[name] = f"{name} describes a flat detector; this sweep's detector is cylindrical"
-            continue
+    if geometry.cylindrical:
+        left_out = {name: f"{name} describes a flat detector; this sweep's detector is cylindrical"
+                    for name in EXPORTS if name not in CURVED_EXPORTS}
+    for name, export in (CURVED_EXPORTS if geometry.cylindrical else EXPORTS).items():
         try:
             files[name] = export(geometry)
         except SceneError as exc:
