@@ -290,6 +290,27 @@ def test_import_sets_the_controls_of_each_geometry_type(scene, tmp_path):
     assert geometry_of(fresh)["vectors"] == str(vectors.absolute())
 
 
+def test_scatter_with_a_grid_renders_as_the_engine_does(scene, tmp_path):
+    pytest.importorskip("xraylib", reason="the scatter estimate's cross sections come from xraylib")
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.output_dir = str(tmp_path / "scatter")
+    props.imaging = "DETECTOR"
+    props.use_scatter, props.use_scatter_grid, props.grid_ratio = True, True, 8.0
+    props.scatter_auto_cells, props.scatter_cell_px = False, 4
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    rendered = read_channels(tmp_path / "scatter", views=1)
+    data = mod("addon.api").scene_dict(scene)
+    grid = {"ratio": 8.0, "lines_per_cm": 40.0, "primary_transmission": 0.7}
+    expected = compute_render({**data, "scatter": {"cell_px": 4, "grid": grid}}, outputs=("line_integral",))
+    assert set(rendered) == {"line_integral", "scatter"}
+    for name in rendered:
+        assert np.array_equal(rendered[name], expected[name]), name
+    assert rendered["scatter"].max() > 0
+    primary = compute_render({key: value for key, value in data.items() if key != "scatter"})["line_integral"]
+    assert (rendered["line_integral"] < primary).any()  # the scattered photons lower the line integral
+
+
 # --------------------------------------------------------------------------- errors and panels
 
 
@@ -358,7 +379,9 @@ def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
 NEW_PROPERTIES = ("helical_feed", "pitch", "table_feed", "start_z", "cone_vec_file", "cone_vec_unit", "rtk_file",
                   "exposure_time", "exposure_auto_samples", "exposure_samples", "output_object_path_length",
                   "output_label", "write_dicom", "dicom_channel", "dicom_frame_time", "export_toolkit_geometry",
-                  "tube_cathode_side", "inverse_square")
+                  "tube_cathode_side", "inverse_square", "use_scatter", "scatter_auto_cells", "scatter_cell_px",
+                  "use_scatter_grid", "grid_ratio", "grid_lines_per_cm", "grid_primary_transmission", "spectrum_lines",
+                  "detector_shape", "detector_radius")
 
 
 def test_a_file_saved_before_these_controls_renders_as_before(scene, tmp_path):

@@ -308,7 +308,7 @@ def test_panel_shows_only_the_relevant_fields(scene):
     assert drawn(scene) == ["imaging", "energy_kev", "rays_per_pixel", "use_focal_spot"]  # the materials' energy
     props.imaging = "DETECTOR"
     assert drawn(scene) == ["imaging", "spectrum_source", "energy_kev", "detector_kind", "detector_efficiency",
-                            "psf_sigma", "use_noise", "rays_per_pixel", "use_focal_spot"]
+                            "psf_sigma", "use_noise", "use_scatter", "rays_per_pixel", "use_focal_spot"]
     props.spectrum_source = "CSV"
     props.detector_kind = "PHOTON_COUNTING"
     props.use_noise = True

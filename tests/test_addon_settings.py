@@ -33,6 +33,8 @@ DETECTOR = {"imaging": "DETECTOR"}
 TUBE = {"imaging": "DETECTOR", "spectrum_source": "TUBE"}
 NOISE = {"imaging": "DETECTOR", "use_noise": True}
 SPOT = {"use_focal_spot": True}
+SCATTER = {"imaging": "DETECTOR", "use_scatter": True}
+GRID = {**SCATTER, "use_scatter_grid": True}
 # setting -> (a value other than the default, the settings it needs to reach the file, the fields it gives)
 IMAGING_EXAMPLES = {
     "imaging": ("DETECTOR", {}, {"spectrum": 70.0}),
@@ -56,6 +58,13 @@ IMAGING_EXAMPLES = {
     "seed": (4, NOISE, {"seed": 4}),
     "electronic_noise": (2.0, NOISE, {"detector.electronic_noise": 2.0}),
     "inverse_square": (True, NOISE, {"inverse_square": True}),
+    "use_scatter": (True, DETECTOR, {"scatter": {}}),
+    "scatter_auto_cells": (False, SCATTER, {"scatter.cell_px": 16}),
+    "scatter_cell_px": (8, {**SCATTER, "scatter_auto_cells": False}, {"scatter.cell_px": 8}),
+    "use_scatter_grid": (True, SCATTER, {"scatter.grid.ratio": 10.0, "scatter.grid.lines_per_cm": 40.0}),
+    "grid_ratio": (12.0, GRID, {"scatter.grid.ratio": 12.0}),
+    "grid_lines_per_cm": (60.0, GRID, {"scatter.grid.lines_per_cm": 60.0}),
+    "grid_primary_transmission": (0.5, GRID, {"scatter.grid.primary_transmission": 0.5}),
     "rays_per_pixel": (2, {}, {"rays_per_pixel": 2}),
     "use_focal_spot": (True, {}, {"focal_spot.size_mm": [0.8, 0.8], "focal_spot.samples": "auto"}),
     "focal_spot_size": ((0.5, 0.25), SPOT, {"focal_spot.size_mm": [0.5, 0.25]}),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ..compute.checks import finite_number, whole_number
 from ..compute.physics.focal_spot import AUTO as AUTO_SAMPLES
+from ..compute.physics.scatter import GRID_FIELDS
 from ..compute.physics.tube import CATHODE_SIDES as ENGINE_CATHODE_SIDES
 from ..compute.scene.model import DEFAULT_ENERGY_KEV
 from .errors import SettingsError
@@ -123,6 +124,12 @@ def check_imaging(s) -> None:
     if not 0 < efficiency <= 1:
         _fail(f"detector efficiency must lie in (0, 1], found {efficiency:g}")
     _number_setting(s.psf_sigma, "detector blur (psf sigma, pixels)", minimum=0)
+    if s.use_scatter:
+        if not s.scatter_auto_cells:
+            _integer_setting(s.scatter_cell_px, "scatter cell size (pixels)", 1)
+        if s.use_scatter_grid:
+            _grid_settings({"ratio": s.grid_ratio, "lines_per_cm": s.grid_lines_per_cm,
+                            "primary_transmission": s.grid_primary_transmission})
     if s.use_noise:
         _number_setting(s.n0, "photons per pixel (n0)", positive=True)
         _integer_setting(s.seed, "noise seed", 0)
@@ -181,6 +188,8 @@ def _detector_model_fields(s, resolve) -> dict:
     detector = detector_field(s)
     if detector:
         fields["detector"] = detector
+    if s.use_scatter:
+        fields["scatter"] = scatter_field(s)
     if s.use_noise:
         fields["n0"] = float(s.n0)
         if int(s.seed) != 0:
@@ -216,6 +225,17 @@ def spectrum_field(s, resolve=str):
     return {"tube": tube, "bin_width_keV": float(s.bin_width_kev)}
 
 
+def scatter_field(s) -> dict:
+    """The ``scatter`` object: the engine's coarse cells unless a size is set, and the grid if any."""
+    scatter: dict = {}
+    if not s.scatter_auto_cells:
+        scatter["cell_px"] = int(s.scatter_cell_px)
+    if s.use_scatter_grid:
+        scatter["grid"] = {"ratio": float(s.grid_ratio), "lines_per_cm": float(s.grid_lines_per_cm),
+                           "primary_transmission": float(s.grid_primary_transmission)}
+    return scatter
+
+
 def detector_field(s) -> dict:
     """The ``detector`` object without its defaults (empty: an ideal energy-integrating detector)."""
     detector: dict = {}
@@ -239,7 +259,7 @@ def detector_field(s) -> dict:
 # The imaging properties an import sets; the Settings field names are the property names.
 IMAGING_SETTINGS = IMAGING_PROPERTIES
 # Any of these makes the engine use the detector model (docs/scene-format.md).
-_DETECTOR_MODEL_FIELDS = ("spectrum", "detector", "n0", "seed")
+_DETECTOR_MODEL_FIELDS = ("spectrum", "detector", "n0", "seed", "scatter")
 
 
 def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
@@ -263,6 +283,7 @@ def imaging_settings(data: dict, base_dir=".") -> tuple[dict, list[str]]:
         ("seed", lambda v: {"seed": _integer_setting(v, "noise seed", 0)}),
         ("rays_per_pixel", lambda v: {"rays_per_pixel": _integer_setting(v, "rays per pixel", 1, MAX_RAYS_PER_PIXEL)}),
         ("focal_spot", lambda v: _focal_spot_settings(v, skip)),
+        ("scatter", lambda v: _scatter_settings(v, skip)),
     )
     for field, read in readers:
         if field in data:
@@ -382,6 +403,35 @@ def _detector_settings(value, skip) -> dict:
     if "electronic_noise" in spec:
         values["electronic_noise"] = _number_setting(spec["electronic_noise"], "electronic noise", minimum=0)
     return values
+
+
+def _scatter_settings(value, skip) -> dict:
+    spec = _object(value, "scatter")
+    _unknown_keys(spec, ("enabled", "cell_px", "grid"), "scatter", skip)
+    if spec.get("enabled", True) is False:
+        return {}
+    values = {"use_scatter": True, "scatter_auto_cells": "cell_px" not in spec}
+    if "cell_px" in spec:
+        values["scatter_cell_px"] = _integer_setting(spec["cell_px"], "scatter cell size (pixels)", 1)
+    if "grid" in spec:
+        grid = _object(spec["grid"], "scatter.grid")
+        _unknown_keys(grid, ("ratio", "lines_per_cm", "primary_transmission"), "scatter.grid", skip)
+        values.update(use_scatter_grid=True, **_grid_settings(grid))
+    return values
+
+
+def _grid_settings(grid: dict) -> dict:
+    return {"grid_ratio": _number_setting(grid.get("ratio"), "grid ratio", positive=True),
+            "grid_lines_per_cm": _number_setting(grid.get("lines_per_cm"), "grid lines per cm", positive=True),
+            "grid_primary_transmission": _transmission(grid.get("primary_transmission",
+                                                                 GRID_FIELDS["primary_transmission"].default))}
+
+
+def _transmission(value) -> float:
+    transmission = _number_setting(value, "grid primary transmission")
+    if not 0 < transmission <= 1:
+        _fail(f"grid primary transmission must lie in (0, 1], found {transmission:g}")
+    return transmission
 
 
 def _focal_spot_settings(value, skip) -> dict:

@@ -310,6 +310,20 @@ def _draw_noise(col, props):
         col.prop(props, "inverse_square")
 
 
+def _draw_scatter(col, props):
+    col.prop(props, "use_scatter")
+    if not props.use_scatter:
+        return
+    col.prop(props, "scatter_auto_cells")
+    if not props.scatter_auto_cells:
+        col.prop(props, "scatter_cell_px")
+    col.prop(props, "use_scatter_grid")
+    if props.use_scatter_grid:
+        col.prop(props, "grid_ratio")
+        col.prop(props, "grid_lines_per_cm")
+        col.prop(props, "grid_primary_transmission")
+
+
 class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
     bl_label = "Imaging"
     bl_options = {"DEFAULT_CLOSED"}
@@ -325,6 +339,7 @@ class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
             _draw_spectrum(layout.column(), props)
             _draw_detector(layout.column(), props)
             _draw_noise(layout.column(), props)
+            _draw_scatter(layout.column(), props)
         layout.prop(props, "rays_per_pixel")
         col = layout.column()
         col.prop(props, "use_focal_spot")

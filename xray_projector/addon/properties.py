@@ -529,6 +529,36 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         "square and obliquity); the photons per pixel are those at the principal point",
         default=_SCENE_DEFAULTS["inverse_square"],
     )
+    use_scatter: BoolProperty(
+        name="Scatter", description="A first-order scatter estimate from the materials' path lengths, added to "
+        "the primary before noise, and a Scatter image (every material needs a composition; energy-integrating "
+        "detectors only)",
+        default=_SCENE_DEFAULTS["use_scatter"],
+    )
+    scatter_auto_cells: BoolProperty(
+        name="Auto Cells", description="The engine's coarse cells: the detector cut into at most 32 along its "
+        "longer side; off: the Cell Size", default=_SCENE_DEFAULTS["scatter_auto_cells"],
+    )
+    scatter_cell_px: IntProperty(
+        name="Cell Size (px)", description="Pixels a side of the coarse cells the scatter is computed on",
+        default=_SCENE_DEFAULTS["scatter_cell_px"], min=1, soft_max=64,
+    )
+    use_scatter_grid: BoolProperty(
+        name="Anti-scatter Grid", description="A focused linear grid, its strips along the detector's v axis",
+        default=_SCENE_DEFAULTS["use_scatter_grid"],
+    )
+    grid_ratio: FloatProperty(
+        name="Grid Ratio", description="Strip height over interspace width",
+        default=_SCENE_DEFAULTS["grid_ratio"], min=1e-3, soft_max=20.0, precision=1,
+    )
+    grid_lines_per_cm: FloatProperty(
+        name="Lines per cm", description="Strip density of the grid",
+        default=_SCENE_DEFAULTS["grid_lines_per_cm"], min=1e-3, soft_max=100.0, precision=1,
+    )
+    grid_primary_transmission: FloatProperty(
+        name="Primary Transmission", description="Fraction of the primary beam that passes the grid",
+        default=_SCENE_DEFAULTS["grid_primary_transmission"], min=1e-3, max=1.0, subtype="FACTOR",
+    )
     rays_per_pixel: IntProperty(
         name="Rays per Pixel",
         description="n: n × n rays per pixel at sub-pixel centres; a pixel averages their signals "

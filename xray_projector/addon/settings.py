@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 from ..compute.checks import whole_number
 from ..compute.loading import MAX_EXPOSURE_SAMPLES
+from ..compute.physics.scatter import GRID_FIELDS
 from . import material_presets, setting_table
 from .errors import SettingsError
 from .imaging import check_imaging
@@ -119,6 +120,13 @@ class Settings:
     seed: int = 0
     electronic_noise: float = 0.0  # counts
     inverse_square: bool = False  # with noise: the beam falls off as cos^3 across the detector
+    use_scatter: bool = False  # the engine's first-order scatter estimate, added before noise
+    scatter_auto_cells: bool = True  # the engine's coarse cells: at most 32 along the detector's longer side
+    scatter_cell_px: int = 16  # pixels a side of a coarse cell when not automatic
+    use_scatter_grid: bool = False  # an anti-scatter grid
+    grid_ratio: float = 10.0  # strip height over interspace width
+    grid_lines_per_cm: float = 40.0
+    grid_primary_transmission: float = GRID_FIELDS["primary_transmission"].default  # the engine's default
     rays_per_pixel: int = 1
     use_focal_spot: bool = False
     focal_spot_size: tuple = (0.8, 0.8)  # mm along u and v: full width (uniform) or FWHM (Gaussian)
