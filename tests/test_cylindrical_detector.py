@@ -317,3 +317,16 @@ def test_astra_cyl_cone_vec_rows_put_astras_pixels_on_ours(radius):
         ours_source, ours = pixel_centres(angle, radius or SDD, shift=(-1.5, 2.0))  # the principal point moved
         np.testing.assert_allclose(source, ours_source, atol=1e-9)
         np.testing.assert_allclose(astra[::-1], ours, atol=1e-9)  # ASTRA's row 0 is our last
+
+
+def test_dicom_output_refuses_a_cylindrical_render_naming_the_shape(tmp_path):
+    import json
+
+    from xray_projector.compute.errors import OutputError
+    from xray_projector.compute.io.dicom import render_folder_frames
+    from xray_projector.compute.io.output import geometry_document
+
+    document = geometry_document(read_geometry(cylindrical(), "t"), files=["view_0000.exr"])
+    (tmp_path / "geometry.json").write_text(json.dumps(document))
+    with pytest.raises(OutputError, match="DICOM output is for flat detectors; this render's detector is cylindrical"):
+        render_folder_frames(tmp_path, "line_integral")

@@ -158,6 +158,9 @@ def render_folder_frames(folder, channel: str) -> tuple[Geometry, np.ndarray, li
     folder = Path(folder)
     try:
         document = json.loads((folder / "geometry.json").read_text(encoding="utf-8"))
+        if document.get("detector_shape", "flat") != "flat":  # its tags and matrices would claim a flat one
+            raise OutputError(f"{folder}: DICOM output is for flat detectors; this render's detector is "
+                              f"{document['detector_shape']}")
         entries = document["views"]
         geometry = Geometry(np.array([entry["matrix"] for entry in entries]), tuple(document["detector"]),
                             tuple(document["pixel_size"]), np.array([entry["time"] for entry in entries]),
