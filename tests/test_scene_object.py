@@ -26,8 +26,8 @@ def _scenes():
 def test_every_reader_is_exercised_by_a_sample_scene():
     assert len(SAMPLES) >= 3
     kinds = {type(obj).__name__ for scene in _scenes() for obj in scene.objects}
-    assert kinds == {"MeshObject", "NurbsObject"}
-    assert set(OBJECT_READERS) == {"mesh", "nurbs_surface"}
+    assert kinds == {"MeshObject", "NurbsObject", "VolumeObject"}
+    assert set(OBJECT_READERS) == {"mesh", "nurbs_surface", "volume"}
 
 
 @pytest.mark.parametrize("path", SAMPLES, ids=lambda p: p.name)
