@@ -307,6 +307,7 @@ def test_scatter_with_a_grid_renders_as_the_engine_does(scene, tmp_path):
     for name in rendered:
         assert np.array_equal(rendered[name], expected[name]), name
     assert rendered["scatter"].max() > 0
+    assert mod("addon.engine").expected_channels(scene)[-1] == "scatter"  # a render pass of F12 too
     primary = compute_render({key: value for key, value in data.items() if key != "scatter"})["line_integral"]
     assert (rendered["line_integral"] < primary).any()  # the scattered photons lower the line integral
 

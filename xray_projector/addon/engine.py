@@ -96,6 +96,8 @@ def expected_channels(scene) -> list:
             channels += [f"path_length.{name}" for name in materials]
         else:
             channels += [f"{output}.{window}" for window in windows] or [output]
+    if settings.imaging == "DETECTOR" and settings.use_scatter:
+        channels.append("scatter")  # the engine returns the estimate with every render that makes it
     return channels
 
 
