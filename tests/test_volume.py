@@ -316,3 +316,17 @@ def test_two_overlapping_volumes_resolve_by_priority(tmp_path):
         small = box_chord(o, d, inner_origin - inner_spacing / 2, inner_origin + (np.array(inner_shape) - 0.5) * inner_spacing)
         assert np.count_nonzero(small > 3.0) > 20
         np.testing.assert_allclose(out[view], 0.07 * small + 0.02 * (length - small), atol=3e-5)
+
+
+def test_a_view_drawn_in_row_bands_marches_each_pixel_along_its_own_ray(tmp_path):
+    """With room for a few hundred fragments the view is drawn in bands of rows, each resolved with
+    its own row offset: the ramp volume's image must not change (a wrong offset moves the rays)."""
+    from xray_projector.compute.opencl.projector import Projector
+
+    i, j, k = np.meshgrid(*(np.arange(n) for n in SHAPE), indexing="ij")
+    scene = volume_scene(tmp_path, 0.01 + 0.002 * i - 0.001 * j + 0.0015 * k, views=1)
+    whole = Projector().render(scene)["line_integral"]
+    tiled = Projector(strategy="global", max_fragments=400, min_fragments=16)
+    banded = tiled.render(scene)["line_integral"]
+    assert tiled.stats.views[0].tiles > 4
+    np.testing.assert_allclose(banded, whole, rtol=1e-6, atol=1e-7)
