@@ -604,6 +604,8 @@ class Projector:
             images = self.render(columns, None, outputs, per_view, by_column, warn_blank=False)
         finally:
             self.batch_views = batch_views
+            if self._resident is by_column:
+                self._resident = prepared  # what the device holds, for the next render of this scene
         self.stats = column_stats(self.stats, views, width)
         if warn_blank:
             warn_blank_views(scene.source, self.stats.blank_views)
