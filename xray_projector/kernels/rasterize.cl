@@ -117,6 +117,70 @@ INLINE bool covers(const Triangle *t, int i, int j)
            inside_edge(t->c, t->a, t->orient, t->tolerance.z, px, py);
 }
 
+/* Along a detector row an edge's test is monotone in i: its edge value is a difference of
+ * a constant and a product of the monotone rounding of px - p0.x, and the tolerance and
+ * the tie are fixed per edge. So the centres inside one edge form a half-line, and those
+ * inside the triangle an interval: instead of testing every centre of a wide bounding box
+ * (long thin triangles of coarse NURBS grids), each edge's end of the interval is found by
+ * the same test near the edge's crossing of the row. clip_to_edge narrows [*lo, *hi]. */
+INLINE void clip_to_edge(double2 a, double2 b, double orient, double tolerance, double py, int *lo, int *hi)
+{
+    if (*lo > *hi)
+        return;
+    double rise = b.y - a.y;
+    if (rise == 0.0) {  /* parallel to the row: the same answer along it */
+        if (!inside_edge(a, b, orient, tolerance, (double)*lo, py))
+            *hi = *lo - 1;
+        return;
+    }
+    /* The edge's crossing of the row, only a first guess: the tests below decide. */
+    double cross = min_d(max_d(a.x + (b.x - a.x) * ((py - a.y) / rise), (double)*lo), (double)*hi);
+    if (-rise * orient > 0.0) {  /* inside towards +x: find the first centre inside */
+        int k = ceil_int(cross);
+        if (inside_edge(a, b, orient, tolerance, (double)k, py)) {
+            while (k > *lo && inside_edge(a, b, orient, tolerance, (double)(k - 1), py))
+                --k;
+        } else {
+            do
+                ++k;
+            while (k <= *hi && !inside_edge(a, b, orient, tolerance, (double)k, py));
+        }
+        *lo = k;
+    } else {  /* inside towards -x: find the last centre inside */
+        int k = floor_int(cross);
+        if (inside_edge(a, b, orient, tolerance, (double)k, py)) {
+            while (k < *hi && inside_edge(a, b, orient, tolerance, (double)(k + 1), py))
+                ++k;
+        } else {
+            do
+                --k;
+            while (k >= *lo && !inside_edge(a, b, orient, tolerance, (double)k, py));
+        }
+        *hi = k;
+    }
+}
+
+/* Narrower than this, testing each centre of a row costs less than finding the ends. */
+#define SPAN_SEARCH_WIDTH 4
+
+/* The centres of row j between columns lo and hi that the triangle covers: [*first, *last]
+ * (empty when *first > *last), exactly those covers() accepts. */
+INLINE void row_span(const Triangle *t, int j, int lo, int hi, int *first, int *last)
+{
+    if (hi - lo < SPAN_SEARCH_WIDTH) {
+        while (lo <= hi && !covers(t, lo, j))
+            ++lo;
+        while (hi > lo && !covers(t, hi, j))
+            --hi;
+    } else {
+        double py = (double)j;
+        clip_to_edge(t->a, t->b, t->orient, t->tolerance.x, py, &lo, &hi);
+        clip_to_edge(t->b, t->c, t->orient, t->tolerance.y, py, &lo, &hi);
+        clip_to_edge(t->c, t->a, t->orient, t->tolerance.z, py, &lo, &hi);
+    }
+    *first = lo, *last = hi;
+}
+
 /* Returns false if the triangle draws nothing in this tile. */
 INLINE bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
                            __global const double4 *vertices, uint static_count, uint shift,
@@ -186,7 +250,7 @@ typedef float3 depth3_t;
 #define convert_depth3 convert_float3
 #endif
 
-inline float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
+INLINE float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
 {
     double3 d, foot;
     /* The closest point of the ray to the depth reference; the corners are
@@ -200,8 +264,11 @@ inline float fragment_depth(const Triangle *t, __constant double *p, int i, int 
     /* The true crossing lies inside the triangle: its depth is bounded by the
      * corners' depths. Clamping keeps grazing triangles (n.d near 0) sane. */
     depth_t da = dot(ra, df), db = dot(rb, df), dc = dot(rc, df);
-    depth_t lo = fmin(da, fmin(db, dc)), hi = fmax(da, fmax(db, dc));
-    depth_t depth = isnan(s) ? 0.5f * (lo + hi) : clamp(s, lo, hi);
+    /* Compares, not fmin/fmax/clamp/isnan (out of line on PoCL, see above): the corners'
+     * depths are finite, and a zero depth of either sign resolves to the same images. */
+    depth_t lo = da < db ? da : db, hi = da < db ? db : da;
+    lo = dc < lo ? dc : lo, hi = hi < dc ? dc : hi;
+    depth_t depth = s != s ? 0.5f * (lo + hi) : (s < lo ? lo : (hi < s ? hi : s));
 #ifdef DEPTH_QUANTUM
     /* The paper's "depth as integer" contrast: depths rounded to a fixed
      * step, as a z-buffer would store them. For comparisons only. */
@@ -260,7 +327,7 @@ INLINE uint visible_triangle(uint item, __global const uint2 *ranges, uint count
     return ranges[lo].x + (item - ranges[lo].y);
 }
 
-/* Global strategy: one atomic increment of the tail per fragment. */
+/* Global strategy: one atomic addition to the tail per row of a triangle. */
 __kernel void rasterize_global(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
                                uint range_count, uint triangle_count,
                                __global const double4 *vertices, uint static_count, uint shift,
@@ -279,13 +346,16 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
     if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) ||
         defer_if_large(&t, index, large))
         return;
-    for (int j = t.j0; j <= t.j1; ++j)
-        for (int i = t.i0; i <= t.i1; ++i)
-            if (covers(&t, i, j)) {
-                uint slot = atomic_inc(&counters[COUNTER_TAIL]);
-                store_fragment(nodes, heads, slot, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), &t);
-            }
+    for (int j = t.j0; j <= t.j1; ++j) {
+        int first, last;
+        row_span(&t, j, t.i0, t.i1, &first, &last);
+        if (first > last)
+            continue;
+        uint slot = atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1));
+        for (int i = first; i <= last; ++i)
+            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
+                           fragment_depth(&t, p, i, j), &t);
+    }
 }
 
 /* Local strategy: the work-group counts its fragments first, reserves one
@@ -316,9 +386,11 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
                  !defer_if_large(&t, index, large);
     uint mine = 0;
     if (draws)
-        for (int j = t.j0; j <= t.j1; ++j)
-            for (int i = t.i0; i <= t.i1; ++i)
-                mine += covers(&t, i, j);
+        for (int j = t.j0; j <= t.j1; ++j) {
+            int first, last;
+            row_span(&t, j, t.i0, t.i1, &first, &last);
+            mine += (uint)max(last - first + 1, 0);
+        }
     uint offset = mine ? atomic_add(&group_count, mine) : 0;
     barrier(CLK_LOCAL_MEM_FENCE);
     if (get_local_id(0) == 0)
@@ -328,15 +400,28 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
     if (!mine)
         return;
     uint slot = group_base + offset;
-    for (int j = t.j0; j <= t.j1; ++j)
-        for (int i = t.i0; i <= t.i1; ++i)
-            if (covers(&t, i, j))
-                store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), &t);
+    for (int j = t.j0; j <= t.j1; ++j) {
+        int first, last;
+        row_span(&t, j, t.i0, t.i1, &first, &last);
+        for (int i = first; i <= last; ++i)
+            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
+                           fragment_depth(&t, p, i, j), &t);
+    }
+}
+
+#define LARGE_SEGMENT 16
+
+/* Unit k of a large triangle's bounding box (``segments`` units per row): its row j and
+ * the centres of its columns the triangle covers. */
+INLINE void segment_span(const Triangle *t, uint k, uint segments, int *j, int *first, int *last)
+{
+    *j = t->j0 + (int)(k / segments);
+    int lo = t->i0 + (int)(k % segments) * LARGE_SEGMENT;
+    row_span(t, *j, lo, min(lo + LARGE_SEGMENT - 1, t->i1), first, last);
 }
 
 /* The large triangles: a work-group per triangle, its work-items striding over
- * the bounding box. `local_reserve` selects the local strategy: the group
+ * the bounding box in row segments. `local_reserve` selects the local strategy: the group
  * counts the triangle's fragments, reserves one chunk, then writes. */
 INLINE void draw_large(__global const uint4 *triangles, __global const double4 *vertices, uint static_count,
                        uint shift, __global const double2 *screen, __constant double *p,
@@ -350,14 +435,20 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
         Triangle t;
         setup_triangle(&t, large[1 + q], triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th,
                        counters);
-        uint width = (uint)(t.i1 - t.i0 + 1);
-        uint area = width * (uint)(t.j1 - t.j0 + 1);
+        /* Work units: LARGE_SEGMENT columns of one row, so the work-items stay as busy as
+         * when they took single centres, each unit finding its covered span (row_span). */
+        uint segments = (uint)(t.i1 - t.i0) / LARGE_SEGMENT + 1;
+        uint units = segments * (uint)(t.j1 - t.j0 + 1);
         if (!local_reserve) {
-            for (uint k = lid; k < area; k += size) {
-                int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
-                if (covers(&t, i, j))
-                    store_fragment(nodes, heads, atomic_inc(&counters[COUNTER_TAIL]), capacity,
-                                   (uint)((j - y0) * tw + (i - x0)), fragment_depth(&t, p, i, j), &t);
+            for (uint k = lid; k < units; k += size) {
+                int first, last, j;
+                segment_span(&t, k, segments, &j, &first, &last);
+                if (first > last)
+                    continue;
+                uint slot = atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1));
+                for (int i = first; i <= last; ++i)
+                    store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
+                                   fragment_depth(&t, p, i, j), &t);
             }
             continue;
         }
@@ -365,17 +456,21 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
             *group_count = 0;
         barrier(CLK_LOCAL_MEM_FENCE);
         uint mine = 0;
-        for (uint k = lid; k < area; k += size)
-            mine += covers(&t, t.i0 + (int)(k % width), t.j0 + (int)(k / width));
+        for (uint k = lid; k < units; k += size) {
+            int first, last, j;
+            segment_span(&t, k, segments, &j, &first, &last);
+            mine += (uint)max(last - first + 1, 0);
+        }
         uint offset = mine ? atomic_add(group_count, mine) : 0;
         barrier(CLK_LOCAL_MEM_FENCE);
         if (lid == 0)
             *group_base = *group_count ? atomic_add(&counters[COUNTER_TAIL], *group_count) : 0;
         barrier(CLK_LOCAL_MEM_FENCE);
         uint slot = *group_base + offset;
-        for (uint k = lid; k < area && mine; k += size) {
-            int i = t.i0 + (int)(k % width), j = t.j0 + (int)(k / width);
-            if (covers(&t, i, j))
+        for (uint k = lid; k < units && mine; k += size) {
+            int first, last, j;
+            segment_span(&t, k, segments, &j, &first, &last);
+            for (int i = first; i <= last; ++i)
                 store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
                                fragment_depth(&t, p, i, j), &t);
         }
