@@ -3,16 +3,17 @@
 The model, per view (the device sum in kernels/scatter.cl, driven by compute/opencl/scatter.py):
 
 * The detector is cut into coarse cells (``cell_px`` pixels a side). Each cell's primary ray
-  carries the photons of its pixels; along it the object is taken as a slab of thickness
-  ``T = sum_m L_m`` with its materials mixed in the proportions ``L_m / T``, centred on the plane
-  through the objects' centre normal to the principal axis (so the air gap to the detector comes
-  from the geometry).
+  carries the photons of its pixels; along it the object is its path lengths ``L_m`` in one
+  piece, ``T = sum_m L_m`` long with its materials mixed in the proportions ``L_m / T``, centred on
+  the plane through the objects' centre normal to the principal axis (so the air gap to the
+  detector comes from the geometry). The cells' thicknesses make a body symmetric about that plane.
 * Single scatter: at ``DEPTH_SAMPLES`` Gauss-Legendre depths ``z`` the photons still unscattered,
   ``exp(-mu(E) z)``, scatter into the solid angle of every receiving cell's pixel with the
   materials' differential cross sections from xraylib (``DCS_Compt``: Klein-Nishina times the
   incoherent scattering function; ``DCS_Rayl``: Thomson times the squared form factor), Compton
-  photons at the Compton energy; they leave through the rest of the slab, ``(T - z) / cos(theta)``,
-  attenuated at their new energy, and are weighted by the detector's response at that energy.
+  photons at the Compton energy; they leave the body where their ray crosses its surface (marched
+  through the thickness map), attenuated at their new energy by the emitting cell's mixture, and
+  are weighted by the detector's response at that energy.
 * Multiple scatter (second and higher orders) is not modelled: the estimate is first-order scatter,
   about half of all scatter behind 200 mm of water (docs/physics.md's table).
 * An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
@@ -50,8 +51,8 @@ SCATTER_FIELDS = FieldSet(
 GRID_FIELDS = FieldSet(
     "grid",
     Field("ratio", "strip height over interspace width, `> 0`", required=True),
-    Field("lines_per_cm", "strip density (lines per cm), `> 0`; with the transmission it fixes the interspace",
-          required=True),
+    Field("lines_per_cm", "strip density (lines per cm), `> 0`; recorded: the geometric model depends on the "
+                          "ratio alone (no septal penetration)", required=True),
     Field("primary_transmission", "fraction of the primary passing the grid, in (0, 1]", default=0.7),
 )
 
@@ -61,11 +62,6 @@ class Grid:
     ratio: float
     lines_per_cm: float
     primary_transmission: float = 0.7
-
-    @property
-    def interspace_mm(self) -> float:
-        """Interspace width: the period times the primary's geometric transmission."""
-        return 10.0 / self.lines_per_cm * self.primary_transmission
 
 
 @dataclass(frozen=True)
