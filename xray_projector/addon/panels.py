@@ -319,9 +319,8 @@ def _draw_scatter(col, props):
         col.prop(props, "scatter_cell_px")
     col.prop(props, "use_scatter_grid")
     if props.use_scatter_grid:
-        col.prop(props, "grid_ratio")
-        col.prop(props, "grid_lines_per_cm")
-        col.prop(props, "grid_primary_transmission")
+        for name in ("grid_ratio", "grid_lines_per_cm", "grid_primary_transmission"):
+            col.prop(props, name)
 
 
 class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
