@@ -373,6 +373,10 @@ def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
     assert "dicom_channel" not in output
     props.write_dicom = True
     assert "dicom_channel" in drawn(scene, "XRAY_PROJECTOR_PT_output")
+    props.imaging, props.use_scatter, props.use_scatter_grid = "DETECTOR", True, True
+    imaging = drawn(scene, "XRAY_PROJECTOR_PT_imaging")
+    assert {"scatter_auto_cells", "grid_ratio", "grid_lines_per_cm", "grid_primary_transmission"} <= set(imaging)
+    assert "scatter_cell_px" not in imaging  # Auto Cells (the default) chooses them
 
 
 # --------------------------------------------------------------------------- files saved before these controls
