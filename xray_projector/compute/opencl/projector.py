@@ -665,18 +665,27 @@ class Projector:
     @staticmethod
     def _moving_blocks(scene, packed, tessellators, slices: dict, origin) -> list[tuple[int, np.ndarray]]:
         """The moving vertices the host evaluates (all but the device-tessellated NURBS
-        surfaces), per time slice: (vertex offset in the buffer, (count, 4) float64 block)."""
+        surfaces): (vertex offset in the buffer, (count, 4) float64 block), objects and time
+        slices that follow each other in the buffer joined into one block, so a batch's
+        host-evaluated vertices go up in one copy, not one per object and time."""
         on_device = tessellators.get("objects", frozenset())
-        blocks = []
+        runs = []  # [first vertex, meshes, vertices]
         for time, k_slice in slices.items():
             base = packed.static_count + k_slice * packed.moving_count
             for index, offset, count in packed.moving:
                 if index in on_device:
                     continue
                 mesh, _ = scene.objects[index].mesh_at(time)
-                block = np.zeros((count, 4), dtype=np.float64)
-                block[:, :3] = mesh - origin
-                blocks.append((base + offset, block))
+                if runs and runs[-1][0] + runs[-1][2] == base + offset:
+                    runs[-1][1].append(mesh)
+                    runs[-1][2] += count
+                else:
+                    runs.append([base + offset, [mesh], count])
+        blocks = []
+        for first, meshes, count in runs:
+            block = np.zeros((count, 4), dtype=np.float64)
+            block[:, :3] = np.concatenate(meshes) - origin
+            blocks.append((first, block))
         return blocks
 
     def _place_moving(self, packed, tessellators, host: _HostBatch):
