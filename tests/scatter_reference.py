@@ -146,6 +146,9 @@ class Setup:
     half_height: float = 100.0
     detector: tuple[int, int] = (64, 48)  # pixels (W, H)
     pixel_mm: float = 8.0
+    # an ideal focused grid, strips along v (z): a photon passes with max(0, 1 - ratio |tan a - tan a_focal|),
+    # a the angle of its direction across the strips (in x); 0: no grid
+    grid_ratio: float = 0.0
 
 
 def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int = 0, water: Water | None = None,
@@ -219,4 +222,8 @@ def _score(image, setup: Setup, points, directions, signal) -> None:
     i = np.floor(hit[:, 0] / setup.pixel_mm + width / 2).astype(int)
     j = np.floor(-hit[:, 2] / setup.pixel_mm + height / 2).astype(int)
     on = (i >= 0) & (i < width) & (j >= 0) & (j < height)
-    np.add.at(image, (j[on], i[on]), signal[ok][on])
+    passed = signal[ok][on]
+    if setup.grid_ratio > 0:
+        across = directions[ok][on, 0] / directions[ok][on, 1] - hit[on, 0] / setup.sdd
+        passed = passed * np.maximum(0.0, 1.0 - setup.grid_ratio * np.abs(across))
+    np.add.at(image, (j[on], i[on]), passed)

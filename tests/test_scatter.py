@@ -85,26 +85,32 @@ def spr_centre_and_profile(scatter, primary):
     return scatter[CENTRE].sum() / primary[CENTRE].sum(), profile
 
 
-@pytest.mark.parametrize("spectrum", [60.0, "120 kVp"])
-def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum):
+GRID = {"ratio": 8.0, "lines_per_cm": 40.0, "primary_transmission": 0.7}
+
+
+@pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID)])
+def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     """SPR at the centre and along the central band against the Monte Carlo's first-order scatter
-    (seeded, 3 runs of 600,000 photons; the spread of the runs is its uncertainty, 2.5 % at 60 keV and
+    (seeded, 3 runs of 600,000 photons, with the grid 10 of a million; the spread of the runs is its uncertainty, 2.5 % at 60 keV and
     6 % at 120 kVp); cells of one pixel (the model, not its coarse grid); half or twice the estimate
-    fails."""
-    setup = Setup()
+    fails. With the grid the Monte Carlo weighs each photon by the same ideal grid's transmission
+    of its direction; the primary transmission cancels in the SPR (the flat field has it too)."""
+    setup = Setup(grid_ratio=grid["ratio"] if grid else 0.0)
     energies, photons = ([60.0], [1.0]) if spectrum == 60.0 else spectrum_rows()
-    runs = [transport(setup, energies, photons, 600_000, seed=seed, first_order=True)[1] for seed in (11, 12, 13)]
-    primary = lambert_beer_primary(setup, energies, photons, 600_000)
+    count = 1_000_000 if grid else 600_000  # the grid leaves fewer photons: more of them for the same noise
+    seeds = tuple(range(11, 21)) if grid else (11, 12, 13)
+    runs = [transport(setup, energies, photons, count, seed=seed, first_order=True)[1] for seed in seeds]
+    primary = lambert_beer_primary(setup, energies, photons, count)
     reference = [spr_centre_and_profile(run, primary) for run in runs]
     mc_centre = np.mean([r[0] for r in reference])
     mc_sigma = np.std([r[0] for r in reference], ddof=1) / np.sqrt(len(runs))
     mc_profile = np.mean([r[1] for r in reference], axis=0)
-    scene = load_scene(cylinder_scene(setup, spectrum if spectrum == 60.0 else {"csv": SPECTRUM}, {"cell_px": 1}),
+    scene = load_scene(cylinder_scene(setup, spectrum if spectrum == 60.0 else {"csv": SPECTRUM}, {"cell_px": 1, **({"grid": grid} if grid else {})}),
                        base_dir=".")
     out = render(scene, outputs=("intensity",))
     scatter = out["scatter"][0].astype(np.float64)
     centre, profile = spr_centre_and_profile(scatter, out["intensity"][0] - scatter)
-    print(f"{spectrum}: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
+    print(f"{spectrum}, grid {grid}: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
           f"profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
     assert TOLERANCE_CENTRE > 2 * mc_sigma / mc_centre  # two standard errors of the Monte Carlo fit inside
     assert abs(centre / mc_centre - 1) < TOLERANCE_CENTRE
