@@ -34,6 +34,8 @@ for step in "$@"; do
     scaling) python3 bench/scaling.py --preset gpu --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     startup) python3 bench/startup.py --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     absorption) python3 bench/absorption.py --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
+    # issue 16: a 256^3 CT volume at 640x480 (the RTK comparison only where itk-rtk is installed)
+    volume) python3 bench/volume.py --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     writing) python3 bench/writing.py --views 360 --repeats 3 --out "$out" 2>&1 | tee -a "$out/log.txt" ;;
     memory) for budget in 2048 256; do python3 bench/memory.py --size 4096 --budget-mib $budget --out "$out"; done \
               2>&1 | tee -a "$out/log.txt" ;;
