@@ -52,7 +52,8 @@ typedef struct {
     __global const float *params;
     __global const uint *dims;
     __global const float *data;
-    float3 foot, dir;  /* the pixel's ray relative to the local origin (pixel_ray) */
+    __constant double *view;  /* the view's parameters and the pixel: its ray (pixel_ray) */
+    int i, j;
 } VolumeSet;
 
 /* Trilinear interpolation between voxel centres, the value of the nearest face
@@ -81,8 +82,13 @@ inline float volume_segment(const VolumeSet *v, uint volume, float s0, float s1,
     __global const float *m = v->params + volume * VOLUME_FLOATS;
     __global const uint *n = v->dims + volume * VOLUME_UINTS;
     float3 row0 = (float3)(m[0], m[1], m[2]), row1 = (float3)(m[4], m[5], m[6]), row2 = (float3)(m[8], m[9], m[10]);
-    float3 q0 = (float3)(dot(row0, v->foot) + m[3], dot(row1, v->foot) + m[7], dot(row2, v->foot) + m[11]);
-    float3 dq = (float3)(dot(row0, v->dir), dot(row1, v->dir), dot(row2, v->dir));
+    /* The ray is worked out here, not per pixel: most pixels have no volume segment, and
+     * on a CPU the per-pixel ray was half of a mesh scene's resolve stage. */
+    double3 ray_dir, ray_foot;
+    pixel_ray(v->view, v->i, v->j, &ray_dir, &ray_foot);
+    float3 foot = convert_float3(ray_foot), dir = convert_float3(ray_dir);
+    float3 q0 = (float3)(dot(row0, foot) + m[3], dot(row1, foot) + m[7], dot(row2, foot) + m[11]);
+    float3 dq = (float3)(dot(row0, dir), dot(row1, dir), dot(row2, dir));
     float length = s1 - s0;
     uint steps = max(1u, (uint)ceil(length / m[12]));
     float h = length / (float)steps;
@@ -137,9 +143,7 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
         for (uint m = 0; m < material_count; ++m)
             view_paths[m * pixels_per_view + pixel] = 0.0f;
 
-    double3 dir, foot;
-    pixel_ray(params + view * VIEW_PARAMS, x0 + tx, y0 + ty, &dir, &foot);
-    VolumeSet volumes = {volume_params, volume_dims, volume_data, convert_float3(foot), convert_float3(dir)};
+    VolumeSet volumes = {volume_params, volume_dims, volume_data, params + view * VIEW_PARAMS, x0 + tx, y0 + ty};
 
     uint head = heads[ty * tw + tx];
     uint n = 0;
