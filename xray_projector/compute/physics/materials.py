@@ -138,7 +138,8 @@ def material_from_spec(name: str, spec, where: str | None = None, base_dir=None)
 
 
 def _constant_material(name: str, fields: Fields) -> MaterialSpec:
-    mu = fields.number("mu", minimum=0)
+    # The key chose this kind, so null is no absence here: finite_number names the field.
+    mu = finite_number(fields.value("mu"), fields.label("mu"), minimum=0)
     if fields.has("density"):
         raise SceneError(f"{fields.where}: field 'density' has no meaning with a fixed 'mu'; give a 'composition' instead")
     return MaterialSpec(name, "constant", mu_constant=mu, description=f"mu = {mu} /mm at every energy")
@@ -381,7 +382,7 @@ def _iodine_material(name: str, fields: Fields) -> MaterialSpec:
     rho_base + c/1000 (c in mg/ml) and the mass fractions follow.
     """
     label = fields.where
-    concentration = fields.number("iodine_mg_per_ml", minimum=0)
+    concentration = finite_number(fields.value("iodine_mg_per_ml"), fields.label("iodine_mg_per_ml"), minimum=0)
     base = fields.value("base")
     if isinstance(base, str):
         base_spec = material_from_spec(f"{name}.base", {"database": base}, None)
