@@ -1,8 +1,8 @@
 /* Stage 2: draw every triangle into the append buffer.
  *
- * One work-item per triangle visits the pixel centres inside the triangle's
- * bounding box (clipped to the current tile) and appends a fragment for each
- * centre inside it.
+ * One work-item per triangle visits the rows of the triangle's bounding box
+ * (clipped to the current tile) and appends a fragment for each centre inside
+ * it, row by row (row_span: the covered centres of a row form an interval).
  *
  * Watertight inclusion: each edge function is evaluated with its two end
  * points in a canonical (lexicographic) order, so the two triangles sharing
