@@ -32,12 +32,14 @@ Q_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 20.0, 4000)])
 
 @dataclass(frozen=True)
 class Water:
-    """Cross sections (1/mm) and per-element tables of water, from xraylib."""
+    """Cross sections (1/mm) and per-element tables of water, or of another compound (``formula``,
+    xraylib's parser), from xraylib."""
 
     density: float = 1.0
+    formula: str = "H2O"
 
     def __post_init__(self):
-        parsed = xraylib.CompoundParser("H2O")
+        parsed = xraylib.CompoundParser(self.formula)
         zs, fractions = parsed["Elements"], parsed["massFractions"]
         tables = {}
         for kind, function in (("photo", xraylib.CS_Photo), ("compton", xraylib.CS_Compt), ("rayleigh", xraylib.CS_Rayl)):
@@ -151,13 +153,9 @@ class Setup:
     grid_ratio: float = 0.0
 
 
-def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int = 0, water: Water | None = None,
-              first_order: bool = False):
-    """(primary, scatter): energy-weighted detector images (H, W) of ``count`` photons drawn from
-    the spectrum (``energies_keV`` with relative ``photons_weights``), per photon emitted.
-    ``first_order``: photons are dropped at their second interaction (single scatter only)."""
-    water = water or Water()
-    rng = np.random.default_rng(seed)
+def emit(setup: Setup, energies_keV, photons_weights, count: int, rng):
+    """Source point, and directions, weights and energies of ``count`` photons aimed at uniformly
+    drawn detector points."""
     width, height = setup.detector
     half_u, half_v = width * setup.pixel_mm / 2, height * setup.pixel_mm / 2
     plane = setup.sdd - setup.sid
@@ -170,6 +168,29 @@ def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int
     weights = (4 * half_u * half_v) * (setup.sdd / distance) / distance**2 / (4 * np.pi)
     p = np.asarray(photons_weights, float)
     energies = rng.choice(np.asarray(energies_keV, float), size=count, p=p / p.sum())
+    return source, directions, weights, energies
+
+
+def pixel_rays(setup: Setup) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions (H * W, 3) from the source through every pixel centre, and each pixel's
+    solid angle over 4 pi (H, W): what ``transport`` scores per emitted photon in expectation."""
+    width, height = setup.detector
+    j, i = np.mgrid[0:height, 0:width]
+    x, z = (i + 0.5 - width / 2) * setup.pixel_mm, -(j + 0.5 - height / 2) * setup.pixel_mm
+    r = np.sqrt(x**2 + z**2 + setup.sdd**2)
+    directions = (np.stack([x, np.full(x.shape, setup.sdd), z], -1) / r[..., None]).reshape(-1, 3)
+    return directions, setup.pixel_mm**2 * (setup.sdd / r) / r**2 / (4 * np.pi)
+
+
+def transport(setup: Setup, energies_keV, photons_weights, count: int, seed: int = 0, water: Water | None = None,
+              first_order: bool = False):
+    """(primary, scatter): energy-weighted detector images (H, W) of ``count`` photons drawn from
+    the spectrum (``energies_keV`` with relative ``photons_weights``), per photon emitted.
+    ``first_order``: photons are dropped at their second interaction (single scatter only)."""
+    water = water or Water()
+    rng = np.random.default_rng(seed)
+    width, height = setup.detector
+    source, directions, weights, energies = emit(setup, energies_keV, photons_weights, count, rng)
     enter, _ = cylinder_entry(np.broadcast_to(source, (count, 3)), directions, setup.radius, setup.half_height)
     inside = np.isfinite(enter)
     points = np.broadcast_to(source, (count, 3)).copy()
@@ -227,3 +248,94 @@ def _score(image, setup: Setup, points, directions, signal) -> None:
         across = directions[ok][on, 0] / directions[ok][on, 1] - hit[on, 0] / setup.sdd
         passed = passed * np.maximum(0.0, 1.0 - setup.grid_ratio * np.abs(across))
     np.add.at(image, (j[on], i[on]), passed)
+
+
+# --------------------------------------------------------------------------- a slab with an insert
+
+
+@dataclass(frozen=True)
+class Slab:
+    """A water box, ``half`` (x, y, z) half sizes in mm about the origin (the beam along +y), with a
+    cylinder of ``insert`` (a ``Water`` of another formula) along z at ``insert_x`` (x), radius
+    ``insert_radius``, through the whole box."""
+
+    half: tuple[float, float, float] = (150.0, 100.0, 150.0)
+    insert_x: float = 0.0
+    insert_radius: float = 20.0
+
+
+def box_exit(points, directions, half) -> np.ndarray:
+    """Distance from points inside an origin-centred box to where each ray leaves it."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        faces = (np.sign(directions) * np.asarray(half) - points) / directions
+    return np.nanmin(np.where(directions != 0, faces, np.inf), axis=1)
+
+
+def box_entry(points, directions, half) -> np.ndarray:
+    """Entry distance along rays from outside an origin-centred box (inf where a ray misses)."""
+    half = np.asarray(half)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (-half - points) / directions, (half - points) / directions
+    near = np.max(np.minimum(t0, t1), axis=1)
+    far = np.min(np.maximum(t0, t1), axis=1)
+    return np.where((near < far) & (far > 0), near, np.inf)
+
+
+def transport_slab(setup: Setup, slab: Slab, insert: Water, energies_keV, photons_weights, count: int,
+                   seed: int = 0, first_order: bool = False, water: Water | None = None):
+    """``transport`` through ``slab`` by delta tracking: flights drawn with the larger of the two
+    media's attenuation, a collision real with the local medium's share of it."""
+    water = water or Water()
+    media = (water, insert)
+    rng = np.random.default_rng(seed)
+    width, height = setup.detector
+    source, directions, weights, energies = emit(setup, energies_keV, photons_weights, count, rng)
+    enter = box_entry(np.broadcast_to(source, (count, 3)), directions, slab.half)
+    inside = np.isfinite(enter)
+    points = np.broadcast_to(source, (count, 3)).copy()
+    points[inside] += enter[inside, None] * directions[inside]
+    primary, scatter = np.zeros((height, width)), np.zeros((height, width))
+    _score(primary, setup, points[~inside], directions[~inside], energies[~inside] * weights[~inside])
+    state = (points[inside], directions[inside], energies[inside], weights[inside], np.zeros(inside.sum(), bool))
+    while state[0].shape[0]:
+        state = _slab_step(state, setup, slab, media, rng, primary, scatter, first_order)
+    return primary, scatter
+
+
+def _slab_step(state, setup, slab, media, rng, primary, scatter, first_order):
+    points, directions, energies, weights, scattered = state
+    totals = [sum(m.mu(k, energies).sum(axis=0) for k in ("photo", "compton", "rayleigh")) for m in media]
+    majorant = np.maximum(*totals)
+    flight = -np.log(rng.uniform(size=len(energies))) / majorant
+    exit_distance = box_exit(points, directions, slab.half)
+    leaves = flight >= exit_distance
+    for image, mask in ((primary, leaves & ~scattered), (scatter, leaves & scattered)):
+        _score(image, setup, points[mask] + exit_distance[mask, None] * directions[mask], directions[mask],
+               energies[mask] * weights[mask])
+    stay = ~leaves
+    points = points[stay] + flight[stay, None] * directions[stay]
+    directions, energies, weights, scattered = directions[stay], energies[stay], weights[stay], scattered[stay]
+    in_insert = (points[:, 0] - slab.insert_x) ** 2 + points[:, 1] ** 2 < slab.insert_radius**2
+    local = np.where(in_insert, totals[1][stay], totals[0][stay])
+    real = rng.uniform(size=len(energies)) * majorant[stay] < local
+    alive = ~real  # virtual collisions fly on unchanged
+    new_dirs, new_energies = directions.copy(), energies.copy()
+    for index, medium in enumerate(media):
+        mine = real & (in_insert == bool(index))
+        if not mine.any():
+            continue
+        shares = np.concatenate([medium.mu(k, energies[mine]) for k in ("photo", "compton", "rayleigh")])
+        cumulative = np.cumsum(shares, axis=0) / shares.sum(axis=0)
+        pick = (rng.uniform(size=mine.sum())[None, :] > cumulative).sum(axis=0)
+        kind, element = pick // len(medium.zs), pick % len(medium.zs)
+        cos, e = np.ones(mine.sum()), energies[mine].copy()
+        compton, rayleigh = kind == 1, kind == 2
+        cos[compton], e[compton] = sample_compton(e[compton], element[compton], medium, rng)
+        cos[rayleigh] = sample_rayleigh(e[rayleigh], element[rayleigh], medium, rng)
+        survives = (kind > 0) & ~(first_order & scattered[mine])
+        idx = np.flatnonzero(mine)
+        new_dirs[idx] = rotate(directions[idx], cos, rng)
+        new_energies[idx] = e
+        alive[idx] = survives
+    scattered = scattered | real
+    return points[alive], new_dirs[alive], new_energies[alive], weights[alive], scattered[alive]
