@@ -291,6 +291,16 @@ INLINE void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
     nodes[index] = f;
 }
 
+/* Stores the fragments of centres first..last of row j from node `slot` on; returns the
+ * node after them. */
+INLINE uint store_span(__global Fragment *nodes, __global uint *heads, uint slot, uint capacity, const Triangle *t,
+                       __constant double *p, int j, int first, int last, int x0, int y0, int tw)
+{
+    for (int i = first; i <= last; ++i)
+        store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)), fragment_depth(t, p, i, j), t);
+    return slot;
+}
+
 /* Triangles whose bounding box holds more than LARGE_TRIANGLE_PIXELS pixel
  * centres are not drawn by their own work-item: one work-item looping over
  * thousands of pixels would hold up its whole launch (end caps and coarse
@@ -349,12 +359,9 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
     for (int j = t.j0; j <= t.j1; ++j) {
         int first, last;
         row_span(&t, j, t.i0, t.i1, &first, &last);
-        if (first > last)
-            continue;
-        uint slot = atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1));
-        for (int i = first; i <= last; ++i)
-            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                           fragment_depth(&t, p, i, j), &t);
+        if (first <= last)
+            store_span(nodes, heads, atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1)), capacity, &t, p,
+                       j, first, last, x0, y0, tw);
     }
 }
 
@@ -403,9 +410,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
     for (int j = t.j0; j <= t.j1; ++j) {
         int first, last;
         row_span(&t, j, t.i0, t.i1, &first, &last);
-        for (int i = first; i <= last; ++i)
-            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                           fragment_depth(&t, p, i, j), &t);
+        slot = store_span(nodes, heads, slot, capacity, &t, p, j, first, last, x0, y0, tw);
     }
 }
 
@@ -443,12 +448,9 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
             for (uint k = lid; k < units; k += size) {
                 int first, last, j;
                 segment_span(&t, k, segments, &j, &first, &last);
-                if (first > last)
-                    continue;
-                uint slot = atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1));
-                for (int i = first; i <= last; ++i)
-                    store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                                   fragment_depth(&t, p, i, j), &t);
+                if (first <= last)
+                    store_span(nodes, heads, atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1)), capacity,
+                               &t, p, j, first, last, x0, y0, tw);
             }
             continue;
         }
@@ -470,9 +472,7 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
         for (uint k = lid; k < units && mine; k += size) {
             int first, last, j;
             segment_span(&t, k, segments, &j, &first, &last);
-            for (int i = first; i <= last; ++i)
-                store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)),
-                               fragment_depth(&t, p, i, j), &t);
+            slot = store_span(nodes, heads, slot, capacity, &t, p, j, first, last, x0, y0, tw);
         }
         barrier(CLK_LOCAL_MEM_FENCE);
     }
