@@ -211,12 +211,7 @@ def _step(state, setup: Setup, water: Water, rng, primary, scatter, first_order:
     total = sum(p.sum(axis=0) for p in partial.values())
     flight = -np.log(rng.uniform(size=len(energies))) / total
     exit_distance = cylinder_exit(points, directions, setup.radius, setup.half_height)
-    leaves = flight >= exit_distance
-    for image, mask in ((primary, leaves & ~scattered), (scatter, leaves & scattered)):
-        _score(image, setup, points[mask] + exit_distance[mask, None] * directions[mask], directions[mask],
-               energies[mask] * weights[mask])
-    stay = ~leaves
-    points = points[stay] + flight[stay, None] * directions[stay]
+    stay, points = _leave_or_move(state, flight, exit_distance, setup, primary, scatter)
     directions, energies, weights = directions[stay], energies[stay], weights[stay]
     # which interaction and which element: by their shares of the total
     shares = np.concatenate([partial[k][:, stay] for k in ("photo", "compton", "rayleigh")])  # (3 * elements, n)
@@ -230,6 +225,18 @@ def _step(state, setup: Setup, water: Water, rng, primary, scatter, first_order:
     alive = (kind > 0) & ~(first_order & scattered[stay])
     directions = rotate(directions[alive], cos[alive], rng)
     return points[alive], directions, energies[alive], weights[alive], np.ones(alive.sum(), bool)
+
+
+def _leave_or_move(state, flight, exit_distance, setup: Setup, primary, scatter):
+    """Score the photons whose flight reaches the exit (unscattered ones as primary); returns the
+    mask of the others and their points moved by their flights."""
+    points, directions, energies, weights, scattered = state
+    leaves = flight >= exit_distance
+    for image, mask in ((primary, leaves & ~scattered), (scatter, leaves & scattered)):
+        _score(image, setup, points[mask] + exit_distance[mask, None] * directions[mask], directions[mask],
+               energies[mask] * weights[mask])
+    stay = ~leaves
+    return stay, points[stay] + flight[stay, None] * directions[stay]
 
 
 def _score(image, setup: Setup, points, directions, signal) -> None:
@@ -308,12 +315,7 @@ def _slab_step(state, setup, slab, media, rng, primary, scatter, first_order):
     majorant = np.maximum(*totals)
     flight = -np.log(rng.uniform(size=len(energies))) / majorant
     exit_distance = box_exit(points, directions, slab.half)
-    leaves = flight >= exit_distance
-    for image, mask in ((primary, leaves & ~scattered), (scatter, leaves & scattered)):
-        _score(image, setup, points[mask] + exit_distance[mask, None] * directions[mask], directions[mask],
-               energies[mask] * weights[mask])
-    stay = ~leaves
-    points = points[stay] + flight[stay, None] * directions[stay]
+    stay, points = _leave_or_move(state, flight, exit_distance, setup, primary, scatter)
     directions, energies, weights, scattered = directions[stay], energies[stay], weights[stay], scattered[stay]
     in_insert = (points[:, 0] - slab.insert_x) ** 2 + points[:, 1] ** 2 < slab.insert_radius**2
     local = np.where(in_insert, totals[1][stay], totals[0][stay])
