@@ -102,7 +102,8 @@ def render(scene, device=None, outputs=("line_integral",), views=None, strategy=
     to the principal ray, the paper's option), the label layers
     ``object_path_length`` (``object_path_length.<object>`` in mm per object) and
     ``label`` (the 1-based number of the object with the longest path, 0 where
-    none) and, for scenes with imaging settings, ``counts``. Without imaging
+    none) and, for scenes with imaging settings, ``counts``; a scene with ``"scatter"`` always gets
+    ``scatter``, the scatter estimate's share of ``intensity`` (docs/physics.md). Without imaging
     settings the line integral is sum(mu * L) and the intensity
     i0 * exp(-line_integral); with them both come from the detector model,
     the line integral as -ln(I / I_flat). ``device`` is a spec for
