@@ -8,6 +8,8 @@ projector: tests/test_rtk_volume.py.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -201,17 +203,10 @@ def test_a_spectral_render_of_hounsfield_units_takes_each_bins_mu(tmp_path):
     ({"unit": "hu", "air": "lead"}, "field 'air': unknown material 'lead'"),
     ({"spacing": [1.0, 0.0, 1.0]}, "field 'spacing' must be three positive numbers"),
     ({"affine": np.eye(4).tolist()}, "give either 'affine' or 'origin' and 'spacing', not both"),
-    ({"values": "scan.nii.gz"}, "needs the nibabel package"),
     ({"step_voxels": 0}, "field 'step_voxels' must be above 0"),
     ({"spacings": [1, 1, 1]}, "unknown field 'spacings' (did you mean 'spacing'?)"),
 ])
 def test_bad_volume_fields_are_one_line_errors_naming_the_field(tmp_path, change, message):
-    if change.get("values") == "scan.nii.gz":
-        try:
-            import nibabel  # noqa: F401
-            pytest.skip("nibabel is installed here: the missing-package message cannot show")
-        except ImportError:
-            (tmp_path / "scan.nii.gz").write_bytes(b"\0" * 352)
     with pytest.raises(SceneError) as error:
         volume_scene(tmp_path, np.ones(SHAPE), change)
     assert message in str(error.value) and "objects[0]" in str(error.value) and "\n" not in str(error.value)
@@ -293,6 +288,42 @@ def test_a_dicom_folder_with_unequal_slice_gaps_is_refused(tmp_path):
     (tmp_path / "series" / "slice005.dcm").unlink()
     with pytest.raises(SceneError, match=r"field 'values': the slices of series are not equally spaced"):
         volume_scene(tmp_path, np.zeros(SHAPE), {"values": "series", "unit": "hu", "origin": None, "spacing": None})
+
+
+def nifti_affine():
+    """A NIfTI affine that is neither axis-aligned nor right-handed: voxel (i, j, k) -> RAS+ mm (x
+    to the patient's right, y anterior, z superior: the sform as nibabel holds it), mirrored along i
+    as radiological (LAS) files are, turned 35 degrees, off the origin."""
+    return axis_affine(rotation_about((1.0, 2.0, 0.5), 35.0) @ np.diag([-1.0, 1.0, 1.0]))
+
+
+def test_a_nifti_file_projects_as_the_npy_of_its_array_and_affine(tmp_path):
+    """int16 stored values with a slope and an intercept (as CT NIfTI files hold HU): nibabel
+    rescales them, and the file's sform is the voxel-to-world affine, taken as world mm as it stands."""
+    nibabel = pytest.importorskip("nibabel", reason="nibabel not installed (pinned in requirements.txt)")
+    stored = np.random.default_rng(2).integers(0, 2500, SHAPE).astype(np.int16)
+    image = nibabel.Nifti1Image(stored, nifti_affine())
+    image.header.set_slope_inter(0.5, -1000.0)
+    nibabel.save(image, str(tmp_path / "scan.nii.gz"))
+    from_nifti = volume_scene(tmp_path, np.zeros(SHAPE), {"values": "scan.nii.gz", "unit": "hu",
+                                                          "origin": None, "spacing": None})
+    hu = 0.5 * stored.astype(np.float64) - 1000.0
+    np.testing.assert_array_equal(from_nifti.objects[0].values, hu)
+    np.testing.assert_allclose(from_nifti.objects[0].affine, nifti_affine(), atol=1e-5)  # the sform is float32
+    as_array = volume_scene(tmp_path, hu, {"unit": "hu", "affine": nifti_affine().tolist(), "origin": None, "spacing": None})
+    nifti_image, npy_image = render(from_nifti)["line_integral"], render(as_array)["line_integral"]
+    assert np.count_nonzero(npy_image > 0.1) > 300
+    np.testing.assert_allclose(nifti_image, npy_image, rtol=1e-4, atol=1e-5)
+
+
+def test_a_nifti_file_without_nibabel_is_refused_naming_the_package(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "nibabel", None)  # import nibabel raises ImportError
+    (tmp_path / "scan.nii.gz").write_bytes(b"\0" * 352)
+    with pytest.raises(SceneError) as error:
+        volume_scene(tmp_path, np.ones(SHAPE), {"values": "scan.nii.gz"})
+    message = str(error.value)
+    assert "objects[0]" in message and "field 'values'" in message and "\n" not in message
+    assert "reading scan.nii.gz needs the nibabel package (pip install nibabel)" in message
 
 
 def test_two_overlapping_volumes_resolve_by_priority(tmp_path):
