@@ -83,6 +83,21 @@ def test_a_uniform_rotated_volume_is_mu_times_the_chord_of_its_box(tmp_path, mir
         np.testing.assert_allclose(out["path_length.water"][view], 0.03 / 0.02 * chord, atol=1e-3)
 
 
+def test_a_transform_moves_the_voxels_of_origin_and_spacing(tmp_path):
+    """``transform`` (a Blender object's world matrix) applies after origin and spacing: the uniform
+    volume is mu times the chord of the box that transform @ affine places."""
+    transform = np.eye(4)
+    transform[:3, :3] = rotation_about((0.3, -1.0, 2.0), 50.0) * 0.8
+    transform[:3, 3] = [4.0, -3.0, 2.5]
+    scene = volume_scene(tmp_path, np.full(SHAPE, 0.03), {"transform": transform.tolist()})
+    out = render(scene)["line_integral"]
+    q0, dq = index_rays(scene, 1, transform @ axis_affine())
+    t0, t1 = box_interval(q0, dq, SHAPE)
+    chord = np.nan_to_num(t1 - t0)
+    assert np.count_nonzero(chord > 10.0) > 300
+    np.testing.assert_allclose(out[1], 0.03 * chord, atol=2e-5)
+
+
 def test_a_linear_ramp_integrates_to_its_closed_form(tmp_path):
     """values = a + b . (i, j, k): trilinear interpolation reproduces it exactly between the voxel
     centres and the kernel clamps it beyond them, so along each ray it is a sum of clamped linear
@@ -204,6 +219,7 @@ def test_a_spectral_render_of_hounsfield_units_takes_each_bins_mu(tmp_path):
     ({"spacing": [1.0, 0.0, 1.0]}, "field 'spacing' must be three positive numbers"),
     ({"affine": np.eye(4).tolist()}, "give either 'affine' or 'origin' and 'spacing', not both"),
     ({"step_voxels": 0}, "field 'step_voxels' must be above 0"),
+    ({"transform": np.eye(4)[:3].tolist()}, "field 'transform' must be 4 x 4 rows ending in [0, 0, 0, 1]"),
     ({"spacings": [1, 1, 1]}, "unknown field 'spacings' (did you mean 'spacing'?)"),
 ])
 def test_bad_volume_fields_are_one_line_errors_naming_the_field(tmp_path, change, message):

@@ -42,6 +42,8 @@ VOLUME_FIELDS = FieldSet(
     Field("origin", "world mm of voxel `(0, 0, 0)`'s centre (with `spacing`, instead of `affine`)",
           default=[0.0, 0.0, 0.0]),
     Field("spacing", "`[di, dj, dk]` voxel size in mm along the world axes (instead of `affine`)"),
+    Field("transform", "`4 x 4` rows applied after the voxel-to-world affine (the file's, `affine` or `origin` and "
+                       "`spacing`), e.g. a Blender object's world matrix in mm; last row `0 0 0 1`; absent: none"),
     Field("step_voxels", "ray-marching step as a fraction of the smallest voxel size, in (0, 1]", default=0.5),
     extends=OBJECT_FIELDS,
 )
@@ -196,13 +198,12 @@ def _read_dicom_series(folder: Path, label: str) -> tuple[np.ndarray, np.ndarray
 
 
 def _read_affine(fields: Fields, file_affine: np.ndarray | None) -> np.ndarray:
-    """voxel -> world (4, 4): the ``affine`` field, else ``origin`` + ``spacing``, else the file's."""
+    """voxel -> world (4, 4): the ``affine`` field, else ``origin`` + ``spacing``, else the file's;
+    then ``transform``."""
     if fields.has("affine"):
         if fields.has("spacing") or fields.has("origin"):
             raise SceneError(f"{fields.where}: give either 'affine' or 'origin' and 'spacing', not both")
-        affine = fields.array("affine", np.float64, 4)
-        if affine.shape != (4, 4) or not np.array_equal(affine[3], [0.0, 0.0, 0.0, 1.0]):
-            raise SceneError(f"{fields.label('affine')} must be 4 x 4 rows ending in [0, 0, 0, 1]")
+        affine = _homogeneous(fields, "affine")
     elif fields.has("spacing") or file_affine is None:
         spacing = _vector(fields, "spacing", positive=True)
         affine = np.diag([*spacing, 1.0])
@@ -210,9 +211,19 @@ def _read_affine(fields: Fields, file_affine: np.ndarray | None) -> np.ndarray:
     else:
         fields.value("origin")
         affine = file_affine
+    if fields.has("transform"):
+        affine = _homogeneous(fields, "transform") @ affine
     if not abs(np.linalg.det(affine[:3, :3])) > 0:
         raise SceneError(f"{fields.where}: the volume's affine is singular (voxels of no volume)")
     return affine
+
+
+def _homogeneous(fields: Fields, name: str) -> np.ndarray:
+    """A 4 x 4 affine field (rows, the last ``0 0 0 1``)."""
+    matrix = fields.array(name, np.float64, 4)
+    if matrix.shape != (4, 4) or not np.array_equal(matrix[3], [0.0, 0.0, 0.0, 1.0]):
+        raise SceneError(f"{fields.label(name)} must be 4 x 4 rows ending in [0, 0, 0, 1]")
+    return matrix
 
 
 def _vector(fields: Fields, name: str, positive: bool = False) -> np.ndarray:
