@@ -379,3 +379,25 @@ def test_batched_inverses_and_sources_equal_one_solve_per_view():
                                np.broadcast_to(np.eye(3), (16, 3, 3)), atol=1e-12)
     # the circular orbit's sources: SID 800 mm from the isocenter (tests/analytic.py's default)
     np.testing.assert_allclose(np.linalg.norm(sources, axis=1), 800.0, rtol=1e-9)
+
+
+@pytest.mark.parametrize("strategy", ["global", "local"])
+def test_long_thin_triangles_draw_the_rows_they_cross(strategy):
+    """A thin rod at a slant: its twelve triangles are 180 mm long and 3 mm wide, so their
+    bounding boxes hold many centres outside them, in wide rows (row spans) and over the
+    large-triangle limit. Path lengths follow the rod's closed-form chords, and the hit
+    mask is the float64 reference's, pixel for pixel."""
+    rotation = rotation_about((0.2, 1.0, 0.3), 31.0)  # tilted out of the orbit plane: across rows and columns
+    lo, hi = np.array([-90.0, -1.5, -1.5]), np.array([90.0, 1.5, 1.5])
+    vertices, triangles = box(lo, hi)
+    geometry = circular_geometry(detector=(96, 72), pixel_size=(2.0, 2.0), views=2, start_angle=7.0)
+    scene = load_scene(scene_dict([("rod", "water", 0, vertices @ rotation.T, triangles)], {"water": 0.02}, geometry))
+    projector = Projector(strategy=strategy)
+    out = projector.render(scene, outputs=("path_length",))["path_length.water"]
+    assert projector.stats.unpaired_pixels == 0
+    for k in range(2):
+        origins, directions = pixel_rays(scene.geometry.matrices[k], 96, 72)
+        expected = box_chord(origins @ rotation, directions @ rotation, lo, hi)  # in the rod's own frame
+        assert np.count_nonzero((expected > 0).any(axis=1)) > 20  # the premise: the rod crosses many rows
+        assert np.max(np.abs(out[k] - expected)) <= TOL_MM
+        assert np.array_equal(out[k] > 0, reference_view(scene, k)["path_length.water"] > 0)
