@@ -252,3 +252,44 @@ def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
     assert abs(2 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE and abs(0.5 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE
     inside = mc_profile > 0.1
     assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < SLAB_TOLERANCE_PROFILE)
+
+
+def mesh_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """Volume of a closed, outward-wound triangle mesh (divergence theorem)."""
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    return abs(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0
+
+
+def test_single_scatter_of_an_optically_thin_ball_equals_the_closed_form():
+    """A ball of dilute water (density 0.01, attenuation along any path below 0.3 %) at the
+    isocentre: each receiving pixel gets V (sdd / sid)^2 (dmu/dOmega_Compton(theta) E'/E +
+    dmu/dOmega_Rayleigh(theta)) cos / r^2 per flat-field photon, xraylib's DCS_Compt and DCS_Rayl
+    at the receiver's angle. The ball sits inside one cell (33 pixels of 1 mm), so the cell's one
+    ray stands for it; a wrong solid angle, magnification or cross-section unit fails by far more
+    than the 1 % allowed."""
+    import xraylib
+
+    from xray_projector.compute.shapes.primitives import uv_sphere
+
+    density, setup = 0.01, Setup(detector=(297, 231), pixel_mm=1.0)
+    vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
+    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33})
+    scene["materials"]["water"]["density"] = density
+    scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
+    scene["geometry"].update(detector=list(setup.detector), pixel_size=[1.0, 1.0], matrices=[setup_matrix(setup)])
+    scatter = render(load_scene(scene), outputs=("intensity",))["scatter"][0]
+    volume = mesh_volume(np.asarray(vertices, float), np.asarray(triangles))
+    parsed = xraylib.CompoundParser("H2O")
+    per_mm = [(z, density * w / 10.0) for z, w in zip(parsed["Elements"], parsed["massFractions"])]
+    width, height = setup.detector
+    for row, column in ((115, 214), (115, 280), (16, 148), (49, 247)):  # cell centres off the ball's own cell
+        # from the ball's centre (the origin) to the pixel's centre on the plane y = sdd - sid
+        offset = np.array([column + 0.5 - width / 2, 0.0, -(row + 0.5 - height / 2)]) * setup.pixel_mm
+        offset[1] = setup.sdd - setup.sid
+        r = np.linalg.norm(offset)
+        cos = offset[1] / r
+        theta, scattered = np.arccos(cos), 60.0 / (1.0 + 60.0 / 510.99895 * (1.0 - cos))
+        dmu = sum(k * (xraylib.DCS_Compt(z, 60.0, theta) * scattered / 60.0 + xraylib.DCS_Rayl(z, 60.0, theta))
+                  for z, k in per_mm)
+        expected = volume * (setup.sdd / setup.sid) ** 2 * dmu * setup.pixel_mm**2 * cos / r**2
+        assert scatter[row, column] == pytest.approx(expected, rel=0.01)
