@@ -154,7 +154,7 @@ def test_bpy_defaults_are_the_dataclass_defaults(scene):
 def test_each_conversion_matches_its_property_unit(scene):
     """Lengths are CAMERA properties (mm whatever the unit scale), angles ANGLE ones (radians), nothing else
     has a unit."""
-    units = {"length": ("CAMERA",), "length_pair": ("CAMERA",), "angle": ("ROTATION",)}
+    units = {"length": ("CAMERA",), "length_pair": ("CAMERA",), "length_triple": ("CAMERA",), "angle": ("ROTATION",)}
     ob = bpy.data.objects.new("Empty", None)
     for group, rows in ((scene.xray, table().SCENE), (ob.xray, table().OBJECT)):
         for row in rows:

@@ -192,7 +192,7 @@ def test_an_object_of_a_type_without_surface_is_named(scene):
     assert [o.name for o in compute_scene.objects] == ["Sphere"]
     assert [w for w in warnings if "Smoke" in w] == [
         "object 'Smoke' is a volume, which has no closed surface (X-ray Projector projects NURBS surfaces, meshes, "
-        "curves with a bevel or extrusion, text and metaballs): not projected"]
+        "curves with a bevel or extrusion, text, metaballs and Empties with an X-ray volume file): not projected"]
 
 
 def test_flat_text_is_named_and_left_out(scene):

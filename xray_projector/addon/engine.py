@@ -12,8 +12,10 @@ operator (addon/extract.py, addon/job.py).
 Passes: Combined shows the transmission exp(-line integral) as grey (air
 white, dense material dark; alpha 1); one single-channel pass per output of
 the X-ray Output settings (setting_table.OUTPUTS: line integral, intensity,
-a path length per material), plus the detected counts when the imaging
-settings use the detector model, each photon-counting window apart.
+a path length per material, the label layers: a path length per scene object,
+named as the extraction names the object's parts, and the label), plus the
+detected counts when the imaging settings use the detector model, each
+photon-counting window apart.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ import numpy as np
 
 from .errors import SettingsError
 from .job import RenderJob, user_errors, user_message
-from .setting_table import LABEL_OUTPUTS
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +55,10 @@ def frame_settings(scene):
 
     raster = raster_of(scene.render)
     settings = scene_settings(scene)
-    # the label layers are per object, which Blender's passes (listed before a render) do not know
-    outputs = tuple(name for name in settings.outputs if name not in LABEL_OUTPUTS) or ("line_integral",)
     return settings.replace(
         geometry="CAMERA", camera=scene.camera, time_mode="CURRENT", views=1,
         detector=(raster.width, raster.height), write_files=False, write_dicom=False, export_toolkit_geometry=False,
-        outputs=outputs,
+        outputs=settings.outputs or ("line_integral",),
     )
 
 
@@ -77,6 +76,7 @@ def frame_outputs(settings) -> tuple:
 def expected_channels(scene) -> list:
     """The channels a frame will have, without rendering: for the passes Blender lists before a render."""
     from ..compute.io.output import window_labels
+    from ..compute.rendering import OBJECT_PATH_LENGTH
     from .extract import included_objects
     from .imaging import parse_thresholds
     from .settings import scene_settings
@@ -94,11 +94,23 @@ def expected_channels(scene) -> list:
         if output == "path_length":
             materials = dict.fromkeys(name for ob in included_objects(scene) for name in _material_names(ob))
             channels += [f"path_length.{name}" for name in materials]
+        elif output == OBJECT_PATH_LENGTH:
+            channels += [f"{OBJECT_PATH_LENGTH}.{name}" for ob in included_objects(scene) for name in _part_names(ob)]
         else:
             channels += [f"{output}.{window}" for window in windows] or [output]
     if settings.imaging == "DETECTOR" and settings.use_scatter:
         channels.append("scatter")  # the engine returns the estimate with every render that makes it
     return channels
+
+
+def _part_names(ob) -> list:
+    """The scene-file names of ``ob``'s parts (addon.extract.object_part_names)."""
+    from .extract import object_part_names
+
+    try:
+        return object_part_names(ob)
+    except SettingsError:
+        return []  # the render itself reports it
 
 
 def _material_names(ob) -> list:

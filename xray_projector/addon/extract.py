@@ -16,6 +16,12 @@ the same for affine deformations and an approximation otherwise.
 Meshes: the evaluated, triangulated mesh in world space (modifiers and shape
 keys included).
 
+CT volumes: an Empty whose X-ray *Volume File* is set becomes a ``"volume"`` object that names the
+file; the file's voxel-to-mm affine (NIfTI, DICOM; a .npy array: the *Voxel Size* from the
+Empty's origin) is taken in the Empty's local frame, and the Empty's world matrix goes into the
+object's ``transform``, so moving, turning or scaling the Empty moves the voxels. The file itself is
+read by ``compute.load_scene`` (its reader names the object in every error).
+
 Object coordinates are converted to mm with the scene's unit scale (``settings.mm_per_unit``);
 the settings' lengths are millimetres already.
 """
@@ -33,8 +39,8 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
-from . import imaging
-from .object_materials import MaterialTable, part_materials
+from . import imaging, material_presets
+from .object_materials import MaterialTable, material_entry, part_materials, used_materials
 from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, encloses_volume, is_metaball_basis,
                            no_surface_message, split_by_material, unsupported_message, weld)
 from .camera import lens_of
@@ -91,7 +97,8 @@ def candidate_objects(scene, view_layer=None) -> list:
     found = []
     seen = set()
     for ob in view_layer.objects:
-        if ob.type not in ("SURFACE", *MESH_TYPES) or ob.name.startswith(TMP_PREFIX) or not is_metaball_basis(ob):
+        projectable = ob.type in ("SURFACE", *MESH_TYPES) or is_volume(ob)
+        if not projectable or ob.name.startswith(TMP_PREFIX) or not is_metaball_basis(ob):
             continue
         if not _rendered(ob, view_layer):
             continue
@@ -101,6 +108,29 @@ def candidate_objects(scene, view_layer=None) -> list:
         seen.add(key)
         found.append(ob)
     return found
+
+
+def is_volume(ob) -> bool:
+    """An Empty that places a CT volume (its X-ray *Volume File* set)."""
+    return ob.type == "EMPTY" and bool(object_settings(ob).volume_file)
+
+
+def part_name(name: str, part, parts: int) -> str:
+    """The scene-file name of one part of an object of ``parts`` parts (a spline's index, a material):
+    the object's own name when it is whole. The label layers' channels carry these names."""
+    return name if parts == 1 else f"{name}[{part}]"
+
+
+def object_part_names(ob) -> list:
+    """The scene-file names of ``ob``'s parts, from its data as stored (before modifiers), to list
+    the label layers' render passes before a render."""
+    if ob.type == "SURFACE":
+        count = len(ob.data.splines)
+        return [part_name(ob.name, index, count) for index in range(count)]
+    if is_volume(ob):
+        return [ob.name]
+    materials = used_materials(ob)
+    return [part_name(ob.name, material, len(materials)) for material in materials]
 
 
 def _rendered(ob, view_layer) -> bool:
@@ -203,13 +233,15 @@ class Sampler:
         return self.view_layer.depsgraph
 
     def sample(self, time: float) -> dict:
-        """Per object name: ("nurbs", [nets (nu, nv, 4) per spline]) or ("mesh", vertices, triangles,
-        each triangle's material index)."""
+        """Per object name: ("nurbs", [nets (nu, nv, 4) per spline]), ("volume", world matrix (4, 4)) or
+        ("mesh", vertices, triangles, each triangle's material index)."""
         depsgraph = self.set_time(time)
         out = {}
         for ob in self.objects:
             if ob.type == "SURFACE":
                 out[ob.name] = ("nurbs", self._surface_nets(ob, depsgraph))
+            elif is_volume(ob):
+                out[ob.name] = ("volume", self.object_matrix(ob, depsgraph))
             else:
                 out[ob.name] = ("mesh",) + self._mesh(ob, depsgraph)
         return out
@@ -454,7 +486,7 @@ def _nurbs_entries(name: str, nets_by_time: list, info: list, times: list, mater
         keyed = np.stack([nets[index] for nets in nets_by_time])  # (keys, nu, nv, 4)
         keys, key_times = _dedupe_keys(keyed, times)
         entry = {
-            "name": name if len(info) == 1 else f"{name}[{index}]",
+            "name": part_name(name, index, len(info)),
             "type": "nurbs_surface",
             "material": material,
             "priority": priority,
@@ -618,6 +650,8 @@ def _scene_objects(objects: list, materials: MaterialTable, samples: list, info:
             spline_materials = part_materials(ob, [spec["material_index"] for spec in info[ob.name]], materials)
             entries = _nurbs_entries(ob.name, nets_by_time, info[ob.name], distinct, list(spline_materials), priority,
                                      settings)
+        elif is_volume(ob):
+            entries = [_volume_entry(ob, materials, priority, samples, distinct, settings.mm_per_unit, warnings)]
         else:
             entries = _mesh_entries(ob, materials, priority, samples, distinct, mesh_poses, warnings)
         for entry in entries:
@@ -640,7 +674,7 @@ def _mesh_entries(ob, materials: MaterialTable, priority: int, samples: list, di
         )
     entries = []
     for material, used, part_triangles in parts:
-        name = ob.name if len(parts) == 1 else f"{ob.name}[{material}]"
+        name = part_name(ob.name, material, len(parts))
         if moves:
             for t, sample in zip(distinct, samples):
                 mesh_poses.setdefault(t, {})[name] = sample[ob.name][1] if used is None else sample[ob.name][1][used]
@@ -653,6 +687,31 @@ def _mesh_entries(ob, materials: MaterialTable, priority: int, samples: list, di
             "triangles": part_triangles,
         })
     return entries
+
+
+def _volume_entry(ob, materials: MaterialTable, priority: int, samples: list, distinct: list, mm_per_unit: float,
+                  warnings: list) -> dict:
+    """The ``"volume"`` object of an Empty: its file, unit and materials, its world matrix (at the
+    first time: volumes are static) as the ``transform`` of local mm to world mm."""
+    s = object_settings(ob)
+    matrix = samples[0][ob.name][1]
+    if any(not np.array_equal(sample[ob.name][1], matrix) for sample in samples[1:]):
+        warnings.append(f"volume {ob.name!r} moves between the view times: it is projected where it is at "
+                        f"frame {distinct[0]:g} (volumes are static)")
+    transform = matrix.copy()
+    transform[:3, 3] *= mm_per_unit  # the voxels' mm are local lengths: only the placement is in Blender units
+    entry = {"name": ob.name, "type": "volume", "values": resolved_path(s.volume_file), "unit": s.volume_unit,
+             "priority": priority, "transform": transform.tolist()}
+    owner = f"object {ob.name!r}"
+    if s.volume_unit == "mu":
+        entry["material"] = materials.add(*material_entry(s, "object", ob.name), owner)
+    else:  # HU are defined by water (HU 0) and air (HU -1000)
+        entry["material"] = materials.add("water", material_presets.PRESET_BY_ID["WATER"].spec(), owner)
+        if s.volume_air:
+            entry["air"] = materials.add("air", {"database": "air"}, owner)
+    if s.volume_file.lower().endswith(".npy"):  # NIfTI and DICOM files carry their own affine
+        entry["spacing"] = list(s.volume_voxel_size)
+    return entry
 
 
 def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:

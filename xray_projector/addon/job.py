@@ -37,7 +37,7 @@ from ..compute.errors import XrayError
 from . import images
 from .errors import SettingsError, for_panel, readable, scene_label
 from .extract import blend_path, build_scene_dict
-from .placement import check_placement, hulls_of
+from .placement import check_placement, has_volumes, hulls_of, volume_hulls
 from .settings import Settings, scene_settings
 
 log = logging.getLogger(__name__)
@@ -129,14 +129,19 @@ class RenderJob:
         from ..compute.loading import read_geometry
 
         geometry = read_geometry(self.extraction.scene["geometry"], f"{scene_label(self.scene)}: geometry")
-        found = self.extraction.warnings + check_placement(hulls_of(self.extraction), geometry, s,
-                                                           self.blank_allowed)
-        self.warnings += found
-        for message in found:
-            log.warning("%s", message)
+        self.warnings += self.extraction.warnings
+        # a volume's box is known once its file is read: then every object is checked after loading
+        volumes = has_volumes(self.extraction)
+        if not volumes:
+            self._check_placement(hulls_of(self.extraction), geometry, s)
         # the panel's CSV spectrum is any file the user picked, not one beside a scene file
         self.compute_scene = compute.load_scene(self.extraction.scene, allow_outside_paths=True,
                                                 name=scene_label(self.scene))
+        if volumes:
+            self._check_placement(hulls_of(self.extraction) + volume_hulls(self.compute_scene, self.extraction),
+                                  geometry, s)
+        for message in self.warnings:
+            log.warning("%s", message)
         if s.geometry == "CAMERA":
             # a camera's matrices are oriented (w is the depth along its view axis): the engine's sign guess
             # for matrices (loading.orient_views) would image objects wholly behind the camera as if in front
@@ -177,6 +182,10 @@ class RenderJob:
             scene, local = (self.compute_scene, views) if folder is None else (self._subscene(views), range(len(views)))
             plans[folder] = plan_folder(self._folder(folder), scene, local, self.outputs, s.previews, mode)
         return plans
+
+    def _check_placement(self, hulls: list, geometry, settings) -> None:
+        """``placement.check_placement``: raise for an object behind the source, keep its warnings."""
+        self.warnings += check_placement(hulls, geometry, settings, self.blank_allowed)
 
     def _mesh_variants(self) -> dict:
         """Time -> scene whose meshes are posed at that time (only when some mesh moves)."""

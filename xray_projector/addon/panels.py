@@ -77,6 +77,42 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
             col.label(text="Disabled in renders: not projected", icon="ERROR")
 
 
+class XRAY_PROJECTOR_PT_volume(_Properties, bpy.types.Panel):
+    """An Empty's CT volume (addon.extract: the file's voxels placed by the Empty's world matrix)."""
+
+    bl_label = "X-ray Volume"
+    bl_context = "object"
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == "EMPTY"
+
+    def draw_header(self, context):
+        self.layout.prop(context.object.xray, "include", text="")
+
+    def draw(self, context):
+        from .imaging import material_energy
+
+        layout = self.layout
+        layout.use_property_split = True
+        ob = context.object
+        props = ob.xray
+        layout.active = props.include
+        col = layout.column()
+        col.prop(props, "volume_file")
+        col.prop(props, "volume_unit")
+        if props.volume_unit == "hu":
+            col.prop(props, "volume_air")
+        else:  # the values scale across energies as this material does
+            _draw_material_fields(col, props, ob.name, material_energy(context.scene.xray))
+        sub = col.column()
+        sub.active = props.volume_file.lower().endswith(".npy")
+        sub.prop(props, "volume_voxel_size")
+        col.prop(props, "priority")
+        if not props.volume_file:
+            col.label(text="No file: not projected", icon="INFO")
+
+
 class XRAY_PROJECTOR_PT_material(_Properties, bpy.types.Panel):
     bl_label = "X-ray"
     bl_context = "material"
@@ -353,6 +389,7 @@ class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):
 
 CLASSES = (
     XRAY_PROJECTOR_PT_object,
+    XRAY_PROJECTOR_PT_volume,
     XRAY_PROJECTOR_PT_material,
     XRAY_PROJECTOR_PT_main,
     XRAY_PROJECTOR_PT_geometry,

@@ -78,10 +78,13 @@ class Hull:
 
 
 def hulls_of(extraction) -> list:
-    """One ``Hull`` per object of an ``extract.Extraction``, named by its Blender object."""
+    """One ``Hull`` per mesh and NURBS object of an ``extract.Extraction``, named by its Blender object
+    (volumes: ``volume_hulls``, once their files are read)."""
     hulls = []
     for entry in extraction.scene["objects"]:
         name = extraction.object_names.get(entry["name"], entry["name"])
+        if entry["type"] == "volume":
+            continue
         if entry["type"] == "mesh":
             poses = {t: pose[entry["name"]] for t, pose in extraction.mesh_poses.items() if entry["name"] in pose}
             points, times = ([np.asarray(entry["vertices"])], None) if not poses else (list(poses.values()), list(poses))
@@ -90,6 +93,19 @@ def hulls_of(extraction) -> list:
             keys = np.asarray(entry["control_points"])[..., :3].reshape(len(entry["times"]), -1, 3)
             hulls.append(Hull(name, list(keys), None if len(keys) == 1 else [float(t) for t in entry["times"]]))
     return hulls
+
+
+def has_volumes(extraction) -> bool:
+    return any(entry["type"] == "volume" for entry in extraction.scene["objects"])
+
+
+def volume_hulls(scene, extraction) -> list:
+    """The box of each voxel volume of the loaded ``scene`` as a ``Hull`` (a volume's box needs its
+    file's shape and affine, which only ``load_scene`` reads)."""
+    from ..compute.shapes.volume import VolumeObject
+
+    return [Hull(extraction.object_names.get(obj.name, obj.name), [obj.mesh_at(0.0)[0]], None, obj.mesh_at(0.0)[1])
+            for obj in scene.objects if isinstance(obj, VolumeObject)]
 
 
 def _view_label(geometry, view: int, settings) -> str:

@@ -151,6 +151,29 @@ class XrayObjectSettings(bpy.types.PropertyGroup):
             "(equal priorities: the first listed wins)",
             default=_OBJECT_DEFAULTS["priority"],
         ),
+        "volume_file": StringProperty(
+            name="Volume File",
+            description="A CT volume that this Empty places: a .npy array indexed [i, j, k], a NIfTI file "
+            "(.nii, .nii.gz; needs nibabel) or a folder of one DICOM series (needs pydicom); empty: not a volume",
+            default=_OBJECT_DEFAULTS["volume_file"], subtype="FILE_PATH", options=_PATH_OPTIONS,
+        ),
+        "volume_unit": EnumProperty(
+            name="Unit",
+            items=[("hu", "HU", "Hounsfield units: water at HU 0, air (or vacuum) at HU -1000"),
+                   ("mu", "μ (1/mm)", "Linear attenuation at the scene's energy, scaled across energies as the "
+                    "X-ray material below")],
+            default=_OBJECT_DEFAULTS["volume_unit"],
+        ),
+        "volume_voxel_size": FloatVectorProperty(
+            name="Voxel Size", description="Voxel size along the Empty's local x, y, z, in mm (.npy files only: "
+            "NIfTI and DICOM files carry their own affine)",
+            size=3, default=_OBJECT_DEFAULTS["volume_voxel_size"], min=1e-9, subtype="NONE", unit="CAMERA", precision=4,
+        ),
+        "volume_air": BoolProperty(
+            name="Air at HU -1000",
+            description="HU -1000 is air (ICRU dry air); off: vacuum",
+            default=_OBJECT_DEFAULTS["volume_air"],
+        ),
     }
 
 

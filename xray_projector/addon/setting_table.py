@@ -17,7 +17,7 @@ here, and no add-on import: every add-on module may read it.
   size), which Blender shows in mm whatever the scene's unit scale, so the physical value
   never depends on it (``addon.versioning`` converts files that stored Blender units);
   ``angle``: radians -> degrees
-- ``float_pair``, ``length_pair``: a 2-vector property -> a pair
+- ``float_pair``, ``length_pair``, ``length_triple``: a 2- or 3-vector property -> a tuple
 - ``int_pair``: two int properties (``prop`` names both) -> a pair
 - ``outputs``: one bool property per output (``prop`` names them, ``OUTPUTS`` order) -> the names switched on
 - ``frame_range``: (use, start, end) properties -> (start, end) or None
@@ -39,8 +39,8 @@ import math
 from typing import NamedTuple
 
 OUTPUTS = ("line_integral", "intensity", "path_length", "object_path_length", "label")
-# the label layers: per object, not per material; Blender's render passes (F12) leave them out (addon.engine)
-LABEL_OUTPUTS = ("object_path_length", "label")
+# the kinds of a vector property, read as a tuple of float7 components
+VECTOR_KINDS = ("float_pair", "length_pair", "length_triple")
 # scene.xray.lengths_version of a scene whose lengths are mm (0: Blender units, addon.versioning)
 LENGTHS_VERSION = 1
 # the properties that Fit to Objects chooses (or keeps); one set by hand stops the fit before each render
@@ -154,6 +154,10 @@ OBJECT = (
     Row("use_object_material", "use_object_material", "bool", "objects[].material"),
     *MATERIAL,
     Row("priority", "priority", "int", "objects[].priority"),
+    Row("volume_file", "volume_file", "path", "objects[].values"),
+    Row("volume_unit", "volume_unit", "value", "objects[].unit"),
+    Row("volume_voxel_size", "volume_voxel_size", "length_triple", "objects[].spacing"),
+    Row("volume_air", "volume_air", "bool", "objects[].air"),
 )
 
 SCENE_ROWS = {row.name: row for row in SCENE}
@@ -217,8 +221,8 @@ def to_setting(kind: str, value):
         return float7(value)
     if kind == "angle":
         return float7(math.degrees(value))
-    if kind in ("float_pair", "length_pair"):
-        return (float7(value[0]), float7(value[1]))
+    if kind in VECTOR_KINDS:
+        return tuple(float7(component) for component in value)
     raise ValueError(f"setting kind {kind!r} has no single property")
 
 
@@ -226,7 +230,7 @@ def to_property(kind: str, value):
     """The inverse of ``to_setting``: a setting value as the property's value."""
     if kind == "angle":
         return math.radians(value)
-    if kind in ("float_pair", "length_pair"):
+    if kind in VECTOR_KINDS:
         return tuple(value)
     return value
 

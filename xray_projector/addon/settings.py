@@ -54,6 +54,11 @@ class ObjectSettings(MaterialSettings):
     # on: the material fields above for the whole object; off: its Blender materials' X-ray settings
     use_object_material: bool = False
     priority: int = 0
+    # an Empty with a file here is a CT volume (addon.extract): .npy, NIfTI or a DICOM series folder
+    volume_file: str = ""
+    volume_unit: str = "hu"  # the engine's names: "hu" (water and air) or "mu" (1/mm of the material above)
+    volume_voxel_size: tuple = (1.0, 1.0, 1.0)  # mm, .npy files only (NIfTI and DICOM carry their own)
+    volume_air: bool = True  # HU -1000 is air (else vacuum)
 
 
 @dataclass

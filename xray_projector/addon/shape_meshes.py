@@ -22,7 +22,7 @@ from ..compute.shapes.mesh import orient_closed_mesh
 
 MESH_TYPES = ("MESH", "CURVE", "FONT", "META")
 CURVE_TYPES = ("CURVE", "FONT", "META")  # meshes that Blender builds from pieces: welded
-SUPPORTED = "NURBS surfaces, meshes, curves with a bevel or extrusion, text and metaballs"
+SUPPORTED = "NURBS surfaces, meshes, curves with a bevel or extrusion, text, metaballs and Empties with an X-ray volume file"
 # object types that render in Blender but enclose no volume the projector could cross
 UNSUPPORTED_TYPES = {"VOLUME": "a volume", "POINTCLOUD": "a point cloud", "CURVES": "hair curves",
                      "GPENCIL": "grease pencil", "GREASEPENCIL": "grease pencil"}
