@@ -186,3 +186,21 @@ def test_f12_label_passes_equal_the_engines_label_layers(scene, tmp_path):
         assert np.array_equal(passes[f"Object Path Length {name}"], layer), name
     assert np.array_equal(passes["Label"], expected["label"][0])
     assert set(np.unique(passes["Label"])) == {0.0, 1.0, 2.0, 3.0, 4.0}  # air, and each object where it wins
+
+
+def test_the_volume_panel_draws_its_settings_for_an_empty(scene, tmp_path):
+    from types import SimpleNamespace
+
+    from test_addon import FakeLayout
+
+    ob = volume_empty(tmp_path / "ct.npy", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), unit="hu")
+    panel = bpy.types.XRAY_PROJECTOR_PT_volume
+    assert panel.poll(SimpleNamespace(object=ob)) and not bpy.types.XRAY_PROJECTOR_PT_object.poll(SimpleNamespace(object=ob))
+    drawn = []
+    for unit in ("hu", "mu"):
+        ob.xray.volume_unit = unit
+        fake = SimpleNamespace(layout=FakeLayout(drawn))
+        panel.draw_header(fake, SimpleNamespace(object=ob))
+        panel.draw(fake, SimpleNamespace(object=ob, scene=scene))
+    assert {"include", "volume_file", "volume_unit", "volume_air", "material", "custom_mu", "volume_voxel_size",
+            "priority"} <= set(drawn)

@@ -42,9 +42,26 @@ def _draw_material_fields(col, props, owner: str, energy_kev: float):
     col.label(text=f"{material_presets.describe(spec, energy_kev)}  ({name})", icon="INFO")
 
 
-class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
-    bl_label = "X-ray Material"
+class _ObjectPanel(_Properties):
+    """A panel of an object's X-ray settings, switched by its *Include*."""
+
     bl_context = "object"
+
+    def draw_header(self, context):
+        self.layout.prop(context.object.xray, "include", text="")
+
+
+def _settings_column(layout, ob):
+    """An object panel's column and the object's X-ray settings (greyed out where not included)."""
+    layout.use_property_split = True
+    layout.use_property_decorate = True
+    props = ob.xray
+    layout.active = props.include
+    return layout.column(), props
+
+
+class XRAY_PROJECTOR_PT_object(_ObjectPanel, bpy.types.Panel):
+    bl_label = "X-ray Material"
 
     @classmethod
     def poll(cls, context):
@@ -53,19 +70,11 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
         ob = context.object
         return ob is not None and ob.type in ("SURFACE", *MESH_TYPES)
 
-    def draw_header(self, context):
-        self.layout.prop(context.object.xray, "include", text="")
-
     def draw(self, context):
         from .imaging import material_energy
 
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = True
         ob = context.object
-        props = ob.xray
-        layout.active = props.include
-        col = layout.column()
+        col, props = _settings_column(self.layout, ob)
         col.prop(props, "use_object_material")
         sub = col.column()
         sub.active = props.use_object_material
@@ -77,28 +86,20 @@ class XRAY_PROJECTOR_PT_object(_Properties, bpy.types.Panel):
             col.label(text="Disabled in renders: not projected", icon="ERROR")
 
 
-class XRAY_PROJECTOR_PT_volume(_Properties, bpy.types.Panel):
+class XRAY_PROJECTOR_PT_volume(_ObjectPanel, bpy.types.Panel):
     """An Empty's CT volume (addon.extract: the file's voxels placed by the Empty's world matrix)."""
 
     bl_label = "X-ray Volume"
-    bl_context = "object"
 
     @classmethod
     def poll(cls, context):
         return context.object is not None and context.object.type == "EMPTY"
 
-    def draw_header(self, context):
-        self.layout.prop(context.object.xray, "include", text="")
-
     def draw(self, context):
         from .imaging import material_energy
 
-        layout = self.layout
-        layout.use_property_split = True
         ob = context.object
-        props = ob.xray
-        layout.active = props.include
-        col = layout.column()
+        col, props = _settings_column(self.layout, ob)
         col.prop(props, "volume_file")
         col.prop(props, "volume_unit")
         if props.volume_unit == "hu":
