@@ -45,14 +45,17 @@ typedef struct {
  * to the view's depth reference. Fragment depths are distances from the foot
  * along d: the rasterizer measures them, the resolve kernel's volume marching
  * turns them back into points. */
-inline void pixel_ray(__constant double *p, int i, int j, double3 *d, double3 *foot)
-{
-    double dx = p[12] * i + p[13] * j + p[14];
-    double dy = p[15] * i + p[16] * j + p[17];
-    double dz = p[18] * i + p[19] * j + p[20];
-    double inv = rsqrt(dx * dx + dy * dy + dz * dz);
-    *d = (double3)(dx * inv, dy * inv, dz * inv);
-    double3 source = (double3)(p[21], p[22], p[23]);
-    double3 reference = (double3)(p[26], p[27], p[28]);  /* the view's depth reference, from the source */
+#define PIXEL_RAY_BODY                                                                           \
+    double dx = p[12] * i + p[13] * j + p[14];                                                   \
+    double dy = p[15] * i + p[16] * j + p[17];                                                   \
+    double dz = p[18] * i + p[19] * j + p[20];                                                   \
+    double inv = rsqrt(dx * dx + dy * dy + dz * dz);                                             \
+    *d = (double3)(dx * inv, dy * inv, dz * inv);                                                \
+    double3 source = (double3)(p[21], p[22], p[23]);                                             \
+    double3 reference = (double3)(p[26], p[27], p[28]); /* the depth reference, from the source */ \
     *foot = source + dot(reference, *d) * *d;
-}
+
+/* One body for both address spaces (OpenCL 1.2 has no generic pointers): the resolve
+ * kernel reads the view's parameters from __constant, the rasterizer from __global. */
+inline void pixel_ray(__constant double *p, int i, int j, double3 *d, double3 *foot) { PIXEL_RAY_BODY }
+inline void pixel_ray_global(__global const double *p, int i, int j, double3 *d, double3 *foot) { PIXEL_RAY_BODY }

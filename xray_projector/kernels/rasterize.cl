@@ -181,25 +181,12 @@ INLINE void row_span(const Triangle *t, int j, int lo, int hi, int *first, int *
     *first = lo, *last = hi;
 }
 
-/* Returns false if the triangle draws nothing in this tile. */
-INLINE bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
-                           __global const double4 *vertices, uint static_count, uint shift,
-                           __global const double2 *screen,
-                           __constant double *view_params, int x0, int y0, int tw, int th,
-                           __global uint *counters)
+/* The rest of a triangle's set-up once its screen corners t->a, t->b, t->c are known (all in
+ * front of the source): bounding box in the tile, winding, tolerances, corners and tag.
+ * Returns false if the triangle draws nothing in this tile. */
+INLINE bool setup_corners(Triangle *t, uint index, uint4 tri, __global const double4 *vertices, uint static_count,
+                          uint shift, __global const double *view_params, int x0, int y0, int tw, int th)
 {
-    uint4 tri = triangles[index];
-    t->a = screen[tri.x];
-    t->b = screen[tri.y];
-    t->c = screen[tri.z];
-    int behind = (t->a.x != t->a.x) + (t->b.x != t->b.x) + (t->c.x != t->c.x); /* NaN marks */
-    if (behind) {
-        /* Entirely behind the source: no ray reaches it. Partly behind: its
-         * projection is unbounded; the host reports the object. */
-        if (behind < 3 && x0 == 0 && y0 == 0)
-            atomic_inc(&counters[COUNTER_STRADDLING]);
-        return false;
-    }
     double lo_x = min_d(t->a.x, min_d(t->b.x, t->c.x)), hi_x = max_d(t->a.x, max_d(t->b.x, t->c.x));
     double lo_y = min_d(t->a.y, min_d(t->b.y, t->c.y)), hi_y = max_d(t->a.y, max_d(t->b.y, t->c.y));
     /* Widened by the distance within which an edge value counts as 0, so a
@@ -236,6 +223,28 @@ INLINE bool setup_triangle(Triangle *t, uint index, __global const uint4 *triang
     return true;
 }
 
+/* Returns false if the triangle draws nothing in this tile. */
+INLINE bool setup_triangle(Triangle *t, uint index, __global const uint4 *triangles,
+                           __global const double4 *vertices, uint static_count, uint shift,
+                           __global const double2 *screen,
+                           __global const double *view_params, int x0, int y0, int tw, int th,
+                           __global uint *counters)
+{
+    uint4 tri = triangles[index];
+    t->a = screen[tri.x];
+    t->b = screen[tri.y];
+    t->c = screen[tri.z];
+    int behind = (t->a.x != t->a.x) + (t->b.x != t->b.x) + (t->c.x != t->c.x); /* NaN marks */
+    if (behind) {
+        /* Entirely behind the source: no ray reaches it. Partly behind: its
+         * projection is unbounded; the host reports the object. */
+        if (behind < 3 && x0 == 0 && y0 == 0)
+            atomic_inc(&counters[COUNTER_STRADDLING]);
+        return false;
+    }
+    return setup_corners(t, index, tri, vertices, static_count, shift, view_params, x0, y0, tw, th);
+}
+
 /* Distance of the crossing of pixel (i, j)'s ray with the triangle's plane.
  * depth_t is float by default; -DDEPTH_DOUBLE computes it in double, which
  * matters for grazing triangles, where n.d is small and the quotient
@@ -250,13 +259,13 @@ typedef float3 depth3_t;
 #define convert_depth3 convert_float3
 #endif
 
-INLINE float fragment_depth(const Triangle *t, __constant double *p, int i, int j)
+INLINE float fragment_depth(const Triangle *t, __global const double *p, int i, int j)
 {
     double3 d, foot;
     /* The closest point of the ray to the depth reference; the corners are
      * taken relative to it in double, so float32 depths keep the digits of
      * the objects this view draws, wherever the local origin lies. */
-    pixel_ray(p, i, j, &d, &foot);
+    pixel_ray_global(p, i, j, &d, &foot);
     depth3_t df = convert_depth3(d);
     depth3_t ra = convert_depth3(t->A - foot), rb = convert_depth3(t->B - foot), rc = convert_depth3(t->C - foot);
     depth3_t n = cross(rb - ra, rc - ra);
@@ -294,7 +303,7 @@ INLINE void store_fragment(__global Fragment *nodes, __global uint *heads, uint 
 /* Stores the fragments of centres first..last of row j from node `slot` on; returns the
  * node after them. */
 INLINE uint store_span(__global Fragment *nodes, __global uint *heads, uint slot, uint capacity, const Triangle *t,
-                       __constant double *p, int j, int first, int last, int x0, int y0, int tw)
+                       __global const double *p, int j, int first, int last, int x0, int y0, int tw)
 {
     for (int i = first; i <= last; ++i)
         store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * tw + (i - x0)), fragment_depth(t, p, i, j), t);
@@ -341,7 +350,7 @@ INLINE uint visible_triangle(uint item, __global const uint2 *ranges, uint count
 __kernel void rasterize_global(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
                                uint range_count, uint triangle_count,
                                __global const double4 *vertices, uint static_count, uint shift,
-                               __global const double2 *screen, __constant double *params, uint view,
+                               __global const double2 *screen, __global const double *params, uint view,
                                int x0, int y0, int tw, int th,
                                __global Fragment *nodes, uint capacity,
                                __global uint *heads, __global uint *counters_all, __global uint *large)
@@ -350,7 +359,7 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
     if (item >= triangle_count)
         return;
     uint index = visible_triangle(item, ranges + range_offset, range_count);
-    __constant double *p = params + view * VIEW_PARAMS;
+    __global const double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     Triangle t;
     if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) ||
@@ -372,7 +381,7 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
 __kernel void rasterize_local(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
                               uint range_count, uint triangle_count,
                               __global const double4 *vertices, uint static_count, uint shift,
-                              __global const double2 *screen, __constant double *params, uint view,
+                              __global const double2 *screen, __global const double *params, uint view,
                               int x0, int y0, int tw, int th,
                               __global Fragment *nodes, uint capacity,
                               __global uint *heads, __global uint *counters_all, __global uint *large)
@@ -381,7 +390,7 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
     __local uint group_base;
     uint item = get_global_id(0);
     uint index = item < triangle_count ? visible_triangle(item, ranges + range_offset, range_count) : 0;
-    __constant double *p = params + view * VIEW_PARAMS;
+    __global const double *p = params + view * VIEW_PARAMS;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     if (get_local_id(0) == 0)
         group_count = 0;
@@ -429,7 +438,7 @@ INLINE void segment_span(const Triangle *t, uint k, uint segments, int *j, int *
  * the bounding box in row segments. `local_reserve` selects the local strategy: the group
  * counts the triangle's fragments, reserves one chunk, then writes. */
 INLINE void draw_large(__global const uint4 *triangles, __global const double4 *vertices, uint static_count,
-                       uint shift, __global const double2 *screen, __constant double *p,
+                       uint shift, __global const double2 *screen, __global const double *p,
                        int x0, int y0, int tw, int th, __global Fragment *nodes, uint capacity,
                        __global uint *heads, __global uint *counters, __global const uint *large,
                        bool local_reserve, __local uint *group_count, __local uint *group_base)
@@ -480,7 +489,7 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
 
 __kernel void rasterize_large(__global const uint4 *triangles, __global const double4 *vertices,
                               uint static_count, uint shift, __global const double2 *screen,
-                              __constant double *params, uint view, int x0, int y0, int tw, int th,
+                              __global const double *params, uint view, int x0, int y0, int tw, int th,
                               __global Fragment *nodes, uint capacity, __global uint *heads,
                               __global uint *counters_all, __global const uint *large, int local_reserve)
 {
@@ -488,4 +497,92 @@ __kernel void rasterize_large(__global const uint4 *triangles, __global const do
     draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
                nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, local_reserve != 0,
                &group_count, &group_base);
+}
+
+/* Cylindrical detectors: one launch per view draws every column. Column c's pixel centres
+ * lie on one line, and its plane through the source (column_matrices in geometry.py) holds
+ * them: in that plane's one-column flat view the column's rays are exact, and the flat
+ * inclusion test above, with its tie rule, is watertight there. The column planes all hold
+ * the line through the source along the detector's v axis, so they fan around it; the flat
+ * view's u of a point in front of the source grows with its angle about that line. A
+ * triangle (convex) meets the planes of the columns whose lines' flat u (COLUMN_LINE) lie
+ * between its corners' flat u: those, one more each side against rounding, are tested in
+ * their own planes, and any further one draws nothing there. */
+#define COLUMN_LINE 29
+
+/* The first column whose line lies at flat u >= u (width when none). */
+INLINE int first_column_from(__global const double *columns, int width, double u)
+{
+    int lo = 0, hi = width;
+    while (lo < hi) {
+        int mid = (lo + hi) / 2;
+        if (columns[mid * VIEW_PARAMS + COLUMN_LINE] < u)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* Rows y0 to y0 + th of column `column` that the triangle covers in the column's plane
+ * (`q`, a one-column flat view), appended with one reservation. */
+INLINE void draw_column(uint index, uint4 tri, __global const double4 *vertices, uint static_count, uint shift,
+                        __global const double *q, int column, int width, int y0, int th, __global Fragment *nodes,
+                        uint capacity, __global uint *heads, __global uint *counters)
+{
+    Triangle t;
+    double wa, wb, wc;
+    t.a = screen_point(q, vertices[vertex_slot(tri.x, static_count, shift)].xyz, &wa);
+    t.b = screen_point(q, vertices[vertex_slot(tri.y, static_count, shift)].xyz, &wb);
+    t.c = screen_point(q, vertices[vertex_slot(tri.z, static_count, shift)].xyz, &wc);
+    if (!(wa > 0.0 && wb > 0.0 && wc > 0.0)) {
+        /* In front of the flat view's source plane, yet reaching behind this column's: a
+         * triangle spanning over 90 degrees of fan, which the column views refused too. */
+        if (y0 == 0)
+            atomic_inc(&counters[COUNTER_STRADDLING]);
+        return;
+    }
+    if (!setup_corners(&t, index, tri, vertices, static_count, shift, q, 0, y0, 1, th))
+        return;
+    uint count = 0;
+    for (int j = t.j0; j <= t.j1; ++j)
+        count += covers(&t, 0, j);
+    if (!count)
+        return;
+    uint slot = atomic_add(&counters[COUNTER_TAIL], count);
+    for (int j = t.j0; j <= t.j1; ++j)
+        if (covers(&t, 0, j))
+            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * width + column),
+                           fragment_depth(&t, q, 0, j), &t);
+}
+
+/* One work-item per visible triangle of a cylindrical view: its flat corners (the view's
+ * own matrix, project_vertices) pick the columns, drawn in rows y0 to y0 + th. `columns`
+ * holds the batch's column blocks, `width` per view. */
+__kernel void rasterize_columns(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
+                                uint range_count, uint triangle_count,
+                                __global const double4 *vertices, uint static_count, uint shift,
+                                __global const double2 *screen, __global const double *columns, uint view,
+                                int width, int y0, int th, __global Fragment *nodes, uint capacity,
+                                __global uint *heads, __global uint *counters_all)
+{
+    uint item = get_global_id(0);
+    if (item >= triangle_count)
+        return;
+    uint index = visible_triangle(item, ranges + range_offset, range_count);
+    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
+    __global const double *own = columns + (ulong)view * width * VIEW_PARAMS;
+    uint4 tri = triangles[index];
+    double2 a = screen[tri.x], b = screen[tri.y], c = screen[tri.z];
+    int behind = (a.x != a.x) + (b.x != b.x) + (c.x != c.x); /* NaN marks, as in setup_triangle */
+    if (behind) {
+        if (behind < 3 && y0 == 0)
+            atomic_inc(&counters[COUNTER_STRADDLING]);
+        return;
+    }
+    int first = max(first_column_from(own, width, min_d(a.x, min_d(b.x, c.x))) - 1, 0);
+    int last = min(first_column_from(own, width, max_d(a.x, max_d(b.x, c.x))) + 1, width - 1);
+    for (int column = first; column <= last; ++column)
+        draw_column(index, tri, vertices, static_count, shift, own + column * VIEW_PARAMS, column, width, y0, th,
+                    nodes, capacity, heads, counters);
 }

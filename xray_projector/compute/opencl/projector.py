@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .blas_threads import one_blas_thread_on_cpu
 from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
-from ..geometry import box_corners, orientation_sign, reaching_behind
+from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +30,7 @@ FRAGMENT_BYTES = 12  # struct Fragment in kernels/fragments.h
 GRADIENT_FRAGMENT_BYTES = 16  # with -DFRAGMENT_TRIANGLE: the gradient program's fragments keep their triangle
 GRADIENT_RECORD_DOUBLES = 9  # per fragment, kernels/gradient.cl: the three corners' gradients
 VIEW_PARAMS = 32  # doubles per view, kernels/project.cl
+COLUMN_LINE = 29  # in a cylindrical view's column blocks: the flat u of the column's line (kernels/rasterize.cl)
 COUNTERS_PER_VIEW = 4
 COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(4)
 NULL_NODE = 0xFFFFFFFF
@@ -203,7 +205,7 @@ def object_corners(scene) -> np.ndarray:
     return box_corners(boxes)
 
 
-def visible_objects(corners: np.ndarray, matrices: np.ndarray, width: int, height: int):
+def visible_objects(corners: np.ndarray, matrices: np.ndarray, width: int, height: int, u_bounds=None):
     """Per view of a batch ((n, 3, 4) matrices) and object: may it draw a pixel of the view
     (``keep``), and is its box wholly in front of the source (``in_front``)? Two (n, objects)
     boolean arrays, worked out for the whole batch at once (per view, the reductions' calls
@@ -215,6 +217,10 @@ def visible_objects(corners: np.ndarray, matrices: np.ndarray, width: int, heigh
     front projects inside the convex hull of its projected corners, so no
     pixel centre can be hit. Boxes crossing the source plane are kept (the
     kernel reports straddling triangles).
+
+    ``u_bounds`` ((n, 2), a cylindrical view's first and last column line in its flat view's
+    u, ``column_parameters``) replaces the detector's ``(0, width - 1)``: the flat u grows
+    with the angle about the cylinder's axis, so a box beyond one of them misses every column.
     """
     m = np.asarray(matrices, dtype=np.float64)
     h = corners[None] @ np.swapaxes(m[:, None, :, :3], -1, -2) + m[:, None, None, :, 3]  # (n, objects, 8, 3)
@@ -222,7 +228,8 @@ def visible_objects(corners: np.ndarray, matrices: np.ndarray, width: int, heigh
     in_front = np.all(w > 0, axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = h[..., 0] / w, h[..., 1] / w
-    off_detector = in_front & (np.all(u < 0, axis=-1) | np.all(u > width - 1, axis=-1)
+    u_lo, u_hi = (0, width - 1) if u_bounds is None else (u_bounds[:, :1, None], u_bounds[:, 1:, None])
+    off_detector = in_front & (np.all(u < u_lo, axis=-1) | np.all(u > u_hi, axis=-1)
                                | np.all(v < 0, axis=-1) | np.all(v > height - 1, axis=-1))
     return ~(off_detector | np.all(w <= 0, axis=-1)), in_front
 
@@ -286,6 +293,28 @@ def view_parameters(matrix: np.ndarray, origin: np.ndarray, detector: tuple[int,
     return params
 
 
+def column_parameters(geometry, view: int, origin: np.ndarray) -> np.ndarray:
+    """(W, VIEW_PARAMS): a cylindrical view's column blocks for kernels/rasterize.cl's
+    rasterize_columns, each the one-column flat view of ``geometry.column_matrices`` (its
+    exact rays) as ``view_parameters`` lays it out, and at COLUMN_LINE the view's flat u of
+    the column's line of pixel centres. The depth reference ([26:29]) is left to the caller:
+    it follows from culling, which needs the column lines first."""
+    flat = geometry.matrices[view]
+    columns = column_matrices(flat, geometry.width, geometry.pixel_size, geometry.detector_radius)
+    inverses, sources = inverses_and_sources(columns)
+    blocks = np.zeros((len(columns), VIEW_PARAMS), dtype=np.float64)
+    moved = columns.copy()
+    moved[:, :, 3] += np.einsum("cij,j->ci", columns[:, :, :3], origin)
+    blocks[:, 0:12] = moved.reshape(-1, 12)
+    blocks[:, 12:21] = inverses.reshape(-1, 9)
+    blocks[:, 21:24] = sources - origin
+    blocks[:, 24] = np.sign(np.linalg.det(columns[:, :, :3]))
+    blocks[:, 25] = 1.0 + geometry.height  # the edge rounding scale of a one-column view
+    line = inverses[:, :, 2] @ flat[:, :3].T  # the direction of each column's centre at v = 0, in the flat view
+    blocks[:, COLUMN_LINE] = line[:, 0] / line[:, 2]
+    return blocks
+
+
 def row_bands(height: int, count: int) -> list[tuple[int, int]]:
     """Split rows into ``count`` bands of nearly equal height: (y0, rows)."""
     edges = np.linspace(0, height, count + 1).round().astype(int)
@@ -321,8 +350,9 @@ class _HostBatch:
     """The host's part of one batch, worked out while the device draws the batch before it
     (``Projector._host_batch``): scene views, their rows in the render's arrays, one slice of
     the moving block per distinct time (``slices``: time -> slice), the moving vertices the
-    host evaluates (``blocks``: (vertex offset, (count, 4) float64)), view parameters and each
-    view's visible runs (``visible_runs``)."""
+    host evaluates (``blocks``: (vertex offset, (count, 4) float64)), view parameters, each
+    view's visible runs (``visible_runs``) and, on a cylindrical detector, its column blocks
+    (``columns``: (views, W, VIEW_PARAMS), ``column_parameters``)."""
 
     views: list[int]
     slots: list[int]
@@ -331,25 +361,29 @@ class _HostBatch:
     blocks: list[tuple[int, np.ndarray]]
     params: np.ndarray
     run_tables: list[tuple[np.ndarray, int]]
+    columns: np.ndarray | None = None
 
 
 @dataclass
 class _Batch:
     """One batch of views: scene view indices, their rows in the render's arrays, the
     vertex shift of each view's moving block, view parameters and visible runs
-    (``_upload_runs``: per view (offset, runs, triangles))."""
+    (``_upload_runs``: per view (offset, runs, triangles)); a cylindrical detector's column
+    blocks (``_HostBatch.columns``)."""
 
     views: list[int]
     slots: list[int]
     shifts: list[int]
     params: np.ndarray
     runs: list[tuple[int, int, int]]
+    columns: np.ndarray | None = None
 
 
 @dataclass
 class _GroupBuffers:
     """The device buffers a batch's tiles draw with: view parameters, counters, the
-    scene's object and mu tables, and the images."""
+    scene's object and mu tables, the images, and a cylindrical detector's column blocks
+    (None on a flat one)."""
 
     params: object
     counters: object
@@ -358,6 +392,7 @@ class _GroupBuffers:
     line: object
     intensity: object
     paths: object
+    columns: object = None
 
 
 @dataclass
@@ -434,7 +469,8 @@ class Projector:
         if self.gradients:
             options.append("-DFRAGMENT_TRIANGLE")
         self.program = build_program(self.context, GRADIENT_FILES if self.gradients else KERNEL_FILES, tuple(options))
-        names = ["project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "resolve"]
+        names = ["project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "rasterize_columns",
+                 "resolve"]
         self.kernels = {name: getattr(self.program, name)
                         for name in names + (["resolve_gradient"] if self.gradients else [])}
         # The append buffer may take a quarter of the device memory (and no
@@ -447,6 +483,7 @@ class Projector:
         # Work-groups that share the large triangles of a view: a few per compute unit.
         self.large_group_size = 64
         self.large_groups = 4 * self.device.max_compute_units
+        self.resolve_group = (16, 4)
         self._buffers: dict[str, tuple[int, object]] = {}
         # Moving NURBS surfaces are tessellated on a GPU (float32, no host round
         # trip); on a CPU device the float64 host evaluation is as fast.
@@ -500,6 +537,7 @@ class Projector:
                              self._tessellators(scene, packed, origin),
                              object_corners(scene), volume_tables(scene, origin, {m: k for k, m in enumerate(materials)}))
 
+    @one_blas_thread_on_cpu
     def render(self, scene, views=None, outputs=("line_integral",), progress=None,
                prepared: "PreparedScene | None" = None, warn_blank: bool = True) -> dict[str, np.ndarray]:
         """Project ``views`` (default all) of ``scene``; float32 arrays (views, H, W).
@@ -512,7 +550,8 @@ class Projector:
         for v in views:
             if not 0 <= v < geometry.views:
                 raise SceneError(f"{scene.source}: view {v} does not exist (the scene has {geometry.views})")
-        if geometry.cylindrical:
+        if geometry.cylindrical and volume_numbers(scene.objects):
+            # the resolve kernel marches volumes along the view's flat rays: one-column views
             return self._render_columns(scene, views, outputs, progress, prepared, warn_blank)
         width, height = geometry.width, geometry.height
         want_paths = any(o == "path_length" or o.startswith("path_length.") for o in outputs)
@@ -553,7 +592,7 @@ class Projector:
                 self._place_moving(packed, tessellators, host)
             runs = self._upload_runs(host.run_tables)
             following = host.slots[-1] + 1
-            batch = _Batch(host.views, host.slots, host.shifts, host.params, runs)
+            batch = _Batch(host.views, host.slots, host.shifts, host.params, runs, host.columns)
             # The next batch's host work (NURBS evaluation, culling, view parameters) runs
             # while the device draws this one.
             host = self._render_group(scene, packed, batch, targets, objects_buf, mu_buf,
@@ -583,7 +622,8 @@ class Projector:
     def _render_columns(self, scene, views, outputs, progress, prepared, warn_blank: bool) -> dict[str, np.ndarray]:
         """A cylindrical detector's views, each as W one-column flat views (``geometry.view_columns``:
         exact rays, every pixel in one view only, so the flat rasteriser's watertight inclusion
-        holds), drawn W times as many to a batch and put back side by side."""
+        holds), drawn W times as many to a batch and put back side by side. Only for scenes
+        with volumes: the others draw all columns of a view in one launch (rasterize_columns)."""
         from dataclasses import replace
 
         from ..geometry import view_columns
@@ -625,15 +665,24 @@ class Projector:
         slices = {t: k for k, t in enumerate(dict.fromkeys(times))} if packed.moving else {}
         shifts = [slices[t] * packed.moving_count if packed.moving else 0 for t in times]
         matrices = geometry.matrices[batch]
-        visible = list(zip(*visible_objects(corners, matrices, *detector)))  # per view (keep, in_front)
-        params = np.stack([view_parameters(matrix, origin, detector, depth_reference(corners, seen, origin), *solved)
-                           for matrix, seen, *solved in zip(matrices, visible, *inverses_and_sources(matrices))])
+        columns, u_bounds = None, None
+        if geometry.cylindrical:
+            columns = np.stack([column_parameters(geometry, v, origin) for v in batch])
+            u_bounds = columns[:, [0, -1], COLUMN_LINE]
+        visible = list(zip(*visible_objects(corners, matrices, *detector, u_bounds)))  # per view (keep, in_front)
+        references = [depth_reference(corners, seen, origin) for seen in visible]
+        params = np.stack([view_parameters(matrix, origin, detector, reference, *solved)
+                           for matrix, reference, *solved in zip(matrices, references, *inverses_and_sources(matrices))])
+        if columns is not None:
+            # each column's depth reference, from its source ([21:24], relative to the origin)
+            columns[:, :, 26:29] = (np.asarray(references) - origin)[:, None, :] - columns[:, :, 21:24]
         if not self.cull_objects:
             tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
             tables = [visible_runs(packed, keep) for keep, _ in visible]
         blocks = self._moving_blocks(scene, packed, prepared.tessellators, slices, origin)
-        return _HostBatch(batch, list(range(start, start + len(batch))), slices, shifts, blocks, params, tables)
+        return _HostBatch(batch, list(range(start, start + len(batch))), slices, shifts, blocks, params, tables,
+                          columns)
 
     def _upload_runs(self, tables: list[tuple[np.ndarray, int]]) -> list[tuple[int, int, int]]:
         """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
@@ -724,7 +773,9 @@ class Projector:
         line_buf = self._buffer("line", n * pixels * 4)
         inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
         paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
-        bufs = _GroupBuffers(params_buf, counters_buf, objects_buf, mu_buf, line_buf, inten_buf, paths_buf)
+        columns_buf = None if batch.columns is None else self._upload("columns", batch.columns)
+        bufs = _GroupBuffers(params_buf, counters_buf, objects_buf, mu_buf, line_buf, inten_buf, paths_buf,
+                             columns_buf)
         capacity = int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * pixels)))
         scratch_words = int(max(self.min_fragments, pixels // 4))
         tiles = {k: [(0, height)] for k in range(n)}
@@ -813,7 +864,7 @@ class Projector:
         checked after it, splitting the tile further when it still overflows.
         """
         cl = self.cl
-        k, shift, x0, tw, checked = tile.k, tile.shift, tile.x0, tile.width, tile.checked
+        k, x0, tw, checked = tile.k, tile.x0, tile.width, tile.checked
         width, pixels, n_materials = targets.width, targets.pixels, targets.n_materials
         want_intensity, want_paths = targets.want_intensity, targets.want_paths
         nodes, capacity, scratch, scratch_words = pools.nodes, pools.capacity, pools.scratch, pools.scratch_words
@@ -821,31 +872,16 @@ class Projector:
         line_buf, inten_buf, paths_buf = bufs.line, bufs.intensity, bufs.paths
         band = [(tile.y0, tile.rows)]
         drawn = 0
-        run_offset, run_count, n_tri = tile.runs
         while band:
             ty0, rows = band.pop(0)
             if checked:
                 cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
             heads = self._buffer("heads", tw * rows * 4)
             cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
-            large = self._buffer("large", (len(packed.triangles) + 1) * 4)
-            cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
-            geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(shift),
-                             self._buffer("screen", 0), params_buf, np.uint32(k),
-                             np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows))
-            output_args = (nodes, np.uint32(capacity), heads, counters_buf, large)
-            if n_tri:
-                ev = self.kernels["rasterize_" + self.strategy](
-                    self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
-                    self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
-                    np.uint32(n_tri), *geometry_args, *output_args,
-                )
-                self._timed("rasterize", ev)
-            ev = self.kernels["rasterize_large"](
-                self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
-                self._buffer("triangles", 0), *geometry_args, *output_args, np.int32(self.strategy == "local"),
-            )
-            self._timed("rasterize", ev)
+            if bufs.columns is None:
+                self._rasterize_flat(packed, bufs, pools, tile, (ty0, rows), heads)
+            else:
+                self._rasterize_columns(packed, bufs, pools, tile, (ty0, rows), heads)
             if checked:
                 used = np.zeros(2, dtype=np.uint32)
                 enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
@@ -860,7 +896,7 @@ class Projector:
                     )
                 drawn += int(used[0])
             ev = self.kernels["resolve"](
-                self.queue, (_round_up(tw, 16), _round_up(rows, 4)), (16, 4),
+                self.queue, (_round_up(tw, self.resolve_group[0]), _round_up(rows, self.resolve_group[1])), self.resolve_group,
                 nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),
                 np.uint32(pixels), np.uint32(k), objects_buf, mu_buf, np.uint32(n_materials),
                 np.float32(self._i0), line_buf, inten_buf, np.int32(want_intensity), paths_buf,
@@ -877,6 +913,46 @@ class Projector:
                         f"needing {int(used[1])}; raise the memory budget"
                     )
         return drawn
+
+    def _rasterize_flat(self, packed, bufs: _GroupBuffers, pools: _Pools, tile: _Tile, band, heads):
+        """Draw the visible triangles of view slot ``tile.k`` into rows ``band`` = (y0, rows) of
+        the tile: small triangles a work-item each, then the large ones a work-group each."""
+        cl = self.cl
+        (ty0, rows), (run_offset, run_count, n_tri) = band, tile.runs
+        large = self._buffer("large", (len(packed.triangles) + 1) * 4)
+        cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
+        geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(tile.shift),
+                         self._buffer("screen", 0), bufs.params, np.uint32(tile.k),
+                         np.int32(tile.x0), np.int32(ty0), np.int32(tile.width), np.int32(rows))
+        output_args = (pools.nodes, np.uint32(pools.capacity), heads, bufs.counters, large)
+        if n_tri:
+            ev = self.kernels["rasterize_" + self.strategy](
+                self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
+                self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
+                np.uint32(n_tri), *geometry_args, *output_args,
+            )
+            self._timed("rasterize", ev)
+        ev = self.kernels["rasterize_large"](
+            self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
+            self._buffer("triangles", 0), *geometry_args, *output_args, np.int32(self.strategy == "local"),
+        )
+        self._timed("rasterize", ev)
+
+    def _rasterize_columns(self, packed, bufs: _GroupBuffers, pools: _Pools, tile: _Tile, band, heads):
+        """A cylindrical view's ``_rasterize_flat``: one launch draws every column, each triangle
+        in the planes of the columns it spans (kernels/rasterize.cl, rasterize_columns); its
+        tiles are bands of whole rows."""
+        (ty0, rows), (run_offset, run_count, n_tri) = band, tile.runs
+        if not n_tri:
+            return
+        ev = self.kernels["rasterize_columns"](
+            self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
+            self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
+            np.uint32(n_tri), self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(tile.shift),
+            self._buffer("screen", 0), bufs.columns, np.uint32(tile.k), np.int32(tile.width), np.int32(ty0),
+            np.int32(rows), pools.nodes, np.uint32(pools.capacity), heads, bufs.counters,
+        )
+        self._timed("rasterize", ev)
 
     def _straddling_message(self, scene, packed, params, view) -> str:
         p = params[:12].reshape(3, 4)
