@@ -483,7 +483,6 @@ class Projector:
         # Work-groups that share the large triangles of a view: a few per compute unit.
         self.large_group_size = 64
         self.large_groups = 4 * self.device.max_compute_units
-        self.resolve_group = (16, 4)
         self._buffers: dict[str, tuple[int, object]] = {}
         # Moving NURBS surfaces are tessellated on a GPU (float32, no host round
         # trip); on a CPU device the float64 host evaluation is as fast.
@@ -896,7 +895,7 @@ class Projector:
                     )
                 drawn += int(used[0])
             ev = self.kernels["resolve"](
-                self.queue, (_round_up(tw, self.resolve_group[0]), _round_up(rows, self.resolve_group[1])), self.resolve_group,
+                self.queue, (_round_up(tw, 16), _round_up(rows, 4)), (16, 4),
                 nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),
                 np.uint32(pixels), np.uint32(k), objects_buf, mu_buf, np.uint32(n_materials),
                 np.float32(self._i0), line_buf, inten_buf, np.int32(want_intensity), paths_buf,
