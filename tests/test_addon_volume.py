@@ -204,3 +204,24 @@ def test_the_volume_panel_draws_its_settings_for_an_empty(scene, tmp_path):
         panel.draw(fake, SimpleNamespace(object=ob, scene=scene))
     assert {"include", "volume_file", "volume_unit", "volume_air", "material", "custom_mu", "volume_voxel_size",
             "priority"} <= set(drawn)
+
+
+def test_an_exported_volume_imports_as_an_empty_that_projects_the_same(scene, tmp_path):
+    np.save(tmp_path / "ct.npy", ramp_values())
+    camera_scene(scene, size=(48, 40), percentage=100, aspect=(1.0, 1.0))
+    ob = volume_empty(tmp_path / "ct.npy", (0.01, 0.02, -0.005), (0.3, -0.2, 0.5), (1.2, 0.9, 1.1))
+    data = frame_dict(scene)
+    placed = np.array(ob.matrix_world)  # evaluated by the extraction
+    before = compute_render(data)["line_integral"]
+    bpy.data.objects.remove(ob)
+    created = mod("addon.import_scene").import_scene(data, scene, set_geometry=False, set_imaging=False)
+    assert [(o.name, o.type) for o in created] == [("CT", "EMPTY")]
+    imported = created[0]
+    # the .npy's voxel axes are the Empty's: its scale goes into the voxel size, its rotation and place stay
+    np.testing.assert_allclose(np.array(imported.matrix_world)[:3, :3] * imported.xray.volume_voxel_size,
+                               placed[:3, :3] * VOXEL_MM, atol=1e-6)
+    np.testing.assert_allclose(np.array(imported.matrix_world)[:3, 3], placed[:3, 3], atol=1e-9)
+    assert imported.xray.volume_file == str(tmp_path / "ct.npy") and imported.xray.volume_unit == "mu"
+    after = compute_render(frame_dict(scene))["line_integral"]
+    assert before.max() > 0.3
+    np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-5)

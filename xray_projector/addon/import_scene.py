@@ -4,7 +4,8 @@ NURBS objects given by knot modes become NURBS surface objects (explicit
 knot vectors have no Blender equivalent and are refused); keyed control nets
 become keyframes on the control points (a Cycles modifier repeats a
 ``"time_mode": "cyclic"`` surface with its period). Meshes become mesh
-objects. Materials become the objects' own X-ray materials (*Object Material* on): the add-on's
+objects; volumes Empties with an X-ray Volume File (``_volume_empty``; HU volumes take the add-on's
+water and air). Materials become the objects' own X-ray materials (*Object Material* on): the add-on's
 presets (``{"database", "density"}``) as presets, ``{"mu"}`` materials as custom ones with the file's
 names; the
 geometry becomes the scene's X-ray settings, and the imaging fields (spectrum, detector, noise,
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from mathutils import Matrix
 
 from ..compute.errors import SceneError
 from ..compute.shapes.nurbs.surface import KNOT_MODES
@@ -34,19 +36,19 @@ from . import imaging, material_presets, setting_table
 log = logging.getLogger(__name__)
 
 
-def _load(path_or_dict, base_dir=None) -> tuple[dict, Path]:
-    """The scene's JSON object and the folder of its data files, once the engine has read and checked it
-    (``compute.load_scene``: its one-line message for a missing, malformed or refused file, before any
-    object is created)."""
+def _load(path_or_dict, base_dir=None) -> tuple[dict, Path, object]:
+    """The scene's JSON object, the folder of its data files and the engine's ``Scene`` of it, once the
+    engine has read and checked it (``compute.load_scene``: its one-line message for a missing,
+    malformed or refused file, before any object is created)."""
     import json
 
     from ..compute.loading import load_scene
 
-    load_scene(path_or_dict, base_dir, allow_outside_paths=True)
+    loaded = load_scene(path_or_dict, base_dir, allow_outside_paths=True)
     if isinstance(path_or_dict, dict):
-        return path_or_dict, Path(base_dir) if base_dir else Path.cwd()
+        return path_or_dict, Path(base_dir) if base_dir else Path.cwd(), loaded
     path = Path(path_or_dict)
-    return json.loads(path.read_text(encoding="utf-8")), path.parent
+    return json.loads(path.read_text(encoding="utf-8")), path.parent, loaded
 
 
 def _array(value, base: Path) -> np.ndarray:
@@ -113,7 +115,7 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
     ``warnings``, a list, receives one message per imaging field that was not carried over.
     """
     scene = scene or bpy.context.scene
-    data, base = _load(path_or_dict, base_dir)
+    data, base, loaded = _load(path_or_dict, base_dir)
     mm = scene.unit_settings.scale_length * 1000.0
     fps = scene.render.fps / scene.render.fps_base
     scale = float(fps if time_scale is None else time_scale)
@@ -138,6 +140,8 @@ def import_scene(path_or_dict, scene=None, *, base_dir=None, time_scale=None, fr
             collection.objects.link(ob)
         elif kind == "nurbs_surface":
             ob = _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer)
+        elif kind == "volume":
+            ob = _volume_empty(obj, loaded.objects[index], name, base, mm, collection)
         else:
             raise SceneError(f"object {name!r}: unknown type {kind!r}")
         _settings_material(ob, materials[material])
@@ -163,6 +167,35 @@ def _set_imaging(props, data: dict, base: Path) -> list:
     for name, value in values.items():
         setting_table.write(props, setting_table.SCENE_ROWS[name], value)  # degrees -> radians
     return notes
+
+
+def _volume_empty(obj, volume, name, base, mm, collection):
+    """An Empty placing ``volume`` (the engine's ``VolumeObject`` of ``obj``), as ``addon.extract`` reads
+    one back: a NIfTI or DICOM file keeps its own affine and the Empty is the ``transform``; a .npy
+    array's voxel axes become the Empty's axes, their lengths its *Voxel Size*."""
+    is_npy = obj["values"].lower().endswith(".npy")
+    if not is_npy and ("affine" in obj or "spacing" in obj):
+        raise SceneError(f"object {name!r}: a NIfTI or DICOM volume placed by 'affine' or 'spacing' instead of its "
+                         "file's own affine cannot be an Empty (which moves the file's affine); give 'transform'")
+    voxel_size = np.linalg.norm(volume.affine[:3, :3], axis=0)
+    matrix = volume.affine @ np.diag([*(1.0 / voxel_size), 1.0]) if is_npy \
+        else np.array(obj.get("transform", np.eye(4)), dtype=np.float64)
+    gram = matrix[:3, :3].T @ matrix[:3, :3]
+    if not np.allclose(gram, np.diag(np.diag(gram)), atol=1e-5 * np.abs(gram).max()):  # Blender keeps float32
+        raise SceneError(f"object {name!r}: the volume's placement is sheared, which an Empty's location, "
+                         "rotation and scale cannot hold")
+    ob = bpy.data.objects.new(name, None)
+    ob.empty_display_type = "CUBE"
+    collection.objects.link(ob)
+    world = matrix.copy()
+    world[:3, 3] /= mm
+    ob.matrix_world = Matrix(world.tolist())
+    ob.xray.volume_file = str((base / obj["values"]).absolute())
+    ob.xray.volume_unit = volume.unit
+    ob.xray.volume_air = volume.air is not None
+    if is_npy:
+        ob.xray.volume_voxel_size = voxel_size.tolist()
+    return ob
 
 
 def _nurbs_object(obj, name, base, mm, scale, frame_offset, collection, view_layer):
