@@ -225,3 +225,19 @@ def test_an_exported_volume_imports_as_an_empty_that_projects_the_same(scene, tm
     after = compute_render(frame_dict(scene))["line_integral"]
     assert before.max() > 0.3
     np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-5)
+
+
+def test_label_passes_of_a_photon_counting_frame_have_no_energy_windows(scene, tmp_path):
+    """The label layers are geometry alone: one pass each beside the per-window passes."""
+    add_sphere((0.0, 0.0, 0.0))
+    camera_scene(scene, size=(32, 24), percentage=100, aspect=(1.0, 1.0))
+    props = scene.xray
+    props.imaging, props.detector_kind, props.thresholds_kev = "DETECTOR", "PHOTON_COUNTING", "30, 60"
+    props.output_object_path_length = props.output_label = True
+    listed = mod("addon.engine").expected_channels(scene)
+    assert "label" in listed and "object_path_length.Sphere" in listed and not any(".label" in c for c in listed)
+    passes = f12(scene, tmp_path / "counting.exr")
+    expected = compute_render(frame_dict(scene), outputs=("object_path_length", "label"))
+    assert expected["label"][0].max() == 1.0
+    assert np.array_equal(passes["Label"], expected["label"][0])
+    assert np.array_equal(passes["Object Path Length Sphere"], expected["object_path_length.Sphere"][0])

@@ -76,7 +76,7 @@ def frame_outputs(settings) -> tuple:
 def expected_channels(scene) -> list:
     """The channels a frame will have, without rendering: for the passes Blender lists before a render."""
     from ..compute.io.output import window_labels
-    from ..compute.rendering import OBJECT_PATH_LENGTH
+    from ..compute.rendering import LABEL, OBJECT_PATH_LENGTH
     from .extract import included_objects
     from .imaging import parse_thresholds
     from .settings import scene_settings
@@ -96,6 +96,8 @@ def expected_channels(scene) -> list:
             channels += [f"path_length.{name}" for name in materials]
         elif output == OBJECT_PATH_LENGTH:
             channels += [f"{OBJECT_PATH_LENGTH}.{name}" for ob in included_objects(scene) for name in _part_names(ob)]
+        elif output == LABEL:
+            channels.append(LABEL)  # geometry alone: one layer whatever the energy windows
         else:
             channels += [f"{output}.{window}" for window in windows] or [output]
     if settings.imaging == "DETECTOR" and settings.use_scatter:
