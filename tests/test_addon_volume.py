@@ -241,3 +241,21 @@ def test_label_passes_of_a_photon_counting_frame_have_no_energy_windows(scene, t
     assert expected["label"][0].max() == 1.0
     assert np.array_equal(passes["Label"], expected["label"][0])
     assert np.array_equal(passes["Object Path Length Sphere"], expected["object_path_length.Sphere"][0])
+
+
+def test_an_animated_volume_empty_is_projected_where_it_is_at_the_first_view_with_a_warning(scene, tmp_path):
+    np.save(tmp_path / "ct.npy", ramp_values())
+    ob = volume_empty(tmp_path / "ct.npy", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    ob.keyframe_insert("location", frame=1)
+    ob.location = (0.02, 0.0, 0.0)
+    ob.keyframe_insert("location", frame=10)
+    blender_env.small_geometry(scene, width=40, height=32, pixel_mm=2.0, views=2)
+    result = mod("addon.api").render_scene(scene, write_files=False, update_images=False, time_mode="SWEEP",
+                                           frames=(1, 10))
+    assert any("volume 'CT' moves between the view times: it is projected where it is at frame 1" in w
+               for w in result.warnings)
+    volume = {"name": "CT", "type": "volume", "values": str(tmp_path / "ct.npy"), "unit": "mu",
+              "material": "ct_stuff", "spacing": list(VOXEL_MM)}
+    expected = compute_render(by_hand(result.scene_dict, volume, {"ct_stuff": {"mu": CT_MU}}))["line_integral"]
+    assert expected.max() > 0.3
+    np.testing.assert_allclose(result.arrays["line_integral"], expected, rtol=1e-5, atol=1e-5)
