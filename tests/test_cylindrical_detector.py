@@ -330,3 +330,61 @@ def test_dicom_output_refuses_a_cylindrical_render_naming_the_shape(tmp_path):
     (tmp_path / "geometry.json").write_text(json.dumps(document))
     with pytest.raises(OutputError, match="DICOM output is for flat detectors; this render's detector is cylindrical"):
         render_folder_frames(tmp_path, "line_integral")
+
+
+def column_plane_point(source, centres, column: int, height: float, reach: float):
+    """A point in the plane of ``column``'s rays: along the ray towards the column's line at row
+    ``height`` (a whole row puts it on a pixel's ray), ``reach`` of the way to the detector."""
+    rows = centres.shape[0]
+    low, high = centres[0, column], centres[rows - 1, column]
+    return source + reach * (low + (high - low) * height / (rows - 1) - source)
+
+
+def random_polytope(rng, source, centres):
+    """A random closed convex mesh in view (the hull of points on an ellipsoid), some of its
+    corners moved into column planes (two a plane, so edges, but no face, lie in one) and onto
+    pixel rays: its triangles meet on the columns' boundaries in every way. Returns vertices,
+    outward triangles and its faces' planes ``n . x <= d``."""
+    from scipy.spatial import ConvexHull
+
+    width, height = centres.shape[1], centres.shape[0]
+    centre = source + 0.5 * (centres[height // 2, width // 2 + rng.integers(-6, 7)] - source)
+    directions = rng.normal(size=(40, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = centre + directions * rng.uniform([25.0, 25.0, 10.0], [45.0, 45.0, 20.0])
+    columns = rng.choice(width, size=4, replace=False)
+    snapped = [column_plane_point(source, centres, c, float(rng.integers(2, height - 2)) + shift, reach)
+               for c in columns for shift, reach in ((0.0, rng.uniform(0.46, 0.5)), (rng.uniform(-3, 3), 0.54))]
+    hull = ConvexHull(np.concatenate([points, snapped]))
+    vertices = hull.points
+    triangles = orient_outward(vertices, hull.simplices)
+    return vertices, triangles, np.c_[hull.equations[:, :3], -hull.equations[:, 3]]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_closed_meshes_lose_or_double_no_crossing_across_column_boundaries(seed):
+    """Watertightness on curved rays: each pixel's ray crosses a closed convex mesh exactly twice
+    or not at all (the fragments count them: none lost, none doubled where triangles meet, on a
+    column plane or off it), and its path length is the float64 chord along the exact ray."""
+    from xray_projector.compute.opencl.projector import Projector
+
+    rng = np.random.default_rng(seed)
+    radius = (SDD, 1400.0)[seed % 2]
+    angle = float(rng.uniform(0.0, 360.0))
+    source, centres = pixel_centres(angle, radius)
+    vertices, triangles, planes = random_polytope(rng, source, centres)
+    geometry = cylindrical(start_angle=angle, detector_radius=radius)
+    scene = load_scene(scene_dict([("hull", "water", 0, vertices, triangles)], {"water": 1.0}, geometry))
+    projector = Projector()
+    paths = projector.render(scene, outputs=("path_length",))["path_length.water"][0]
+    truth = convex_chord(*rays(source, centres), planes)
+    crossed = truth > 0.0
+    assert np.count_nonzero(truth > 5.0) > 60 and len(np.unique(np.nonzero(crossed)[1])) > 8  # many columns
+    np.testing.assert_allclose(paths, truth, atol=2e-3)
+    stats = projector.stats.views[0]
+    assert stats.unpaired_pixels == 0
+    # Two crossings per pixel whose ray meets the hull, none for the others; a ray touching it
+    # (through a corner or along an edge moved onto a pixel's ray: chord 0, within 1e-6 mm of
+    # the hull) may count a zero-length pair or none.
+    touching = convex_chord(*rays(source, centres), planes + [0.0, 0.0, 0.0, 1e-6]) > 0.0
+    assert 2 * np.count_nonzero(truth > 1e-3) <= stats.fragments <= 2 * np.count_nonzero(touching)

@@ -506,12 +506,15 @@ __kernel void rasterize_large(__global const uint4 *triangles, __global const do
  * the line through the source along the detector's v axis, so they fan around it; the flat
  * view's u of a point in front of the source grows with its angle about that line. A
  * triangle (convex) meets the planes of the columns whose lines' flat u (COLUMN_LINE) lie
- * between its corners' flat u: those, one more each side against rounding, are tested in
- * their own planes, and any further one draws nothing there. */
+ * between its corners' flat u: those, widened by COLUMN_MARGIN against rounding, are tested
+ * in their own planes, and any further one draws nothing there. */
 #define COLUMN_LINE 29
+/* Relative widening of a triangle's flat u range: rounding in the flat corners, the column
+ * lines and the edge tolerance (EDGE_ROUNDING) are all some thousand times smaller. */
+#define COLUMN_MARGIN 0x1p-30
 
-/* The first column whose line lies at flat u >= u (width when none). */
-INLINE int first_column_from(__global const double *columns, int width, double u)
+/* The number of columns whose line lies at flat u < u. */
+INLINE int columns_before(__global const double *columns, int width, double u)
 {
     int lo = 0, hi = width;
     while (lo < hi) {
@@ -580,8 +583,10 @@ __kernel void rasterize_columns(__global const uint4 *triangles, __global const 
             atomic_inc(&counters[COUNTER_STRADDLING]);
         return;
     }
-    int first = max(first_column_from(own, width, min_d(a.x, min_d(b.x, c.x))) - 1, 0);
-    int last = min(first_column_from(own, width, max_d(a.x, max_d(b.x, c.x))) + 1, width - 1);
+    double lo = min_d(a.x, min_d(b.x, c.x)), hi = max_d(a.x, max_d(b.x, c.x));
+    double margin = COLUMN_MARGIN * (1.0 + max_d(abs_d(lo), abs_d(hi)) + (double)width);
+    int first = columns_before(own, width, lo - margin);
+    int last = columns_before(own, width, hi + margin) - 1;
     for (int column = first; column <= last; ++column)
         draw_column(index, tri, vertices, static_count, shift, own + column * VIEW_PARAMS, column, width, y0, th,
                     nodes, capacity, heads, counters);
