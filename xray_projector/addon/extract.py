@@ -39,6 +39,7 @@ import numpy as np
 
 from ..compute.errors import SceneError
 from ..compute.scene.model import FORMAT_NAME, FORMAT_VERSION
+from ..compute.shapes.volume import file_kind
 from . import imaging, material_presets
 from .object_materials import MaterialTable, material_entry, part_materials, used_materials
 from .shape_meshes import (CURVE_TYPES, MESH_TYPES, SUPPORTED, UNSUPPORTED_TYPES, encloses_volume, is_metaball_basis,
@@ -709,7 +710,7 @@ def _volume_entry(ob, materials: MaterialTable, priority: int, samples: list, di
         entry["material"] = materials.add("water", material_presets.PRESET_BY_ID["WATER"].spec(), owner)
         if s.volume_air:
             entry["air"] = materials.add("air", {"database": "air"}, owner)
-    if s.volume_file.lower().endswith(".npy"):  # NIfTI and DICOM files carry their own affine
+    if file_kind(Path(entry["values"])) == "npy":  # NIfTI and DICOM files carry their own affine
         entry["spacing"] = list(s.volume_voxel_size)
     return entry
 

@@ -31,6 +31,7 @@ from mathutils import Matrix
 
 from ..compute.errors import SceneError
 from ..compute.shapes.nurbs.surface import KNOT_MODES
+from ..compute.shapes.volume import file_kind
 from . import imaging, material_presets, setting_table
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,8 @@ def _volume_empty(obj, volume, name, base, mm, collection):
     """An Empty placing ``volume`` (the engine's ``VolumeObject`` of ``obj``), as ``addon.extract`` reads
     one back: a NIfTI or DICOM file keeps its own affine and the Empty is the ``transform``; a .npy
     array's voxel axes become the Empty's axes, their lengths its *Voxel Size*."""
-    is_npy = obj["values"].lower().endswith(".npy")
+    path = (base / obj["values"]).absolute()
+    is_npy = file_kind(path) == "npy"
     if not is_npy and ("affine" in obj or "spacing" in obj):
         raise SceneError(f"object {name!r}: a NIfTI or DICOM volume placed by 'affine' or 'spacing' instead of its "
                          "file's own affine cannot be an Empty (which moves the file's affine); give 'transform'")
@@ -190,7 +192,7 @@ def _volume_empty(obj, volume, name, base, mm, collection):
     world = matrix.copy()
     world[:3, 3] /= mm
     ob.matrix_world = Matrix(world.tolist())
-    ob.xray.volume_file = str((base / obj["values"]).absolute())
+    ob.xray.volume_file = str(path)
     ob.xray.volume_unit = volume.unit
     ob.xray.volume_air = volume.air is not None
     if is_npy:

@@ -96,6 +96,8 @@ class XRAY_PROJECTOR_PT_volume(_ObjectPanel, bpy.types.Panel):
         return context.object is not None and context.object.type == "EMPTY"
 
     def draw(self, context):
+        from ..compute.shapes.volume import file_kind
+        from .extract import blend_path
         from .imaging import material_energy
 
         ob = context.object
@@ -107,7 +109,7 @@ class XRAY_PROJECTOR_PT_volume(_ObjectPanel, bpy.types.Panel):
         else:  # the values scale across energies as this material does
             _draw_material_fields(col, props, ob.name, material_energy(context.scene.xray))
         sub = col.column()
-        sub.active = props.volume_file.lower().endswith(".npy")
+        sub.active = file_kind(blend_path(props.volume_file)) == "npy"  # other files carry their own affine
         sub.prop(props, "volume_voxel_size")
         col.prop(props, "priority")
         if not props.volume_file:

@@ -125,6 +125,14 @@ def _air_material(fields: Fields, unit: str, materials: dict) -> str | None:
     return air
 
 
+def file_kind(path: Path) -> str:
+    """How a ``values`` path is read: ``"dicom"`` (a folder of one series), ``"nifti"`` (.nii, .nii.gz)
+    or ``"npy"``; the first two carry their own voxel-to-mm affine."""
+    if path.is_dir():
+        return "dicom"
+    return "nifti" if path.name.lower().endswith((".nii", ".nii.gz")) else "npy"
+
+
 def _read_values(fields: Fields) -> tuple[np.ndarray, np.ndarray | None]:
     """The voxel array as float32 (i, j, k), and a NIfTI file's affine (None for .npy)."""
     label = fields.label("values")
@@ -132,9 +140,10 @@ def _read_values(fields: Fields) -> tuple[np.ndarray, np.ndarray | None]:
     if not isinstance(value, str):
         raise SceneError(f"{label} must be the path of a .npy or NIfTI file, found {shown(value)}")
     path = fields.folder.resolve(value, label)
-    if path.is_dir():
+    kind = file_kind(path)
+    if kind == "dicom":
         values, affine = _read_dicom_series(path, label)
-    elif path.name.lower().endswith((".nii", ".nii.gz")):
+    elif kind == "nifti":
         values, affine = _read_nifti(path, label)
     else:
         values, affine = load_npy(path, label), None
