@@ -166,6 +166,16 @@ def rasterize_strategy(device) -> str:
     return "local" if is_gpu(device) else "global"
 
 
+def uses_pinned_staging(device) -> bool:
+    """Whether the projector copies its images and uploads through host-pinned staging
+    (opencl/staging.py). A GPU: yes, its driver copies pageable host memory synchronously
+    and slowly (NVIDIA: a batch's images at about 2 GB/s, and a "non-blocking" write from
+    pageable memory made the host wait for the queue). A CPU device (PoCL): no, its
+    "device" memory is host memory already, so staging only adds a host copy
+    (docs/benchmarks.md, "Pinned staging")."""
+    return is_gpu(device)
+
+
 def choose_device(spec: str | None = None):
     """The pyopencl device named by ``spec``, the environment, or the default rule."""
     spec = spec if spec is not None else os.environ.get(ENV_VAR) or None

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .blas_threads import one_blas_thread_on_cpu
-from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy
+from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy, uses_pinned_staging
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
@@ -495,6 +495,10 @@ class Projector:
         self._origin = np.zeros(3)
         self._events = []
         self._reads = []  # the running render's non-blocking image read-backs
+        # Copies through host-pinned memory (opencl/staging.py), made at the first render;
+        # the attribute may be set before a render to compare both ways.
+        self.pinned_staging = uses_pinned_staging(self.device)
+        self._pinned = None
 
     # -- device memory -------------------------------------------------
 
@@ -514,8 +518,30 @@ class Projector:
     def _upload(self, name: str, array: np.ndarray):
         array = np.ascontiguousarray(array)
         buf = self._buffer(name, array.nbytes)
-        enqueue_copy(self.queue, buf, array, is_blocking=False)
+        self._write(buf, array)
         return buf
+
+    def _write(self, buffer, array: np.ndarray, dst_offset: int = 0) -> None:
+        """Write ``array`` to ``buffer`` at ``dst_offset`` bytes without waiting: through pinned
+        staging where the device rule says so, else straight from the host array."""
+        if self.pinned_staging:
+            self._staging_buffers().uploads.write(buffer, array, dst_offset)
+        else:
+            enqueue_copy(self.queue, buffer, array, dst_offset=dst_offset, is_blocking=False)
+
+    def _staging_buffers(self):
+        """The projector's pinned staging (opencl/staging.py), made once."""
+        if self._pinned is None:
+            from .staging import PinnedStaging
+
+            self._pinned = PinnedStaging(self.queue)
+        return self._pinned
+
+    def release_staging(self) -> None:
+        """Unmap and free the pinned staging buffers (made again by the next render that uses them)."""
+        if self._pinned is not None:
+            self._pinned.release()
+            self._pinned = None
 
     def _timed(self, stage: str, event):
         if self.profile:
@@ -585,6 +611,8 @@ class Projector:
         objects_buf, mu_buf = self._buffer("objects", 0), self._buffer("mu", 0)
         targets = _Targets(width, height, len(materials), line, inten, paths)
         self._reads = []
+        if self._pinned is not None:
+            self._pinned.reads.discard()  # a failed render's read-backs, not for these arrays
         host = self._host_batch(scene, prepared, views, 0)
         while host is not None:
             if packed.moving:
@@ -601,6 +629,8 @@ class Projector:
         for event in self._reads:
             event.wait()
         self._reads = []
+        if self._pinned is not None:
+            self._pinned.reads.land()
         results = {"line_integral": line}
         if want_intensity:
             results["intensity"] = inten
@@ -747,7 +777,7 @@ class Projector:
         vertices = self._buffer("vertices", (packed.static_count + packed.moving_count * len(host.slices)) * 32)
         if vertices is not self._vertex_buffer:
             # A larger buffer was allocated: the static block must be uploaded again.
-            enqueue_copy(self.queue, vertices, np.ascontiguousarray(packed.vertices[: packed.static_count]))
+            self._write(vertices, packed.vertices[: packed.static_count])
             self._vertex_buffer = vertices
         batch = tessellators.get("batch")
         if batch is not None:
@@ -755,7 +785,7 @@ class Projector:
                 for ev in batch.vertices_into(vertices, time, packed.static_count + k_slice * packed.moving_count):
                     self._timed("tessellate", ev)
         for first, block in host.blocks:
-            enqueue_copy(self.queue, vertices, block, dst_offset=first * 32, is_blocking=False)
+            self._write(vertices, block, dst_offset=first * 32)
 
     def _render_group(self, scene, packed, batch: _Batch, targets: _Targets, objects_buf, mu_buf, meanwhile):
         """Render a batch of views into ``targets``; re-run any that overflowed. Calls
@@ -800,6 +830,8 @@ class Projector:
             if after is None:
                 self.queue.flush()  # the device starts on this batch while the host works
                 after = (meanwhile(),)
+                if self._pinned is not None:
+                    self._pinned.reads.land()  # the last batch's images, while the device draws this one
             enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
             retry = []
@@ -827,12 +859,15 @@ class Projector:
         # Straight into the render's arrays (the batch's rows are consecutive), without waiting:
         # render waits for every read once the last batch is enqueued.
         rows = slice(slots[0], slots[0] + n)
-        wanted = [(targets.line, line_buf), (targets.inten, inten_buf), (targets.paths, paths_buf)]
-        for array, buffer in wanted:
-            if array is not None:
-                event = enqueue_copy(self.queue, array[rows], buffer, is_blocking=False)
-                self._timed("read back", event)
-                self._reads.append(event)
+        wanted = [(array[rows], buffer) for array, buffer in
+                  ((targets.line, line_buf), (targets.inten, inten_buf), (targets.paths, paths_buf)) if array is not None]
+        if self.pinned_staging:
+            events = self._staging_buffers().reads.read(wanted)  # device -> pinned; render lands them
+        else:
+            events = [enqueue_copy(self.queue, dest, buffer, is_blocking=False) for dest, buffer in wanted]
+            self._reads += events
+        for event in events:
+            self._timed("read back", event)
         return after[0]
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
