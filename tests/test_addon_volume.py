@@ -259,3 +259,21 @@ def test_an_animated_volume_empty_is_projected_where_it_is_at_the_first_view_wit
     expected = compute_render(by_hand(result.scene_dict, volume, {"ct_stuff": {"mu": CT_MU}}))["line_integral"]
     assert expected.max() > 0.3
     np.testing.assert_allclose(result.arrays["line_integral"], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_fit_to_objects_fits_the_voxels_not_the_empty_cube(scene, tmp_path):
+    """A scene of one volume Empty and a geometry never set: the render's automatic fit sees the
+    voxels' box (SID four times its largest radius or half-height about its centre)."""
+    np.save(tmp_path / "ct.npy", ramp_values())
+    volume_empty(tmp_path / "ct.npy", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    scene.xray.views = 2
+    scene.xray.output_dir = str(tmp_path / "fitted")
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}  # its first click fits the geometry
+    low, high = -0.5 * np.array(VOXEL_MM), (np.array(SHAPE) - 0.5) * np.array(VOXEL_MM)
+    half = (high - low) / 2
+    extent = max(np.hypot(half[0], half[1]), half[2])
+    assert 4.0 * extent <= scene.xray.sid <= 4.0 * extent * 1.01
+    read_exr = mod("compute.io.output").read_exr
+    image = np.stack([read_exr(tmp_path / "fitted" / f"view_{k:04d}.exr")[0]["line_integral"] for k in range(2)])
+    assert image.max() > 0.3
+    assert not image[:, [0, -1], :].any() and not image[:, :, [0, -1]].any()  # seen whole

@@ -32,8 +32,8 @@ import numpy as np
 from ..compute.errors import SceneError
 from ..compute.geometry import find_object_behind_the_source
 from .errors import SettingsError
-from .extract import included_objects, view_layer_of, view_schedule
-from .settings import FILE_GEOMETRIES, TRAJECTORIES, scene_settings
+from .extract import blend_path, included_objects, is_volume, view_layer_of, view_schedule
+from .settings import FILE_GEOMETRIES, TRAJECTORIES, object_settings, scene_settings
 from .timeline import set_frame
 
 MARGIN = 0.1  # of the detector's half-size left free around the fitted objects
@@ -196,6 +196,7 @@ def _corners_and_centers(scene, settings, objects) -> tuple:
     view_layer = view_layer_of(scene)
     original = (scene.frame_current, scene.frame_subframe)
     corners, centers = [], []
+    local_boxes = {ob.name: _volume_corners(ob, settings.mm_per_unit) for ob in objects if is_volume(ob)}
     try:
         for time in _sample_times(scene, settings):
             set_frame(scene, time)
@@ -206,13 +207,28 @@ def _corners_and_centers(scene, settings, objects) -> tuple:
             for ob in objects:
                 evaluated = ob.evaluated_get(depsgraph)
                 world = np.array(evaluated.matrix_world)
-                box = np.array([tuple(c) for c in evaluated.bound_box])
+                box = local_boxes.get(ob.name)
+                if box is None:
+                    box = np.array([tuple(c) for c in evaluated.bound_box])
                 corners.append(box @ world[:3, :3].T + world[:3, 3])
                 centers.append(np.broadcast_to(center, (8, 3)))
     finally:
         set_frame(scene, original[0] + original[1])
     mm = settings.mm_per_unit
     return np.concatenate(corners) * mm, np.concatenate(centers) * mm
+
+
+def _volume_corners(ob, mm_per_unit: float) -> np.ndarray:
+    """A volume Empty's voxel box in its local frame (Blender units; its own cube is only a handle):
+    the file's voxels placed by its own affine or, for a .npy array, by the *Voxel Size*."""
+    from ..compute.shapes.volume import read_volume_file, voxel_box
+
+    s = object_settings(ob)
+    values, affine = read_volume_file(blend_path(s.volume_file), f"object {ob.name!r}: field 'values'")
+    if affine is None:
+        affine = np.diag([*s.volume_voxel_size, 1.0])
+    corners = voxel_box(values.shape)[0]
+    return (corners @ affine[:3, :3].T + affine[:3, 3]) / mm_per_unit
 
 
 def _round_up(value: float) -> float:

@@ -73,7 +73,7 @@ class VolumeObject:
 
     def mesh_at(self, time: float) -> tuple[np.ndarray, np.ndarray]:
         """The box of the voxels (their outer faces), outward."""
-        vertices, triangles = box(np.full(3, -0.5), np.array(self.values.shape, dtype=np.float64) - 0.5)
+        vertices, triangles = voxel_box(self.values.shape)
         world = vertices @ self.affine[:3, :3].T + self.affine[:3, 3]
         if np.linalg.det(self.affine[:3, :3]) < 0:
             triangles = triangles[:, ::-1]
@@ -94,6 +94,11 @@ class VolumeObject:
             return [(self.material, 1.0 / materials[self.material].mu, 0.0)]
         terms = [(self.material, HU_SCALE, 1.0)]
         return terms + [(self.air, -HU_SCALE, 0.0)] if self.air else terms
+
+
+def voxel_box(shape) -> tuple[np.ndarray, np.ndarray]:
+    """The closed box of a voxel grid in index space, from -0.5 to n - 0.5 on each axis."""
+    return box(np.full(3, -0.5), np.array(shape, dtype=np.float64) - 0.5)
 
 
 def read_volume_object(obj: dict, label: str, folder: DataFolder, materials: dict) -> VolumeObject:
@@ -139,7 +144,12 @@ def _read_values(fields: Fields) -> tuple[np.ndarray, np.ndarray | None]:
     value = fields.value("values")
     if not isinstance(value, str):
         raise SceneError(f"{label} must be the path of a .npy or NIfTI file, found {shown(value)}")
-    path = fields.folder.resolve(value, label)
+    return read_volume_file(fields.folder.resolve(value, label), label)
+
+
+def read_volume_file(path: Path, label: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """The voxel array of a ``values`` file as float32 (i, j, k), and its own affine (None for .npy);
+    errors start with ``label``."""
     kind = file_kind(path)
     if kind == "dicom":
         values, affine = _read_dicom_series(path, label)
