@@ -547,16 +547,19 @@ INLINE void draw_column(uint index, uint4 tri, __global const double4 *vertices,
     }
     if (!setup_corners(&t, index, tri, vertices, static_count, shift, q, 0, y0, 1, th))
         return;
-    uint count = 0;
-    for (int j = t.j0; j <= t.j1; ++j)
-        count += covers(&t, 0, j);
-    if (!count)
+    /* The covered centres of the column form an interval, as those of a row do (row_span:
+     * each edge's test is monotone along the column too), so only its ends are searched. */
+    int first = t.j0, last = t.j1;
+    while (first <= last && !covers(&t, 0, first))
+        ++first;
+    while (last > first && !covers(&t, 0, last))
+        --last;
+    if (first > last)
         return;
-    uint slot = atomic_add(&counters[COUNTER_TAIL], count);
-    for (int j = t.j0; j <= t.j1; ++j)
-        if (covers(&t, 0, j))
-            store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * width + column),
-                           fragment_depth(&t, q, 0, j), &t);
+    uint slot = atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1));
+    for (int j = first; j <= last; ++j)
+        store_fragment(nodes, heads, slot++, capacity, (uint)((j - y0) * width + column),
+                       fragment_depth(&t, q, 0, j), &t);
 }
 
 /* One work-item per visible triangle of a cylindrical view: its flat corners (the view's
