@@ -266,7 +266,7 @@ def test_fit_to_objects_fits_the_voxels_not_the_empty_cube(scene, tmp_path):
     voxels' box (SID four times its largest radius or half-height about its centre)."""
     np.save(tmp_path / "ct.npy", ramp_values())
     volume_empty(tmp_path / "ct.npy", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
-    scene.xray.views = 2
+    scene.xray.views, scene.xray.detector_width, scene.xray.detector_height = 2, 64, 48  # no geometry setting
     scene.xray.output_dir = str(tmp_path / "fitted")
     assert bpy.ops.xray_projector.render() == {"FINISHED"}  # its first click fits the geometry
     low, high = -0.5 * np.array(VOXEL_MM), (np.array(SHAPE) - 0.5) * np.array(VOXEL_MM)
