@@ -1,6 +1,7 @@
 """Where a sweep's wall time goes: host profile and device timeline side by side (issue 17).
 
     python bench/profile_sweep.py [--device SPEC] [--scene heart|mesh] [--views 360] [--batch 8] [--tag TEXT]
+                                  [--staging auto|on|off]
 
 Renders a whole sweep through ``rendering.render_on`` twice after a warm-up render:
 
@@ -11,6 +12,9 @@ Renders a whole sweep through ``rendering.render_on`` twice after a warm-up rend
   and end on the device clock (``RenderStats.spans``; the small fills and uploads are
   not profiled), their summed durations per stage and the union of the busy
   intervals, so ``wall - busy`` is about the time the device sat idle waiting for the host.
+  With pinned staging (``--staging``, by default the device rule ``uses_pinned_staging``:
+  GPUs) "read back" is the device -> pinned copies (opencl/staging.py); the host's copies
+  from pinned memory into the render's arrays are host time.
 
 The profiled run is slower than a plain one (cProfile's overhead), so the plain
 wall time is measured too, and the groups are reported as shares of the profiled run.
@@ -116,6 +120,13 @@ def device_timeline(projector: Projector, scene, views) -> dict:
             "busy_ms": busy_union(spans) * 1e-6, "device_span_ms": (last - first) * 1e-6}
 
 
+def with_staging(projector: Projector, staging: str) -> Projector:
+    """The projector with pinned staging as ``--staging`` asks (auto: as the device rule set it)."""
+    if staging != "auto":
+        projector.pinned_staging = staging == "on"
+    return projector
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None)
@@ -125,11 +136,13 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3, help="plain sweeps timed (the best is kept)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     parser.add_argument("--tag", default="", help="a label of the code measured, kept in the record and file name")
+    parser.add_argument("--staging", choices=("auto", "on", "off"), default="auto",
+                        help="pinned staging of copies (auto: the device rule, uses_pinned_staging)")
     args = parser.parse_args(argv)
 
     scene = sweep_scene(args.scene, args.views)
     views = list(range(args.views))
-    plain = Projector(args.device, batch_views=args.batch)
+    plain = with_staging(Projector(args.device, batch_views=args.batch), args.staging)
     render_on(plain, scene, views=views[: args.batch])  # warm-up: programs, buffers
     walls = []
     for _ in range(args.repeats):
@@ -145,14 +158,14 @@ def main(argv=None):
     profiled_wall = time.perf_counter() - start
     groups, top = host_breakdown(profile)
 
-    timed = Projector(plain.device, batch_views=args.batch, profile=True)
+    timed = with_staging(Projector(plain.device, batch_views=args.batch, profile=True), args.staging)
     render_on(timed, scene, views=views[: args.batch])
     device = device_timeline(timed, scene, views)
 
     record = {
         "machine": machine_info(plain.device),
         "scene": args.scene, "views": args.views, "batch_views": args.batch, "tag": args.tag,
-        "strategy": plain.strategy, "load_average": list(os.getloadavg()),
+        "strategy": plain.strategy, "pinned_staging": plain.pinned_staging, "load_average": list(os.getloadavg()),
         "wall_s": min(walls), "wall_s_all": walls,
         "profiled_wall_s": profiled_wall, "host_groups_s": groups, "host_top": top,
         "device": device,
@@ -166,7 +179,7 @@ def print_breakdown(record: dict) -> None:
     views = record["views"]
     device = record["device"]
     print(f"{record['scene']} {record['tag']}: {views} views on {record['machine']['device']}, "
-          f"load average {record['load_average'][0]:.2f}")
+          f"pinned staging {'on' if record.get('pinned_staging') else 'off'}, load average {record['load_average'][0]:.2f}")
     print(f"  wall {record['wall_s'] * 1e3:.1f} ms ({record['wall_s'] * 1e3 / views:.3f} ms/view); "
           f"device summed {device['summed_ms']:.1f} ms ({device['summed_ms'] / views:.3f} ms/view)"
           f", busy {device['busy_ms']:.1f} ms of a {device['device_span_ms']:.1f} ms device span")

@@ -606,7 +606,9 @@ def sweep_wall_section() -> list[str]:
              "also with the resolve's ray worked out only for volume segments (images bit-identical throughout); the GPU rows of this round: unmeasured.",
              "Figures on a shared 2-core CPU depend on its load (other processes running): the load average",
              "is beside them, and the plain, profiled and timed sweeps of one row ran minutes apart; the",
-             "device idle share, measured within one sweep, is the figure that load disturbs least.", "",
+             "device idle share, measured within one sweep, is the figure that load disturbs least.",
+             "With pinned staging (GPUs since issue 17's transfer round, `--staging`) \"read back\" is the device ->",
+             "pinned copies; the host's copies from pinned memory into the render's arrays count as host time.", "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
     for record in load("profile"):
@@ -623,7 +625,29 @@ def sweep_wall_section() -> list[str]:
     records = load("profile") + load("scaling")
     if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
         lines += ["", "No GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open."]
-    return lines + [""] + scaling_table()
+    return lines + [""] + pinned_staging_section() + scaling_table()
+
+
+def pinned_staging_section() -> list[str]:
+    """Issue 17: copies through pinned staging on and off (bench/pinned_staging.py)."""
+    lines = ["### Pinned staging of host <-> device copies", "",
+             "`python bench/pinned_staging.py`: the same 16 views (line integral and intensity) with",
+             "`Projector.pinned_staging` on and off, alternating runs after a warm-up each; ratio: the median",
+             "of the paired runs' staged over pageable wall times. The device rule (`uses_pinned_staging`) stages",
+             "on GPUs only; on PoCL the images' \"device\" memory is host memory already, and on the shared",
+             "2-core CPU single runs of either setting spread by up to half their time with the load: the ratios",
+             "show no gain beyond that noise, so CPU devices keep plain copies (no extra host copy, no pinned memory).", "",
+             *table_head("device", "scene", "load", "staged ms/view", "pageable ms/view", "ratio", "rule")]
+    records = load("pinned-staging")
+    for record in records:
+        for scene in ("heart", "mesh"):
+            row = record[scene]
+            lines.append(f"| {device_label(record['machine'])} | {scene} | {record['load_average_before'][0]:.1f} "
+                         f"| {row['staged_ms_per_view']:.1f} | {row['pageable_ms_per_view']:.1f} "
+                         f"| {row['staged_over_pageable']:.2f} | {'on' if record['rule_uses_pinned_staging'] else 'off'} |")
+    if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
+        lines.append("| GPU (H100 or H200) | heart, mesh | - | unmeasured | unmeasured | unmeasured | on |")
+    return lines + [""]
 
 
 def scaling_table() -> list[str]:

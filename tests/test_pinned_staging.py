@@ -117,3 +117,13 @@ def test_upload_pieces_and_read_back_slots_move_the_exact_bytes(opencl_queue):
         np.testing.assert_array_equal(dest, values)
     uploads.release()
     reads.release()
+
+
+def test_profiled_read_back_is_the_device_to_pinned_copies(opencl_device, mesh_scene):
+    """bench/profile_sweep.py's "read back" stage: one profiled copy per output and batch."""
+    projector = Projector(opencl_device, batch_views=2, profile=True)
+    projector.pinned_staging = True
+    projector.render(mesh_scene, outputs=OUTPUTS)  # 5 views: 3 batches; line, intensity, path lengths each
+    read_back = projector.stats.stage_ms["read back"]
+    assert len(read_back) == 3 * 3 and all(ms >= 0.0 for ms in read_back)
+    assert len(projector.stats.spans) == sum(len(ms) for ms in projector.stats.stage_ms.values())
