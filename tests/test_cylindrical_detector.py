@@ -388,3 +388,32 @@ def test_random_closed_meshes_lose_or_double_no_crossing_across_column_boundarie
     # the hull) may count a zero-length pair or none.
     touching = convex_chord(*rays(source, centres), planes + [0.0, 0.0, 0.0, 1e-6]) > 0.0
     assert 2 * np.count_nonzero(truth > 1e-3) <= stats.fragments <= 2 * np.count_nonzero(touching)
+
+
+def test_a_volume_beside_a_mesh_on_a_cylindrical_detector_integrates_along_the_curved_rays(tmp_path):
+    """Scenes with voxel volumes take the one-column views (the resolve marches volumes along a
+    view's own rays): a volume ramping along x (trilinear, so linear between the outer voxel
+    centres and flat beyond them) beside a coarse ball adds, per pixel, a float64 quadrature of
+    the ramp along the exact curved ray and mu times the ball's chord."""
+    shape, spacing, origin = (20, 20, 10), 2.0, np.array([-80.0, -20.0, -10.0])
+    ramp = 0.01 + 0.002 * np.arange(shape[0])
+    np.save(tmp_path / "values.npy", np.broadcast_to(ramp[:, None, None], shape).astype(np.float32))
+    vertices, triangles, ball_planes = coarse_ball()
+    data = scene_dict([("ball", "bone", 0, vertices, triangles)], {"water": 0.02, "bone": 0.05},
+                      cylindrical(start_angle=15.0))
+    data["objects"].append({"name": "ct", "type": "volume", "material": "water", "values": "values.npy",
+                            "unit": "mu", "origin": origin.tolist(), "spacing": [spacing] * 3})
+    line = render(load_scene(data, base_dir=tmp_path), outputs=("line_integral",))["line_integral"][0]
+    low, high = origin - spacing / 2, origin + (np.array(shape) - 0.5) * spacing
+    origins, directions = rays(*pixel_centres(15.0))
+    with np.errstate(divide="ignore"):
+        ends = np.stack([(low - origins) / directions, (high - origins) / directions])
+    enter, leave = ends.min(axis=0).max(axis=-1), ends.max(axis=0).min(axis=-1)
+    steps = (np.arange(4000) + 0.5) / 4000  # midpoint rule over each ray's stretch inside the box
+    length = np.clip(leave - enter, 0.0, None)
+    x = origins[..., 0, None] + (enter[..., None] + steps * length[..., None]) * directions[..., 0, None]
+    index = np.clip((x - origin[0]) / spacing, 0.0, shape[0] - 1)
+    volume = np.interp(index, np.arange(shape[0]), ramp).mean(axis=-1) * length
+    ball = convex_chord(origins, directions, ball_planes)
+    assert np.count_nonzero(length > 10.0) > 40 and np.count_nonzero(ball > 10.0) > 100
+    np.testing.assert_allclose(line, volume + 0.05 * ball, atol=2e-4)
