@@ -15,7 +15,7 @@ import pytest
 
 from analytic import circular_geometry, scene_dict
 from xray_projector.compute import load_scene
-from xray_projector.compute.opencl.projector import Projector
+from xray_projector.compute.opencl.projector import GradientProjector, Projector
 from xray_projector.compute.opencl.staging import ReadBackRing, UploadStaging
 from xray_projector.compute.shapes.primitives import box, uv_sphere
 
@@ -127,3 +127,30 @@ def test_profiled_read_back_is_the_device_to_pinned_copies(opencl_device, mesh_s
     read_back = projector.stats.stage_ms["read back"]
     assert len(read_back) == 3 * 3 and all(ms >= 0.0 for ms in read_back)
     assert len(projector.stats.spans) == sum(len(ms) for ms in projector.stats.stage_ms.values())
+
+
+def test_the_default_is_the_device_rule_and_plain_copies_make_no_pinned_buffers(opencl_device, mesh_scene):
+    """device.uses_pinned_staging: by CL_DEVICE_TYPE, GPUs stage; a projector not staging maps nothing."""
+    import pyopencl as cl
+
+    projector = Projector(opencl_device)
+    assert projector.pinned_staging == bool(opencl_device.type & cl.device_type.GPU)
+    projector.pinned_staging = False
+    projector.render(mesh_scene, views=[0])
+    assert projector._pinned is None
+
+
+def test_the_device_gradient_is_the_same_through_pinned_staging(opencl_device, mesh_scene):
+    """GradientProjector.backward_view uploads its sensitivities and reads its records back too."""
+    results = {}
+    for staged in (True, False):
+        projector = GradientProjector(opencl_device)
+        projector.pinned_staging = staged
+        prepared = projector.prepare(mesh_scene)
+        results[staged] = projector.backward_view(
+            mesh_scene, 1, lambda result: np.stack([result["path_length.water"], 2.0 * result["path_length.bone"]]),
+            prepared)
+    (image, gradient), (plain_image, plain_gradient) = results[True], results[False]
+    assert np.abs(gradient).max() > 0.0
+    assert_bit_identical(image, plain_image)
+    np.testing.assert_array_equal(gradient, plain_gradient)
