@@ -672,23 +672,38 @@ def scaling_table() -> list[str]:
 
 
 def cylindrical_section() -> list[str]:
+    records = load("cylindrical-detector")
     lines = [
         "## Cylindrical detectors (issue 16)",
         "",
         "`python bench/cylindrical_detector.py`. A ball of 9,024 triangles (60 mm, off the axis), SID 500,",
         "SDD 1000 mm, pixels of 2 mm (of arc on the cylinder, radius SDD), 4 views; device ms per view",
         "(kernels, median of 3 after a warm-up), wall ms per view, and the line integral's error against",
-        "the float64 reference along the exact rays on every 7th pixel. A cylindrical view is drawn as one",
-        "flat view per column (docs/projector.md, \"Cylindrical detectors\"): the error stays at float32",
-        "rounding, the cost grows with the columns, and on this PoCL CPU (load average 5 while measured)",
-        "the host's enqueues dominate the wall time. GPU rows: unmeasured (no GPU here).",
+        "the float64 reference along the exact rays on every 7th pixel. A cylindrical view is drawn in one",
+        "launch, each triangle in the planes of the columns it spans (docs/projector.md, \"Cylindrical",
+        "detectors\"); `cylindrical, column views` is the same view drawn as one flat view per column (the",
+        "path scenes with volumes keep, and all cylindrical views took before), timed in the same run. The",
+        "error stays at float32 rounding. One-minute load average while measured: "
+        + load_ranges(records) + ".",
         "",
         *table_head("device", "host", "detector", "shape", "device ms/view", "wall ms/view", "max error", "RMS error"),
     ]
-    lines += host_rows(load("cylindrical-detector"), "rows", lambda r: (
+    lines += host_rows(records, "rows", lambda r: (
         "×".join(map(str, r["detector"])), r["shape"], f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
         f"{r['max_abs_error']:.1e}", f"{r['rms_error']:.1e}"))
+    if any(record["machine"].get("device_platform") != POCL for record in records):
+        return lines  # the GPU rounds (here, lent GPUs are the only devices outside PoCL)
     return lines + ["| GPU | - | 128×32, 256×64 | flat, cylindrical | unmeasured | unmeasured | unmeasured | unmeasured |"]
+
+
+POCL = "Portable Computing Language"
+
+
+def load_ranges(records: list[dict]) -> str:
+    """Per record, its device and its one-minute load average before and after the run."""
+    return "; ".join(f"{record['machine']['device']} {record['load_average_before'][0]:.1f} to "
+                     f"{record['load_average_after'][0]:.1f}" if "load_average_before" in record
+                     else f"{record['machine']['device']} not recorded" for record in records)
 
 
 def joined(rows: list[dict], key: str, spec: str) -> str:
