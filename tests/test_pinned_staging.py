@@ -62,6 +62,17 @@ def test_mesh_scene_images_are_the_same_through_pinned_staging(opencl_device, me
     assert_bit_identical(staged, plain)
 
 
+def test_cylindrical_views_are_the_same_through_pinned_staging(opencl_device):
+    """A cylindrical detector uploads each batch's column blocks as well."""
+    geometry = circular_geometry(views=4, detector=(64, 48), pixel_size=(3.0, 3.0), detector_shape="cylindrical")
+    scene = load_scene(scene_dict([("ball", "bone", 1, *uv_sphere((10.0, 0.0, 0.0), 30.0, 24, 48))], {"bone": 0.05},
+                                  geometry))
+    assert scene.geometry.cylindrical
+    staged, plain = staged_and_plain(scene, None, device=opencl_device, batch_views=2)
+    assert staged["path_length.bone"].max() > 50.0
+    assert_bit_identical(staged, plain)
+
+
 def test_tiled_views_are_the_same_through_pinned_staging(opencl_device, mesh_scene):
     projector = Projector(opencl_device, max_fragments=800, min_fragments=16, batch_views=3)
     projector.pinned_staging = True
