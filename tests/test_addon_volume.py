@@ -59,6 +59,7 @@ def volume_empty(path, location_m, angles, scale, unit="mu"):
     ob.xray.volume_unit = unit
     ob.xray.volume_voxel_size = VOXEL_MM
     ob.xray.material, ob.xray.custom_name, ob.xray.custom_mu = "CUSTOM", "ct_stuff", CT_MU
+    bpy.context.view_layer.update()  # what Blender's event loop does before it lists the passes
     return ob
 
 
@@ -277,3 +278,19 @@ def test_fit_to_objects_fits_the_voxels_not_the_empty_cube(scene, tmp_path):
     image = np.stack([read_exr(tmp_path / "fitted" / f"view_{k:04d}.exr")[0]["line_integral"] for k in range(2)])
     assert image.max() > 0.3
     assert not image[:, [0, -1], :].any() and not image[:, :, [0, -1]].any()  # seen whole
+
+
+def test_an_hu_volumes_path_length_passes_are_its_water_and_air(scene, tmp_path):
+    np.save(tmp_path / "ct.npy", np.full(SHAPE, -200.0, dtype=np.float32))
+    volume_empty(tmp_path / "ct.npy", (0.0, 0.0, 0.0), (0.2, 0.1, 0.0), (1.0, 1.0, 1.0), unit="hu")
+    camera_scene(scene, size=(32, 24), percentage=100, aspect=(1.0, 1.0))
+    listed = mod("addon.engine").expected_channels(scene)
+    assert [c for c in listed if c.startswith("path_length.")] == ["path_length.water", "path_length.air"]
+    passes = f12(scene, tmp_path / "hu.exr")
+    expected = compute_render(frame_dict(scene), outputs=("path_length",))
+    # HU -200: each mm of ray is 0.8 mm of water and 0.2 mm of air
+    assert expected["path_length.water"][0].max() > 10.0
+    np.testing.assert_allclose(expected["path_length.air"][0], expected["path_length.water"][0] / 4, rtol=1e-5,
+                               atol=1e-5)
+    for material in ("water", "air"):
+        assert np.array_equal(passes[f"Path Length {material}"], expected[f"path_length.{material}"][0])

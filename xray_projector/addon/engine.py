@@ -116,11 +116,12 @@ def _part_names(ob) -> list:
 
 
 def _material_names(ob) -> list:
-    """The X-ray materials ``ob``'s faces or splines use (addon.object_materials)."""
+    """The X-ray materials ``ob``'s faces or splines use (addon.object_materials), or a volume's."""
+    from .extract import is_volume, volume_materials
     from .object_materials import used_materials
 
     try:
-        return used_materials(ob)
+        return [name for name, _ in volume_materials(ob)] if is_volume(ob) else used_materials(ob)
     except SettingsError:
         return []  # the render itself reports it
 

@@ -703,16 +703,24 @@ def _volume_entry(ob, materials: MaterialTable, priority: int, samples: list, di
     transform[:3, 3] *= mm_per_unit  # the voxels' mm are local lengths: only the placement is in Blender units
     entry = {"name": ob.name, "type": "volume", "values": resolved_path(s.volume_file), "unit": s.volume_unit,
              "priority": priority, "transform": transform.tolist()}
-    owner = f"object {ob.name!r}"
-    if s.volume_unit == "mu":
-        entry["material"] = materials.add(*material_entry(s, "object", ob.name), owner)
-    else:  # HU are defined by water (HU 0) and air (HU -1000)
-        entry["material"] = materials.add("water", material_presets.PRESET_BY_ID["WATER"].spec(), owner)
-        if s.volume_air:
-            entry["air"] = materials.add("air", {"database": "air"}, owner)
+    names = [materials.add(name, spec, f"object {ob.name!r}") for name, spec in volume_materials(ob)]
+    entry["material"] = names[0]
+    if len(names) > 1:
+        entry["air"] = names[1]
     if file_kind(Path(entry["values"])) == "npy":  # NIfTI and DICOM files carry their own affine
         entry["spacing"] = list(s.volume_voxel_size)
     return entry
+
+
+def volume_materials(ob) -> list:
+    """(name, spec) of a volume Empty's materials, its ``material`` first: for "mu" values its X-ray
+    material (which they scale as across energies); for HU water (HU 0) and, with *Air at HU -1000*,
+    air (HU -1000), which define the unit."""
+    s = object_settings(ob)
+    if s.volume_unit == "mu":
+        return [material_entry(s, "object", ob.name)]
+    water = ("water", material_presets.PRESET_BY_ID["WATER"].spec())
+    return [water, ("air", {"database": "air"})] if s.volume_air else [water]
 
 
 def _mesh_moves(ob, vertices, triangles, samples: list, distinct: list) -> bool:
