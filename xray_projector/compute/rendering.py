@@ -156,6 +156,11 @@ def _per_object_scene(scene):
     return replace(scene, objects=objects, materials=materials, imaging=None)
 
 
+def label_legend(scene) -> str:
+    """What the ``label`` layer's numbers mean: ``1 name, 2 name, ...`` (the scene's objects in order)."""
+    return ", ".join(f"{k + 1} {obj.name}" for k, obj in enumerate(scene.objects))
+
+
 def _label_layers(projector: Projector, scene, views, outputs, warn_blank: bool) -> dict:
     """``object_path_length.<object>`` (mm) and ``label`` (float32 object numbers) of ``views``."""
     paths = render_on(projector, _per_object_scene(scene), views, ("path_length",), warn_blank=warn_blank)
