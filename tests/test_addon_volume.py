@@ -187,6 +187,13 @@ def test_f12_label_passes_equal_the_engines_label_layers(scene, tmp_path):
         assert np.array_equal(passes[f"Object Path Length {name}"], layer), name
     assert np.array_equal(passes["Label"], expected["label"][0])
     assert set(np.unique(passes["Label"])) == {0.0, 1.0, 2.0, 3.0, 4.0}  # air, and each object where it wins
+    # the header's legend names the object of each number: where it is the label, its path is the longest
+    legend = read_layers(tmp_path / "labels.exr")[1]["X-ray Labels"]
+    assert legend == "1 CT, 2 Sphere, 3 Box[box_a], 4 Box[box_b]"
+    longest = np.max([passes[f"Object Path Length {name}"] for name in objects], axis=0)
+    for number, name in (entry.split(" ", 1) for entry in legend.split(", ")):
+        where = passes["Label"] == float(number)
+        assert np.array_equal(passes[f"Object Path Length {name}"][where], longest[where]), name
 
 
 def test_the_volume_panel_draws_its_settings_for_an_empty(scene, tmp_path):

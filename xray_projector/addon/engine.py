@@ -147,8 +147,11 @@ def result_rect(image: np.ndarray) -> np.ndarray:
 
 def metadata_fields(job) -> dict:
     """Header fields of the frame (Blender writes them into the file's metadata)."""
+    from ..compute.rendering import LABEL, label_legend
+
     geometry = job.compute_scene.geometry
     matrix = geometry.matrices[0]
+    legend = {"X-ray Labels": label_legend(job.compute_scene)} if LABEL in job.results else {}
     return {
         "X-ray Projection Matrix": " ".join(repr(float(x)) for x in matrix.ravel()),
         "X-ray Projection Convention": "P (x, y, z, 1) = (u w, v w, w) in mm; pixel (i, j) centred at u = i, "
@@ -156,6 +159,7 @@ def metadata_fields(job) -> dict:
         "X-ray Pixel Size": f"{geometry.pixel_size[0]!r} {geometry.pixel_size[1]!r}",
         "X-ray Units": "mm; line integral: sum of mu L (no unit); path length: mm",
         "X-ray Time": repr(float(geometry.times[0])),
+        **legend,
     }
 
 
