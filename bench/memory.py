@@ -104,7 +104,8 @@ def render_once(projector, scene):
     image = projector.render(scene, views=[0])["line_integral"][0]
     seconds = time.perf_counter() - started
     stat = projector.stats.views[0]
-    return image, {"seconds": seconds, "peak_device_mib": projector.device_bytes / 2**20, "tiles": stat.tiles,
+    return image, {"seconds": seconds, "peak_device_mib": projector.device_bytes / 2**20,
+                   "pinned_host_mib": projector.pinned_bytes / 2**20, "tiles": stat.tiles,
                    "fragments": stat.fragments, "reruns": stat.reruns}
 
 

@@ -16,7 +16,7 @@ import pytest
 from analytic import circular_geometry, scene_dict
 from xray_projector.compute import load_scene
 from xray_projector.compute.opencl.projector import GradientProjector, Projector
-from xray_projector.compute.opencl.staging import ReadBackRing, UploadStaging
+from xray_projector.compute.opencl.staging import UPLOAD_BLOCK_BYTES, ReadBackRing, UploadStaging
 from xray_projector.compute.shapes.primitives import box, uv_sphere
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
@@ -165,3 +165,17 @@ def test_the_device_gradient_is_the_same_through_pinned_staging(opencl_device, m
     assert np.abs(gradient).max() > 0.0
     assert_bit_identical(image, plain_image)
     np.testing.assert_array_equal(gradient, plain_gradient)
+
+
+def test_pinned_memory_is_two_batches_of_images_and_the_upload_blocks(opencl_device, mesh_scene):
+    projector = Projector(opencl_device, batch_views=2)
+    projector.pinned_staging = True
+    projector.render(mesh_scene, views=[0], outputs=OUTPUTS)
+    one_view = projector.pinned_bytes
+    projector.render(mesh_scene, outputs=OUTPUTS)  # 5 views: 3 batches of at most 2
+    geometry = mesh_scene.geometry
+    batch_images = 2 * geometry.width * geometry.height * 4 * (2 + len(mesh_scene.materials))  # line, intensity, paths
+    assert batch_images < projector.pinned_bytes - one_view  # the slots grew to a batch of two views ...
+    assert projector.pinned_bytes <= 2 * (batch_images + 3 * 64) + 2 * UPLOAD_BLOCK_BYTES  # ... and no further
+    projector.render(mesh_scene, views=[4, 3, 2, 1, 0, 1, 2], outputs=OUTPUTS)
+    assert projector.pinned_bytes <= 2 * (batch_images + 3 * 64) + 2 * UPLOAD_BLOCK_BYTES

@@ -515,6 +515,11 @@ class Projector:
         """Bytes of device memory the projector holds now (its peak so far)."""
         return sum(size for size, _ in self._buffers.values())
 
+    @property
+    def pinned_bytes(self) -> int:
+        """Bytes of host-pinned staging memory the projector holds now (opencl/staging.py)."""
+        return 0 if self._pinned is None else self._pinned.nbytes
+
     def _upload(self, name: str, array: np.ndarray):
         array = np.ascontiguousarray(array)
         buf = self._buffer(name, array.nbytes)

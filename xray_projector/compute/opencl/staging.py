@@ -101,6 +101,10 @@ class ReadBackRing:
                 event.wait()
             pending.clear()
 
+    @property
+    def nbytes(self) -> int:
+        return sum(block.nbytes for block in self._blocks if block is not None)
+
     def release(self) -> None:
         self.discard()
         for block in self._blocks:
@@ -152,6 +156,10 @@ class UploadStaging:
             event.wait()
         self._events[slot] = []
 
+    @property
+    def nbytes(self) -> int:
+        return sum(block.nbytes for block in self._blocks if block is not None)
+
     def release(self) -> None:
         for k, block in enumerate(self._blocks):
             self._wait(k)
@@ -167,6 +175,11 @@ class PinnedStaging:
     def __init__(self, queue):
         self.reads = ReadBackRing(queue)
         self.uploads = UploadStaging(queue)
+
+    @property
+    def nbytes(self) -> int:
+        """Host-pinned bytes held now: two batches' images and the upload blocks, whatever the view count."""
+        return self.reads.nbytes + self.uploads.nbytes
 
     def release(self) -> None:
         self.reads.release()
