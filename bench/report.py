@@ -608,7 +608,10 @@ def sweep_wall_section() -> list[str]:
              "is beside them, and the plain, profiled and timed sweeps of one row ran minutes apart; the",
              "device idle share, measured within one sweep, is the figure that load disturbs least.",
              "With pinned staging (GPUs since issue 17's transfer round, `--staging`) \"read back\" is the device ->",
-             "pinned copies; the host's copies from pinned memory into the render's arrays count as host time.", "",
+             "pinned copies; the host's copies from pinned memory into the render's arrays count as host time.",
+             "`blas before` / `blas after`: the same code without and with the one-thread OpenBLAS limit on a CPU device,",
+             "alternated (the load rose from 5.5 to 6.6: see the BLAS threads table below for figures measured in one process).",
+             "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
     for record in load("profile"):
@@ -625,7 +628,28 @@ def sweep_wall_section() -> list[str]:
     records = load("profile") + load("scaling")
     if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
         lines += ["", "No GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open."]
-    return lines + [""] + pinned_staging_section() + scaling_table()
+    return lines + [""] + pinned_staging_section() + blas_threads_section() + scaling_table()
+
+
+def blas_threads_section() -> list[str]:
+    """Issue 17: the host's OpenBLAS threads during a CPU-device sweep (bench/blas_threads.py)."""
+    lines = ["### The host's BLAS threads on a CPU device", "",
+             "`python bench/blas_threads.py`: the heart phantom's 36 views, numpy's OpenBLAS threaded and on one",
+             "thread (what `Projector.render` sets on a CPU device, compute/opencl/blas_threads.py), alternating",
+             "in one process; CPU ms per view (process: every thread, PoCL's and OpenBLAS's included), the",
+             "median of the rounds. Host batches: `Projector._host_batch` alone (NURBS evaluation, culling, view",
+             "parameters). The images are bit-identical (tests/test_blas_threads.py). GPU rows: unmeasured.", "",
+             *table_head("device", "load", "BLAS", "host batch CPU (thread)", "host batch CPU (process)",
+                         "sweep CPU (process)", "sweep wall")]
+    for record in load("blas_threads"):
+        for mode, parts in record["summary"].items():
+            host, sweep = parts["host"], parts["sweep"]
+            lines.append(f"| {device_label(record['machine'])} | {record['load_average_before'][0]:.1f} to "
+                         f"{record['load_average_after'][0]:.1f} | {mode} | {host['thread_ms']['median']:.2f} "
+                         f"| {host['process_ms']['median']:.2f} | {sweep['process_ms']['median']:.2f} "
+                         f"| {sweep['wall_ms']['median']:.2f} |")
+    lines.append("| GPU (H100 or H200) | - | left as it is | unmeasured | unmeasured | unmeasured | unmeasured |")
+    return lines + [""]
 
 
 def pinned_staging_section() -> list[str]:
