@@ -417,3 +417,17 @@ def test_a_volume_beside_a_mesh_on_a_cylindrical_detector_integrates_along_the_c
     ball = convex_chord(origins, directions, ball_planes)
     assert np.count_nonzero(length > 10.0) > 40 and np.count_nonzero(ball > 10.0) > 100
     np.testing.assert_allclose(line, volume + 0.05 * ball, atol=2e-4)
+
+
+def test_a_curved_view_too_large_for_the_append_buffer_is_drawn_in_row_bands_with_the_same_chords():
+    """Row bands (the append buffer's overflow path) give each band's columns their own rays and
+    rows: the coarse ball drawn in several bands still matches its exact chords on every pixel."""
+    from xray_projector.compute.opencl.projector import Projector
+
+    vertices, triangles, planes = coarse_ball()
+    scene = load_scene(scene_dict([("ball", "water", 0, vertices, triangles)], {"water": 1.0},
+                                  cylindrical(start_angle=40.0)))
+    projector = Projector(max_fragments=400, min_fragments=100)
+    paths = projector.render(scene, outputs=("path_length",))["path_length.water"][0]
+    assert projector.stats.views[0].tiles > 2
+    np.testing.assert_allclose(paths, convex_chord(*rays(*pixel_centres(40.0)), planes), atol=2e-3)
