@@ -431,3 +431,16 @@ def test_a_curved_view_too_large_for_the_append_buffer_is_drawn_in_row_bands_wit
     paths = projector.render(scene, outputs=("path_length",))["path_length.water"][0]
     assert projector.stats.views[0].tiles > 2
     np.testing.assert_allclose(paths, convex_chord(*rays(*pixel_centres(40.0)), planes), atol=2e-3)
+
+
+def test_a_slab_spanning_over_90_degrees_of_fan_is_refused_naming_it():
+    """A slab just in front of the source, from -45 to +89 degrees about the cylinder's axis: in
+    front of the view's flat source plane, yet behind the planes of the columns on the other side
+    (its corners' angle to them exceeds 90 degrees), so no column's flat view can draw it."""
+    low, high = np.array([-10.0, -495.0, -5.0]), np.array([400.0, -490.0, 5.0])
+    corners = np.array([[x, y, z] for z in (low[2], high[2]) for y in (low[1], high[1]) for x in (low[0], high[0])])
+    triangles = orient_outward(corners, np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                                                  [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]]))
+    scene = load_scene(scene_dict([("slab", "water", 0, corners, triangles)], {"water": 1.0}, cylindrical()))
+    with pytest.raises(SceneError, match=r"view 0: object\(s\) 'slab' reach behind the source \(they cross a column"):
+        render(scene)

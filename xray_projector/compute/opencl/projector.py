@@ -844,7 +844,8 @@ class Projector:
                 stat = self.stats.views[slots[k]]
                 tail, scratch_used = int(counters[k, COUNTER_TAIL]), int(counters[k, COUNTER_SCRATCH])
                 if counters[k, COUNTER_STRADDLING]:
-                    raise SceneError(self._straddling_message(scene, packed, params[k], views[k]))
+                    planes = params[k][None] if batch.columns is None else batch.columns[k]
+                    raise SceneError(self._straddling_message(scene, packed, planes, views[k]))
                 stat.fragments, stat.scratch_words = tail, scratch_used
                 stat.drawn_triangles = runs[k][2]
                 stat.unpaired_pixels = int(counters[k, COUNTER_UNPAIRED])
@@ -993,15 +994,18 @@ class Projector:
         )
         self._timed("rasterize", ev)
 
-    def _straddling_message(self, scene, packed, params, view) -> str:
-        p = params[:12].reshape(3, 4)
-        w = packed.vertices[:, :3].astype(np.float64) @ p[2, :3] + p[2, 3]
+    def _straddling_message(self, scene, packed, blocks, view) -> str:
+        """Names the objects with a triangle crossing the source plane of one of ``blocks``, (n,
+        VIEW_PARAMS) parameter blocks: the view's own, or a cylindrical view's columns (a
+        triangle over 90 degrees of fan reaches behind some column's plane)."""
+        p = blocks[:, :12].reshape(-1, 3, 4)
+        w = (packed.vertices[:, :3].astype(np.float64) @ p[:, 2, :3].T + p[:, 2, 3]).min(axis=1)
         tri = packed.triangles
         names = sorted({scene.objects[int(o)].name for o in tri[reaching_behind(w, tri[:, :3]), 3]})
-        return (
-            f"{scene.source}: view {view}: object(s) {', '.join(map(repr, names))} reach behind the source "
-            f"(they cross the plane through the source parallel to the detector); move them in front of the source"
-        )
+        plane = ("a column's plane through the source" if len(blocks) > 1
+                 else "the plane through the source parallel to the detector")
+        return (f"{scene.source}: view {view}: object(s) {', '.join(map(repr, names))} reach behind the source "
+                f"(they cross {plane}); move them in front of the source")
 
     def _collect_profile(self):
         if not self.profile:
