@@ -29,36 +29,47 @@ inline void WITH_SPACE(sort_keys)(SPACE ulong *keys, uint n)
  * part or an open mesh, and its segment would silently get no owner. */
 #define NEGATIVE_GAP 0x1p-16f
 
+/* The highest-ranked of the `n_active` objects whose inside count is positive (NO_OWNER: none).
+ * Ranks are unique, so the owner does not depend on the order of `active`. */
+inline uint WITH_SPACE(highest_inside)(SPACE uint2 *active, uint n_active, __global const uint2 *objects,
+                                       uint *owner_rank)
+{
+    uint owner = NO_OWNER;
+    for (uint a = 0; a < n_active; ++a) {
+        uint rank = objects[active[a].x].y;
+        if ((int)active[a].y > 0 && (owner == NO_OWNER || rank > *owner_rank)) {
+            owner = active[a].x;
+            *owner_rank = rank;
+        }
+    }
+    return owner;
+}
+
 /* Walk the sorted crossings with an inside count per object and give every
  * segment to the highest-ranked object containing it. `active` has room for
  * n entries (object, count): a list of n crossings touches at most n objects.
- * Returns the sum of mu * length; adds per-material lengths to `paths`. A
- * segment owned by a volume is integrated through it (volume_segment).
- * Sets *unpaired where a count ends away from zero or lasts below zero. */
+ * The owner and the number of counts below zero follow each crossing, so a
+ * segment costs no pass over the active objects; only the owner's leaving
+ * looks for the next one. Returns the sum of mu * length; adds per-material
+ * lengths to `paths`. A segment owned by a volume is integrated through it
+ * (volume_segment). Sets *unpaired where a count ends away from zero or
+ * lasts below zero. */
 inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, uint n,
                                        __global const uint2 *objects, __constant float *mu,
                                        __global float *paths, uint material_stride,
                                        uint pixel, int want_paths, const VolumeSet *volumes,
                                        bool *unpaired)
 {
-    uint n_active = 0;
+    uint n_active = 0, negatives = 0;
+    uint owner = NO_OWNER, owner_rank = 0;
     float integral = 0.0f;
     float previous = 0.0f;
     for (uint k = 0; k < n; ++k) {
         float depth = key_depth(keys[k]);
         uint tag = (uint)keys[k];
         if (k > 0 && depth > previous) {
-            uint owner = NO_OWNER, owner_rank = 0;
-            bool lasting = depth - previous > NEGATIVE_GAP * (1.0f + fabs(depth));
-            for (uint a = 0; a < n_active; ++a) {
-                if ((int)active[a].y < 0 && lasting)
-                    *unpaired = true;
-                uint rank = objects[active[a].x].y;
-                if ((int)active[a].y > 0 && (owner == NO_OWNER || rank > owner_rank)) {
-                    owner = active[a].x;
-                    owner_rank = rank;
-                }
-            }
+            if (negatives && depth - previous > NEGATIVE_GAP * (1.0f + fabs(depth)))
+                *unpaired = true;
             if (owner != NO_OWNER && (objects[owner].x & VOLUME_BIT)) {
                 integral += volume_segment(volumes, objects[owner].x & ~VOLUME_BIT, previous, depth, mu,
                                            paths, material_stride, pixel, want_paths);
@@ -77,7 +88,16 @@ inline float WITH_SPACE(walk_segments)(SPACE ulong *keys, SPACE uint2 *active, u
             ++a;
         if (a == n_active)
             active[n_active++] = (uint2)(object, 0u);
-        active[a].y = (uint)((int)active[a].y + step);
+        int before = (int)active[a].y, after = before + step;
+        active[a].y = (uint)after;
+        negatives += (after < 0) - (before < 0);
+        uint rank = objects[object].y;
+        if (after > 0 && (owner == NO_OWNER || rank > owner_rank)) {
+            owner = object;
+            owner_rank = rank;
+        } else if (after <= 0 && object == owner) {
+            owner = WITH_SPACE(highest_inside)(active, n_active, objects, &owner_rank);
+        }
         previous = depth;
     }
     for (uint a = 0; a < n_active; ++a)
