@@ -611,6 +611,8 @@ def sweep_wall_section() -> list[str]:
              "pinned copies; the host's copies from pinned memory into the render's arrays count as host time.",
              "`blas before` / `blas after`: the same code without and with the one-thread OpenBLAS limit on a CPU device,",
              "alternated (the load rose from 5.5 to 6.6: see the BLAS threads table below for figures measured in one process).",
+             "`before CPU round 4` the code at 80b9c78, `blas walk` at ab6128a: with the BLAS limit and the resolve walk",
+             "that follows the owner (and the other work merged between them), alternated at load 1.5-1.9.",
              "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
