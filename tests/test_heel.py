@@ -1,8 +1,9 @@
 """The heel effect (``"cathode_side"`` of a tube spectrum, and its approximation for CSV and
 inline spectra, ``tube.AnodeHeel``) against SpekPy's off-axis spectra used directly: each
-detector row's flat field and line integral from an energy integration over SpekPy's 0.25 keV samples at that row's position (x along the anode-cathode axis, z = sdd),
-with SpekPy's own inverse square taken out (the scene's ``inverse_square`` is that fall-off) and
-water's mu from xraylib. Skipped without the optional package spekpy (the tube model's own
+detector row's flat field and line integral from an energy integration over SpekPy's 0.25 keV
+samples at that row's position (x along the anode-cathode axis, z = sdd), with SpekPy's own
+inverse square taken out (the scene's ``inverse_square`` is that fall-off) and water's mu from
+xraylib. Skipped without the optional package spekpy (the tube model's own
 requirement).
 """
 
