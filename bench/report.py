@@ -28,6 +28,17 @@ the float64 reference ray caster (`compute/reference.py`) on every pixel of the 
 """
 
 
+POCL = "Portable Computing Language"
+
+
+def unmeasured_gpu_row(records: list[dict], row: str) -> list[str]:
+    """``row`` (a table row saying the GPU is unmeasured) while no record came from a GPU; lent GPUs
+    are the only devices outside PoCL here."""
+    if any(record["machine"].get("device_platform", POCL) != POCL for record in records):
+        return []
+    return [row]
+
+
 def load(prefix: str) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(RESULTS.glob(f"{prefix}-*.json"))]
 
@@ -464,7 +475,7 @@ def trajectories_section() -> list[str]:
         "and `label`: a second render with one material per object); a NURBS ball moving 20 mm during each",
         "exposure with 1 to 16 exposure samples (one sample renders the view directly; more average the",
         "sub-frames' transmissions). The CPU host is shared with other jobs: the circular row and the label",
-        "table's first row are the same render, measured minutes apart. GPU rows: unmeasured (no GPU here).",
+        "table's first row are the same render, measured minutes apart.",
         "",
         *table_head("device", "host", "geometry", "device ms/view", "wall ms/view", "max error", "RMS error"),
     ]
@@ -472,17 +483,18 @@ def trajectories_section() -> list[str]:
     lines += host_rows(records, "geometries", lambda r: (
         r["geometry"], f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
         f"{r['line_integral_max_error']:.1e}", f"{r['line_integral_rms_error']:.1e}"))
-    lines += ["| GPU | - | circular, helical, cone_vec | unmeasured | unmeasured | unmeasured | unmeasured |", "",
+    lines += [*unmeasured_gpu_row(records, "| GPU | - | circular, helical, cone_vec | unmeasured | unmeasured | unmeasured "
+                                           "| unmeasured |"), "",
               *table_head("device", "host", "outputs", "device ms/view", "wall ms/view")]
     lines += host_rows(records, "label_layers", lambda r: (
         ", ".join(r["outputs"]), f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}"))
-    lines += ["| GPU | - | with and without label layers | unmeasured | unmeasured |", "",
+    lines += [*unmeasured_gpu_row(records, "| GPU | - | with and without label layers | unmeasured | unmeasured |"), "",
               *table_head("device", "host", "exposure samples", "device ms/view", "wall ms/view",
                           "device ms per sample (fit)")]
     lines += host_rows(records, "motion_blur", lambda r: (
         str(r["exposure_samples"]), f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
         f"{r['device_ms_per_sample_fit']:.1f}"))
-    return lines + ["| GPU | - | 1 to 16 | unmeasured | unmeasured | unmeasured |"]
+    return lines + unmeasured_gpu_row(records, "| GPU | - | 1 to 16 | unmeasured | unmeasured | unmeasured |")
 
 
 def volume_section() -> list[str]:
@@ -498,19 +510,20 @@ def volume_section() -> list[str]:
         "differently; here the wide blob is still 3 % of its peak at the faces). The CPU host is shared with",
         "other jobs (load average 3 to 6 on its 2 cores): two runs minutes apart gave 4540 and 6793 ms per",
         "view for the volume alone, 6348 and 4482 with the implant, 13073 and 6278 for RTK, so the load, not",
-        "the scene, sets these rows to within about ±50 %; the table shows the later run. GPU rows:",
-        "unmeasured (no GPU here).",
+        "the scene, sets these rows to within about ±50 %; the table shows the later run. RTK is not",
+        "installed on the GPU machine (no error column there).",
         "",
         *table_head("device", "host", "scene", "device ms/view", "wall ms/view", "RTK Joseph wall ms/view",
                     "RMS error vs RTK", "max error vs RTK"),
     ]
-    lines += host_rows(load("volume"), "rows", lambda r: (
+    records = load("volume")
+    lines += host_rows(records, "rows", lambda r: (
         r["scene"], f"{r['device_ms_per_view']:.0f}", f"{r['wall_ms_per_view']:.0f}",
         f"{r['rtk_wall_ms_per_view']:.0f}" if "rtk_wall_ms_per_view" in r else "-",
         f"{r['rms_error_vs_rtk']:.1e}" if "rms_error_vs_rtk" in r else "-",
         f"{r['max_error_vs_rtk']:.1e}" if "max_error_vs_rtk" in r else "-"))
-    return lines + ["| GPU | - | 256³ volume, with and without implant | unmeasured | unmeasured | unmeasured | "
-                    "unmeasured | unmeasured |"]
+    return lines + unmeasured_gpu_row(records, "| GPU | - | 256³ volume, with and without implant | unmeasured "
+                                               "| unmeasured | unmeasured | unmeasured | unmeasured |")
 
 
 def host_rows(records: list[dict], key: str, cells) -> list[str]:
@@ -550,8 +563,8 @@ def scatter_reference_section() -> list[str]:
         "and S(q), Rayleigh with F(q)², photoelectric absorption, xraylib): a 200 mm water cylinder, 200 mm",
         "long, SID 1000, SDD 1500 mm (300 mm air gap), 512×384 mm detector, no grid, energy-integrating;",
         "SPR in the central 64×64 mm, ± the standard deviation of the mean over 4 batches; the primary is",
-        "Lambert–Beer. `python bench/scatter_reference.py`: numbers only, no timing. The engine has no scatter",
-        "model yet; this is the reference one will be checked against.",
+        "Lambert–Beer. `python bench/scatter_reference.py`: numbers only, no timing. The engine's first-order",
+        "estimate is checked against it in tests/test_scatter.py (docs/physics.md, \"Scatter\").",
         "",
         *table_head("spectrum", "photons", "SPR at the centre", "SPR 100 mm off the centre", "SPR 200 mm off"),
     ]
@@ -563,6 +576,30 @@ def scatter_reference_section() -> list[str]:
             lines.append(f"| {label} | {record['photons']:.0e} | {r['spr_centre']:.3f} ± {r['spr_centre_std_of_mean']:.3f} "
                          f"| {at[0]:.3f} | {at[1]:.3f} |")
     return lines
+
+
+def scatter_cost_section() -> list[str]:
+    """Issue 18: the scatter estimate's cost per view against the primary's (bench/scatter_cost.py)."""
+    records = load("scatter_cost")
+    lines = [
+        "## Scatter cost (issue 18): the scatter estimate of a 640×480 view",
+        "",
+        "`python bench/scatter_cost.py`: the 200 mm water cylinder on 640×480 pixels of 0.8 mm, the 120 kVp",
+        "spectrum, noise-free; wall ms per view, medians after one warm-up, the three calls taking turns.",
+        "The primary is a render with the spectrum (projector and energy loop); \"with scatter\" adds",
+        "`\"scatter\": {}` (32×24 cells of 20 pixels), which includes building the xraylib tables on the host",
+        "(once per render call); \"device sum\" is `scatter_view` alone. Issue 18's goal: the scatter costs at",
+        "most the primary on a GPU.",
+        "",
+        *table_head("device", "host", "load", "primary ms", "with scatter ms", "scatter (difference) ms",
+                    "device sum alone ms"),
+    ]
+    for r in records:
+        m = r["machine"]
+        lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r.get('load_average', 0):.1f} "
+                     f"| {r['primary_ms']:.0f} | {r['with_scatter_ms']:.0f} | {r['scatter_ms']:.0f} "
+                     f"| {r['scatter_sum_ms']:.0f} |")
+    return lines + unmeasured_gpu_row(records, "| GPU | - | - | unmeasured | unmeasured | unmeasured | unmeasured |")
 
 
 def focal_spot_section() -> list[str]:
@@ -578,13 +615,13 @@ def focal_spot_section() -> list[str]:
         "",
         *table_head("device", "host", *(f"{name} ms (samples)" for name in FOCAL_SPOTS)),
     ]
-    for record in load("focal-spot"):
+    records = load("focal-spot")
+    for record in records:
         m, spots = record["machine"], record["spots"]
         cells = " | ".join(f"{spots[name]['wall_ms']:.0f} ({spots[name]['samples'][0]}×{spots[name]['samples'][1]})"
                            for name in FOCAL_SPOTS)
         lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {cells} |")
-    lines.append("| GPU | - | " + " | ".join("unmeasured" for _ in FOCAL_SPOTS) + " |")
-    return lines
+    return lines + unmeasured_gpu_row(records, "| GPU | - | " + " | ".join("unmeasured" for _ in FOCAL_SPOTS) + " |")
 
 
 FOCAL_SPOTS = ("point source", "uniform, auto", "gaussian 3x3 (the former default)", "gaussian, auto")
@@ -613,6 +650,11 @@ def sweep_wall_section() -> list[str]:
              "alternated (the load rose from 5.5 to 6.6: see the BLAS threads table below for figures measured in one process).",
              "`before CPU round 4` the code at 80b9c78, `blas walk` at ab6128a: with the BLAS limit and the resolve walk",
              "that follows the owner (and the other work merged between them), alternated at load 1.5-1.9.",
+             "`head` (H100 rows): the code at 6488615 with the CPU round's rasterizer, before pinned staging:",
+             "the heart's 360 views take 1.45 ms/view of wall time against 1.15 of device time (1.26x, inside",
+             "issue 17's 1.3x), but 0.59 ms/view of that device time is the read-back into pageable memory",
+             "(about 2 GB/s), which pinned staging addresses; the mesh scene's device time is 0.56 ms/view of",
+             "which 0.43 is read-back, its kernels 0.13.",
              "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
@@ -627,9 +669,8 @@ def sweep_wall_section() -> list[str]:
                      f"| {record['wall_s'] * 1e3 / views:.2f} | {device['summed_ms'] / views:.2f} "
                      f"| {device['busy_ms'] / views:.2f} | {100 * (1 - device['busy_ms'] / device['device_span_ms']):.1f} % "
                      f"| {stages} | {host} |")
-    records = load("profile") + load("scaling")
-    if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
-        lines += ["", "No GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open."]
+    lines += unmeasured_gpu_row(load("profile") + load("scaling"),
+                                "\nNo GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open.")
     return lines + [""] + pinned_staging_section() + blas_threads_section() + scaling_table()
 
 
@@ -671,8 +712,8 @@ def pinned_staging_section() -> list[str]:
             lines.append(f"| {device_label(record['machine'])} | {scene} | {record['load_average_before'][0]:.1f} "
                          f"| {row['staged_ms_per_view']:.1f} | {row['pageable_ms_per_view']:.1f} "
                          f"| {row['staged_over_pageable']:.2f} | {'on' if record['rule_uses_pinned_staging'] else 'off'} |")
-    if not any("Portable" not in r["machine"].get("device_platform", "Portable") for r in records):
-        lines.append("| GPU (H100 or H200) | heart, mesh | - | unmeasured | unmeasured | unmeasured | on |")
+    lines += unmeasured_gpu_row(records, "| GPU (H100 or H200) | heart, mesh | - | unmeasured | unmeasured | unmeasured "
+                                         "| on |")
     return lines + [""]
 
 
@@ -717,12 +758,8 @@ def cylindrical_section() -> list[str]:
     lines += host_rows(records, "rows", lambda r: (
         "×".join(map(str, r["detector"])), r["shape"], f"{r['device_ms_per_view']:.1f}", f"{r['wall_ms_per_view']:.1f}",
         f"{r['max_abs_error']:.1e}", f"{r['rms_error']:.1e}"))
-    if any(record["machine"].get("device_platform") != POCL for record in records):
-        return lines  # the GPU rounds (here, lent GPUs are the only devices outside PoCL)
-    return lines + ["| GPU | - | 128×32, 256×64 | flat, cylindrical | unmeasured | unmeasured | unmeasured | unmeasured |"]
-
-
-POCL = "Portable Computing Language"
+    return lines + unmeasured_gpu_row(records, "| GPU | - | 128×32, 256×64 | flat, cylindrical | unmeasured | unmeasured "
+                                               "| unmeasured | unmeasured |")
 
 
 def load_ranges(records: list[dict]) -> str:
@@ -739,7 +776,7 @@ def joined(rows: list[dict], key: str, spec: str) -> str:
 def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
-                trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(),
+                trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(), scatter_cost_section(),
                 focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
