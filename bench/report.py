@@ -655,6 +655,9 @@ def sweep_wall_section() -> list[str]:
              "issue 17's 1.3x), but 0.59 ms/view of that device time is the read-back into pageable memory",
              "(about 2 GB/s), which pinned staging addresses; the mesh scene's device time is 0.56 ms/view of",
              "which 0.43 is read-back, its kernels 0.13.",
+             "`staging` / `staging-off` (H100 rows): the code at 3f4c247 with pinned staging on and off, on one",
+             "warm machine: the device's read-back falls from 193 to 9 ms per sweep, but the wall time rises,",
+             "the host copying the images out of the pinned blocks after the device (so the rule stages nowhere).",
              "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
@@ -701,7 +704,8 @@ def pinned_staging_section() -> list[str]:
              "`python bench/pinned_staging.py`: the same 16 views (line integral and intensity) with",
              "`Projector.pinned_staging` on and off, alternating runs after a warm-up each; ratio: the median",
              "of the paired runs' staged over pageable wall times. The device rule (`uses_pinned_staging`) stages",
-             "on GPUs only; on PoCL the images' \"device\" memory is host memory already, and on the shared",
+             "on no device by default: on the H100 (sweep profiles above, tags `staging` and `staging-off`) it",
+             "cut the device's read-back twentyfold but raised wall time; on PoCL the images' \"device\" memory is host memory already, and on the shared",
              "2-core CPU single runs of either setting spread by up to half their time with the load: the ratios",
              "show no gain beyond that noise, so CPU devices keep plain copies (no extra host copy, no pinned memory).", "",
              *table_head("device", "scene", "load", "staged ms/view", "pageable ms/view", "ratio", "rule")]

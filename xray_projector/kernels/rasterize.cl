@@ -163,6 +163,21 @@ INLINE void clip_to_edge(double2 a, double2 b, double orient, double tolerance, 
 /* Narrower than this, testing each centre of a row costs less than finding the ends. */
 #define SPAN_SEARCH_WIDTH 4
 
+/* The work units of a triangle's rows. With ROW_SPANS (the host's device rule,
+ * opencl/device.py draws_row_spans: CPU devices) a unit is a whole row, or LARGE_SEGMENT
+ * columns of a large triangle's row, and finds its covered span (row_span): far fewer
+ * inclusion tests and one atomic per row, which PoCL's serial work-items gain from. Without
+ * (GPUs) a unit is one centre, as before the spans: on an NVIDIA H100 the spans' per-row
+ * loops slowed rasterize_local by a fifth and rasterize_global by two thirds (the work-items
+ * of a warp wait for its longest row). Either way the same centres are drawn. */
+#ifdef ROW_SPANS
+#define ROW_UNIT (1 << 20)
+#define LARGE_SEGMENT 16
+#else
+#define ROW_UNIT 1
+#define LARGE_SEGMENT 1
+#endif
+
 /* The centres of row j between columns lo and hi that the triangle covers: [*first, *last]
  * (empty when *first > *last), exactly those covers() accepts. */
 INLINE void row_span(const Triangle *t, int j, int lo, int hi, int *first, int *last)
@@ -365,13 +380,14 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
     if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) ||
         defer_if_large(&t, index, large))
         return;
-    for (int j = t.j0; j <= t.j1; ++j) {
-        int first, last;
-        row_span(&t, j, t.i0, t.i1, &first, &last);
-        if (first <= last)
-            store_span(nodes, heads, atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1)), capacity, &t, p,
-                       j, first, last, x0, y0, tw);
-    }
+    for (int j = t.j0; j <= t.j1; ++j)
+        for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
+            int first, last;
+            row_span(&t, j, lo, min(lo + ROW_UNIT - 1, t.i1), &first, &last);
+            if (first <= last)
+                store_span(nodes, heads, atomic_add(&counters[COUNTER_TAIL], (uint)(last - first + 1)), capacity, &t,
+                           p, j, first, last, x0, y0, tw);
+        }
 }
 
 /* Local strategy: the work-group counts its fragments first, reserves one
@@ -402,11 +418,12 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
                  !defer_if_large(&t, index, large);
     uint mine = 0;
     if (draws)
-        for (int j = t.j0; j <= t.j1; ++j) {
-            int first, last;
-            row_span(&t, j, t.i0, t.i1, &first, &last);
-            mine += (uint)max(last - first + 1, 0);
-        }
+        for (int j = t.j0; j <= t.j1; ++j)
+            for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
+                int first, last;
+                row_span(&t, j, lo, min(lo + ROW_UNIT - 1, t.i1), &first, &last);
+                mine += (uint)max(last - first + 1, 0);
+            }
     uint offset = mine ? atomic_add(&group_count, mine) : 0;
     barrier(CLK_LOCAL_MEM_FENCE);
     if (get_local_id(0) == 0)
@@ -416,14 +433,14 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
     if (!mine)
         return;
     uint slot = group_base + offset;
-    for (int j = t.j0; j <= t.j1; ++j) {
-        int first, last;
-        row_span(&t, j, t.i0, t.i1, &first, &last);
-        slot = store_span(nodes, heads, slot, capacity, &t, p, j, first, last, x0, y0, tw);
-    }
+    for (int j = t.j0; j <= t.j1; ++j)
+        for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
+            int first, last;
+            row_span(&t, j, lo, min(lo + ROW_UNIT - 1, t.i1), &first, &last);
+            slot = store_span(nodes, heads, slot, capacity, &t, p, j, first, last, x0, y0, tw);
+        }
 }
 
-#define LARGE_SEGMENT 16
 
 /* Unit k of a large triangle's bounding box (``segments`` units per row): its row j and
  * the centres of its columns the triangle covers. */

@@ -166,14 +166,27 @@ def rasterize_strategy(device) -> str:
     return "local" if is_gpu(device) else "global"
 
 
+def draws_row_spans(device) -> bool:
+    """Whether the rasterizer's work units are rows that find their covered span
+    (kernels/rasterize.cl, ROW_SPANS) or single pixel centres. A CPU device (PoCL): spans,
+    its work-items run one after another and the spans spare most inclusion tests (the heart
+    phantom's rasterize stage about halved). A GPU: centres, the spans' uneven per-row loops
+    cost an H100 a fifth (local strategy) to two thirds (global) more rasterize time
+    (docs/benchmarks.md). Both draw the same fragments."""
+    return not is_gpu(device)
+
+
 def uses_pinned_staging(device) -> bool:
     """Whether the projector copies its images and uploads through host-pinned staging
-    (opencl/staging.py). A GPU: yes, its driver copies pageable host memory synchronously
-    and slowly (NVIDIA: a batch's images at about 2 GB/s, and a "non-blocking" write from
-    pageable memory made the host wait for the queue). A CPU device (PoCL): no, its
-    "device" memory is host memory already, so staging only adds a host copy
-    (docs/benchmarks.md, "Pinned staging")."""
-    return is_gpu(device)
+    (opencl/staging.py) by default: on no device for now. On an NVIDIA H100 staging cut the
+    heart sweep's device read-back from 193 to 9 ms (360 views), but its wall time rose from
+    1.51 to 1.74 ms per view (mesh scene: 1.58 to 1.76), because the host then copies every
+    image out of the pinned blocks itself, after the device, instead of beside it; on a CPU
+    device (PoCL) the "device" memory is host memory already, so staging only adds that copy
+    (docs/benchmarks.md, "Pinned staging"). ``Projector.pinned_staging = True`` or
+    ``bench/profile_sweep.py --staging on`` use it; it becomes the GPU default once images
+    are read straight into pinned arrays that the render returns."""
+    return False
 
 
 def choose_device(spec: str | None = None):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .blas_threads import one_blas_thread_on_cpu
-from .device import build_program, choose_device, enqueue_copy, is_gpu, rasterize_strategy, uses_pinned_staging
+from .device import build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, rasterize_strategy, uses_pinned_staging
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
@@ -460,6 +460,8 @@ class Projector:
         options = [f"-DPRIVATE_CAPACITY={self.private_capacity}"]
         if depth_precision == "double":
             options.append("-DDEPTH_DOUBLE")
+        if draws_row_spans(self.device):
+            options.append("-DROW_SPANS")
         if depth_quantum_mm:
             # Only to reproduce the paper's integer-depth contrast (Tables 2 and 3).
             options.append(f"-DDEPTH_QUANTUM={float(depth_quantum_mm)!r}")
