@@ -24,18 +24,17 @@ SPHERE_PATH_M = [(-0.02 + 0.01 * k, 0.003 * k, 0.005 * k - 0.01) for k in range(
 TOLERANCE_MM = 0.001
 
 
-def build(out: Path):
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = FRAMES[0], FRAMES[-1]
-    bpy.ops.surface.primitive_nurbs_surface_sphere_add(radius=SPHERE_RADIUS_M, location=SPHERE_PATH_M[0])
+def exact_nurbs_sphere(radius_m: float, location) -> object:
+    """Blender's NURBS sphere with Bezier v: every ring an exact circle (see in_blender.py)."""
+    bpy.ops.surface.primitive_nurbs_surface_sphere_add(radius=radius_m, location=location)
     sphere = bpy.context.object
     sphere.name = "Sphere"
-    sphere.data.splines[0].use_bezier_v = True  # every ring an exact circle (see in_blender.py)
-    sphere.xray.material = "WATER"
-    for frame, center in zip(FRAMES, SPHERE_PATH_M):
-        sphere.location = center
-        sphere.keyframe_insert("location", frame=frame)
+    sphere.data.splines[0].use_bezier_v = True
+    return sphere
+
+
+def add_camera(scene) -> object:
+    """The engine's camera, every intrinsic off its default, at a 60 x 50 (80 %) render of aspect 1.2."""
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
     scene.collection.objects.link(cam)
     cam.location = (0.02, -0.7, 0.01)
@@ -47,28 +46,52 @@ def build(out: Path):
     render.engine = "XRAY_PROJECTOR"
     render.resolution_x, render.resolution_y, render.resolution_percentage = 60, 50, 80
     render.pixel_aspect_x, render.pixel_aspect_y = 1.2, 1.0
-    render.image_settings.file_format = "OPEN_EXR_MULTILAYER"
-    render.image_settings.color_depth = "32"
-    render.image_settings.exr_codec = "ZIP"
-    render.filepath = str(out / "frames" / "xray_###")
+    return cam
+
+
+def multilayer_exr(scene, filepath: str) -> None:
+    settings = scene.render.image_settings
+    settings.file_format, settings.color_depth, settings.exr_codec = "OPEN_EXR_MULTILAYER", "32", "ZIP"
+    scene.render.filepath = filepath
+
+
+def build(out: Path):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = FRAMES[0], FRAMES[-1]
+    sphere = exact_nurbs_sphere(SPHERE_RADIUS_M, SPHERE_PATH_M[0])
+    sphere.xray.material = "WATER"
+    for frame, center in zip(FRAMES, SPHERE_PATH_M):
+        sphere.location = center
+        sphere.keyframe_insert("location", frame=frame)
+    cam = add_camera(scene)
+    multilayer_exr(scene, str(out / "frames" / "xray_###"))
     scene.xray.output_path_length = True
     scene.xray.tolerance = TOLERANCE_MM  # mm
     return scene, sphere, cam
+
+
+def camera_frame(scene, cam) -> dict:
+    """Blender's own camera frame (``view_frame``) and the camera's place, in world mm."""
+    world = cam.matrix_world
+    corners = [list(world @ corner * 1000.0) for corner in cam.data.view_frame(scene=scene)]
+    return {"frame_mm": corners, "source_mm": [1000.0 * c for c in world.translation]}
+
+
+def render_size(scene) -> list:
+    render = scene.render
+    return [render.resolution_x * render.resolution_percentage // 100,
+            render.resolution_y * render.resolution_percentage // 100]
 
 
 def truth(scene, sphere, cam) -> dict:
     frames = {}
     for frame in FRAMES:
         scene.frame_set(frame)
-        world = cam.matrix_world
-        corners = [list(world @ corner * 1000.0) for corner in cam.data.view_frame(scene=scene)]
         frames[str(frame)] = {"center_mm": [1000.0 * c for c in sphere.matrix_world.translation],
-                              "frame_mm": corners, "source_mm": [1000.0 * c for c in world.translation]}
-    render = scene.render
-    size = [render.resolution_x * render.resolution_percentage // 100,
-            render.resolution_y * render.resolution_percentage // 100]
-    return {"frames": frames, "size": size, "radius_mm": 1000.0 * SPHERE_RADIUS_M, "tolerance_mm": TOLERANCE_MM,
-            "blender": bpy.app.version_string}
+                              **camera_frame(scene, cam)}
+    return {"frames": frames, "size": render_size(scene), "radius_mm": 1000.0 * SPHERE_RADIUS_M,
+            "tolerance_mm": TOLERANCE_MM, "blender": bpy.app.version_string}
 
 
 def main(argv: list[str]) -> int:

@@ -217,6 +217,10 @@ class Settings:
         if self.write_dicom and self.dicom_channel not in self.outputs:
             raise SettingsError(f'the DICOM output {self.dicom_channel!r} (Output panel, "DICOM Output") is not a '
                                 f"selected quantity (selected: {', '.join(self.outputs)})")
+        if self.write_dicom and self.geometry in TRAJECTORIES and self.detector_shape != "flat":
+            # compute.io.dicom refuses it too, but only once the sweep has been rendered and written
+            raise SettingsError('"DICOM" (Output panel) is for flat detectors: its tags and matrices cannot describe '
+                                f'the {self.detector_shape} "Detector Shape" (Geometry panel)')
         if self.write_dicom and not (math.isfinite(self.dicom_frame_time) and self.dicom_frame_time > 0):
             raise SettingsError(f"the DICOM frame time must be a positive number of ms, found {self.dicom_frame_time:g}")
 
