@@ -345,6 +345,20 @@ def test_bad_controls_are_one_line_errors_naming_them(scene, tmp_path):
     assert '"DICOM" (Output panel)' in render_report(scene) and "Write Files" in render_report(scene)
 
 
+def test_dicom_with_a_cylindrical_detector_is_refused_before_rendering(scene, tmp_path):
+    """DICOM's tags and matrices describe flat detectors: the refusal comes before any view."""
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.output_dir = str(tmp_path / "out")
+    props.write_dicom, props.detector_shape = True, "cylindrical"
+    message = render_report(scene)
+    assert '"DICOM" (Output panel) is for flat detectors' in message and '"Detector Shape"' in message, message
+    assert not (tmp_path / "out" / "view_0000.exr").exists()
+    props.detector_shape = "flat"
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    assert (tmp_path / "out" / "projections.dcm").is_file()
+
+
 def drawn(scene, panel: str) -> list:
     log = []
     getattr(bpy.types, panel).draw(SimpleNamespace(layout=RecordingLayout(log)), SimpleNamespace(scene=scene))
