@@ -107,7 +107,6 @@ def sweep(out: Path, pydicom_dir: str) -> dict:
     flat = sorted(bpy.ops.xray_projector.render())
     return {"operator": curved, "flat_operator": flat, "refused": refused, "not_rendered": not_rendered,
             "without_pydicom": without_pydicom,
-            "rendered_without_pydicom": (out / "no_pydicom" / "view_0000.exr").exists(),
             "helix": HELIX, "sphere_mm": [1000.0 * c for c in SPHERE_CENTER_M], "radius_mm": 1000.0 * SPHERE_RADIUS_M,
             "tolerance_mm": TOLERANCE_MM, "mu": SPHERE_MU}
 
