@@ -422,3 +422,17 @@ def test_a_file_saved_before_these_controls_renders_as_before(scene, tmp_path):
     assert as_text[1] == as_text[0]
     assert "inverse_square" not in after and "cathode_side" not in after["spectrum"]["tube"]
     assert after["geometry"]["type"] == "circular" and "exposure_time" not in after["geometry"]
+
+
+def test_dicom_without_pydicom_is_refused_before_rendering(scene, tmp_path, monkeypatch):
+    """The DICOM file is written after the whole sweep: a Blender whose Python lacks pydicom
+    hears so before any view is drawn, not after."""
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.output_dir = str(tmp_path / "out")
+    props.write_dicom = True
+    monkeypatch.setitem(sys.modules, "pydicom", None)  # import pydicom raises ImportError
+    message = render_report(scene)
+    assert '"DICOM" (Output panel): DICOM output needs pydicom' in message, message
+    assert "Python that runs Blender" in message, message
+    assert not (tmp_path / "out" / "view_0000.exr").exists()

@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass, field
 
 from ..compute.checks import whole_number
+from ..compute.errors import OutputError
+from ..compute.io.dicom import require_pydicom
 from ..compute.loading import MAX_EXPOSURE_SAMPLES
 from ..compute.physics.scatter import GRID_FIELDS
 from . import material_presets, setting_table
@@ -223,6 +225,11 @@ class Settings:
                                 f'the {self.detector_shape} "Detector Shape" (Geometry panel)')
         if self.write_dicom and not (math.isfinite(self.dicom_frame_time) and self.dicom_frame_time > 0):
             raise SettingsError(f"the DICOM frame time must be a positive number of ms, found {self.dicom_frame_time:g}")
+        if self.write_dicom:
+            try:  # asked now: the file is written only after the whole sweep
+                require_pydicom()
+            except OutputError as error:
+                raise SettingsError(f'"DICOM" (Output panel): {error}, into the Python that runs Blender') from None
 
 
 def mm_per_unit(scene) -> float:

@@ -45,7 +45,9 @@ INTENSITY_RELATIONSHIP = {"line_integral": ("LOG", -1), "cosine_weighted": ("LOG
                           "counts": ("LIN", 1)}
 
 
-def _pydicom():
+def require_pydicom():
+    """The pydicom module, or the one-line OutputError saying what to install (callers that write
+    DICOM after long work ask first)."""
     try:
         import pydicom
     except ImportError:
@@ -93,7 +95,7 @@ def dicom_dataset(geometry, images: np.ndarray, views, output: str = "line_integ
                   scene_views=None):
     """A pydicom ``FileDataset`` of ``images`` (frames, H, W), frame ``k`` being view ``views[k]`` of
     ``geometry``, recorded as scene view ``scene_views[k]`` (default ``views[k]``)."""
-    pydicom = _pydicom()
+    pydicom = require_pydicom()
     from pydicom.dataset import FileDataset, FileMetaDataset
     from pydicom.uid import generate_uid
 
