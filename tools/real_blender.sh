@@ -5,7 +5,7 @@
 #   tools/real_blender.sh setup            build the root once (about 85 s and 390 MB of packages)
 #   tools/real_blender.sh run [ARGS...]    run `blender ARGS...` in the root (cwd /repo = this checkout)
 #   tools/real_blender.sh sh COMMAND       run a shell command in the root
-#   tools/real_blender.sh test [PYTEST ARGS...]   the real-Blender tests (tests/real_blender/)
+#   tools/real_blender.sh test [PYTEST ARGS...]   the real-Blender tests (tests/real_blender/, or the files named)
 #
 # The root lives outside the checkout (XRAY_REAL_BLENDER_ROOT, default
 # /var/cache/xray-projector/trixie-blender) so that clean clones on one machine share it.
@@ -72,6 +72,9 @@ case "$cmd" in
   test)
     setup
     cd "$repo"
-    XRAY_REAL_BLENDER=1 exec .venv/bin/python -m pytest -q -p no:cacheprovider tests/real_blender "$@" ;;
+    # the whole folder unless the arguments name test files or nodes themselves
+    targets=(tests/real_blender)
+    for arg in "$@"; do if [ -e "${arg%%::*}" ]; then targets=(); fi; done
+    XRAY_REAL_BLENDER=1 exec .venv/bin/python -m pytest -q -p no:cacheprovider "${targets[@]}" "$@" ;;
   *) echo "usage: tools/real_blender.sh setup|run ARGS|sh COMMAND|root|test [PYTEST ARGS]" >&2; exit 2 ;;
 esac
