@@ -1,6 +1,6 @@
 """The host's OpenBLAS threads during a CPU-device sweep (issue 17): with and without the limit.
 
-    python bench/blas_threads.py [--device SPEC] [--views 36] [--rounds 4]
+    python bench/blas_threads.py [--device SPEC] [--views 36] [--rounds 4] [--out DIR]
 
 ``Projector.render`` runs numpy's OpenBLAS on one thread when the device is a CPU
 (compute/opencl/blas_threads.py). This measures what that saves on the heart phantom,
@@ -18,7 +18,6 @@ from the cores, whoever else runs. Writes bench/results/blas_threads-<device>.js
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -28,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import benchmark_arguments, machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.opencl.blas_threads import one_blas_thread  # noqa: E402
@@ -67,13 +66,15 @@ def summary(rows: list[dict]) -> dict:
             for key in rows[0]}
 
 
+def arguments(argv=None):
+    """The command line: the sweep length and the rounds alternating the two modes."""
+    return benchmark_arguments(__doc__, "blas_threads", argv, repeats=None, options=(
+        ("--views", {"type": int, "default": 36, "help": "views of the heart phantom per sweep"}),
+        ("--rounds", {"type": int, "default": 4, "help": "rounds, each running both modes in turn"})))
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--views", type=int, default=36)
-    parser.add_argument("--rounds", type=int, default=4)
-    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
-    args = parser.parse_args(argv)
+    args = arguments(argv)
 
     scene = load_scene(HEART)
     views = list(range(args.views))

@@ -45,17 +45,22 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]
 
 
-def benchmark_arguments(doc: str, name: str, argv=None):
-    """``--device``, ``--repeats`` and ``--out`` (the result folder, bench/results by default) of a
-    benchmark whose result is ``<name>-<device>.json``; ``doc``'s first line describes it."""
+def benchmark_arguments(doc: str, name: str, argv=None, *, repeats: int | None = 5, options=()):
+    """``--device``, ``--repeats`` (``repeats`` its default; None leaves it out) and ``--out`` (the
+    result folder, bench/results by default) of a benchmark whose result is ``<name>-<device>.json``,
+    then the benchmark's own ``options``: ``(flag, add_argument keywords)`` pairs. ``doc`` is the
+    help's description."""
     import argparse
     from pathlib import Path
 
-    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", help="an OpenCL device spec (as for render's device=)")
-    parser.add_argument("--repeats", type=int, default=5)
+    if repeats is not None:
+        parser.add_argument("--repeats", type=int, default=repeats, help=f"timed repetitions (default {repeats})")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                         help=f"folder of the result, {name}-<device>.json (default bench/results)")
+    for flag, settings in options:
+        parser.add_argument(flag, **settings)
     return parser.parse_args(argv)
 
 

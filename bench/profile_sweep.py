@@ -1,7 +1,7 @@
 """Where a sweep's wall time goes: host profile and device timeline side by side (issue 17).
 
     python bench/profile_sweep.py [--device SPEC] [--scene heart|mesh] [--views 360] [--batch 8] [--tag TEXT]
-                                  [--staging auto|on|off]
+                                  [--staging auto|on|off] [--repeats 3] [--out DIR]
 
 Renders a whole sweep through ``rendering.render_on`` twice after a warm-up render:
 
@@ -17,7 +17,8 @@ Renders a whole sweep through ``rendering.render_on`` twice after a warm-up rend
   from pinned memory into the render's arrays are host time.
 
 The profiled run is slower than a plain one (cProfile's overhead), so the plain
-wall time is measured too, and the groups are reported as shares of the profiled run.
+wall time is measured too (the best of ``--repeats`` sweeps), and the groups are reported as
+shares of the profiled run.
 
 Scenes: ``heart`` is sample_scenes/heart_phantom.json (23 time-variant NURBS surfaces,
 every view at its own time); ``mesh`` is bench/scenes.py's 455,400-triangle static
@@ -30,7 +31,6 @@ load average is recorded beside the times (a shared CPU's figures depend on it).
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import os
 import pstats
@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import benchmark_arguments, machine_info, slug, write_result  # noqa: E402
 from scenes import heart_scene_dict  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
@@ -127,18 +127,19 @@ def with_staging(projector: Projector, staging: str) -> Projector:
     return projector
 
 
+def arguments(argv=None):
+    """The command line (the device scripts' ``--scene heart --views 360 --tag X --out DIR --staging off``)."""
+    return benchmark_arguments(__doc__, "profile-<scene>", argv, repeats=3, options=(
+        ("--scene", {"choices": ("heart", "mesh"), "default": "heart"}),
+        ("--views", {"type": int, "default": 360}),
+        ("--batch", {"type": int, "default": 8, "help": "views per batch (the projector's batch_views)"}),
+        ("--tag", {"default": "", "help": "a label of the code measured, kept in the record and file name"}),
+        ("--staging", {"choices": ("auto", "on", "off"), "default": "auto",
+                       "help": "pinned staging of copies (auto: the device rule, uses_pinned_staging)"})))
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--scene", choices=("heart", "mesh"), default="heart")
-    parser.add_argument("--views", type=int, default=360)
-    parser.add_argument("--batch", type=int, default=8, help="views per batch (the projector's batch_views)")
-    parser.add_argument("--repeats", type=int, default=3, help="plain sweeps timed (the best is kept)")
-    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
-    parser.add_argument("--tag", default="", help="a label of the code measured, kept in the record and file name")
-    parser.add_argument("--staging", choices=("auto", "on", "off"), default="auto",
-                        help="pinned staging of copies (auto: the device rule, uses_pinned_staging)")
-    args = parser.parse_args(argv)
+    args = arguments(argv)
 
     scene = sweep_scene(args.scene, args.views)
     views = list(range(args.views))

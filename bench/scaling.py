@@ -1,7 +1,8 @@
 """How the projector's cost grows with triangles, pixels and views (issue 17), with fitted exponents.
 
     python bench/scaling.py [--device SPEC] [--preset cpu|gpu]
-        [--triangles 10000,...] [--pixels 256,...] [--views 10,...] [--batch 8]
+        [--triangles 10000,...] [--pixels 256,...] [--views 10,...] [--sweeps triangles,pixels,views] [--batch 8]
+        [--out DIR]
 
 Three sweeps over bench/scenes.py's 23-ellipsoid heart of meshes (static meshes, so no
 tessellation), each varying one size with the others held:
@@ -23,7 +24,6 @@ device renders in minutes; ``gpu`` runs the issue's ranges: triangles 10k to 5M,
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import benchmark_arguments, machine_info, slug, write_result  # noqa: E402
 from scenes import HEART_PARTS, MATERIALS  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
@@ -120,18 +120,20 @@ def sizes(text: str | None, default) -> tuple[int, ...]:
     return tuple(int(v) for v in text.split(",")) if text else tuple(default)
 
 
+def arguments(argv=None):
+    """The command line (the device scripts' ``--preset gpu --out DIR``)."""
+    return benchmark_arguments(__doc__, "scaling", argv, repeats=None, options=(
+        ("--preset", {"choices": tuple(PRESETS), "default": None,
+                      "help": "size ranges (default: gpu on a GPU, cpu otherwise)"}),
+        ("--triangles", {"default": None, "help": "comma-separated triangle counts"}),
+        ("--pixels", {"default": None, "help": "comma-separated detector widths (square detectors)"}),
+        ("--views", {"default": None, "help": "comma-separated view counts"}),
+        ("--sweeps", {"default": "triangles,pixels,views"}),
+        ("--batch", {"type": int, "default": 8, "help": "views per batch (the projector's batch_views)"})))
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--preset", choices=tuple(PRESETS), default=None,
-                        help="size ranges (default: gpu on a GPU, cpu otherwise)")
-    parser.add_argument("--triangles", default=None, help="comma-separated triangle counts")
-    parser.add_argument("--pixels", default=None, help="comma-separated detector widths (square detectors)")
-    parser.add_argument("--views", default=None, help="comma-separated view counts")
-    parser.add_argument("--sweeps", default="triangles,pixels,views")
-    parser.add_argument("--batch", type=int, default=8, help="views per batch (the projector's batch_views)")
-    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
-    args = parser.parse_args(argv)
+    args = arguments(argv)
 
     projector = Projector(args.device, batch_views=args.batch, profile=True)
     preset = PRESETS[args.preset or ("gpu" if is_gpu(projector.device) else "cpu")]

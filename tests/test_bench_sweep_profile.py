@@ -1,8 +1,10 @@
-"""bench/scaling.py's exponent fit and scenes, bench/profile_sweep.py's busy union (issue 17)."""
+"""bench/scaling.py's exponent fit and scenes, bench/profile_sweep.py's busy union (issue 17); the command
+lines of both and of bench/blas_threads.py through bench/machine.py's benchmark_arguments."""
 
 import numpy as np
 import pytest
 
+import blas_threads
 import profile_sweep
 import scaling
 
@@ -32,3 +34,24 @@ def test_busy_union_counts_overlaps_once():
     for start, end in intervals:
         covered[start:end] = True
     assert profile_sweep.busy_union(intervals) == int(covered.sum())
+
+
+def test_device_scripts_command_lines_parse_through_the_shared_arguments(tmp_path):
+    # .devrun/ and bench/device_run.sh call the benchmarks with these command lines
+    profile = profile_sweep.arguments(["--scene", "mesh", "--views", "360", "--tag", "X", "--out", str(tmp_path),
+                                       "--staging", "off", "--repeats", "2"])
+    assert (profile.scene, profile.views, profile.tag, profile.out, profile.staging, profile.repeats) == (
+        "mesh", 360, "X", str(tmp_path), "off", 2)
+    assert (profile.batch, profile.device) == (8, None)
+    assert profile_sweep.arguments([]).repeats == 3
+    sizes = scaling.arguments(["--preset", "gpu", "--out", str(tmp_path)])
+    assert (sizes.preset, sizes.out, sizes.sweeps, sizes.batch) == ("gpu", str(tmp_path), "triangles,pixels,views", 8)
+    rounds = blas_threads.arguments(["--views", "12", "--rounds", "2", "--device", "cpu"])
+    assert (rounds.views, rounds.rounds, rounds.device) == (12, 2, "cpu")
+
+
+def test_a_benchmark_without_repeats_refuses_the_option():
+    # blas_threads counts rounds, not repeats: a --repeats it would ignore is an error, not silently dropped
+    with pytest.raises(SystemExit) as refused:
+        blas_threads.arguments(["--repeats", "3"])
+    assert refused.value.code == 2
