@@ -6,9 +6,9 @@ the library numpy loaded, and the images of the same render with BLAS left threa
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from bit_identity import assert_bit_identical
 from xray_projector.compute import load_scene
 from xray_projector.compute.opencl.blas_threads import one_blas_thread, openblas_controls
 
@@ -57,6 +57,5 @@ def test_a_cpu_render_uses_one_blas_thread_and_draws_the_same_images(openblas_co
     assert counts == ([openblas_count()] * 2 if is_gpu(opencl_device) else [1, 1])
     openblas_controls()[0][1](2)  # the render without the limit, its products split over two threads
     threaded = Projector.render.__wrapped__(projector, scene, views=views, outputs=("line_integral", "path_length"))
-    for key in threaded:
-        assert limited[key].max() > 1.0
-        np.testing.assert_array_equal(limited[key].view(np.uint32), threaded[key].view(np.uint32), err_msg=key)
+    assert all(image.max() > 1.0 for image in threaded.values())
+    assert_bit_identical(limited, threaded)

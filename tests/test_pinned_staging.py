@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from analytic import circular_geometry, scene_dict
+from bit_identity import OUTPUTS, assert_bit_identical
 from xray_projector.compute import load_scene
 from xray_projector.compute.opencl.projector import GradientProjector, Projector
 from xray_projector.compute.opencl.staging import UPLOAD_BLOCK_BYTES, ReadBackRing, UploadStaging
 from xray_projector.compute.shapes.primitives import box, uv_sphere
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
-OUTPUTS = ("line_integral", "intensity", "path_length")
 
 
 def staged_and_plain(scene, views, **options):
@@ -32,12 +32,6 @@ def staged_and_plain(scene, views, **options):
         images[staged] = projector.render(scene, views=views, outputs=OUTPUTS)
         projector.release_staging()
     return images[True], images[False]
-
-
-def assert_bit_identical(got, want):
-    assert got.keys() == want.keys()
-    for key in want:
-        np.testing.assert_array_equal(got[key].view(np.uint32), want[key].view(np.uint32), err_msg=key)
 
 
 @pytest.fixture(scope="module")

@@ -5,15 +5,19 @@ bit-identical, for both strategies and for large triangles (drawn by whole work-
 segments or centre by centre). Each unit is also pinned against closed forms elsewhere
 (tests/test_projector.py's thin rod runs with the device's own unit)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from analytic import circular_geometry, scene_dict
+from bit_identity import OUTPUTS, assert_bit_identical
 from xray_projector.compute import load_scene
 from xray_projector.compute.opencl import projector as projector_module
 from xray_projector.compute.opencl.projector import Projector
 from xray_projector.compute.shapes.primitives import box
-from test_pinned_staging import OUTPUTS, SAMPLES, assert_bit_identical
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_scenes"
 
 
 def images_by_unit(monkeypatch, scene, views, **options):
