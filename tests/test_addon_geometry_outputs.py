@@ -196,6 +196,32 @@ def test_astra_vectors_and_rtk_files_replay_the_helix(scene, tmp_path):
         assert np.array_equal(replayed, compute_render(by_hand(scene, geometry))["line_integral"]), kind
 
 
+def test_a_render_reads_its_geometry_file_once_and_draws_the_same_images(scene, tmp_path, monkeypatch):
+    """The add-on asks for a file's view count, matrices and angles, checks placement, then loads the
+    scene: one parse of the file per render, and the images of a render that parses it at every ask."""
+    props = helical_scene(scene, tmp_path / "helix")
+    props.export_toolkit_geometry = True
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    toolkit = mod("compute.toolkit_geometry")
+    for kind, prop, name, parser in (("CONE_VEC", "cone_vec_file", "astra_cone_vec.txt", "_vector_table_from_file"),
+                                     ("RTK", "rtk_file", "rtk_geometry.xml", "_rtk_projections_from_file")):
+        props.geometry = kind
+        setattr(props, prop, str(tmp_path / "helix" / name))
+        props.views = 1  # a file brings its own views
+        parsed, real = [], getattr(toolkit, parser)
+        monkeypatch.setattr(toolkit, parser, lambda path, label, real=real: parsed.append(path.name) or real(path, label))
+        images = {}
+        for kept in (0, 4):  # 0: nothing kept, every ask parses the file as before the cache
+            monkeypatch.setattr(toolkit, "_PARSED_FILES_KEPT", kept)
+            parsed.clear()
+            props.output_dir = str(tmp_path / f"{kind}-{kept}")
+            assert bpy.ops.xray_projector.render() == {"FINISHED"}
+            images[kept] = read_channels(tmp_path / f"{kind}-{kept}")["line_integral"]
+            assert set(parsed) == {name}, kind
+            assert (len(parsed) > 1) if kept == 0 else (len(parsed) == 1), (kind, kept, parsed)
+        assert np.array_equal(images[4], images[0]), kind
+
+
 def test_cylindrical_detector_renders_as_the_engine_does(scene, tmp_path):
     blender_env.nurbs_sphere(radius_m=0.02, location=(0.03, 0.0, 0.0))
     props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=2)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from analytic import scene_dict, sphere_chord
-from xray_projector.compute import SceneError, load_scene, render
+from xray_projector.compute import SceneError, load_scene, render, toolkit_geometry
 from xray_projector.compute.geometry import Geometry, circular_angles, circular_matrices, source_position
 from xray_projector.compute.loading import read_geometry
 from xray_projector.compute.reconstruction.fdk import astra_cone_vec
@@ -243,3 +243,48 @@ def test_geometry_files_are_found_beside_the_scene_and_only_there(tmp_path):
         else:
             with pytest.raises(SceneError, match=f"scene.json: geometry: field 'vectors': .*{error}"):
                 load_scene(scene)
+
+
+RTK_TWO_VIEWS = ("<RTKThreeDCircularGeometry version='3'><SourceToIsocenterDistance>{sid}</SourceToIsocenterDistance>"
+                 "<SourceToDetectorDistance>1200</SourceToDetectorDistance><Projection><GantryAngle>0</GantryAngle>"
+                 "</Projection><Projection><GantryAngle>90</GantryAngle></Projection></RTKThreeDCircularGeometry>")
+
+
+def counted_parses(monkeypatch, parser: str) -> list:
+    """The files ``toolkit_geometry``'s ``parser`` really reads from now on."""
+    parsed, real = [], getattr(toolkit_geometry, parser)
+    monkeypatch.setattr(toolkit_geometry, parser, lambda path, label: parsed.append(path.name) or real(path, label))
+    return parsed
+
+
+def test_a_cone_vec_file_is_parsed_once_while_unchanged_and_anew_once_edited(tmp_path, monkeypatch):
+    parsed = counted_parses(monkeypatch, "_vector_table_from_file")
+    vectors = tilted_vectors()
+    np.savetxt(tmp_path / "vectors.txt", vectors, fmt="%.17g")
+    inline = read_geometry(cone_vec(vectors), "t")  # the truth: the same rows given in the scene
+    toolkit_geometry.read_vector_table(tmp_path / "vectors.txt", "t")[:] = 0.0  # a caller changing its copy
+    for _ in range(3):
+        np.testing.assert_array_equal(read_geometry(cone_vec("vectors.txt"), "t", tmp_path).matrices, inline.matrices)
+    assert parsed == ["vectors.txt"]
+    np.savetxt(tmp_path / "vectors.txt", vectors[:1], fmt="%.17g")
+    assert read_geometry(cone_vec("vectors.txt"), "t", tmp_path).views == 1
+    assert parsed == ["vectors.txt"] * 2
+
+
+def test_an_rtk_file_is_parsed_once_while_unchanged_and_anew_once_edited(tmp_path, monkeypatch):
+    parsed = counted_parses(monkeypatch, "_rtk_projections_from_file")
+    given = {"type": "rtk", "file": "g.xml", "detector": list(DETECTOR), "pixel_size": list(PIXEL)}
+    for sid in ("800", "650.5"):  # the edit changes the size: timestamps may not tell writes a few ms apart
+        (tmp_path / "g.xml").write_text(RTK_TWO_VIEWS.format(sid=sid))
+        for _ in range(2):
+            geometry = read_geometry(given, "t", tmp_path)
+            np.testing.assert_allclose(source_position(geometry.matrices[1]), [float(sid), 0.0, 0.0], atol=1e-9)
+    assert parsed == ["g.xml"] * 2
+
+
+def test_a_bad_geometry_file_is_refused_every_time(tmp_path, monkeypatch):
+    parsed = counted_parses(monkeypatch, "_rtk_projections_from_file")
+    for _ in range(2):
+        with pytest.raises(SceneError, match="holds no <Projection>"):
+            rtk_geometry(tmp_path, "<RTKThreeDCircularGeometry/>")
+    assert len(parsed) == 2

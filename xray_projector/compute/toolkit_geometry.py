@@ -15,8 +15,11 @@ of a geometry read from RTK are ours with rows reversed, as ``fdk.rtk_projection
 
 from __future__ import annotations
 
+import copy
 import math
+import threading
 import xml.etree.ElementTree as ElementTree
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +32,37 @@ from .geometry import source_position
 TO_RTK = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 CONE_VEC_COLUMNS = 12
+
+# --------------------------------------------------------------------------- files read once while unchanged
+
+# A render asks for its geometry file several times (the add-on's view count, matrices and angles,
+# its placement check, then load_scene), and a file of thousands of views is slow to parse: each
+# file is parsed once while its path, inode (a file replaced by renaming), modification time and
+# size stay the same. A few entries cover a user switching between files.
+_PARSED_FILES: OrderedDict = OrderedDict()
+_PARSED_FILES_KEPT = 4
+_PARSED_FILES_LOCK = threading.Lock()
+
+
+def _parsed_while_unchanged(parse, path: Path, label: str):
+    """``parse(path, label)``, or a copy of what it gave for the same file unchanged since; errors
+    are never kept, so a bad file is refused every time."""
+    try:
+        status = path.stat()
+    except OSError:
+        return parse(path, label)  # the parser's own error names the field
+    key = (parse, str(path.resolve()), status.st_ino, status.st_mtime_ns, status.st_size)
+    with _PARSED_FILES_LOCK:
+        parsed = _PARSED_FILES.get(key)
+        if parsed is not None:
+            _PARSED_FILES.move_to_end(key)
+    if parsed is None:
+        parsed = parse(path, label)
+        with _PARSED_FILES_LOCK:
+            _PARSED_FILES[key] = parsed
+            while len(_PARSED_FILES) > _PARSED_FILES_KEPT:
+                _PARSED_FILES.popitem(last=False)
+    return copy.deepcopy(parsed)  # callers may change what they get; the kept one stays as read
 
 
 # --------------------------------------------------------------------------- ASTRA cone_vec
@@ -88,7 +122,12 @@ def check_cone_vec_pixel_size(vectors: np.ndarray, pixel_size, where: str, toler
 
 def read_vector_table(path: Path, label: str) -> np.ndarray:
     """The rows of a .npy file or of a whitespace- or comma-separated text file (ASTRA
-    ``cone_vec`` arrays as saved by ``numpy.save`` or ``numpy.savetxt``; ``#`` starts a comment)."""
+    ``cone_vec`` arrays as saved by ``numpy.save`` or ``numpy.savetxt``; ``#`` starts a comment),
+    parsed once while the file is unchanged."""
+    return _parsed_while_unchanged(_vector_table_from_file, path, label)
+
+
+def _vector_table_from_file(path: Path, label: str) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         return load_npy(path, label)
     try:
@@ -123,7 +162,12 @@ RTK_DEFAULTS = {"ProjectionOffsetX": 0.0, "ProjectionOffsetY": 0.0, "OutOfPlaneA
 
 def read_rtk_xml(path: Path, label: str) -> list[dict]:
     """Every projection of an RTK geometry file: its parameters (top-level values apply to every
-    projection that does not give its own) and its ``Matrix`` if written (else None)."""
+    projection that does not give its own) and its ``Matrix`` if written (else None); parsed once
+    while the file is unchanged."""
+    return _parsed_while_unchanged(_rtk_projections_from_file, path, label)
+
+
+def _rtk_projections_from_file(path: Path, label: str) -> list[dict]:
     try:
         root = ElementTree.parse(path).getroot()
     except OSError as exc:
