@@ -8,6 +8,7 @@ matrix), independent of addon/camera.py's matrix.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
@@ -287,6 +288,60 @@ def test_passes_are_listed_for_the_compositor(scene):
     sockets = {socket.name for socket in node.outputs if socket.enabled}
     assert {"Image", "Line Integral", "Intensity", "Path Length sphere_stuff"} <= sockets
 
+
+# two object names of Blender's longest (63 bytes) that differ only at their end
+LONG_NAMES = ("Left femoral head and neck, segmented from the planning CT, A",
+              "Left femoral head and neck, segmented from the planning CT, B")
+
+
+def test_pass_names_over_blenders_limit_are_cut_to_distinct_names_ending_in_a_hash():
+    """Blender keeps "<view layer>.<pass>.X" of a multilayer EXR in 64 bytes: 52 for a pass of
+    "ViewLayer"; a longer name keeps its first bytes, "~" and 8 hex digits of the channel's SHA-256."""
+    pass_name = mod("addon.engine").pass_name
+
+    def shortened(channel, head):
+        return f"{head}~{hashlib.sha256(channel.encode('utf-8')).hexdigest()[:8]}"
+
+    assert pass_name("path_length.bone", "ViewLayer") == "Path Length bone"
+    assert pass_name("line_integral.20-50keV", "ViewLayer") == "Line Integral 20-50keV"
+    assert pass_name(f"path_length.{'m' * 40}", "ViewLayer") == f"Path Length {'m' * 40}"  # 52 bytes: kept whole
+    heads = {f"object_path_length.{LONG_NAMES[0]}": f"Object Path Length {LONG_NAMES[0]}"[:43],
+             f"object_path_length.{LONG_NAMES[1]}": f"Object Path Length {LONG_NAMES[1]}"[:43],
+             f"path_length.{'m' * 41}": f"Path Length {'m' * 31}",  # 53 bytes: one too many
+             f"path_length.x{'€' * 20}": f"Path Length x{'€' * 10}"}  # the 11th euro sign (3 bytes) cut: dropped
+    names = {channel: pass_name(channel, "ViewLayer") for channel in heads}
+    assert names == {channel: shortened(channel, head) for channel, head in heads.items()}
+    assert len(set(names.values())) == len(heads)
+    assert all(len(f"ViewLayer.{name}.X".encode("utf-8")) <= 64 for name in names.values())
+    layer = "Heart study, contrast phase"  # a longer view layer leaves less room: 34 bytes
+    channel = f"object_path_length.{LONG_NAMES[0]}"
+    assert pass_name(channel, layer) == shortened(channel, "Object Path Length Left f")
+    assert pass_name("line_integral", "L" * 60) == "Line Integral"  # under 16 bytes: Blender's own cut, not ours
+
+
+def test_f12_passes_of_objects_with_long_names_are_listed_and_hold_each_objects_chords(scene, tmp_path):
+    """update_render_passes (the compositor's sockets) and the filled result use the same names."""
+    centers = ((0.035, 0.0, 0.0), (-0.035, 0.0, 0.0))
+    for name, center in zip(LONG_NAMES, centers):
+        add_sphere(center).name = name
+        assert bpy.data.objects[name].name == name  # Blender kept the whole name
+    cam = camera_scene(scene, size=(48, 32), percentage=100, aspect=(1.0, 1.0))
+    scene.xray.output_object_path_length = True
+    pass_name = mod("addon.engine").pass_name
+    passes_of = {name: pass_name(f"object_path_length.{name}", scene.view_layers[0].name) for name in LONG_NAMES}
+    scene.use_nodes = True
+    node = next(n for n in scene.node_tree.nodes if n.type == "R_LAYERS")
+    assert set(passes_of.values()) <= {socket.name for socket in node.outputs if socket.enabled}
+    path = tmp_path / "long.exr"
+    multilayer_exr(scene, str(path))
+    assert bpy.ops.render.render(write_still=True) == {"FINISHED"}
+    passes = read_layers(path)[0]
+    origins, directions = pixel_rays(scene, cam)
+    for name, center in zip(LONG_NAMES, centers):
+        low, high = sphere_bounds(origins, directions, center)
+        got = passes[passes_of[name]]
+        assert (low > 10).sum() > 20
+        assert np.all(got >= low - 2e-3) and np.all(got <= high + 2e-3), name
 
 # --------------------------------------------------------------------------- seeing results
 

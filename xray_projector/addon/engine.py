@@ -20,6 +20,7 @@ photon-counting window apart.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 
 import bpy
@@ -37,14 +38,32 @@ _BORROWED_PANEL_MODULES = ("bl_ui.properties_output", "bl_ui.properties_data_cam
 _BORROWED_PANEL_PREFIXES = ("RENDER_PT_color_management",)
 
 
-def pass_name(channel: str) -> str:
-    """The render pass of an output channel: ``path_length.bone`` -> ``Path Length bone``.
+# Blender keeps a multilayer EXR channel's whole name, "<view layer>.<pass>.X", in 64 bytes (a
+# pass's own name in 63, which this always leaves room for)
+EXR_CHANNEL_BYTES = 64
+PASS_HASH_CHARACTERS = 8  # hex digits of the channel's hash that end a shortened name
+
+
+def pass_name(channel: str, layer: str) -> str:
+    """The render pass of an output channel in view layer ``layer``: ``path_length.bone`` ->
+    ``Path Length bone``.
 
     Blender splits multilayer EXR channel names at dots (layer.pass.channel), so none are kept.
+    A name with no room beside the view layer's in Blender's EXR channel names (an object's name
+    takes up to 63 bytes after "Object Path Length ") is cut and ends in "~" and a hash of the
+    whole channel: Blender would cut it by itself, so the file's channel would lose its name's end
+    and two long names with one beginning would write one channel.
     """
     quantity, _, detail = channel.partition(".")
     title = quantity.replace("_", " ").title()
-    return f"{title} {detail.replace('.', '_')}" if detail else title
+    name = f"{title} {detail.replace('.', '_')}" if detail else title
+    room = EXR_CHANNEL_BYTES - len(f"{layer}..X".encode("utf-8"))
+    room = max(room, 2 * PASS_HASH_CHARACTERS)  # a view layer's name too long for any pass: Blender cuts them all
+    if len(name.encode("utf-8")) <= room:
+        return name
+    digest = hashlib.sha256(channel.encode("utf-8")).hexdigest()[:PASS_HASH_CHARACTERS]
+    kept = name.encode("utf-8")[:room - PASS_HASH_CHARACTERS - 1].decode("utf-8", errors="ignore")
+    return f"{kept}~{digest}"
 
 
 def frame_settings(scene):
@@ -199,14 +218,14 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
     def _fill_result(self, job, layer: str):
         channels = {name: array[0] for name, array in job.results.items()}
         for name in channels:
-            self.add_pass(pass_name(name), 1, "X")
+            self.add_pass(pass_name(name, layer), 1, "X", layer=layer)
         width, height = job.compute_scene.geometry.detector
         result = self.begin_result(0, 0, width, height, layer=layer)  # Blender renders each view layer apart
         try:
             passes = result.layers[0].passes
             passes[COMBINED].rect = result_rect(combined_pixels(channels))
             for name, array in channels.items():
-                passes[pass_name(name)].rect = result_rect(array)
+                passes[pass_name(name, layer)].rect = result_rect(array)
         finally:
             self.end_result(result)
         # the frame's result, not the partial one end_result merged: its stamp data reaches the files
@@ -221,7 +240,7 @@ class XrayProjectorRenderEngine(bpy.types.RenderEngine):
         except user_errors():
             return  # an invalid setting: the render reports it
         for name in channels:
-            self.register_pass(scene, renderlayer, pass_name(name), 1, "X", "VALUE")
+            self.register_pass(scene, renderlayer, pass_name(name, renderlayer.name), 1, "X", "VALUE")
 
     def view_update(self, context, depsgraph):
         from . import viewport
