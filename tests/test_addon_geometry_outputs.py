@@ -209,7 +209,8 @@ def test_a_render_reads_its_geometry_file_once_and_draws_the_same_images(scene, 
         setattr(props, prop, str(tmp_path / "helix" / name))
         props.views = 1  # a file brings its own views
         parsed, real = [], getattr(toolkit, parser)
-        monkeypatch.setattr(toolkit, parser, lambda path, label, real=real: parsed.append(path.name) or real(path, label))
+        monkeypatch.setattr(toolkit, parser,
+                            lambda path, label, real=real: parsed.append(path.name) or real(path, label))
         images = {}
         for kept in (0, 4):  # 0: nothing kept, every ask parses the file as before the cache
             monkeypatch.setattr(toolkit, "_PARSED_FILES_KEPT", kept)
