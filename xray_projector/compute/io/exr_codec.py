@@ -403,6 +403,14 @@ def chunk_offsets(data: bytes, header: dict, at: int) -> np.ndarray:
     return offsets
 
 
+def chunk_leaders(data: bytes, offsets: np.ndarray) -> np.ndarray:
+    """(chunks, 2) int64: each chunk's ``y`` and data size, read at ``offsets`` (checked by
+    ``chunk_offsets`` to leave room for them) all at once."""
+    raw = np.frombuffer(data, dtype=np.uint8)
+    leader_bytes = raw[offsets[:, None] + np.arange(8)]  # offsets need not be aligned
+    return leader_bytes.view("<i4").astype(np.int64)
+
+
 def check_chunks(data: bytes) -> None:
     """Check that ``data`` is a whole EXR file: header, offset table, and every chunk's
     leader and size inside the file (what a write cut short by a full disk fails)."""
@@ -410,10 +418,12 @@ def check_chunks(data: bytes) -> None:
     (x0, y0), (x1, y1) = header["dataWindow"][1]
     offsets = chunk_offsets(data, header, at)  # refuses a compression it does not know
     lines = LINES_PER_CHUNK[header["compression"][1]]
-    for k, offset in enumerate(offsets):
-        y, size = struct.unpack_from("<ii", data, offset)
-        if y != y0 + k * lines or size < 0 or offset + 8 + size > len(data):
-            raise ExrFormatError(f"chunk {k} at byte {offset} is malformed or cut short")
+    leaders = chunk_leaders(data, offsets)
+    y, size = leaders[:, 0], leaders[:, 1]
+    bad = (y != y0 + lines * np.arange(len(offsets))) | (size < 0) | (offsets + 8 + size > len(data))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ExrFormatError(f"chunk {k} at byte {offsets[k]} is malformed or cut short")
 
 
 def decode(data: bytes) -> tuple[dict, dict]:

@@ -3,6 +3,14 @@ them) and ``io.folder`` (which keeps a folder consistent across runs) share.
 
 Every file is first written to a temporary file beside its target
 (``.NAME.XXXXXXXX.tmp``) and then renamed, so a reader never sees half a file.
+
+Durability: a file written alone (``atomic_write``) reaches the disk (fsync) before it takes
+its final name. A sweep's files skip that per-file fsync, which on the 2-core test host cost
+3.9 ms a file against 0.3 ms for the write itself (docs/benchmarks.md, "Writing while
+rendering"): they are renamed once their bytes check out, and ``PendingSync`` makes them all
+durable at the end, before ``geometry.json``, the file that marks a folder complete
+(``io.folder``). A crash before that leaves a folder without ``geometry.json`` whose view files
+``--resume`` checks one by one (``io.folder``: a view without a whole file is rendered again).
 """
 
 from __future__ import annotations
@@ -10,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -53,14 +62,41 @@ def _removed_on_failure(temp: Path, path: Path):
         raise
 
 
-def stage_file(path: Path, writer) -> Path:
-    """Run ``writer(temp_path)`` on a temporary file beside ``path``; return the temporary path."""
+def sync_file(path: Path) -> None:
+    """Flush a file to the disk (fsync); a full disk or an I/O error may only show here."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def sync_folder(folder: Path) -> None:
+    """Flush a folder's entries (the renames into it) to the disk, where folders can be opened
+    for that (POSIX; Windows cannot open one, and its renames need no such step)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except (PermissionError, IsADirectoryError):
+        return
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        raise OutputError(f"cannot write in folder {folder}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+
+
+def stage_file(path: Path, writer, sync: bool = True) -> Path:
+    """Run ``writer(temp_path)`` on a temporary file beside ``path`` and, with ``sync``, flush
+    it to the disk; return the temporary path."""
     temp = _temp_path(path)
     with _removed_on_failure(temp, path):
         try:
             writer(temp)
         except RuntimeError as exc:  # how the OpenEXR binding reports I/O and attribute problems
             raise OutputError(f"cannot write {path}: {exc}") from None
+        if sync:
+            sync_file(temp)
     return temp
 
 
@@ -86,20 +122,49 @@ def commit_file(temp: Path, path: Path, overwrite: bool) -> None:
         os.unlink(temp)
 
 
-def atomic_write(path, writer, overwrite: bool) -> Path:
+def atomic_write(path, writer, overwrite: bool, sync: bool = True) -> Path:
+    """``writer`` fills a temporary file, which then takes the name ``path``; with ``sync`` it
+    reaches the disk first, without it the caller makes it durable (``PendingSync``)."""
     path = Path(path)
     if not overwrite and path.exists():
         raise OutputError(f"{path} already exists (use overwrite / --overwrite to replace it)")
-    commit_file(stage_file(path, writer), path, overwrite)
+    commit_file(stage_file(path, writer, sync), path, overwrite)
     return path
+
+
+class PendingSync:
+    """Files put in place by ``atomic_write(..., sync=False)``, made durable together by
+    ``flush``: every file's fsync (through ``mapper``, e.g. a thread pool's ``map``), then the
+    folder's."""
+
+    def __init__(self):
+        self._paths: list[Path] = []
+        self._lock = threading.Lock()  # the sweep's writer threads add files at once
+
+    def add(self, path: Path) -> Path:
+        with self._lock:
+            self._paths.append(Path(path))
+        return path
+
+    def flush(self, folder: Path, mapper=map) -> None:
+        with self._lock:
+            paths, self._paths = self._paths, []
+        for _ in mapper(_sync_named, paths):
+            pass
+        sync_folder(folder)
+
+
+def _sync_named(path: Path) -> None:
+    try:
+        sync_file(path)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def bytes_writer(data: bytes):
     def write(temp: Path) -> None:
         with open(temp, "wb") as handle:
             handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
 
     return write
 

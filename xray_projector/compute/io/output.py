@@ -30,9 +30,11 @@ EXR header attributes (besides OpenEXR's own) written for each view:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import struct
+import threading
 import zlib
 from pathlib import Path
 
@@ -145,13 +147,7 @@ def exr_backend() -> str:
     forced = os.environ.get(EXR_BACKEND_VARIABLE, "").strip().lower()
     if forced in ("builtin", "openexr"):
         return forced
-    if _openexr_in_global_scope():
-        return "builtin"
-    try:
-        import OpenEXR  # noqa: F401
-    except ImportError:
-        return "builtin"
-    return "openexr"
+    return _exr_backend_of_process()
 
 
 def _exr_channels(channels: dict) -> dict:
@@ -181,6 +177,8 @@ def _exr_writer(channels: dict, header: dict):
         except exr_codec.ExrFormatError as exc:
             raise OutputError(str(exc)) from None
         bytes_writer(data)(temp)
+        if Path(temp).read_bytes() != data:  # what the file holds, byte for byte, is what was encoded
+            raise OutputError(f"the EXR file written to {temp} does not read back as written")
 
     def write_openexr(temp: Path) -> None:
         import OpenEXR
@@ -188,43 +186,48 @@ def _exr_writer(channels: dict, header: dict):
         values = dict(attributes, compression=getattr(OpenEXR, f"{EXR_COMPRESSION}_COMPRESSION"),
                       type=OpenEXR.scanlineimage)
         OpenEXR.File(values, dict(arrays)).write(str(temp))  # the binding replaces the dict's arrays by Channels
-        _sync(temp)
+        _verify_exr(temp)
 
     def write(temp: Path) -> None:
         (write_builtin if exr_backend() == "builtin" else write_openexr)(temp)
-        _verify_exr(temp)
 
     return write
 
 
-def _sync(path: Path) -> None:
-    """Flush a file written by other code to the disk (a full disk may only show here)."""
-    fd = os.open(path, os.O_RDONLY)
+@functools.lru_cache(maxsize=None)
+def _exr_backend_of_process() -> str:
+    """``exr_backend`` without the variable: what the process has loaded does not change while it
+    writes (checked once, not per file)."""
+    if _openexr_in_global_scope():
+        return "builtin"
     try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        import OpenEXR  # noqa: F401
+    except ImportError:
+        return "builtin"
+    return "openexr"
 
 
 def _verify_exr(path: Path) -> None:
-    """A staged EXR file must be whole (header, offset table, every chunk inside the file)
-    before it takes its final name."""
+    """A staged EXR file that other code wrote must be whole (header, offset table, every
+    chunk inside the file) before it takes its final name."""
     try:
         exr_codec.check_chunks(Path(path).read_bytes())
     except exr_codec.ExrFormatError as exc:
         raise OutputError(f"the EXR file written to {path} is incomplete or corrupt: {exc}") from None
 
 
-def write_exr(path, channels: dict, header: dict, overwrite: bool = False) -> Path:
+def write_exr(path, channels: dict, header: dict, overwrite: bool = False, sync: bool = True) -> Path:
     """Write one single-part, float32, RLE-compressed EXR file atomically.
 
     ``channels`` maps channel names to (H, W) arrays; ``header`` maps attribute
     names to int, float, str, 3x4 matrices (stored as exact strings), 4x4
     matrices, 2-/3-vectors or lists of numbers; ``None`` values are left out.
-    The file is checked whole before it is renamed into place (``exr_backend``
-    says which code writes it).
+    The file is checked before it is renamed into place: the built-in codec's
+    byte for byte against what it encoded, the OpenEXR package's for a whole
+    chunk table (``exr_backend`` says which code writes it). ``sync=False``
+    leaves the fsync to the caller (``files.PendingSync``).
     """
-    return atomic_write(path, _exr_writer(channels, header), overwrite)
+    return atomic_write(path, _exr_writer(channels, header), overwrite, sync)
 
 
 def read_exr(path) -> tuple[dict, dict]:
@@ -313,6 +316,10 @@ class PreviewWindow:
     edge among all values is off its percentile by a standard deviation of
     sqrt(p (1 - p) / capacity) (p = 0.005: 1.4e-4 of the values at the default
     capacity); tests/test_preview_window.py holds it to six of them.
+
+    Threads may add views at once (a sweep's writer threads do): the keys and the candidates
+    are made outside the lock, the sample changes under it, and as the sample does not depend
+    on the order the views come in, neither does the window.
     """
 
     def __init__(self, capacity: int | None = None):
@@ -324,11 +331,13 @@ class PreviewWindow:
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # candidates not merged yet
         self.pending_count = 0
         self.pixel_keys = np.empty(0, dtype=np.uint64)  # _splitmix64 of the pixel indices, computed once
+        self._lock = threading.Lock()
 
     def add(self, view: int, image) -> None:
         flat = np.asarray(image).reshape(-1)
-        if self.pixel_keys.size < flat.size:
-            self.pixel_keys = _splitmix64(np.arange(flat.size, dtype=np.uint64))
+        with self._lock:
+            if self.pixel_keys.size < flat.size:
+                self.pixel_keys = _splitmix64(np.arange(flat.size, dtype=np.uint64))
         view_key = _splitmix64(np.array([view], dtype=np.uint64))[0]
         for start in range(0, flat.size, WINDOW_BLOCK):
             block = flat[start : start + WINDOW_BLOCK]
@@ -340,16 +349,19 @@ class PreviewWindow:
                 self._offer(keys, block)
 
     def _offer(self, keys: np.ndarray, values: np.ndarray) -> None:
-        self.lowest = min(self.lowest, float(values.min()))
-        self.highest = max(self.highest, float(values.max()))
-        if self.threshold is not None:
-            entering = keys < self.threshold
+        lowest, highest = float(values.min()), float(values.max())
+        threshold = self.threshold  # one that is stale (larger) lets more candidates in, none out
+        if threshold is not None:
+            entering = keys < threshold
             keys, values = keys[entering], values[entering]
-        self.pending.append((keys, values.astype(np.float64)))
-        self.pending_count += keys.size
-        # Merging costs the whole sample: once it is full, only after half of it has come in.
-        if self.threshold is None or self.pending_count > self.capacity // 2:
-            self._merge()
+        values = values.astype(np.float64)
+        with self._lock:
+            self.lowest, self.highest = min(self.lowest, lowest), max(self.highest, highest)
+            self.pending.append((keys, values))
+            self.pending_count += keys.size
+            # Merging costs the whole sample: once it is full, only after half of it has come in.
+            if self.threshold is None or self.pending_count > self.capacity // 2:
+                self._merge()
 
     def _merge(self) -> None:
         keys = np.concatenate([self.keys, *(k for k, _ in self.pending)])
@@ -364,8 +376,9 @@ class PreviewWindow:
 
     def window(self, low_percentile: float = 0.5, high_percentile: float = 99.5) -> tuple[float, float]:
         """(lo, hi) from the percentiles of the sample; the exact extremes where those coincide; never empty."""
-        if self.pending:
-            self._merge()
+        with self._lock:
+            if self.pending:
+                self._merge()
         if self.values.size == 0:
             return 0.0, 1.0
         lo, hi = (float(x) for x in np.percentile(self.values, [low_percentile, high_percentile]))
@@ -386,6 +399,17 @@ def robust_window(image, low_percentile: float = 0.5, high_percentile: float = 9
     return window.window(low_percentile, high_percentile)
 
 
+def _levels(image: np.ndarray, lo: float, hi: float, top: int) -> np.ndarray:
+    """rint(clip((image - lo) / (hi - lo), 0, 1) * top) in float64, NaN as 0: in place in one
+    float64 array (a preview is written per view, and temporaries cost more than the math)."""
+    scaled = np.subtract(image, lo, dtype=np.float64)
+    np.divide(scaled, hi - lo, out=scaled)
+    np.clip(scaled, 0.0, 1.0, out=scaled)  # infinities become 0 or 1; NaN stays NaN
+    scaled[np.isnan(scaled)] = 0.0
+    np.multiply(scaled, top, out=scaled)
+    return np.rint(scaled, out=scaled)
+
+
 def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     """Encode ``image`` (H, W) as a grayscale PNG, windowed linearly to [lo, hi].
 
@@ -394,7 +418,7 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     """
     if bits not in (8, 16):
         raise ValueError("bits must be 8 or 16")
-    image = np.asarray(image, dtype=np.float64)
+    image = np.asarray(image)
     if image.ndim != 2 or image.size == 0:
         raise OutputError(f"a PNG preview needs a non-empty 2-D image, found shape {image.shape}")
     auto_lo, auto_hi = robust_window(image) if lo is None or hi is None else (lo, hi)
@@ -405,9 +429,7 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     if hi == lo:
         hi = lo + 1.0
     top = (1 << bits) - 1
-    scaled = np.clip((image - lo) / (hi - lo), 0.0, 1.0)
-    scaled = np.where(np.isfinite(scaled), scaled, 0.0)
-    levels = np.rint(scaled * top).astype(">u2" if bits == 16 else np.uint8)
+    levels = _levels(image, lo, hi, top).astype(">u2" if bits == 16 else np.uint8)
     height, width = levels.shape
     rows = levels.view(np.uint8).reshape(height, width * (bits // 8))
     # Filter type 2 ("Up"): each byte minus the byte above it, which compresses smooth images well.
@@ -423,9 +445,11 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     )
 
 
-def write_png_preview(path, image, lo=None, hi=None, bits: int = 8, overwrite: bool = False) -> Path:
-    """Write a grayscale PNG of ``image`` windowed to [lo, hi] (default: robust min/max)."""
-    return atomic_write(path, bytes_writer(png_bytes(image, lo, hi, bits)), overwrite)
+def write_png_preview(path, image, lo=None, hi=None, bits: int = 8, overwrite: bool = False,
+                      sync: bool = True) -> Path:
+    """Write a grayscale PNG of ``image`` windowed to [lo, hi] (default: robust min/max);
+    ``sync=False`` leaves the fsync to the caller (``files.PendingSync``)."""
+    return atomic_write(path, bytes_writer(png_bytes(image, lo, hi, bits)), overwrite, sync)
 
 
 # --------------------------------------------------------------------------- geometry sidecar

@@ -36,6 +36,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import SceneError
+from ..io.files import PendingSync, sync_folder
 from ..io.folder import FolderPlan, plan_folder
 from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
     PreviewWindow,
@@ -51,7 +52,9 @@ from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channe
 )
 
 DEFAULT_CHUNK_VIEWS = 8  # the projector's default batch: one chunk is one device batch
-WRITER_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
+# The writes release the GIL (OpenEXR's encoder, zlib, file I/O) and wait on the disk: about a
+# thread per core, two at least so that one encodes while another waits.
+WRITER_THREADS = max(2, min(8, os.cpu_count() or 2))
 
 
 # --------------------------------------------------------------------------- planning
@@ -129,20 +132,24 @@ def render_views(projector, scene, views, outputs=("line_integral",), prepared=N
 # --------------------------------------------------------------------------- files
 
 
-def write_view(out_dir, scene, view: int, channels: dict, overwrite: bool = False) -> Path:
-    """Write ``view_NNNN.exr`` of one view atomically, as ``write_results`` fills it."""
-    return write_exr(Path(out_dir) / exr_name(view), channels, view_header(scene, view), overwrite=overwrite)
+def write_view(out_dir, scene, view: int, channels: dict, overwrite: bool = False,
+               pending: PendingSync | None = None) -> Path:
+    """Write ``view_NNNN.exr`` of one view atomically, as ``write_results`` fills it; with
+    ``pending`` its fsync is left to ``pending.flush`` (``io.files``, "Durability")."""
+    path = write_exr(Path(out_dir) / exr_name(view), channels, view_header(scene, view), overwrite=overwrite,
+                     sync=pending is None)
+    return path if pending is None else pending.add(path)
 
 
 def write_previews(out_dir, views, images, overwrite: bool = False, threads: int = 1,
-                   window: tuple[float, float] | None = None) -> list[Path]:
+                   window: tuple[float, float] | None = None, pending: PendingSync | None = None) -> list[Path]:
     """``preview_NNNN.png`` of every view, one display window for all (as ``write_results``),
     on ``threads`` threads (zlib releases the GIL).
 
     ``images`` is the (len(views), H, W) stack of the previewed output, or a function from a
     position in ``views`` to that view's image (read when its preview is written, so that
     memory holds a few views, not all). ``window`` (lo, hi): default, ``PreviewWindow``'s
-    over ``images``.
+    over ``images``. With ``pending`` the fsyncs are left to ``pending.flush``.
     """
     image_of = images if callable(images) else np.asarray(images).__getitem__
     if window is None:
@@ -153,7 +160,9 @@ def write_previews(out_dir, views, images, overwrite: bool = False, threads: int
     lo, hi = window
 
     def one(k: int) -> Path:
-        return write_png_preview(Path(out_dir) / preview_name(views[k]), image_of(k), lo, hi, overwrite=overwrite)
+        path = write_png_preview(Path(out_dir) / preview_name(views[k]), image_of(k), lo, hi, overwrite=overwrite,
+                                 sync=pending is None)
+        return path if pending is None else pending.add(path)
 
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         return list(pool.map(one, range(len(views))))
@@ -168,11 +177,12 @@ def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> P
 
 
 def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | None, arrays=None,
-                  threads: int = 1) -> list[Path]:
+                  threads: int = 1, pending: PendingSync | None = None) -> list[Path]:
     """The last files of the sweep ``plan`` holds, once every view's EXR file is there: the
     previews (``window``: the sample of the views rendered by this run; None: no previews)
     over every view of the sweep, views an earlier run wrote included, then geometry.json.
-    Returns their paths.
+    Returns their paths. ``pending``: the files written without their fsync, previews then
+    included, flushed (with the folder) before geometry.json, which marks the folder complete.
 
     ``arrays`` (optional, ``{output: (len(plan.views), H, W)}``) are the views in memory; without
     them, or when an earlier run wrote some views, each previewed image is read back from its
@@ -193,8 +203,12 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
         for view in plan.kept:
             window.add(view, from_file(position[view]))
         image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
-        written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window())
+        written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window(), pending)
+    if pending is not None:
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:  # fsyncs wait on the disk, not the CPU
+            pending.flush(folder, pool.map)
     written.append(write_sidecar(folder, scene, plan.views, channels, overwrite))
+    sync_folder(folder)  # geometry.json's name on the disk too: the folder is complete
     return written
 
 
@@ -332,15 +346,13 @@ class _DeviceWorkers:
 
 
 class _Gathered:
-    """What the sweep keeps of its chunks as they arrive: every array in view order
-    (``keep_all``), else nothing but the previews' display window, whose size does not
-    grow with the views (``PreviewWindow``)."""
+    """What the sweep keeps of its chunks as they arrive: the channel names and, with
+    ``keep_all``, every array in view order."""
 
-    def __init__(self, scene, views: list[int], keep_all: bool, previews: bool):
+    def __init__(self, scene, views: list[int], keep_all: bool):
         self.shape = (len(views), scene.geometry.height, scene.geometry.width)
         self.position = {v: k for k, v in enumerate(views)}
         self.keep_all = keep_all
-        self.window = PreviewWindow() if previews else None
         self.arrays: dict[str, np.ndarray] = {}
         self.channels: list[str] = []
 
@@ -349,25 +361,24 @@ class _Gathered:
             self.channels = list(result)
             if self.keep_all:
                 self.arrays = {name: np.empty(self.shape, dtype=np.float32) for name in self.channels}
-        if self.window is not None:
-            shown = result[preview_channel(result)]
-            for k, view in enumerate(chunk):
-                self.window.add(view, shown[k])
         rows = [self.position[v] for v in chunk]
         for name, array in self.arrays.items():
             array[rows] = result[name]
 
 
 class _ViewWriter:
-    """Each view's EXR file as its chunk arrives, on a few writer threads; previews and
-    ``geometry.json`` once every view is written."""
+    """Each view's EXR file as its chunk arrives, on a few writer threads, which also sample
+    the previews' display window (``PreviewWindow``, whose size does not grow with the views);
+    previews and ``geometry.json`` once every view is written. The files are renamed into place
+    once checked and flushed to the disk together at the end (``io.files``, "Durability")."""
 
-    def __init__(self, plan: FolderPlan, scene):
+    def __init__(self, plan: FolderPlan, scene, previews: bool):
         self.plan = plan
         self.scene = scene
         # A new sweep's folder held no render: an existing file then is another writer's, never replaced.
         self.overwrite = plan.mode != "new"
-        # EXR compression and file writes release the GIL: a few writer threads keep up with the devices.
+        self.window = PreviewWindow() if previews else None
+        self.pending = PendingSync()
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
 
@@ -375,15 +386,21 @@ class _ViewWriter:
         """Queue the chunk's files; wait while more than a few views wait to be written."""
         folder = self.plan.open()
         for k, v in enumerate(chunk):
-            self.writes.append(self.pool.submit(write_view, folder, self.scene, v,
-                                                {name: array[k] for name, array in result.items()}, self.overwrite))
+            self.writes.append(self.pool.submit(self._write_one, folder, v,
+                                                {name: array[k] for name, array in result.items()}))
         while len(self.writes) > 2 * WRITER_THREADS + len(chunk):
             wait(self.writes, return_when=FIRST_COMPLETED)
             self.raise_failed()
         self.raise_failed()
 
-    def close(self) -> None:
-        self.pool.shutdown(wait=True)
+    def _write_one(self, folder: Path, view: int, channels: dict) -> Path:
+        if self.window is not None:
+            self.window.add(view, channels[preview_channel(channels)])
+        return write_view(folder, self.scene, view, channels, self.overwrite, self.pending)
+
+    def close(self, failed: bool = False) -> None:
+        """Wait for the writes under way; after a failure, those not begun are dropped."""
+        self.pool.shutdown(wait=True, cancel_futures=failed)
 
     def raise_failed(self) -> None:
         """Re-raise the first error of the writes that have ended; forget those that succeeded."""
@@ -392,7 +409,8 @@ class _ViewWriter:
 
     def finish(self, gathered: _Gathered) -> None:
         """Previews over the whole sweep (views an earlier run wrote included), then geometry.json."""
-        finish_folder(self.plan, self.scene, gathered.channels, gathered.window, gathered.arrays, WRITER_THREADS)
+        finish_folder(self.plan, self.scene, gathered.channels, self.window, gathered.arrays, WRITER_THREADS,
+                      self.pending)
 
 
 def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
@@ -430,7 +448,7 @@ def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | 
     finally:
         workers.join()
         if writer is not None:
-            writer.close()
+            writer.close(failed=error is not None)
     if error is None and writer is not None:
         try:
             writer.raise_failed()
@@ -499,8 +517,8 @@ def render_sweep(
     projectors = _make_projectors(devices, strategy, options) if views else []
     chunks = plan_chunks(views, len(projectors), chunk_views) if views else []
     _check_sweep_memory(scene, outputs, projectors, chunks, len(views) if return_arrays else 0)
-    gathered = _Gathered(scene, views, return_arrays, previews)
-    writer = None if plan is None else _ViewWriter(plan, scene)
+    gathered = _Gathered(scene, views, return_arrays)
+    writer = None if plan is None else _ViewWriter(plan, scene, previews)
     if views:
         finished_views, error = _gather(_DeviceWorkers(projectors, scene, chunks, outputs), gathered, writer,
                                         len(views), progress, timings)
@@ -515,13 +533,13 @@ def render_sweep(
 
 def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]], returned_views: int) -> None:
     """``rendering.check_render_memory`` for a sweep: on the host the returned arrays plus the
-    chunks in flight (one rendering and one queued per device, one being written), a chunk's
-    batch on each device."""
+    chunks in flight (one rendering and one queued per device, the views the writer threads
+    hold: ``_ViewWriter.write_chunk``), a chunk's batch on each device."""
     from ..opencl.projector import Projector
     from ..rendering import check_render_memory
 
     largest = max((len(chunk) for chunk in chunks), default=0)
-    held = returned_views + largest * (2 * len(projectors) + 1)
+    held = returned_views + largest * (2 * len(projectors) + 1) + 2 * WRITER_THREADS
     for projector in projectors:
         if isinstance(projector, Projector):
             check_render_memory(scene, outputs, held, min(largest, projector.batch_views), projector.device)
