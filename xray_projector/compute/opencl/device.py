@@ -247,9 +247,19 @@ def program(context, names: tuple[str, ...], options: tuple[str, ...] = ()):
 def kernel(context, names: tuple[str, ...], name: str, options: tuple[str, ...] = ()):
     """Kernel ``name`` of ``program(context, names, options)``, one object per context
     (pyopencl warns when a program's kernel is fetched again and again)."""
+    return new_kernel(program(context, names, options), name)
+
+
+def new_kernel(program, name: str):
+    """A new kernel object ``name`` of a program built here, its scalar argument types set
+    from the source (opencl/programs.py, ``scalar_arg_dtypes``: fast launches)."""
     import pyopencl as cl
 
-    return cl.Kernel(program(context, names, options), name)
+    made = cl.Kernel(program, name)
+    dtypes = program.scalar_arg_dtypes.get(name)
+    if dtypes is not None:
+        made.set_scalar_arg_dtypes(dtypes)
+    return made
 
 
 @per_context("queues")

@@ -16,6 +16,12 @@ device and platform names and versions, and pyopencl's version, so a driver
 update or an edited kernel builds anew. A cached binary the driver rejects
 is removed and the program is built from source; a cache folder that cannot
 be written only costs the next start its build.
+
+Every program built here carries ``scalar_arg_dtypes``: each kernel's scalar argument
+types read from its declaration in the source (``kernel_arg_dtypes``), which
+``device.new_kernel`` gives pyopencl. A launch with typed arguments packs them in a few
+microseconds; pyopencl's untyped path takes about 150 us for a 26-argument kernel
+(measured on PoCL and NVIDIA alike), which was most of a sweep's host time per view.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -55,8 +62,56 @@ def cache_key(device, source: str, options: tuple[str, ...]) -> str:
     return hashlib.sha256("\x1f".join(parts).encode("utf-8")).hexdigest()
 
 
+# OpenCL C scalar types of kernel arguments -> numpy / pyopencl.cltypes dtype names.
+SCALAR_TYPES = {"char": "int8", "uchar": "uint8", "short": "int16", "ushort": "uint16", "int": "int32",
+                "uint": "uint32", "long": "int64", "ulong": "uint64", "float": "float32", "double": "float64"}
+VECTOR_TYPE = re.compile(r"(u?(?:char|short|int|long)|float|double)(2|3|4|8|16)$")
+KERNEL_DECLARATION = re.compile(r"__kernel\s+(?:__attribute__\s*\(\(.*?\)\)\s*)?void\s+(\w+)\s*\(([^)]*)\)", re.S)
+COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
+
+
+MEMORY_QUALIFIERS = ("__read_only", "__write_only", "__read_write", "read_only", "write_only", "read_write")
+
+
+def kernel_arg_dtypes(source: str) -> dict[str, list | None]:
+    """Per kernel of ``source``, its arguments' dtypes for ``Kernel.set_scalar_arg_dtypes``:
+    ``None`` for a pointer, image or sampler, else the scalar's (``uint`` -> uint32, ``float4`` ->
+    cltypes.float4). A kernel with an argument type not known here maps to ``None``: left
+    untyped (slower launches, same results)."""
+    import numpy as np
+    import pyopencl.cltypes as cltypes
+
+    def dtype(declaration: str):
+        words = declaration.replace("const", " ").split()
+        if "*" in declaration or any(w in MEMORY_QUALIFIERS or w.startswith("image") or w == "sampler_t"
+                                     for w in words):
+            return None
+        name = words[-2] if len(words) >= 2 else ""
+        if name in SCALAR_TYPES:
+            return np.dtype(SCALAR_TYPES[name])
+        if VECTOR_TYPE.match(name):
+            return getattr(cltypes, name)
+        raise KeyError(name)
+
+    def signature(params: str) -> list | None:
+        try:
+            return [dtype(arg) for arg in params.split(",") if arg.strip()]
+        except KeyError:
+            return None
+
+    text = COMMENT.sub(" ", source)
+    return {name: signature(params) for name, params in KERNEL_DECLARATION.findall(text)}
+
+
 def build(context, source: str, options: tuple[str, ...] = ()):
-    """A built ``pyopencl.Program`` of ``source``, from the cache when it holds one."""
+    """A built ``pyopencl.Program`` of ``source``, from the cache when it holds one, with
+    ``scalar_arg_dtypes`` (``kernel_arg_dtypes(source)``)."""
+    program = _build(context, source, options)
+    program.scalar_arg_dtypes = kernel_arg_dtypes(source)
+    return program
+
+
+def _build(context, source: str, options: tuple[str, ...]):
     import pyopencl as cl
 
     folder = cache_dir()

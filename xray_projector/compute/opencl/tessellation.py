@@ -44,6 +44,7 @@ import numpy as np
 
 from ..shapes.nurbs.basis import Direction, NurbsSurface, TimeModel
 from .device import kernel as device_kernel
+from .device import new_kernel
 from .device import program as device_program
 
 KERNEL_FILE = "tessellate.cl"
@@ -451,16 +452,20 @@ class BatchTessellation:
         cl, _ = _cl()
         queue = self.queue
         prog = program(queue.context)
-        self._blend = cl.Kernel(prog, "batch_blend_time")
-        self._eval = cl.Kernel(prog, "batch_eval_vertices")
-        self._caps = cl.Kernel(prog, "batch_cap_centers")
+        self._blend = new_kernel(prog, "batch_blend_time")
+        self._eval = new_kernel(prog, "batch_eval_vertices")
+        self._caps = new_kernel(prog, "batch_cap_centers")
         S = np.int32(self.surfaces)
-        self._blend.set_args(self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
-                             self._one.data, np.int32(0), self._net.data)
-        self._eval.set_args(self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
-                            self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data)
-        self._caps.set_args(self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
-                            self._cap_start.data, self._members.data, np.uint32(0), self._net.data)
+        # The arguments, set in full at each launch: typed set_args is fast, where pyopencl's
+        # set_arg of one numpy scalar takes about 15 us.
+        self._args = {
+            "blend": [self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
+                          self._one.data, np.int32(0), self._net.data],
+            "eval": [self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
+                         self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data],
+            "caps": [self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
+                         self._cap_start.data, self._members.data, np.uint32(0), self._net.data],
+        }
         self._sizes = [(_round_up(n, 64),) for n in (n_net, n_source, self.cap_total)]
 
     # -- time taps ----------------------------------------------------------
@@ -499,14 +504,14 @@ class BatchTessellation:
         if first is None:
             taps = self.taps([float(t)])[0]
             cl.enqueue_copy(self.queue, self._one.data, np.ascontiguousarray(taps), is_blocking=True)
-            self._blend.set_arg(5, self._one.data)
-            first = 0
+            self._args["blend"][5:7] = [self._one.data, 0]
         else:
-            self._blend.set_arg(5, self._taps.data)
-        self._blend.set_arg(6, np.int32(first))
-        for knl in (self._eval, self._caps):
-            knl.set_arg(8 if knl is self._eval else 6, np.uint32(base))
-            knl.set_arg(9 if knl is self._eval else 7, dst)
+            self._args["blend"][5:7] = [self._taps.data, first]
+        self._args["eval"][8:10] = [base, dst]
+        self._args["caps"][6:8] = [base, dst]
+        for knl, args in ((self._blend, self._args["blend"]), (self._eval, self._args["eval"]),
+                          (self._caps, self._args["caps"])):
+            knl.set_args(*args)
         q = self.queue
         events = [cl.enqueue_nd_range_kernel(q, self._blend, self._sizes[0], None, wait_for=wait_for)]
         events.append(cl.enqueue_nd_range_kernel(q, self._eval, self._sizes[1], None, wait_for=events[-1:]))
