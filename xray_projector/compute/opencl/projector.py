@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .blas_threads import one_blas_thread_on_cpu
-from .device import build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, rasterize_strategy, uses_pinned_staging
+from .device import (build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, new_kernel, rasterize_strategy,
+                     uses_pinned_staging)
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
@@ -473,7 +474,7 @@ class Projector:
         self.program = build_program(self.context, GRADIENT_FILES if self.gradients else KERNEL_FILES, tuple(options))
         names = ["project_vertices", "rasterize_global", "rasterize_local", "rasterize_large", "rasterize_columns",
                  "resolve"]
-        self.kernels = {name: getattr(self.program, name)
+        self.kernels = {name: new_kernel(self.program, name)
                         for name in names + (["resolve_gradient"] if self.gradients else [])}
         # The append buffer may take a quarter of the device memory (and no
         # more than one allocation allows); views needing more are tiled.
@@ -837,8 +838,6 @@ class Projector:
             if after is None:
                 self.queue.flush()  # the device starts on this batch while the host works
                 after = (meanwhile(),)
-                if self._pinned is not None:
-                    self._pinned.reads.land()  # the last batch's images, while the device draws this one
             enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
             retry = []

@@ -6,8 +6,11 @@ for the queue. A copy between a device buffer and the mapped host memory of an
 ALLOC_HOST_PTR buffer is a DMA the driver runs in the queue's own time. So:
 
 * ``ReadBackRing``: a batch's images go device -> a slot of pinned memory without
-  waiting, and the host copies the slot into the render's arrays once those copies are
-  done (``land``: before the slot is reused, and at the end of a render);
+  waiting, and a copier thread moves the slot into the render's arrays as soon as those
+  copies are done, while the main thread goes on enqueuing (``land``: waits for that, before
+  the slot is reused and at the end of a render). The thread's waits and numpy copies
+  release the GIL; copying on the main thread cost the H100 sweep more wall time than the
+  pinned copies saved;
 * ``UploadStaging``: a host array is copied into pinned memory at once, then written to
   its device buffer from there without waiting.
 
@@ -17,6 +20,8 @@ commands, never as a buffer in a command while mapped (undefined in OpenCL).
 """
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -55,17 +60,20 @@ class PinnedBlock:
 
 
 class ReadBackRing:
-    """Read-backs of batches of images through ``slots`` pinned blocks used in turn."""
+    """Read-backs of batches of images through ``slots`` pinned blocks used in turn; a
+    slot's copies into the destination arrays run on one copier thread."""
 
     def __init__(self, queue, slots: int = 2):
         self._queue = queue
         self._blocks: list[PinnedBlock | None] = [None] * slots
-        self._pending: list[list] = [[] for _ in range(slots)]  # per slot (event, pinned view, destination)
+        self._landing: list = [None] * slots  # per slot: the copier's future, or None
+        self._copier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xray-projector read-back")
         self._turn = -1
 
     def read(self, pieces) -> list:
         """Enqueue device -> pinned copies of ``pieces`` ((destination array, device buffer):
-        the buffer's first ``destination.nbytes``) in the next slot, without waiting; their events."""
+        the buffer's first ``destination.nbytes``) in the next slot, without waiting, and hand
+        the slot to the copier; the copies' events."""
         self._turn = (self._turn + 1) % len(self._blocks)
         self._land_slot(self._turn)  # its previous batch lands before the slot is reused
         need = sum(_aligned(dest.nbytes) for dest, _ in pieces)
@@ -74,32 +82,30 @@ class ReadBackRing:
             if block is not None:
                 block.release()
             block = self._blocks[self._turn] = PinnedBlock(self._queue, need)
-        events, offset = [], 0
+        copies, offset = [], 0
         for dest, buffer in pieces:
             view = block.view(offset, dest)
-            event = enqueue_copy(self._queue, view, buffer, is_blocking=False)
-            self._pending[self._turn].append((event, view, dest))
-            events.append(event)
+            copies.append((enqueue_copy(self._queue, view, buffer, is_blocking=False), view, dest))
             offset += _aligned(dest.nbytes)
-        return events
+        self._landing[self._turn] = self._copier.submit(_copy_out, copies)
+        return [event for event, _, _ in copies]
 
     def _land_slot(self, slot: int) -> None:
-        for event, view, dest in self._pending[slot]:
-            event.wait()
-            dest[...] = view
-        self._pending[slot] = []
+        future, self._landing[slot] = self._landing[slot], None
+        if future is not None:
+            future.result()
 
     def land(self) -> None:
-        """Copy every enqueued read-back into its destination (waiting for those not done)."""
-        for k in range(1, len(self._blocks) + 1):  # oldest first: the later ones are still running
+        """Wait until every enqueued read-back is in its destination."""
+        for k in range(1, len(self._blocks) + 1):  # oldest first
             self._land_slot((self._turn + k) % len(self._blocks))
 
     def discard(self) -> None:
-        """Forget the enqueued read-backs (a render that failed) once they are done."""
-        for pending in self._pending:
-            for event, _, _ in pending:
-                event.wait()
-            pending.clear()
+        """Wait for the enqueued read-backs of a render that failed, whatever became of them."""
+        for k, future in enumerate(self._landing):
+            if future is not None:
+                future.exception()  # waits; the failed render has its own error to report
+            self._landing[k] = None
 
     @property
     def nbytes(self) -> int:
@@ -107,10 +113,18 @@ class ReadBackRing:
 
     def release(self) -> None:
         self.discard()
+        self._copier.shutdown(wait=True)
         for block in self._blocks:
             if block is not None:
                 block.release()
         self._blocks = [None] * len(self._blocks)
+
+
+def _copy_out(copies) -> None:
+    """The copier's job: each (event, pinned view, destination) once its device copy is done."""
+    for event, view, dest in copies:
+        event.wait()
+        dest[...] = view
 
 
 class UploadStaging:
