@@ -41,6 +41,12 @@ def machine_info(device=None) -> dict:
     return info
 
 
+def load_average() -> list[float]:
+    """The host's 1-, 5- and 15-minute load averages: other work on a shared host slows wall
+    times, so a result records them ([] where the system has none)."""
+    return list(os.getloadavg()) if hasattr(os, "getloadavg") else []
+
+
 def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")[:40]
 

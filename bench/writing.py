@@ -1,43 +1,84 @@
-"""Writing while rendering: a heart phantom sweep to EXR files, with and without overlap.
+"""Writing while rendering: a heart phantom sweep to EXR files, rendering and writing apart and overlapped.
 
-    python bench/writing.py [--device SPEC] [--views 360] [--repeats 3]
+    python bench/writing.py [--device SPEC] [--views 360] [--repeats 3] [--label TEXT]
 
 Three wall-clock times per view, each the median of ``--repeats`` runs after
-a warm-up, for the heart phantom (sample_scenes/heart_phantom.json, 640x480):
+a warm-up, for the heart phantom (sample_scenes/heart_phantom.json, 640x480,
+the command line's default outputs: the line integral, PNG previews, geometry.json):
 
 * ``render``: ``render_sweep`` on one device without files (device work,
   host overhead, read-back);
-* ``sequential``: ``render`` of every view, then ``write_results`` (EXR per
-  view, PNG previews, geometry.json), one after the other;
+* ``write``: the command line's sweep writer (``render_sweep`` with ``out_dir``
+  and ``return_arrays=False``) on views rendered once before, which a stand-in
+  device hands over at once: the writing alone;
 * ``overlapped``: ``render_sweep`` with ``out_dir``, the command line's path:
   the device thread renders the next chunk while writer threads write the
-  last ones' files (and the previews at the end, also on those threads).
+  last ones' files (the previews, their fsyncs and geometry.json at the end).
 
-Files go to a temporary folder on the local disk, removed after each run.
-Writes bench/results/writing-<device>.json.
+Then where the writing's time goes: the ``write`` run once more, each thread
+under its own cProfile, the time spent in each stage's functions (``STAGES``) in
+thread-ms per view. The writer threads run at once, so the stages add up to more
+than the wall time; the profiler slows every call down a little.
+
+Files go to a temporary folder on the local disk, removed after each run. The
+host's load average before and after is recorded (other work on a shared host
+slows wall times). Writes bench/results/writing-<device>[-<label>].json.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import shutil
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import machine_info, slug, write_result  # noqa: E402
+from machine import load_average, machine_info, slug, write_result  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
-from xray_projector.compute.io.output import write_results  # noqa: E402
+from xray_projector.compute.io.output import exr_backend  # noqa: E402
 from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
 from xray_projector.compute.sweeps.local import render_sweep  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
+
+# Stage -> the functions whose cumulative time it is, as pstats names them (file name ending,
+# function name); the first of each stage found is taken.
+STAGES = {
+    "EXR encode + write (OpenEXR)": [("~", "<built-in method OpenEXR.write>")],
+    "EXR encode (built-in codec)": [("exr_codec.py", "encode")],
+    "check of the staged EXR": [("output.py", "_verify_exr")],
+    "preview window sample": [("output.py", "add")],
+    "EXR read back for previews": [("output.py", "read_exr")],
+    "PNG encode": [("output.py", "png_bytes")],
+    "fsync": [("~", "<built-in method posix.fsync>")],
+    "temporary file + rename": [("files.py", "_temp_path"), ("files.py", "commit_file")],
+    "geometry.json": [("local.py", "write_sidecar")],
+}
+
+
+class StoredViews:
+    """A stand-in device that hands over views rendered before: ``render_sweep`` then times
+    the writing alone, through the same code as with a device."""
+
+    device = "stored views"
+
+    def __init__(self, arrays: dict):
+        self.arrays = arrays
+
+    def prepare(self, scene):
+        return None
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None, prepared=None, **_):
+        return {name: self.arrays[name][list(views)] for name in outputs}
 
 
 def timed(run, repeats: int) -> float:
@@ -54,38 +95,76 @@ def timed(run, repeats: int) -> float:
     return statistics.median(seconds)
 
 
+def stage_ms(run, views: int) -> dict[str, float]:
+    """Thread-ms per view of each of ``STAGES`` in one ``run(folder)``, every thread profiled."""
+    profiles = []
+
+    def profile_this_thread(*_):
+        profile = cProfile.Profile()
+        profiles.append(profile)
+        profile.enable()  # replaces this hook in the thread
+
+    main = cProfile.Profile()
+    folder = Path(tempfile.mkdtemp(prefix="xray-bench-writing-"))
+    threading.setprofile(profile_this_thread)
+    try:
+        main.enable()
+        run(folder / "out")
+    finally:
+        main.disable()
+        threading.setprofile(None)
+        for profile in profiles:
+            profile.disable()
+        shutil.rmtree(folder, ignore_errors=True)
+    totals = pstats.Stats(main, *profiles).stats  # (file, line, name) -> (calls, ..., tottime, cumtime, callers)
+    result = {}
+    for stage, functions in STAGES.items():
+        seconds = sum(entry[3] for (file, _, name), entry in totals.items()
+                      if any(file.endswith(f) and name == n for f, n in functions))
+        if seconds:
+            result[stage] = 1e3 * seconds / views
+    return result
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None)
     parser.add_argument("--views", type=int, default=360)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--label", default="", help="added to the result's name and rows (e.g. the code measured)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
+    load_before = load_average()
     scene = load_scene(SCENE)
     views = list(range(args.views))
     projector = Projector(device=args.device, batch_views=8)
     render_on(projector, scene, views[:8])  # warm-up: compile, allocate, tessellate once
+    stored = StoredViews(render_sweep(scene, [projector], views=views))
 
     def render_only(_folder):
         render_sweep(scene, [projector], views=views)
 
-    def sequential(folder):
-        write_results(folder, scene, render_on(projector, scene, views), views)
+    def write_only(folder):
+        render_sweep(scene, [stored], out_dir=folder, views=views, return_arrays=False)
 
     def overlapped(folder):
-        render_sweep(scene, [projector], out_dir=folder, views=views)
+        render_sweep(scene, [projector], out_dir=folder, views=views, return_arrays=False)
 
     per_view = {name: timed(run, args.repeats) * 1e3 / len(views)
-                for name, run in (("render", render_only), ("sequential", sequential), ("overlapped", overlapped))}
-    row = {"views": len(views), "repeats": args.repeats, **{f"{k}_ms_per_view": v for k, v in per_view.items()}}
-    row["write_ms_per_view"] = per_view["sequential"] - per_view["render"]
-    row["hidden_share"] = (per_view["sequential"] - per_view["overlapped"]) / max(row["write_ms_per_view"], 1e-9)
-    print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, sequential {per_view['sequential']:.2f}, "
+                for name, run in (("render", render_only), ("write", write_only), ("overlapped", overlapped))}
+    row = {"views": len(views), "repeats": args.repeats, "label": args.label, "exr_backend": exr_backend(),
+           **{f"{k}_ms_per_view": v for k, v in per_view.items()}}
+    row["hidden_share"] = (per_view["render"] + per_view["write"] - per_view["overlapped"]) / max(per_view["write"], 1e-9)
+    row["write_stage_thread_ms_per_view"] = stage_ms(write_only, len(views))
+    print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, write {per_view['write']:.2f}, "
           f"overlapped {per_view['overlapped']:.2f} ms/view; {100 * row['hidden_share']:.0f} % of the writing hidden")
-    record = {"benchmark": "writing", "scene": SCENE.name, "machine": machine_info(projector.device), "results": [row]}
-    path = write_result(args.out, f"writing-{slug(projector.device.name)}", record)
-    print(f"wrote {path}")
+    for stage, ms in row["write_stage_thread_ms_per_view"].items():
+        print(f"  {stage}: {ms:.2f} thread-ms/view")
+    record = {"benchmark": "writing", "scene": SCENE.name, "machine": machine_info(projector.device),
+              "load_average_before": load_before, "load_average_after": load_average(), "results": [row]}
+    name = f"writing-{slug(projector.device.name)}" + (f"-{slug(args.label)}" if args.label else "")
+    print(f"wrote {write_result(args.out, name, record)}")
 
 
 if __name__ == "__main__":

@@ -145,6 +145,20 @@ def test_write_exr_backends_give_the_openexr_header_and_pixels(tmp_path, monkeyp
     assert got["compression"] == OpenEXR.RLE_COMPRESSION
 
 
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+@pytest.mark.parametrize("backend", ["openexr", "builtin"])
+def test_write_exr_files_of_every_compression_decode_through_openexr_to_the_arrays(tmp_path, monkeypatch,
+                                                                                   backend, compression):
+    """``write_exr``'s whole path (staging, the check, the rename) with each compression: the
+    OpenEXR package decodes the arrays bit for bit."""
+    monkeypatch.setenv(output.EXR_BACKEND_VARIABLE, backend)
+    monkeypatch.setattr(output, "EXR_COMPRESSION", compression)
+    channels = sample_channels(37, 45, seed=4)
+    pixels, header = openexr_read(output.write_exr(tmp_path / "f.exr", channels, HEADER))
+    assert_same_pixels(pixels, channels)
+    assert header["compression"] == getattr(OpenEXR, f"{compression}_COMPRESSION")
+
+
 @pytest.mark.parametrize("writer", ["openexr", "builtin"])
 @pytest.mark.parametrize("reader", ["openexr", "builtin"])
 def test_read_exr_gives_one_form_whichever_backend(tmp_path, monkeypatch, writer, reader):
@@ -181,6 +195,18 @@ def test_check_chunks_finds_every_truncation():
     for length in range(0, len(data), 37):
         with pytest.raises(exr_codec.ExrFormatError):
             exr_codec.check_chunks(data[:length])
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_check_chunks_finds_a_chunk_leader_that_names_the_wrong_scanline(compression):
+    data = bytearray(exr_codec.encode(sample_channels(40, 16), {"view": 1}, compression))
+    header, at = exr_codec.read_header(bytes(data))
+    offsets = exr_codec.chunk_offsets(bytes(data), header, at)
+    exr_codec.check_chunks(bytes(data))
+    last = int(offsets[-1])
+    data[last:last + 4] = (0).to_bytes(4, "little")  # the last chunk claims scanline 0
+    with pytest.raises(exr_codec.ExrFormatError, match=f"chunk {len(offsets) - 1} "):
+        exr_codec.check_chunks(bytes(data))
 
 
 # --------------------------------------------------------------------------- the clash

@@ -1,0 +1,127 @@
+"""compute/sweeps/local.py's writer: files on several threads, their fsyncs together at the end.
+
+A stand-in device hands over arrays made here, so these tests need no OpenCL: what they
+check is what the writer does with the arrays (files, their order on the disk, errors).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analytic import circular_geometry, cube_scene_dict
+from xray_projector.compute import load_scene
+from xray_projector.compute.errors import OutputError
+from xray_projector.compute.io.output import PreviewWindow, read_exr
+from xray_projector.compute.sweeps.local import render_sweep
+
+VIEWS = 10
+
+
+class StoredViews:
+    """A device that renders nothing: it hands over the arrays it was given."""
+
+    device = "stored views"
+
+    def __init__(self, arrays: dict):
+        self.arrays = arrays
+
+    def prepare(self, scene):
+        return None
+
+    def render(self, scene, views=None, outputs=("line_integral",), progress=None, prepared=None, **_):
+        return {name: self.arrays[name][list(views)] for name in outputs}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene(cube_scene_dict(circular_geometry(detector=(32, 24), pixel_size=(0.75, 0.5), views=VIEWS)))
+
+
+@pytest.fixture(scope="module")
+def arrays():
+    rng = np.random.default_rng(3)
+    line = rng.random((VIEWS, 24, 32), dtype=np.float32) * 3
+    line[2, 5, 7] = np.nan  # a NaN must come back as the same NaN
+    return {"line_integral": line}
+
+
+def test_every_file_reaches_the_disk_before_geometry_json_marks_the_folder_complete(scene, arrays, tmp_path,
+                                                                                     monkeypatch):
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("naming an fsynced descriptor needs /proc/self/fd (Linux)")
+    out = tmp_path / "out"
+    synced = []  # (what was fsynced, whether geometry.json was there then)
+    real_fsync = os.fsync
+
+    def recording_fsync(fd):
+        synced.append((Path(os.readlink(f"/proc/self/fd/{fd}")), (out / "geometry.json").exists()))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=3)
+    files = {path: complete for path, complete in synced if path.parent == out}
+    for v in range(VIEWS):
+        for name in (f"view_{v:04d}.exr", f"preview_{v:04d}.png"):
+            assert files.get(out / name) is False, name  # fsynced under its final name, before geometry.json
+        pixels = read_exr(out / f"view_{v:04d}.exr")[0]["line_integral"]
+        assert np.array_equal(pixels.view(np.uint32), arrays["line_integral"][v].view(np.uint32))
+    staged_sidecar = [path for path in files if path.name.startswith(".geometry.json.")]
+    assert staged_sidecar and not files[staged_sidecar[0]]  # geometry.json's data before its name
+    assert synced[-1] == (out, True)  # and, last, the folder holding that name
+
+
+def test_a_failed_write_stops_the_sweep_naming_the_file_and_leaves_only_whole_files(scene, arrays, tmp_path,
+                                                                                    monkeypatch):
+    OpenEXR = pytest.importorskip("OpenEXR", reason="the failure is injected into the OpenEXR package's writer")
+    monkeypatch.setenv("XRAY_PROJECTOR_EXR", "openexr")
+    real_file = OpenEXR.File
+
+    class FullDiskAtView5:
+        def __init__(self, header, channels):
+            self.view = header.get("view")
+            self.file = real_file(header, channels)
+
+        def write(self, path):
+            if self.view == 5:
+                Path(path).write_bytes(b"half a file")
+                raise RuntimeError("No space left on device")
+            self.file.write(path)
+
+    monkeypatch.setattr(OpenEXR, "File", FullDiskAtView5)
+    out = tmp_path / "out"
+    with pytest.raises(OutputError) as failure:
+        render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=2)
+    monkeypatch.setattr(OpenEXR, "File", real_file)  # to read back what was written
+    message = str(failure.value)
+    assert "\n" not in message and str(out / "view_0005.exr") in message and "No space left" in message
+    left = sorted(p.name for p in out.iterdir())
+    assert "view_0005.exr" not in left and "geometry.json" not in left
+    assert not [name for name in left if name.endswith(".tmp") or name.startswith("preview_")]
+    for name in (name for name in left if name.startswith("view_")):
+        view = int(name[5:9])
+        assert np.array_equal(read_exr(out / name)[0]["line_integral"], arrays["line_integral"][view],
+                              equal_nan=True)
+
+
+def test_the_preview_window_is_the_same_from_several_threads_in_any_order():
+    rng = np.random.default_rng(11)
+    images = rng.standard_normal((24, 40, 50)).astype(np.float32)
+    images[3, :10] = np.nan
+    images[7, 5, 5] = np.inf
+    alone = PreviewWindow(capacity=700)  # small: the threads' candidates merge into a full sample
+    for view, image in enumerate(images):
+        alone.add(view, image)
+    order = list(range(len(images)))
+    random.Random(5).shuffle(order)
+    threaded = PreviewWindow(capacity=700)
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        list(pool.map(lambda view: threaded.add(view, images[view]), order))
+    assert threaded.window() == alone.window()
+    assert (threaded.lowest, threaded.highest) == (alone.lowest, alone.highest)
+    assert np.array_equal(np.sort(threaded.keys), np.sort(alone.keys))
