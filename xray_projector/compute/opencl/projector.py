@@ -806,7 +806,7 @@ class Projector:
         n = len(views)
         params_buf = self._upload("params", params)
         counters = np.zeros((n, COUNTERS_PER_VIEW), dtype=np.uint32)
-        counters_buf = self._upload("counters", counters)
+        counters_buf = self._buffer("counters", counters.nbytes)  # each view's are zeroed before it is drawn
         line_buf = self._buffer("line", n * pixels * 4)
         inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
         paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
@@ -835,8 +835,9 @@ class Projector:
                     self._draw_tile(packed, targets, bufs, pools,
                                     _Tile(k, shifts[k], 0, y0, width, rows, len(tiles[k]) > 1, runs[k]))
                     for y0, rows in tiles[k])
+                if after is None:
+                    self.queue.flush()  # the device starts on each view while the host enqueues the next
             if after is None:
-                self.queue.flush()  # the device starts on this batch while the host works
                 after = (meanwhile(),)
             enqueue_copy(self.queue, counters, counters_buf)
             drawn_with = (capacity, scratch_words)
