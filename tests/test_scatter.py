@@ -1,7 +1,8 @@
 """The scatter estimate (compute/physics/scatter.py, kernels/scatter.cl; issue 18) against the
-numpy Monte Carlo of tests/scatter_reference.py on its 200 mm water cylinder: the Monte Carlo's
-first-order scatter (photons stopped at their second interaction), which is what the estimate
-models, and its scene fields."""
+numpy Monte Carlo of tests/scatter_reference.py on its 200 mm water cylinder: the first order
+against the Monte Carlo's first-order scatter (photons stopped at their second interaction), the
+first order with the multiple-scatter kernels (physics/multiple_scatter.py) against all orders,
+and its scene fields."""
 
 from __future__ import annotations
 
@@ -89,6 +90,25 @@ def spr_centre_and_profile(scatter, primary):
 GRID = {"ratio": 8.0, "lines_per_cm": 40.0, "primary_transmission": 0.7}
 
 
+def monte_carlo_spr(setup: Setup, spectrum, count: int, seeds, first_order: bool):
+    """The Monte Carlo's SPR at the centre, its standard error over the runs of ``seeds`` and its
+    profile, against the Lambert-Beer primary; ``spectrum`` 60.0 (keV) or "120 kVp"."""
+    energies, photons = ([60.0], [1.0]) if spectrum == 60.0 else spectrum_rows()
+    runs = [transport(setup, energies, photons, count, seed=seed, first_order=first_order)[1] for seed in seeds]
+    primary = lambert_beer_primary(setup, energies, photons, count)
+    reference = [spr_centre_and_profile(run, primary) for run in runs]
+    centres = [r[0] for r in reference]
+    return np.mean(centres), np.std(centres, ddof=1) / np.sqrt(len(runs)), np.mean([r[1] for r in reference], axis=0)
+
+
+def estimated_spr(setup: Setup, spectrum, scatter: dict):
+    """The estimate's SPR at the centre and its profile for the cylinder of ``setup``."""
+    scene = load_scene(cylinder_scene(setup, spectrum if spectrum == 60.0 else {"csv": SPECTRUM}, scatter), base_dir=".")
+    out = render(scene, outputs=("intensity",))
+    scatter_image = out["scatter"][0].astype(np.float64)
+    return spr_centre_and_profile(scatter_image, out["intensity"][0] - scatter_image)
+
+
 @pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID)])
 def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     """SPR at the centre and along the central band against the Monte Carlo's first-order scatter
@@ -97,20 +117,10 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     fails. With the grid the Monte Carlo weighs each photon by the same ideal grid's transmission
     of its direction; the primary transmission cancels in the SPR (the flat field has it too)."""
     setup = Setup(grid_ratio=grid["ratio"] if grid else 0.0)
-    energies, photons = ([60.0], [1.0]) if spectrum == 60.0 else spectrum_rows()
     count = 1_000_000 if grid else 600_000  # the grid leaves fewer photons: more of them for the same noise
     seeds = tuple(range(11, 21)) if grid else (11, 12, 13)
-    runs = [transport(setup, energies, photons, count, seed=seed, first_order=True)[1] for seed in seeds]
-    primary = lambert_beer_primary(setup, energies, photons, count)
-    reference = [spr_centre_and_profile(run, primary) for run in runs]
-    mc_centre = np.mean([r[0] for r in reference])
-    mc_sigma = np.std([r[0] for r in reference], ddof=1) / np.sqrt(len(runs))
-    mc_profile = np.mean([r[1] for r in reference], axis=0)
-    scene = load_scene(cylinder_scene(setup, spectrum if spectrum == 60.0 else {"csv": SPECTRUM}, {"cell_px": 1, **({"grid": grid} if grid else {})}),
-                       base_dir=".")
-    out = render(scene, outputs=("intensity",))
-    scatter = out["scatter"][0].astype(np.float64)
-    centre, profile = spr_centre_and_profile(scatter, out["intensity"][0] - scatter)
+    mc_centre, mc_sigma, mc_profile = monte_carlo_spr(setup, spectrum, count, seeds, first_order=True)
+    centre, profile = estimated_spr(setup, spectrum, {"cell_px": 1, "multiple": False, **({"grid": grid} if grid else {})})
     print(f"{spectrum}, grid {grid}: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
           f"profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
     assert TOLERANCE_CENTRE > 2 * mc_sigma / mc_centre  # two standard errors of the Monte Carlo fit inside
@@ -118,6 +128,35 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     assert abs(2 * centre / mc_centre - 1) > TOLERANCE_CENTRE and abs(0.5 * centre / mc_centre - 1) > TOLERANCE_CENTRE
     inside = mc_profile > 0.1  # the segments behind the cylinder
     assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < TOLERANCE_PROFILE)
+
+
+# All orders: the first-order estimate plus the multiple-scatter kernels (water-slab pencil beams,
+# physics/multiple_scatter.py, not fitted to these phantoms) against every order of the Monte
+# Carlo. Measured (docs/physics.md, "Multiple scatter"): +5 %, 0 %, -4 % and -17 % at the centre,
+# profiles within 22 %, the Monte Carlo's standard error 1.5-5 %; the first order alone is 31-39 % low.
+TOLERANCE_TOTAL_CENTRE = 0.2
+TOLERANCE_TOTAL_PROFILE = 0.25
+
+
+@pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID), ("120 kVp", GRID)])
+def test_all_orders_of_scatter_agree_with_the_monte_carlo(spectrum, grid):
+    """SPR at the centre and along the central band, default cells (2 pixels, 16 mm), against
+    the Monte Carlo's scatter of every order (5 runs of a million photons; their spread is its
+    uncertainty). The first order alone misses the centre by more than the tolerance, so the test
+    cannot pass without the multiple scatter."""
+    setup = Setup(grid_ratio=grid["ratio"] if grid else 0.0)
+    mc_centre, mc_sigma, mc_profile = monte_carlo_spr(setup, spectrum, 1_000_000, (31, 32, 33, 34, 35),
+                                                      first_order=False)
+    scatter = {"grid": grid} if grid else {}
+    centre, profile = estimated_spr(setup, spectrum, scatter)
+    first_only, _ = estimated_spr(setup, spectrum, {**scatter, "multiple": False})
+    print(f"{spectrum}, grid {grid}: SPR centre {centre:.3f} (first order {first_only:.3f}), Monte Carlo, all orders "
+          f"{mc_centre:.3f} +- {mc_sigma:.3f}; profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
+    assert TOLERANCE_TOTAL_CENTRE > 2 * mc_sigma / mc_centre
+    assert abs(centre / mc_centre - 1) < TOLERANCE_TOTAL_CENTRE
+    assert abs(first_only / mc_centre - 1) > TOLERANCE_TOTAL_CENTRE
+    inside = mc_profile > 0.1
+    assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < TOLERANCE_TOTAL_PROFILE)
 
 
 def water_ball_scene(**imaging) -> dict:
@@ -184,13 +223,13 @@ def test_scatter_needs_materials_with_a_composition():
 BONE = {"composition": "Ca5(PO4)3OH", "density": 1.92}
 
 
-def slab_scene(setup: Setup, slab: Slab, spectrum) -> dict:
+def slab_scene(setup: Setup, slab: Slab, spectrum, multiple: bool = False) -> dict:
     from xray_projector.compute.shapes.primitives import box
 
     vertices, triangles = box(tuple(-h for h in slab.half), slab.half)
     rod, rod_triangles = cylinder_mesh(slab.insert_radius, slab.half[2])
     rod = (np.asarray(rod) + [slab.insert_x, 0.0, 0.0]).tolist()
-    scene = cylinder_scene(setup, spectrum, {"cell_px": 1})
+    scene = cylinder_scene(setup, spectrum, {"cell_px": 1, "multiple": multiple})
     scene["materials"]["bone"] = BONE
     scene["objects"] = [{"name": "slab", "material": "water", "vertices": np.asarray(vertices).tolist(),
                          "triangles": np.asarray(triangles).tolist()},
@@ -273,7 +312,7 @@ def test_single_scatter_of_an_optically_thin_ball_equals_the_closed_form():
 
     density, setup = 0.01, Setup(detector=(297, 231), pixel_mm=1.0)
     vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
-    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33})
+    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33, "multiple": False})
     scene["materials"]["water"]["density"] = density
     scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
     scene["geometry"].update(detector=list(setup.detector), pixel_size=[1.0, 1.0], matrices=[setup_matrix(setup)])

@@ -79,6 +79,11 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
         np.uint32(receivers), np.uint32(emitters), np.uint32(materials))
     enqueue_copy(queue, mean, mean_buf)
     enqueue_copy(queue, var, var_buf)
+    if settings.multiple:  # second and higher orders on the host (physics/multiple_scatter.py)
+        gaps = frame["sdd"] - (entry + thickness[:, None] * d - frame["source"]) @ frame["normal"]
+        more = tables.multiple.cell_sum(fractions @ tables.mu, thickness, counts, on_detector, gaps, frame["sdd"],
+                                        pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0)
+        mean, var = mean + more[0], var + more[1]
     behind_grid = settings.primary_transmission  # the interspace passes scatter as it passes the primary
     return tuple(behind_grid * upsample(a.reshape(grid_shape).astype(np.float64), centres, width, height)
                  for a in (mean, var))

@@ -14,8 +14,9 @@ The model, per view (the device sum in kernels/scatter.cl, driven by compute/ope
   photons at the Compton energy; they leave the body where their ray crosses its surface (marched
   through the thickness map), attenuated at their new energy by the emitting cell's mixture, and
   are weighted by the detector's response at that energy.
-* Multiple scatter (second and higher orders) is not modelled: the estimate is first-order scatter,
-  about half of all scatter behind 200 mm of water (docs/physics.md's table).
+* Multiple scatter (second and higher orders, about as much again as the first order behind 200 mm
+  of water): pencil-beam kernels of water slabs summed over the cells on the host
+  (physics/multiple_scatter.py), unless ``multiple`` is false.
 * An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
   ``primary_transmission`` and a photon arriving at angle ``alpha`` to the focal direction, in the
   plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``.
@@ -33,6 +34,8 @@ import numpy as np
 
 from ..checks import Field, Fields, FieldSet
 from ..errors import SceneError
+from .materials import material_from_spec
+from .multiple_scatter import MultipleScatterTables, multiple_scatter_tables
 
 DEPTH_SAMPLES = 4  # Gauss-Legendre depths along each cell's primary ray
 COS_SAMPLES = 256  # the angular tables' samples of theta in [0, pi] (cos_grid)
@@ -47,6 +50,8 @@ SCATTER_FIELDS = FieldSet(
     Field("cell_px", "coarse cell size in pixels a side (scatter varies slowly), a whole number `>= 1`; "
                      "default: the detector cut into at most 32 cells along its longer side"),
     Field("grid", "an anti-scatter grid ([Anti-scatter grid](#anti-scatter-grid)); absent: none"),
+    Field("multiple", "`true` adds second and higher orders of scatter (water-slab kernels, docs/physics.md, "
+                      "\"Multiple scatter\") to the first order; `false`: first order only", default=True),
 )
 GRID_FIELDS = FieldSet(
     "grid",
@@ -68,6 +73,7 @@ class Grid:
 class ScatterSettings:
     cell_px: int | None = None
     grid: Grid | None = None
+    multiple: bool = True
 
     @property
     def primary_transmission(self) -> float:
@@ -85,8 +91,9 @@ def scatter_from_spec(spec, where: str) -> ScatterSettings | None:
     enabled = fields.flag("enabled")
     cell = fields.integer("cell_px", minimum=1) if fields.has("cell_px") else None
     grid = _grid_from_spec(fields.value("grid"), fields.label("grid")) if fields.has("grid") else None
+    multiple = fields.flag("multiple")
     fields.report_unused()
-    return ScatterSettings(cell, grid) if enabled else None
+    return ScatterSettings(cell, grid, multiple) if enabled else None
 
 
 def _grid_from_spec(spec, where: str) -> Grid:
@@ -122,6 +129,7 @@ class ScatterTables:
     mu_compton: np.ndarray  # (M, B, C) attenuation at the Compton energy
     response: np.ndarray  # (2, B, C): detector mean and variance weights of Compton photons
     response_coherent: np.ndarray  # (2, B): the same at the group energy
+    multiple: MultipleScatterTables  # second and higher orders' kernels at the groups
 
 
 def cos_grid() -> np.ndarray:
@@ -163,8 +171,11 @@ def scatter_tables(specs: list, spectrum, detector) -> ScatterTables:
                 coherent[m, b] += per_cm * w * _differential(xraylib.DCS_Rayl, int(z), energy, theta, forward=None)
             mu_compton[m, b] = spec.mu(compton_energy(energy, cos))
         mu[m] = spec.mu(energies)
+    water = material_from_spec("water", {"composition": "H2O", "density": 1.0})
+    multiple = multiple_scatter_tables(energies, photons, water.mu(energies),
+                                       lambda scattered: _responses(detector, spectrum, scattered))
     return ScatterTables(photons, mu, incoherent, coherent, mu_compton, _responses(detector, spectrum, compton_energy(
-        energies[:, None], cos[None, :])), _responses(detector, spectrum, energies))
+        energies[:, None], cos[None, :])), _responses(detector, spectrum, energies), multiple)
 
 
 def _differential(function, z: int, energy: float, theta: np.ndarray, forward) -> np.ndarray:

@@ -1,0 +1,142 @@
+"""Multiple scatter (second and higher orders) from pencil-beam kernels of water slabs (issue 18;
+docs/physics.md, "Multiple scatter").
+
+``data/multiple_scatter.npz`` (made by tools/multiple_scatter_table.py, a photon-transport Monte
+Carlo of pencil beams entering laterally infinite water slabs normally) holds, per incident
+energy, slab thickness, air gap behind the slab and ideal grid ratio, the photons scattered two
+or more times that reach a detector plane, per incident photon and mm^2, in rings about the
+pencil's axis; and their energies as fractions of the incident one.
+
+At render time each coarse cell's primary ray is such a pencil: its photons (one per pixel of the
+cell) enter a water slab as thick as the cell's path lengths attenuate at each energy group
+(``sum_m mu_m(E) L_m / mu_water(E)``) with the gap from where the cell's body ends to the
+detector, and its kernel, weighed by the detector's response to the scattered energies, is summed
+onto every receiving cell by the distance between the two cells' points on the detector. The
+approximations (docs/physics.md): the ray is taken as normal to its slab, the slab as laterally
+infinite; a grid's transmission is the table's, for directions relative to the pencil's (the
+focal direction where the pencil meets the detector) and averaged over the ring; the scattered
+energies' distribution does not depend on the radius.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+TABLE_FILE = Path(__file__).resolve().parents[2] / "data" / "multiple_scatter.npz"
+EMITTER_BLOCK = 256  # emitting cells summed at a time: bounds the (emitters, receivers) arrays
+
+
+@lru_cache(maxsize=1)
+def kernel_table() -> dict:
+    """The shipped kernels (tools/multiple_scatter_table.py documents each array)."""
+    with np.load(TABLE_FILE) as stored:
+        return {name: stored[name] for name in stored.files}
+
+
+def bracket(axis: np.ndarray, values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lower and upper indices into the increasing ``axis`` and the linear weight of the upper,
+    for each of ``values``; clamped to the axis' ends (the end value holds beyond)."""
+    values = np.clip(np.asarray(values, dtype=np.float64), axis[0], axis[-1])
+    upper = np.clip(np.searchsorted(axis, values, side="right"), 1, len(axis) - 1)
+    lower = upper - 1
+    return lower, upper, (values - axis[lower]) / (axis[upper] - axis[lower])
+
+
+def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(P,) mm: the radius of the largest disc about each cell's ray inside the body's footprint,
+    the distance on the detector (``points`` (P, 3)) to the nearest cell whose rays miss the body,
+    times ``scale`` (P,), the demagnification to the body's middle; infinite where every cell's
+    rays cross the body."""
+    empty = points[thickness <= 0]
+    reach = np.full(len(points), np.inf)
+    for start in range(0, len(empty), EMITTER_BLOCK):
+        block = empty[start:start + EMITTER_BLOCK]
+        reach = np.minimum(reach, np.linalg.norm(points[:, None, :] - block[None, :, :], axis=2).min(axis=1))
+    return reach * scale
+
+
+@dataclass(frozen=True)
+class MultipleScatterTables:
+    """The kernels at a scene's energy groups ``b``: radial (B, T, G, L, r) photons per incident
+    photon per mm^2 at thickness ``T``, gap ``G``, lateral radius ``L``, ring ``r``; passing
+    (B, T, G, R, r) their share an ideal grid of ratio ``R`` passes; weights (2, B, T) the
+    detector's mean and variance weights of such a photon (as ScatterTables.response)."""
+
+    radial: np.ndarray
+    passing: np.ndarray
+    weights: np.ndarray
+    photons: np.ndarray  # (B,) photon fraction of each group
+    water_mu: np.ndarray  # (B,) 1/mm
+    thicknesses: np.ndarray
+    gaps: np.ndarray
+    lateral_radii: np.ndarray
+    grid_ratios: np.ndarray
+    radii: np.ndarray  # (r,) ring centres, mm
+
+    def cell_sum(self, mu_mix, thickness, photons, points, gaps, sdd: float, pixel_area: float, grid_ratio: float):
+        """(mean, variance) (Q,) of the multiply scattered signal in one pixel of each receiving
+        cell, from emitting cells of mixed attenuation ``mu_mix`` (P, B) 1/mm over ``thickness``
+        (P,) mm carrying ``photons`` (P,); ``points`` (P, 3): the cells' primary rays on the
+        detector (receivers and emitters alike), ``gaps`` (P,) mm from each cell's body to it
+        along the principal axis, ``sdd`` the source's distance to the detector."""
+        thickness = np.asarray(thickness, np.float64)
+        reach = lateral_reach(points, thickness, (sdd - gaps - thickness / 2) / sdd)
+        profiles = self._profiles(mu_mix, thickness, gaps, reach, grid_ratio) * np.asarray(photons, np.float64)[None, :, None]
+        out = np.zeros((2, len(points)))
+        for start in range(0, len(points), EMITTER_BLOCK):
+            block = slice(start, start + EMITTER_BLOCK)
+            distance = np.linalg.norm(points[block, None, :] - points[None, :, :], axis=2)  # (p, Q)
+            lower, upper, f = bracket(self.radii, distance)
+            for c in range(2):
+                profile = profiles[c, block]
+                out[c] += ((1 - f) * np.take_along_axis(profile, lower, axis=1)
+                           + f * np.take_along_axis(profile, upper, axis=1)).sum(axis=0)
+        return out[0] * pixel_area, out[1] * pixel_area
+
+    def _profiles(self, mu_mix, thickness, gaps, reach, grid_ratio: float) -> np.ndarray:
+        """(2, P, r) mean and variance weighted photons per mm^2 per incident photon of each
+        emitting cell, the energy groups summed."""
+        r0, r1, fr = bracket(self.grid_ratios, grid_ratio)
+        passing = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]  # (B, T, G, r)
+        kernels = self.radial * passing[:, :, :, None, :]  # (B, T, G, L, r)
+        weighted = kernels[None] * self.weights[:, :, :, None, None, None]  # (2, B, T, G, L, r)
+        water = np.asarray(mu_mix) * thickness[:, None] / self.water_mu[None, :]  # (P, B)
+        t0, t1, ft = bracket(self.thicknesses, water)
+        g0, g1, fg = (a[:, None] for a in bracket(self.gaps, gaps))
+        groups = np.arange(len(self.photons))[None, :]
+        profiles = np.zeros((2, len(water), self.radii.size))
+        l0, l1, fl = (a[:, None] for a in bracket(self.lateral_radii, reach))
+        for t, wt in ((t0, 1 - ft), (t1, ft)):
+            for g, wg in ((g0, 1 - fg), (g1, fg)):
+                for lateral, wl in ((l0, 1 - fl), (l1, fl)):
+                    share = self.photons[None, :] * wt * wg * wl  # (P, B)
+                    profiles += np.einsum("pb,cpbr->cpr", share, weighted[:, groups, t, g, lateral])
+        return profiles
+
+
+def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleScatterTables:
+    """The shipped kernels at the energy groups ``energies`` (keV) with photon fractions
+    ``photons``; ``water_mu`` (B,) water's attenuation there, 1/mm; ``response(energies)`` ->
+    (2, ...) the detector's mean and variance weights of photons of those energies."""
+    table = kernel_table()
+    e0, e1, fe = bracket(table["energies_keV"], energies)
+
+    def at_energies(array):  # linear in energy between the table's energies
+        f = fe.reshape((-1,) + (1,) * (array.ndim - 1))
+        return (1 - f) * array[e0].astype(np.float64) + f * array[e1].astype(np.float64)
+
+    fractions = at_energies(table["energy_fractions"])  # (B, T, F)
+    edges = table["energy_fraction_edges"]
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    weights = response(np.asarray(energies, np.float64)[:, None] * centres[None, :])  # (2, B, F)
+    totals = fractions.sum(axis=2)  # (B, T)
+    weights = np.einsum("btf,cbf->cbt", fractions, weights) / np.where(totals > 0, totals, 1.0)
+    radii = table["radius_edges_mm"]
+    return MultipleScatterTables(at_energies(table["radial"]), at_energies(table["grid_passing"]), weights,
+                                 np.asarray(photons, np.float64), np.asarray(water_mu, np.float64),
+                                 table["thicknesses_mm"], table["gaps_mm"], table["lateral_radii_mm"],
+                                 table["grid_ratios"], 0.5 * (radii[1:] + radii[:-1]))
