@@ -114,12 +114,14 @@ def test_upload_pieces_and_read_back_slots_move_the_exact_bytes(opencl_queue):
     uploads.write(device, values[:10], dst_offset=0)
     uploads.write(device, values[10:], dst_offset=80)
     reads = ReadBackRing(opencl_queue, slots=2)
-    got = [np.empty(1000), np.empty(1000), np.empty(1000)]
-    for dest in got:  # the third read reuses the first slot: its bytes land first
-        reads.read([(dest, device)])
+    got = [np.empty(1000), np.empty(1000), np.empty(1000), np.empty(600)]
+    for dest in got[:3]:  # the third read reuses the first slot: its bytes land first
+        reads.read([(dest, device, 0)])
+    reads.read([(got[3], device, 400 * 8)])  # from an offset
     reads.land()
-    for dest in got:
+    for dest in got[:3]:
         np.testing.assert_array_equal(dest, values)
+    np.testing.assert_array_equal(got[3], values[400:])
     uploads.release()
     reads.release()
 

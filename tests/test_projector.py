@@ -236,6 +236,27 @@ def test_tiny_append_buffer_gives_the_same_image():
         np.testing.assert_allclose(tiled[key], big[key], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("pinned", [False, True], ids=["pageable", "pinned"])
+def test_a_batch_redrawn_after_the_next_one_was_enqueued_gives_the_same_images(pinned):
+    """render checks a batch's counters only once the next batch is enqueued: a view that
+    overflowed is redrawn after the next batch's moving vertices, runs and view parameters
+    replaced its own (the beating heart: every view at its own time)."""
+    from pathlib import Path
+
+    scene = load_scene(Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json")
+    views = [0, 45, 90, 135, 180, 225]
+    outputs = ("line_integral", "path_length")
+    truth = Projector().render(scene, views=views, outputs=outputs)
+    small = Projector(batch_views=2, initial_fragments_per_pixel=0.01, min_fragments=16)
+    small.pinned_staging = pinned
+    images = small.render(scene, views=views, outputs=outputs)
+    assert small.stats.views[0].reruns >= 1 and small.stats.views[2].reruns >= 1
+    assert len(set(scene.geometry.times[views])) == len(views)
+    for key in truth:
+        np.testing.assert_array_equal(images[key], truth[key])
+    small.release_staging()
+
+
 def test_long_pixel_lists_use_scratch_and_match_private_sort():
     scene = organ_like_scene(views=1)
     short = Projector(strategy="local", private_capacity=2)  # forces the scratch path almost everywhere

@@ -381,6 +381,22 @@ class _Batch:
 
 
 @dataclass
+class _Drawn:
+    """A batch whose first pass is enqueued (``Projector._draw_batch``), its counters on their
+    way to ``counters`` (``counters_read``: the read's event), not yet checked (``_settle``):
+    its host part (to upload again for a redraw), buffers, the pools' sizes it was drawn with
+    (fragments, scratch words) and each view slot's tiles."""
+
+    host: "_HostBatch"
+    batch: "_Batch"
+    bufs: "_GroupBuffers"
+    counters: np.ndarray
+    counters_read: object
+    sizes: tuple[int, int]
+    tiles: dict
+
+
+@dataclass
 class _GroupBuffers:
     """The device buffers a batch's tiles draw with: view parameters, counters, the
     scene's object and mu tables, the images, and a cylindrical detector's column blocks
@@ -621,19 +637,24 @@ class Projector:
         self._reads = []
         if self._pinned is not None:
             self._pinned.reads.discard()  # a failed render's read-backs, not for these arrays
-        host = self._host_batch(scene, prepared, views, 0)
+        host, drawn = self._host_batch(scene, prepared, views, 0), None
         while host is not None:
             if packed.moving:
                 self._place_moving(packed, tessellators, host)
             runs = self._upload_runs(host.run_tables)
-            following = host.slots[-1] + 1
             batch = _Batch(host.views, host.slots, host.shifts, host.params, runs, host.columns)
+            previous, drawn = drawn, self._draw_batch(packed, host, batch, targets, objects_buf, mu_buf)
+            if previous is not None:  # the device draws this batch while the last one is checked
+                self._settle(scene, packed, tessellators, previous, targets)
+                if progress is not None:
+                    progress(previous.host.slots[-1] + 1, len(views))
             # The next batch's host work (NURBS evaluation, culling, view parameters) runs
             # while the device draws this one.
-            host = self._render_group(scene, packed, batch, targets, objects_buf, mu_buf,
-                                      meanwhile=lambda start=following: self._host_batch(scene, prepared, views, start))
+            host = self._host_batch(scene, prepared, views, host.slots[-1] + 1)
+        if drawn is not None:
+            self._settle(scene, packed, tessellators, drawn, targets)
             if progress is not None:
-                progress(following, len(views))
+                progress(len(views), len(views))
         for event in self._reads:
             event.wait()
         self._reads = []
@@ -795,88 +816,147 @@ class Projector:
         for first, block in host.blocks:
             self._write(vertices, block, dst_offset=first * 32)
 
-    def _render_group(self, scene, packed, batch: _Batch, targets: _Targets, objects_buf, mu_buf, meanwhile):
-        """Render a batch of views into ``targets``; re-run any that overflowed. Calls
-        ``meanwhile()`` once the first pass is enqueued, before waiting for its counters, and
-        returns its result; the images are read back without waiting (``self._reads``)."""
-        cl = self.cl
-        params, views, shifts, slots, runs = batch.params, batch.views, batch.shifts, batch.slots, batch.runs
-        width, height, pixels, n_materials = targets.width, targets.height, targets.pixels, targets.n_materials
-        want_intensity, want_paths = targets.want_intensity, targets.want_paths
-        n = len(views)
-        params_buf = self._upload("params", params)
-        counters = np.zeros((n, COUNTERS_PER_VIEW), dtype=np.uint32)
-        counters_buf = self._buffer("counters", counters.nbytes)  # each view's are zeroed before it is drawn
-        line_buf = self._buffer("line", n * pixels * 4)
-        inten_buf = self._buffer("intensity", n * pixels * 4 if want_intensity else 4)
-        paths_buf = self._buffer("paths", n * n_materials * pixels * 4 if want_paths else 4)
-        columns_buf = None if batch.columns is None else self._upload("columns", batch.columns)
-        bufs = _GroupBuffers(params_buf, counters_buf, objects_buf, mu_buf, line_buf, inten_buf, paths_buf,
-                             columns_buf)
-        capacity = int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * pixels)))
-        scratch_words = int(max(self.min_fragments, pixels // 4))
-        tiles = {k: [(0, height)] for k in range(n)}
-        tiled_fragments = [0] * n  # fragments of views drawn in tiles, summed over the tiles
-        pending = list(range(n))
-        after = None
-        while pending:
-            nodes = self._buffer("nodes", capacity * self.fragment_bytes)
-            scratch = self._buffer("scratch", scratch_words * 8)
-            pools = _Pools(nodes, capacity, scratch, scratch_words)
-            for k in pending:
-                cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 16)
-                ev = self.kernels["project_vertices"](
-                    self.queue, (_round_up(len(packed.vertices), 64),), None,
-                    self._buffer("vertices", 0), np.uint32(len(packed.vertices)), np.uint32(packed.static_count),
-                    np.uint32(shifts[k]), params_buf, np.uint32(k), self._buffer("screen", len(packed.vertices) * 16),
-                )
-                self._timed("project", ev)
-                tiled_fragments[k] = sum(
-                    self._draw_tile(packed, targets, bufs, pools,
-                                    _Tile(k, shifts[k], 0, y0, width, rows, len(tiles[k]) > 1, runs[k]))
-                    for y0, rows in tiles[k])
-                if after is None:
-                    self.queue.flush()  # the device starts on each view while the host enqueues the next
-            if after is None:
-                after = (meanwhile(),)
-            enqueue_copy(self.queue, counters, counters_buf)
-            drawn_with = (capacity, scratch_words)
-            retry = []
-            for k in pending:
-                stat = self.stats.views[slots[k]]
-                tail, scratch_used = int(counters[k, COUNTER_TAIL]), int(counters[k, COUNTER_SCRATCH])
-                if counters[k, COUNTER_STRADDLING]:
-                    planes = params[k][None] if batch.columns is None else batch.columns[k]
-                    raise SceneError(self._straddling_message(scene, packed, planes, views[k]))
-                stat.fragments, stat.scratch_words = tail, scratch_used
-                stat.drawn_triangles = runs[k][2]
-                stat.unpaired_pixels = int(counters[k, COUNTER_UNPAIRED])
-                stat.tiles = len(tiles[k])
-                if len(tiles[k]) > 1:
-                    stat.fragments = tiled_fragments[k]
-                    continue  # tiled views are checked tile by tile in _draw_tile
-                if tail > drawn_with[0] or scratch_used > drawn_with[1]:
-                    stat.reruns += 1
-                    retry.append(k)
-                    # capacity and scratch_words only ever grow, so they already cover earlier views' needs
-                    capacity, scratch_words, tiles[k] = self._grow(tail, capacity, scratch_used, scratch_words,
-                                                                    height, tiles[k])
-            pending = retry
-        self.fragments_per_pixel = max(self.fragments_per_pixel, max(s.fragments for s in
-                                       (self.stats.views[i] for i in slots)) * 1.25 / pixels)
-        # Straight into the render's arrays (the batch's rows are consecutive), without waiting:
-        # render waits for every read once the last batch is enqueued.
-        rows = slice(slots[0], slots[0] + n)
-        wanted = [(array[rows], buffer) for array, buffer in
-                  ((targets.line, line_buf), (targets.inten, inten_buf), (targets.paths, paths_buf)) if array is not None]
+    def _draw_batch(self, packed, host: _HostBatch, batch: _Batch, targets: _Targets, objects_buf, mu_buf) -> "_Drawn":
+        """Enqueue the first pass over ``batch``: every view drawn with the current pool sizes,
+        its counters and images read back without waiting. ``_settle`` looks at the counters
+        once the next batch is enqueued too, so the device never waits for the host between
+        batches; it redraws the views that overflowed."""
+        n = len(batch.views)
+        bufs = self._group_buffers(batch, targets, objects_buf, mu_buf)
+        sizes = (int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * targets.pixels))),
+                 int(max(self.min_fragments, targets.pixels // 4)))
+        tiles = {k: [(0, targets.height)] for k in range(n)}
+        self._draw_views(packed, targets, bufs, batch, range(n), tiles, sizes, flush=True)
+        counters = self._counter_array(n)
+        counters_read = enqueue_copy(self.queue, counters, bufs.counters, is_blocking=False)
+        self._read_images(targets, bufs, batch.slots, range(n))
+        return _Drawn(host, batch, bufs, counters, counters_read, sizes, tiles)
+
+    def _group_buffers(self, batch: _Batch, targets: _Targets, objects_buf, mu_buf) -> _GroupBuffers:
+        """Upload a batch's view parameters (and column blocks); its counters and image buffers."""
+        n, pixels = len(batch.views), targets.pixels
+        return _GroupBuffers(
+            self._upload("params", batch.params),
+            self._buffer("counters", n * COUNTERS_PER_VIEW * 4),  # each view's are zeroed before it is drawn
+            objects_buf, mu_buf,
+            self._buffer("line", n * pixels * 4),
+            self._buffer("intensity", n * pixels * 4 if targets.want_intensity else 4),
+            self._buffer("paths", n * targets.n_materials * pixels * 4 if targets.want_paths else 4),
+            None if batch.columns is None else self._upload("columns", batch.columns))
+
+    def _draw_views(self, packed, targets: _Targets, bufs: _GroupBuffers, batch: _Batch, slots, tiles: dict,
+                    sizes: tuple[int, int], flush: bool = False) -> dict:
+        """Enqueue view slots ``slots`` of ``batch`` (each in its ``tiles``) with pools of ``sizes``
+        (fragments, scratch words); per slot, the fragments of a view drawn in tiles (checked
+        tile by tile), else 0. ``flush``: the device starts on each view while the host enqueues
+        the next."""
+        capacity, scratch_words = sizes
+        pools = _Pools(self._buffer("nodes", capacity * self.fragment_bytes), capacity,
+                       self._buffer("scratch", scratch_words * 8), scratch_words)
+        screen = self._buffer("screen", len(packed.vertices) * 16)
+        tiled = {}
+        for k in slots:
+            self.cl.enqueue_fill_buffer(self.queue, bufs.counters, np.uint32(0), k * COUNTERS_PER_VIEW * 4,
+                                        COUNTERS_PER_VIEW * 4)
+            ev = self.kernels["project_vertices"](
+                self.queue, (_round_up(len(packed.vertices), 64),), None,
+                self._buffer("vertices", 0), np.uint32(len(packed.vertices)), np.uint32(packed.static_count),
+                np.uint32(batch.shifts[k]), bufs.params, np.uint32(k), screen,
+            )
+            self._timed("project", ev)
+            tiled[k] = sum(self._draw_tile(packed, targets, bufs, pools,
+                                           _Tile(k, batch.shifts[k], 0, y0, targets.width, rows, len(tiles[k]) > 1,
+                                                 batch.runs[k]))
+                           for y0, rows in tiles[k])
+            if flush:
+                self.queue.flush()
+        return tiled
+
+    def _counter_array(self, n: int) -> np.ndarray:
+        """Host memory for a batch's counters: pinned with pinned staging (a read into pageable
+        memory makes NVIDIA's host wait for it), else a plain array."""
+        if not self.pinned_staging:
+            return np.zeros((n, COUNTERS_PER_VIEW), dtype=np.uint32)
+        return self._staging_buffers().counters(n, COUNTERS_PER_VIEW)
+
+    def _read_images(self, targets: _Targets, bufs: _GroupBuffers, slots: list[int], which) -> None:
+        """Read view slots ``which`` of the batch at render rows ``slots`` back without waiting
+        (render waits for every read once the last batch is settled), one copy per output and
+        run of consecutive slots; a redrawn view's later read lands after its first one."""
+        wanted = []
+        for first, count in _consecutive_runs(list(which)):
+            rows = slice(slots[first], slots[first] + count)
+            for array, buffer in ((targets.line, bufs.line), (targets.inten, bufs.intensity),
+                                  (targets.paths, bufs.paths)):
+                if array is not None:
+                    wanted.append((array[rows], buffer, first * array[0].nbytes))
         if self.pinned_staging:
-            events = self._staging_buffers().reads.read(wanted)  # device -> pinned; render lands them
+            events = self._staging_buffers().reads.read(wanted)  # device -> pinned; a copier thread lands them
         else:
-            events = [enqueue_copy(self.queue, dest, buffer, is_blocking=False) for dest, buffer in wanted]
+            events = [enqueue_copy(self.queue, dest, buffer, src_offset=offset, is_blocking=False)
+                      for dest, buffer, offset in wanted]
             self._reads += events
         for event in events:
             self._timed("read back", event)
-        return after[0]
+
+    def _settle(self, scene, packed, tessellators, drawn: "_Drawn", targets: _Targets) -> None:
+        """Check a drawn batch's counters (their read was enqueued behind its first pass) and
+        redraw, synchronously, the views whose lists or sort scratch overflowed, with grown
+        pools (or in bands of rows); their images are read again."""
+        drawn.counters_read.wait()
+        counters = np.array(drawn.counters)
+        batch, tiles, sizes = drawn.batch, drawn.tiles, drawn.sizes
+        pending, tiled, redrawn = list(range(len(batch.views))), {}, set()
+        while True:
+            retry, sizes = self._check_counters(scene, packed, batch, counters, pending, tiles, tiled, sizes)
+            if not retry:
+                break
+            if not redrawn:
+                self._restore_batch(packed, tessellators, drawn)  # the next batch's uploads replaced this one's
+            redrawn.update(retry)
+            pending = retry
+            counters = np.zeros((len(batch.views), COUNTERS_PER_VIEW), dtype=np.uint32)
+            tiled = self._draw_views(packed, targets, drawn.bufs, batch, pending, tiles, sizes)
+            enqueue_copy(self.queue, counters, drawn.bufs.counters)
+        if redrawn:
+            self._read_images(targets, drawn.bufs, batch.slots, sorted(redrawn))
+        self.fragments_per_pixel = max(self.fragments_per_pixel, max(self.stats.views[i].fragments
+                                                                     for i in batch.slots) * 1.25 / targets.pixels)
+
+    def _check_counters(self, scene, packed, batch: _Batch, counters, pending, tiles, tiled, sizes):
+        """Record the stats of view slots ``pending``; (slots to redraw, the pool sizes they need)."""
+        drawn_with, (capacity, scratch_words) = sizes, sizes
+        retry = []
+        for k in pending:
+            stat = self.stats.views[batch.slots[k]]
+            tail, scratch_used = int(counters[k, COUNTER_TAIL]), int(counters[k, COUNTER_SCRATCH])
+            if counters[k, COUNTER_STRADDLING]:
+                planes = batch.params[k][None] if batch.columns is None else batch.columns[k]
+                raise SceneError(self._straddling_message(scene, packed, planes, batch.views[k]))
+            stat.fragments, stat.scratch_words = tail, scratch_used
+            stat.drawn_triangles = batch.runs[k][2]
+            stat.unpaired_pixels = int(counters[k, COUNTER_UNPAIRED])
+            stat.tiles = len(tiles[k])
+            if len(tiles[k]) > 1:
+                stat.fragments = tiled[k]
+                continue  # tiled views are checked tile by tile in _draw_tile
+            if tail > drawn_with[0] or scratch_used > drawn_with[1]:
+                stat.reruns += 1
+                retry.append(k)
+                # capacity and scratch_words only ever grow, so they already cover earlier views' needs
+                capacity, scratch_words, tiles[k] = self._grow(tail, capacity, scratch_used, scratch_words,
+                                                                scene.geometry.height, tiles[k])
+        return retry, (capacity, scratch_words)
+
+    def _restore_batch(self, packed, tessellators, drawn: "_Drawn") -> None:
+        """Upload a settled batch's moving vertices, runs, view parameters and column blocks
+        again before redrawing some of its views."""
+        if packed.moving:
+            self._place_moving(packed, tessellators, drawn.host)
+        self._upload_runs(drawn.host.run_tables)
+        self._upload("params", drawn.batch.params)
+        if drawn.batch.columns is not None:
+            self._upload("columns", drawn.batch.columns)
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
         """New capacities after an overflow; bands of rows if the budget is too small."""
@@ -1079,6 +1159,17 @@ class GradientProjector(Projector):
                 gradient[:, axis] += np.bincount(corners[:, i], weights=records[:, 3 * i + axis],
                                                  minlength=len(gradient))
         return result, gradient
+
+
+def _consecutive_runs(slots: list[int]) -> list[tuple[int, int]]:
+    """Sorted view slots as (first, count) runs of consecutive ones."""
+    runs = []
+    for k in slots:
+        if runs and runs[-1][0] + runs[-1][1] == k:
+            runs[-1][1] += 1
+        else:
+            runs.append([k, 1])
+    return [(first, count) for first, count in runs]
 
 
 def _round_up(n: int, m: int) -> int:

@@ -71,21 +71,22 @@ class ReadBackRing:
         self._turn = -1
 
     def read(self, pieces) -> list:
-        """Enqueue device -> pinned copies of ``pieces`` ((destination array, device buffer):
-        the buffer's first ``destination.nbytes``) in the next slot, without waiting, and hand
-        the slot to the copier; the copies' events."""
+        """Enqueue device -> pinned copies of ``pieces`` ((destination array, device buffer, byte
+        offset): ``destination.nbytes`` of the buffer from the offset) in the next slot, without
+        waiting, and hand the slot to the copier; the copies' events."""
         self._turn = (self._turn + 1) % len(self._blocks)
         self._land_slot(self._turn)  # its previous batch lands before the slot is reused
-        need = sum(_aligned(dest.nbytes) for dest, _ in pieces)
+        need = sum(_aligned(dest.nbytes) for dest, _, _ in pieces)
         block = self._blocks[self._turn]
         if block is None or block.nbytes < need:
             if block is not None:
                 block.release()
             block = self._blocks[self._turn] = PinnedBlock(self._queue, need)
         copies, offset = [], 0
-        for dest, buffer in pieces:
+        for dest, buffer, src_offset in pieces:
             view = block.view(offset, dest)
-            copies.append((enqueue_copy(self._queue, view, buffer, is_blocking=False), view, dest))
+            copies.append((enqueue_copy(self._queue, view, buffer, src_offset=src_offset, is_blocking=False), view,
+                           dest))
             offset += _aligned(dest.nbytes)
         self._landing[self._turn] = self._copier.submit(_copy_out, copies)
         return [event for event, _, _ in copies]
@@ -184,17 +185,39 @@ class UploadStaging:
 
 
 class PinnedStaging:
-    """A projector's staging: image read-backs and uploads, kept for the projector's life."""
+    """A projector's staging: image read-backs, uploads and the counters of the two batches in
+    flight (one drawn, one being checked), kept for the projector's life."""
 
     def __init__(self, queue):
         self.reads = ReadBackRing(queue)
         self.uploads = UploadStaging(queue)
+        self._queue = queue
+        self._counters: list[PinnedBlock | None] = [None, None]
+        self._counter_turn = 0
+
+    def counters(self, views: int, per_view: int) -> np.ndarray:
+        """Pinned uint32 (views, per_view) for a batch's counters, the two blocks in turn (the
+        batch before last has been checked by the time its block comes round again)."""
+        self._counter_turn ^= 1
+        like = np.empty((views, per_view), dtype=np.uint32)
+        block = self._counters[self._counter_turn]
+        if block is None or block.nbytes < like.nbytes:
+            if block is not None:
+                block.release()
+            block = self._counters[self._counter_turn] = PinnedBlock(self._queue, like.nbytes)
+        return block.view(0, like)
 
     @property
     def nbytes(self) -> int:
-        """Host-pinned bytes held now: two batches' images and the upload blocks, whatever the view count."""
-        return self.reads.nbytes + self.uploads.nbytes
+        """Host-pinned bytes held now: two batches' images and counters and the upload blocks,
+        whatever the view count."""
+        return self.reads.nbytes + self.uploads.nbytes + sum(b.nbytes for b in self._counters if b is not None)
 
     def release(self) -> None:
+        self._queue.finish()  # a failed render may leave a batch's counter read unchecked
         self.reads.release()
         self.uploads.release()
+        for block in self._counters:
+            if block is not None:
+                block.release()
+        self._counters = [None, None]
