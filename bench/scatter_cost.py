@@ -4,8 +4,10 @@ The phantom of tests/test_scatter.py: a 200 mm water cylinder, SID 1000 mm, SDD 
 on a 640 x 480 detector of 0.8 mm pixels and the sample scenes' 120 kVp spectrum (an
 energy-integrating detector, noise-free). The primary is a render with the spectrum (projector,
 energy loop); the scatter's cost is a render with ``"scatter": {}`` (the default cells, 20 pixels
-a side: 32 x 24 of them) less that, and the device sum alone (``scatter_view``). Medians of
-``--repeats`` after one warm-up, the three taking turns.
+a side: 32 x 24 of them; first order on the device and multiple scatter on the host) less that,
+and ``scatter_view`` alone, with and without multiple scatter (``"multiple": false``): their
+difference is the multiple-scatter sum's cost. Medians of ``--repeats`` after one warm-up, the
+four taking turns.
 
     python bench/scatter_cost.py [--device SPEC] [--repeats 5] [--out bench/results]
 
@@ -14,6 +16,7 @@ Writes bench/results/scatter_cost-<device>.json.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
@@ -49,8 +52,9 @@ def alternated_medians_ms(calls: dict, repeats: int) -> dict:
     return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
-def scatter_sum(scene, device):
-    """The device sum of one view alone, from a render's path lengths: a call to time."""
+def scatter_sum(scene, device, multiple: bool):
+    """``scatter_view`` of one view alone, from a render's path lengths, with or without multiple
+    scatter: a call to time."""
     from xray_projector.compute.opencl.device import default_queue
     from xray_projector.compute.opencl.scatter import scatter_view
     from xray_projector.compute.physics.scatter import scatter_tables
@@ -59,7 +63,8 @@ def scatter_sum(scene, device):
     imaging = scene.imaging
     tables = scatter_tables([scene.materials["water"].spec], imaging.spectrum, imaging.detector)
     matrix = scene.geometry.matrices[0]
-    return lambda: scatter_view(default_queue(), paths, tables, imaging.scatter, matrix, scene.geometry.pixel_size,
+    settings = dataclasses.replace(imaging.scatter, multiple=multiple)
+    return lambda: scatter_view(default_queue(), paths, tables, settings, matrix, scene.geometry.pixel_size,
                                 np.zeros(3))
 
 
@@ -74,14 +79,16 @@ def main(argv=None) -> int:
     medians = alternated_medians_ms({
         "primary_ms": lambda: render(primary, device=device, outputs=("intensity",)),
         "with_scatter_ms": lambda: render(scattered, device=device, outputs=("intensity",)),
-        "scatter_sum_ms": scatter_sum(scattered, device)}, args.repeats)
+        "scatter_sum_ms": scatter_sum(scattered, device, multiple=True),
+        "first_order_sum_ms": scatter_sum(scattered, device, multiple=False)}, args.repeats)
     result = {
         "machine": machine_info(device),
-        "method": f"medians of {args.repeats} after one warm-up, wall time per view, the three taking turns",
+        "method": f"medians of {args.repeats} after one warm-up, wall time per view, the four taking turns",
         "scene": "200 mm water cylinder, 640x480 pixels of 0.8 mm, 120 kVp (SpekPy, 2.5 mm Al), 32x24 scatter cells",
         "load_average": os.getloadavg()[0],
         **medians,
         "scatter_ms": medians["with_scatter_ms"] - medians["primary_ms"],
+        "multiple_sum_ms": medians["scatter_sum_ms"] - medians["first_order_sum_ms"],
     }
     print(json.dumps(result, indent=1))
     print(f"wrote {write_result(args.out, f'scatter_cost-{slug(device.name)}', result)}")
