@@ -585,21 +585,23 @@ def scatter_cost_section() -> list[str]:
         "## Scatter cost (issue 18): the scatter estimate of a 640×480 view",
         "",
         "`python bench/scatter_cost.py`: the 200 mm water cylinder on 640×480 pixels of 0.8 mm, the 120 kVp",
-        "spectrum, noise-free; wall ms per view, medians after one warm-up, the three calls taking turns.",
+        "spectrum, noise-free; wall ms per view, medians after one warm-up, the four calls taking turns.",
         "The primary is a render with the spectrum (projector and energy loop); \"with scatter\" adds",
         "`\"scatter\": {}` (32×24 cells of 20 pixels), which includes building the xraylib tables on the host",
-        "(once per render call); \"device sum\" is `scatter_view` alone. Issue 18's goal: the scatter costs at",
-        "most the primary on a GPU.",
+        "(once per render call); \"device sum\" is `scatter_view` alone (the first order on the device and the",
+        "multiple scatter on the host); \"multiple sum\" is its part for the multiple scatter (`scatter_view` less",
+        "`scatter_view` with `\"multiple\": false`). Issue 18's goal: the scatter costs at most the primary on a GPU.",
         "",
         *table_head("device", "host", "load", "primary ms", "with scatter ms", "scatter (difference) ms",
-                    "device sum alone ms"),
+                    "device sum alone ms", "multiple sum ms"),
     ]
     for r in records:
         m = r["machine"]
         lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r.get('load_average', 0):.1f} "
                      f"| {r['primary_ms']:.0f} | {r['with_scatter_ms']:.0f} | {r['scatter_ms']:.0f} "
-                     f"| {r['scatter_sum_ms']:.0f} |")
-    return lines + unmeasured_gpu_row(records, "| GPU | - | - | unmeasured | unmeasured | unmeasured | unmeasured |")
+                     f"| {r['scatter_sum_ms']:.0f} | {r['multiple_sum_ms']:.0f} |")
+    return lines + unmeasured_gpu_row(records,
+                                      "| GPU | - | - | unmeasured | unmeasured | unmeasured | unmeasured | unmeasured |")
 
 
 def focal_spot_section() -> list[str]:
