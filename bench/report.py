@@ -120,10 +120,12 @@ def targets_section() -> list[str]:
     for record in load("writing"):
         label = device_label(record["machine"])
         for r in record["results"]:
-            lines.append(f"| {label} | `render_sweep` in chunks of 8, automatic grids (wall, no disk) | "
+            code = f" ({r['label']})" if r.get("label") else ""
+            target = "-" if POCL in label else "≤ 1.7 ms/view, ≤ 0.6 s (issue 17)"
+            lines.append(f"| {label} | `render_sweep` in chunks of 8, automatic grids (wall, no disk){code} | "
                          f"{r['render_ms_per_view']:.2f} | {r['render_ms_per_view'] * 0.36:.2f} | - |")
-            lines.append(f"| {label} | the command line's path with EXR + PNG files on local disk | "
-                         f"{r['overlapped_ms_per_view']:.2f} | {r['overlapped_ms_per_view'] * 0.36:.2f} | (disk excluded) |")
+            lines.append(f"| {label} | the command line's path with EXR + PNG files on local disk{code} | "
+                         f"{r['overlapped_ms_per_view']:.2f} | {r['overlapped_ms_per_view'] * 0.36:.2f} | {target} |")
     lines += ["", "The paper's sweep took 98.5 s (254 ms per view at 100×100 on its GPU)."]
     return lines
 
@@ -136,23 +138,55 @@ def host_section() -> list[str]:
     return lines
 
 
+WRITER_NOW = "issue 17's writer"  # the code of bench/writing.py records that profile the write stages
+
+
 def writing_table() -> list[str]:
     records = load("writing")
     if not records:
         return []
     lines = ["### Writing while rendering", "",
              "`python bench/writing.py`: the heart phantom sweep to EXR files (and PNG previews, geometry.json)",
-             "on a local disk, wall ms per view, median of the repeats. `sequential` renders every view and",
-             "then writes on one thread (`write_results`); `overlapped` is the command line's path",
-             "(`render_sweep`: the device thread renders the next chunk while writer threads write the last",
-             "ones).", "",
-             *table_head("device", "host", "views", "render only", "sequential", "overlapped", "writing hidden")]
+             "on a local disk, wall ms per view, median of the repeats. `render only` is `render_sweep` without",
+             "files; `write only` the command line's sweep writer on views rendered before (a stand-in device",
+             "hands them over); `overlapped` the command line's path (`render_sweep`: the device thread renders",
+             "the next chunk while writer threads write the last ones). Records made before issue 17's writer",
+             "(their label says so, or none is given) had `sequential` (render, then `write_results`) instead,",
+             "and their `write only` is sequential minus render. Load: the host's one-minute load average",
+             "before and after (2 cores: 2 is a full host).", "",
+             *table_head("device", "host", "code", "load", "views", "render only", "write only", "overlapped",
+                         "writing hidden")]
     for record in records:
         m = record["machine"]
+        load_text = (f"{record['load_average_before'][0]:.1f} to {record['load_average_after'][0]:.1f}"
+                     if record.get("load_average_before") else "not recorded")
         for r in record["results"]:
-            lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['views']} | "
-                         f"{r['render_ms_per_view']:.2f} | {r['sequential_ms_per_view']:.2f} | "
+            code = r.get("label") or (WRITER_NOW if "write_stage_thread_ms_per_view" in r else "before issue 17")
+            lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {code} | {load_text} | "
+                         f"{r['views']} | {r['render_ms_per_view']:.2f} | {r['write_ms_per_view']:.2f} | "
                          f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
+    current = [record for record in records if record["results"][0].get("label", "") == ""
+               and "write_stage_thread_ms_per_view" in record["results"][0]]
+    lines += unmeasured_gpu_row(current, f"| NVIDIA H100 80GB HBM3 (NVIDIA CUDA) | | {WRITER_NOW} | | 360 | "
+                                         "unmeasured | unmeasured | unmeasured | |")
+    return lines + [""] + writing_stages_table(records)
+
+
+def writing_stages_table(records: list[dict]) -> list[str]:
+    """Where a view's writing goes: thread-ms per view of each stage (bench/writing.py's STAGES)."""
+    profiled = [(record, r) for record in records for r in record["results"] if "write_stage_thread_ms_per_view" in r]
+    if not profiled:
+        return []
+    stages = list(dict.fromkeys(stage for _, r in profiled for stage in r["write_stage_thread_ms_per_view"]))
+    heads = [f"{record['machine'].get('device', '?')}, {r.get('label') or WRITER_NOW}" for record, r in profiled]
+    lines = ["Where the writing goes (`write only` once more, every thread under cProfile): thread-ms per view",
+             "spent in each stage's functions. The writer threads run at once, so the stages add up to more",
+             "than the wall time; the profiler slows every call a little.", "",
+             *table_head("stage", *heads)]
+    for stage in stages:
+        cells = [f"{r['write_stage_thread_ms_per_view'][stage]:.2f}" if stage in r["write_stage_thread_ms_per_view"]
+                 else "-" for _, r in profiled]
+        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

@@ -1,9 +1,9 @@
 """Writing while rendering: a heart phantom sweep to EXR files, rendering and writing apart and overlapped.
 
-    python bench/writing.py [--device SPEC] [--views 360] [--repeats 3] [--label TEXT]
+    python bench/writing.py [--device SPEC] [--views 360] [--repeats 5] [--label TEXT]
 
 Three wall-clock times per view, each the median of ``--repeats`` runs after
-a warm-up, for the heart phantom (sample_scenes/heart_phantom.json, 640x480,
+a warm-up (the three take turns; this process's CPU time is recorded too), for the heart phantom (sample_scenes/heart_phantom.json, 640x480,
 the command line's default outputs: the line integral, PNG previews, geometry.json):
 
 * ``render``: ``render_sweep`` on one device without files (device work,
@@ -81,18 +81,24 @@ class StoredViews:
         return {name: self.arrays[name][list(views)] for name in outputs}
 
 
-def timed(run, repeats: int) -> float:
-    """Median wall seconds of ``run(folder)`` over ``repeats``, each into a fresh folder."""
-    seconds = []
+def timed(runs: dict, repeats: int) -> tuple[dict, dict]:
+    """Median wall and CPU (this process's) seconds of each ``run(folder)`` over ``repeats``,
+    each into a fresh folder; the runs take turns, so that a shared host's drifting load
+    slows them alike."""
+    wall = {name: [] for name in runs}
+    cpu = {name: [] for name in runs}
     for _ in range(repeats):
-        folder = Path(tempfile.mkdtemp(prefix="xray-bench-writing-"))
-        try:
-            started = time.perf_counter()
-            run(folder / "out")
-            seconds.append(time.perf_counter() - started)
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
-    return statistics.median(seconds)
+        for name, run in runs.items():
+            folder = Path(tempfile.mkdtemp(prefix="xray-bench-writing-"))
+            try:
+                started, cpu_started = time.perf_counter(), time.process_time()
+                run(folder / "out")
+                wall[name].append(time.perf_counter() - started)
+                cpu[name].append(time.process_time() - cpu_started)
+            finally:
+                shutil.rmtree(folder, ignore_errors=True)
+    return ({name: statistics.median(s) for name, s in wall.items()},
+            {name: statistics.median(s) for name, s in cpu.items()})
 
 
 def stage_ms(run, views: int) -> dict[str, float]:
@@ -130,7 +136,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None)
     parser.add_argument("--views", type=int, default=360)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--label", default="", help="added to the result's name and rows (e.g. the code measured)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
@@ -151,10 +157,11 @@ def main(argv=None):
     def overlapped(folder):
         render_sweep(scene, [projector], out_dir=folder, views=views, return_arrays=False)
 
-    per_view = {name: timed(run, args.repeats) * 1e3 / len(views)
-                for name, run in (("render", render_only), ("write", write_only), ("overlapped", overlapped))}
+    wall, cpu = timed({"render": render_only, "write": write_only, "overlapped": overlapped}, args.repeats)
+    per_view = {name: seconds * 1e3 / len(views) for name, seconds in wall.items()}
     row = {"views": len(views), "repeats": args.repeats, "label": args.label, "exr_backend": exr_backend(),
-           **{f"{k}_ms_per_view": v for k, v in per_view.items()}}
+           **{f"{k}_ms_per_view": v for k, v in per_view.items()},
+           **{f"{k}_cpu_ms_per_view": seconds * 1e3 / len(views) for k, seconds in cpu.items()}}
     row["hidden_share"] = (per_view["render"] + per_view["write"] - per_view["overlapped"]) / max(per_view["write"], 1e-9)
     row["write_stage_thread_ms_per_view"] = stage_ms(write_only, len(views))
     print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, write {per_view['write']:.2f}, "

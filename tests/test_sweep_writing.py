@@ -1,7 +1,8 @@
 """compute/sweeps/local.py's writer: files on several threads, their fsyncs together at the end.
 
-A stand-in device hands over arrays made here, so these tests need no OpenCL: what they
-check is what the writer does with the arrays (files, their order on the disk, errors).
+A stand-in device (bench/writing.py's ``StoredViews``) hands over arrays made here, so these
+tests need no OpenCL: what they check is what the writer does with the arrays (files, their
+order on the disk, errors).
 """
 
 from __future__ import annotations
@@ -19,23 +20,9 @@ from xray_projector.compute import load_scene
 from xray_projector.compute.errors import OutputError
 from xray_projector.compute.io.output import PreviewWindow, read_exr
 from xray_projector.compute.sweeps.local import render_sweep
+from writing import StoredViews  # bench/writing.py's stand-in device, which hands over arrays made here
 
 VIEWS = 10
-
-
-class StoredViews:
-    """A device that renders nothing: it hands over the arrays it was given."""
-
-    device = "stored views"
-
-    def __init__(self, arrays: dict):
-        self.arrays = arrays
-
-    def prepare(self, scene):
-        return None
-
-    def render(self, scene, views=None, outputs=("line_integral",), progress=None, prepared=None, **_):
-        return {name: self.arrays[name][list(views)] for name in outputs}
 
 
 @pytest.fixture(scope="module")

@@ -205,6 +205,8 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
         image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
         written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window(), pending)
     if pending is not None:
+        for view in plan.kept:  # an earlier run's views too: it may have stopped before its own flush
+            pending.add(folder / exr_name(view))
         with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:  # fsyncs wait on the disk, not the CPU
             pending.flush(folder, pool.map)
     written.append(write_sidecar(folder, scene, plan.views, channels, overwrite))
@@ -381,6 +383,7 @@ class _ViewWriter:
         self.pending = PendingSync()
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
+        self.failed = False
 
     def write_chunk(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
         """Queue the chunk's files; wait while more than a few views wait to be written."""
@@ -398,13 +401,18 @@ class _ViewWriter:
             self.window.add(view, channels[preview_channel(channels)])
         return write_view(folder, self.scene, view, channels, self.overwrite, self.pending)
 
-    def close(self, failed: bool = False) -> None:
-        """Wait for the writes under way; after a failure, those not begun are dropped."""
-        self.pool.shutdown(wait=True, cancel_futures=failed)
+    def close(self) -> None:
+        """Wait for the queued writes (an interrupted sweep keeps the views it finished); after a
+        failed write, those not begun are dropped: the first error stops the writing."""
+        self.pool.shutdown(wait=True, cancel_futures=self.failed)
 
     def raise_failed(self) -> None:
         """Re-raise the first error of the writes that have ended; forget those that succeeded."""
-        _raise_failed_write(self.writes)
+        try:
+            _raise_failed_write(self.writes)
+        except BaseException:
+            self.failed = True
+            raise
         self.writes = [future for future in self.writes if not future.done()]
 
     def finish(self, gathered: _Gathered) -> None:
@@ -448,7 +456,7 @@ def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | 
     finally:
         workers.join()
         if writer is not None:
-            writer.close(failed=error is not None)
+            writer.close()
     if error is None and writer is not None:
         try:
             writer.raise_failed()
