@@ -161,30 +161,31 @@ def writing_table() -> list[str]:
         load_text = (f"{record['load_average_before'][0]:.1f} to {record['load_average_after'][0]:.1f}"
                      if record.get("load_average_before") else "not recorded")
         for r in record["results"]:
-            code = r.get("label") or (WRITER_NOW if "write_stage_thread_ms_per_view" in r else "before issue 17")
+            code = r.get("label") or (WRITER_NOW if "write_stage_ms_per_view" in r else "before issue 17")
             lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {code} | {load_text} | "
                          f"{r['views']} | {r['render_ms_per_view']:.2f} | {r['write_ms_per_view']:.2f} | "
                          f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
     current = [record for record in records if record["results"][0].get("label", "") == ""
-               and "write_stage_thread_ms_per_view" in record["results"][0]]
+               and "write_stage_ms_per_view" in record["results"][0]]
     lines += unmeasured_gpu_row(current, f"| NVIDIA H100 80GB HBM3 (NVIDIA CUDA) | | {WRITER_NOW} | | 360 | "
                                          "unmeasured | unmeasured | unmeasured | |")
     return lines + [""] + writing_stages_table(records)
 
 
 def writing_stages_table(records: list[dict]) -> list[str]:
-    """Where a view's writing goes: thread-ms per view of each stage (bench/writing.py's STAGES)."""
-    profiled = [(record, r) for record in records for r in record["results"] if "write_stage_thread_ms_per_view" in r]
+    """Where a view's writing goes: ms per view of each stage (bench/writing.py's STAGES)."""
+    profiled = [(record, r) for record in records for r in record["results"] if "write_stage_ms_per_view" in r]
     if not profiled:
         return []
-    stages = list(dict.fromkeys(stage for _, r in profiled for stage in r["write_stage_thread_ms_per_view"]))
+    stages = list(dict.fromkeys(stage for _, r in profiled for stage in r["write_stage_ms_per_view"]))
     heads = [f"{record['machine'].get('device', '?')}, {r.get('label') or WRITER_NOW}" for record, r in profiled]
-    lines = ["Where the writing goes (`write only` once more, every thread under cProfile): thread-ms per view",
-             "spent in each stage's functions. The writer threads run at once, so the stages add up to more",
-             "than the wall time; the profiler slows every call a little.", "",
+    lines = ["Where the writing goes: `write only` once more on one writer thread (a stage's time is then its",
+             "own, not another writer's hold on the GIL), every thread under cProfile; ms per view spent in",
+             "each stage's functions (nested: the check reads the file back, the previews' read-back decodes",
+             "it); the profiler slows every call a little.", "",
              *table_head("stage", *heads)]
     for stage in stages:
-        cells = [f"{r['write_stage_thread_ms_per_view'][stage]:.2f}" if stage in r["write_stage_thread_ms_per_view"]
+        cells = [f"{r['write_stage_ms_per_view'][stage]:.2f}" if stage in r["write_stage_ms_per_view"]
                  else "-" for _, r in profiled]
         lines.append(f"| {stage} | " + " | ".join(cells) + " |")
     return lines + [""]

@@ -15,10 +15,11 @@ the command line's default outputs: the line integral, PNG previews, geometry.js
   the device thread renders the next chunk while writer threads write the
   last ones' files (the previews, their fsyncs and geometry.json at the end).
 
-Then where the writing's time goes: the ``write`` run once more, each thread
-under its own cProfile, the time spent in each stage's functions (``STAGES``) in
-thread-ms per view. The writer threads run at once, so the stages add up to more
-than the wall time; the profiler slows every call down a little.
+Then where the writing's time goes: the ``write`` run once more on one writer
+thread (``WRITER_THREADS`` = 1: a stage's time is then its own, not another
+writer's hold on the GIL), each thread under its own cProfile, the wall time
+spent in each stage's functions (``STAGES``) in ms per view; the profiler slows
+every call down a little.
 
 Files go to a temporary folder on the local disk, removed after each run. The
 host's load average before and after is recorded (other work on a shared host
@@ -46,6 +47,7 @@ from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.io.output import exr_backend  # noqa: E402
 from xray_projector.compute.opencl.projector import Projector  # noqa: E402
 from xray_projector.compute.rendering import render_on  # noqa: E402
+from xray_projector.compute.sweeps import local as sweeps  # noqa: E402
 from xray_projector.compute.sweeps.local import render_sweep  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
@@ -102,7 +104,8 @@ def timed(runs: dict, repeats: int) -> tuple[dict, dict]:
 
 
 def stage_ms(run, views: int) -> dict[str, float]:
-    """Thread-ms per view of each of ``STAGES`` in one ``run(folder)``, every thread profiled."""
+    """ms per view of each of ``STAGES`` in one ``run(folder)`` on one writer thread, every
+    thread profiled."""
     profiles = []
 
     def profile_this_thread(*_):
@@ -113,10 +116,12 @@ def stage_ms(run, views: int) -> dict[str, float]:
     main = cProfile.Profile()
     folder = Path(tempfile.mkdtemp(prefix="xray-bench-writing-"))
     threading.setprofile(profile_this_thread)
+    writer_threads, sweeps.WRITER_THREADS = sweeps.WRITER_THREADS, 1
     try:
         main.enable()
         run(folder / "out")
     finally:
+        sweeps.WRITER_THREADS = writer_threads
         main.disable()
         threading.setprofile(None)
         for profile in profiles:
@@ -163,11 +168,11 @@ def main(argv=None):
            **{f"{k}_ms_per_view": v for k, v in per_view.items()},
            **{f"{k}_cpu_ms_per_view": seconds * 1e3 / len(views) for k, seconds in cpu.items()}}
     row["hidden_share"] = (per_view["render"] + per_view["write"] - per_view["overlapped"]) / max(per_view["write"], 1e-9)
-    row["write_stage_thread_ms_per_view"] = stage_ms(write_only, len(views))
+    row["write_stage_ms_per_view"] = stage_ms(write_only, len(views))
     print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, write {per_view['write']:.2f}, "
           f"overlapped {per_view['overlapped']:.2f} ms/view; {100 * row['hidden_share']:.0f} % of the writing hidden")
-    for stage, ms in row["write_stage_thread_ms_per_view"].items():
-        print(f"  {stage}: {ms:.2f} thread-ms/view")
+    for stage, ms in row["write_stage_ms_per_view"].items():
+        print(f"  {stage}: {ms:.2f} ms/view")
     record = {"benchmark": "writing", "scene": SCENE.name, "machine": machine_info(projector.device),
               "load_average_before": load_before, "load_average_after": load_average(), "results": [row]}
     name = f"writing-{slug(projector.device.name)}" + (f"-{slug(args.label)}" if args.label else "")
