@@ -264,26 +264,37 @@ SLAB_TOLERANCE_CENTRE = 0.3
 SLAB_TOLERANCE_PROFILE = 0.4
 
 
-def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
-    """A 200 mm water slab (300 x 300 mm across) with a 40 mm bone rod through its centre, 120 kVp,
-    against the Monte Carlo's first order by delta tracking (3 runs of 400,000 photons); the
-    unscattered Monte Carlo image checks the reference's slab geometry against Lambert-Beer."""
+def slab_monte_carlo_spr(seeds, first_order: bool):
+    """``transport_slab``'s SPR at the centre, its standard error over the runs and its profile
+    (400,000 photons a run, 120 kVp), and the runs' mean primary image with its Lambert-Beer truth."""
     setup, slab = Setup(), Slab()
     water, bone = Water(), Water(density=BONE["density"], formula=BONE["composition"])
     energies, photons = spectrum_rows()
     count = 400_000
-    runs = [transport_slab(setup, slab, bone, energies, photons, count, seed=seed, first_order=True, water=water)
-            for seed in (21, 22, 23)]
+    runs = [transport_slab(setup, slab, bone, energies, photons, count, seed=seed, first_order=first_order, water=water)
+            for seed in seeds]
     primary = slab_primary(setup, slab, water, bone, energies, photons, count)
-    mc_primary = np.mean([run[0] for run in runs], axis=0)
-    assert mc_primary[BAND].sum() == pytest.approx(primary[BAND].sum(), rel=0.05)  # a few thousand photons
     reference = [spr_centre_and_profile(run[1], primary) for run in runs]
-    mc_centre = np.mean([r[0] for r in reference])
-    mc_sigma = np.std([r[0] for r in reference], ddof=1) / np.sqrt(len(runs))
-    mc_profile = np.mean([r[1] for r in reference], axis=0)
-    out = render(load_scene(slab_scene(setup, slab, {"csv": SPECTRUM}), base_dir="."), outputs=("intensity",))
+    centres = [r[0] for r in reference]
+    return (np.mean(centres), np.std(centres, ddof=1) / np.sqrt(len(runs)), np.mean([r[1] for r in reference], axis=0),
+            np.mean([run[0] for run in runs], axis=0), primary)
+
+
+def slab_estimate_spr(multiple: bool):
+    """The estimate's SPR at the centre and its profile for the slab with the bone rod (1-pixel cells)."""
+    scene = load_scene(slab_scene(Setup(), Slab(), {"csv": SPECTRUM}, multiple), base_dir=".")
+    out = render(scene, outputs=("intensity",))
     scatter = out["scatter"][0].astype(np.float64)
-    centre, profile = spr_centre_and_profile(scatter, out["intensity"][0] - scatter)
+    return spr_centre_and_profile(scatter, out["intensity"][0] - scatter)
+
+
+def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
+    """A 200 mm water slab (300 x 300 mm across) with a 40 mm bone rod through its centre, 120 kVp,
+    against the Monte Carlo's first order by delta tracking (3 runs of 400,000 photons); the
+    unscattered Monte Carlo image checks the reference's slab geometry against Lambert-Beer."""
+    mc_centre, mc_sigma, mc_profile, mc_primary, primary = slab_monte_carlo_spr((21, 22, 23), first_order=True)
+    assert mc_primary[BAND].sum() == pytest.approx(primary[BAND].sum(), rel=0.05)  # a few thousand photons
+    centre, profile = slab_estimate_spr(multiple=False)
     print(f"slab with bone: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
           f"profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
     assert SLAB_TOLERANCE_CENTRE > 2 * mc_sigma / mc_centre
@@ -291,6 +302,21 @@ def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
     assert abs(2 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE and abs(0.5 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE
     inside = mc_profile > 0.1
     assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < SLAB_TOLERANCE_PROFILE)
+
+
+def test_all_orders_of_scatter_of_a_water_slab_with_a_bone_insert():
+    """The slab with the bone rod against every order of the Monte Carlo (3 runs of 400,000
+    photons), held as the cylinder is; the first order alone is less than half of it."""
+    mc_centre, mc_sigma, mc_profile, _, _ = slab_monte_carlo_spr((41, 42, 43), first_order=False)
+    centre, profile = slab_estimate_spr(multiple=True)
+    first_only, _ = slab_estimate_spr(multiple=False)
+    print(f"slab with bone, all orders: SPR centre {centre:.3f} (first order {first_only:.3f}), Monte Carlo "
+          f"{mc_centre:.3f} +- {mc_sigma:.3f}; profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
+    assert TOLERANCE_TOTAL_CENTRE > 2 * mc_sigma / mc_centre
+    assert abs(centre / mc_centre - 1) < TOLERANCE_TOTAL_CENTRE
+    assert abs(first_only / mc_centre - 1) > TOLERANCE_TOTAL_CENTRE
+    inside = mc_profile > 0.1
+    assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < TOLERANCE_TOTAL_PROFILE)
 
 
 def mesh_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:

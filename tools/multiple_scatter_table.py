@@ -7,8 +7,9 @@ angles) follows each photon, counting its interactions. Photons leaving the far 
 or more interactions are scored on detector planes at several air gaps behind that face, per
 incident photon and mm^2, in rings about the pencil's axis, for slabs of several lateral radii:
 a disc of water about the pencil is convex, so a history whose interaction points and exit all
-lie within the radius is the same in the disc as in the infinite slab, and any other would have
-left through the disc's side (not scored: side exits are left out). For the infinite slab also
+lie within the radius is the same in the disc as in the infinite slab, and any other leaves through the disc's side where its
+path first crosses the radius: scored where its straight line from there meets the detector
+plane (if it has interacted twice by then and heads towards the far face). For the infinite slab also
 the share passing an ideal focused grid, max(0, 1 - ratio |tan a|) (a: the angle to the pencil
 across the strips) for several ratios, and the energies as a fraction of the incident one.
 Nothing here is fitted to the validation phantoms of tests/test_scatter.py.
@@ -45,18 +46,30 @@ ENERGY_FRACTION_EDGES = np.linspace(0.0, 1.0, 21)
 SEED_BASE = 18_000
 
 
+def side_exits(points, directions, ends, energies, reach, thickness: float):
+    """For each of ``LATERAL_RADII_MM``: the photons, still inside its disc (``reach``), whose path
+    from ``points`` to ``ends`` leaves it: where their lines meet the far face's plane (m, 2),
+    directions and energies; those heading away from the far face are lost."""
+    outside = np.hypot(ends[:, 0], ends[:, 2])
+    ahead = directions[:, 1] > 0
+    across = points[:, [0, 2]] + ((thickness - points[:, 1]) / np.where(ahead, directions[:, 1], 1.0))[:, None] \
+        * directions[:, [0, 2]]
+    return [(across[m], directions[m], energies[m]) for m in
+            ((reach <= lateral) & (outside > lateral) & ahead for lateral in LATERAL_RADII_MM)]
+
+
 def slab_exits(energy: float, thickness: float, count: int, seed: int, water: Water):
-    """Positions (n, 2) across the beam, directions (n, 3), energies (n,) and lateral reach (n,),
-    the largest distance from the pencil's axis of their interaction points and exit, of the
-    photons that leave the slab's far face (y = thickness) after two or more interactions; the
-    beam along +y."""
+    """The photons that leave the slab's far face (y = thickness) after two or more interactions
+    (the beam along +y): positions (n, 2) across the beam, directions (n, 3), energies (n,) and
+    lateral reach (n,), the largest distance from the pencil's axis of their interaction points
+    and exit; and per lateral radius the side exits of such photons (``side_exits``)."""
     rng = np.random.default_rng(seed)
     points = np.zeros((count, 3))
     directions = np.tile([0.0, 1.0, 0.0], (count, 1))
     energies = np.full(count, energy)
     orders = np.zeros(count, int)
     reach = np.zeros(count)
-    exits = []
+    exits, sides = [], []
     while len(energies):
         partial = [water.mu(kind, energies) for kind in ("photo", "compton", "rayleigh")]
         total = sum(p.sum(axis=0) for p in partial)
@@ -65,7 +78,11 @@ def slab_exits(energy: float, thickness: float, count: int, seed: int, water: Wa
         with np.errstate(divide="ignore"):
             to_face = np.where(dy > 0, (thickness - points[:, 1]) / dy, np.where(dy < 0, -points[:, 1] / dy, np.inf))
         leaves = flight >= to_face
-        forward = leaves & (dy > 0) & (orders >= 2)
+        twice = orders >= 2
+        ends = points + np.minimum(flight, to_face)[:, None] * directions
+        sides.append(side_exits(points[twice], directions[twice], ends[twice], energies[twice], reach[twice],
+                                thickness))
+        forward = leaves & (dy > 0) & twice
         moved = points[forward] + to_face[forward, None] * directions[forward]
         exits.append((moved[:, [0, 2]], directions[forward], energies[forward],
                       np.maximum(reach[forward], np.hypot(moved[:, 0], moved[:, 2]))))
@@ -84,7 +101,9 @@ def slab_exits(energy: float, thickness: float, count: int, seed: int, water: Wa
         alive = kind > 0  # photoelectric absorption ends the photon
         points, energies, orders, reach = points[alive], energies[alive], orders[alive] + 1, reach[alive]
         directions = rotate(directions[alive], cos[alive], rng)
-    return tuple(np.concatenate(parts) for parts in zip(*exits))
+    per_radius = [tuple(np.concatenate(parts) for parts in zip(*(step[k] for step in sides)))
+                  for k in range(len(LATERAL_RADII_MM))]
+    return tuple(np.concatenate(parts) for parts in zip(*exits)), per_radius
 
 
 def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -98,7 +117,7 @@ def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     spectrum = np.zeros(len(ENERGY_FRACTION_EDGES) - 1)
     if thickness == 0:
         return radial, passing, spectrum
-    across, directions, energies, reach = slab_exits(energy, thickness, count, seed, Water())
+    (across, directions, energies, reach), sides = slab_exits(energy, thickness, count, seed, Water())
     ring_areas = np.pi * np.diff(RADIUS_EDGES_MM**2)
     tan_across = directions[:, 0] / directions[:, 1]  # the strips run along z (the detector's v)
     passes = np.maximum(0.0, 1.0 - GRID_RATIOS[:, None] * np.abs(tan_across)[None, :])
@@ -106,7 +125,10 @@ def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         hit = across + gap * directions[:, [0, 2]] / directions[:, 1:2]
         radius = np.hypot(hit[:, 0], hit[:, 1])
         for k, lateral in enumerate(LATERAL_RADII_MM):
-            radial[g, k] = np.histogram(radius[reach <= lateral], RADIUS_EDGES_MM)[0] / ring_areas / count
+            side_across, side_directions, _ = sides[k]
+            side = np.hypot(*(side_across + gap * side_directions[:, [0, 2]] / side_directions[:, 1:2]).T)
+            radial[g, k] = (np.histogram(radius[reach <= lateral], RADIUS_EDGES_MM)[0]
+                            + np.histogram(side, RADIUS_EDGES_MM)[0]) / ring_areas / count
         everything = np.histogram(radius, RADIUS_EDGES_MM)[0]
         for k, weights in enumerate(passes):
             passed = np.histogram(radius, RADIUS_EDGES_MM, weights=weights)[0]

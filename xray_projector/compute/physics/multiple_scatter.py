@@ -2,20 +2,22 @@
 docs/physics.md, "Multiple scatter").
 
 ``data/multiple_scatter.npz`` (made by tools/multiple_scatter_table.py, a photon-transport Monte
-Carlo of pencil beams entering laterally infinite water slabs normally) holds, per incident
-energy, slab thickness, air gap behind the slab and ideal grid ratio, the photons scattered two
-or more times that reach a detector plane, per incident photon and mm^2, in rings about the
-pencil's axis; and their energies as fractions of the incident one.
+Carlo of pencil beams entering water slabs normally) holds, per incident energy, slab thickness,
+air gap behind the slab and the slab's lateral radius (a disc about the pencil), the photons
+scattered two or more times that reach a detector plane, per incident photon and mm^2, in rings
+about the pencil's axis; the share of them an ideal grid passes per grid ratio; and their
+energies as fractions of the incident one.
 
 At render time each coarse cell's primary ray is such a pencil: its photons (one per pixel of the
-cell) enter a water slab as thick as the cell's path lengths attenuate at each energy group
-(``sum_m mu_m(E) L_m / mu_water(E)``) with the gap from where the cell's body ends to the
-detector, and its kernel, weighed by the detector's response to the scattered energies, is summed
-onto every receiving cell by the distance between the two cells' points on the detector. The
-approximations (docs/physics.md): the ray is taken as normal to its slab, the slab as laterally
-infinite; a grid's transmission is the table's, for directions relative to the pencil's (the
-focal direction where the pencil meets the detector) and averaged over the ring; the scattered
-energies' distribution does not depend on the radius.
+cell) enter a water disc as thick as the cell's path lengths attenuate at each energy group
+(``sum_m mu_m(E) L_m / mu_water(E)``), as wide as the largest disc about the ray inside the body's
+footprint, with the gap from where the cell's body ends to the detector, and its kernel, weighed
+by the detector's response to the scattered energies, is summed onto every receiving cell by the
+distance between the two cells' points on the detector. The approximations (docs/physics.md): the
+ray is taken as normal to its slab, the body about it as that uniform disc; a grid's transmission
+is the infinite slab's, for directions relative to the pencil's (the focal direction where the
+pencil meets the detector) and averaged over the ring; the scattered energies' distribution does
+not depend on the radius.
 """
 
 from __future__ import annotations

@@ -1,0 +1,28 @@
+"""The multiple-scatter kernels' geometry (compute/physics/multiple_scatter.py): how far the body
+reaches about a cell's ray, against a closed form. Their agreement with the Monte Carlo's every
+order is tests/test_scatter.py's test_all_orders_of_scatter_agree_with_the_monte_carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xray_projector.compute.physics.multiple_scatter import lateral_reach
+
+PITCH = 4.0  # mm between cell centres on the detector
+
+
+def test_the_disc_about_a_ray_reaches_the_nearest_edge_of_the_body():
+    """A cylinder's thickness map, its axis along v (the chord 2 sqrt(R^2 - u^2) for |v| <= Y,
+    none beyond): from a ray at (u, v) inside, the largest disc in the footprint reaches
+    min(R - |u|, Y - |v|); the nearest cell the rays miss lies within one pitch beyond that edge,
+    and ``scale`` multiplies the whole."""
+    radius, half_length, scale = 100.0, 60.0, 0.5
+    u, v = (a.ravel() for a in np.meshgrid(np.arange(-40, 41) * PITCH, np.arange(-30, 31) * PITCH))
+    thickness = np.where(np.abs(v) <= half_length, 2 * np.sqrt(np.clip(radius**2 - u**2, 0, None)), 0.0)
+    points = np.stack([u, v, np.zeros_like(u)], 1)
+    reach = lateral_reach(points, thickness, np.full(len(u), scale)) / scale
+    inside = thickness > 0
+    edge = np.minimum(radius - np.abs(u), half_length - np.abs(v))[inside]
+    assert np.all(reach[inside] >= edge - 1e-9)
+    assert np.all(reach[inside] <= edge + PITCH + 1e-9)
+    assert np.isinf(lateral_reach(points[inside], thickness[inside], np.ones(inside.sum()))).all()  # no edge in view
