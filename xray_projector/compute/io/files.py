@@ -133,9 +133,9 @@ def atomic_write(path, writer, overwrite: bool, sync: bool = True) -> Path:
 
 
 class PendingSync:
-    """Files put in place by ``atomic_write(..., sync=False)``, made durable together by
-    ``flush``: every file's fsync (through ``mapper``, e.g. a thread pool's ``map``), then the
-    folder's."""
+    """Files put in place by ``atomic_write(..., sync=False)``, made durable together: ``start``
+    begins the fsyncs of those added so far on a thread pool (they wait on the disk while other
+    work goes on), ``flush`` does the rest, waits for all, then fsyncs the folder."""
 
     def __init__(self):
         self._paths: list[Path] = []
@@ -146,11 +146,23 @@ class PendingSync:
             self._paths.append(Path(path))
         return path
 
-    def flush(self, folder: Path, mapper=map) -> None:
+    def _take(self) -> list[Path]:
         with self._lock:
             paths, self._paths = self._paths, []
-        for _ in mapper(_sync_named, paths):
+        return paths
+
+    def start(self, pool) -> list:
+        """Begin the fsyncs of the files added so far on ``pool`` (a ``ThreadPoolExecutor``);
+        their futures, for ``flush(..., started=)`` to wait for."""
+        return [pool.submit(_sync_named, path) for path in self._take()]
+
+    def flush(self, folder: Path, mapper=map, started=()) -> None:
+        """fsync the files added since ``start``, wait for the ``started`` ones (raising the
+        first error), then fsync ``folder``."""
+        for _ in mapper(_sync_named, self._take()):
             pass
+        for future in started:
+            future.result()
         sync_folder(folder)
 
 

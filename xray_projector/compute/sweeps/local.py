@@ -193,22 +193,24 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
     overwrite = plan.mode != "new"  # a new sweep's folder held no render: an existing file is another writer's
     channels = list(channels) or plan.channels or list(read_exr(folder / exr_name(plan.views[0]))[0])
     written = []
-    if window is not None:
-        shown = preview_channel(channels)
+    with ThreadPoolExecutor(max_workers=max(1, threads)) as syncs:  # fsyncs wait on the disk, not the CPU
+        # The view files' fsyncs run while the previews keep the cores busy.
+        started = pending.start(syncs) if pending is not None else []
+        if window is not None:
+            shown = preview_channel(channels)
 
-        def from_file(k: int) -> np.ndarray:
-            return read_exr(folder / exr_name(plan.views[k]))[0][shown]
+            def from_file(k: int) -> np.ndarray:
+                return read_exr(folder / exr_name(plan.views[k]))[0][shown]
 
-        position = {v: k for k, v in enumerate(plan.views)}
-        for view in plan.kept:
-            window.add(view, from_file(position[view]))
-        image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
-        written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window(), pending)
-    if pending is not None:
-        for view in plan.kept:  # an earlier run's views too: it may have stopped before its own flush
-            pending.add(folder / exr_name(view))
-        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:  # fsyncs wait on the disk, not the CPU
-            pending.flush(folder, pool.map)
+            position = {v: k for k, v in enumerate(plan.views)}
+            for view in plan.kept:
+                window.add(view, from_file(position[view]))
+            image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
+            written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window(), pending)
+        if pending is not None:
+            for view in plan.kept:  # an earlier run's views too: it may have stopped before its own flush
+                pending.add(folder / exr_name(view))
+            pending.flush(folder, syncs.map, started)
     written.append(write_sidecar(folder, scene, plan.views, channels, overwrite))
     sync_folder(folder)  # geometry.json's name on the disk too: the folder is complete
     return written
