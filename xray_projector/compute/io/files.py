@@ -9,8 +9,9 @@ its final name. A sweep's files skip that per-file fsync, which on the 2-core te
 more than encoding the view (docs/benchmarks.md, "Writing while rendering": 7.9 ms a view for
 its EXR and PNG files, OpenEXR's encoding 3.6): they are renamed once their bytes check out,
 and ``PendingSync`` makes them all durable at the end, before ``geometry.json``, the file that
-marks a folder complete (``io.folder``). A crash before that leaves a folder without ``geometry.json`` whose view files
-``--resume`` checks one by one (``io.folder``: a view without a whole file is rendered again).
+marks a folder complete (``io.folder``). A crash before that leaves a folder without
+``geometry.json`` whose view files ``--resume`` checks one by one (``io.folder``: a view without
+a whole file is rendered again).
 """
 
 from __future__ import annotations
