@@ -2,9 +2,10 @@
 
     python bench/writing.py [--device SPEC] [--views 360] [--repeats 5] [--label TEXT]
 
-Three wall-clock times per view, each the median of ``--repeats`` runs after
-a warm-up (the three take turns; this process's CPU time is recorded too), for the heart phantom (sample_scenes/heart_phantom.json, 640x480,
-the command line's default outputs: the line integral, PNG previews, geometry.json):
+Three wall-clock times per view, each the median of ``--repeats`` runs after a
+warm-up (the three take turns; this process's CPU time is recorded too), for the
+heart phantom (sample_scenes/heart_phantom.json, 640x480, the command line's
+default outputs: the line integral, PNG previews, geometry.json):
 
 * ``render``: ``render_sweep`` on one device without files (device work,
   host overhead, read-back);
@@ -167,7 +168,8 @@ def main(argv=None):
     row = {"views": len(views), "repeats": args.repeats, "label": args.label, "exr_backend": exr_backend(),
            **{f"{k}_ms_per_view": v for k, v in per_view.items()},
            **{f"{k}_cpu_ms_per_view": seconds * 1e3 / len(views) for k, seconds in cpu.items()}}
-    row["hidden_share"] = (per_view["render"] + per_view["write"] - per_view["overlapped"]) / max(per_view["write"], 1e-9)
+    hidden = per_view["render"] + per_view["write"] - per_view["overlapped"]
+    row["hidden_share"] = hidden / max(per_view["write"], 1e-9)
     row["write_stage_ms_per_view"] = stage_ms(write_only, len(views))
     print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, write {per_view['write']:.2f}, "
           f"overlapped {per_view['overlapped']:.2f} ms/view; {100 * row['hidden_share']:.0f} % of the writing hidden")
