@@ -54,18 +54,21 @@ def alternated_medians_ms(calls: dict, repeats: int) -> dict:
 
 def scatter_sum(scene, device, multiple: bool):
     """``scatter_view`` of one view alone, from a render's path lengths, with or without multiple
-    scatter: a call to time."""
+    scatter, and the cells' crossings it needs (``reference.cell_crossings``): a call to time."""
     from xray_projector.compute.opencl.device import default_queue
     from xray_projector.compute.opencl.scatter import scatter_view
     from xray_projector.compute.physics.scatter import scatter_tables
+    from xray_projector.compute.reference import cell_crossings
 
     paths = render(scene, device=device, outputs=("path_length",))["path_length.water"][0][None].astype(np.float64)
     imaging = scene.imaging
     tables = scatter_tables([scene.materials["water"].spec], imaging.spectrum, imaging.detector)
     matrix = scene.geometry.matrices[0]
     settings = dataclasses.replace(imaging.scatter, multiple=multiple)
-    return lambda: scatter_view(default_queue(), paths, tables, settings, matrix, scene.geometry.pixel_size,
-                                np.zeros(3))
+    box = np.array([[-SETUP.radius, -SETUP.radius, -SETUP.half_height], [SETUP.radius, SETUP.radius, SETUP.half_height]])
+    cell = settings.cell_for(*scene.geometry.detector)
+    return lambda: scatter_view(default_queue(), paths, tables, settings, matrix, scene.geometry.pixel_size, box,
+                                cell_crossings(scene, 0, cell))
 
 
 def main(argv=None) -> int:

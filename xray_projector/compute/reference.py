@@ -50,6 +50,7 @@ Cost: about 2 s for a 640x480 view of a 460,000-triangle mesh on one core.
 from __future__ import annotations
 
 import operator
+from dataclasses import replace
 
 import numpy as np
 
@@ -57,7 +58,7 @@ from .errors import SceneError
 from .geometry import column_matrices, source_position
 from .shapes.volume import VolumeObject
 
-__all__ = ["reference_fragments", "reference_render", "reference_view"]
+__all__ = ["cell_crossings", "reference_fragments", "reference_render", "reference_view"]
 
 # Rounding moves det[d, a, b] by a few 2**-53 |d| (|a| |b| + |S| |b - a|): in
 # a = V - S and the ray d by |a| |b|, in the source found from P (common to
@@ -173,6 +174,35 @@ def reference_fragments(scene, view_index: int, pixels) -> dict:
     traced["pixels"] = rays
     traced["time"] = time
     return traced
+
+
+def cell_crossings(scene, view_index: int, cell: int) -> np.ndarray:
+    """(Hc * Wc, 2): the first and last crossing (mm from the source) of the triangle meshes along
+    the centre ray of every ``cell`` x ``cell`` pixel cell of one view (the scatter estimate's cells,
+    physics/scatter.py's ``coarse_cells``; inner cells' centres at pixel ``k cell + (cell - 1) / 2``,
+    a cylindrical detector's on its tangent plane), NaN where a ray crosses none. Voxel volumes
+    are not traced."""
+    geometry = scene.geometry
+    columns, lines = -(-geometry.width // cell), -(-geometry.height // cell)
+    to_pixels = np.array([[cell, 0.0, 0.5 * (cell - 1)], [0.0, cell, 0.5 * (cell - 1)], [0.0, 0.0, 1.0]])
+    matrix = np.linalg.inv(to_pixels) @ geometry.matrices[operator.index(view_index)]
+    meshes = [obj for obj in scene.objects if not isinstance(obj, VolumeObject)]
+    crossings = np.full((lines * columns, 2), np.nan)
+    if not meshes:
+        return crossings
+    j, i = np.mgrid[0:lines, 0:columns]
+    rays = np.stack([i.ravel(), j.ravel()], axis=1)
+    coarse = replace(scene, objects=meshes, geometry=replace(geometry, matrices=matrix[None], detector=(columns, lines),
+                                                             times=geometry.times[[view_index]], angles=None,
+                                                             detector_shape="flat", detector_radius=None))
+    traced = _trace(coarse, matrix, float(coarse.geometry.times[0]), rays, columns, lines)
+    ray, depth, owner = traced["hits"]["ray"], traced["hits"]["depth"], traced["hits"]["owner"]
+    opens = np.flatnonzero(owner[:-1] >= 0)  # a segment from crossing k to k + 1 of the same ray
+    opens = opens[ray[opens + 1] == ray[opens]]
+    index = ray[opens]  # _trace's rays are ours, in order
+    np.fmin.at(crossings[:, 0], index, depth[opens])
+    np.fmax.at(crossings[:, 1], index, depth[opens + 1])
+    return crossings
 
 
 def _check_pixels(pixels, width: int, height: int) -> np.ndarray:

@@ -11,15 +11,26 @@ static float table(__global const float *row, float position)
     return row[c] + f * (row[c + 1] - row[c]);
 }
 
-// The thickness (mm) of the body along the rays near the one through x: bilinear between the
-// cells' centres (their rays), 0 beyond the grid's outer centres.
-static float cell_thickness(__global const float4 *emitters, int i, int j, int columns, int lines)
+// The body is what the cells' rays cross: cell c holds its material from depth a to depth b
+// (mm from the source along its ray, its first and last crossings) at density rho = T / (b - a).
+// A point between the rays takes the cells' densities at its own distance from the source,
+// bilinear between the cells' centres (their rays), 0 beyond the grid's outer centres.
+
+// Cell (i, j)'s density over the radial interval [r0, r1]: the share of it inside [a, b] times rho.
+static float cell_density(__global const float4 *spans, int i, int j, int columns, int lines, float r0, float r1)
 {
-    return (i < 0 || j < 0 || i >= columns || j >= lines) ? 0.0f : emitters[j * columns + i].w;
+    if (i < 0 || j < 0 || i >= columns || j >= lines)
+        return 0.0f;
+    const float4 c = spans[j * columns + i];
+    const float lo = fmin(r0, r1), hi = fmax(r0, r1);
+    if (hi - lo < 1e-4f)
+        return (lo >= c.x && lo <= c.y) ? c.z : 0.0f;
+    return c.z * fmax(0.0f, fmin(hi, c.y) - fmax(lo, c.x)) / (hi - lo);
 }
 
-static float thickness_at(float3 x, __global const float4 *emitters, const float4 *rows, int cell, int columns,
-                          int lines)
+// The body's density along a step from distance r0 to r1 of the source, at the cells about x.
+static float density_at(float3 x, float r0, float r1, __global const float4 *spans, const float4 *rows, int cell,
+                        int columns, int lines)
 {
     const float4 h = (float4)(x, 1.0f);
     const float w = dot(rows[2], h);
@@ -28,38 +39,41 @@ static float thickness_at(float3 x, __global const float4 *emitters, const float
     const float b = (dot(rows[1], h) / w - 0.5f * (float)(cell - 1)) / (float)cell;
     const int i = (int)floor(a), j = (int)floor(b);
     const float fa = a - (float)i, fb = b - (float)j;
-    return (1.0f - fb) * ((1.0f - fa) * cell_thickness(emitters, i, j, columns, lines)
-                          + fa * cell_thickness(emitters, i + 1, j, columns, lines))
-         + fb * ((1.0f - fa) * cell_thickness(emitters, i, j + 1, columns, lines)
-                 + fa * cell_thickness(emitters, i + 1, j + 1, columns, lines));
+    return (1.0f - fb) * ((1.0f - fa) * cell_density(spans, i, j, columns, lines, r0, r1)
+                          + fa * cell_density(spans, i + 1, j, columns, lines, r0, r1))
+         + fb * ((1.0f - fa) * cell_density(spans, i, j + 1, columns, lines, r0, r1)
+                 + fa * cell_density(spans, i + 1, j + 1, columns, lines, r0, r1));
 }
 
-// Path (mm) from x0, inside the body, towards target until it leaves the body: the body holds the
-// points within half the local thickness of the mid-plane (each ray's object centred on it, as the
-// emitters are), found by marching MARCH steps and interpolating the crossing.
-static float exit_path(float3 x0, float3 target, __global const float4 *emitters, const float4 *rows,
-                       float3 centre, float3 normal, float slant, int cell, int columns, int lines)
+// Length (mm at full density) of body that a photon from x0 towards target crosses, up to where
+// it leaves the objects' box [low, high]: steps of at most STEP_MM (at most MARCH of them), each
+// step's radial extent taken against the cells' crossings, so that the faces the cells' rays cross
+// are placed within the step and a step may be long.
+static float exit_path(float3 x0, float3 target, float3 source, float3 low, float3 high,
+                       __global const float4 *spans, const float4 *rows, int cell, int columns, int lines)
 {
-    const float3 step = (target - x0) / (float)MARCH;
-    float before = fabs(dot(x0 - centre, normal)) - 0.5f * slant * thickness_at(x0, emitters, rows, cell, columns, lines);
-    for (int s = 1; s <= MARCH; ++s) {
-        const float3 x = x0 + (float)s * step;
-        const float excess = fabs(dot(x - centre, normal)) - 0.5f * slant * thickness_at(x, emitters, rows, cell, columns, lines);
-        if (excess >= 0.0f) {
-            const float crossing = (float)(s - 1) + fmin(1.0f, fmax(0.0f, -before / (excess - before)));
-            return crossing * length(step);
-        }
-        before = excess;
+    const float3 u = normalize(target - x0);
+    const float3 bound = (select(low, high, isgreater(u, (float3)(0.0f))) - x0)
+                         / select(u, (float3)(1e-12f), isless(fabs(u), (float3)(1e-12f)));
+    const float reach = fmax(0.0f, fmin(fmin(bound.x, bound.y), fmin(bound.z, length(target - x0))));
+    const int steps = clamp((int)ceil(reach / STEP_MM), 1, MARCH);
+    const float step = reach / (float)steps;
+    float before = length(x0 - source), crossed = 0.0f;
+    for (int s = 0; s < steps; ++s) {
+        const float after = length(x0 + (float)(s + 1) * step * u - source);
+        crossed += step * density_at(x0 + ((float)s + 0.5f) * step * u, before, after, spans, rows, cell, columns,
+                                     lines);
+        before = after;
     }
-    return length(target - x0);
+    return crossed;
 }
 
 __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                           __global const float4 *receivers,   // (Q) cell centres on the detector (xyz), mm
-                          __global const float4 *emitters,    // (P) slab entry point (xyz) and thickness (w)
+                          __global const float4 *spans,       // (P) first and last crossing, density rho
                           __global const float4 *directions,  // (P) primary ray direction (xyz), photons (w)
                           __global const float *fractions,    // (P, M) L_m / T
-                          __global const float *mu_mix,       // (P, B) the cell's mixed attenuation
+                          __global const float *mu_mix,       // (P, B) the cell's mixture's attenuation
                           __global const float *incoherent,   // (M, B, COS)
                           __global const float *coherent,     // (M, B, COS)
                           __global const float *mu_compton,   // (M, B, COS)
@@ -67,7 +81,8 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                           __global const float *response_coh, // (2, B)
                           __global const float *spectrum,     // (B) photon fractions
                           __global const float *depths,       // (2, K) Gauss nodes and weights on [0, 1]
-                          const float4 source, const float4 e_u, const float4 normal, const float4 centre,
+                          const float4 source, const float4 e_u, const float4 normal,
+                          const float4 low, const float4 high,                    // the objects' box
                           const float4 row0, const float4 row1, const float4 row2, // the view's matrix
                           const int cell, const int columns, const int lines,     // the coarse grid
                           const float pixel_area, const float grid_ratio,
@@ -82,13 +97,15 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
     const float focal_tan = dot(focal, e_u.xyz) / dot(focal, normal.xyz);
     float mean = 0.0f, var = 0.0f;
     for (uint p = 0; p < emitters_count; ++p) {
-        const float thickness = emitters[p].w;
-        if (thickness <= 0.0f)
+        const float4 span = spans[p];
+        if (span.z <= 0.0f)
             continue;
         const float3 d = directions[p].xyz;
+        const float reach = span.y - span.x;
         for (int k = 0; k < DEPTHS; ++k) {
-            const float z = depths[k] * thickness;
-            const float3 offset = target - (emitters[p].xyz + z * d);
+            const float z = depths[k] * reach;  // from the first crossing
+            const float3 at = source.xyz + (span.x + z) * d;
+            const float3 offset = target - at;
             const float r2 = dot(offset, offset);
             const float3 towards = offset * rsqrt(r2);
             const float cos_theta = dot(towards, d);
@@ -98,11 +115,10 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
             float pass = 1.0f;
             if (grid_ratio > 0.0f)
                 pass = fmax(0.0f, 1.0f - grid_ratio * fabs(dot(towards, e_u.xyz) / cos_in - focal_tan));
-            const float geometric = directions[p].w * depths[DEPTHS + k] * thickness * pixel_area * cos_in / r2 * pass;
+            const float geometric = directions[p].w * depths[DEPTHS + k] * reach * span.z * pixel_area * cos_in / r2 * pass;
             if (geometric <= 0.0f)
                 continue;
-            const float exit = exit_path(emitters[p].xyz + z * d, target, emitters, rows, centre.xyz, normal.xyz,
-                                         dot(d, normal.xyz), cell, columns, lines);
+            const float exit = exit_path(at, target, source.xyz, low.xyz, high.xyz, spans, rows, cell, columns, lines);
             const float position = sqrt(fmax(0.0f, 0.5f * (1.0f - cos_theta))) * (float)(COS - 1);
             for (int b = 0; b < ENERGY; ++b) {
                 float incoh = 0.0f, coh = 0.0f, mu_after = 0.0f;
@@ -114,7 +130,7 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                     mu_after += w * table(mu_compton + row, position);
                 }
                 const float mu = mu_mix[p * ENERGY + b];
-                const float arriving = spectrum[b] * geometric * exp(-mu * z);
+                const float arriving = spectrum[b] * geometric * exp(-mu * span.z * z);
                 const float compton = arriving * incoh * exp(-mu_after * exit);
                 const float rayleigh = arriving * coh * exp(-mu * exit);
                 mean += compton * table(response + b * COS, position) + rayleigh * response_coh[b];

@@ -6,17 +6,18 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import detector_frame
-from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, coarse_cells, gauss_depths,
-                               upsample)
+from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, cell_spans, coarse_cells,
+                               gauss_depths, upsample)
 from .device import enqueue_copy, new_buffer
 from .device import kernel as program_kernel
 
 KERNEL_FILE = "scatter.cl"
-MARCH_STEPS = 32  # steps of a scattered ray's search for where it leaves the body
+MARCH_STEPS = 8  # at most this many steps along a scattered photon's way out of the body
+STEP_MM = 50.0  # and none longer (the faces the cells' rays cross are placed within a step)
 
 
 def _kernel(context, groups: int):
-    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}")
+    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}", f"-DSTEP_MM={STEP_MM}f")
     return program_kernel(context, (KERNEL_FILE,), "scatter_sum", options)
 
 
@@ -40,9 +41,11 @@ def cell_rays(matrix: np.ndarray, pixel_size, centres: np.ndarray, centre_point:
 
 
 def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: ScatterSettings, matrix: np.ndarray,
-                 pixel_size, centre_point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 pixel_size, box: np.ndarray, crossings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
-    grid, for path lengths ``paths`` (M, H, W) mm of one view."""
+    grid, for path lengths ``paths`` (M, H, W) mm of one view inside the objects' ``box`` ((2, 3)
+    corners), whose cells' centre rays first and last cross the objects at ``crossings`` ((cells,
+    2) mm from the source, NaN where they cross none: ``reference.cell_crossings``)."""
     import pyopencl as cl
 
     materials, height, width = paths.shape
@@ -52,8 +55,10 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     lengths, counts, flat_centres = lengths.reshape(materials, -1).T, counts.ravel(), centres.reshape(2, -1)
     thickness = lengths.sum(axis=1)
     fractions = lengths / np.where(thickness > 0, thickness, 1.0)[:, None]
-    d, on_detector, middle, frame = cell_rays(np.asarray(matrix, np.float64), pixel_size, flat_centres, centre_point)
-    entry = frame["source"] + (middle - thickness / 2)[:, None] * d
+    box = np.asarray(box, np.float64)
+    d, on_detector, middle, frame = cell_rays(np.asarray(matrix, np.float64), pixel_size, flat_centres, box.mean(axis=0))
+    spans = cell_spans(thickness, crossings, middle)
+    entry = frame["source"] + spans[:, :1] * d
     depths, weights = gauss_depths(np.ones(1))
     mf = cl.mem_flags
 
@@ -68,11 +73,11 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     groups = tables.mu.shape[1]
     _kernel(queue.context, groups)(
         queue, (receivers,), None, mean_buf, var_buf,
-        upload(_float4(on_detector, np.zeros(receivers))), upload(_float4(entry, thickness)),
+        upload(_float4(on_detector, np.zeros(receivers))), upload(np.c_[spans, np.zeros(emitters)]),
         upload(_float4(d, counts)), upload(fractions), upload(fractions @ tables.mu),
         upload(tables.incoherent), upload(tables.coherent), upload(tables.mu_compton), upload(tables.response),
         upload(tables.response_coherent), upload(tables.photons), upload(np.concatenate([depths[0], weights[0]])),
-        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(centre_point),
+        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(box[0]), vector(box[1]),
         *(np.asarray(row, np.float32) for row in np.asarray(matrix, np.float64)),
         np.int32(cell), np.int32(grid_shape[1]), np.int32(grid_shape[0]),
         np.float32(pixel_size[0] * pixel_size[1]), np.float32(settings.grid.ratio if settings.grid else 0.0),

@@ -204,6 +204,20 @@ def gauss_depths(thickness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * t * (nodes[None, :] + 1.0), 0.5 * t * weights[None, :]
 
 
+def cell_spans(thickness: np.ndarray, crossings: np.ndarray, middle: np.ndarray) -> np.ndarray:
+    """(P, 3): where each cell's path lengths ``thickness`` (P,) lie along its centre ray, from
+    ``a`` to ``b`` (mm from the source), and their density ``T / (b - a)``: between the ray's first
+    and last crossings of the objects (``crossings`` (P, 2)); where it crosses none (a voxel volume,
+    a cell whose centre ray passes a silhouette), centred at ``middle`` (P,), the mid-plane. A span
+    shorter than ``T`` (a cell's mean path above its centre ray's) grows about its middle to ``T``."""
+    first, last = np.asarray(crossings, np.float64).T
+    known = np.isfinite(first) & np.isfinite(last)
+    centre = np.where(known, 0.5 * (first + last), middle)
+    width = np.maximum(np.where(known, last - first, 0.0), thickness)
+    density = np.divide(thickness, width, out=np.zeros_like(width), where=width > 0)
+    return np.stack([centre - width / 2, centre + width / 2, density], axis=1)
+
+
 def coarse_cells(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cells of ``cell`` x ``cell`` pixels of (M, H, W) path lengths: their mean path lengths
     (M, Hc, Wc), pixel counts (Hc, Wc) and centres in pixel coordinates (2, Hc, Wc) as (u, v)."""
