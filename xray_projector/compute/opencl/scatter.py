@@ -58,7 +58,6 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     box = np.asarray(box, np.float64)
     d, on_detector, middle, frame = cell_rays(np.asarray(matrix, np.float64), pixel_size, flat_centres, box.mean(axis=0))
     spans = cell_spans(thickness, crossings, middle)
-    entry = frame["source"] + spans[:, :1] * d
     depths, weights = gauss_depths(np.ones(1))
     mf = cl.mem_flags
 
@@ -85,7 +84,7 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     enqueue_copy(queue, mean, mean_buf)
     enqueue_copy(queue, var, var_buf)
     if settings.multiple:  # second and higher orders on the host (physics/multiple_scatter.py)
-        gaps = frame["sdd"] - (entry + thickness[:, None] * d - frame["source"]) @ frame["normal"]
+        gaps = frame["sdd"] - spans[:, 1] * (d @ frame["normal"])  # from where each cell's body ends
         more = tables.multiple.cell_sum(fractions @ tables.mu, thickness, counts, on_detector, gaps, frame["sdd"],
                                         pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0)
         mean, var = mean + more[0], var + more[1]
