@@ -553,9 +553,9 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         default=_SCENE_DEFAULTS["inverse_square"],
     )
     use_scatter: BoolProperty(
-        name="Scatter", description="A first-order scatter estimate from the materials' path lengths, added to "
-        "the primary before noise, and a Scatter image (every material needs a composition; energy-integrating "
-        "detectors only)",
+        name="Scatter", description="A scatter estimate (first order and multiple scatter) from the materials' "
+        "path lengths, added to the primary before noise, and a Scatter image (every material needs a "
+        "composition; energy-integrating detectors only)",
         default=_SCENE_DEFAULTS["use_scatter"],
     )
     scatter_auto_cells: BoolProperty(

@@ -127,7 +127,7 @@ class Settings:
     seed: int = 0
     electronic_noise: float = 0.0  # counts
     inverse_square: bool = False  # with noise: the beam falls off as cos^3 across the detector
-    use_scatter: bool = False  # the engine's first-order scatter estimate, added before noise
+    use_scatter: bool = False  # the engine's scatter estimate (first order and multiple), added before noise
     scatter_auto_cells: bool = True  # the engine's coarse cells: at most 32 along the detector's longer side
     scatter_cell_px: int = 16  # pixels a side of a coarse cell when not automatic
     use_scatter_grid: bool = False  # an anti-scatter grid
