@@ -152,10 +152,11 @@ def writing_table() -> list[str]:
              "hands them over); `overlapped` the command line's path (`render_sweep`: the device thread renders",
              "the next chunk while writer threads write the last ones). Records made before issue 17's writer",
              "(their label says so, or none is given) had `sequential` (render, then `write_results`) instead,",
-             "and their `write only` is sequential minus render. Load: the host's one-minute load average",
-             "before and after (2 cores: 2 is a full host).", "",
-             *table_head("device", "host", "code", "load", "views", "render only", "write only", "overlapped",
-                         "writing hidden")]
+             "and their `write only` is sequential minus render. `write CPU`: the benchmark process's CPU ms",
+             "per view of `write only`, which a busy host's other work changes less than the wall time. Load:",
+             "the host's one-minute load average before and after (2 cores: 2 is a full host).", "",
+             *table_head("device", "host", "code", "load", "views", "render only", "write only", "write CPU",
+                         "overlapped", "writing hidden")]
     for record in records:
         m = record["machine"]
         load_text = (f"{record['load_average_before'][0]:.1f} to {record['load_average_after'][0]:.1f}"
@@ -164,11 +165,12 @@ def writing_table() -> list[str]:
             code = r.get("label") or (WRITER_NOW if "write_stage_ms_per_view" in r else "before issue 17")
             lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {code} | {load_text} | "
                          f"{r['views']} | {r['render_ms_per_view']:.2f} | {r['write_ms_per_view']:.2f} | "
+                         f"{format(r['write_cpu_ms_per_view'], '.2f') if 'write_cpu_ms_per_view' in r else '-'} | "
                          f"{r['overlapped_ms_per_view']:.2f} | {100 * r['hidden_share']:.0f} % |")
     current = [record for record in records if record["results"][0].get("label", "") == ""
                and "write_stage_ms_per_view" in record["results"][0]]
     lines += unmeasured_gpu_row(current, f"| NVIDIA H100 80GB HBM3 (NVIDIA CUDA) | | {WRITER_NOW} | | 360 | "
-                                         "unmeasured | unmeasured | unmeasured | |")
+                                         "unmeasured | unmeasured | unmeasured | unmeasured | |")
     return lines + [""] + writing_stages_table(records)
 
 
