@@ -18,10 +18,18 @@ from xray_projector.compute import load_scene, render  # noqa: E402
 from xray_projector.compute.errors import SceneError  # noqa: E402
 
 SPECTRUM = "sample_scenes/tube_120kvp_2.5mmAl.csv"
-# Issue 18 asks for 10 % at the centre: the estimate is 10-15 % above the Monte Carlo's first-order
-# scatter there (docs/physics.md's table), so the centre is held to 15 %, the profile to 20 %.
-TOLERANCE_CENTRE = 0.15
-TOLERANCE_PROFILE = 0.2
+# Issue 18 asks for 10 % at the centre. The first order is held to its model error against the
+# float64 volume integral (3 %, test_first_order_scatter_equals_the_volume_integral) plus two of the
+# Monte Carlo's standard errors (2.5 % at 60 keV, 6 % at 120 kVp, 5 % with the grid, 9 % for the slab);
+# the profile's 64 mm segments, noisier, to 12 % (the slab's, whose mirrored segments differ by 20 % in
+# the Monte Carlo, to 25 %). Measured (docs/physics.md's table): +1 %, +5 %, -4 % and +13 % (1.4 sigma).
+MODEL_ERROR = 0.03
+TOLERANCE_PROFILE = 0.12
+SLAB_TOLERANCE_PROFILE = 0.25
+
+
+def centre_tolerance(mc_centre: float, mc_sigma: float) -> float:
+    return MODEL_ERROR + 2 * mc_sigma / mc_centre
 
 
 def cylinder_mesh(radius: float, half_height: float, sides: int = 256):
@@ -123,9 +131,9 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     centre, profile = estimated_spr(setup, spectrum, {"cell_px": 1, "multiple": False, **({"grid": grid} if grid else {})})
     print(f"{spectrum}, grid {grid}: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
           f"profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
-    assert TOLERANCE_CENTRE > 2 * mc_sigma / mc_centre  # two standard errors of the Monte Carlo fit inside
-    assert abs(centre / mc_centre - 1) < TOLERANCE_CENTRE
-    assert abs(2 * centre / mc_centre - 1) > TOLERANCE_CENTRE and abs(0.5 * centre / mc_centre - 1) > TOLERANCE_CENTRE
+    tolerance = centre_tolerance(mc_centre, mc_sigma)
+    assert abs(centre / mc_centre - 1) < tolerance
+    assert abs(2 * centre / mc_centre - 1) > tolerance and abs(0.5 * centre / mc_centre - 1) > tolerance
     inside = mc_profile > 0.1  # the segments behind the cylinder
     assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < TOLERANCE_PROFILE)
 
@@ -259,12 +267,6 @@ def slab_primary(setup: Setup, slab: Slab, water: Water, bone: Water, energies, 
     return count * signal.reshape(solid_angle.shape) * solid_angle
 
 
-# Short of issue 18's 10 % / 20 %: the estimate mixes a ray's bone and water uniformly along it and
-# is 25 % above the Monte Carlo at the centre, up to 35 % along the profile (docs/physics.md).
-SLAB_TOLERANCE_CENTRE = 0.3
-SLAB_TOLERANCE_PROFILE = 0.4
-
-
 def slab_monte_carlo_spr(seeds, first_order: bool):
     """``transport_slab``'s SPR at the centre, its standard error over the runs and its profile
     (400,000 photons a run, 120 kVp), and the runs' mean primary image with its Lambert-Beer truth."""
@@ -298,11 +300,62 @@ def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
     centre, profile = slab_estimate_spr(multiple=False)
     print(f"slab with bone: SPR centre {centre:.3f}, Monte Carlo {mc_centre:.3f} +- {mc_sigma:.3f}; "
           f"profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
-    assert SLAB_TOLERANCE_CENTRE > 2 * mc_sigma / mc_centre
-    assert abs(centre / mc_centre - 1) < SLAB_TOLERANCE_CENTRE
-    assert abs(2 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE and abs(0.5 * centre / mc_centre - 1) > SLAB_TOLERANCE_CENTRE
+    tolerance = centre_tolerance(mc_centre, mc_sigma)
+    assert abs(centre / mc_centre - 1) < tolerance
+    assert abs(2 * centre / mc_centre - 1) > tolerance and abs(0.5 * centre / mc_centre - 1) > tolerance
     inside = mc_profile > 0.1
     assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < SLAB_TOLERANCE_PROFILE)
+
+
+# The estimate against the float64 volume integral of first-order scatter (tests/scatter_integral.py):
+# its model error. Measured (docs/physics.md): within 1 % at the centre and 2 % at single pixels,
+# but +4 to +5 % where the rays cross the cylinder's end face (rows 4, 44) or the slab's side face
+# (column 4), the body between the cells' rays interpolated; the integral's 4 mm voxels move it by 1 %.
+TOLERANCE_INTEGRAL = MODEL_ERROR
+TOLERANCE_INTEGRAL_PIXEL = 0.06
+# (column, row): the central 8 x 8 pixels' every other one (summed), then single pixels: rays
+# through the cylinder's end face (row 4), near its sides (columns 14 and 50), beside it (column 4)
+INTEGRAL_CENTRE = [(c, r) for r in range(20, 28, 2) for c in range(28, 36, 2)]
+INTEGRAL_PIXELS = [(32, 4), (32, 44), (14, 24), (50, 30), (4, 24)]
+
+
+def integral_case(body: str):
+    """(scene dict, integral pieces, box) of the cylinder, the water slab or the slab with bone."""
+    from scatter_integral import box_piece, cylinder_piece, slab_pieces
+
+    setup, slab = Setup(), Slab()
+    if body == "cylinder":
+        return (cylinder_scene(setup, 60.0, {"cell_px": 1, "multiple": False}),
+                [cylinder_piece(setup.radius, setup.half_height)], [[-setup.radius] * 3, [setup.radius] * 3])
+    scene = slab_scene(setup, slab, 60.0)
+    pieces = slab_pieces(slab, BONE["composition"], BONE["density"])
+    if body == "water slab":
+        scene["objects"], pieces = scene["objects"][:1], pieces[:1]
+    return scene, pieces, [[-h for h in slab.half], list(slab.half)]
+
+
+@pytest.mark.parametrize("body", ["cylinder", "water slab", "slab with bone"])
+def test_first_order_scatter_equals_the_volume_integral(body):
+    """At 60 keV, 1-pixel cells: the estimate's scatter over the primary against the float64
+    volume integral's (exact chords before and after each 4 mm voxel, xraylib's cross sections
+    on 16 times finer angular tables), summed over the centre and at single pixels."""
+    from scatter_integral import first_order_spr
+
+    scene, pieces, box = integral_case(body)
+    pixels = INTEGRAL_CENTRE + INTEGRAL_PIXELS
+    truth, truth_primary = first_order_spr(Setup(), pieces, box, [60.0], [1.0], pixels, voxel_mm=4.0)
+    out = render(load_scene(scene, base_dir="."), outputs=("intensity",))
+    columns, rows = np.asarray(pixels).T
+    scatter = out["scatter"][0].astype(np.float64)[rows, columns]
+    primary = out["intensity"][0][rows, columns] - scatter
+    # per flat-field photon of 60 keV; the cylinder's mesh is a 256-sided prism
+    np.testing.assert_allclose(primary, truth_primary / 60.0, rtol=2e-3)
+    ratio = (scatter / primary) / (truth / truth_primary)
+    centre = len(INTEGRAL_CENTRE)
+    centre_ratio = scatter[:centre].sum() / primary[:centre].sum() / (truth[:centre].sum() / truth_primary[:centre].sum())
+    print(f"{body}: estimate over the integral, centre {centre_ratio:.4f}, pixels {np.round(ratio[centre:], 4)}")
+    assert abs(centre_ratio - 1) < TOLERANCE_INTEGRAL
+    assert np.all(np.abs(ratio[centre:] - 1) < TOLERANCE_INTEGRAL_PIXEL)
 
 
 def test_all_orders_of_scatter_of_a_water_slab_with_a_bone_insert():
