@@ -114,9 +114,12 @@ def matrix_from_string(text: str) -> np.ndarray:
     return np.array([float(x) for x in text.split()], dtype=np.float64).reshape(3, 4)
 
 
-# The fastest to write on heart phantom views, fsync included (bench/exr_codec.py, docs/benchmarks.md:
-# 45 ms a view against 66 uncompressed and 69-76 for ZIPS/ZIP with OpenEXR on the 2-core CPU), at a
-# quarter of the uncompressed bytes.
+# Heart phantom views, five channels, fsync included (bench/exr_codec.py, docs/benchmarks.md): RLE
+# wrote in 45 ms a view against 66 uncompressed and 69-76 for ZIPS/ZIP with OpenEXR on the Intel
+# 2-core host, at a quarter of the uncompressed bytes. On the AMD EPYC 2-core host uncompressed
+# writes faster (8.9 ms against 13.2; ZIP 21.5, ZIPS 25.5), but at 4.2 times the bytes a 360-view
+# sweep would put 2.2 GB instead of 0.5 on the disk, which its fsyncs and the disk then pay: RLE
+# stays the default.
 EXR_COMPRESSION = "RLE"
 EXR_BACKEND_VARIABLE = "XRAY_PROJECTOR_EXR"  # "builtin" or "openexr" overrides exr_backend()
 
