@@ -3,16 +3,17 @@
 The model, per view (the device sum in kernels/scatter.cl, driven by compute/opencl/scatter.py):
 
 * The detector is cut into coarse cells (``cell_px`` pixels a side). Each cell's primary ray
-  carries the photons of its pixels; along it the object is its path lengths ``L_m`` in one
-  piece, ``T = sum_m L_m`` long with its materials mixed in the proportions ``L_m / T``, centred on
-  the plane through the objects' centre normal to the principal axis (so the air gap to the
-  detector comes from the geometry). The cells' thicknesses make a body symmetric about that plane.
+  carries the photons of its pixels; along it the object is its path lengths ``L_m``,
+  ``T = sum_m L_m`` with its materials mixed in the proportions ``L_m / T``, spread evenly between
+  the first and last crossing of the objects along the cell's centre ray (``cell_spans``). The
+  cells' rays so make the body: a point is inside as far as its distance from the source lies
+  within the crossings of the cells about it.
 * Single scatter: at ``DEPTH_SAMPLES`` Gauss-Legendre depths ``z`` the photons still unscattered,
   ``exp(-mu(E) z)``, scatter into the solid angle of every receiving cell's pixel with the
   materials' differential cross sections from xraylib (``DCS_Compt``: Klein-Nishina times the
   incoherent scattering function; ``DCS_Rayl``: Thomson times the squared form factor), Compton
-  photons at the Compton energy; they leave the body where their ray crosses its surface (marched
-  through the thickness map), attenuated at their new energy by the emitting cell's mixture, and
+  photons at the Compton energy; they cross the body on their way out (marched through the cells'
+  spans), attenuated at their new energy by the emitting cell's mixture, and
   are weighted by the detector's response at that energy.
 * Multiple scatter (second and higher orders, about as much again as the first order behind 200 mm
   of water): pencil-beam kernels of water slabs summed over the cells on the host
