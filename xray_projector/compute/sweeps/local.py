@@ -498,7 +498,8 @@ def render_sweep(
     another render is an error unless ``overwrite``, which removes that
     render's files before the first new one), each view's EXR is written
     atomically as its chunk arrives, previews (unless ``previews=False``)
-    and ``geometry.json`` last. ``resume=True`` (a keyword; needs
+    and ``geometry.json`` last; the files reach the disk together, before
+    ``geometry.json`` (``io.files``, "Durability"). ``resume=True`` (a keyword; needs
     ``return_arrays=False``) completes the sweep a folder holds: the
     recorded views and ``views``, rendering only those without a whole file.
     ``out_dir`` may also be the ``FolderPlan`` of such a check, made by the
