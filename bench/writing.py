@@ -53,8 +53,8 @@ from xray_projector.compute.sweeps.local import render_sweep  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
 
-# Stage -> the functions whose cumulative time it is, as pstats names them (file name ending,
-# function name); the first of each stage found is taken.
+# Stage -> the functions whose cumulative times it sums, as pstats names them (file name ending,
+# function name); a stage none of whose functions ran (the other EXR backend's) is left out.
 STAGES = {
     "EXR encode + write (OpenEXR)": [("~", "<built-in method OpenEXR.write>")],
     "EXR encode (built-in codec)": [("exr_codec.py", "encode")],
