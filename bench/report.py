@@ -641,6 +641,29 @@ def scatter_cost_section() -> list[str]:
                                       "| GPU | - | - | unmeasured | unmeasured | unmeasured | unmeasured | unmeasured |")
 
 
+def scatter_placement_section() -> list[str]:
+    """Issue 18: the scatter cost before and after the first order's material moved between its cells'
+    crossings (bench/scatter_cost.py in both trees in turn; bench/results/scatter_cost_placement-*.json)."""
+    records = load("scatter_cost_placement")
+    lines = [
+        "### Scatter cost with the material between the cells' crossings",
+        "",
+        "`bench/scatter_cost.py` as above, run in two source trees in turn, twice: 1a8e903 (each cell's",
+        "material centred on the mid-plane) and ef4d160 (between its centre ray's first and last crossings,",
+        "found by the float64 reference on the host: part of the first-order sum here). Wall ms per view.",
+        "",
+        *table_head("device", "host", "code", "load", "primary ms", "scatter (difference) ms", "scatter / primary",
+                    "first-order sum ms"),
+    ]
+    for r in records:
+        m = r["machine"]
+        for run in r["runs"]:
+            lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {run['code']} "
+                         f"| {run['load_average']:.1f} | {run['primary_ms']:.0f} | {run['scatter_ms']:.0f} "
+                         f"| {run['scatter_ms'] / run['primary_ms']:.2f} | {run['first_order_sum_ms']:.0f} |")
+    return lines + unmeasured_gpu_row(records, "| GPU | - | - | - | unmeasured | unmeasured | unmeasured | unmeasured |")
+
+
 def focal_spot_section() -> list[str]:
     lines = [
         "## Focal spot cost (issue 18): \"auto\" sample counts",
@@ -820,7 +843,7 @@ def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(), scatter_cost_section(),
-                focal_spot_section(), cylindrical_section()]
+                scatter_placement_section(), focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)
