@@ -159,7 +159,15 @@ def test_all_orders_of_scatter_agree_with_the_monte_carlo(spectrum, grid):
     scatter = {"grid": grid} if grid else {}
     centre, profile = estimated_spr(setup, spectrum, scatter)
     first_only, _ = estimated_spr(setup, spectrum, {**scatter, "multiple": False})
-    print(f"{spectrum}, grid {grid}: SPR centre {centre:.3f} (first order {first_only:.3f}), Monte Carlo, all orders "
+    assert_all_orders_agree(f"{spectrum}, grid {grid}", (centre, first_only, profile), (mc_centre, mc_sigma, mc_profile))
+
+
+def assert_all_orders_agree(label: str, estimate, monte_carlo):
+    """``estimate`` (SPR at the centre, the same without multiple scatter, profile) against the
+    Monte Carlo's every order (SPR at the centre, its standard error, profile)."""
+    centre, first_only, profile = estimate
+    mc_centre, mc_sigma, mc_profile = monte_carlo
+    print(f"{label}: SPR centre {centre:.3f} (first order {first_only:.3f}), Monte Carlo, all orders "
           f"{mc_centre:.3f} +- {mc_sigma:.3f}; profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
     assert TOLERANCE_TOTAL_CENTRE > 2 * mc_sigma / mc_centre
     assert abs(centre / mc_centre - 1) < TOLERANCE_TOTAL_CENTRE
@@ -364,13 +372,7 @@ def test_all_orders_of_scatter_of_a_water_slab_with_a_bone_insert():
     mc_centre, mc_sigma, mc_profile, _, _ = slab_monte_carlo_spr((41, 42, 43), first_order=False)
     centre, profile = slab_estimate_spr(multiple=True)
     first_only, _ = slab_estimate_spr(multiple=False)
-    print(f"slab with bone, all orders: SPR centre {centre:.3f} (first order {first_only:.3f}), Monte Carlo "
-          f"{mc_centre:.3f} +- {mc_sigma:.3f}; profile {np.round(profile, 3)} against {np.round(mc_profile, 3)}")
-    assert TOLERANCE_TOTAL_CENTRE > 2 * mc_sigma / mc_centre
-    assert abs(centre / mc_centre - 1) < TOLERANCE_TOTAL_CENTRE
-    assert abs(first_only / mc_centre - 1) > TOLERANCE_TOTAL_CENTRE
-    inside = mc_profile > 0.1
-    assert np.all(np.abs(profile[inside] / mc_profile[inside] - 1) < TOLERANCE_TOTAL_PROFILE)
+    assert_all_orders_agree("slab with bone", (centre, first_only, profile), (mc_centre, mc_sigma, mc_profile))
 
 
 def mesh_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
