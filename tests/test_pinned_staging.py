@@ -137,10 +137,12 @@ def test_profiled_read_back_is_the_device_to_pinned_copies(opencl_device, mesh_s
 
 
 def test_the_default_is_the_device_rule_and_plain_copies_make_no_pinned_buffers(opencl_device, mesh_scene):
-    """device.uses_pinned_staging: no device stages by default (its docstring gives the H100's wall
-    times); a projector not staging maps nothing."""
+    """device.uses_pinned_staging: GPUs stage by default, CPU devices do not (its docstring gives
+    the H200's wall times); a projector not staging maps nothing."""
+    import pyopencl as cl
+
     projector = Projector(opencl_device)
-    assert projector.pinned_staging is False
+    assert projector.pinned_staging is bool(opencl_device.type & cl.device_type.GPU)
     projector.pinned_staging = False
     projector.render(mesh_scene, views=[0])
     assert projector._pinned is None

@@ -177,16 +177,15 @@ def draws_row_spans(device) -> bool:
 
 
 def uses_pinned_staging(device) -> bool:
-    """Whether the projector copies its images and uploads through host-pinned staging
-    (opencl/staging.py) by default: on no device for now. On an NVIDIA H100 staging cut the
-    heart sweep's device read-back from 193 to 9 ms (360 views), but its wall time rose from
-    1.51 to 1.74 ms per view (mesh scene: 1.58 to 1.76), because the host then copies every
-    image out of the pinned blocks itself, after the device, instead of beside it; on a CPU
-    device (PoCL) the "device" memory is host memory already, so staging only adds that copy
-    (docs/benchmarks.md, "Pinned staging"). ``Projector.pinned_staging = True`` or
-    ``bench/profile_sweep.py --staging on`` use it; it becomes the GPU default once images
-    are read straight into pinned arrays that the render returns."""
-    return False
+    """Whether the projector copies its images, counters and uploads through host-pinned
+    staging (opencl/staging.py) by default: on GPUs. On an NVIDIA H200 (360 views, batches of
+    8, with the copier thread and the batch pipeline) staging took the heart sweep from 1.31 to
+    0.81 ms per view of wall time and the 455k-triangle mesh scene from 0.82 to 0.61: the
+    device's read-back into pageable memory (about 2 GB/s, 150 ms per sweep) falls to 8 ms, and
+    uploads no longer make the host wait for the queue. On a CPU device (PoCL) the "device"
+    memory is host memory already, so staging only adds a copy (docs/benchmarks.md, "Pinned
+    staging"). ``Projector.pinned_staging`` or ``bench/profile_sweep.py --staging`` override it."""
+    return is_gpu(device)
 
 
 def choose_device(spec: str | None = None):
