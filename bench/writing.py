@@ -116,7 +116,11 @@ def stage_ms(run, views: int) -> dict[str, float]:
 
     main = cProfile.Profile()
     folder = Path(tempfile.mkdtemp(prefix="xray-bench-writing-"))
-    threading.setprofile(profile_this_thread)
+    # Python 3.12+ profiles through sys.monitoring, one profiler for every thread at once (a
+    # second one per thread is refused); older Pythons need one per thread.
+    per_thread = sys.version_info < (3, 12)
+    if per_thread:
+        threading.setprofile(profile_this_thread)
     writer_threads, sweeps.WRITER_THREADS = sweeps.WRITER_THREADS, 1
     try:
         main.enable()
@@ -124,7 +128,8 @@ def stage_ms(run, views: int) -> dict[str, float]:
     finally:
         sweeps.WRITER_THREADS = writer_threads
         main.disable()
-        threading.setprofile(None)
+        if per_thread:
+            threading.setprofile(None)
         for profile in profiles:
             profile.disable()
         shutil.rmtree(folder, ignore_errors=True)

@@ -13,6 +13,7 @@ from analytic import circular_geometry, cube_scene_dict
 from xray_projector.compute import cli, load_scene, render, rendering
 from xray_projector.compute.errors import SceneError
 from xray_projector.compute.rendering import check_render_memory
+from xray_projector.compute.sweeps.local import WRITER_THREADS
 
 MEMORY = 4 * 10**9  # this machine's memory, as the tests make the checks see it: one 32768^2 view does not fit
 
@@ -41,8 +42,9 @@ def test_a_detector_too_large_for_this_machine_fails_at_once_naming_field_and_by
     line = one_error_line(capsys.readouterr().err)
     assert code == 2
     # The command line holds three chunks of the one device (rendering, queued, being written),
-    # of 2 views (the whole sweep) each, of 2^30 float32 pixels.
-    assert "field 'detector'" in line and f"{3 * 2 * 4 * 2 ** 30 / 1e9:.3g} GB" in line, line
+    # of 2 views (the whole sweep) each, and two views per writer thread, of 2^30 float32 pixels.
+    held = 3 * 2 + 2 * WRITER_THREADS
+    assert "field 'detector'" in line and f"{held * 4 * 2 ** 30 / 1e9:.3g} GB" in line, line
     assert not out.exists()
 
 
