@@ -737,16 +737,22 @@ class Projector:
         if not self.cull_objects:
             tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
-            tables = [visible_runs(packed, keep) for keep, _ in visible]
+            by_mask = {}  # most views of a batch keep the same objects: one table per set of them
+            for keep, _ in visible:
+                if keep.tobytes() not in by_mask:
+                    by_mask[keep.tobytes()] = visible_runs(packed, keep)
+            tables = [by_mask[keep.tobytes()] for keep, _ in visible]
         blocks = self._moving_blocks(scene, packed, prepared.tessellators, slices, origin)
         return _HostBatch(batch, list(range(start, start + len(batch))), slices, shifts, blocks, params, tables,
                           columns)
 
     def _upload_runs(self, tables: list[tuple[np.ndarray, int]]) -> list[tuple[int, int, int]]:
-        """Each view's visible triangle runs in one buffer: per view (offset, runs, triangles)."""
-        offsets = np.cumsum([0] + [len(t) for t, _ in tables])
-        self._upload("runs", np.concatenate([t for t, _ in tables]))
-        return [(int(offsets[k]), len(t), items) for k, (t, items) in enumerate(tables)]
+        """Each view's visible triangle runs in one buffer, a table shared by several views
+        (``_host_batch``) once: per view (offset, runs, triangles)."""
+        distinct = list({id(table): table for table, _ in tables}.values())
+        offsets = dict(zip(map(id, distinct), np.cumsum([0] + [len(t) for t in distinct]).tolist()))
+        self._upload("runs", np.concatenate(distinct))
+        return [(offsets[id(t)], len(t), items) for t, items in tables]
 
     def _tessellators(self, scene, packed, origin) -> dict:
         """Device tessellation of the moving NURBS objects, when enabled:
