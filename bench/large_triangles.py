@@ -8,8 +8,8 @@ kernels/rasterize.cl defers a triangle whose bounding box holds more than
 (60k NURBS triangles, about 5 fragments each, some of them long and thin) rasterizing costs
 several times more per fragment than on the 455k-triangle mesh scene, which points at work-items
 of one wave looping over bounding boxes of very different sizes. This benchmark builds the
-projector with each threshold (a build option added to the projector's own; the package keeps its
-default) and reports the device ms per view of each stage, median of ``--repeats`` profiled renders
+projector with each threshold (the device rule ``large_triangle_pixels`` replaced while it is made;
+the package keeps its default) and reports the device ms per view of each stage, median of ``--repeats`` profiled renders
 after a warm-up, and whether the images equal those of the default threshold bit for bit.
 
 Writes bench/results/large_triangles-<device>.json.
@@ -30,23 +30,20 @@ from scenes import heart_scene_dict  # noqa: E402
 
 from xray_projector.compute import load_scene  # noqa: E402
 from xray_projector.compute.opencl import projector as projector_module  # noqa: E402
+from xray_projector.compute.opencl.device import choose_device, large_triangle_pixels  # noqa: E402
 
 HEART = Path(__file__).resolve().parent.parent / "sample_scenes" / "heart_phantom.json"
-DEFAULT_THRESHOLD = 256  # kernels/rasterize.cl's LARGE_TRIANGLE_PIXELS
 
 
 def projector_with_threshold(device, threshold: int):
-    """A profiling Projector whose program is built with LARGE_TRIANGLE_PIXELS = ``threshold``."""
-    build = projector_module.build_program
-
-    def with_threshold(context, names, options=()):
-        return build(context, names, (*options, f"-DLARGE_TRIANGLE_PIXELS={threshold}"))
-
-    projector_module.build_program = with_threshold
+    """A profiling Projector built with LARGE_TRIANGLE_PIXELS = ``threshold`` (the device rule
+    ``large_triangle_pixels`` replaced while it is made)."""
+    rule = projector_module.large_triangle_pixels
+    projector_module.large_triangle_pixels = lambda _device: threshold
     try:
         return projector_module.Projector(device, profile=True)
     finally:
-        projector_module.build_program = build
+        projector_module.large_triangle_pixels = rule
 
 
 def stage_ms_per_view(projector, scene, views, repeats: int) -> tuple[dict, np.ndarray]:
@@ -67,10 +64,10 @@ def main(argv=None):
     thresholds = [int(t) for t in args.thresholds.split(",")]
     scenes = {"heart": load_scene(HEART), "mesh": load_scene(heart_scene_dict(resolution=100, views=args.views))}
     rows, truth = [], {}
-    device = None
-    for threshold in [DEFAULT_THRESHOLD] + [t for t in thresholds if t != DEFAULT_THRESHOLD]:
-        projector = projector_with_threshold(device or args.device, threshold)
-        device = projector.device
+    device = choose_device(args.device)
+    default = large_triangle_pixels(device)
+    for threshold in [default] + [t for t in thresholds if t != default]:
+        projector = projector_with_threshold(device, threshold)
         for name, scene in scenes.items():
             views = list(range(min(args.views, scene.geometry.views)))
             stages, image = stage_ms_per_view(projector, scene, views, args.repeats)

@@ -257,6 +257,21 @@ def test_a_batch_redrawn_after_the_next_one_was_enqueued_gives_the_same_images(p
     small.release_staging()
 
 
+def test_the_large_triangle_threshold_changes_no_pixel(monkeypatch):
+    """device.large_triangle_pixels picks which kernel draws a triangle, not what it draws:
+    the default threshold and 16 (most of this scene's triangles then go to rasterize_large)
+    give the same images."""
+    from xray_projector.compute.opencl import projector as projector_module
+
+    scene = organ_like_scene()
+    outputs = ("line_integral", "path_length")
+    default = Projector(strategy="local").render(scene, outputs=outputs)
+    monkeypatch.setattr(projector_module, "large_triangle_pixels", lambda _device: 16)
+    small = Projector(strategy="local").render(scene, outputs=outputs)
+    for key in default:
+        np.testing.assert_array_equal(small[key], default[key])
+
+
 def test_long_pixel_lists_use_scratch_and_match_private_sort():
     scene = organ_like_scene(views=1)
     short = Projector(strategy="local", private_capacity=2)  # forces the scratch path almost everywhere

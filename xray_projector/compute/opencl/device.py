@@ -176,6 +176,14 @@ def draws_row_spans(device) -> bool:
     return not is_gpu(device)
 
 
+def large_triangle_pixels(device) -> int:
+    """The bounding-box area (pixels) above which the rasterizer draws a triangle with a
+    work-group rather than one work-item (kernels/rasterize.cl, LARGE_TRIANGLE_PIXELS): 256 on
+    every device, the value the kernels were tuned with (bench/large_triangles.py measures
+    others; the images are the same whichever path draws a triangle)."""
+    return 256
+
+
 def uses_pinned_staging(device) -> bool:
     """Whether the projector copies its images, counters and uploads through host-pinned
     staging (opencl/staging.py) by default: on GPUs. On an NVIDIA H200 (360 views, batches of

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .blas_threads import one_blas_thread_on_cpu
-from .device import (build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, new_kernel, rasterize_strategy,
-                     uses_pinned_staging)
+from .device import (build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, large_triangle_pixels,
+                     new_kernel, rasterize_strategy, uses_pinned_staging)
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
@@ -474,7 +474,8 @@ class Projector:
         self.private_capacity = int(private_capacity)
         if depth_precision not in ("float", "double"):
             raise ValueError(f"depth_precision must be 'float' or 'double', not {depth_precision!r}")
-        options = [f"-DPRIVATE_CAPACITY={self.private_capacity}"]
+        options = [f"-DPRIVATE_CAPACITY={self.private_capacity}",
+                   f"-DLARGE_TRIANGLE_PIXELS={large_triangle_pixels(self.device)}"]
         if depth_precision == "double":
             options.append("-DDEPTH_DOUBLE")
         if draws_row_spans(self.device):
