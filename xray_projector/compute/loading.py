@@ -179,7 +179,7 @@ def _read_imaging(top: Fields, energy_keV: float, materials: dict, geometry: Geo
     if inverse_square and n0 is None:
         log.warning("%s: the beam's fall-off changes only the noise, and without 'n0' the images are noise-free",
                     top.label("inverse_square"))
-    scatter = scatter_from_spec(top.value("scatter"), top.label("scatter"))
+    scatter = scatter_from_spec(top.value("scatter"), top.label("scatter"), spectrum, detector)
     return Imaging(spectrum, detector, n0, seed, inverse_square, _heel_weights(spectrum, geometry, top.label("spectrum")),
                    scatter)
 

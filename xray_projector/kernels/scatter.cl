@@ -81,11 +81,14 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                           __global const float *response_coh, // (2, B)
                           __global const float *spectrum,     // (B) photon fractions
                           __global const float *depths,       // (2, K) Gauss nodes and weights on [0, 1]
+                          __global const float *grid_mu,      // penetrable strips: (2, B, COS) strip, interspace
+                                                              // mu at the Compton energy, then (2, B) at E_b
                           const float4 source, const float4 e_u, const float4 normal,
                           const float4 low, const float4 high,                    // the objects' box
                           const float4 row0, const float4 row1, const float4 row2, // the view's matrix
                           const int cell, const int columns, const int lines,     // the coarse grid
-                          const float pixel_area, const float grid_ratio,
+                          const float pixel_area,
+                          const float4 grid,  // ratio, then the strips' pitch, thickness, height (0: opaque)
                           const uint receivers_count, const uint emitters_count, const uint materials)
 {
     const float4 rows[3] = {row0, row1, row2};
@@ -113,8 +116,9 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
             if (cos_theta <= 1e-3f || cos_in <= 0.0f)
                 continue;  // backwards: the slab sends it away from the detector
             float pass = 1.0f;
-            if (grid_ratio > 0.0f)
-                pass = fmax(0.0f, 1.0f - grid_ratio * fabs(dot(towards, e_u.xyz) / cos_in - focal_tan));
+            const float tan_across = dot(towards, e_u.xyz) / cos_in - focal_tan;
+            if (grid.x > 0.0f && grid.z <= 0.0f)  // opaque strips
+                pass = fmax(0.0f, 1.0f - grid.x * fabs(tan_across));
             const float geometric = directions[p].w * depths[DEPTHS + k] * reach * span.z * pixel_area * cos_in / r2 * pass;
             if (geometric <= 0.0f)
                 continue;
@@ -131,8 +135,16 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                 }
                 const float mu = mu_mix[p * ENERGY + b];
                 const float arriving = spectrum[b] * geometric * exp(-mu * span.z * z);
-                const float compton = arriving * incoh * exp(-mu_after * exit);
-                const float rayleigh = arriving * coh * exp(-mu * exit);
+                float compton = arriving * incoh * exp(-mu_after * exit);
+                float rayleigh = arriving * coh * exp(-mu * exit);
+                if (grid.z > 0.0f) {  // penetrable strips, each photon at its energy
+                    const float secant = 1.0f / dot(towards, focal);
+                    const uint coherent_mu = 2 * ENERGY * COS + b;
+                    compton *= strip_transmission(tan_across, secant, table(grid_mu + b * COS, position),
+                                                  table(grid_mu + (ENERGY + b) * COS, position), grid.yzw);
+                    rayleigh *= strip_transmission(tan_across, secant, grid_mu[coherent_mu],
+                                                   grid_mu[coherent_mu + ENERGY], grid.yzw);
+                }
                 mean += compton * table(response + b * COS, position) + rayleigh * response_coh[b];
                 var += compton * table(response + (ENERGY + b) * COS, position) + rayleigh * response_coh[ENERGY + b];
             }

@@ -7,18 +7,18 @@ import numpy as np
 
 from ..geometry import detector_frame
 from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, cell_spans, coarse_cells,
-                               gauss_depths, upsample)
+                               emitting_rays, gauss_depths, grid_arguments, upsample)
 from .device import enqueue_copy, new_buffer
 from .device import kernel as program_kernel
 
-KERNEL_FILE = "scatter.cl"
+KERNEL_FILES = ("grid.cl", "scatter.cl")
 MARCH_STEPS = 8  # at most this many steps along a scattered photon's way out of the body
 STEP_MM = 50.0  # and none longer (the faces the cells' rays cross are placed within a step)
 
 
 def _kernel(context, groups: int):
     options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}", f"-DSTEP_MM={STEP_MM}f")
-    return program_kernel(context, (KERNEL_FILE,), "scatter_sum", options)
+    return program_kernel(context, KERNEL_FILES, "scatter_sum", options)
 
 
 def _float4(xyz: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -41,11 +41,12 @@ def cell_rays(matrix: np.ndarray, pixel_size, centres: np.ndarray, centre_point:
 
 
 def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: ScatterSettings, matrix: np.ndarray,
-                 pixel_size, box: np.ndarray, crossings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 pixel_size, box: np.ndarray, trace) -> tuple[np.ndarray, np.ndarray]:
     """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
     grid, for path lengths ``paths`` (M, H, W) mm of one view inside the objects' ``box`` ((2, 3)
-    corners), whose cells' centre rays first and last cross the objects at ``crossings`` ((cells,
-    2) mm from the source, NaN where they cross none: ``reference.cell_crossings``)."""
+    corners). Each cell receives at its centre and emits along its ``emitting_rays`` ray, whose
+    first and last crossings of the objects ``trace`` gives ((n, 2) pixels -> (n, 2) mm from the
+    source, NaN where a ray crosses none: ``reference.pixel_crossings``)."""
     import pyopencl as cl
 
     materials, height, width = paths.shape
@@ -56,8 +57,11 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     thickness = lengths.sum(axis=1)
     fractions = lengths / np.where(thickness > 0, thickness, 1.0)[:, None]
     box = np.asarray(box, np.float64)
-    d, on_detector, middle, frame = cell_rays(np.asarray(matrix, np.float64), pixel_size, flat_centres, box.mean(axis=0))
-    spans = cell_spans(thickness, crossings, middle)
+    matrix = np.asarray(matrix, np.float64)
+    _, on_detector, _, frame = cell_rays(matrix, pixel_size, flat_centres, box.mean(axis=0))
+    pixels, seen, photons = emitting_rays(paths, cell)
+    d, _, middle, _ = cell_rays(matrix, pixel_size, pixels.T.astype(np.float64), box.mean(axis=0))
+    spans = cell_spans(seen, trace(pixels), middle)
     depths, weights = gauss_depths(np.ones(1))
     mf = cl.mem_flags
 
@@ -70,24 +74,26 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     mean_buf, var_buf = (new_buffer(queue.context, mf.WRITE_ONLY, mean.nbytes) for _ in range(2))
     vector = lambda v: np.array([*v, 0.0], dtype=np.float32)  # noqa: E731 - a float4 argument
     groups = tables.mu.shape[1]
+    grid, grid_mu = grid_arguments(settings.grid, tables.energies)
     _kernel(queue.context, groups)(
         queue, (receivers,), None, mean_buf, var_buf,
         upload(_float4(on_detector, np.zeros(receivers))), upload(np.c_[spans, np.zeros(emitters)]),
-        upload(_float4(d, counts)), upload(fractions), upload(fractions @ tables.mu),
+        upload(_float4(d, photons)), upload(fractions), upload(fractions @ tables.mu),
         upload(tables.incoherent), upload(tables.coherent), upload(tables.mu_compton), upload(tables.response),
         upload(tables.response_coherent), upload(tables.photons), upload(np.concatenate([depths[0], weights[0]])),
+        upload(grid_mu),
         vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(box[0]), vector(box[1]),
-        *(np.asarray(row, np.float32) for row in np.asarray(matrix, np.float64)),
+        *(np.asarray(row, np.float32) for row in matrix),
         np.int32(cell), np.int32(grid_shape[1]), np.int32(grid_shape[0]),
-        np.float32(pixel_size[0] * pixel_size[1]), np.float32(settings.grid.ratio if settings.grid else 0.0),
+        np.float32(pixel_size[0] * pixel_size[1]), grid.astype(np.float32),
         np.uint32(receivers), np.uint32(emitters), np.uint32(materials))
     enqueue_copy(queue, mean, mean_buf)
     enqueue_copy(queue, var, var_buf)
     if settings.multiple:  # second and higher orders on the host (physics/multiple_scatter.py)
         gaps = frame["sdd"] - spans[:, 1] * (d @ frame["normal"])  # from where each cell's body ends
         more = tables.multiple.cell_sum(fractions @ tables.mu, thickness, counts, on_detector, gaps, frame["sdd"],
-                                        pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0)
+                                        pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0,
+                                        settings.penetrable_grid)
         mean, var = mean + more[0], var + more[1]
-    behind_grid = settings.primary_transmission  # the interspace passes scatter as it passes the primary
-    return tuple(behind_grid * upsample(a.reshape(grid_shape).astype(np.float64), centres, width, height)
+    return tuple(settings.interspace_share * upsample(a.reshape(grid_shape).astype(np.float64), centres, width, height)
                  for a in (mean, var))

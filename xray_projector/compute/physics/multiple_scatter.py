@@ -78,16 +78,22 @@ class MultipleScatterTables:
     lateral_radii: np.ndarray
     grid_ratios: np.ndarray
     radii: np.ndarray  # (r,) ring centres, mm
+    energies: np.ndarray  # (B,) keV
+    energy_fractions: np.ndarray  # (B, T, F) the scattered photons' energies as fractions of E_b, histogram
+    fraction_centres: np.ndarray  # (F,)
 
-    def cell_sum(self, mu_mix, thickness, photons, points, gaps, sdd: float, pixel_area: float, grid_ratio: float):
+    def cell_sum(self, mu_mix, thickness, photons, points, gaps, sdd: float, pixel_area: float, grid_ratio: float,
+                 strips=None):
         """(mean, variance) (Q,) of the multiply scattered signal in one pixel of each receiving
         cell, from emitting cells of mixed attenuation ``mu_mix`` (P, B) 1/mm over ``thickness``
         (P,) mm carrying ``photons`` (P,); ``points`` (P, 3): the cells' primary rays on the
         detector (receivers and emitters alike), ``gaps`` (P,) mm from each cell's body to it
-        along the principal axis, ``sdd`` the source's distance to the detector."""
+        along the principal axis, ``sdd`` the source's distance to the detector; ``strips``: a
+        grid with penetrable strips (``transmission(tan_across, energies)``), else opaque ones."""
         thickness = np.asarray(thickness, np.float64)
         reach = lateral_reach(points, thickness, (sdd - gaps - thickness / 2) / sdd)
-        profiles = self._profiles(mu_mix, thickness, gaps, reach, grid_ratio) * np.asarray(photons, np.float64)[None, :, None]
+        passing = self._grid_shares(grid_ratio, strips)
+        profiles = self._profiles(mu_mix, thickness, gaps, reach, passing) * np.asarray(photons, np.float64)[None, :, None]
         out = np.zeros((2, len(points)))
         for start in range(0, len(points), EMITTER_BLOCK):
             block = slice(start, start + EMITTER_BLOCK)
@@ -99,11 +105,26 @@ class MultipleScatterTables:
                            + f * np.take_along_axis(profile, upper, axis=1)).sum(axis=0)
         return out[0] * pixel_area, out[1] * pixel_area
 
-    def _profiles(self, mu_mix, thickness, gaps, reach, grid_ratio: float) -> np.ndarray:
-        """(2, P, r) mean and variance weighted photons per mm^2 per incident photon of each
-        emitting cell, the energy groups summed."""
+    def _grid_shares(self, grid_ratio: float, strips) -> np.ndarray:
+        """(B, T, G, r) the share of the multiply scattered photons a grid passes: the table's ideal
+        grid's, interpolated in the ratio. Penetrable strips pass, at the scattered energies, what
+        they pass of photons at the one angle tan a = (1 - share) / ratio that the ideal grid passes
+        as much of as it passes of the ring (the table keeps no angles): the ideal share again
+        where the strips are thin and opaque."""
         r0, r1, fr = bracket(self.grid_ratios, grid_ratio)
-        passing = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]  # (B, T, G, r)
+        ideal = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]
+        if strips is None or grid_ratio <= 0:
+            return ideal
+        tan_across = (1.0 - ideal) / grid_ratio
+        energies = self.energies[:, None] * self.fraction_centres[None, :]  # (B, F)
+        passed = strips.transmission(tan_across[..., None], energies[:, None, None, None, :])  # (B, T, G, r, F)
+        weights = self.energy_fractions[:, :, None, None, :]
+        totals = weights.sum(axis=-1)
+        return np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
+
+    def _profiles(self, mu_mix, thickness, gaps, reach, passing) -> np.ndarray:
+        """(2, P, r) mean and variance weighted photons per mm^2 per incident photon of each
+        emitting cell, the energy groups summed; ``passing`` (B, T, G, r) the grid's shares."""
         kernels = self.radial * passing[:, :, :, None, :]  # (B, T, G, L, r)
         weighted = kernels[None] * self.weights[:, :, :, None, None, None]  # (2, B, T, G, L, r)
         water = np.asarray(mu_mix) * thickness[:, None] / self.water_mu[None, :]  # (P, B)
@@ -141,4 +162,5 @@ def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleSc
     return MultipleScatterTables(at_energies(table["radial"]), at_energies(table["grid_passing"]), weights,
                                  np.asarray(photons, np.float64), np.asarray(water_mu, np.float64),
                                  table["thicknesses_mm"], table["gaps_mm"], table["lateral_radii_mm"],
-                                 table["grid_ratios"], 0.5 * (radii[1:] + radii[:-1]))
+                                 table["grid_ratios"], 0.5 * (radii[1:] + radii[:-1]), np.asarray(energies, np.float64),
+                                 fractions, centres)

@@ -20,7 +20,9 @@ The model, per view (the device sum in kernels/scatter.cl, driven by compute/ope
   (physics/multiple_scatter.py), unless ``multiple`` is false.
 * An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
   ``primary_transmission`` and a photon arriving at angle ``alpha`` to the focal direction, in the
-  plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``.
+  plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``; with
+  ``strip_um`` its strips are penetrable (physics/grid.py, each photon at its energy) and the
+  primary's transmission follows from them.
 
 Only energy-integrating detectors; the heel effect's spectral weights and the beam's fall-off
 (``inverse_square``) change the primary only.
@@ -35,8 +37,9 @@ import numpy as np
 
 from ..checks import Field, Fields, FieldSet
 from ..errors import SceneError
-from .materials import material_from_spec
-from .multiple_scatter import MultipleScatterTables, multiple_scatter_tables
+from .grid import Strips, strip_transmission, strips_of
+from .materials import MaterialSpec, material_from_spec
+from .multiple_scatter import MultipleScatterTables, kernel_table, multiple_scatter_tables
 
 DEPTH_SAMPLES = 4  # Gauss-Legendre depths along each cell's primary ray
 COS_SAMPLES = 256  # the angular tables' samples of theta in [0, pi] (cos_grid)
@@ -57,17 +60,40 @@ SCATTER_FIELDS = FieldSet(
 GRID_FIELDS = FieldSet(
     "grid",
     Field("ratio", "strip height over interspace width, `> 0`", required=True),
-    Field("lines_per_cm", "strip density (lines per cm), `> 0`; recorded: the geometric model depends on the "
-                          "ratio alone (no septal penetration)", required=True),
-    Field("primary_transmission", "fraction of the primary passing the grid, in (0, 1]", default=0.7),
+    Field("lines_per_cm", "strip density (lines per cm), `> 0`; without `strip_um` recorded only (the geometric "
+                          "model depends on the ratio alone)", required=True),
+    Field("primary_transmission", "fraction of the primary passing the grid, in (0, 1]; default 0.7 without "
+                                  "`strip_um`, with it given by the strips (not to be given)"),
+    Field("strip_um", "strip thickness, um, `> 0` and below the pitch: strips that photons penetrate (docs/physics.md, "
+                      "\"Septal penetration\"); absent: opaque strips"),
+    Field("strip_material", "the strips' material, a material spec (as `materials` entries); with `strip_um`",
+          default={"composition": "Pb", "density": 11.35}),
+    Field("interspace_material", "the interspace's material (e.g. `{\"database\": \"air\"}` or aluminium, "
+                                 "`{\"composition\": \"Al\", \"density\": 2.7}`); with `strip_um`",
+          default={"database": "air"}),
 )
+GEOMETRIC_PRIMARY_TRANSMISSION = 0.7  # a typical grid's, for opaque strips when none is given
 
 
 @dataclass(frozen=True)
 class Grid:
     ratio: float
     lines_per_cm: float
-    primary_transmission: float = 0.7
+    primary_transmission: float = GEOMETRIC_PRIMARY_TRANSMISSION
+    strip_um: float | None = None  # None: opaque strips
+    strip_material: MaterialSpec | None = None
+    interspace_material: MaterialSpec | None = None
+
+    @property
+    def strips(self) -> Strips | None:
+        return None if self.strip_um is None else strips_of(self.ratio, self.lines_per_cm, self.strip_um)
+
+    def transmission(self, tan_across, strip_energies, space_energies=None, secant=None) -> np.ndarray:
+        """The penetrable strips' share passed of photons at ``tan_across`` of the given energies
+        (keV) in the strips and (default the same) in the interspace."""
+        space = strip_energies if space_energies is None else space_energies
+        return strip_transmission(tan_across, self.strip_material.mu(strip_energies),
+                                  self.interspace_material.mu(space), self.strips, secant)
 
 
 @dataclass(frozen=True)
@@ -80,32 +106,78 @@ class ScatterSettings:
     def primary_transmission(self) -> float:
         return 1.0 if self.grid is None else self.grid.primary_transmission
 
+    @property
+    def penetrable_grid(self) -> Grid | None:
+        return self.grid if self.grid is not None and self.grid.strips is not None else None
+
+    @property
+    def interspace_share(self) -> float:
+        """What multiplies the scattered photons behind opaque strips: the interspace passes them as
+        it passes the primary. Penetrable strips' transmission is in the sums themselves."""
+        return 1.0 if self.grid is None or self.penetrable_grid else self.grid.primary_transmission
+
     def cell_for(self, width: int, height: int) -> int:
         return self.cell_px or max(1, math.ceil(max(width, height) / 32))
 
 
-def scatter_from_spec(spec, where: str) -> ScatterSettings | None:
-    """The imaging settings' ``"scatter"`` object (``None`` or ``enabled: false``: no scatter)."""
+def scatter_from_spec(spec, where: str, spectrum, detector) -> ScatterSettings | None:
+    """The imaging settings' ``"scatter"`` object (``None`` or ``enabled: false``: no scatter);
+    ``spectrum`` and ``detector`` weigh penetrable strips' primary transmission."""
     if spec is None:
         return None
     fields = Fields(spec, where, SCATTER_FIELDS)
     enabled = fields.flag("enabled")
     cell = fields.integer("cell_px", minimum=1) if fields.has("cell_px") else None
-    grid = _grid_from_spec(fields.value("grid"), fields.label("grid")) if fields.has("grid") else None
     multiple = fields.flag("multiple")
+    grid = None
+    if fields.has("grid"):
+        grid = _grid_from_spec(fields.value("grid"), fields.label("grid"), spectrum, detector)
+        if multiple:
+            _check_ratio_in_table(grid.ratio, f"{fields.label('grid')}: field 'ratio'")
     fields.report_unused()
     return ScatterSettings(cell, grid, multiple) if enabled else None
 
 
-def _grid_from_spec(spec, where: str) -> Grid:
+def _check_ratio_in_table(ratio: float, label: str) -> None:
+    """The multiple-scatter kernels hold grid shares up to their largest ratio: none is guessed beyond."""
+    largest = float(kernel_table()["grid_ratios"][-1])
+    if ratio > largest:
+        raise SceneError(f"{label}: {ratio:g} lies above {largest:g}, the largest grid ratio of the multiple-scatter "
+                         "tables; give one up to it or set 'multiple': false (first order only)")
+
+
+def _grid_from_spec(spec, where: str, spectrum, detector) -> Grid:
     fields = Fields(spec, where, GRID_FIELDS)
     ratio = fields.number("ratio", positive=True)
     lines = fields.number("lines_per_cm", positive=True)
-    transmission = fields.number("primary_transmission", positive=True)
-    if transmission > 1:
-        raise SceneError(f"{fields.label('primary_transmission')}: must lie in (0, 1], found {transmission}")
+    if fields.has("strip_um"):
+        grid = _penetrable_grid(fields, ratio, lines, spectrum, detector)
+    else:
+        transmission = fields.number("primary_transmission", positive=True)
+        transmission = GEOMETRIC_PRIMARY_TRANSMISSION if transmission is None else transmission
+        if transmission > 1:
+            raise SceneError(f"{fields.label('primary_transmission')}: must lie in (0, 1], found {transmission}")
+        grid = Grid(ratio, lines, transmission)
     fields.report_unused()
-    return Grid(ratio, lines, transmission)
+    return grid
+
+
+def _penetrable_grid(fields: Fields, ratio: float, lines: float, spectrum, detector) -> Grid:
+    """A grid of ``strip_um`` strips; its primary transmission is theirs at normal incidence,
+    weighted over the spectrum by the flat field's detected signal."""
+    strip = fields.number("strip_um", positive=True)
+    pitch_um = 1e4 / lines
+    if strip >= pitch_um:
+        raise SceneError(f"{fields.label('strip_um')}: {strip:g} leaves no interspace in a pitch of {pitch_um:g} um "
+                         f"({lines:g} lines per cm)")
+    if fields.has("primary_transmission"):
+        raise SceneError(f"{fields.label('primary_transmission')}: follows from 'strip_um'; give one of the two")
+    materials = {name: material_from_spec(name, fields.value(name), fields.where)
+                 for name in ("strip_material", "interspace_material")}
+    grid = Grid(ratio, lines, 1.0, strip, materials["strip_material"], materials["interspace_material"])
+    signal = detector.response(spectrum)[0][0] * spectrum.fractions
+    primary = float(np.dot(signal, grid.transmission(0.0, spectrum.energies_keV)) / signal.sum())
+    return Grid(ratio, lines, primary, strip, grid.strip_material, grid.interspace_material)
 
 
 def check_scatter_materials(materials: dict, detector, where: str) -> None:
@@ -131,6 +203,7 @@ class ScatterTables:
     response: np.ndarray  # (2, B, C): detector mean and variance weights of Compton photons
     response_coherent: np.ndarray  # (2, B): the same at the group energy
     multiple: MultipleScatterTables  # second and higher orders' kernels at the groups
+    energies: np.ndarray  # (B,) keV
 
 
 def cos_grid() -> np.ndarray:
@@ -176,7 +249,22 @@ def scatter_tables(specs: list, spectrum, detector) -> ScatterTables:
     multiple = multiple_scatter_tables(energies, photons, water.mu(energies),
                                        lambda scattered: _responses(detector, spectrum, scattered))
     return ScatterTables(photons, mu, incoherent, coherent, mu_compton, _responses(detector, spectrum, compton_energy(
-        energies[:, None], cos[None, :])), _responses(detector, spectrum, energies), multiple)
+        energies[:, None], cos[None, :])), _responses(detector, spectrum, energies), multiple, energies)
+
+
+def grid_arguments(grid: Grid | None, energies) -> tuple[np.ndarray, np.ndarray]:
+    """The device sum's grid (kernels/scatter.cl): (ratio, pitch, thickness, height) mm (zeros:
+    no grid; thickness 0: opaque strips) and, for penetrable strips, the strips' and interspace's
+    mu (1/mm) at the Compton energies (2, B, COS) then at the groups' energies (2, B), flat."""
+    if grid is None:
+        return np.zeros(4), np.zeros(1)
+    strips = grid.strips
+    if strips is None:
+        return np.array([grid.ratio, 0.0, 0.0, 0.0]), np.zeros(1)
+    compton = compton_energy(np.asarray(energies, np.float64)[:, None], cos_grid()[None, :])
+    at = [material.mu(e) for e in (compton, energies) for material in (grid.strip_material, grid.interspace_material)]
+    return np.array([grid.ratio, strips.pitch, strips.thickness, strips.height]), np.concatenate(
+        [a.reshape(-1) for a in at])
 
 
 def _differential(function, z: int, energy: float, theta: np.ndarray, forward) -> np.ndarray:
@@ -234,6 +322,33 @@ def coarse_cells(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, 
     centres = np.stack([(i * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3)),
                         (j * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3))]) / counts
     return means, counts, centres
+
+
+def emitting_rays(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each cell's emitting ray for (M, H, W) path lengths, cells as ``coarse_cells``: the pixel
+    nearest its pixels' centre of material (``T``-weighted; the cell's first pixel where it holds
+    none), (P, 2) as (column, row); the thickness its material lies in, ``sum T^2 / sum T``; and
+    the pixels' worth of photons crossing it, ``(sum T)^2 / sum T^2`` (their product is the cell's
+    material). A cell at a silhouette, half of whose pixels miss, so emits the other half's photons
+    from inside the body at their own thickness, not twice as many from its centre ray at half of it."""
+    _, height, width = paths.shape
+    hc, wc = -(-height // cell), -(-width // cell)
+    thick = np.zeros((hc * cell, wc * cell))
+    thick[:height, :width] = paths.sum(axis=0)
+    j, i = np.mgrid[0:hc * cell, 0:wc * cell].astype(np.float64)
+
+    def per_cell(a):
+        return a.reshape(hc, cell, wc, cell).sum(axis=(1, 3)).ravel()
+
+    material, squares = per_cell(thick), per_cell(thick**2)
+    held = material > 0
+    corner = np.stack([np.arange(wc * hc) % wc, np.arange(wc * hc) // wc], axis=1) * cell
+    weight = np.where(held, material, 1.0)
+    centre = np.stack([per_cell(thick * i), per_cell(thick * j)], axis=1) / weight[:, None]
+    pixels = np.where(held[:, None], np.floor(centre + 0.5), corner).astype(np.int64)
+    seen = np.divide(squares, material, out=np.zeros_like(material), where=held)
+    photons = np.divide(material**2, squares, out=np.zeros_like(material), where=held)
+    return pixels, seen, photons
 
 
 def upsample(coarse: np.ndarray, centres: np.ndarray, width: int, height: int) -> np.ndarray:
