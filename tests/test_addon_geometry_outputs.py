@@ -339,6 +339,28 @@ def test_scatter_with_a_grid_renders_as_the_engine_does(scene, tmp_path):
     assert (rendered["line_integral"] < primary).any()  # the scattered photons lower the line integral
 
 
+def test_penetrable_grid_strips_and_first_order_only_render_as_the_engine_does(scene, tmp_path):
+    pytest.importorskip("xraylib", reason="the scatter estimate's cross sections come from xraylib")
+    blender_env.nurbs_sphere(radius_m=0.02)
+    props = blender_env.small_geometry(scene, width=W, height=H, pixel_mm=PIXEL_MM, views=1)
+    props.output_dir = str(tmp_path / "strips")
+    props.imaging, props.use_scatter, props.scatter_multiple = "DETECTOR", True, False
+    props.use_scatter_grid, props.grid_penetrable, props.grid_strip_um = True, True, 40.0
+    props.grid_strip_material, props.grid_interspace = "TUNGSTEN", "ALUMINIUM"
+    props.scatter_auto_cells, props.scatter_cell_px = False, 4
+    assert bpy.ops.xray_projector.render() == {"FINISHED"}
+    rendered = read_channels(tmp_path / "strips", views=1)
+    data = mod("addon.api").scene_dict(scene)
+    grid = {"ratio": 10.0, "lines_per_cm": 40.0, "strip_um": 40.0, "strip_material": {"composition": "W", "density": 19.3},
+            "interspace_material": {"composition": "Al", "density": 2.7}}
+    scatter = {"cell_px": 4, "multiple": False, "grid": grid}
+    assert data["scatter"] == scatter
+    expected = compute_render({**data, "scatter": scatter}, outputs=("line_integral",))
+    for name in rendered:
+        assert np.array_equal(rendered[name], expected[name]), name
+    assert rendered["scatter"].max() > 0
+
+
 # --------------------------------------------------------------------------- errors and panels
 
 
@@ -416,8 +438,14 @@ def test_geometry_panel_shows_the_fields_of_the_chosen_type(scene):
     assert "dicom_channel" in drawn(scene, "XRAY_PROJECTOR_PT_output")
     props.imaging, props.use_scatter, props.use_scatter_grid = "DETECTOR", True, True
     imaging = drawn(scene, "XRAY_PROJECTOR_PT_imaging")
-    assert {"scatter_auto_cells", "grid_ratio", "grid_lines_per_cm", "grid_primary_transmission"} <= set(imaging)
+    assert {"scatter_auto_cells", "scatter_multiple", "grid_ratio", "grid_lines_per_cm", "grid_penetrable",
+            "grid_primary_transmission"} <= set(imaging)
     assert "scatter_cell_px" not in imaging  # Auto Cells (the default) chooses them
+    assert not {"grid_strip_um", "grid_strip_material", "grid_interspace"} & set(imaging)  # opaque strips
+    props.grid_penetrable = True
+    imaging = drawn(scene, "XRAY_PROJECTOR_PT_imaging")
+    assert {"grid_strip_um", "grid_strip_material", "grid_interspace"} <= set(imaging)
+    assert "grid_primary_transmission" not in imaging  # the strips give it
 
 
 # --------------------------------------------------------------------------- files saved before these controls
@@ -427,7 +455,8 @@ NEW_PROPERTIES = ("helical_feed", "pitch", "table_feed", "start_z", "cone_vec_fi
                   "output_label", "write_dicom", "dicom_channel", "dicom_frame_time", "export_toolkit_geometry",
                   "tube_cathode_side", "inverse_square", "use_scatter", "scatter_auto_cells", "scatter_cell_px",
                   "use_scatter_grid", "grid_ratio", "grid_lines_per_cm", "grid_primary_transmission", "spectrum_lines",
-                  "detector_shape", "detector_radius")
+                  "detector_shape", "detector_radius", "scatter_multiple", "grid_penetrable", "grid_strip_um",
+                  "grid_strip_material", "grid_interspace")
 
 
 def test_a_file_saved_before_these_controls_renders_as_before(scene, tmp_path):

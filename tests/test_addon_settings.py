@@ -35,6 +35,7 @@ NOISE = {"imaging": "DETECTOR", "use_noise": True}
 SPOT = {"use_focal_spot": True}
 SCATTER = {"imaging": "DETECTOR", "use_scatter": True}
 GRID = {**SCATTER, "use_scatter_grid": True}
+STRIPS = {**GRID, "grid_penetrable": True}
 # setting -> (a value other than the default, the settings it needs to reach the file, the fields it gives)
 IMAGING_EXAMPLES = {
     "imaging": ("DETECTOR", {}, {"spectrum": 70.0}),
@@ -65,6 +66,14 @@ IMAGING_EXAMPLES = {
     "grid_ratio": (12.0, GRID, {"scatter.grid.ratio": 12.0}),
     "grid_lines_per_cm": (60.0, GRID, {"scatter.grid.lines_per_cm": 60.0}),
     "grid_primary_transmission": (0.5, GRID, {"scatter.grid.primary_transmission": 0.5}),
+    "scatter_multiple": (False, SCATTER, {"scatter.multiple": False}),
+    "grid_penetrable": (True, GRID, {"scatter.grid.strip_um": 30.0,
+                                     "scatter.grid.strip_material": {"composition": "Pb", "density": 11.35},
+                                     "scatter.grid.interspace_material": {"database": "air"}}),
+    "grid_strip_um": (50.0, STRIPS, {"scatter.grid.strip_um": 50.0}),
+    "grid_strip_material": ("TUNGSTEN", STRIPS, {"scatter.grid.strip_material": {"composition": "W", "density": 19.3}}),
+    "grid_interspace": ("ALUMINIUM", STRIPS, {"scatter.grid.interspace_material": {"composition": "Al",
+                                                                                  "density": 2.7}}),
     "rays_per_pixel": (2, {}, {"rays_per_pixel": 2}),
     "use_focal_spot": (True, {}, {"focal_spot.size_mm": [0.8, 0.8], "focal_spot.samples": "auto"}),
     "focal_spot_size": ((0.5, 0.25), SPOT, {"focal_spot.size_mm": [0.5, 0.25]}),

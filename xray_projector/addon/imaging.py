@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..compute.checks import finite_number, whole_number
 from ..compute.physics.focal_spot import AUTO as AUTO_SAMPLES
-from ..compute.physics.scatter import GRID_FIELDS
+from ..compute.physics.scatter import GEOMETRIC_PRIMARY_TRANSMISSION, GRID_FIELDS
 from ..compute.physics.tube import CATHODE_SIDES as ENGINE_CATHODE_SIDES
 from ..compute.scene.model import DEFAULT_ENERGY_KEV
 from .errors import SettingsError
@@ -31,6 +31,10 @@ CATHODE_SIDES = tuple(side.upper() for side in ENGINE_CATHODE_SIDES)  # the engi
 MAX_RAYS_PER_PIXEL = 16
 MAX_FOCAL_SPOT_SAMPLES = 8
 
+# the grid's strip and interspace materials the panel offers, as the scene file's material specs
+GRID_STRIP_MATERIALS = {"LEAD": GRID_FIELDS["strip_material"].default, "TUNGSTEN": {"composition": "W", "density": 19.3}}
+GRID_INTERSPACES = {"AIR": GRID_FIELDS["interspace_material"].default,
+                    "ALUMINIUM": {"composition": "Al", "density": 2.7}}
 THRESHOLDS_LABEL = "photon-counting thresholds (keV)"
 _EXAMPLE = "e.g. \"20, 50\""
 
@@ -128,8 +132,7 @@ def check_imaging(s) -> None:
         if not s.scatter_auto_cells:
             _integer_setting(s.scatter_cell_px, "scatter cell size (pixels)", 1)
         if s.use_scatter_grid:
-            _grid_settings({"ratio": s.grid_ratio, "lines_per_cm": s.grid_lines_per_cm,
-                            "primary_transmission": s.grid_primary_transmission})
+            _grid_settings(scatter_field(s)["grid"], lambda field, why: _fail(f"{field}: {why}"))
     if s.use_noise:
         _number_setting(s.n0, "photons per pixel (n0)", positive=True)
         _integer_setting(s.seed, "noise seed", 0)
@@ -230,9 +233,18 @@ def scatter_field(s) -> dict:
     scatter: dict = {}
     if not s.scatter_auto_cells:
         scatter["cell_px"] = int(s.scatter_cell_px)
+    if not s.scatter_multiple:
+        scatter["multiple"] = False
     if s.use_scatter_grid:
-        scatter["grid"] = {"ratio": float(s.grid_ratio), "lines_per_cm": float(s.grid_lines_per_cm),
-                           "primary_transmission": float(s.grid_primary_transmission)}
+        scatter["grid"] = {"ratio": float(s.grid_ratio), "lines_per_cm": float(s.grid_lines_per_cm)}
+        if s.grid_penetrable:
+            scatter["grid"].update(strip_um=float(s.grid_strip_um),
+                                   strip_material=GRID_STRIP_MATERIALS[_choice(
+                                       s.grid_strip_material, tuple(GRID_STRIP_MATERIALS), "grid strips")],
+                                   interspace_material=GRID_INTERSPACES[_choice(
+                                       s.grid_interspace, tuple(GRID_INTERSPACES), "grid interspace")])
+        else:
+            scatter["grid"]["primary_transmission"] = float(s.grid_primary_transmission)
     return scatter
 
 
@@ -407,24 +419,40 @@ def _detector_settings(value, skip) -> dict:
 
 def _scatter_settings(value, skip) -> dict:
     spec = _object(value, "scatter")
-    _unknown_keys(spec, ("enabled", "cell_px", "grid"), "scatter", skip)
+    _unknown_keys(spec, ("enabled", "cell_px", "grid", "multiple"), "scatter", skip)
     if spec.get("enabled", True) is False:
         return {}
-    values = {"use_scatter": True, "scatter_auto_cells": "cell_px" not in spec}
+    values = {"use_scatter": True, "scatter_auto_cells": "cell_px" not in spec,
+              "scatter_multiple": _flag_setting(spec.get("multiple", True), "scatter.multiple")}
     if "cell_px" in spec:
         values["scatter_cell_px"] = _integer_setting(spec["cell_px"], "scatter cell size (pixels)", 1)
     if "grid" in spec:
         grid = _object(spec["grid"], "scatter.grid")
-        _unknown_keys(grid, ("ratio", "lines_per_cm", "primary_transmission"), "scatter.grid", skip)
-        values.update(use_scatter_grid=True, **_grid_settings(grid))
+        _unknown_keys(grid, [field.name for field in GRID_FIELDS], "scatter.grid", skip)
+        values.update(use_scatter_grid=True, **_grid_settings(grid, skip))
     return values
 
 
-def _grid_settings(grid: dict) -> dict:
-    return {"grid_ratio": _number_setting(grid.get("ratio"), "grid ratio", positive=True),
-            "grid_lines_per_cm": _number_setting(grid.get("lines_per_cm"), "grid lines per cm", positive=True),
-            "grid_primary_transmission": _transmission(grid.get("primary_transmission",
-                                                                 GRID_FIELDS["primary_transmission"].default))}
+def _grid_settings(grid: dict, skip) -> dict:
+    """The grid's settings; a strip or interspace material the panel does not offer is ``skip``ped."""
+    values = {"grid_ratio": _number_setting(grid.get("ratio"), "grid ratio", positive=True),
+              "grid_lines_per_cm": _number_setting(grid.get("lines_per_cm"), "grid lines per cm", positive=True)}
+    if "strip_um" not in grid:
+        transmission = grid.get("primary_transmission", GEOMETRIC_PRIMARY_TRANSMISSION)
+        return {**values, "grid_primary_transmission": _transmission(transmission)}
+    strip = _number_setting(grid["strip_um"], "grid strip thickness (um)", positive=True)
+    pitch_um = 1e4 / values["grid_lines_per_cm"]
+    if strip >= pitch_um:
+        _fail(f"grid strip thickness must lie below the pitch, {pitch_um:g} um, found {strip:g}")
+    values.update(grid_penetrable=True, grid_strip_um=strip)
+    for field, setting, offered in (("strip_material", "grid_strip_material", GRID_STRIP_MATERIALS),
+                                    ("interspace_material", "grid_interspace", GRID_INTERSPACES)):
+        choice = [name for name, spec in offered.items() if spec == grid.get(field, GRID_FIELDS[field].default)]
+        if choice:
+            values[setting] = choice[0]
+        else:
+            skip(f"scatter.grid.{field}", f"the panel offers {', '.join(offered)} only")
+    return values
 
 
 def _transmission(value) -> float:

@@ -356,10 +356,15 @@ def _draw_scatter(col, props):
     col.prop(props, "scatter_auto_cells")
     if not props.scatter_auto_cells:
         col.prop(props, "scatter_cell_px")
+    col.prop(props, "scatter_multiple")
     col.prop(props, "use_scatter_grid")
-    if props.use_scatter_grid:
-        for name in ("grid_ratio", "grid_lines_per_cm", "grid_primary_transmission"):
-            col.prop(props, name)
+    if not props.use_scatter_grid:
+        return
+    for name in ("grid_ratio", "grid_lines_per_cm", "grid_penetrable"):
+        col.prop(props, name)
+    strips = ("grid_strip_um", "grid_strip_material", "grid_interspace")
+    for name in strips if props.grid_penetrable else ("grid_primary_transmission",):
+        col.prop(props, name)
 
 
 class XRAY_PROJECTOR_PT_imaging(_Sub, bpy.types.Panel):

@@ -566,6 +566,10 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         name="Cell Size (px)", description="Pixels a side of the coarse cells the scatter is computed on",
         default=_SCENE_DEFAULTS["scatter_cell_px"], min=1, soft_max=64,
     )
+    scatter_multiple: BoolProperty(
+        name="Multiple Scatter", description="Second and higher orders of scatter (water-slab kernels) besides "
+        "the first order; off: the first order only", default=_SCENE_DEFAULTS["scatter_multiple"],
+    )
     use_scatter_grid: BoolProperty(
         name="Anti-scatter Grid", description="A focused linear grid, its strips along the detector's v axis",
         default=_SCENE_DEFAULTS["use_scatter_grid"],
@@ -581,6 +585,31 @@ class XraySceneSettings(bpy.types.PropertyGroup):
     grid_primary_transmission: FloatProperty(
         name="Primary Transmission", description="Fraction of the primary beam that passes the grid",
         default=_SCENE_DEFAULTS["grid_primary_transmission"], min=1e-3, max=1.0, subtype="FACTOR",
+    )
+    grid_penetrable: BoolProperty(
+        name="Septal Penetration", description="Strips of the Strip Thickness that photons penetrate, each at "
+        "its energy; the primary's transmission follows from them. Off: opaque strips and the Primary Transmission",
+        default=_SCENE_DEFAULTS["grid_penetrable"],
+    )
+    grid_strip_um: FloatProperty(
+        name="Strip Thickness (µm)", description="Thickness of the grid's strips, below its pitch",
+        default=_SCENE_DEFAULTS["grid_strip_um"], min=1e-3, soft_max=100.0, precision=1,
+    )
+    grid_strip_material: EnumProperty(
+        name="Strips",
+        items=(
+            ("LEAD", "Lead", "Lead strips, 11.35 g/cm³"),
+            ("TUNGSTEN", "Tungsten", "Tungsten strips, 19.3 g/cm³"),
+        ),
+        default=_SCENE_DEFAULTS["grid_strip_material"],
+    )
+    grid_interspace: EnumProperty(
+        name="Interspace",
+        items=(
+            ("AIR", "Air", "Air between the strips"),
+            ("ALUMINIUM", "Aluminium", "Aluminium between the strips, 2.7 g/cm³"),
+        ),
+        default=_SCENE_DEFAULTS["grid_interspace"],
     )
     rays_per_pixel: IntProperty(
         name="Rays per Pixel",

@@ -24,7 +24,7 @@ from ..compute.checks import whole_number
 from ..compute.errors import OutputError
 from ..compute.io.dicom import require_pydicom
 from ..compute.loading import MAX_EXPOSURE_SAMPLES
-from ..compute.physics.scatter import GRID_FIELDS
+from ..compute.physics.scatter import GEOMETRIC_PRIMARY_TRANSMISSION, SCATTER_FIELDS
 from . import material_presets, setting_table
 from .errors import SettingsError
 from .imaging import check_imaging
@@ -130,10 +130,15 @@ class Settings:
     use_scatter: bool = False  # the engine's scatter estimate (first order and multiple), added before noise
     scatter_auto_cells: bool = True  # the engine's coarse cells: at most 32 along the detector's longer side
     scatter_cell_px: int = 16  # pixels a side of a coarse cell when not automatic
+    scatter_multiple: bool = SCATTER_FIELDS["multiple"].default  # second and higher orders besides the first
     use_scatter_grid: bool = False  # an anti-scatter grid
     grid_ratio: float = 10.0  # strip height over interspace width
     grid_lines_per_cm: float = 40.0
-    grid_primary_transmission: float = GRID_FIELDS["primary_transmission"].default  # the engine's default
+    grid_primary_transmission: float = GEOMETRIC_PRIMARY_TRANSMISSION  # the engine's default, opaque strips
+    grid_penetrable: bool = False  # strips of grid_strip_um that photons penetrate (the primary's share follows)
+    grid_strip_um: float = 30.0  # a typical lead grid's strips (20-50 um)
+    grid_strip_material: str = "LEAD"  # imaging.GRID_STRIP_MATERIALS
+    grid_interspace: str = "AIR"  # imaging.GRID_INTERSPACES
     rays_per_pixel: int = 1
     use_focal_spot: bool = False
     focal_spot_size: tuple = (0.8, 0.8)  # mm along u and v: full width (uniform) or FWHM (Gaussian)
