@@ -22,6 +22,7 @@ import os
 import statistics
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -54,11 +55,11 @@ def alternated_medians_ms(calls: dict, repeats: int) -> dict:
 
 def scatter_sum(scene, device, multiple: bool):
     """``scatter_view`` of one view alone, from a render's path lengths, with or without multiple
-    scatter, and the cells' crossings it needs (``reference.cell_crossings``): a call to time."""
+    scatter, and the cells' crossings it needs (``reference.ray_crossings``): a call to time."""
     from xray_projector.compute.opencl.device import default_queue
     from xray_projector.compute.opencl.scatter import scatter_view
     from xray_projector.compute.physics.scatter import scatter_tables
-    from xray_projector.compute.reference import cell_crossings
+    from xray_projector.compute.reference import ray_crossings
 
     paths = render(scene, device=device, outputs=("path_length",))["path_length.water"][0][None].astype(np.float64)
     imaging = scene.imaging
@@ -66,9 +67,8 @@ def scatter_sum(scene, device, multiple: bool):
     matrix = scene.geometry.matrices[0]
     settings = dataclasses.replace(imaging.scatter, multiple=multiple)
     box = np.array([[-SETUP.radius, -SETUP.radius, -SETUP.half_height], [SETUP.radius, SETUP.radius, SETUP.half_height]])
-    cell = settings.cell_for(*scene.geometry.detector)
     return lambda: scatter_view(default_queue(), paths, tables, settings, matrix, scene.geometry.pixel_size, box,
-                                cell_crossings(scene, 0, cell))
+                                partial(ray_crossings, scene, 0))
 
 
 def main(argv=None) -> int:

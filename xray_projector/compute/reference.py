@@ -58,7 +58,7 @@ from .errors import SceneError
 from .geometry import column_matrices, source_position
 from .shapes.volume import VolumeObject
 
-__all__ = ["cell_crossings", "reference_fragments", "reference_render", "reference_view"]
+__all__ = ["ray_crossings", "reference_fragments", "reference_render", "reference_view"]
 
 # Rounding moves det[d, a, b] by a few 2**-53 |d| (|a| |b| + |S| |b - a|): in
 # a = V - S and the ray d by |a| |b|, in the source found from P (common to
@@ -72,6 +72,8 @@ _PAIR_BUDGET = 1 << 19  # ray-triangle candidate pairs held at once
 _WALK_BUDGET = 1 << 22  # hits x objects in the inside-count walk at once
 _CULL_MARGIN = 1e-6  # pixels added around every projected bounding box
 _COINCIDENT = 1e-9  # relative distance under which two hits count as one point
+# ray_crossings traces at half-pixel steps: an even cell's centre of material lies between pixels
+RAY_STEPS = 2
 
 
 def refuse_volumes(scene, what: str) -> None:
@@ -176,33 +178,31 @@ def reference_fragments(scene, view_index: int, pixels) -> dict:
     return traced
 
 
-def cell_crossings(scene, view_index: int, cell: int) -> np.ndarray:
-    """(Hc * Wc, 2): the first and last crossing (mm from the source) of the triangle meshes along
-    the centre ray of every ``cell`` x ``cell`` pixel cell of one view (the scatter estimate's cells,
-    physics/scatter.py's ``coarse_cells``; inner cells' centres at pixel ``k cell + (cell - 1) / 2``,
-    a cylindrical detector's on its tangent plane), NaN where a ray crosses none. Voxel volumes
-    are not traced."""
+def ray_crossings(scene, view_index: int, positions) -> np.ndarray:
+    """(n, 2): the first and last crossing (mm from the source) of the triangle meshes along the
+    rays through ``positions`` ((n, 2) pixel coordinates (u, v), rounded to ``1 / RAY_STEPS`` of a
+    pixel) of one view (the scatter estimate's emitting rays, opencl/scatter.py; a cylindrical
+    detector's on its tangent plane), NaN where a ray crosses none. Voxel volumes are not traced."""
     geometry = scene.geometry
-    columns, lines = -(-geometry.width // cell), -(-geometry.height // cell)
-    to_pixels = np.array([[cell, 0.0, 0.5 * (cell - 1)], [0.0, cell, 0.5 * (cell - 1)], [0.0, 0.0, 1.0]])
-    matrix = np.linalg.inv(to_pixels) @ geometry.matrices[operator.index(view_index)]
+    index = operator.index(view_index)
+    fine = np.round(RAY_STEPS * np.asarray(positions, np.float64).reshape(-1, 2)).astype(np.int64)
     meshes = [obj for obj in scene.objects if not isinstance(obj, VolumeObject)]
-    crossings = np.full((lines * columns, 2), np.nan)
-    if not meshes:
-        return crossings
-    j, i = np.mgrid[0:lines, 0:columns]
-    rays = np.stack([i.ravel(), j.ravel()], axis=1)
-    coarse = replace(scene, objects=meshes, geometry=replace(geometry, matrices=matrix[None], detector=(columns, lines),
-                                                             times=geometry.times[[view_index]], angles=None,
-                                                             detector_shape="flat", detector_radius=None))
-    traced = _trace(coarse, matrix, float(coarse.geometry.times[0]), rays, columns, lines)
+    if not meshes or not len(fine):
+        return np.full((len(fine), 2), np.nan)
+    width, height = RAY_STEPS * geometry.width, RAY_STEPS * geometry.height
+    rays, inverse = np.unique(_check_pixels(fine, width, height), axis=0, return_inverse=True)
+    matrix = np.diag([RAY_STEPS, RAY_STEPS, 1.0]) @ geometry.matrices[index]  # onto the finer grid's pixels
+    flat = replace(scene, objects=meshes, geometry=replace(geometry, matrices=matrix[None], detector=(width, height),
+                                                           times=geometry.times[[index]], angles=None,
+                                                           detector_shape="flat", detector_radius=None))
+    traced = _trace(flat, matrix, float(flat.geometry.times[0]), rays, width, height)
     ray, depth, owner = traced["hits"]["ray"], traced["hits"]["depth"], traced["hits"]["owner"]
     opens = np.flatnonzero(owner[:-1] >= 0)  # a segment from crossing k to k + 1 of the same ray
     opens = opens[ray[opens + 1] == ray[opens]]
-    index = ray[opens]  # _trace's rays are ours, in order
-    np.fmin.at(crossings[:, 0], index, depth[opens])
-    np.fmax.at(crossings[:, 1], index, depth[opens + 1])
-    return crossings
+    per_ray = np.full((len(rays), 2), np.nan)
+    np.fmin.at(per_ray[:, 0], ray[opens], depth[opens])  # _trace's rays are ours, in order
+    np.fmax.at(per_ray[:, 1], ray[opens], depth[opens + 1])
+    return per_ray[inverse.reshape(-1)]
 
 
 def _check_pixels(pixels, width: int, height: int) -> np.ndarray:

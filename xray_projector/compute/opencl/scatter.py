@@ -45,8 +45,8 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
     grid, for path lengths ``paths`` (M, H, W) mm of one view inside the objects' ``box`` ((2, 3)
     corners). Each cell receives at its centre and emits along its ``emitting_rays`` ray, whose
-    first and last crossings of the objects ``trace`` gives ((n, 2) pixels -> (n, 2) mm from the
-    source, NaN where a ray crosses none: ``reference.pixel_crossings``)."""
+    first and last crossings of the objects ``trace`` gives ((n, 2) pixel coordinates -> (n, 2) mm
+    from the source, NaN where a ray crosses none: ``reference.ray_crossings``)."""
     import pyopencl as cl
 
     materials, height, width = paths.shape
@@ -59,9 +59,9 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     box = np.asarray(box, np.float64)
     matrix = np.asarray(matrix, np.float64)
     _, on_detector, _, frame = cell_rays(matrix, pixel_size, flat_centres, box.mean(axis=0))
-    pixels, seen, photons = emitting_rays(paths, cell)
-    d, _, middle, _ = cell_rays(matrix, pixel_size, pixels.T.astype(np.float64), box.mean(axis=0))
-    spans = cell_spans(seen, trace(pixels), middle)
+    positions, seen, photons = emitting_rays(paths, cell)
+    d, _, middle, _ = cell_rays(matrix, pixel_size, positions.T, box.mean(axis=0))
+    spans = cell_spans(seen, trace(positions), middle)
     depths, weights = gauss_depths(np.ones(1))
     mf = cl.mem_flags
 
@@ -91,7 +91,7 @@ def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: Scat
     enqueue_copy(queue, var, var_buf)
     if settings.multiple:  # second and higher orders on the host (physics/multiple_scatter.py)
         gaps = frame["sdd"] - spans[:, 1] * (d @ frame["normal"])  # from where each cell's body ends
-        more = tables.multiple.cell_sum(fractions @ tables.mu, thickness, counts, on_detector, gaps, frame["sdd"],
+        more = tables.multiple.cell_sum(fractions @ tables.mu, seen, photons, on_detector, gaps, frame["sdd"],
                                         pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0,
                                         settings.penetrable_grid)
         mean, var = mean + more[0], var + more[1]

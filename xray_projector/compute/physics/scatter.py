@@ -325,9 +325,9 @@ def coarse_cells(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, 
 
 
 def emitting_rays(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each cell's emitting ray for (M, H, W) path lengths, cells as ``coarse_cells``: the pixel
-    nearest its pixels' centre of material (``T``-weighted; the cell's first pixel where it holds
-    none), (P, 2) as (column, row); the thickness its material lies in, ``sum T^2 / sum T``; and
+    """Each cell's emitting ray for (M, H, W) path lengths, cells as ``coarse_cells``: through its
+    pixels' centre of material (``T``-weighted; the cell's first pixel where it holds none), (P, 2)
+    pixel coordinates (u, v); the thickness its material lies in, ``sum T^2 / sum T``; and
     the pixels' worth of photons crossing it, ``(sum T)^2 / sum T^2`` (their product is the cell's
     material). A cell at a silhouette, half of whose pixels miss, so emits the other half's photons
     from inside the body at their own thickness, not twice as many from its centre ray at half of it."""
@@ -345,10 +345,9 @@ def emitting_rays(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray,
     corner = np.stack([np.arange(wc * hc) % wc, np.arange(wc * hc) // wc], axis=1) * cell
     weight = np.where(held, material, 1.0)
     centre = np.stack([per_cell(thick * i), per_cell(thick * j)], axis=1) / weight[:, None]
-    pixels = np.where(held[:, None], np.floor(centre + 0.5), corner).astype(np.int64)
     seen = np.divide(squares, material, out=np.zeros_like(material), where=held)
     photons = np.divide(material**2, squares, out=np.zeros_like(material), where=held)
-    return pixels, seen, photons
+    return np.where(held[:, None], centre, corner), seen, photons
 
 
 def upsample(coarse: np.ndarray, centres: np.ndarray, width: int, height: int) -> np.ndarray:
