@@ -119,6 +119,10 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
             const float tan_across = dot(towards, e_u.xyz) / cos_in - focal_tan;
             if (grid.x > 0.0f && grid.z <= 0.0f)  // opaque strips
                 pass = fmax(0.0f, 1.0f - grid.x * fabs(tan_across));
+            StripPieces pieces;  // penetrable strips: the pitch's pieces of this direction, for every energy
+            if (grid.z > 0.0f)
+                pieces = strip_pieces(tan_across, grid.yzw);
+            const float secant = 1.0f / dot(towards, focal);
             const float geometric = directions[p].w * depths[DEPTHS + k] * reach * span.z * pixel_area * cos_in / r2 * pass;
             if (geometric <= 0.0f)
                 continue;
@@ -138,12 +142,11 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                 float compton = arriving * incoh * exp(-mu_after * exit);
                 float rayleigh = arriving * coh * exp(-mu * exit);
                 if (grid.z > 0.0f) {  // penetrable strips, each photon at its energy
-                    const float secant = 1.0f / dot(towards, focal);
                     const uint coherent_mu = 2 * ENERGY * COS + b;
-                    compton *= strip_transmission(tan_across, secant, table(grid_mu + b * COS, position),
-                                                  table(grid_mu + (ENERGY + b) * COS, position), grid.yzw);
-                    rayleigh *= strip_transmission(tan_across, secant, grid_mu[coherent_mu],
-                                                   grid_mu[coherent_mu + ENERGY], grid.yzw);
+                    compton *= strip_pass(&pieces, secant, table(grid_mu + b * COS, position),
+                                          table(grid_mu + (ENERGY + b) * COS, position), grid.yzw);
+                    rayleigh *= strip_pass(&pieces, secant, grid_mu[coherent_mu], grid_mu[coherent_mu + ENERGY],
+                                           grid.yzw);
                 }
                 mean += compton * table(response + b * COS, position) + rayleigh * response_coh[b];
                 var += compton * table(response + (ENERGY + b) * COS, position) + rayleigh * response_coh[ENERGY + b];
