@@ -664,6 +664,27 @@ def scatter_placement_section() -> list[str]:
     return lines + unmeasured_gpu_row(records, "| GPU | - | - | - | unmeasured | unmeasured | unmeasured | unmeasured |")
 
 
+def grid_penetration_section() -> list[str]:
+    """Issue 18: the scatter estimate behind penetrable grid strips against opaque ones (bench/grid_penetration.py)."""
+    records = load("grid_penetration")
+    lines = [
+        "### Scatter cost behind penetrable grid strips",
+        "",
+        "`python bench/grid_penetration.py`: the scatter cost's cylinder and spectrum, a grid of ratio 10 and 60",
+        "lines/cm with opaque strips (the geometric grid) or 30 µm lead strips in air (docs/physics.md, \"Septal",
+        "penetration\"); wall ms of a render per view, medians after one warm-up, the variants taking turns.",
+        "",
+        *table_head("device", "host", "load", "opaque, first order ms", "lead, first order ms", "opaque, all orders ms",
+                    "lead, all orders ms"),
+    ]
+    for r in records:
+        m = r["machine"]
+        lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {r['load_average']:.1f} "
+                     f"| {r['opaque_first_order_ms']:.0f} | {r['lead_first_order_ms']:.0f} "
+                     f"| {r['opaque_all_orders_ms']:.0f} | {r['lead_all_orders_ms']:.0f} |")
+    return lines + unmeasured_gpu_row(records, "| GPU | - | - | unmeasured | unmeasured | unmeasured | unmeasured |")
+
+
 def focal_spot_section() -> list[str]:
     lines = [
         "## Focal spot cost (issue 18): \"auto\" sample counts",
@@ -727,6 +748,11 @@ def sweep_wall_section() -> list[str]:
              "H200 rows of one tag set ran on one warm machine, minutes apart. Against `prev` the heart's wall",
              "time falls 1.41 -> 0.81 ms/view and the mesh scene's 1.46 -> 0.61; the mesh's device is busy only",
              "a third of its span: the host's per-view Python (culling, launches) is what is left there.",
+             "`rule`: that code with GPUs staging by default; `rule-large32`: also the GPU rule of 32 pixels for",
+             "the rasterizer's large-triangle threshold (was 256; see the large-triangle table below), which",
+             "halves the heart's rasterizing; `-r1` / `-r2`: two more runs of it, best of 5 plain sweeps each, a",
+             "minute later on the same machine (the heart's 360 views: 207 and 193 ms; the wall time of these",
+             "host-bound sweeps moves by a fifth from run to run).",
              "",
              *table_head("device", "scene", "tag", "views", "load", "wall ms/view", "device ms/view",
                          "busy ms/view", "device idle", "stages ms/view", "host groups (share)")]
@@ -743,7 +769,25 @@ def sweep_wall_section() -> list[str]:
                      f"| {stages} | {host} |")
     lines += unmeasured_gpu_row(load("profile") + load("scaling"),
                                 "\nNo GPU has been measured for this section yet: the GPU rows (H100 or H200) are still open.")
-    return lines + [""] + pinned_staging_section() + blas_threads_section() + scaling_table()
+    return lines + [""] + pinned_staging_section() + large_triangles_section() + blas_threads_section() + scaling_table()
+
+
+def large_triangles_section() -> list[str]:
+    """Issue 17: device time against the rasterizer's large-triangle threshold (bench/large_triangles.py)."""
+    lines = ["### The rasterizer's large-triangle threshold", "",
+             "`python bench/large_triangles.py`: the projector built with each `LARGE_TRIANGLE_PIXELS` (a triangle",
+             "whose bounding box holds more pixels is drawn by a work-group, `rasterize_large`, not one work-item),",
+             "device ms per view of each stage, median of 3 profiled renders of 32 views after a warm-up; identical:",
+             "the images equal those of the first threshold bit for bit. The device rule `large_triangle_pixels`",
+             "takes 32 on GPUs from these rows and keeps 256 on CPU devices (unmeasured there beside these).", "",
+             *table_head("device", "threshold", "scene", "device ms/view", "rasterize ms/view", "identical")]
+    records = load("large_triangles")
+    for record in records:
+        for row in record["results"]:
+            lines.append(f"| {device_label(record['machine'])} | {row['threshold']} | {row['scene']} "
+                         f"| {row['device_ms_per_view']:.3f} | {row['stage_ms_per_view'].get('rasterize', 0.0):.3f} "
+                         f"| {'yes' if row['identical_to_default'] else 'no'} |")
+    return lines + [""]
 
 
 def blas_threads_section() -> list[str]:
@@ -850,7 +894,7 @@ def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(), scatter_cost_section(),
-                scatter_placement_section(), focal_spot_section(), cylindrical_section()]
+                scatter_placement_section(), grid_penetration_section(), focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)

@@ -178,10 +178,13 @@ def draws_row_spans(device) -> bool:
 
 def large_triangle_pixels(device) -> int:
     """The bounding-box area (pixels) above which the rasterizer draws a triangle with a
-    work-group rather than one work-item (kernels/rasterize.cl, LARGE_TRIANGLE_PIXELS): 256 on
-    every device, the value the kernels were tuned with (bench/large_triangles.py measures
-    others; the images are the same whichever path draws a triangle)."""
-    return 256
+    work-group rather than one work-item (kernels/rasterize.cl, LARGE_TRIANGLE_PIXELS). A GPU: 32.
+    On an NVIDIA H200 (bench/large_triangles.py, 32 views) the heart phantom's NURBS triangles,
+    many long and thin, took 0.641 ms of rasterizing per view at 256 and 0.350 at 32 (16: 0.419;
+    the lanes of a wave no longer wait for the one with the largest box); the mesh scene 0.102 ->
+    0.088. A CPU device: 256, the value its row spans were tuned with. The images are the same
+    whichever kernel draws a triangle."""
+    return 32 if is_gpu(device) else 256
 
 
 def uses_pinned_staging(device) -> bool:
