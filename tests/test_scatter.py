@@ -316,9 +316,11 @@ def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
 
 
 # The estimate against the float64 volume integral of first-order scatter (tests/scatter_integral.py):
-# its model error. Measured (docs/physics.md): within 1 % at the centre and 2 % at single pixels,
-# but +4 to +5 % where the rays cross the cylinder's end face (rows 4, 44) or the slab's side face
-# (column 4), the body between the cells' rays interpolated; the integral's 4 mm voxels move it by 1 %.
+# its model error. Measured (docs/physics.md): at 1-pixel cells within 1 % at the centre and 2 % at
+# single pixels, but +4 to +5 % where the rays cross the cylinder's end face (rows 4, 44) or the slab's
+# side face (column 4), the body between the cells' rays interpolated; at the default cells (2 pixels
+# here) within 1.1 % at the centre and 2.8 % at the pixels (before each cell emitted from its centre
+# ray: +10 % and up to +17 % on the cylinder); the integral's 4 mm voxels move it by 1 %.
 TOLERANCE_INTEGRAL = MODEL_ERROR
 TOLERANCE_INTEGRAL_PIXEL = 0.06
 # (column, row): the central 8 x 8 pixels' every other one (summed), then single pixels: rays
@@ -328,13 +330,15 @@ INTEGRAL_PIXELS = [(32, 4), (32, 44), (14, 24), (50, 30), (4, 24)]
 
 
 def integral_case(body: str):
-    """(scene dict, integral pieces, box) of the cylinder, the water slab or the slab with bone."""
+    """(scene dict, integral pieces, box) of the cylinder, the 600 mm long cylinder (no end faces in
+    the beam), the water slab or the slab with bone; 1-pixel cells."""
     from scatter_integral import box_piece, cylinder_piece, slab_pieces
 
-    setup, slab = Setup(), Slab()
-    if body == "cylinder":
+    setup, slab = Setup(half_height=300.0 if body == "long cylinder" else Setup.half_height), Slab()
+    if body in ("cylinder", "long cylinder"):
+        half = [setup.radius, setup.radius, setup.half_height]
         return (cylinder_scene(setup, 60.0, {"cell_px": 1, "multiple": False}),
-                [cylinder_piece(setup.radius, setup.half_height)], [[-setup.radius] * 3, [setup.radius] * 3])
+                [cylinder_piece(setup.radius, setup.half_height)], [[-h for h in half], half])
     scene = slab_scene(setup, slab, 60.0)
     pieces = slab_pieces(slab, BONE["composition"], BONE["density"])
     if body == "water slab":
@@ -342,14 +346,17 @@ def integral_case(body: str):
     return scene, pieces, [[-h for h in slab.half], list(slab.half)]
 
 
-@pytest.mark.parametrize("body", ["cylinder", "water slab", "slab with bone"])
-def test_first_order_scatter_equals_the_volume_integral(body):
-    """At 60 keV, 1-pixel cells: the estimate's scatter over the primary against the float64
-    volume integral's (exact chords before and after each 4 mm voxel, xraylib's cross sections
-    on 16 times finer angular tables), summed over the centre and at single pixels."""
+@pytest.mark.parametrize("body, cell", [("cylinder", 1), ("water slab", 1), ("slab with bone", 1), ("cylinder", None),
+                                        ("long cylinder", None), ("slab with bone", None)])
+def test_first_order_scatter_equals_the_volume_integral(body, cell):
+    """At 60 keV, 1-pixel cells (``cell`` 1) and the default cells (None: 2 pixels, 32 x 24 of
+    them): the estimate's scatter over the primary against the float64 volume integral's (exact
+    chords before and after each 4 mm voxel, xraylib's cross sections on 16 times finer angular
+    tables), summed over the centre and at single pixels."""
     from scatter_integral import first_order_spr
 
     scene, pieces, box = integral_case(body)
+    scene["scatter"] = {"multiple": False, **({"cell_px": cell} if cell else {})}
     pixels = INTEGRAL_CENTRE + INTEGRAL_PIXELS
     truth, truth_primary = first_order_spr(Setup(), pieces, box, [60.0], [1.0], pixels, voxel_mm=4.0)
     out = render(load_scene(scene, base_dir="."), outputs=("intensity",))
@@ -361,7 +368,8 @@ def test_first_order_scatter_equals_the_volume_integral(body):
     ratio = (scatter / primary) / (truth / truth_primary)
     centre = len(INTEGRAL_CENTRE)
     centre_ratio = scatter[:centre].sum() / primary[:centre].sum() / (truth[:centre].sum() / truth_primary[:centre].sum())
-    print(f"{body}: estimate over the integral, centre {centre_ratio:.4f}, pixels {np.round(ratio[centre:], 4)}")
+    print(f"{body}, cells {cell or 'default'}: estimate over the integral, centre {centre_ratio:.4f}, "
+          f"pixels {np.round(ratio[centre:], 4)}")
     assert abs(centre_ratio - 1) < TOLERANCE_INTEGRAL
     assert np.all(np.abs(ratio[centre:] - 1) < TOLERANCE_INTEGRAL_PIXEL)
 
