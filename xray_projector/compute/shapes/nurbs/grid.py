@@ -31,12 +31,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .basis import Direction, NurbsSurface, rational_grid
+from .basis import Direction, NurbsSurface
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PIXEL_FRACTION = 0.1
 DEFAULT_TOLERANCE_MM = 0.05  # 0.1 * 0.75 mm * 800 / 1200
+MEASURE_POINTS = 2**18  # grid points of all times measured in one pass (its arrays: about 100 MB)
 
 __all__ = [
     "Grid",
@@ -158,12 +159,17 @@ class _Sampler:
         }
         self.shape = (len(ua), len(va))
 
-    def measure(self, t: float) -> dict:
-        """Signed sagittas per cell for T1 (suffix 1) and T2 (suffix 2) at time t."""
-        net = self.surface.net_at(float(t))
+    def measure(self, times) -> dict:
+        """Signed sagittas per cell for T1 (suffix 1) and T2 (suffix 2) at each of ``times``:
+        arrays (T, cu, cv), every time in one pass (per time, the calls' overhead was most of
+        choosing a grid: about 4 s of the heart phantom's scene preparation)."""
+        nets = np.stack([self.surface.net_at(float(t)) for t in np.atleast_1d(times)])  # (T, I, J, 4)
+        homogeneous = np.concatenate([nets[..., :3] * nets[..., 3:], nets[..., 3:]], axis=-1)
 
-        def ev(a, b):
-            return rational_grid(net, self.bu[a], self.bv[b])
+        def ev(a, b):  # rational_grid at every time: (T, U, V, 3)
+            h = np.tensordot(np.tensordot(self.bu[a], homogeneous, axes=(1, 1)), self.bv[b], axes=(2, 1))
+            h = h.transpose(1, 0, 3, 2)  # (U, T, 4, V) -> (T, U, V, 4)
+            return h[..., :3] / h[..., 3:]
 
         g = ev("e", "e")
         mu = ev("m", "e")  # (cu, cv+1): midpoints of u edges
@@ -171,8 +177,9 @@ class _Sampler:
         c = ev("m", "m")  # cell centres = midpoints of the diagonals
         c1 = ev("2", "1")  # centroid of T1 = (00, 10, 11)
         c2 = ev("1", "2")  # centroid of T2 = (00, 11, 01)
-        p00, p10, p11, p01 = g[:-1, :-1], g[1:, :-1], g[1:, 1:], g[:-1, 1:]
-        scale = max(float(np.ptp(g.reshape(-1, 3), axis=0).max()), 1e-300)
+        p00, p10, p11, p01 = g[:, :-1, :-1], g[:, 1:, :-1], g[:, 1:, 1:], g[:, :-1, 1:]
+        flat = g.reshape(len(g), -1, 3)
+        scale = np.maximum((flat.max(axis=1) - flat.min(axis=1)).max(axis=1), 1e-300)[:, None, None]
         n1 = np.cross(p10 - p00, p11 - p00)
         n2 = np.cross(p11 - p00, p01 - p00)
         a1 = np.linalg.norm(n1, axis=-1)
@@ -184,16 +191,23 @@ class _Sampler:
         n1 = n1 / np.where(ok1, a1, 1.0)[..., None]
         n2 = n2 / np.where(ok2, a2, 1.0)[..., None]
         out = {
-            "u1": _plane_distance(mu[:, :-1], p00, n1, ok1),  # bottom u edge
-            "v1": _plane_distance(mv[1:, :], p00, n1, ok1),  # right v edge
+            "u1": _plane_distance(mu[:, :, :-1], p00, n1, ok1),  # bottom u edge
+            "v1": _plane_distance(mv[:, 1:, :], p00, n1, ok1),  # right v edge
             "d1": _plane_distance(c, p00, n1, ok1),
             "c1": _plane_distance(c1, p00, n1, ok1),
-            "u2": _plane_distance(mu[:, 1:], p00, n2, ok2),  # top u edge
-            "v2": _plane_distance(mv[:-1, :], p00, n2, ok2),  # left v edge
+            "u2": _plane_distance(mu[:, :, 1:], p00, n2, ok2),  # top u edge
+            "v2": _plane_distance(mv[:, :-1, :], p00, n2, ok2),  # left v edge
             "d2": _plane_distance(c, p00, n2, ok2),
             "c2": _plane_distance(c2, p00, n2, ok2),
         }
         return out
+
+    def time_chunks(self, times) -> list[np.ndarray]:
+        """``times`` in pieces whose points stay within MEASURE_POINTS (memory of a pass)."""
+        times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        per_time = (self.shape[0] + 1) * (self.shape[1] + 1)
+        step = max(1, MEASURE_POINTS // per_time)
+        return [times[k : k + step] for k in range(0, len(times), step)]
 
 
 def _errors_of(m: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -209,11 +223,11 @@ def cell_errors(surface: NurbsSurface, u: np.ndarray, v: np.ndarray, times) -> C
     out_u = np.zeros(sampler.shape)
     out_v = np.zeros(sampler.shape)
     out_i = np.zeros(sampler.shape)
-    for t in np.atleast_1d(np.asarray(times, dtype=np.float64)):
-        eu, ev, inner = _errors_of(sampler.measure(t))
-        np.maximum(out_u, eu, out=out_u)
-        np.maximum(out_v, ev, out=out_v)
-        np.maximum(out_i, inner, out=out_i)
+    for chunk in sampler.time_chunks(times):
+        eu, ev, inner = _errors_of(sampler.measure(chunk))
+        np.maximum(out_u, eu.max(axis=0), out=out_u)
+        np.maximum(out_v, ev.max(axis=0), out=out_v)
+        np.maximum(out_i, inner.max(axis=0), out=out_i)
     return CellErrors(out_u, out_v, out_i)
 
 
@@ -319,16 +333,16 @@ def choose_grid(
         ru = np.zeros(sampler.shape)
         rv = np.zeros(sampler.shape)
         emax = 0.0
-        for t in times:
-            m = sampler.measure(t)
+        for chunk in sampler.time_chunks(times):
+            m = sampler.measure(chunk)
             eu, ev, inner = _errors_of(m)
             emax = max(emax, float(eu.max()), float(ev.max()), float(inner.max()))
             for k in ("1", "2"):
                 fu, fv = _factors(m["u" + k], m["v" + k], m["d" + k], target)
-                np.maximum(ru, fu, out=ru)
-                np.maximum(rv, fv, out=rv)
+                np.maximum(ru, fu.max(axis=0), out=ru)
+                np.maximum(rv, fv.max(axis=0), out=rv)
             # centroids beyond the model: refine both directions there
-            extra = np.sqrt(np.where(inner > tolerance_mm, inner / target, 0.0))
+            extra = np.sqrt(np.where(inner > tolerance_mm, inner / target, 0.0)).max(axis=0)
             np.maximum(ru, extra, out=ru)
             np.maximum(rv, extra, out=rv)
         cu, cv = sampler.shape
