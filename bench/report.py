@@ -126,6 +126,10 @@ def targets_section() -> list[str]:
                          f"{r['render_ms_per_view']:.2f} | {r['render_ms_per_view'] * 0.36:.2f} | - |")
             lines.append(f"| {label} | the command line's path with EXR + PNG files on local disk{code} | "
                          f"{r['overlapped_ms_per_view']:.2f} | {r['overlapped_ms_per_view'] * 0.36:.2f} | {target} |")
+            if "overlapped_no_preview_ms_per_view" in r:
+                ms = r["overlapped_no_preview_ms_per_view"]
+                lines.append(f"| {label} | the same with `--no-preview` (EXR files only){code} | {ms:.2f} "
+                             f"| {ms * 0.36:.2f} | {target} |")
     lines += ["", "The paper's sweep took 98.5 s (254 ms per view at 100×100 on its GPU)."]
     return lines
 

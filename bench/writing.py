@@ -168,7 +168,11 @@ def main(argv=None):
     def overlapped(folder):
         render_sweep(scene, [projector], out_dir=folder, views=views, return_arrays=False)
 
-    wall, cpu = timed({"render": render_only, "write": write_only, "overlapped": overlapped}, args.repeats)
+    def overlapped_no_preview(folder):  # the command line's --no-preview
+        render_sweep(scene, [projector], out_dir=folder, views=views, return_arrays=False, previews=False)
+
+    wall, cpu = timed({"render": render_only, "write": write_only, "overlapped": overlapped,
+                       "overlapped_no_preview": overlapped_no_preview}, args.repeats)
     per_view = {name: seconds * 1e3 / len(views) for name, seconds in wall.items()}
     row = {"views": len(views), "repeats": args.repeats, "label": args.label, "exr_backend": exr_backend(),
            **{f"{k}_ms_per_view": v for k, v in per_view.items()},
@@ -177,7 +181,8 @@ def main(argv=None):
     row["hidden_share"] = hidden / max(per_view["write"], 1e-9)
     row["write_stage_ms_per_view"] = stage_ms(write_only, len(views))
     print(f"{projector.device.name.strip()}: render {per_view['render']:.2f}, write {per_view['write']:.2f}, "
-          f"overlapped {per_view['overlapped']:.2f} ms/view; {100 * row['hidden_share']:.0f} % of the writing hidden")
+          f"overlapped {per_view['overlapped']:.2f} ms/view ({per_view['overlapped_no_preview']:.2f} without previews); "
+          f"{100 * row['hidden_share']:.0f} % of the writing hidden")
     for stage, ms in row["write_stage_ms_per_view"].items():
         print(f"  {stage}: {ms:.2f} ms/view")
     record = {"benchmark": "writing", "scene": SCENE.name, "machine": machine_info(projector.device),
