@@ -648,13 +648,34 @@ def scatter_cost_section() -> list[str]:
 def scatter_placement_section() -> list[str]:
     """Issue 18: the scatter cost before and after the first order's material moved between its cells'
     crossings (bench/scatter_cost.py in both trees in turn; bench/results/scatter_cost_placement-*.json)."""
-    records = load("scatter_cost_placement")
-    lines = [
+    return scatter_trees_section("scatter_cost_placement", [
         "### Scatter cost with the material between the cells' crossings",
         "",
         "`bench/scatter_cost.py` as above, run in two source trees in turn, twice: 1a8e903 (each cell's",
         "material centred on the mid-plane) and ef4d160 (between its centre ray's first and last crossings,",
         "found by the float64 reference on the host: part of the first-order sum here). Wall ms per view.",
+    ])
+
+
+def scatter_cells_section() -> list[str]:
+    """Issue 18: the scatter cost before and after each cell emitted along the ray through its pixels'
+    centre of material (bench/scatter_cost.py in both trees in turn; bench/results/scatter_cost_cells-*.json)."""
+    return scatter_trees_section("scatter_cost_cells", [
+        "### Scatter cost with each cell emitting from its centre of material",
+        "",
+        "`bench/scatter_cost.py` as above (medians of 3), run in two source trees in turn, twice: cd993c1 (each",
+        "cell emitting along its centre ray, crossings on the cells' grid) and 84aa4fc (along the ray through",
+        "its pixels' centre of material, crossings traced at half-pixel steps, 95 ms of the first-order sum",
+        "here; docs/physics.md, \"Scatter estimate\"). Wall ms per view; the shared host's load moved the",
+        "primary by half between runs.",
+    ])
+
+
+def scatter_trees_section(name: str, heading: list[str]) -> list[str]:
+    """bench/scatter_cost.py's runs in two source trees (bench/results/<name>-*.json) under ``heading``."""
+    records = load(name)
+    lines = [
+        *heading,
         "",
         *table_head("device", "host", "code", "load", "primary ms", "scatter (difference) ms", "scatter / primary",
                     "first-order sum ms"),
@@ -898,7 +919,7 @@ def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(), scatter_cost_section(),
-                scatter_placement_section(), grid_penetration_section(), focal_spot_section(), cylindrical_section()]
+                scatter_placement_section(), scatter_cells_section(), grid_penetration_section(), focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)

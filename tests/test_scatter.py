@@ -140,8 +140,8 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
 
 # All orders: the first-order estimate plus the multiple-scatter kernels (water-slab pencil beams,
 # physics/multiple_scatter.py, not fitted to these phantoms) against every order of the Monte
-# Carlo. Measured (docs/physics.md, "Multiple scatter"): +10 %, +4 %, -3 % and -16 % at the centre
-# (the slab with bone -10 %), profiles within 21 %, the Monte Carlo's standard error 1.5-5 %; the first
+# Carlo. Measured (docs/physics.md, "Multiple scatter"): +4 %, -2 %, -5 % and -17 % at the centre
+# (the slab with bone -10 %), profiles within 23 %, the Monte Carlo's standard error 1.5-5 %; the first
 # order alone is 33-61 % low.
 TOLERANCE_TOTAL_CENTRE = 0.2
 TOLERANCE_TOTAL_PROFILE = 0.25

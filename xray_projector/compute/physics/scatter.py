@@ -2,12 +2,13 @@
 
 The model, per view (the device sum in kernels/scatter.cl, driven by compute/opencl/scatter.py):
 
-* The detector is cut into coarse cells (``cell_px`` pixels a side). Each cell's primary ray
-  carries the photons of its pixels; along it the object is its path lengths ``L_m``,
-  ``T = sum_m L_m`` with its materials mixed in the proportions ``L_m / T``, spread evenly between
-  the first and last crossing of the objects along the cell's centre ray (``cell_spans``). The
-  cells' rays so make the body: a point is inside as far as its distance from the source lies
-  within the crossings of the cells about it.
+* The detector is cut into coarse cells (``cell_px`` pixels a side). Each cell receives at its
+  centre and emits along the ray through its pixels' centre of material (``emitting_rays``), which
+  carries as many of its pixels' photons through as much material as their path lengths say, its
+  materials mixed in the cell's proportions ``L_m / T``, spread evenly between the first and last
+  crossing of the objects along that ray (``cell_spans``). The cells' rays so make the body: a
+  point is inside as far as its distance from the source lies within the crossings of the cells
+  about it.
 * Single scatter: at ``DEPTH_SAMPLES`` Gauss-Legendre depths ``z`` the photons still unscattered,
   ``exp(-mu(E) z)``, scatter into the solid angle of every receiving cell's pixel with the
   materials' differential cross sections from xraylib (``DCS_Compt``: Klein-Nishina times the
@@ -294,11 +295,11 @@ def gauss_depths(thickness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cell_spans(thickness: np.ndarray, crossings: np.ndarray, middle: np.ndarray) -> np.ndarray:
-    """(P, 3): where each cell's path lengths ``thickness`` (P,) lie along its centre ray, from
+    """(P, 3): where each cell's path lengths ``thickness`` (P,) lie along its emitting ray, from
     ``a`` to ``b`` (mm from the source), and their density ``T / (b - a)``: between the ray's first
-    and last crossings of the objects (``crossings`` (P, 2)); where it crosses none (a voxel volume,
-    a cell whose centre ray passes a silhouette), centred at ``middle`` (P,), the mid-plane. A span
-    shorter than ``T`` (a cell's mean path above its centre ray's) grows about its middle to ``T``."""
+    and last crossings of the objects (``crossings`` (P, 2)); where it crosses none (a voxel volume),
+    centred at ``middle`` (P,), the mid-plane. A span
+    shorter than ``T`` (a cell's thickness above its ray's) grows about its middle to ``T``."""
     first, last = np.asarray(crossings, np.float64).T
     known = np.isfinite(first) & np.isfinite(last)
     centre = np.where(known, 0.5 * (first + last), middle)
