@@ -66,9 +66,10 @@ def scatter_sum(scene, device, multiple: bool):
     tables = scatter_tables([scene.materials["water"].spec], imaging.spectrum, imaging.detector)
     matrix = scene.geometry.matrices[0]
     settings = dataclasses.replace(imaging.scatter, multiple=multiple)
+    cell = settings.cell_for(*scene.geometry.detector)
     box = np.array([[-SETUP.radius, -SETUP.radius, -SETUP.half_height], [SETUP.radius, SETUP.radius, SETUP.half_height]])
     return lambda: scatter_view(default_queue(), paths, tables, settings, matrix, scene.geometry.pixel_size, box,
-                                partial(ray_crossings, scene, 0))
+                                partial(ray_crossings, scene, 0, cell))
 
 
 def main(argv=None) -> int:

@@ -15,14 +15,15 @@ from xray_projector.compute.reference import ray_crossings
 
 
 def test_ray_crossings_of_a_slab_are_its_faces_along_each_ray():
-    """Rays through (5 k + 2.5, 5 l + 2) on the 64 x 48 detector (half-pixel positions are traced
-    exactly) enter and leave the box where the box's planes say."""
+    """One ray in each cell of 5 pixels on the 64 x 48 detector (13 x 10, the last ones partial),
+    through (5 k + 2.5, 5 l + 2 + k / 13) and so off every cell's centre, enters and leaves the box
+    where the box's planes say; rays that miss it (none here: the slab fills the beam) would be NaN."""
     setup, slab = Setup(), Slab()
     scene = load_scene(slab_scene(setup, slab, 60.0), base_dir=".")
     width, height = setup.detector
     lines, columns = np.mgrid[0:-(-height // 5), 0:-(-width // 5)]
-    positions = np.stack([5 * columns.ravel() + 2.5, 5 * lines.ravel() + 2.0], axis=1)
-    crossings = ray_crossings(scene, 0, positions)
+    positions = np.stack([5 * columns.ravel() + 2.5, 5 * lines.ravel() + 2.0 + columns.ravel() / 13], axis=1)
+    crossings = ray_crossings(scene, 0, 5, positions)
     x = (positions[:, 0] + 0.5 - width / 2) * setup.pixel_mm
     z = -(positions[:, 1] + 0.5 - height / 2) * setup.pixel_mm
     directions = np.stack([x, np.full(x.shape, setup.sdd), z], 1)

@@ -72,8 +72,6 @@ _PAIR_BUDGET = 1 << 19  # ray-triangle candidate pairs held at once
 _WALK_BUDGET = 1 << 22  # hits x objects in the inside-count walk at once
 _CULL_MARGIN = 1e-6  # pixels added around every projected bounding box
 _COINCIDENT = 1e-9  # relative distance under which two hits count as one point
-# ray_crossings traces at half-pixel steps: an even cell's centre of material lies between pixels
-RAY_STEPS = 2
 
 
 def refuse_volumes(scene, what: str) -> None:
@@ -178,31 +176,35 @@ def reference_fragments(scene, view_index: int, pixels) -> dict:
     return traced
 
 
-def ray_crossings(scene, view_index: int, positions) -> np.ndarray:
-    """(n, 2): the first and last crossing (mm from the source) of the triangle meshes along the
-    rays through ``positions`` ((n, 2) pixel coordinates (u, v), rounded to ``1 / RAY_STEPS`` of a
-    pixel) of one view (the scatter estimate's emitting rays, opencl/scatter.py; a cylindrical
-    detector's on its tangent plane), NaN where a ray crosses none. Voxel volumes are not traced."""
+def ray_crossings(scene, view_index: int, cell: int, positions) -> np.ndarray:
+    """(cells, 2): the first and last crossing (mm from the source) of the triangle meshes along one
+    ray in each ``cell`` x ``cell`` pixel cell of one view (the scatter estimate's emitting rays,
+    physics/scatter.py's ``emitting_rays``; a cylindrical detector's on its tangent plane), through
+    ``positions`` ((cells, 2) pixel coordinates (u, v), cells in row order, each inside its cell);
+    NaN where a ray crosses none. Voxel volumes are not traced. The rays are traced on the cells'
+    grid, each moved from its cell's centre (``k cell + (cell - 1) / 2``) to its position."""
     geometry = scene.geometry
     index = operator.index(view_index)
-    fine = np.round(RAY_STEPS * np.asarray(positions, np.float64).reshape(-1, 2)).astype(np.int64)
+    columns, lines = -(-geometry.width // cell), -(-geometry.height // cell)
     meshes = [obj for obj in scene.objects if not isinstance(obj, VolumeObject)]
-    if not meshes or not len(fine):
-        return np.full((len(fine), 2), np.nan)
-    width, height = RAY_STEPS * geometry.width, RAY_STEPS * geometry.height
-    rays, inverse = np.unique(_check_pixels(fine, width, height), axis=0, return_inverse=True)
-    matrix = np.diag([RAY_STEPS, RAY_STEPS, 1.0]) @ geometry.matrices[index]  # onto the finer grid's pixels
-    flat = replace(scene, objects=meshes, geometry=replace(geometry, matrices=matrix[None], detector=(width, height),
-                                                           times=geometry.times[[index]], angles=None,
-                                                           detector_shape="flat", detector_radius=None))
-    traced = _trace(flat, matrix, float(flat.geometry.times[0]), rays, width, height)
+    crossings = np.full((lines * columns, 2), np.nan)
+    if not meshes:
+        return crossings
+    to_pixels = np.array([[cell, 0.0, 0.5 * (cell - 1)], [0.0, cell, 0.5 * (cell - 1)], [0.0, 0.0, 1.0]])
+    matrix = np.linalg.inv(to_pixels) @ geometry.matrices[index]
+    j, i = np.mgrid[0:lines, 0:columns]
+    rays = np.stack([i.ravel(), j.ravel()], axis=1)
+    offsets = (np.asarray(positions, np.float64) - 0.5 * (cell - 1)) / cell - rays
+    coarse = replace(scene, objects=meshes, geometry=replace(geometry, matrices=matrix[None], detector=(columns, lines),
+                                                             times=geometry.times[[index]], angles=None,
+                                                             detector_shape="flat", detector_radius=None))
+    traced = _trace(coarse, matrix, float(coarse.geometry.times[0]), rays, columns, lines, offsets)
     ray, depth, owner = traced["hits"]["ray"], traced["hits"]["depth"], traced["hits"]["owner"]
     opens = np.flatnonzero(owner[:-1] >= 0)  # a segment from crossing k to k + 1 of the same ray
     opens = opens[ray[opens + 1] == ray[opens]]
-    per_ray = np.full((len(rays), 2), np.nan)
-    np.fmin.at(per_ray[:, 0], ray[opens], depth[opens])  # _trace's rays are ours, in order
-    np.fmax.at(per_ray[:, 1], ray[opens], depth[opens + 1])
-    return per_ray[inverse.reshape(-1)]
+    np.fmin.at(crossings[:, 0], ray[opens], depth[opens])  # _trace's rays are ours, in order
+    np.fmax.at(crossings[:, 1], ray[opens], depth[opens + 1])
+    return crossings
 
 
 def _check_pixels(pixels, width: int, height: int) -> np.ndarray:
@@ -223,8 +225,9 @@ def _check_pixels(pixels, width: int, height: int) -> np.ndarray:
 # --------------------------------------------------------------------------- tracing
 
 
-def _trace(scene, matrix, time, rays, width, height) -> dict:
-    """Hits of every object along the rays (unique (i, j) pixels), then the walk.
+def _trace(scene, matrix, time, rays, width, height, offsets=None) -> dict:
+    """Hits of every object along the rays (unique (i, j) pixels, each moved by ``offsets``
+    (n, 2), under half a pixel, where given), then the walk.
 
     Besides the per-ray results, ``hits`` holds every crossing sorted by ray, then
     distance: ``ray``, ``object``, ``triangle`` (of the object's ``mesh_at(time)``),
@@ -241,7 +244,8 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
                 "direction": np.zeros((0, 3)), "source": source_position(matrix)}
     source = source_position(matrix)
     m_inv = np.linalg.inv(matrix[:, :3])
-    homogeneous = np.column_stack([rays.astype(np.float64), np.ones(n_rays)])
+    shifted = rays.astype(np.float64) if offsets is None else rays + np.asarray(offsets, np.float64)
+    homogeneous = np.column_stack([shifted, np.ones(n_rays)])
     d_raw = homogeneous @ m_inv.T  # predicates use these: one rounding per ray
     d_unit = d_raw / np.linalg.norm(d_raw, axis=1, keepdims=True)
     # ray index of every requested pixel, over the requested pixels' bounding rectangle
@@ -249,7 +253,7 @@ def _trace(scene, matrix, time, rays, width, height) -> dict:
     i1, j1 = rays.max(axis=0)
     ray_map = np.full((j1 - j0 + 1, i1 - i0 + 1), -1, dtype=np.int64)
     ray_map[rays[:, 1] - j0, rays[:, 0] - i0] = np.arange(n_rays)
-    grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1, m_inv[:, 0], m_inv[:, 1])
+    grid = _RayGrid(d_raw, d_unit, ray_map, i0, j0, i1, j1, m_inv[:, 0], m_inv[:, 1], 0.0 if offsets is None else 0.5)
 
     hit_ray, hit_tri, hit_t, hit_obj, hit_delta = [], [], [], [], []
     ties = 0
@@ -308,8 +312,9 @@ def _trace_columns(scene, view: int, time: float, rays) -> dict:
 
 
 class _RayGrid:
-    def __init__(self, d_raw, d_unit, ray_map, i0, j0, i1, j1, step_u, step_v):
+    def __init__(self, d_raw, d_unit, ray_map, i0, j0, i1, j1, step_u, step_v, slack=0.0):
         self.d_raw = d_raw
+        self.slack = slack  # how far (pixels) a ray may lie from its pixel: culling widens by it
         self.step_u, self.step_v = step_u, step_v  # ray direction per pixel step along u and v
         self.d_unit = d_unit
         self.ray_map = ray_map
@@ -354,8 +359,8 @@ def _mesh_hits(vertices, triangles, source, matrix, grid: _RayGrid):
         fu, fv = tri_u[front], tri_v[front]
         umin, umax = fu.min(axis=1), fu.max(axis=1)
         vmin, vmax = fv.min(axis=1), fv.max(axis=1)
-        mu_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(umin), np.abs(umax)) * 1e-3)
-        mv_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(vmin), np.abs(vmax)) * 1e-3)
+        mu_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(umin), np.abs(umax)) * 1e-3) + grid.slack
+        mv_ = _CULL_MARGIN * (1.0 + np.maximum(np.abs(vmin), np.abs(vmax)) * 1e-3) + grid.slack
         a_i = np.ceil(np.clip(umin - mu_, grid.i0 - 1, grid.i1 + 1)).astype(np.int64)
         b_i = np.floor(np.clip(umax + mu_, grid.i0 - 1, grid.i1 + 1)).astype(np.int64)
         a_j = np.ceil(np.clip(vmin - mv_, grid.j0 - 1, grid.j1 + 1)).astype(np.int64)

@@ -328,12 +328,13 @@ class _DetectorModel:
         geometry, transmission = self.scene.geometry, self.scatter.primary_transmission
         boxes = np.stack([obj.bounds() for obj in self.scene.objects])
         box = np.stack([boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)])
+        cell = self.scatter.cell_for(geometry.width, geometry.height)
         flat = flat_signal(self.imaging.spectrum, self.imaging.detector, self.imaging.spectral_weights)[0]
         shares = []
         for k, view in enumerate(views):
             stack = np.stack([paths[f"path_length.{n}"][k] for n in self.names])
             mean, var = scatter_view(queue, stack, self.scatter_tables, self.scatter, geometry.matrices[view],
-                                     geometry.pixel_size, box, partial(ray_crossings, self.scene, view))
+                                     geometry.pixel_size, box, partial(ray_crossings, self.scene, view, cell))
             signal[k, 0, 0] += mean / transmission
             signal[k, 1, 0] += var / transmission
             shares.append((self.scene.i0 * mean / transmission / flat).astype(np.float32))
