@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_scatter import water_ball_scene
+from scatter_reference import Setup
+from test_scatter import mesh_volume, setup_matrix, water_ball_scene
 from xray_projector.compute import load_scene, render
 from xray_projector.compute.errors import SceneError
 from xray_projector.compute.physics.grid import strip_transmission, strips_of
@@ -114,6 +115,46 @@ def test_penetration_passes_more_scatter_than_opaque_strips_of_the_same_interspa
     lead = {"ratio": 10, "lines_per_cm": 60, "strip_um": 30}
     scatter = [render(load_scene(grid_scene(g)), outputs=("scatter",))["scatter"].mean() for g in (opaque, lead)]
     assert scatter[1] > 1.05 * scatter[0]
+
+
+def test_single_scatter_of_a_thin_ball_behind_lead_strips_equals_the_closed_form(opencl_device):
+    """tests/test_scatter.py's optically thin ball, behind 30 um lead strips of ratio 6: each receiving
+    pixel's Compton photons pass with the numpy closed form at their energy, the Rayleigh ones at 60 keV,
+    at the pixel's angle across the strips to its focal direction (the scatter output is per primary
+    passed, so over the strips' normal-incidence transmission)."""
+    import xraylib
+
+    from xray_projector.compute.shapes.primitives import uv_sphere
+
+    density, setup = 0.01, Setup(detector=(297, 231), pixel_mm=1.0)
+    strips = strips_of(ratio=6.0, lines_per_cm=60.0, strip_um=30.0)
+    vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
+    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33, "multiple": False, "grid": {
+        "ratio": 6.0, "lines_per_cm": 60.0, "strip_um": 30.0}})
+    scene["materials"]["water"]["density"] = density
+    scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
+    scene["geometry"].update(detector=list(setup.detector), pixel_size=[1.0, 1.0], matrices=[setup_matrix(setup)])
+    scatter = render(load_scene(scene), outputs=("intensity",))["scatter"][0]
+    volume = mesh_volume(np.asarray(vertices, float), np.asarray(triangles))
+    parsed = xraylib.CompoundParser("H2O")
+    per_mm = [(z, density * w / 10.0) for z, w in zip(parsed["Elements"], parsed["massFractions"])]
+    primary = float(strip_transmission(0.0, LEAD.mu([60.0])[0], AIR.mu([60.0])[0], strips))
+    width, height = setup.detector
+    for row, column in ((115, 214), (115, 280), (16, 148), (49, 247), (115, 16)):  # off the ball's own cell
+        offset = np.array([column + 0.5 - width / 2, 0.0, -(row + 0.5 - height / 2)]) * setup.pixel_mm
+        offset[1] = setup.sdd - setup.sid  # from the ball's centre to the pixel, the source at y = -sid
+        r = np.linalg.norm(offset)
+        cos = offset[1] / r
+        focal = offset + np.array([0.0, setup.sid, 0.0])
+        tan_across = offset[0] / offset[1] - focal[0] / focal[1]
+        secant = r * np.linalg.norm(focal) / (offset @ focal)
+        theta, scattered = np.arccos(cos), 60.0 / (1.0 + 60.0 / 510.99895 * (1.0 - cos))
+        passed = [float(strip_transmission(tan_across, LEAD.mu([e])[0], AIR.mu([e])[0], strips, secant))
+                  for e in (scattered, 60.0)]
+        dmu = sum(k * (xraylib.DCS_Compt(z, 60.0, theta) * scattered / 60.0 * passed[0]
+                       + xraylib.DCS_Rayl(z, 60.0, theta) * passed[1]) for z, k in per_mm)
+        expected = volume * (setup.sdd / setup.sid) ** 2 * dmu * setup.pixel_mm**2 * cos / r**2 / primary
+        assert scatter[row, column] == pytest.approx(expected, rel=0.01), (row, column, tan_across)
 
 
 @pytest.mark.parametrize("grid, multiple, field", [
