@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,26 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from machine import benchmark_arguments, machine_info, slug, write_result  # noqa: E402
-from scatter_reference import Setup  # noqa: E402
+from scatter_cost import SETUP, alternated_medians_ms  # noqa: E402
 from test_scatter import SPECTRUM, cylinder_scene  # noqa: E402
 from xray_projector.compute import load_scene, render  # noqa: E402
 
-SETUP = Setup(detector=(640, 480), pixel_mm=0.8)
 OPAQUE = {"ratio": 10.0, "lines_per_cm": 60.0}
 LEAD = {**OPAQUE, "strip_um": 30.0}
-
-
-def median_ms(calls: dict, repeats: int) -> dict:
-    """Median wall time (ms) of each call, taking turns; one warm-up each."""
-    for call in calls.values():
-        call()
-    times = {name: [] for name in calls}
-    for _ in range(repeats):
-        for name, call in calls.items():
-            start = time.perf_counter()
-            call()
-            times[name].append(time.perf_counter() - start)
-    return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
 def main(argv=None) -> int:
@@ -58,7 +42,7 @@ def main(argv=None) -> int:
                                                               {"grid": grid, "multiple": order == "all_orders"}),
                                                base_dir=ROOT)
               for kind, grid in (("opaque", OPAQUE), ("lead", LEAD)) for order in ("first_order", "all_orders")}
-    medians = median_ms({name: (lambda s=scene: render(s, device=device, outputs=("intensity",)))
+    medians = alternated_medians_ms({name: (lambda s=scene: render(s, device=device, outputs=("intensity",)))
                          for name, scene in scenes.items()}, args.repeats)
     result = {
         "machine": machine_info(device),

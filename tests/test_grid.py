@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scatter_reference import Setup
-from test_scatter import mesh_volume, setup_matrix, water_ball_scene
+from test_scatter import THIN_BALL, thin_ball, water_ball_scene
 from xray_projector.compute import load_scene, render
 from xray_projector.compute.errors import SceneError
 from xray_projector.compute.physics.grid import strip_transmission, strips_of
@@ -124,20 +123,10 @@ def test_single_scatter_of_a_thin_ball_behind_lead_strips_equals_the_closed_form
     passed, so over the strips' normal-incidence transmission)."""
     import xraylib
 
-    from xray_projector.compute.shapes.primitives import uv_sphere
-
-    density, setup = 0.01, Setup(detector=(297, 231), pixel_mm=1.0)
-    strips = strips_of(ratio=6.0, lines_per_cm=60.0, strip_um=30.0)
-    vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
-    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33, "multiple": False, "grid": {
+    setup, strips = THIN_BALL, strips_of(ratio=6.0, lines_per_cm=60.0, strip_um=30.0)
+    scene, volume, per_mm = thin_ball({"cell_px": 33, "multiple": False, "grid": {
         "ratio": 6.0, "lines_per_cm": 60.0, "strip_um": 30.0}})
-    scene["materials"]["water"]["density"] = density
-    scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
-    scene["geometry"].update(detector=list(setup.detector), pixel_size=[1.0, 1.0], matrices=[setup_matrix(setup)])
     scatter = render(load_scene(scene), outputs=("intensity",))["scatter"][0]
-    volume = mesh_volume(np.asarray(vertices, float), np.asarray(triangles))
-    parsed = xraylib.CompoundParser("H2O")
-    per_mm = [(z, density * w / 10.0) for z, w in zip(parsed["Elements"], parsed["massFractions"])]
     primary = float(strip_transmission(0.0, LEAD.mu([60.0])[0], AIR.mu([60.0])[0], strips))
     width, height = setup.detector
     for row, column in ((115, 214), (115, 280), (16, 148), (49, 247), (115, 16)):  # off the ball's own cell

@@ -389,6 +389,29 @@ def mesh_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
     return abs(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0
 
 
+THIN_BALL = Setup(detector=(297, 231), pixel_mm=1.0)
+
+
+def thin_ball(scatter: dict) -> tuple[dict, float, list]:
+    """A ball of dilute water (density 0.01) at the isocentre of ``THIN_BALL``, 60 keV, with the
+    ``scatter`` settings: the scene, the ball's volume and water's (Z, mass fraction * density) 1/mm
+    per cm^2/g of xraylib's cross sections."""
+    import xraylib
+
+    from xray_projector.compute.shapes.primitives import uv_sphere
+
+    density = 0.01
+    vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
+    scene = water_ball_scene(spectrum=60.0, scatter=scatter)
+    scene["materials"]["water"]["density"] = density
+    scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
+    scene["geometry"].update(detector=list(THIN_BALL.detector), pixel_size=[THIN_BALL.pixel_mm] * 2,
+                             matrices=[setup_matrix(THIN_BALL)])
+    parsed = xraylib.CompoundParser("H2O")
+    per_mm = [(z, density * w / 10.0) for z, w in zip(parsed["Elements"], parsed["massFractions"])]
+    return scene, mesh_volume(np.asarray(vertices, float), np.asarray(triangles)), per_mm
+
+
 def test_single_scatter_of_an_optically_thin_ball_equals_the_closed_form():
     """A ball of dilute water (density 0.01, attenuation along any path below 0.3 %) at the
     isocentre: each receiving pixel gets V (sdd / sid)^2 (dmu/dOmega_Compton(theta) E'/E +
@@ -398,18 +421,9 @@ def test_single_scatter_of_an_optically_thin_ball_equals_the_closed_form():
     than the 1 % allowed."""
     import xraylib
 
-    from xray_projector.compute.shapes.primitives import uv_sphere
-
-    density, setup = 0.01, Setup(detector=(297, 231), pixel_mm=1.0)
-    vertices, triangles = uv_sphere(radius=5.0, n_theta=24, n_phi=48)
-    scene = water_ball_scene(spectrum=60.0, scatter={"cell_px": 33, "multiple": False})
-    scene["materials"]["water"]["density"] = density
-    scene["objects"][0].update(vertices=vertices.tolist(), triangles=triangles.tolist())
-    scene["geometry"].update(detector=list(setup.detector), pixel_size=[1.0, 1.0], matrices=[setup_matrix(setup)])
+    setup = THIN_BALL
+    scene, volume, per_mm = thin_ball({"cell_px": 33, "multiple": False})
     scatter = render(load_scene(scene), outputs=("intensity",))["scatter"][0]
-    volume = mesh_volume(np.asarray(vertices, float), np.asarray(triangles))
-    parsed = xraylib.CompoundParser("H2O")
-    per_mm = [(z, density * w / 10.0) for z, w in zip(parsed["Elements"], parsed["massFractions"])]
     width, height = setup.detector
     for row, column in ((115, 214), (115, 280), (16, 148), (49, 247)):  # cell centres off the ball's own cell
         # from the ball's centre (the origin) to the pixel's centre on the plane y = sdd - sid
