@@ -663,11 +663,13 @@ def scatter_cells_section() -> list[str]:
     return scatter_trees_section("scatter_cost_cells", [
         "### Scatter cost with each cell emitting from its centre of material",
         "",
-        "`bench/scatter_cost.py` as above (medians of 3), run in two source trees in turn, twice: cd993c1 (each",
-        "cell emitting along its centre ray, crossings on the cells' grid) and 84aa4fc (along the ray through",
-        "its pixels' centre of material, crossings traced at half-pixel steps, 95 ms of the first-order sum",
-        "here; docs/physics.md, \"Scatter estimate\"). Wall ms per view; the shared host's load moved the",
-        "primary by half between runs.",
+        "`bench/scatter_cost.py` as above (medians of 3), run in two source trees in turn, three times: cd993c1",
+        "(each cell emitting along its centre ray) and b996568 (along the ray through its pixels' centre of",
+        "material; docs/physics.md, \"Scatter estimate\"). Wall ms per view. The shared host's load moved",
+        "the same call by up to a factor of two between runs; the first order's `scatter_view` alone, medians",
+        "of 7 in processes taking turns: 697 and 670 ms (cd993c1) against 696 and 756 ms (b996568); the parts",
+        "added, timed alone (medians of 15): `emitting_rays` 3.5 ms and `ray_crossings` 4 ms against the",
+        "centre rays' 2 ms, the device's work unchanged.",
     ])
 
 

@@ -140,7 +140,7 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
 
 # All orders: the first-order estimate plus the multiple-scatter kernels (water-slab pencil beams,
 # physics/multiple_scatter.py, not fitted to these phantoms) against every order of the Monte
-# Carlo. Measured (docs/physics.md, "Multiple scatter"): +4 %, -2 %, -5 % and -17 % at the centre
+# Carlo. Measured (docs/physics.md, "Multiple scatter"): +4 %, -1.5 %, -4.5 % and -17 % at the centre
 # (the slab with bone -10 %), profiles within 23 %, the Monte Carlo's standard error 1.5-5 %; the first
 # order alone is 33-61 % low.
 TOLERANCE_TOTAL_CENTRE = 0.2
@@ -319,7 +319,7 @@ def test_first_order_scatter_of_a_water_slab_with_a_bone_insert():
 # its model error. Measured (docs/physics.md): at 1-pixel cells within 1 % at the centre and 2 % at
 # single pixels, but +4 to +5 % where the rays cross the cylinder's end face (rows 4, 44) or the slab's
 # side face (column 4), the body between the cells' rays interpolated; at the default cells (2 pixels
-# here) within 1.1 % at the centre and 2.8 % at the pixels (before each cell emitted from its centre
+# here) within 1.3 % at the centre and 3 % at the pixels (before each cell emitted from its centre
 # ray: +10 % and up to +17 % on the cylinder); the integral's 4 mm voxels move it by 1 %.
 TOLERANCE_INTEGRAL = MODEL_ERROR
 TOLERANCE_INTEGRAL_PIXEL = 0.06
