@@ -9,14 +9,16 @@ cl = pytest.importorskip("pyopencl", reason="pyopencl is not installed")
 
 from xray_projector.compute.opencl.device import kernel_source, new_kernel  # noqa: E402
 from xray_projector.compute.opencl.programs import build, kernel_arg_dtypes  # noqa: E402
+from xray_projector.compute.opencl import scatter  # noqa: E402
 from xray_projector.compute.opencl.projector import GRADIENT_FILES  # noqa: E402
 
-# Every program the package builds, with the options that shape its kernels' signatures.
+# Every program the package builds, with the options that shape its kernels' signatures
+# (the scatter program's from its own module, which adds to them now and then).
 PROGRAMS = (
     (GRADIENT_FILES, ("-DFRAGMENT_TRIANGLE",)),
     (("absorption.cl",), ()),
     (("backproject.cl",), ()),
-    (("scatter.cl",), ("-DCOS=8", "-DDEPTHS=2", "-DENERGY=2", "-DMARCH=4")),
+    (scatter.KERNEL_FILES, scatter.program_options(2)),
     (("tessellate.cl",), ("-DKU=4", "-DKV=4")),
 )
 

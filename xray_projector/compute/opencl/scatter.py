@@ -16,9 +16,14 @@ MARCH_STEPS = 8  # at most this many steps along a scattered photon's way out of
 STEP_MM = 50.0  # and none longer (the faces the cells' rays cross are placed within a step)
 
 
+def program_options(groups: int) -> tuple[str, ...]:
+    """The scatter program's build options for ``groups`` energy groups."""
+    return (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}",
+            f"-DSTEP_MM={STEP_MM}f")
+
+
 def _kernel(context, groups: int):
-    options = (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}", f"-DSTEP_MM={STEP_MM}f")
-    return program_kernel(context, KERNEL_FILES, "scatter_sum", options)
+    return program_kernel(context, KERNEL_FILES, "scatter_sum", program_options(groups))
 
 
 def _float4(xyz: np.ndarray, w: np.ndarray) -> np.ndarray:
