@@ -575,8 +575,9 @@ class XraySceneSettings(bpy.types.PropertyGroup):
         default=_SCENE_DEFAULTS["use_scatter_grid"],
     )
     grid_ratio: FloatProperty(
-        name="Grid Ratio", description="Strip height over interspace width",
-        default=_SCENE_DEFAULTS["grid_ratio"], min=1e-3, soft_max=20.0, precision=1,
+        name="Grid Ratio", description="Strip height over interspace width (up to 16 with Multiple Scatter: the "
+                                       "range of its kernel tables)",
+        default=_SCENE_DEFAULTS["grid_ratio"], min=1e-3, soft_max=16.0, precision=1,
     )
     grid_lines_per_cm: FloatProperty(
         name="Lines per cm", description="Strip density of the grid",
