@@ -67,6 +67,30 @@ def test_a_files_only_render_does_not_grow_with_the_views(scene, tmp_path, monke
     assert many - few < 128 * 96 * 4 * 10, (few, many)
 
 
+def test_every_file_is_fsynced_under_its_name_before_geometry_json(scene, tmp_path, monkeypatch):
+    """The add-on's sweep makes its files durable together, as the command line's does: each view
+    file and preview is fsynced under its final name, all before geometry.json is written."""
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("naming an fsynced descriptor needs /proc/self/fd (Linux)")
+    blender_env.small_geometry(scene, width=32, height=24, pixel_mm=4.0, views=3)
+    blender_env.nurbs_sphere()
+    out = tmp_path / "out"
+    synced = []  # (what was fsynced, whether geometry.json was there then)
+    real_fsync = os.fsync
+
+    def recording_fsync(fd):
+        synced.append((Path(os.readlink(f"/proc/self/fd/{fd}")), (out / "geometry.json").exists()))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    render_files_only(scene, out)
+    files = {path: complete for path, complete in synced if path.parent == out}
+    for v in range(3):
+        for name in (f"view_{v:04d}.exr", f"preview_{v:04d}.png"):
+            assert files.get(out / name) is False, (name, sorted(files))
+    assert (out / "geometry.json").is_file()
+
+
 def test_files_only_previews_are_those_of_the_kept_arrays(scene, tmp_path):
     """Read back from the EXR files, the previews are byte for byte those the kept arrays give."""
     blender_env.nurbs_sphere()

@@ -158,6 +158,11 @@ class RenderJob:
         self._plans = self._plan_folders() if self.out_dir is not None else {}
         if self.out_dir is not None:
             self._check_files_of_folders()
+        from ..compute.io.files import PendingSync
+
+        # One file set's view files are fsynced together before geometry.json, as the command
+        # line's sweep does (io/files.py, "Durability"), not one at a time.
+        self._pending = PendingSync()
         from ..compute.io.output import PreviewWindow
         from ..compute.opencl.device import choose_device
 
@@ -314,7 +319,8 @@ class RenderJob:
 
         plan = self._plans[None]
         folder = plan.open()  # the first time: orphans and an overwritten render removed, the record written
-        self.written.append(write_view(folder, self.compute_scene, view, channels, overwrite=plan.mode != "new"))
+        self.written.append(write_view(folder, self.compute_scene, view, channels, overwrite=plan.mode != "new",
+                                       pending=self._pending))
         if self._window is not None:
             self._window.add(view, channels[preview_channel(channels)])
 
@@ -345,7 +351,8 @@ class RenderJob:
         """As the engine's sweep ends: previews from the kept arrays or read back from the files."""
         from ..compute.sweeps.local import finish_folder
 
-        self.written += finish_folder(self._plans[None], self.compute_scene, self._channels, self._window, self.results)
+        self.written += finish_folder(self._plans[None], self.compute_scene, self._channels, self._window, self.results,
+                                      pending=self._pending)
 
     def finish(self) -> list[Path]:
         """Write what is left and fill the Blender images; returns the written paths."""
