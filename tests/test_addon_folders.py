@@ -19,6 +19,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import blender_env  # noqa: E402  (sets BLENDER_USER_* before bpy)
+from fsync_order import files_in, record_fsyncs  # noqa: E402
 from test_addon import every_frame_into_folders  # noqa: E402
 
 bpy = blender_env.bpy
@@ -70,21 +71,12 @@ def test_a_files_only_render_does_not_grow_with_the_views(scene, tmp_path, monke
 def test_every_file_is_fsynced_under_its_name_before_geometry_json(scene, tmp_path, monkeypatch):
     """The add-on's sweep makes its files durable together, as the command line's does: each view
     file and preview is fsynced under its final name, all before geometry.json is written."""
-    if not Path("/proc/self/fd").is_dir():
-        pytest.skip("naming an fsynced descriptor needs /proc/self/fd (Linux)")
     blender_env.small_geometry(scene, width=32, height=24, pixel_mm=4.0, views=3)
     blender_env.nurbs_sphere()
     out = tmp_path / "out"
-    synced = []  # (what was fsynced, whether geometry.json was there then)
-    real_fsync = os.fsync
-
-    def recording_fsync(fd):
-        synced.append((Path(os.readlink(f"/proc/self/fd/{fd}")), (out / "geometry.json").exists()))
-        real_fsync(fd)
-
-    monkeypatch.setattr(os, "fsync", recording_fsync)
+    synced = record_fsyncs(monkeypatch, out)  # (path, whether geometry.json was there) per fsync
     render_files_only(scene, out)
-    files = {path: complete for path, complete in synced if path.parent == out}
+    files = files_in(synced, out)
     for v in range(3):
         for name in (f"view_{v:04d}.exr", f"preview_{v:04d}.png"):
             assert files.get(out / name) is False, (name, sorted(files))

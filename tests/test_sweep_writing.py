@@ -7,7 +7,6 @@ order on the disk, errors).
 
 from __future__ import annotations
 
-import os
 import random
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 
 from analytic import circular_geometry, cube_scene_dict
+from fsync_order import files_in, record_fsyncs
 from xray_projector.compute import load_scene
 from xray_projector.compute.errors import OutputError
 from xray_projector.compute.io.output import PreviewWindow, read_exr
@@ -40,19 +40,10 @@ def arrays():
 
 def test_every_file_reaches_the_disk_before_geometry_json_marks_the_folder_complete(scene, arrays, tmp_path,
                                                                                      monkeypatch):
-    if not Path("/proc/self/fd").is_dir():
-        pytest.skip("naming an fsynced descriptor needs /proc/self/fd (Linux)")
     out = tmp_path / "out"
-    synced = []  # (what was fsynced, whether geometry.json was there then)
-    real_fsync = os.fsync
-
-    def recording_fsync(fd):
-        synced.append((Path(os.readlink(f"/proc/self/fd/{fd}")), (out / "geometry.json").exists()))
-        real_fsync(fd)
-
-    monkeypatch.setattr(os, "fsync", recording_fsync)
+    synced = record_fsyncs(monkeypatch, out)  # (path, whether geometry.json was there) per fsync
     render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=3)
-    files = {path: complete for path, complete in synced if path.parent == out}
+    files = files_in(synced, out)
     for v in range(VIEWS):
         for name in (f"view_{v:04d}.exr", f"preview_{v:04d}.png"):
             assert files.get(out / name) is False, name  # fsynced under its final name, before geometry.json
