@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from xray_projector.compute.physics.multiple_scatter import lateral_reach
+from xray_projector.compute.physics.multiple_scatter import lateral_reach, pairwise_distances
 
 PITCH = 4.0  # mm between cell centres on the detector
 
@@ -26,3 +26,14 @@ def test_the_disc_about_a_ray_reaches_the_nearest_edge_of_the_body():
     assert np.all(reach[inside] >= edge - 1e-9)
     assert np.all(reach[inside] <= edge + PITCH + 1e-9)
     assert np.isinf(lateral_reach(points[inside], thickness[inside], np.ones(inside.sum()))).all()  # no edge in view
+
+
+def test_pairwise_distances_equal_the_differences_norms_on_a_detector_far_from_the_origin():
+    """Cells of a 300 x 240 mm detector 1 m from the origin, tilted: the Gram-matrix distances
+    agree with the norms of the differences to 1e-5 mm, and a point's distance to itself is 0."""
+    u, v = np.meshgrid(np.linspace(0, 300, 32), np.linspace(0, 240, 24), indexing="ij")
+    axes = np.array([[0.8, 0.6, 0.0], [0.0, 0.0, 1.0]])
+    points = np.stack([u.ravel(), v.ravel()], axis=1) @ axes + np.array([700.0, -500.0, 400.0])
+    distances = pairwise_distances(points[:100], points)
+    np.testing.assert_allclose(distances, np.linalg.norm(points[:100, None] - points[None], axis=2), rtol=0, atol=1e-5)
+    assert np.all(np.abs(distances[np.arange(100), np.arange(100)]) < 1e-4)

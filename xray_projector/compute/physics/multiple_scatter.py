@@ -48,6 +48,16 @@ def bracket(axis: np.ndarray, values) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return lower, upper, (values - axis[lower]) / (axis[upper] - axis[lower])
 
 
+def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) distances between points (., 3), from their Gram matrix (one BLAS product)
+    about ``a``'s mean: for 768 x 768 cells about a fifth of the time of the (., ., 3) differences'
+    norms. Rounding shows only below about 1e-4 mm, where the kernels' first ring (2 mm) holds."""
+    centre = a.mean(axis=0)
+    a, b = a - centre, b - centre
+    squared = np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :] - 2.0 * (a @ b.T)
+    return np.sqrt(np.maximum(squared, 0.0))
+
+
 def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """(P,) mm: the radius of the largest disc about each cell's ray inside the body's footprint,
     the distance on the detector (``points`` (P, 3)) to the nearest cell whose rays miss the body,
@@ -57,7 +67,7 @@ def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) 
     reach = np.full(len(points), np.inf)
     for start in range(0, len(empty), EMITTER_BLOCK):
         block = empty[start:start + EMITTER_BLOCK]
-        reach = np.minimum(reach, np.linalg.norm(points[:, None, :] - block[None, :, :], axis=2).min(axis=1))
+        reach = np.minimum(reach, pairwise_distances(points, block).min(axis=1))
     return reach * scale
 
 
@@ -97,7 +107,7 @@ class MultipleScatterTables:
         out = np.zeros((2, len(points)))
         for start in range(0, len(points), EMITTER_BLOCK):
             block = slice(start, start + EMITTER_BLOCK)
-            distance = np.linalg.norm(points[block, None, :] - points[None, :, :], axis=2)  # (p, Q)
+            distance = pairwise_distances(points[block], points)  # (p, Q)
             lower, upper, f = bracket(self.radii, distance)
             for c in range(2):
                 profile = profiles[c, block]
