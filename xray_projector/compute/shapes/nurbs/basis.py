@@ -353,12 +353,14 @@ def _check_net(net: np.ndarray, where: str = "control points") -> np.ndarray:
 
 
 def rational_grid(net: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.ndarray:
-    """Surface points (U, V, 3) on a tensor grid from dense basis matrices (U, I) and (V, J)
-    and a control net (I, J, 4) of points and weights."""
-    homogeneous = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=2)
+    """Surface points (..., U, V, 3) on a tensor grid from dense basis matrices (U, I) and (V, J)
+    and a control net (..., I, J, 4) of points and weights (leading axes: several nets at once,
+    e.g. one per time)."""
+    homogeneous = np.concatenate([net[..., :3] * net[..., 3:], net[..., 3:]], axis=-1)
     # Two matrix products: einsum's contraction-path search cost more than the sums
     # themselves for nets this small (a sixth of a CPU sweep's host time).
-    h = np.tensordot(np.tensordot(bu, homogeneous, axes=(1, 0)), bv, axes=(1, 1)).transpose(0, 2, 1)
+    h = np.tensordot(np.tensordot(bu, homogeneous, axes=(1, -3)), bv, axes=(-2, 1))  # (U, ..., 4, V)
+    h = np.swapaxes(np.moveaxis(h, 0, -3), -1, -2)  # (..., U, V, 4)
     return h[..., :3] / h[..., 3:]
 
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .basis import Direction, NurbsSurface
+from .basis import Direction, NurbsSurface, rational_grid
 
 log = logging.getLogger(__name__)
 
@@ -164,12 +164,9 @@ class _Sampler:
         arrays (T, cu, cv), every time in one pass (per time, the calls' overhead was most of
         choosing a grid: about 4 s of the heart phantom's scene preparation)."""
         nets = np.stack([self.surface.net_at(float(t)) for t in np.atleast_1d(times)])  # (T, I, J, 4)
-        homogeneous = np.concatenate([nets[..., :3] * nets[..., 3:], nets[..., 3:]], axis=-1)
 
-        def ev(a, b):  # rational_grid at every time: (T, U, V, 3)
-            h = np.tensordot(np.tensordot(self.bu[a], homogeneous, axes=(1, 1)), self.bv[b], axes=(2, 1))
-            h = h.transpose(1, 0, 3, 2)  # (U, T, 4, V) -> (T, U, V, 4)
-            return h[..., :3] / h[..., 3:]
+        def ev(a, b):  # (T, U, V, 3)
+            return rational_grid(nets, self.bu[a], self.bv[b])
 
         g = ev("e", "e")
         mu = ev("m", "e")  # (cu, cv+1): midpoints of u edges
