@@ -448,25 +448,24 @@ class BatchTessellation:
         self._cap_prefix = dev([_prefix(host.caps)], np.int32)
 
     def _bind_kernels(self, n_net: int, n_source: int) -> None:
-        """Own kernel objects: the constant arguments are set once here."""
-        cl, _ = _cl()
-        queue = self.queue
-        prog = program(queue.context)
-        self._blend = new_kernel(prog, "batch_blend_time")
-        self._eval = new_kernel(prog, "batch_eval_vertices")
-        self._caps = new_kernel(prog, "batch_cap_centers")
+        """Own kernel objects and their arguments, the constant ones set here: per stage (kernel,
+        arguments, global size), in launch order. The arguments are set in full at each launch:
+        typed set_args is fast, where pyopencl's set_arg of one numpy scalar takes about 15 us."""
+        prog = program(self.queue.context)
         S = np.int32(self.surfaces)
-        # The arguments, set in full at each launch: typed set_args is fast, where pyopencl's
-        # set_arg of one numpy scalar takes about 15 us.
-        self._args = {
-            "blend": [self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
-                          self._one.data, np.int32(0), self._net.data],
-            "eval": [self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
-                         self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data],
-            "caps": [self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
-                         self._cap_start.data, self._members.data, np.uint32(0), self._net.data],
+        self._stages = {
+            "blend": (new_kernel(prog, "batch_blend_time"),
+                      [self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
+                       self._one.data, np.int32(0), self._net.data], (_round_up(n_net, 64),)),
+            "eval": (new_kernel(prog, "batch_eval_vertices"),
+                     [self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
+                      self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data],
+                     (_round_up(n_source, 64),)),
+            "caps": (new_kernel(prog, "batch_cap_centers"),
+                     [self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
+                      self._cap_start.data, self._members.data, np.uint32(0), self._net.data],
+                     (_round_up(self.cap_total, 64),)),
         }
-        self._sizes = [(_round_up(n, 64),) for n in (n_net, n_source, self.cap_total)]
 
     # -- time taps ----------------------------------------------------------
 
@@ -501,22 +500,22 @@ class BatchTessellation:
             self.last_events = []
             return []
         first = self._rows.get(float(t))
+        blend, evaluate, caps = (self._stages[name][1] for name in ("blend", "eval", "caps"))
         if first is None:
             taps = self.taps([float(t)])[0]
             cl.enqueue_copy(self.queue, self._one.data, np.ascontiguousarray(taps), is_blocking=True)
-            self._args["blend"][5:7] = [self._one.data, 0]
+            blend[5:7] = [self._one.data, 0]
         else:
-            self._args["blend"][5:7] = [self._taps.data, first]
-        self._args["eval"][8:10] = [base, dst]
-        self._args["caps"][6:8] = [base, dst]
-        for knl, args in ((self._blend, self._args["blend"]), (self._eval, self._args["eval"]),
-                          (self._caps, self._args["caps"])):
-            knl.set_args(*args)
-        q = self.queue
-        events = [cl.enqueue_nd_range_kernel(q, self._blend, self._sizes[0], None, wait_for=wait_for)]
-        events.append(cl.enqueue_nd_range_kernel(q, self._eval, self._sizes[1], None, wait_for=events[-1:]))
-        if self.cap_total:
-            events.append(cl.enqueue_nd_range_kernel(q, self._caps, self._sizes[2], None, wait_for=events[-1:]))
+            blend[5:7] = [self._taps.data, first]
+        evaluate[8:10] = [base, dst]
+        caps[6:8] = [base, dst]
+        events, previous = [], wait_for
+        for name, (kernel, args, size) in self._stages.items():
+            if name == "caps" and not self.cap_total:
+                continue
+            kernel.set_args(*args)
+            events.append(cl.enqueue_nd_range_kernel(self.queue, kernel, size, None, wait_for=previous))
+            previous = events[-1:]
         self.last_events = events
         return events
 
