@@ -159,12 +159,12 @@ class RenderJob:
         if self.out_dir is not None:
             self._check_files_of_folders()
         from ..compute.io.files import PendingSync
+        from ..compute.io.output import PreviewWindow
+        from ..compute.opencl.device import choose_device
 
         # One file set's view files are fsynced together before geometry.json, as the command
         # line's sweep does (io/files.py, "Durability"), not one at a time.
         self._pending = PendingSync()
-        from ..compute.io.output import PreviewWindow
-        from ..compute.opencl.device import choose_device
 
         self.device = choose_device(s.device)
         self.results: dict[str, np.ndarray] = {}

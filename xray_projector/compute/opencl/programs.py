@@ -68,8 +68,6 @@ SCALAR_TYPES = {"char": "int8", "uchar": "uint8", "short": "int16", "ushort": "u
 VECTOR_TYPE = re.compile(r"(u?(?:char|short|int|long)|float|double)(2|3|4|8|16)$")
 KERNEL_DECLARATION = re.compile(r"__kernel\s+(?:__attribute__\s*\(\(.*?\)\)\s*)?void\s+(\w+)\s*\(([^)]*)\)", re.S)
 COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
-
-
 MEMORY_QUALIFIERS = ("__read_only", "__write_only", "__read_write", "read_only", "write_only", "read_write")
 
 

@@ -738,11 +738,10 @@ class Projector:
         if not self.cull_objects:
             tables = [(np.zeros((1, 2), dtype=np.uint32), len(packed.triangles))] * len(visible)
         else:
-            by_mask = {}  # most views of a batch keep the same objects: one table per set of them
-            for keep, _ in visible:
-                if keep.tobytes() not in by_mask:
-                    by_mask[keep.tobytes()] = visible_runs(packed, keep)
-            tables = [by_mask[keep.tobytes()] for keep, _ in visible]
+            # Most views of a batch keep the same objects: one table per set of them.
+            kept = [keep.tobytes() for keep, _ in visible]
+            table_of = {key: visible_runs(packed, keep) for key, (keep, _) in dict(zip(kept, visible)).items()}
+            tables = [table_of[key] for key in kept]
         blocks = self._moving_blocks(scene, packed, prepared.tessellators, slices, origin)
         return _HostBatch(batch, list(range(start, start + len(batch))), slices, shifts, blocks, params, tables,
                           columns)
@@ -957,13 +956,14 @@ class Projector:
 
     def _restore_batch(self, packed, tessellators, drawn: "_Drawn") -> None:
         """Upload a settled batch's moving vertices, runs, view parameters and column blocks
-        again before redrawing some of its views."""
+        again before redrawing some of its views (the parameters and columns into the buffers
+        the batch was drawn with)."""
         if packed.moving:
             self._place_moving(packed, tessellators, drawn.host)
         self._upload_runs(drawn.host.run_tables)
-        self._upload("params", drawn.batch.params)
+        self._write(drawn.bufs.params, drawn.batch.params)
         if drawn.batch.columns is not None:
-            self._upload("columns", drawn.batch.columns)
+            self._write(drawn.bufs.columns, drawn.batch.columns)
 
     def _grow(self, tail, capacity, scratch_used, scratch_words, height, tiles):
         """New capacities after an overflow; bands of rows if the budget is too small."""
