@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import struct
 import zlib
@@ -218,6 +219,31 @@ def test_png_sixteen_bit():
     width, height, bits, pixels = decode_png(png_bytes(image, 0.0, 1.0, bits=16))
     assert (width, height, bits) == (4, 3, 16)
     np.testing.assert_array_equal(pixels, np.rint(image * 65535))
+
+
+def windowed_level(x: float, lo: float, hi: float, top: int) -> int:
+    """A preview pixel's level by its definition, one float64 value at a time."""
+    if math.isnan(x):
+        return 0
+    return round(min(max((x - lo) / (hi - lo), 0.0), 1.0) * top)  # round: half to even, as rint
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_png_levels_are_the_windowed_values_rounded_half_to_even(bits):
+    """float32 values around every level's rounding edge, NaN and infinities, in a window with
+    inexact edges: each decoded pixel is its value's level by the definition."""
+    rng = np.random.default_rng(8)
+    lo, hi, top = -0.3, 1.7, (1 << bits) - 1
+    edges = lo + (hi - lo) * (rng.integers(0, top, 600) + 0.5) / top  # halfway between two levels
+    sides = np.where(rng.random(600) < 0.5, -np.inf, np.inf).astype(np.float32)  # just below or above
+    near = edges.astype(np.float32)
+    image = np.concatenate([np.nextafter(near, sides), near, rng.uniform(-1, 3, 600).astype(np.float32)])
+    image = image.reshape(30, 60)
+    image.flat[[5, 70, 900]] = np.nan, np.inf, -np.inf
+    width, height, depth, pixels = decode_png(png_bytes(image, lo, hi, bits=bits))
+    assert (width, height, depth) == (60, 30, bits)
+    expected = [windowed_level(float(x), lo, hi, top) for x in image.flat]
+    np.testing.assert_array_equal(pixels.reshape(-1), expected)
 
 
 def test_png_default_window_ignores_outliers():

@@ -19,6 +19,7 @@ from xray_projector.compute.io import output
 from xray_projector.compute.io.output import PreviewWindow, robust_window
 from xray_projector.compute.opencl.device import choose_device
 from xray_projector.compute.opencl.projector import Projector
+from xray_projector.compute.sweeps import local
 from xray_projector.compute.sweeps.local import render_sweep
 
 LOW, HIGH = 0.5, 99.5
@@ -86,9 +87,10 @@ def peak_sweep_bytes(projector, views: int, folder) -> int:
 
 def test_a_files_only_sweep_does_not_grow_with_the_views(tmp_path, monkeypatch):
     """16 and 64 views of 128x96 pixels in chunks of 2, with a 16384-value sample (full at
-    16 views): before, the preview channel of every view was kept (49 kB a view, 2.4 MB more
-    at 64 views)."""
+    16 views) and previewed images kept up to 8 views' worth: before, the preview channel of
+    every view was kept (49 kB a view, 2.4 MB more at 64 views)."""
     monkeypatch.setattr(output, "WINDOW_SAMPLES", 1 << 14)
+    monkeypatch.setattr(local, "PREVIEW_MEMORY_BYTES", 8 * 128 * 96 * 4)
     projector = Projector(device=choose_device())
     peak_sweep_bytes(projector, 4, tmp_path / "warm")  # compile and cache outside the measurement
     few = peak_sweep_bytes(projector, 16, tmp_path / "few")

@@ -18,7 +18,8 @@ from analytic import circular_geometry, cube_scene_dict
 from fsync_order import files_in, record_fsyncs
 from xray_projector.compute import load_scene
 from xray_projector.compute.errors import OutputError
-from xray_projector.compute.io.output import PreviewWindow, read_exr
+from xray_projector.compute.io.output import PreviewWindow, png_bytes, read_exr
+from xray_projector.compute.sweeps import local
 from xray_projector.compute.sweeps.local import render_sweep
 from writing import StoredViews  # bench/writing.py's stand-in device, which hands over arrays made here
 
@@ -103,3 +104,24 @@ def test_the_preview_window_is_the_same_from_several_threads_in_any_order():
     assert threaded.window() == alone.window()
     assert (threaded.lowest, threaded.highest) == (alone.lowest, alone.highest)
     assert np.array_equal(np.sort(threaded.keys), np.sort(alone.keys))
+
+
+@pytest.mark.parametrize("held_views", [0, 4, VIEWS])
+def test_previews_from_the_images_kept_in_memory_are_those_of_the_files_read_back(scene, arrays, tmp_path,
+                                                                                 monkeypatch, held_views):
+    """The writer keeps the previewed images up to PREVIEW_MEMORY_BYTES (here none, 4 views' or
+    every view's worth) and reads the others back from their EXR files: either way each preview
+    is the PNG of the view's EXR channel in the window of the whole sweep."""
+    monkeypatch.setattr(local, "PREVIEW_MEMORY_BYTES", held_views * 32 * 24 * 4)
+    read_back = []
+    monkeypatch.setattr(local, "read_exr", lambda path: read_back.append(path) or read_exr(path))
+    out = tmp_path / "out"
+    render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=3)
+    assert len(read_back) == VIEWS - held_views
+    window = PreviewWindow()
+    for view in range(VIEWS):
+        window.add(view, arrays["line_integral"][view])
+    lo, hi = window.window()
+    for view in range(VIEWS):
+        from_file = read_exr(out / f"view_{view:04d}.exr")[0]["line_integral"]
+        assert (out / f"preview_{view:04d}.png").read_bytes() == png_bytes(from_file, lo, hi), view

@@ -283,8 +283,9 @@ def _read_openexr(path) -> tuple[dict, dict]:
 # --------------------------------------------------------------------------- PNG
 
 
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+def _png_chunk(kind: bytes, data) -> bytes:
+    crc = zlib.crc32(data, zlib.crc32(kind)) & 0xFFFFFFFF  # of kind + data, without joining them
+    return b"".join((struct.pack(">I", len(data)), kind, data, struct.pack(">I", crc)))
 
 
 WINDOW_SAMPLES = 1 << 18  # a preview window comes from at most this many values (4 MB of sample)
@@ -404,13 +405,30 @@ def robust_window(image, low_percentile: float = 0.5, high_percentile: float = 9
 
 def _levels(image: np.ndarray, lo: float, hi: float, top: int) -> np.ndarray:
     """rint(clip((image - lo) / (hi - lo), 0, 1) * top) in float64, NaN as 0: in place in one
-    float64 array (a preview is written per view, and temporaries cost more than the math)."""
+    float64 array (a preview is written per view, and temporaries cost more than the math).
+
+    The clip comes after the multiply and the rounding, where it is one pass with NaN's
+    replacement: rounding is monotonic and 0 and ``top`` are exact, so ``s * top`` lies in
+    [0, top] exactly when ``s`` lies in [0, 1] and rounds to the same integer either way, and
+    ``fmax`` takes the number where the other is NaN."""
     scaled = np.subtract(image, lo, dtype=np.float64)
     np.divide(scaled, hi - lo, out=scaled)
-    np.clip(scaled, 0.0, 1.0, out=scaled)  # infinities become 0 or 1; NaN stays NaN
-    scaled[np.isnan(scaled)] = 0.0
     np.multiply(scaled, top, out=scaled)
-    return np.rint(scaled, out=scaled)
+    np.rint(scaled, out=scaled)
+    np.fmax(scaled, 0.0, out=scaled)  # below the window and NaN: 0
+    return np.minimum(scaled, top, out=scaled)
+
+
+def _up_filtered(levels: np.ndarray) -> np.ndarray:
+    """PNG's scanlines of (H, W) levels (uint8 or big-endian uint16) in one buffer, each row
+    led by its filter type 2 ("Up": each byte minus the byte above it, which compresses smooth
+    images well)."""
+    rows = levels.view(np.uint8).reshape(levels.shape[0], -1)
+    scanlines = np.empty((rows.shape[0], rows.shape[1] + 1), dtype=np.uint8)
+    scanlines[:, 0] = 2
+    scanlines[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=scanlines[1:, 1:])  # uint8 arithmetic wraps modulo 256, as PNG wants
+    return scanlines
 
 
 def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
@@ -432,20 +450,15 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     if hi == lo:
         hi = lo + 1.0
     top = (1 << bits) - 1
-    levels = _levels(image, lo, hi, top).astype(">u2" if bits == 16 else np.uint8)
-    height, width = levels.shape
-    rows = levels.view(np.uint8).reshape(height, width * (bits // 8))
-    # Filter type 2 ("Up"): each byte minus the byte above it, which compresses smooth images well.
-    filtered = rows.copy()
-    filtered[1:] = rows[1:] - rows[:-1]  # uint8 arithmetic wraps modulo 256, as PNG wants
-    raw = np.hstack([np.full((height, 1), 2, dtype=np.uint8), filtered])
+    scanlines = _up_filtered(_levels(image, lo, hi, top).astype(">u2" if bits == 16 else np.uint8))
+    height, width = image.shape
     header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # grayscale, no interlace
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 1))  # level 1: previews favour speed (half the time of 6, 25 % larger)
-        + _png_chunk(b"IEND", b"")
-    )
+    return b"".join((
+        b"\x89PNG\r\n\x1a\n",
+        _png_chunk(b"IHDR", header),
+        _png_chunk(b"IDAT", zlib.compress(scanlines, 1)),  # level 1: previews favour speed (half the time of 6, 25 % larger)
+        _png_chunk(b"IEND", b""),
+    ))
 
 
 def write_png_preview(path, image, lo=None, hi=None, bits: int = 8, overwrite: bool = False,

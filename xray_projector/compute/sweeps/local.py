@@ -55,6 +55,10 @@ DEFAULT_CHUNK_VIEWS = 8  # the projector's default batch: one chunk is one devic
 # The writes release the GIL (OpenEXR's encoder, zlib, file I/O) and wait on the disk: about a
 # thread per core, two at least so that one encodes while another waits.
 WRITER_THREADS = max(2, min(8, os.cpu_count() or 2))
+# A files-only sweep keeps each view's previewed image in memory up to this many bytes, so that its
+# preview needs no read-back of the EXR file (the heart phantom's 360 views of 640x480: 442 MB); the
+# views past it are read back, so that memory stays bounded whatever the number of views.
+PREVIEW_MEMORY_BYTES = 1 << 30
 
 
 # --------------------------------------------------------------------------- planning
@@ -177,7 +181,7 @@ def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> P
 
 
 def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | None, arrays=None,
-                  threads: int = 1, pending: PendingSync | None = None) -> list[Path]:
+                  threads: int = 1, pending: PendingSync | None = None, held: dict | None = None) -> list[Path]:
     """The last files of the sweep ``plan`` holds, once every view's EXR file is there: the
     previews (``window``: the sample of the views rendered by this run; None: no previews)
     over every view of the sweep, views an earlier run wrote included, then geometry.json.
@@ -185,8 +189,9 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
     included, flushed (with the folder) before geometry.json, which marks the folder complete.
 
     ``arrays`` (optional, ``{output: (len(plan.views), H, W)}``) are the views in memory; without
-    them, or when an earlier run wrote some views, each previewed image is read back from its
-    EXR file as its preview is written, so memory holds a few views, whatever their number.
+    them, or when an earlier run wrote some views, each previewed image comes from ``held``
+    (optional, view -> image: those ``_HeldPreviews`` kept) or is read back from its EXR file as its
+    preview is written, so memory holds a few views more than ``held``, whatever their number.
     ``channels`` are the rendered outputs ([]: a resumed sweep's, or those of its first file).
     """
     folder = plan.open()
@@ -205,7 +210,11 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
             position = {v: k for k, v in enumerate(plan.views)}
             for view in plan.kept:
                 window.add(view, from_file(position[view]))
-            image_of = arrays[shown].__getitem__ if arrays and not plan.kept else from_file
+            def held_or_from_file(k: int) -> np.ndarray:
+                image = held.get(plan.views[k]) if held else None
+                return from_file(k) if image is None else image
+
+            image_of = arrays[shown].__getitem__ if arrays and not plan.kept else held_or_from_file
             written += write_previews(folder, plan.views, image_of, overwrite, threads, window.window(), pending)
         if pending is not None:
             for view in plan.kept:  # an earlier run's views too: it may have stopped before its own flush
@@ -370,9 +379,37 @@ class _Gathered:
             array[rows] = result[name]
 
 
+class _HeldPreviews:
+    """The previewed image of each view a sweep wrote, in memory up to ``budget`` bytes, for its
+    preview (``finish_folder``); the views past the budget are read back from their files.
+
+    An image is kept once its EXR file has been written from it, checked and renamed, as the
+    float32 array the file's channel was made of: the file holds that array exactly (a float32
+    channel, lossless compression; tests/test_output.py reads files back bit for bit), so the
+    preview made from it is the one a read-back gives (tests/test_sweep_writing.py compares them),
+    without decoding the file again."""
+
+    def __init__(self, budget: int):
+        self.budget = int(budget)
+        self.images: dict[int, np.ndarray] = {}
+        self._used = 0
+        self._lock = threading.Lock()  # the writer threads keep images at once
+
+    def keep(self, view: int, image: np.ndarray) -> None:
+        image = np.asarray(image)
+        size = image.size * 4
+        with self._lock:
+            if self._used + size > self.budget:
+                return
+            self._used += size
+        # A copy: the chunk's arrays (every output of its views) are let go.
+        self.images[int(view)] = np.array(image, dtype=np.float32)
+
+
 class _ViewWriter:
     """Each view's EXR file as its chunk arrives, on a few writer threads, which also sample
-    the previews' display window (``PreviewWindow``, whose size does not grow with the views);
+    the previews' display window (``PreviewWindow``, whose size does not grow with the views)
+    and keep the previewed images up to ``PREVIEW_MEMORY_BYTES`` (``_HeldPreviews``);
     previews and ``geometry.json`` once every view is written. The files are renamed into place
     once checked and flushed to the disk together at the end (``io.files``, "Durability")."""
 
@@ -382,6 +419,7 @@ class _ViewWriter:
         # A new sweep's folder held no render: an existing file then is another writer's, never replaced.
         self.overwrite = plan.mode != "new"
         self.window = PreviewWindow() if previews else None
+        self.held = _HeldPreviews(PREVIEW_MEMORY_BYTES) if previews else None
         self.pending = PendingSync()
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
@@ -399,9 +437,12 @@ class _ViewWriter:
         self.raise_failed()
 
     def _write_one(self, folder: Path, view: int, channels: dict) -> Path:
+        path = write_view(folder, self.scene, view, channels, self.overwrite, self.pending)
         if self.window is not None:
-            self.window.add(view, channels[preview_channel(channels)])
-        return write_view(folder, self.scene, view, channels, self.overwrite, self.pending)
+            image = channels[preview_channel(channels)]
+            self.window.add(view, image)
+            self.held.keep(view, image)
+        return path
 
     def close(self) -> None:
         """Wait for the queued writes (an interrupted sweep keeps the views it finished); after a
@@ -420,7 +461,7 @@ class _ViewWriter:
     def finish(self, gathered: _Gathered) -> None:
         """Previews over the whole sweep (views an earlier run wrote included), then geometry.json."""
         finish_folder(self.plan, self.scene, gathered.channels, self.window, gathered.arrays, WRITER_THREADS,
-                      self.pending)
+                      self.pending, self.held.images if self.held is not None else None)
 
 
 def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
@@ -508,9 +549,10 @@ def render_sweep(
     ``progress(done_views, total_views, message)`` is called from the calling
     thread after each chunk. ``timings``, if a list, receives a
     ``ChunkTiming`` per chunk. ``return_arrays=False`` (with ``out_dir``) keeps
-    only the previews' display window and returns ``{}``: a long sweep's
-    images are on disk, not in memory as well, and its memory does not grow
-    with the views. Other keywords go to ``Projector``.
+    only the previews' display window and their images up to
+    ``PREVIEW_MEMORY_BYTES`` and returns ``{}``: a long sweep's images are on
+    disk, not in memory as well, and its memory does not grow with the views
+    past that bound. Other keywords go to ``Projector``.
     """
     resume = bool(options.pop("resume", False))
     if not return_arrays and out_dir is None:
