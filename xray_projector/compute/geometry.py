@@ -427,6 +427,14 @@ def check_views_finite(matrices: np.ndarray, where: str) -> None:
                              "overflow float64 (is its left 3x3 block singular?)")
 
 
+def point_box(points: np.ndarray) -> np.ndarray:
+    """(2, 3): the smallest and largest coordinates of (N, 3) points, column by column: numpy's
+    reduction along the first axis of an (N, 3) array walks it with a stride of three values and
+    took 25 times as long (13 ms for a 455,000-triangle scene's vertices, per render)."""
+    return np.array([[points[:, axis].min() for axis in range(3)], [points[:, axis].max() for axis in range(3)]],
+                    dtype=points.dtype)
+
+
 def box_corners(boxes: np.ndarray) -> np.ndarray:
     """(n, 8, 3): the corners of n boxes given as (n, 2, 3) (low, high)."""
     pick = np.array([[(c >> axis) & 1 for axis in range(3)] for c in range(8)])  # (8, 3) of 0/1

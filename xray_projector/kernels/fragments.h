@@ -33,12 +33,25 @@ typedef struct {
 } Fragment;
 
 /* Per-view counters, read back once per batch so the host can tell that
- * nothing was dropped. */
+ * nothing was dropped. The first three are reset before each tile of a view drawn in
+ * tiles (one fill of three words). */
 #define COUNTER_TAIL 0          /* fragments requested; > capacity means overflow */
 #define COUNTER_SCRATCH 1       /* scratch words requested by long pixel lists */
-#define COUNTER_UNPAIRED 2      /* pixels whose entries and exits did not pair up */
-#define COUNTER_STRADDLING 3    /* triangles crossing the plane through the source */
-#define COUNTERS_PER_VIEW 4
+#define COUNTER_LARGE 2         /* triangles deferred to rasterize_large (rasterize.cl) */
+#define COUNTER_UNPAIRED 3      /* pixels whose entries and exits did not pair up */
+#define COUNTER_STRADDLING 4    /* triangles crossing the plane through the source */
+#define COUNTERS_PER_VIEW 5
+
+/* A launch draws one or more view slots of a batch side by side: its last NDRange
+ * dimension is the slot, view `view_base + slot` of the batch. Each slot of a launch has
+ * its own region of the launch's per-view scratch buffers (projected vertices, list
+ * heads, append buffer, deferred large triangles, sort scratch), `slot` strides on; per
+ * view, `draws[view]` = (moving-vertex shift, first visible run in the runs buffer, runs,
+ * visible triangles). */
+#define DRAW_SHIFT(d) ((d).x)
+#define DRAW_RUNS(d) ((d).y)
+#define DRAW_RUN_COUNT(d) ((d).z)
+#define DRAW_TRIANGLES(d) ((d).w)
 
 /* Pixel (i, j)'s ray relative to the local origin, from its view parameters
  * (project.cl): the unit direction d and the foot, the point of the ray closest

@@ -39,19 +39,21 @@ inline double2 screen_point(__global const double *p, double3 x, double *w)
 }
 
 /* View parameters are __global, not __constant: a cylindrical view's column blocks
- * (rasterize.cl) would outgrow a GPU's constant memory (64 KiB) at 256 columns. */
-__kernel void project_vertices(__global const double4 *vertices, uint vertex_count,
-                               uint static_count, uint shift,
-                               __global const double *params, uint view,
+ * (rasterize.cl) would outgrow a GPU's constant memory (64 KiB) at 256 columns.
+ * NDRange (vertices, slots): slot s projects view view_base + s into its own
+ * vertex_count entries of `screen`. */
+__kernel void project_vertices(__global const double4 *vertices, uint vertex_count, uint static_count,
+                               __global const uint4 *draws, __global const double *params, uint view_base,
                                __global double2 *screen)
 {
     uint k = get_global_id(0);
     if (k >= vertex_count)
         return;
+    uint slot = get_global_id(1), view = view_base + slot;
     __global const double *p = params + view * VIEW_PARAMS;
     double w;
-    double2 corner = screen_point(p, vertices[vertex_slot(k, static_count, shift)].xyz, &w);
+    double2 corner = screen_point(p, vertices[vertex_slot(k, static_count, DRAW_SHIFT(draws[view]))].xyz, &w);
     /* Behind (or on) the plane through the source: no ray reaches it.
      * NaN marks it so the rasterizer can cull or report the triangle. */
-    screen[k] = w > 0.0 ? corner : (double2)(NAN, NAN);
+    screen[(ulong)slot * vertex_count + k] = w > 0.0 ? corner : (double2)(NAN, NAN);
 }

@@ -328,20 +328,32 @@ INLINE uint store_span(__global Fragment *nodes, __global uint *heads, uint slot
 /* Triangles whose bounding box holds more than LARGE_TRIANGLE_PIXELS pixel
  * centres are not drawn by their own work-item: one work-item looping over
  * thousands of pixels would hold up its whole launch (end caps and coarse
- * grids make such triangles). They are listed in `large` ([0] = count) and
- * drawn afterwards by whole work-groups, each work-item taking some pixels. */
+ * grids make such triangles). They are listed in the slot's `large` region (their
+ * count in the view's COUNTER_LARGE) and drawn afterwards by whole work-groups, each
+ * work-item taking some pixels. */
 #ifndef LARGE_TRIANGLE_PIXELS
 #define LARGE_TRIANGLE_PIXELS 256
 #endif
 
-INLINE bool defer_if_large(const Triangle *t, uint index, __global uint *large)
+INLINE bool defer_if_large(const Triangle *t, uint index, __global uint *large, __global uint *counters)
 {
     uint area = (uint)(t->i1 - t->i0 + 1) * (uint)(t->j1 - t->j0 + 1);
     if (area <= LARGE_TRIANGLE_PIXELS)
         return false;
-    large[1 + atomic_inc(&large[0])] = index;
+    large[atomic_inc(&counters[COUNTER_LARGE])] = index;
     return true;
 }
+
+/* A launch's slot (fragments.h): the view it draws and that view's regions of the
+ * launch's buffers, `tw * th` list heads each. */
+#define TAKE_SLOT()                                                                   \
+    uint slot = get_global_id(1), view = view_base + slot;                            \
+    uint4 draw = draws[view];                                                         \
+    screen += (ulong)slot * screen_stride;                                            \
+    nodes += (ulong)slot * capacity;                                                  \
+    heads += (ulong)slot * (uint)(tw * th);                                           \
+    __global const double *p = params + view * VIEW_PARAMS;                           \
+    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW
 
 /* Work-item -> triangle index. The host culls whole objects outside the view
  * (or behind the source) and launches one work-item per triangle of the
@@ -362,23 +374,23 @@ INLINE uint visible_triangle(uint item, __global const uint2 *ranges, uint count
 }
 
 /* Global strategy: one atomic addition to the tail per row of a triangle. */
-__kernel void rasterize_global(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
-                               uint range_count, uint triangle_count,
-                               __global const double4 *vertices, uint static_count, uint shift,
-                               __global const double2 *screen, __global const double *params, uint view,
-                               int x0, int y0, int tw, int th,
-                               __global Fragment *nodes, uint capacity,
-                               __global uint *heads, __global uint *counters_all, __global uint *large)
+__kernel void rasterize_global(__global const uint4 *triangles, __global const uint2 *ranges,
+                               __global const uint4 *draws, __global const double4 *vertices, uint static_count,
+                               __global const double2 *screen, uint screen_stride, __global const double *params,
+                               uint view_base, int x0, int y0, int tw, int th, __global Fragment *nodes,
+                               uint capacity, __global uint *heads, __global uint *counters_all,
+                               __global uint *large, uint large_stride)
 {
+    TAKE_SLOT();
+    large += (ulong)slot * large_stride;
     uint item = get_global_id(0);
-    if (item >= triangle_count)
+    if (item >= DRAW_TRIANGLES(draw))
         return;
-    uint index = visible_triangle(item, ranges + range_offset, range_count);
-    __global const double *p = params + view * VIEW_PARAMS;
-    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
+    uint index = visible_triangle(item, ranges + DRAW_RUNS(draw), DRAW_RUN_COUNT(draw));
     Triangle t;
-    if (!setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) ||
-        defer_if_large(&t, index, large))
+    if (!setup_triangle(&t, index, triangles, vertices, static_count, DRAW_SHIFT(draw), screen, p, x0, y0, tw, th,
+                        counters) ||
+        defer_if_large(&t, index, large, counters))
         return;
     for (int j = t.j0; j <= t.j1; ++j)
         for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
@@ -394,30 +406,30 @@ __kernel void rasterize_global(__global const uint4 *triangles, __global const u
  * chunk of the append buffer with a single global atomic, then writes. This
  * trades a second inclusion pass for far fewer global atomics on the tail;
  * nothing is staged in local memory, so no triangle is too large for it. */
-__kernel void rasterize_local(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
-                              uint range_count, uint triangle_count,
-                              __global const double4 *vertices, uint static_count, uint shift,
-                              __global const double2 *screen, __global const double *params, uint view,
-                              int x0, int y0, int tw, int th,
-                              __global Fragment *nodes, uint capacity,
-                              __global uint *heads, __global uint *counters_all, __global uint *large)
+__kernel void rasterize_local(__global const uint4 *triangles, __global const uint2 *ranges,
+                              __global const uint4 *draws, __global const double4 *vertices, uint static_count,
+                              __global const double2 *screen, uint screen_stride, __global const double *params,
+                              uint view_base, int x0, int y0, int tw, int th, __global Fragment *nodes,
+                              uint capacity, __global uint *heads, __global uint *counters_all,
+                              __global uint *large, uint large_stride)
 {
     __local uint group_count;
     __local uint group_base;
-    uint item = get_global_id(0);
-    uint index = item < triangle_count ? visible_triangle(item, ranges + range_offset, range_count) : 0;
-    __global const double *p = params + view * VIEW_PARAMS;
-    __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
+    TAKE_SLOT();  /* a work-group lies in one slot: its size is 1 in that dimension */
+    large += (ulong)slot * large_stride;
+    uint item = get_global_id(0), triangle_count = DRAW_TRIANGLES(draw);
+    uint index = item < triangle_count ? visible_triangle(item, ranges + DRAW_RUNS(draw), DRAW_RUN_COUNT(draw)) : 0;
     if (get_local_id(0) == 0)
         group_count = 0;
     barrier(CLK_LOCAL_MEM_FENCE);
 
     Triangle t;
-    bool draws = item < triangle_count &&
-                 setup_triangle(&t, index, triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th, counters) &&
-                 !defer_if_large(&t, index, large);
+    bool drawing = item < triangle_count &&
+                 setup_triangle(&t, index, triangles, vertices, static_count, DRAW_SHIFT(draw), screen, p, x0, y0, tw,
+                                th, counters) &&
+                 !defer_if_large(&t, index, large, counters);
     uint mine = 0;
-    if (draws)
+    if (drawing)
         for (int j = t.j0; j <= t.j1; ++j)
             for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
                 int first, last;
@@ -432,12 +444,12 @@ __kernel void rasterize_local(__global const uint4 *triangles, __global const ui
 
     if (!mine)
         return;
-    uint slot = group_base + offset;
+    uint node = group_base + offset;
     for (int j = t.j0; j <= t.j1; ++j)
         for (int lo = t.i0; lo <= t.i1; lo += ROW_UNIT) {
             int first, last;
             row_span(&t, j, lo, min(lo + ROW_UNIT - 1, t.i1), &first, &last);
-            slot = store_span(nodes, heads, slot, capacity, &t, p, j, first, last, x0, y0, tw);
+            node = store_span(nodes, heads, node, capacity, &t, p, j, first, last, x0, y0, tw);
         }
 }
 
@@ -460,11 +472,11 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
                        __global uint *heads, __global uint *counters, __global const uint *large,
                        bool local_reserve, __local uint *group_count, __local uint *group_base)
 {
-    uint count = large[0];
+    uint count = counters[COUNTER_LARGE];
     uint lid = get_local_id(0), size = get_local_size(0);
     for (uint q = get_group_id(0); q < count; q += get_num_groups(0)) {
         Triangle t;
-        setup_triangle(&t, large[1 + q], triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th,
+        setup_triangle(&t, large[q], triangles, vertices, static_count, shift, screen, p, x0, y0, tw, th,
                        counters);
         /* Work units: LARGE_SEGMENT columns of one row, so the work-items stay as busy as
          * when they took single centres, each unit finding its covered span (row_span). */
@@ -504,16 +516,17 @@ INLINE void draw_large(__global const uint4 *triangles, __global const double4 *
     }
 }
 
-__kernel void rasterize_large(__global const uint4 *triangles, __global const double4 *vertices,
-                              uint static_count, uint shift, __global const double2 *screen,
-                              __global const double *params, uint view, int x0, int y0, int tw, int th,
-                              __global Fragment *nodes, uint capacity, __global uint *heads,
-                              __global uint *counters_all, __global const uint *large, int local_reserve)
+__kernel void rasterize_large(__global const uint4 *triangles, __global const uint4 *draws,
+                              __global const double4 *vertices, uint static_count, __global const double2 *screen,
+                              uint screen_stride, __global const double *params, uint view_base, int x0, int y0,
+                              int tw, int th, __global Fragment *nodes, uint capacity, __global uint *heads,
+                              __global uint *counters_all, __global const uint *large, uint large_stride,
+                              int local_reserve)
 {
     __local uint group_count, group_base;
-    draw_large(triangles, vertices, static_count, shift, screen, params + view * VIEW_PARAMS, x0, y0, tw, th,
-               nodes, capacity, heads, counters_all + view * COUNTERS_PER_VIEW, large, local_reserve != 0,
-               &group_count, &group_base);
+    TAKE_SLOT();
+    draw_large(triangles, vertices, static_count, DRAW_SHIFT(draw), screen, p, x0, y0, tw, th, nodes, capacity,
+               heads, counters, large + (ulong)slot * large_stride, local_reserve != 0, &group_count, &group_base);
 }
 
 /* Cylindrical detectors: one launch per view draws every column. Column c's pixel centres
@@ -581,18 +594,23 @@ INLINE void draw_column(uint index, uint4 tri, __global const double4 *vertices,
 
 /* One work-item per visible triangle of a cylindrical view: its flat corners (the view's
  * own matrix, project_vertices) pick the columns, drawn in rows y0 to y0 + th. `columns`
- * holds the batch's column blocks, `width` per view. */
-__kernel void rasterize_columns(__global const uint4 *triangles, __global const uint2 *ranges, uint range_offset,
-                                uint range_count, uint triangle_count,
-                                __global const double4 *vertices, uint static_count, uint shift,
-                                __global const double2 *screen, __global const double *columns, uint view,
-                                int width, int y0, int th, __global Fragment *nodes, uint capacity,
-                                __global uint *heads, __global uint *counters_all)
+ * holds the batch's column blocks, `width` per view; a slot's heads are `width * th`. */
+__kernel void rasterize_columns(__global const uint4 *triangles, __global const uint2 *ranges,
+                                __global const uint4 *draws, __global const double4 *vertices, uint static_count,
+                                __global const double2 *screen, uint screen_stride, __global const double *columns,
+                                uint view_base, int width, int y0, int th, __global Fragment *nodes,
+                                uint capacity, __global uint *heads, __global uint *counters_all)
 {
+    uint slot = get_global_id(1), view = view_base + slot;
+    uint4 draw = draws[view];
+    screen += (ulong)slot * screen_stride;
+    nodes += (ulong)slot * capacity;
+    heads += (ulong)slot * (uint)(width * th);
     uint item = get_global_id(0);
-    if (item >= triangle_count)
+    if (item >= DRAW_TRIANGLES(draw))
         return;
-    uint index = visible_triangle(item, ranges + range_offset, range_count);
+    uint shift = DRAW_SHIFT(draw);
+    uint index = visible_triangle(item, ranges + DRAW_RUNS(draw), DRAW_RUN_COUNT(draw));
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     __global const double *own = columns + (ulong)view * width * VIEW_PARAMS;
     uint4 tri = triangles[index];

@@ -121,9 +121,11 @@ inline float volume_segment(const VolumeSet *v, uint volume, float s0, float s1,
 #undef SPACE
 #undef WITH_SPACE
 
-__kernel void resolve(__global const Fragment *nodes, __global const uint *heads,
+/* NDRange (columns, rows, slots): slot s resolves view view_base + s from its regions of
+ * the launch's heads (tw * th), nodes (capacity) and scratch (scratch_capacity) (fragments.h). */
+__kernel void resolve(__global const Fragment *nodes, uint capacity, __global const uint *heads,
                       int x0, int y0, int tw, int th, int width, uint pixels_per_view,
-                      uint view, __global const uint2 *objects, __constant float *mu,
+                      uint view_base, __global const uint2 *objects, __constant float *mu,
                       uint material_count, float i0,
                       __global float *line_integral, __global float *intensity, int want_intensity,
                       __global float *paths, int want_paths,
@@ -135,6 +137,10 @@ __kernel void resolve(__global const Fragment *nodes, __global const uint *heads
     int tx = get_global_id(0), ty = get_global_id(1);
     if (tx >= tw || ty >= th)
         return;
+    uint slot = get_global_id(2), view = view_base + slot;
+    nodes += (ulong)slot * capacity;
+    heads += (ulong)slot * (uint)(tw * th);
+    scratch += (ulong)slot * scratch_capacity;
     __global uint *counters = counters_all + view * COUNTERS_PER_VIEW;
     uint pixel = (uint)((y0 + ty) * width + (x0 + tx));
     uint out = view * pixels_per_view + pixel;

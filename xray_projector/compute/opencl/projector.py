@@ -3,8 +3,10 @@
 Per view, on the device: project the vertices (kernels/project.cl), draw
 every triangle into a per-pixel linked list of crossings
 (kernels/rasterize.cl), then sort and resolve each pixel's list into path
-lengths (kernels/resolve.cl). Views go in batches: the host enqueues a whole
-batch, then reads back its images and four counters per view in one go. The
+lengths (kernels/resolve.cl). Views go in batches: each stage's launch draws
+several views of a batch side by side (the launch's last dimension; as many as
+the memory budget holds), and the host reads back the batch's images and five
+counters per view in one go. The
 counters prove that nothing was dropped: a view whose append buffer or
 scratch pool overflowed is re-run with more room, or in detector tiles when
 the room needed exceeds the memory budget. A result never silently lacks
@@ -23,7 +25,7 @@ from .device import (build_program, choose_device, draws_row_spans, enqueue_copy
                      new_kernel, rasterize_strategy, uses_pinned_staging)
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
-from ..geometry import box_corners, column_matrices, orientation_sign, reaching_behind
+from ..geometry import box_corners, column_matrices, orientation_sign, point_box, reaching_behind
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +34,9 @@ GRADIENT_FRAGMENT_BYTES = 16  # with -DFRAGMENT_TRIANGLE: the gradient program's
 GRADIENT_RECORD_DOUBLES = 9  # per fragment, kernels/gradient.cl: the three corners' gradients
 VIEW_PARAMS = 32  # doubles per view, kernels/project.cl
 COLUMN_LINE = 29  # in a cylindrical view's column blocks: the flat u of the column's line (kernels/rasterize.cl)
-COUNTERS_PER_VIEW = 4
-COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(4)
+COUNTERS_PER_VIEW = 5  # kernels/fragments.h, as the indices below
+COUNTER_TAIL, COUNTER_SCRATCH, COUNTER_LARGE, COUNTER_UNPAIRED, COUNTER_STRADDLING = range(COUNTERS_PER_VIEW)
+TILE_COUNTERS = 3  # the first three counters (tail, scratch, large) start again in each tile of a tiled view
 NULL_NODE = 0xFFFFFFFF
 STRATEGIES = ("auto", "local", "global")  # auto: the device's own (device.rasterize_strategy)
 KERNEL_FILES = ("fragments.h", "project.cl", "rasterize.cl", "resolve.cl")
@@ -157,43 +160,39 @@ def local_origin(scene) -> np.ndarray:
     (``depth_reference``).
     """
     t = float(scene.geometry.times[0]) if scene.geometry.views else 0.0
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for obj in scene.objects:
-        vertices, _ = obj.mesh_at(t)
-        lo = np.minimum(lo, vertices.min(axis=0))
-        hi = np.maximum(hi, vertices.max(axis=0))
-    return (lo + hi) / 2.0
+    boxes = np.array([point_box(obj.mesh_at(t)[0]) for obj in scene.objects], dtype=np.float64).reshape(-1, 2, 3)
+    return (boxes[:, 0].min(axis=0) + boxes[:, 1].max(axis=0)) / 2.0
 
 
 def pack_meshes(scene, time: float, origin: np.ndarray) -> PackedMeshes:
+    """Every object's mesh at ``time`` in one vertex and one triangle array, static objects
+    first, written in place (the blocks' concatenation and the copy into the (N, 4) layout
+    were most of a large mesh scene's set-up)."""
     order = [k for k, o in enumerate(scene.objects) if o.is_static]
     order += [k for k, o in enumerate(scene.objects) if not o.is_static]
-    vertex_blocks, triangle_blocks, moving, runs, vertex_runs = [], [], [], [], []
-    offset = 0
-    static_count = 0
-    first_triangle = 0
-    for k in order:
-        obj = scene.objects[k]
-        vertices, triangles = obj.mesh_at(time)
-        if obj.is_static:
-            static_count += len(vertices)
+    meshes = [(k, *scene.objects[k].mesh_at(time)) for k in order]
+    vertex_count = sum(len(v) for _, v, _ in meshes)
+    if vertex_count >= 2**31:
+        raise SceneError(f"{scene.source}: {vertex_count} vertices exceed the projector's 31-bit indices")
+    vertices = np.empty((vertex_count, 4), dtype=np.float64)
+    vertices[:, 3] = 0.0
+    triangles = np.empty((sum(len(t) for _, _, t in meshes), 4), dtype=np.uint32)
+    moving, runs, vertex_runs = [], [], []
+    offset = first_triangle = static_count = 0
+    for k, mesh_vertices, mesh_triangles in meshes:
+        if scene.objects[k].is_static:
+            static_count += len(mesh_vertices)
         else:
-            moving.append((k, offset - static_count, len(vertices)))
-        vertex_blocks.append(vertices - origin)
-        tri = np.empty((len(triangles), 4), dtype=np.uint32)
-        tri[:, :3] = triangles + offset
-        tri[:, 3] = k
-        triangle_blocks.append(tri)
-        runs.append((k, first_triangle, len(tri)))
-        vertex_runs.append((k, offset, len(vertices)))
-        first_triangle += len(tri)
-        offset += len(vertices)
-    if offset >= 2**31:
-        raise SceneError(f"{scene.source}: {offset} vertices exceed the projector's 31-bit indices")
-    vertices = np.zeros((offset, 4), dtype=np.float64)
-    vertices[:, :3] = np.concatenate(vertex_blocks)
-    return PackedMeshes(vertices, np.concatenate(triangle_blocks), static_count, moving,
+            moving.append((k, offset - static_count, len(mesh_vertices)))
+        np.subtract(mesh_vertices, origin, out=vertices[offset : offset + len(mesh_vertices), :3])
+        block = triangles[first_triangle : first_triangle + len(mesh_triangles)]
+        block[:, :3] = mesh_triangles + offset
+        block[:, 3] = k
+        runs.append((k, first_triangle, len(mesh_triangles)))
+        vertex_runs.append((k, offset, len(mesh_vertices)))
+        first_triangle += len(mesh_triangles)
+        offset += len(mesh_vertices)
+    return PackedMeshes(vertices, triangles, static_count, moving,
                         np.array(runs, dtype=np.int64).reshape(-1, 3), np.array(vertex_runs, dtype=np.int64).reshape(-1, 3))
 
 
@@ -379,6 +378,12 @@ class _Batch:
     runs: list[tuple[int, int, int]]
     columns: np.ndarray | None = None
 
+    @property
+    def draws(self) -> np.ndarray:
+        """(views, 4) uint32, the kernels' ``draws`` table (kernels/fragments.h): per view its
+        moving-vertex shift, first run, runs and visible triangles."""
+        return np.array([(shift, *runs) for shift, runs in zip(self.shifts, self.runs)], dtype=np.uint32).reshape(-1, 4)
+
 
 @dataclass
 class _Drawn:
@@ -398,11 +403,12 @@ class _Drawn:
 
 @dataclass
 class _GroupBuffers:
-    """The device buffers a batch's tiles draw with: view parameters, counters, the
-    scene's object and mu tables, the images, and a cylindrical detector's column blocks
-    (None on a flat one)."""
+    """The device buffers a batch's tiles draw with: view parameters, its ``draws`` table,
+    counters, the scene's object and mu tables, the images, and a cylindrical detector's
+    column blocks (None on a flat one)."""
 
     params: object
+    draws: object
     counters: object
     objects: object
     mu: object
@@ -415,7 +421,7 @@ class _GroupBuffers:
 @dataclass
 class _Pools:
     """One pass over a batch: the append buffer (``capacity`` fragments) and the sort
-    scratch pool (``scratch_words`` words)."""
+    scratch pool (``scratch_words`` words), each a launch's slot's share of its buffer."""
 
     nodes: object
     capacity: int
@@ -425,18 +431,24 @@ class _Pools:
 
 @dataclass
 class _Tile:
-    """Rows ``y0`` to ``y0 + rows`` and columns ``x0`` to ``x0 + width`` of view slot ``k``;
-    ``checked``: the view is drawn in tiles; ``runs``: its (offset, count, triangles) in
-    the ``runs`` buffer."""
+    """Rows ``y0`` to ``y0 + rows`` and columns ``x0`` to ``x0 + width`` of view slots ``k``
+    to ``k + slots`` of the batch, drawn side by side in one launch per stage; ``checked``:
+    the (one) view is drawn in tiles; ``runs``: the (offset, count, triangles) in the ``runs``
+    buffer of each of its views."""
 
     k: int
-    shift: int
+    slots: int
     x0: int
     y0: int
     width: int
     rows: int
     checked: bool
-    runs: tuple[int, int, int]
+    runs: list[tuple[int, int, int]]
+
+    @property
+    def triangles(self) -> int:
+        """The most visible triangles of its views: the launch's first dimension."""
+        return max(triangles for _, _, triangles in self.runs)
 
 
 class Projector:
@@ -823,59 +835,86 @@ class Projector:
             self._write(vertices, block, dst_offset=first * 32)
 
     def _draw_batch(self, packed, host: _HostBatch, batch: _Batch, targets: _Targets, objects_buf, mu_buf) -> "_Drawn":
-        """Enqueue the first pass over ``batch``: every view drawn with the current pool sizes,
-        its counters and images read back without waiting. ``_settle`` looks at the counters
-        once the next batch is enqueued too, so the device never waits for the host between
-        batches; it redraws the views that overflowed."""
+        """Enqueue the first pass over ``batch``: its views drawn side by side, as many to a
+        launch as the pools fit (``_slots_per_launch``), with the current pool sizes, its counters
+        and images read back without waiting. ``_settle`` looks at the counters once the next
+        batch is enqueued too, so the device never waits for the host between batches; it
+        redraws the views that overflowed."""
         n = len(batch.views)
         bufs = self._group_buffers(batch, targets, objects_buf, mu_buf)
         sizes = (int(min(self.node_budget, max(self.min_fragments, self.fragments_per_pixel * targets.pixels))),
                  int(max(self.min_fragments, targets.pixels // 4)))
         tiles = {k: [(0, targets.height)] for k in range(n)}
-        self._draw_views(packed, targets, bufs, batch, range(n), tiles, sizes, flush=True)
+        self.cl.enqueue_fill_buffer(self.queue, bufs.counters, np.uint32(0), 0, n * COUNTERS_PER_VIEW * 4)
+        per_launch = self._slots_per_launch(packed, targets, sizes, n)
+        for first in range(0, n, per_launch):
+            slots = range(first, min(n, first + per_launch))
+            pools = self._pools(sizes, len(slots))
+            self._project(packed, bufs, first, len(slots))
+            self._draw_tile(packed, targets, bufs, pools, _Tile(first, len(slots), 0, 0, targets.width, targets.height,
+                                                                False, [batch.runs[k] for k in slots]))
+            self.queue.flush()  # the device starts on these views while the host enqueues the next
         counters = self._counter_array(n)
         counters_read = enqueue_copy(self.queue, counters, bufs.counters, is_blocking=False)
         self._read_images(targets, bufs, batch.slots, range(n))
         return _Drawn(host, batch, bufs, counters, counters_read, sizes, tiles)
 
+    def _slots_per_launch(self, packed, targets: _Targets, sizes: tuple[int, int], n: int) -> int:
+        """How many of a batch's ``n`` views one launch draws side by side: each takes its own
+        pools of ``sizes`` (fragments, scratch words) and its own projected vertices, list heads
+        and large-triangle list, and together they stay within the memory budget (the append
+        buffer and the scratch pool) and one allocation (the others). At least one."""
+        capacity, scratch_words = sizes
+        budget = self.node_budget * self.fragment_bytes
+        alloc = self.device.max_mem_alloc_size
+        shares = ((budget, capacity * self.fragment_bytes), (budget, scratch_words * 8),
+                  (alloc, targets.pixels * 4), (alloc, len(packed.vertices) * 16), (alloc, len(packed.triangles) * 4))
+        return max(1, min([n] + [limit // max(1, share) for limit, share in shares]))
+
+    def _pools(self, sizes: tuple[int, int], slots: int) -> _Pools:
+        """The append buffer and sort scratch of a launch of ``slots`` views, ``sizes`` each."""
+        capacity, scratch_words = sizes
+        return _Pools(self._buffer("nodes", slots * capacity * self.fragment_bytes), capacity,
+                      self._buffer("scratch", slots * scratch_words * 8), scratch_words)
+
     def _group_buffers(self, batch: _Batch, targets: _Targets, objects_buf, mu_buf) -> _GroupBuffers:
-        """Upload a batch's view parameters (and column blocks); its counters and image buffers."""
+        """Upload a batch's view parameters, draws table (and column blocks); its counters and image buffers."""
         n, pixels = len(batch.views), targets.pixels
         return _GroupBuffers(
             self._upload("params", batch.params),
-            self._buffer("counters", n * COUNTERS_PER_VIEW * 4),  # each view's are zeroed before it is drawn
+            self._upload("draws", batch.draws),
+            self._buffer("counters", n * COUNTERS_PER_VIEW * 4),  # zeroed before the batch is drawn
             objects_buf, mu_buf,
             self._buffer("line", n * pixels * 4),
             self._buffer("intensity", n * pixels * 4 if targets.want_intensity else 4),
             self._buffer("paths", n * targets.n_materials * pixels * 4 if targets.want_paths else 4),
             None if batch.columns is None else self._upload("columns", batch.columns))
 
+    def _project(self, packed, bufs: _GroupBuffers, first: int, slots: int) -> None:
+        """Project every vertex for view slots ``first`` to ``first + slots``, each into its own
+        part of the ``screen`` buffer."""
+        vertices = len(packed.vertices)
+        ev = self.kernels["project_vertices"](
+            self.queue, (_round_up(vertices, 64), slots), None,
+            self._buffer("vertices", 0), np.uint32(vertices), np.uint32(packed.static_count), bufs.draws,
+            bufs.params, np.uint32(first), self._buffer("screen", slots * vertices * 16),
+        )
+        self._timed("project", ev)
+
     def _draw_views(self, packed, targets: _Targets, bufs: _GroupBuffers, batch: _Batch, slots, tiles: dict,
-                    sizes: tuple[int, int], flush: bool = False) -> dict:
-        """Enqueue view slots ``slots`` of ``batch`` (each in its ``tiles``) with pools of ``sizes``
-        (fragments, scratch words); per slot, the fragments of a view drawn in tiles (checked
-        tile by tile), else 0. ``flush``: the device starts on each view while the host enqueues
-        the next."""
-        capacity, scratch_words = sizes
-        pools = _Pools(self._buffer("nodes", capacity * self.fragment_bytes), capacity,
-                       self._buffer("scratch", scratch_words * 8), scratch_words)
-        screen = self._buffer("screen", len(packed.vertices) * 16)
+                    sizes: tuple[int, int]) -> dict:
+        """Redraw view slots ``slots`` of ``batch``, one at a time, each in its ``tiles``, with pools
+        of ``sizes`` (fragments, scratch words); per slot, the fragments of a view drawn in tiles
+        (checked tile by tile), else 0."""
+        pools = self._pools(sizes, 1)
         tiled = {}
         for k in slots:
             self.cl.enqueue_fill_buffer(self.queue, bufs.counters, np.uint32(0), k * COUNTERS_PER_VIEW * 4,
                                         COUNTERS_PER_VIEW * 4)
-            ev = self.kernels["project_vertices"](
-                self.queue, (_round_up(len(packed.vertices), 64),), None,
-                self._buffer("vertices", 0), np.uint32(len(packed.vertices)), np.uint32(packed.static_count),
-                np.uint32(batch.shifts[k]), bufs.params, np.uint32(k), screen,
-            )
-            self._timed("project", ev)
+            self._project(packed, bufs, k, 1)
             tiled[k] = sum(self._draw_tile(packed, targets, bufs, pools,
-                                           _Tile(k, batch.shifts[k], 0, y0, targets.width, rows, len(tiles[k]) > 1,
-                                                 batch.runs[k]))
+                                           _Tile(k, 1, 0, y0, targets.width, rows, len(tiles[k]) > 1, [batch.runs[k]]))
                            for y0, rows in tiles[k])
-            if flush:
-                self.queue.flush()
         return tiled
 
     def _counter_array(self, n: int) -> np.ndarray:
@@ -955,13 +994,14 @@ class Projector:
         return retry, (capacity, scratch_words)
 
     def _restore_batch(self, packed, tessellators, drawn: "_Drawn") -> None:
-        """Upload a settled batch's moving vertices, runs, view parameters and column blocks
-        again before redrawing some of its views (the parameters and columns into the buffers
-        the batch was drawn with)."""
+        """Upload a settled batch's moving vertices, runs, view parameters, draws table and
+        column blocks again before redrawing some of its views (the parameters, table and
+        columns into the buffers the batch was drawn with)."""
         if packed.moving:
             self._place_moving(packed, tessellators, drawn.host)
         self._upload_runs(drawn.host.run_tables)
         self._write(drawn.bufs.params, drawn.batch.params)
+        self._write(drawn.bufs.draws, drawn.batch.draws)
         if drawn.batch.columns is not None:
             self._write(drawn.bufs.columns, drawn.batch.columns)
 
@@ -984,86 +1024,90 @@ class Projector:
         return capacity, scratch_words, tiles
 
     def _draw_tile(self, packed, targets: _Targets, bufs: _GroupBuffers, pools: _Pools, tile: _Tile):
-        """Rasterize and resolve one tile of view slot ``tile.k``; ``tile.runs`` = (offset,
-        count, triangles) of the view's visible triangle runs in the ``runs`` buffer. Returns
-        the fragments drawn when the view is ``tile.checked`` (drawn in tiles), else 0 (the
-        counters tell).
+        """Rasterize and resolve one tile of view slots ``tile.k`` to ``tile.k + tile.slots``
+        (side by side, ``_Tile``), the vertices projected (``_project``). Returns the fragments
+        drawn when the (one) view is ``tile.checked`` (drawn in tiles), else 0 (the counters tell).
 
-        A view drawn in several tiles resets its tail before each tile and is
-        checked after it, splitting the tile further when it still overflows.
+        A view drawn in several tiles resets its tail, scratch and large-triangle counts before
+        each tile and is checked after it, splitting the tile further when it still overflows.
         """
         cl = self.cl
-        k, x0, tw, checked = tile.k, tile.x0, tile.width, tile.checked
-        width, pixels, n_materials = targets.width, targets.pixels, targets.n_materials
-        want_intensity, want_paths = targets.want_intensity, targets.want_paths
-        nodes, capacity, scratch, scratch_words = pools.nodes, pools.capacity, pools.scratch, pools.scratch_words
-        params_buf, counters_buf, objects_buf, mu_buf = bufs.params, bufs.counters, bufs.objects, bufs.mu
-        line_buf, inten_buf, paths_buf = bufs.line, bufs.intensity, bufs.paths
+        k, slots, checked = tile.k, tile.slots, tile.checked
         band = [(tile.y0, tile.rows)]
         drawn = 0
         while band:
             ty0, rows = band.pop(0)
             if checked:
-                cl.enqueue_fill_buffer(self.queue, counters_buf, np.uint32(0), k * 16, 8)
-            heads = self._buffer("heads", tw * rows * 4)
-            cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, tw * rows * 4)
+                cl.enqueue_fill_buffer(self.queue, bufs.counters, np.uint32(0), k * COUNTERS_PER_VIEW * 4,
+                                       TILE_COUNTERS * 4)
+            heads = self._buffer("heads", slots * tile.width * rows * 4)
+            cl.enqueue_fill_buffer(self.queue, heads, np.uint32(NULL_NODE), 0, slots * tile.width * rows * 4)
             if bufs.columns is None:
                 self._rasterize_flat(packed, bufs, pools, tile, (ty0, rows), heads)
             else:
                 self._rasterize_columns(packed, bufs, pools, tile, (ty0, rows), heads)
             if checked:
-                used = np.zeros(2, dtype=np.uint32)
-                enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
-                if used[0] > capacity and rows > 1:
+                used = self._tile_counters(bufs, k)
+                if used[0] > pools.capacity and rows > 1:
                     half = rows // 2
                     band[:0] = [(ty0, half), (ty0 + half, rows - half)]
                     continue
-                if used[0] > capacity:
+                if used[0] > pools.capacity:
                     raise DeviceError(
                         f"one detector row needs {int(used[0])} fragments, more than the memory budget allows "
-                        f"({capacity}); raise the budget"
+                        f"({pools.capacity}); raise the budget"
                     )
                 drawn += int(used[0])
-            ev = self.kernels["resolve"](
-                self.queue, (_round_up(tw, 16), _round_up(rows, 4)), (16, 4),
-                nodes, heads, np.int32(x0), np.int32(ty0), np.int32(tw), np.int32(rows), np.int32(width),
-                np.uint32(pixels), np.uint32(k), objects_buf, mu_buf, np.uint32(n_materials),
-                np.float32(self._i0), line_buf, inten_buf, np.int32(want_intensity), paths_buf,
-                np.int32(want_paths), scratch, np.uint32(scratch_words), counters_buf, params_buf,
-                self._buffer("volume params", 0), self._buffer("volume dims", 0), self._buffer("volume data", 0),
-            )
-            self._timed("resolve", ev)
+            self._resolve(targets, bufs, pools, tile, (ty0, rows), heads)
             if checked:
-                used = np.zeros(2, dtype=np.uint32)
-                enqueue_copy(self.queue, used, counters_buf, src_offset=k * 16)
-                if used[1] > scratch_words:
+                used = self._tile_counters(bufs, k)
+                if used[1] > pools.scratch_words:
                     raise DeviceError(
-                        f"the sort scratch pool ({scratch_words} words) is too small for a tiled view "
+                        f"the sort scratch pool ({pools.scratch_words} words) is too small for a tiled view "
                         f"needing {int(used[1])}; raise the memory budget"
                     )
         return drawn
 
+    def _tile_counters(self, bufs: _GroupBuffers, k: int) -> np.ndarray:
+        """View slot ``k``'s tail and scratch counters, read now (a tiled view's check)."""
+        used = np.zeros(2, dtype=np.uint32)
+        enqueue_copy(self.queue, used, bufs.counters, src_offset=k * COUNTERS_PER_VIEW * 4)
+        return used
+
+    def _resolve(self, targets: _Targets, bufs: _GroupBuffers, pools: _Pools, tile: _Tile, band, heads) -> None:
+        """Sort and resolve the lists of rows ``band`` = (y0, rows) of the tile's view slots into
+        their images."""
+        ty0, rows = band
+        ev = self.kernels["resolve"](
+            self.queue, (_round_up(tile.width, 16), _round_up(rows, 4), tile.slots), (16, 4, 1),
+            pools.nodes, np.uint32(pools.capacity), heads, np.int32(tile.x0), np.int32(ty0), np.int32(tile.width),
+            np.int32(rows), np.int32(targets.width), np.uint32(targets.pixels), np.uint32(tile.k), bufs.objects,
+            bufs.mu, np.uint32(targets.n_materials), np.float32(self._i0), bufs.line, bufs.intensity,
+            np.int32(targets.want_intensity), bufs.paths, np.int32(targets.want_paths), pools.scratch,
+            np.uint32(pools.scratch_words), bufs.counters, bufs.params, self._buffer("volume params", 0),
+            self._buffer("volume dims", 0), self._buffer("volume data", 0),
+        )
+        self._timed("resolve", ev)
+
     def _rasterize_flat(self, packed, bufs: _GroupBuffers, pools: _Pools, tile: _Tile, band, heads):
-        """Draw the visible triangles of view slot ``tile.k`` into rows ``band`` = (y0, rows) of
+        """Draw the visible triangles of the tile's view slots into rows ``band`` = (y0, rows) of
         the tile: small triangles a work-item each, then the large ones a work-group each."""
-        cl = self.cl
-        (ty0, rows), (run_offset, run_count, n_tri) = band, tile.runs
-        large = self._buffer("large", (len(packed.triangles) + 1) * 4)
-        cl.enqueue_fill_buffer(self.queue, large, np.uint32(0), 0, 4)
-        geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(tile.shift),
-                         self._buffer("screen", 0), bufs.params, np.uint32(tile.k),
+        ty0, rows = band
+        vertices, triangles = len(packed.vertices), len(packed.triangles)
+        large = self._buffer("large", tile.slots * triangles * 4)  # each slot's list; the counts are counters
+        geometry_args = (self._buffer("vertices", 0), np.uint32(packed.static_count), self._buffer("screen", 0),
+                         np.uint32(vertices), bufs.params, np.uint32(tile.k),
                          np.int32(tile.x0), np.int32(ty0), np.int32(tile.width), np.int32(rows))
-        output_args = (pools.nodes, np.uint32(pools.capacity), heads, bufs.counters, large)
-        if n_tri:
+        output_args = (pools.nodes, np.uint32(pools.capacity), heads, bufs.counters, large, np.uint32(triangles))
+        if tile.triangles:
             ev = self.kernels["rasterize_" + self.strategy](
-                self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
-                self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
-                np.uint32(n_tri), *geometry_args, *output_args,
+                self.queue, (_round_up(tile.triangles, self.group_size), tile.slots), (self.group_size, 1),
+                self._buffer("triangles", 0), self._buffer("runs", 0), bufs.draws, *geometry_args, *output_args,
             )
             self._timed("rasterize", ev)
         ev = self.kernels["rasterize_large"](
-            self.queue, (self.large_groups * self.large_group_size,), (self.large_group_size,),
-            self._buffer("triangles", 0), *geometry_args, *output_args, np.int32(self.strategy == "local"),
+            self.queue, (self.large_groups * self.large_group_size, tile.slots), (self.large_group_size, 1),
+            self._buffer("triangles", 0), bufs.draws, *geometry_args, *output_args, np.int32(self.strategy == "local"),
         )
         self._timed("rasterize", ev)
 
@@ -1071,15 +1115,15 @@ class Projector:
         """A cylindrical view's ``_rasterize_flat``: one launch draws every column, each triangle
         in the planes of the columns it spans (kernels/rasterize.cl, rasterize_columns); its
         tiles are bands of whole rows."""
-        (ty0, rows), (run_offset, run_count, n_tri) = band, tile.runs
-        if not n_tri:
+        ty0, rows = band
+        if not tile.triangles:
             return
         ev = self.kernels["rasterize_columns"](
-            self.queue, (_round_up(n_tri, self.group_size),), (self.group_size,),
-            self._buffer("triangles", 0), self._buffer("runs", 0), np.uint32(run_offset), np.uint32(run_count),
-            np.uint32(n_tri), self._buffer("vertices", 0), np.uint32(packed.static_count), np.uint32(tile.shift),
-            self._buffer("screen", 0), bufs.columns, np.uint32(tile.k), np.int32(tile.width), np.int32(ty0),
-            np.int32(rows), pools.nodes, np.uint32(pools.capacity), heads, bufs.counters,
+            self.queue, (_round_up(tile.triangles, self.group_size), tile.slots), (self.group_size, 1),
+            self._buffer("triangles", 0), self._buffer("runs", 0), bufs.draws, self._buffer("vertices", 0),
+            np.uint32(packed.static_count), self._buffer("screen", 0), np.uint32(len(packed.vertices)), bufs.columns,
+            np.uint32(tile.k), np.int32(tile.width), np.int32(ty0), np.int32(rows), pools.nodes,
+            np.uint32(pools.capacity), heads, bufs.counters,
         )
         self._timed("rasterize", ev)
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..checks import Field, Fields, FieldSet, shown
 from ..errors import SceneError
-from ..geometry import Geometry
+from ..geometry import Geometry, point_box
 
 FORMAT_NAME = "xray-projector-scene"
 FORMAT_VERSION = 1
@@ -90,7 +90,7 @@ class MeshObject:
 
     def bounds(self) -> np.ndarray:
         """(2, 3): the smallest and largest corner of a box holding the object at every time."""
-        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+        return point_box(self.vertices)
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..checks import DataFolder, Field, Fields, FieldSet, load_npy, shown
 from ..errors import SceneError
+from ..geometry import point_box
 from ..scene.model import OBJECT_FIELDS, read_material_and_priority
 from .primitives import box
 
@@ -81,7 +82,7 @@ class VolumeObject:
 
     def bounds(self) -> np.ndarray:
         vertices, _ = self.mesh_at(0.0)
-        return np.stack([vertices.min(axis=0), vertices.max(axis=0)])
+        return point_box(vertices)
 
     @property
     def step_mm(self) -> float:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ...checks import DataFolder, Field, Fields, FieldSet, finite_number, load_npy, numeric_array, shown
 from ...errors import SceneError
+from ...geometry import point_box
 from .basis import Direction, NurbsError, NurbsSurface, TimeModel, rational_grid
 from .grid import DEFAULT_TOLERANCE_MM, Grid, choose_grid, tolerance_for_geometry, uniform_grid
 from .mesh import MeshTopology, build_topology
@@ -175,8 +176,7 @@ class NurbsObject:
         positive weights lies in the convex hull of its net, so the box of
         all coefficients' points holds every tessellation at every time.
         """
-        points = self.surface.coefficients[..., :3].reshape(-1, 3)
-        return np.stack([points.min(axis=0), points.max(axis=0)])
+        return point_box(self.surface.coefficients[..., :3].reshape(-1, 3))
 
     def with_control_points(self, control_points) -> "NurbsObject":
         """The same object with other keyed control points ((keys, nu, nv, 4)) but this one's
