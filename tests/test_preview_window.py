@@ -67,6 +67,39 @@ def test_window_does_not_depend_on_the_order_views_arrive_in():
     assert forward.window() == shuffled.window()
 
 
+MASK64 = (1 << 64) - 1
+
+
+def splitmix64(x: int) -> int:
+    """splitmix64's finaliser on one Python integer (the published constants)."""
+    x = (x + 0x9E3779B97F4A7C15) & MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & MASK64
+    return x ^ (x >> 31)
+
+
+def test_the_sample_is_the_values_of_smallest_key_by_the_definition():
+    """Every finite value's key is splitmix64(pixel) + splitmix64(view + 2^63) modulo 2^64; the
+    sample holds the values of the capacity smallest keys. Half the views have keys that wrap
+    round 2^64 within the sampled interval (a view offset below the threshold)."""
+    images = stack(views=40, shape=(16, 16), seed=4)
+    offset = {v: splitmix64(v | 1 << 63) for v in range(20000)}
+    wraps = [offset[v] < (1 << 64) // 100 for v in range(20000)]
+    views = [v for v in range(20000) if wraps[v]][:20] + [v for v in range(20000) if not wraps[v]][:20]
+    window = PreviewWindow(500)
+    for view, image in zip(views, images):
+        window.add(view, image)
+    window.window()  # merges what is pending
+    keyed = sorted(((splitmix64(pixel) + offset[view]) & MASK64, float(value))
+                   for view, image in zip(views, images)
+                   for pixel, value in enumerate(image.reshape(-1)) if math.isfinite(value))[:500]
+    order = np.argsort(window.keys)
+    assert [int(k) for k in window.keys[order]] == [k for k, _ in keyed]
+    assert list(window.values[order]) == [v for _, v in keyed]
+    finite = images[np.isfinite(images)]
+    assert (window.lowest, window.highest) == (float(finite.min()), float(finite.max()))
+
+
 def test_degenerate_images_still_give_a_window():
     assert robust_window(np.full((8, 8), np.nan)) == (0.0, 1.0)
     assert robust_window(np.full((8, 8), 2.5)) == (2.5, 3.5)

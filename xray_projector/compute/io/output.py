@@ -289,15 +289,9 @@ def _png_chunk(kind: bytes, data) -> bytes:
 
 
 WINDOW_SAMPLES = 1 << 18  # a preview window comes from at most this many values (4 MB of sample)
-WINDOW_BLOCK = 1 << 20  # values hashed at a time: the window's working memory stays a few blocks
-
-
-def _sample_keys(pixel_keys: np.ndarray, view_key: np.uint64) -> np.ndarray:
-    """Keys of one view's pixels: the pixel's hash XOR the view's, mixed by a multiply and a
-    shift so that the key's high bits depend on both (the views do not share one set of
-    pixels). Distinct for distinct (view, pixel), and independent of the order views come in."""
-    x = (pixel_keys ^ view_key) * np.uint64(0xBF58476D1CE4E5B9)
-    return x ^ (x >> np.uint64(31))
+WINDOW_BLOCK = 1 << 20  # values keyed at a time: the window's working memory stays a few blocks
+KEY_RANGE = 1 << 64  # keys are uint64, their sums taken modulo this
+VIEW_BIT = 1 << 63  # set in the view indices hashed, never in a pixel index
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -308,18 +302,36 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
+def _view_offset(view: int) -> int:
+    """A view's part of its keys: the hash of its index with the top bit set, which no pixel
+    index has (a sum of two hashes of one kind would give view 3's pixel 5 the key of view 5's
+    pixel 3)."""
+    return int(_splitmix64(np.array([view | VIEW_BIT], dtype=np.uint64))[0])
+
+
+def _first_at_least(hashes: np.ndarray, value: int) -> int:
+    """Position of the first of the sorted ``hashes`` at least ``value`` (0 <= value <= 2^64)."""
+    return hashes.size if value >= KEY_RANGE else int(hashes.searchsorted(np.uint64(value)))
+
+
 class PreviewWindow:
     """The display window of many views in memory bounded by ``capacity``, not by the views.
 
-    Each finite value gets a pseudo-random key from its view and pixel (``_sample_keys``); the
-    window keeps the
-    ``capacity`` values of smallest key (a bottom-k sample: a uniform sample
-    without replacement, the same whatever order the views are added in) and the
-    exact minimum and maximum. With at most ``capacity`` finite values the window
-    is exact: the percentiles of all of them. With more, the rank of each window
-    edge among all values is off its percentile by a standard deviation of
-    sqrt(p (1 - p) / capacity) (p = 0.005: 1.4e-4 of the values at the default
-    capacity); tests/test_preview_window.py holds it to six of them.
+    Each finite value gets a pseudo-random key from its view and pixel: the pixel's splitmix64
+    hash plus the view's (``_view_offset``), modulo 2^64 (distinct for the pixels of a view; two
+    views' keys meet with a chance of about n^2 / 2^65 for n values offered). The window keeps the ``capacity`` values
+    of smallest key (a bottom-k sample: each view's sampled pixels are those whose hash lies in
+    an interval at a pseudo-random place, so the views do not share one set of pixels; the
+    sample is the same whatever order the views are added in) and the exact minimum and
+    maximum. With at most ``capacity`` finite values the window is exact: the percentiles of
+    all of them. With more, the rank of each window edge among all values is off its
+    percentile by a standard deviation of about sqrt(p (1 - p) / capacity) (p = 0.005: 1.4e-4
+    of the values at the default capacity); tests/test_preview_window.py holds it to six of them.
+
+    A view costs its extremes and the values that enter, not a key per pixel: the pixels'
+    hashes are sorted once, and once the sample is full (its largest key the threshold) a
+    view's keys below the threshold are those of the pixels whose hash lies in one interval of
+    the sorted hashes (two where it wraps round 2^64), found by two binary searches.
 
     Threads may add views at once (a sweep's writer threads do): the keys and the candidates
     are made outside the lock, the sample changes under it, and as the sample does not depend
@@ -334,33 +346,72 @@ class PreviewWindow:
         self.threshold = None  # once the sample is full: its largest key, which no larger key can displace
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # candidates not merged yet
         self.pending_count = 0
-        self.pixel_keys = np.empty(0, dtype=np.uint64)  # _splitmix64 of the pixel indices, computed once
+        # The pixels' hashes in increasing order and the pixel of each, for the largest view so far
+        # (a smaller view's pixels are a prefix: same hashes, the others left out).
+        self.sorted_hashes = np.empty(0, dtype=np.uint64)
+        self.sorted_pixels = np.empty(0, dtype=np.int64)
         self._lock = threading.Lock()
 
     def add(self, view: int, image) -> None:
         flat = np.asarray(image).reshape(-1)
+        if flat.size == 0:
+            return
+        self._add_extremes(flat)
+        hashes, pixels = self._sorted_pixel_hashes(flat.size)
+        offset = _view_offset(view)
+        for first, stop in self._entering(hashes, offset):
+            for start in range(first, stop, WINDOW_BLOCK):
+                end = min(start + WINDOW_BLOCK, stop)
+                keys, chosen = hashes[start:end] + np.uint64(offset), pixels[start:end]  # the sum wraps modulo 2^64
+                if hashes.size > flat.size:
+                    inside = chosen < flat.size
+                    keys, chosen = keys[inside], chosen[inside]
+                values = flat[chosen]
+                finite = np.isfinite(values)
+                if not finite.all():
+                    keys, values = keys[finite], values[finite]
+                if values.size:
+                    self._offer(keys, values)
+
+    def _add_extremes(self, flat: np.ndarray) -> None:
+        """The exact extremes of a view's finite values into ``lowest`` and ``highest``."""
+        lowest, highest = float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))  # NaN only if all are
+        if not (math.isfinite(lowest) and math.isfinite(highest)):
+            finite = flat[np.isfinite(flat)]  # infinities or only NaN (rare): look at the finite ones
+            if finite.size == 0:
+                return
+            lowest, highest = float(finite.min()), float(finite.max())
         with self._lock:
-            if self.pixel_keys.size < flat.size:
-                self.pixel_keys = _splitmix64(np.arange(flat.size, dtype=np.uint64))
-        view_key = _splitmix64(np.array([view], dtype=np.uint64))[0]
-        for start in range(0, flat.size, WINDOW_BLOCK):
-            block = flat[start : start + WINDOW_BLOCK]
-            keys = _sample_keys(self.pixel_keys[start : start + block.size], view_key)
-            finite = np.isfinite(block)
-            if not finite.all():
-                keys, block = keys[finite], block[finite]
-            if block.size:
-                self._offer(keys, block)
+            self.lowest, self.highest = min(self.lowest, lowest), max(self.highest, highest)
+
+    def _sorted_pixel_hashes(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            if self.sorted_hashes.size < count:
+                hashes = _splitmix64(np.arange(count, dtype=np.uint64))
+                self.sorted_pixels = np.argsort(hashes)
+                self.sorted_hashes = hashes[self.sorted_pixels]
+            return self.sorted_hashes, self.sorted_pixels
+
+    def _entering(self, hashes: np.ndarray, offset: int) -> list[tuple[int, int]]:
+        """Ranges of the sorted ``hashes`` whose keys (hash + ``offset`` modulo 2^64) lie below
+        the threshold: hash in [-offset, threshold - offset) modulo 2^64. All of them until
+        the sample is full; one that is stale (larger) lets more candidates in, none out."""
+        threshold = self.threshold
+        if threshold is None:
+            return [(0, hashes.size)]
+        low = -offset % KEY_RANGE
+        high = low + int(threshold)
+        if high <= KEY_RANGE:
+            return [(_first_at_least(hashes, low), _first_at_least(hashes, high))]
+        return [(_first_at_least(hashes, low), hashes.size), (0, _first_at_least(hashes, high - KEY_RANGE))]
 
     def _offer(self, keys: np.ndarray, values: np.ndarray) -> None:
-        lowest, highest = float(values.min()), float(values.max())
-        threshold = self.threshold  # one that is stale (larger) lets more candidates in, none out
+        threshold = self.threshold  # it may have fallen since the candidates were chosen
         if threshold is not None:
             entering = keys < threshold
             keys, values = keys[entering], values[entering]
         values = values.astype(np.float64)
         with self._lock:
-            self.lowest, self.highest = min(self.lowest, lowest), max(self.highest, highest)
             self.pending.append((keys, values))
             self.pending_count += keys.size
             # Merging costs the whole sample: once it is full, only after half of it has come in.
