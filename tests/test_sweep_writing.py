@@ -106,17 +106,17 @@ def test_the_preview_window_is_the_same_from_several_threads_in_any_order():
     assert np.array_equal(np.sort(threaded.keys), np.sort(alone.keys))
 
 
-@pytest.mark.parametrize("held_views", [0, 4, VIEWS])
+@pytest.mark.parametrize("held_views", [0, VIEWS // 2, VIEWS])
 def test_previews_from_the_images_kept_in_memory_are_those_of_the_files_read_back(scene, arrays, tmp_path,
                                                                                  monkeypatch, held_views):
-    """The writer keeps the previewed images up to PREVIEW_MEMORY_BYTES (here none, 4 views' or
-    every view's worth) and reads the others back from their EXR files: either way each preview
-    is the PNG of the view's EXR channel in the window of the whole sweep."""
+    """The writer keeps the previewed images up to PREVIEW_MEMORY_BYTES (here none, one chunk's
+    or every view's worth) and reads the others back from their EXR files: either way each
+    preview is the PNG of the view's EXR channel in the window of the whole sweep."""
     monkeypatch.setattr(local, "PREVIEW_MEMORY_BYTES", held_views * 32 * 24 * 4)
     read_back = []
     monkeypatch.setattr(local, "read_exr", lambda path: read_back.append(path) or read_exr(path))
     out = tmp_path / "out"
-    render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=3)
+    render_sweep(scene, [StoredViews(arrays)], out_dir=out, return_arrays=False, chunk_views=VIEWS // 2)
     assert len(read_back) == VIEWS - held_views
     window = PreviewWindow()
     for view in range(VIEWS):

@@ -387,23 +387,29 @@ class _HeldPreviews:
     float32 array the file's channel was made of: the file holds that array exactly (a float32
     channel, lossless compression; tests/test_output.py reads files back bit for bit), so the
     preview made from it is the one a read-back gives (tests/test_sweep_writing.py compares them),
-    without decoding the file again."""
+    without decoding the file again. It is kept without a copy (a copy into fresh memory cost
+    more than a millisecond a view on the 2-core host): the budget counts the whole array it is
+    part of, the chunk's array of the previewed output, once."""
 
     def __init__(self, budget: int):
         self.budget = int(budget)
         self.images: dict[int, np.ndarray] = {}
+        self._owners: dict[int, np.ndarray] = {}  # id -> the arrays whose memory the images hold
         self._used = 0
         self._lock = threading.Lock()  # the writer threads keep images at once
 
-    def keep(self, view: int, image: np.ndarray) -> None:
-        image = np.asarray(image)
-        size = image.size * 4
+    def keep(self, view: int, image) -> None:
+        image = np.asarray(image, dtype=np.float32)
+        owner = image
+        while isinstance(owner.base, np.ndarray):
+            owner = owner.base
         with self._lock:
-            if self._used + size > self.budget:
-                return
-            self._used += size
-        # A copy: the chunk's arrays (every output of its views) are let go.
-        self.images[int(view)] = np.array(image, dtype=np.float32)
+            if id(owner) not in self._owners:
+                if self._used + owner.nbytes > self.budget:
+                    return
+                self._used += owner.nbytes
+                self._owners[id(owner)] = owner
+            self.images[int(view)] = image
 
 
 class _ViewWriter:
