@@ -61,10 +61,13 @@ def assert_same_render(together, alone):
     assert_bit_identical(images, single_images)
 
 
-def test_moving_nurbs_views_side_by_side_equal_views_alone(opencl_device):
-    """The heart phantom: every view at its own time, so each slot projects its own moving block."""
+@pytest.mark.parametrize("device_tessellation", [False, True], ids=["host NURBS", "device NURBS"])
+def test_moving_nurbs_views_side_by_side_equal_views_alone(opencl_device, device_tessellation):
+    """The heart phantom: every view at its own time, so each slot projects its own moving block
+    (tessellated on the device, all the batch's times in one launch per stage, or on the host)."""
     scene = load_scene(SAMPLES / "heart_phantom.json")
-    together, alone = side_by_side_and_alone(scene, [0, 13, 40, 77, 100], device=opencl_device, batch_views=5)
+    together, alone = side_by_side_and_alone(scene, [0, 13, 14, 15, 100], device=opencl_device, batch_views=5,
+                                             device_tessellation=device_tessellation)
     assert together[0]["line_integral"].max() > 1.0
     assert_same_render(together, alone)
 

@@ -115,10 +115,29 @@ def test_batch_tessellation_equals_per_surface_bit_for_bit(queue):
         np.testing.assert_array_equal(got[off : off + single.vertex_count, :3], single.vertices_at(0.31).get())
 
 
-def test_projector_tessellates_all_moving_surfaces_in_three_launches_per_time(opencl_device):
+def test_times_side_by_side_equal_each_time_alone_bit_for_bit(queue):
+    """``vertices_into_times``: consecutive prepared times in one launch per stage, others (out of
+    order, unprepared) time by time; every time's block equals ``vertices_into`` of that time."""
+    objects = mixed_moving_objects()
+    batch = tcl.BatchTessellation(queue, objects, np.array([12.5, -7.25, 30.0]))
+    prepared = (0.0, 0.31, 0.9, 1.7, 2.2)
+    batch.prepare_times(prepared)
+    step = batch.vertex_count + 7  # a gap between the time slices, as the static block leaves
+    for times, launches in ((prepared[1:4], 3), ((1.7, 0.31), 6), ((0.9, 1.05), 6)):
+        together = cl_array.zeros(queue, (2 + step * len(times), 4), np.float64)
+        assert len(batch.vertices_into_times(together.data, times, 2, step)) == launches
+        for k, t in enumerate(times):
+            alone = cl_array.zeros(queue, (2 + step * len(times), 4), np.float64)
+            batch.vertices_into(alone.data, t, 2 + k * step)
+            block = slice(2 + k * step, 2 + k * step + batch.vertex_count)
+            np.testing.assert_array_equal(together.get()[block], alone.get()[block], err_msg=f"t={t}")
+            assert np.abs(together.get()[block]).max() > 1.0
+
+
+def test_projector_tessellates_a_batch_of_moving_surfaces_in_three_launches(opencl_device):
     from xray_projector.compute.opencl.projector import Projector
 
     scene = load_scene(SAMPLES / "heart_phantom.json")
     projector = Projector(device_tessellation=True, batch_views=3, profile=True)
-    projector.render(scene, views=[0, 1, 2])
-    assert len(projector.stats.stage_ms["tessellate"]) == 3 * 3
+    projector.render(scene, views=[0, 1, 2, 3, 4])  # batches of three and two consecutive times
+    assert len(projector.stats.stage_ms["tessellate"]) == 3 * 2

@@ -219,19 +219,24 @@ inline void basis_any(__global const float* k, int s, float t, int order, float*
 // Nets at one time for every surface. net_starts: prefix of nu * nv; with
 // T = taps + taps_first, T[2 s] are the time indices of surface s and
 // T[2 s + 1] its weights (float bits).
+// NDRange (net points, times): time slot `slot` blends the nets at the time whose taps
+// begin at taps_first + slot * taps_step into its own net_total points of `net`.
 __kernel void batch_blend_time(__global const float4* coeffs, __global const int* table,
                                __global const int* net_starts, int surfaces, int net_total,
-                               __global const int4* taps, int taps_first, __global float4* net)
+                               __global const int4* taps, int taps_first, int taps_step, __global float4* net)
 {
     int n = get_global_id(0);
     if (n >= net_total)
         return;
+    int slot = get_global_id(1);
+    net += slot * net_total;
+    taps += taps_first + slot * taps_step;
     int s = owner_of(net_starts, surfaces, n);
     __global const int* t = table + s * SURF_FIELDS;
     int net_size = t[S_NU] * t[S_NV];
     int i = n - net_starts[s];
-    int4 idx = taps[taps_first + 2 * s];
-    float4 w = as_float4(taps[taps_first + 2 * s + 1]);
+    int4 idx = taps[2 * s];
+    float4 w = as_float4(taps[2 * s + 1]);
     __global const float4* c = coeffs + t[S_COEFF];
     net[t[S_NET] + i] = w.x * c[idx.x * net_size + i] + w.y * c[idx.y * net_size + i]
                       + w.z * c[idx.z * net_size + i] + w.w * c[idx.w * net_size + i];
@@ -240,15 +245,19 @@ __kernel void batch_blend_time(__global const float4* coeffs, __global const int
 #ifdef cl_khr_fp64
 // Mesh vertices (gathered grid samples) of every surface, evaluated in place
 // and stored as double4 at dst[base + table[S_DST] + k]; cap centres follow
-// (batch_cap_centers). vert_starts: prefix of n_source.
-__kernel void batch_eval_vertices(__global const float4* net, __global const int* table,
+// (batch_cap_centers). vert_starts: prefix of n_source. NDRange (vertices, times): time
+// slot `slot` reads its net (batch_blend_time) and writes base + slot * base_step on.
+__kernel void batch_eval_vertices(__global const float4* net, int net_total, __global const int* table,
                                   __global const int* vert_starts, int surfaces, int vert_total,
                                   __global const float* knots, __global const float* params,
-                                  __global const int* source, uint base, __global double4* dst)
+                                  __global const int* source, uint base, uint base_step, __global double4* dst)
 {
     int n = get_global_id(0);
     if (n >= vert_total)
         return;
+    int slot = get_global_id(1);
+    net += slot * net_total;
+    base += slot * base_step;
     int s = owner_of(vert_starts, surfaces, n);
     __global const int* t = table + s * SURF_FIELDS;
     int k = n - vert_starts[s];
@@ -292,11 +301,12 @@ __kernel void batch_eval_vertices(__global const float4* net, __global const int
 // as in cap_centers, concatenated (cap_start per surface has n_caps + 1 entries).
 __kernel void batch_cap_centers(__global const int* table, __global const int* cap_prefix, int surfaces,
                                 int cap_total, __global const int* cap_start, __global const int* members,
-                                uint base, __global double4* dst)
+                                uint base, uint base_step, __global double4* dst)
 {
     int n = get_global_id(0);
     if (n >= cap_total)
         return;
+    base += get_global_id(1) * base_step;
     int s = owner_of(cap_prefix, surfaces, n);
     __global const int* t = table + s * SURF_FIELDS;
     int c = n - cap_prefix[s];

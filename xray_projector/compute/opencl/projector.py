@@ -817,7 +817,7 @@ class Projector:
         """Fill one copy of the moving objects' vertices per scene time of ``host``'s batch.
 
         NURBS surfaces are tessellated on the device straight into the vertex
-        buffer, all of them in one batch (three launches per time); the other
+        buffer, all of them and all the batch's times at once (three launches); the other
         moving objects' blocks (``_moving_blocks``) are uploaded. (With no static
         object the static block is empty: enqueue_copy then copies nothing.)
         """
@@ -827,10 +827,9 @@ class Projector:
             self._write(vertices, packed.vertices[: packed.static_count])
             self._vertex_buffer = vertices
         batch = tessellators.get("batch")
-        if batch is not None:
-            for time, k_slice in host.slices.items():
-                for ev in batch.vertices_into(vertices, time, packed.static_count + k_slice * packed.moving_count):
-                    self._timed("tessellate", ev)
+        if batch is not None:  # slice k of the batch's times at static_count + k * moving_count
+            for ev in batch.vertices_into_times(vertices, list(host.slices), packed.static_count, packed.moving_count):
+                self._timed("tessellate", ev)
         for first, block in host.blocks:
             self._write(vertices, block, dst_offset=first * 32)
 

@@ -23,11 +23,11 @@ Host API
     The three above for a scene's ``NurbsObject``: ``vertices_at(t)``,
     ``triangles`` (int32 device array, constant), ``origin``.
 ``BatchTessellation(queue, nurbs_objects, origin=None, offsets=None)``
-    Many objects at once (what the projector uses): three launches per
-    time whatever the number of surfaces, double4 vertices written straight
-    into a caller's buffer (``vertices_into(buffer, t, base)``) at
-    ``base + offsets[k]``; ``prepare_times(times)`` uploads the time taps of
-    a whole sweep once. Bit-identical to ``tessellate_on_device`` with the
+    Many objects at once (what the projector uses): three launches for
+    any number of surfaces and of consecutive prepared times, double4 vertices
+    written straight into a caller's buffer (``vertices_into(buffer, t, base)``,
+    ``vertices_into_times(buffer, times, base, base_step)``) at ``base + offsets[k]``;
+    ``prepare_times(times)`` uploads the time taps of a whole sweep once. Bit-identical to ``tessellate_on_device`` with the
     same origin.
 
 ``upload_coefficients(queue, coefficients, du, dv, time, dims, origin=None)``
@@ -373,7 +373,8 @@ def _pack_surfaces(objects, surfaces, topologies, origin, offsets) -> _SurfaceAr
 class BatchTessellation:
     """Every (moving) ``NurbsObject`` of a scene, tessellated together.
 
-    Variant (a) in three launches per time whatever the number of surfaces:
+    Variant (a) in three launches whatever the number of surfaces (and of times whose
+    taps follow each other, side by side in the launches' second dimension):
     ``batch_blend_time`` (all nets), ``batch_eval_vertices`` (every mesh
     vertex evaluated at its gathered grid sample) and ``batch_cap_centers``;
     the vertices go as double4 (x, y, z relative to ``origin``, 0) straight
@@ -456,15 +457,17 @@ class BatchTessellation:
         self._stages = {
             "blend": (new_kernel(prog, "batch_blend_time"),
                       [self._coeffs.data, self._table.data, self._net_starts.data, S, np.int32(n_net),
-                       self._one.data, np.int32(0), self._net.data], (_round_up(n_net, 64),)),
+                       self._one.data, np.int32(0), np.int32(2 * self.surfaces), self._net.data],
+                      _round_up(n_net, 64)),
             "eval": (new_kernel(prog, "batch_eval_vertices"),
-                     [self._net.data, self._table.data, self._vert_starts.data, S, np.int32(n_source),
-                      self._knots.data, self._params.data, self._source.data, np.uint32(0), self._net.data],
-                     (_round_up(n_source, 64),)),
+                     [self._net.data, np.int32(n_net), self._table.data, self._vert_starts.data, S,
+                      np.int32(n_source), self._knots.data, self._params.data, self._source.data, np.uint32(0),
+                      np.uint32(0), self._net.data],
+                     _round_up(n_source, 64)),
             "caps": (new_kernel(prog, "batch_cap_centers"),
                      [self._table.data, self._cap_prefix.data, S, np.int32(self.cap_total),
-                      self._cap_start.data, self._members.data, np.uint32(0), self._net.data],
-                     (_round_up(self.cap_total, 64),)),
+                      self._cap_start.data, self._members.data, np.uint32(0), np.uint32(0), self._net.data],
+                     _round_up(self.cap_total, 64)),
         }
 
     # -- time taps ----------------------------------------------------------
@@ -495,28 +498,52 @@ class BatchTessellation:
     def vertices_into(self, dst, t: float, base: int = 0, wait_for=None) -> list:
         """Enqueue the vertices at time ``t`` into ``dst`` (a double4 buffer) at
         ``base + offsets[k]``; returns the kernel events (also ``last_events``)."""
-        cl, _ = _cl()
-        if not self.surfaces:
+        return self.vertices_into_times(dst, [t], base, 0, wait_for)
+
+    def vertices_into_times(self, dst, times, base: int, base_step: int, wait_for=None) -> list:
+        """Enqueue the vertices at each of ``times`` into ``dst``, time k's at ``base + k *
+        base_step + offsets[j]``: all of them in one launch per stage when their taps follow each
+        other in the prepared ones (a sweep's batch of consecutive views), else time by time.
+        Returns the kernel events (also ``last_events``)."""
+        times = [float(t) for t in times]
+        if not self.surfaces or not times:
             self.last_events = []
             return []
-        first = self._rows.get(float(t))
-        blend, evaluate, caps = (self._stages[name][1] for name in ("blend", "eval", "caps"))
-        if first is None:
-            taps = self.taps([float(t)])[0]
-            cl.enqueue_copy(self.queue, self._one.data, np.ascontiguousarray(taps), is_blocking=True)
-            blend[5:7] = [self._one.data, 0]
+        rows = [self._rows.get(t) for t in times]
+        step = 2 * self.surfaces
+        if None not in rows and rows == list(range(rows[0], rows[0] + step * len(rows), step)):
+            events = self._launch(dst, self._taps.data, rows[0], base, base_step, len(times), wait_for)
         else:
-            blend[5:7] = [self._taps.data, first]
-        evaluate[8:10] = [base, dst]
-        caps[6:8] = [base, dst]
+            events = []
+            for k, (t, first) in enumerate(zip(times, rows)):
+                taps = self._taps.data if first is not None else self._upload_taps(t)
+                events += self._launch(dst, taps, first or 0, base + k * base_step, 0, 1, events[-1:] or wait_for)
+        self.last_events = events
+        return events
+
+    def _upload_taps(self, t: float):
+        """The taps of an unprepared time ``t``, copied to the device now."""
+        cl, _ = _cl()
+        cl.enqueue_copy(self.queue, self._one.data, np.ascontiguousarray(self.taps([t])[0]), is_blocking=True)
+        return self._one.data
+
+    def _launch(self, dst, taps, taps_first: int, base: int, base_step: int, slots: int, wait_for) -> list:
+        """The three stages for ``slots`` times side by side, each in its own net."""
+        cl, _ = _cl()
+        if self._net.size < slots * self.net_total:
+            _, cl_array = _cl()
+            self._net = cl_array.empty(self.queue, slots * max(self.net_total, 1), _types().float4)
+        blend, evaluate, caps = (self._stages[name][1] for name in ("blend", "eval", "caps"))
+        blend[5:7], blend[8] = [taps, taps_first], self._net.data
+        evaluate[0], evaluate[9:12] = self._net.data, [base, base_step, dst]
+        caps[6:9] = [base, base_step, dst]
         events, previous = [], wait_for
         for name, (kernel, args, size) in self._stages.items():
             if name == "caps" and not self.cap_total:
                 continue
             kernel.set_args(*args)
-            events.append(cl.enqueue_nd_range_kernel(self.queue, kernel, size, None, wait_for=previous))
+            events.append(cl.enqueue_nd_range_kernel(self.queue, kernel, (size, slots), None, wait_for=previous))
             previous = events[-1:]
-        self.last_events = events
         return events
 
     def vertices_at(self, t: float):
