@@ -99,9 +99,11 @@ def cone_vec_rows(matrices: np.ndarray, detector: tuple[int, int], pixel_size) -
     is ``pixel_size[0]``.
     """
     width, height = detector
+    matrices = np.asarray(matrices, dtype=np.float64).reshape(-1, 3, 4)
     rows = []
-    for matrix in np.asarray(matrices, dtype=np.float64).reshape(-1, 3, 4):
-        inverse = np.linalg.inv(matrix[:, :3])
+    # One call inverts every view's matrix: a 3x3 inverse costs its call (about 0.1 ms each on
+    # the 2-core host), and each is the same LAPACK solve as alone.
+    for matrix, inverse in zip(matrices, np.linalg.inv(matrices[:, :, :3])):
         basis = inverse * (pixel_size[0] / np.linalg.norm(inverse[:, 0]))
         source = source_position(matrix)
         centre = source + basis @ np.array([(width - 1) / 2.0, (height - 1) / 2.0, 1.0])

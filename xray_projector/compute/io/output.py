@@ -546,10 +546,9 @@ GEOMETRY_CONVENTIONS = {
 }
 
 
-def detector_vectors(matrix, detector, pixel_size) -> dict:
-    """Source, detector centre and pixel step vectors of one view, recovered from its matrix
-    (``toolkit_geometry.cone_vec_rows``: the detector plane where ``|u_step|`` is ``du``)."""
-    row = cone_vec_rows(np.asarray(matrix, dtype=np.float64)[None], detector, pixel_size)[0]
+def detector_vectors(row: np.ndarray, matrix, pixel_size) -> dict:
+    """Source, detector centre and pixel step vectors of one view, from its matrix's
+    ``toolkit_geometry.cone_vec_rows`` row (the detector plane where ``|u_step|`` is ``du``)."""
     source, center, u_step, v_step = row[0:3], row[3:6], row[6:9], row[9:12]
     distance = float((center - source) @ principal_axis(matrix))  # source-to-detector-plane distance
     dv = pixel_size[1]
@@ -559,7 +558,8 @@ def detector_vectors(matrix, detector, pixel_size) -> dict:
         "u_step": u_step,
         "v_step": v_step,
         "source_detector_distance": float(distance),
-        "v_step_matches_pixel_size": bool(np.isclose(np.linalg.norm(v_step), dv, rtol=1e-6)),
+        # np.isclose's test (rtol 1e-6, atol 1e-8) without its per-call cost, once per view
+        "v_step_matches_pixel_size": bool(abs(np.linalg.norm(v_step) - dv) <= 1e-8 + 1e-6 * abs(dv)),
     }
 
 
@@ -569,9 +569,10 @@ def geometry_document(geometry, views=None, files=None, extra: dict | None = Non
     detector = [geometry.width, geometry.height]
     pixel_size = [float(geometry.pixel_size[0]), float(geometry.pixel_size[1])]
     listed = []
+    rows = cone_vec_rows(geometry.matrices[views], detector, pixel_size)  # every view at once
     for position, index in enumerate(views):
         matrix = geometry.matrices[index]
-        vectors = detector_vectors(matrix, detector, pixel_size)
+        vectors = detector_vectors(rows[position], matrix, pixel_size)
         entry = {
             "index": index,
             "matrix": [[float(x) for x in row] for row in matrix],
