@@ -419,13 +419,13 @@ class _ViewWriter:
     previews and ``geometry.json`` once every view is written. The files are renamed into place
     once checked and flushed to the disk together at the end (``io.files``, "Durability")."""
 
-    def __init__(self, plan: FolderPlan, scene, previews: bool):
+    def __init__(self, plan: FolderPlan, scene, previews: bool, keep_images: bool = True):
         self.plan = plan
         self.scene = scene
         # A new sweep's folder held no render: an existing file then is another writer's, never replaced.
         self.overwrite = plan.mode != "new"
         self.window = PreviewWindow() if previews else None
-        self.held = _HeldPreviews(PREVIEW_MEMORY_BYTES) if previews else None
+        self.held = _HeldPreviews(PREVIEW_MEMORY_BYTES) if previews and keep_images else None
         self.pending = PendingSync()
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
@@ -447,7 +447,8 @@ class _ViewWriter:
         if self.window is not None:
             image = channels[preview_channel(channels)]
             self.window.add(view, image)
-            self.held.keep(view, image)
+            if self.held is not None:
+                self.held.keep(view, image)
         return path
 
     def close(self) -> None:
@@ -575,9 +576,12 @@ def render_sweep(
         views = plan.todo
     projectors = _make_projectors(devices, strategy, options) if views else []
     chunks = plan_chunks(views, len(projectors), chunk_views) if views else []
-    _check_sweep_memory(scene, outputs, projectors, chunks, len(views) if return_arrays else 0)
+    # Without the arrays returned, the writers keep the previewed images for the previews instead.
+    kept_images = previews and not return_arrays
+    _check_sweep_memory(scene, outputs, projectors, chunks, len(views) if return_arrays else 0,
+                        _kept_planes(scene, len(views)) if kept_images else 0)
     gathered = _Gathered(scene, views, return_arrays)
-    writer = None if plan is None else _ViewWriter(plan, scene, previews)
+    writer = None if plan is None else _ViewWriter(plan, scene, previews, kept_images)
     if views:
         finished_views, error = _gather(_DeviceWorkers(projectors, scene, chunks, outputs), gathered, writer,
                                         len(views), progress, timings)
@@ -590,15 +594,24 @@ def render_sweep(
     return gathered.arrays if return_arrays else {}
 
 
-def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]], returned_views: int) -> None:
+def _kept_planes(scene, views: int) -> int:
+    """How many previewed images a files-only sweep of ``views`` views keeps at most
+    (``_HeldPreviews``: whole chunk arrays within ``PREVIEW_MEMORY_BYTES``)."""
+    return min(views, PREVIEW_MEMORY_BYTES // (4 * scene.geometry.width * scene.geometry.height))
+
+
+def _check_sweep_memory(scene, outputs, projectors: list, chunks: list[list[int]], returned_views: int,
+                        kept_planes: int = 0) -> None:
     """``rendering.check_render_memory`` for a sweep: on the host the returned arrays plus the
     chunks in flight (one rendering and one queued per device, the views the writer threads
-    hold: ``_ViewWriter.write_chunk``), a chunk's batch on each device."""
+    hold: ``_ViewWriter.write_chunk``) and the ``kept_planes`` previewed images (one channel
+    each), a chunk's batch on each device."""
     from ..opencl.projector import Projector
-    from ..rendering import check_render_memory
+    from ..rendering import channels_per_pixel, check_render_memory
 
     largest = max((len(chunk) for chunk in chunks), default=0)
-    held = returned_views + largest * (2 * len(projectors) + 1) + 2 * WRITER_THREADS
+    held = (returned_views + largest * (2 * len(projectors) + 1) + 2 * WRITER_THREADS
+            + -(-kept_planes // channels_per_pixel(scene, outputs)))  # as views of every channel
     for projector in projectors:
         if isinstance(projector, Projector):
             check_render_memory(scene, outputs, held, min(largest, projector.batch_views), projector.device)
