@@ -61,6 +61,7 @@ STAGES = {
     "check of the staged EXR": [("output.py", "_verify_exr")],
     "preview window sample": [("output.py", "add")],
     "EXR read back for previews": [("output.py", "read_exr")],
+    "previewed images kept": [("local.py", "keep")],
     "PNG encode": [("output.py", "png_bytes")],
     "fsync": [("~", "<built-in method posix.fsync>")],
     "temporary file + rename": [("files.py", "_temp_path"), ("files.py", "commit_file")],
