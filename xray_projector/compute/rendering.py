@@ -308,7 +308,7 @@ class _DetectorModel:
         self.names = scene.material_names()
         self.table = attenuation_table({n: scene.materials[n].spec or scene.materials[n] for n in self.names},
                                        self.imaging.spectrum.energies_keV)
-        self.scatter_tables = None
+        self.scatter_tables = self.scatter_estimate = None
         if self.scatter is not None:
             from .physics.scatter import scatter_tables
 
@@ -319,26 +319,34 @@ class _DetectorModel:
         """Add each view's scatter estimate to ``signal`` (views, 2, 1, H, W), per incident photon
         relative to the grid's primary transmission as the readout's ``n0`` carries it; returns the
         ``scatter`` output, its share of ``intensity``."""
-        from .opencl.device import default_queue
-        from .opencl.scatter import scatter_view
         from .physics.absorption import flat_signal
         from .reference import ray_crossings
 
-        queue = self.queue or default_queue()
         geometry, transmission = self.scene.geometry, self.scatter.primary_transmission
-        boxes = np.stack([obj.bounds() for obj in self.scene.objects])
-        box = np.stack([boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)])
-        cell = self.scatter.cell_for(geometry.width, geometry.height)
+        estimate = self._scatter_estimate()
         flat = flat_signal(self.imaging.spectrum, self.imaging.detector, self.imaging.spectral_weights)[0]
         shares = []
         for k, view in enumerate(views):
             stack = np.stack([paths[f"path_length.{n}"][k] for n in self.names])
-            mean, var = scatter_view(queue, stack, self.scatter_tables, self.scatter, geometry.matrices[view],
-                                     geometry.pixel_size, box, partial(ray_crossings, self.scene, view, cell))
+            mean, var = estimate.view(stack, geometry.matrices[view],
+                                      partial(ray_crossings, self.scene, view, estimate.grid.cell))
             signal[k, 0, 0] += mean / transmission
             signal[k, 1, 0] += var / transmission
             shares.append((self.scene.i0 * mean / transmission / flat).astype(np.float32))
         return {"scatter": np.stack(shares)}
+
+    def _scatter_estimate(self):
+        """The render's ``opencl.scatter.ScatterEstimate``, made at its first chunk of views."""
+        if self.scatter_estimate is None:
+            from .opencl.device import default_queue
+            from .opencl.scatter import ScatterEstimate
+
+            geometry = self.scene.geometry
+            boxes = np.stack([obj.bounds() for obj in self.scene.objects])
+            box = np.stack([boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)])
+            self.scatter_estimate = ScatterEstimate(self.queue or default_queue(), self.scatter_tables, self.scatter,
+                                                    geometry.width, geometry.height, geometry.pixel_size, box)
+        return self.scatter_estimate
 
     def expected(self, rays: dict) -> np.ndarray:
         """(views, 2, channels, H, W): mean and variance of the signal per incident photon."""

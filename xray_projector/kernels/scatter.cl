@@ -1,6 +1,7 @@
 // Scatter estimate (compute/physics/scatter.py has the model, compute/opencl/scatter.py the
-// host half): one work item per receiving cell sums the scatter of every emitting cell's
-// primary ray at DEPTHS depths and ENERGY groups into its pixel's solid angle.
+// host half): one work group of LANES items per receiving cell sums the scatter of every emitting
+// cell's primary ray at DEPTHS depths and ENERGY groups into its pixel's solid angle, each lane
+// every LANES-th emitter (a GPU needs them: one item per cell fills few of its cores).
 // Tables over the scattering angle are sampled at uniform steps of sin(theta / 2) on [0, 1]
 // (COS samples, physics/scatter.py's cos_grid), read linearly.
 
@@ -9,6 +10,19 @@ static float table(__global const float *row, float position)
     const int c = min((int)position, COS - 2);
     const float f = position - (float)c;
     return row[c] + f * (row[c + 1] - row[c]);
+}
+
+// The work group's lanes' sums added up (LANES a power of two); lane 0 has them.
+static void add_lanes(__local float *mean, __local float *var)
+{
+    const uint lane = get_local_id(0);
+    for (uint apart = LANES / 2; apart > 0; apart >>= 1) {
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (lane < apart) {
+            mean[lane] += mean[lane + apart];
+            var[lane] += var[lane + apart];
+        }
+    }
 }
 
 // The body is what the cells' rays cross: cell c holds its material from depth a to depth b
@@ -89,17 +103,15 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
                           const int cell, const int columns, const int lines,     // the coarse grid
                           const float pixel_area,
                           const float4 grid,  // ratio, then the strips' pitch, thickness, height (0: opaque)
-                          const uint receivers_count, const uint emitters_count, const uint materials)
+                          const uint emitters_count, const uint materials)
 {
     const float4 rows[3] = {row0, row1, row2};
-    const uint q = get_global_id(0);
-    if (q >= receivers_count)
-        return;
+    const uint q = get_group_id(0), lane = get_local_id(0);
     const float3 target = receivers[q].xyz;
     const float3 focal = normalize(target - source.xyz);
     const float focal_tan = dot(focal, e_u.xyz) / dot(focal, normal.xyz);
     float mean = 0.0f, var = 0.0f;
-    for (uint p = 0; p < emitters_count; ++p) {
+    for (uint p = lane; p < emitters_count; p += LANES) {
         const float4 span = spans[p];
         if (span.z <= 0.0f)
             continue;
@@ -153,6 +165,48 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
             }
         }
     }
-    out_mean[q] = mean;
-    out_var[q] = var;
+    __local float lane_mean[LANES], lane_var[LANES];
+    lane_mean[lane] = mean;
+    lane_var[lane] = var;
+    add_lanes(lane_mean, lane_var);
+    if (lane == 0) {
+        out_mean[q] = lane_mean[0];
+        out_var[q] = lane_var[0];
+    }
+}
+
+// Multiple scatter (compute/physics/multiple_scatter.py makes each emitting cell's profile at the
+// rings' radii): every receiving cell adds each emitter's profile, linear between the radii (the
+// end values beyond them), at its distance from the emitter's point on the detector.
+__kernel void multiple_sum(__global float *out_mean, __global float *out_var,
+                           __global const float4 *receivers, // (Q) cells' points on the detector, mm
+                           __global const float4 *emitters,  // (P) the emitting cells' points, the same frame
+                           __global const float *profiles,   // (2, P, rings) mean, variance weights per mm^2
+                           __global const float *radii,      // (rings) increasing, mm
+                           const uint receivers_count, const uint emitters_count, const int rings,
+                           const float pixel_area)
+{
+    const uint q = get_global_id(0);
+    if (q >= receivers_count)
+        return;
+    const float3 target = receivers[q].xyz;
+    const float first = radii[0], last = radii[rings - 1];
+    float mean = 0.0f, var = 0.0f;
+    for (uint p = 0; p < emitters_count; ++p) {
+        const float r = clamp(distance(target, emitters[p].xyz), first, last);
+        int upper = 1, top = rings - 1;  // bisect for the first radius above r (the last where none is)
+        while (upper < top) {
+            const int middle = (upper + top) / 2;
+            if (radii[middle] <= r)
+                upper = middle + 1;
+            else
+                top = middle;
+        }
+        const float f = (r - radii[upper - 1]) / (radii[upper] - radii[upper - 1]);
+        __global const float *m = profiles + p * rings, *v = profiles + (emitters_count + p) * rings;
+        mean += (1.0f - f) * m[upper - 1] + f * m[upper];
+        var += (1.0f - f) * v[upper - 1] + f * v[upper];
+    }
+    out_mean[q] += pixel_area * mean;
+    out_var[q] += pixel_area * var;
 }

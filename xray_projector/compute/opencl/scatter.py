@@ -3,27 +3,34 @@ tables are compute/physics/scatter.py's."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..geometry import detector_frame
-from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, cell_spans, coarse_cells,
-                               emitting_rays, gauss_depths, grid_arguments, upsample)
-from .device import enqueue_copy, new_buffer
+from ..physics.scatter import (COS_SAMPLES, DEPTH_SAMPLES, ScatterSettings, ScatterTables, cell_grid, cell_spans,
+                               emitting_rays, gauss_depths, grid_arguments)
+from .blas_threads import one_blas_thread
+from .device import enqueue_copy, is_gpu, new_buffer
 from .device import kernel as program_kernel
 
 KERNEL_FILES = ("grid.cl", "scatter.cl")
+GPU_LANES = 64  # a GPU's work items per receiving cell of the first order's sum, each summing every 64th emitter
 MARCH_STEPS = 8  # at most this many steps along a scattered photon's way out of the body
 STEP_MM = 50.0  # and none longer (the faces the cells' rays cross are placed within a step)
 
 
-def program_options(groups: int) -> tuple[str, ...]:
-    """The scatter program's build options for ``groups`` energy groups."""
+def program_options(groups: int, lanes: int = 1) -> tuple[str, ...]:
+    """The scatter program's build options for ``groups`` energy groups and ``lanes`` work items
+    per receiving cell (a power of two)."""
     return (f"-DCOS={COS_SAMPLES}", f"-DDEPTHS={DEPTH_SAMPLES}", f"-DENERGY={groups}", f"-DMARCH={MARCH_STEPS}",
-            f"-DSTEP_MM={STEP_MM}f")
+            f"-DSTEP_MM={STEP_MM}f", f"-DLANES={lanes}")
 
 
-def _kernel(context, groups: int):
-    return program_kernel(context, KERNEL_FILES, "scatter_sum", program_options(groups))
+def lanes_for(device) -> int:
+    """Work items per receiving cell: on a CPU one (its cores are filled by the cells), on a GPU
+    ``GPU_LANES`` (768 cells alone would occupy a few of its thousands of cores)."""
+    return GPU_LANES if is_gpu(device) else 1
 
 
 def _float4(xyz: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -45,60 +52,137 @@ def cell_rays(matrix: np.ndarray, pixel_size, centres: np.ndarray, centre_point:
     return d, on_detector, middle, frame
 
 
-def scatter_view(queue, paths: np.ndarray, tables: ScatterTables, settings: ScatterSettings, matrix: np.ndarray,
-                 pixel_size, box: np.ndarray, trace) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
-    grid, for path lengths ``paths`` (M, H, W) mm of one view inside the objects' ``box`` ((2, 3)
-    corners). Each cell receives at its centre and emits along its ``emitting_rays`` ray, whose
-    first and last crossings of the objects ``trace`` gives ((n, 2) pixel coordinates -> (n, 2) mm
-    from the source, NaN where a ray crosses none: ``reference.ray_crossings``)."""
-    import pyopencl as cl
+@dataclass(frozen=True)
+class ViewCells:
+    """One view's coarse cells as the device sums read them (P cells, row order): ``fractions``
+    (P, M) of their materials, ``mu_mix`` (P, B) the mixture's attenuation, ``points`` (P, 3) their
+    centre rays on the detector, ``directions`` (P, 3) their emitting rays carrying ``photons`` (P,)
+    through ``thickness`` (P,) mm, ``spans`` (P, 3) where along them (``cell_spans``), ``frame`` the
+    detector frame."""
 
-    materials, height, width = paths.shape
-    cell = settings.cell_for(width, height)
-    lengths, counts, centres = coarse_cells(paths, cell)
-    grid_shape = counts.shape
-    lengths, counts, flat_centres = lengths.reshape(materials, -1).T, counts.ravel(), centres.reshape(2, -1)
-    thickness = lengths.sum(axis=1)
-    fractions = lengths / np.where(thickness > 0, thickness, 1.0)[:, None]
-    box = np.asarray(box, np.float64)
-    matrix = np.asarray(matrix, np.float64)
-    _, on_detector, _, frame = cell_rays(matrix, pixel_size, flat_centres, box.mean(axis=0))
-    positions, seen, photons = emitting_rays(paths, cell)
-    d, _, middle, _ = cell_rays(matrix, pixel_size, positions.T, box.mean(axis=0))
-    spans = cell_spans(seen, trace(positions), middle)
-    depths, weights = gauss_depths(np.ones(1))
-    mf = cl.mem_flags
+    fractions: np.ndarray
+    mu_mix: np.ndarray
+    points: np.ndarray
+    directions: np.ndarray
+    photons: np.ndarray
+    thickness: np.ndarray
+    spans: np.ndarray
+    frame: dict
 
-    def upload(array):
-        return new_buffer(queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+
+class ScatterEstimate:
+    """The scatter estimate of a render's views of a ``width`` x ``height`` detector inside the
+    objects' ``box`` ((2, 3) corners) on ``queue``: what every view shares is made once (the tables
+    on the device, the coarse cells, the multiple-scatter kernels behind the grid), ``view`` sums one."""
+
+    def __init__(self, queue, tables: ScatterTables, settings: ScatterSettings, width: int, height: int, pixel_size,
+                 box: np.ndarray, lanes: int | None = None):
+        self.queue, self.tables, self.settings = queue, tables, settings
+        self.lanes = lanes_for(queue.device) if lanes is None else lanes
+        self.grid = cell_grid(width, height, settings.cell_for(width, height))
+        self.pixel_size, self.box = pixel_size, np.asarray(box, np.float64)
+        groups = tables.mu.shape[1]
+        depths, weights = gauss_depths(np.ones(1))
+        grid, grid_mu = grid_arguments(settings.grid, tables.energies)
+        self.strips = grid.astype(np.float32)
+        self.shared = [self._upload(a) for a in (
+            tables.incoherent, tables.coherent, tables.mu_compton, tables.response, tables.response_coherent,
+            tables.photons, np.concatenate([depths[0], weights[0]]), grid_mu)]
+        options = program_options(groups, self.lanes)
+        self.first_order = program_kernel(queue.context, KERNEL_FILES, "scatter_sum", options)
+        cells = self.grid.counts.size
+        self.sums = [new_buffer(queue.context, _flags().READ_WRITE, 4 * cells) for _ in range(2)]
+        if settings.multiple:  # second and higher orders (physics/multiple_scatter.py)
+            self.multiple = program_kernel(queue.context, KERNEL_FILES, "multiple_sum", options)
+            self.kernels = tables.multiple.grid_kernels(settings.grid.ratio if settings.grid else 0.0,
+                                                        settings.penetrable_grid)
+            self.radii = self._upload(tables.multiple.radii)
+
+    def _upload(self, array):
+        return new_buffer(self.queue.context, _flags().READ_ONLY | _flags().COPY_HOST_PTR,
                           hostbuf=np.ascontiguousarray(array, dtype=np.float32).reshape(-1))
 
-    receivers, emitters = len(counts), len(counts)
-    mean, var = np.empty(receivers, np.float32), np.empty(receivers, np.float32)
-    mean_buf, var_buf = (new_buffer(queue.context, mf.WRITE_ONLY, mean.nbytes) for _ in range(2))
-    vector = lambda v: np.array([*v, 0.0], dtype=np.float32)  # noqa: E731 - a float4 argument
-    groups = tables.mu.shape[1]
-    grid, grid_mu = grid_arguments(settings.grid, tables.energies)
-    _kernel(queue.context, groups)(
-        queue, (receivers,), None, mean_buf, var_buf,
-        upload(_float4(on_detector, np.zeros(receivers))), upload(np.c_[spans, np.zeros(emitters)]),
-        upload(_float4(d, photons)), upload(fractions), upload(fractions @ tables.mu),
-        upload(tables.incoherent), upload(tables.coherent), upload(tables.mu_compton), upload(tables.response),
-        upload(tables.response_coherent), upload(tables.photons), upload(np.concatenate([depths[0], weights[0]])),
-        upload(grid_mu),
-        vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(box[0]), vector(box[1]),
-        *(np.asarray(row, np.float32) for row in matrix),
-        np.int32(cell), np.int32(grid_shape[1]), np.int32(grid_shape[0]),
-        np.float32(pixel_size[0] * pixel_size[1]), grid.astype(np.float32),
-        np.uint32(receivers), np.uint32(emitters), np.uint32(materials))
-    enqueue_copy(queue, mean, mean_buf)
-    enqueue_copy(queue, var, var_buf)
-    if settings.multiple:  # second and higher orders on the host (physics/multiple_scatter.py)
-        gaps = frame["sdd"] - spans[:, 1] * (d @ frame["normal"])  # from where each cell's body ends
-        more = tables.multiple.cell_sum(fractions @ tables.mu, seen, photons, on_detector, gaps, frame["sdd"],
-                                        pixel_size[0] * pixel_size[1], settings.grid.ratio if settings.grid else 0.0,
-                                        settings.penetrable_grid)
-        mean, var = mean + more[0], var + more[1]
-    return tuple(settings.interspace_share * upsample(a.reshape(grid_shape).astype(np.float64), centres, width, height)
-                 for a in (mean, var))
+    def view(self, paths: np.ndarray, matrix: np.ndarray, trace) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
+        grid, for path lengths ``paths`` (M, H, W) mm of one view of ``matrix``. Each cell receives
+        at its centre and emits along its ``emitting_rays`` ray, whose first and last crossings of
+        the objects ``trace`` gives ((n, 2) pixel coordinates -> (n, 2) mm from the source, NaN where a
+        ray crosses none: ``reference.ray_crossings``). The device sums the first order while the
+        host makes the multiple scatter's profiles (with one BLAS thread beside a CPU device's, as
+        the projector's host work: ``blas_threads``)."""
+        with one_blas_thread(not is_gpu(self.queue.device)):
+            cells = self.cells(paths, matrix, trace)
+            self.sum_first_order(cells, matrix)
+            if self.settings.multiple:
+                self.sum_multiple(cells, *self.multiple_profiles(cells))
+            return self.upsampled(*self.read())
+
+    def cells(self, paths: np.ndarray, matrix: np.ndarray, trace) -> ViewCells:
+        """The host's part of a view before the device sums (``view``)."""
+        materials = paths.shape[0]
+        lengths = self.grid.means(paths).reshape(materials, -1).T
+        total = lengths.sum(axis=1)
+        fractions = lengths / np.where(total > 0, total, 1.0)[:, None]
+        matrix = np.asarray(matrix, np.float64)
+        middle_of_box = self.box.mean(axis=0)
+        _, points, _, frame = cell_rays(matrix, self.pixel_size, self.grid.centres.reshape(2, -1), middle_of_box)
+        positions, thickness, photons = emitting_rays(paths, self.grid.cell)
+        directions, _, middle, _ = cell_rays(matrix, self.pixel_size, positions.T, middle_of_box)
+        spans = cell_spans(thickness, trace(positions), middle)
+        return ViewCells(fractions, fractions @ self.tables.mu, points, directions, photons, thickness, spans, frame)
+
+    def multiple_profiles(self, cells: ViewCells) -> tuple[np.ndarray, np.ndarray]:
+        """The host's part of the multiple scatter: the emitting cells and their profiles
+        (``MultipleScatterTables.emitter_profiles``)."""
+        frame = cells.frame
+        gaps = frame["sdd"] - cells.spans[:, 1] * (cells.directions @ frame["normal"])  # from where each body ends
+        return self.tables.multiple.emitter_profiles(self.kernels, cells.mu_mix, cells.thickness, cells.photons,
+                                                     cells.points, gaps, frame["sdd"])
+
+    def sum_first_order(self, cells: ViewCells, matrix: np.ndarray) -> None:
+        """Enqueues the first order's sum of every emitting cell into each receiving cell's pixel."""
+        receivers = emitters = len(cells.photons)
+        frame, box = cells.frame, self.box
+        vector = lambda v: np.array([*v, 0.0], dtype=np.float32)  # noqa: E731 - a float4 argument
+        self.first_order(
+            self.queue, (receivers * self.lanes,), (self.lanes,), *self.sums,
+            self._upload(_float4(cells.points, np.zeros(receivers))),
+            self._upload(np.c_[cells.spans, np.zeros(emitters)]),
+            self._upload(_float4(cells.directions, cells.photons)), self._upload(cells.fractions),
+            self._upload(cells.mu_mix), *self.shared,
+            vector(frame["source"]), vector(frame["e_u"]), vector(frame["normal"]), vector(box[0]), vector(box[1]),
+            *(np.asarray(row, np.float32) for row in matrix),
+            np.int32(self.grid.cell), np.int32(self.grid.shape[1]), np.int32(self.grid.shape[0]),
+            np.float32(self.pixel_size[0] * self.pixel_size[1]), self.strips,
+            np.uint32(emitters), np.uint32(cells.fractions.shape[1]))
+
+    def sum_multiple(self, cells: ViewCells, emitting: np.ndarray, profiles: np.ndarray) -> None:
+        """Adds the emitters' profiles at each receiving cell's distances onto the first order's sums."""
+        if not len(emitting):
+            return
+        centre = cells.points.mean(axis=0)  # points about their middle: float32 keeps 1e-4 mm of their distances
+        points = cells.points - centre
+        self.multiple(self.queue, (len(points),), None, *self.sums,
+                      self._upload(_float4(points, np.zeros(len(points)))),
+                      self._upload(_float4(points[emitting], np.zeros(len(emitting)))), self._upload(profiles),
+                      self.radii, np.uint32(len(points)), np.uint32(len(emitting)), np.int32(profiles.shape[2]),
+                      np.float32(self.pixel_size[0] * self.pixel_size[1]))
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """The cells' (mean, variance) sums, once the device has them."""
+        sums = np.empty((2, self.grid.counts.size), np.float32)
+        for row, buffer in zip(sums, self.sums):
+            enqueue_copy(self.queue, row, buffer)
+        return sums[0], sums[1]
+
+    def upsampled(self, mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cells' (mean, variance) behind the grid, upsampled to the pixels."""
+        coarse = np.stack([mean, var]).reshape((2,) + self.grid.shape).astype(np.float64)
+        both = self.grid.upsample(self.settings.interspace_share * coarse)
+        return both[0], both[1]
+
+
+def _flags():
+    import pyopencl as cl
+
+    return cl.mem_flags

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 TABLE_FILE = Path(__file__).resolve().parents[2] / "data" / "multiple_scatter.npz"
-EMITTER_BLOCK = 256  # emitting cells summed at a time: bounds the (emitters, receivers) arrays
+EMPTY_BLOCK = 256  # cells outside the body taken at a time: bounds lateral_reach's (cells, empty) arrays
 
 
 @lru_cache(maxsize=1)
@@ -52,22 +52,27 @@ def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) distances between points (., 3), from their Gram matrix (one BLAS product)
     about ``a``'s mean: for 768 x 768 cells about a fifth of the time of the (., ., 3) differences'
     norms. Rounding shows only below about 1e-4 mm, where the kernels' first ring (2 mm) holds."""
+    return np.sqrt(np.maximum(_squared_distances(a, b), 0.0))
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     centre = a.mean(axis=0)
     a, b = a - centre, b - centre
-    squared = np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :] - 2.0 * (a @ b.T)
-    return np.sqrt(np.maximum(squared, 0.0))
+    return np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :] - 2.0 * (a @ b.T)
 
 
 def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """(P,) mm: the radius of the largest disc about each cell's ray inside the body's footprint,
     the distance on the detector (``points`` (P, 3)) to the nearest cell whose rays miss the body,
     times ``scale`` (P,), the demagnification to the body's middle; infinite where every cell's
-    rays cross the body."""
-    empty = points[thickness <= 0]
-    reach = np.full(len(points), np.inf)
-    for start in range(0, len(empty), EMITTER_BLOCK):
-        block = empty[start:start + EMITTER_BLOCK]
-        reach = np.minimum(reach, pairwise_distances(points, block).min(axis=1))
+    rays cross the body, 0 for the cells that miss it."""
+    inside = thickness > 0
+    empty, cells = points[~inside], points[inside]
+    nearest = np.full(len(cells), np.inf)  # squared: one root per cell
+    for start in range(0, len(empty), EMPTY_BLOCK):
+        nearest = np.minimum(nearest, _squared_distances(cells, empty[start:start + EMPTY_BLOCK]).min(axis=1))
+    reach = np.zeros(len(points))
+    reach[inside] = np.sqrt(np.maximum(nearest, 0.0))
     return reach * scale
 
 
@@ -92,28 +97,27 @@ class MultipleScatterTables:
     energy_fractions: np.ndarray  # (B, T, F) the scattered photons' energies as fractions of E_b, histogram
     fraction_centres: np.ndarray  # (F,)
 
-    def cell_sum(self, mu_mix, thickness, photons, points, gaps, sdd: float, pixel_area: float, grid_ratio: float,
-                 strips=None):
-        """(mean, variance) (Q,) of the multiply scattered signal in one pixel of each receiving
-        cell, from emitting cells of mixed attenuation ``mu_mix`` (P, B) 1/mm over ``thickness``
-        (P,) mm carrying ``photons`` (P,); ``points`` (P, 3): the cells' primary rays on the
-        detector (receivers and emitters alike), ``gaps`` (P,) mm from each cell's body to it
-        along the principal axis, ``sdd`` the source's distance to the detector; ``strips``: a
-        grid with penetrable strips (``transmission(tan_across, energies)``), else opaque ones."""
+    def grid_kernels(self, grid_ratio: float, strips=None) -> np.ndarray:
+        """(B, T, G, L, 2, r): the kernels behind the grid (``_grid_shares``), weighted by the
+        detector's mean and variance weights: the same for every view of a render."""
+        kernels = self.radial * self._grid_shares(grid_ratio, strips)[:, :, :, None, :]  # (B, T, G, L, r)
+        weights = self.weights.transpose(1, 2, 0)[:, :, None, None, :, None]  # (B, T, 1, 1, 2, 1)
+        return np.ascontiguousarray(kernels[:, :, :, :, None, :] * weights)
+
+    def emitter_profiles(self, kernels, mu_mix, thickness, photons, points, gaps, sdd: float):
+        """The emitting cells (indices of those with ``photons``) and their (2, P', r) mean and
+        variance weighted photons per mm^2 at the rings' radii, from cells of mixed attenuation
+        ``mu_mix`` (P, B) 1/mm over ``thickness`` (P,) mm carrying ``photons`` (P,); ``points``
+        (P, 3) the cells' primary rays on the detector, ``gaps`` (P,) mm from each cell's body to it
+        along the principal axis, ``sdd`` the source's distance to the detector; ``kernels`` from
+        ``grid_kernels``. Each receiving cell gets every emitter's profile at its distance from the
+        emitter's point (opencl/scatter.py sums them on the device)."""
         thickness = np.asarray(thickness, np.float64)
         reach = lateral_reach(points, thickness, (sdd - gaps - thickness / 2) / sdd)
-        passing = self._grid_shares(grid_ratio, strips)
-        profiles = self._profiles(mu_mix, thickness, gaps, reach, passing) * np.asarray(photons, np.float64)[None, :, None]
-        out = np.zeros((2, len(points)))
-        for start in range(0, len(points), EMITTER_BLOCK):
-            block = slice(start, start + EMITTER_BLOCK)
-            distance = pairwise_distances(points[block], points)  # (p, Q)
-            lower, upper, f = bracket(self.radii, distance)
-            for c in range(2):
-                profile = profiles[c, block]
-                out[c] += ((1 - f) * np.take_along_axis(profile, lower, axis=1)
-                           + f * np.take_along_axis(profile, upper, axis=1)).sum(axis=0)
-        return out[0] * pixel_area, out[1] * pixel_area
+        emitting = np.flatnonzero(np.asarray(photons) > 0)
+        profiles = self._profiles(kernels, np.asarray(mu_mix)[emitting], thickness[emitting], gaps[emitting],
+                                  reach[emitting])
+        return emitting, profiles * np.asarray(photons, np.float64)[emitting][None, :, None]
 
     def _grid_shares(self, grid_ratio: float, strips) -> np.ndarray:
         """(B, T, G, r) the share of the multiply scattered photons a grid passes: the table's ideal
@@ -132,23 +136,23 @@ class MultipleScatterTables:
         totals = weights.sum(axis=-1)
         return np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
 
-    def _profiles(self, mu_mix, thickness, gaps, reach, passing) -> np.ndarray:
+    def _profiles(self, kernels, mu_mix, thickness, gaps, reach) -> np.ndarray:
         """(2, P, r) mean and variance weighted photons per mm^2 per incident photon of each
-        emitting cell, the energy groups summed; ``passing`` (B, T, G, r) the grid's shares."""
-        kernels = self.radial * passing[:, :, :, None, :]  # (B, T, G, L, r)
-        weighted = kernels[None] * self.weights[:, :, :, None, None, None]  # (2, B, T, G, L, r)
+        emitting cell, the energy groups summed; ``kernels`` (B, T, G, L, 2, r) from ``grid_kernels``."""
         water = np.asarray(mu_mix) * thickness[:, None] / self.water_mu[None, :]  # (P, B)
         t0, t1, ft = bracket(self.thicknesses, water)
         g0, g1, fg = (a[:, None] for a in bracket(self.gaps, gaps))
-        groups = np.arange(len(self.photons))[None, :]
-        profiles = np.zeros((2, len(water), self.radii.size))
         l0, l1, fl = (a[:, None] for a in bracket(self.lateral_radii, reach))
+        groups = np.arange(len(self.photons))[None, :]
+        rows = kernels.reshape(-1, kernels.shape[-2] * kernels.shape[-1])  # one row of (2, r) per (b, t, g, l)
+        profiles = np.zeros((len(water), rows.shape[1]))
         for t, wt in ((t0, 1 - ft), (t1, ft)):
             for g, wg in ((g0, 1 - fg), (g1, fg)):
                 for lateral, wl in ((l0, 1 - fl), (l1, fl)):
                     share = self.photons[None, :] * wt * wg * wl  # (P, B)
-                    profiles += np.einsum("pb,cpbr->cpr", share, weighted[:, groups, t, g, lateral])
-        return profiles
+                    index = np.ravel_multi_index((groups, t, g, lateral), kernels.shape[:4])
+                    profiles += np.einsum("pb,pbk->pk", share, rows[index])
+        return profiles.reshape(len(water), 2, -1).transpose(1, 0, 2)
 
 
 def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleScatterTables:

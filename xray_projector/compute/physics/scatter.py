@@ -17,8 +17,8 @@ The model, per view (the device sum in kernels/scatter.cl, driven by compute/ope
   spans), attenuated at their new energy by the emitting cell's mixture, and
   are weighted by the detector's response at that energy.
 * Multiple scatter (second and higher orders, about as much again as the first order behind 200 mm
-  of water): pencil-beam kernels of water slabs summed over the cells on the host
-  (physics/multiple_scatter.py), unless ``multiple`` is false.
+  of water): pencil-beam kernels of water slabs, each emitting cell's profile made on the host
+  (physics/multiple_scatter.py) and summed over the cells on the device, unless ``multiple`` is false.
 * An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
   ``primary_transmission`` and a photon arriving at angle ``alpha`` to the focal direction, in the
   plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``; with
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -40,7 +41,7 @@ from ..checks import Field, Fields, FieldSet
 from ..errors import SceneError
 from .grid import Strips, strip_transmission, strips_of
 from .materials import MaterialSpec, material_from_spec
-from .multiple_scatter import MultipleScatterTables, kernel_table, multiple_scatter_tables
+from .multiple_scatter import MultipleScatterTables, bracket, kernel_table, multiple_scatter_tables
 
 DEPTH_SAMPLES = 4  # Gauss-Legendre depths along each cell's primary ray
 COS_SAMPLES = 256  # the angular tables' samples of theta in [0, pi] (cos_grid)
@@ -308,51 +309,99 @@ def cell_spans(thickness: np.ndarray, crossings: np.ndarray, middle: np.ndarray)
     return np.stack([centre - width / 2, centre + width / 2, density], axis=1)
 
 
-def coarse_cells(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cells of ``cell`` x ``cell`` pixels of (M, H, W) path lengths: their mean path lengths
-    (M, Hc, Wc), pixel counts (Hc, Wc) and centres in pixel coordinates (2, Hc, Wc) as (u, v)."""
-    materials, height, width = paths.shape
-    hc, wc = -(-height // cell), -(-width // cell)
-    padded = np.zeros((materials, hc * cell, wc * cell))
-    padded[:, :height, :width] = paths
-    mask = np.zeros((hc * cell, wc * cell))
-    mask[:height, :width] = 1.0
-    counts = mask.reshape(hc, cell, wc, cell).sum(axis=(1, 3))
-    means = padded.reshape(materials, hc, cell, wc, cell).sum(axis=(2, 4)) / counts
-    j, i = np.mgrid[0:hc * cell, 0:wc * cell].astype(np.float64)
-    centres = np.stack([(i * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3)),
-                        (j * mask).reshape(hc, cell, wc, cell).sum(axis=(1, 3))]) / counts
-    return means, counts, centres
+@dataclass(frozen=True)
+class CellGrid:
+    """The coarse cells of ``cell`` x ``cell`` pixels of a ``width`` x ``height`` detector (the last
+    row and column of cells may be partial): what every view of a render shares. ``counts`` (Hc, Wc)
+    pixels per cell, ``centres`` (2, Hc, Wc) their centres in pixel coordinates (u, v); ``across``
+    (Wc, W) and ``down`` (H, Hc) the bilinear upsampling's weights, constant beyond the outer centres."""
+
+    width: int
+    height: int
+    cell: int
+    counts: np.ndarray
+    centres: np.ndarray
+    across: np.ndarray
+    down: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.counts.shape
+
+    def sums(self, images: np.ndarray) -> np.ndarray:
+        """(..., Hc, Wc) per-cell sums of (..., H, W) ``images``."""
+        lines, columns = self.shape
+        blocks = images.shape[:-2] + (lines, self.cell, columns, self.cell)
+        return self.padded(images).reshape(blocks).sum(axis=(-3, -1))
+
+    def padded(self, images: np.ndarray) -> np.ndarray:
+        """(..., Hc cell, Wc cell): ``images`` with zeros beyond the detector (itself where the cells fit)."""
+        lines, columns = self.shape
+        full = (lines * self.cell, columns * self.cell)
+        if images.shape[-2:] == full:
+            return images
+        padded = np.zeros(images.shape[:-2] + full)
+        padded[..., :self.height, :self.width] = images
+        return padded
+
+    def means(self, paths: np.ndarray) -> np.ndarray:
+        """(M, Hc, Wc) mean path lengths of (M, H, W) ``paths`` per cell."""
+        return self.sums(paths) / self.counts
+
+    def upsample(self, coarse: np.ndarray) -> np.ndarray:
+        """(..., Hc, Wc) values at the cells' centres -> (..., H, W)."""
+        return self.down @ (coarse @ self.across)
+
+
+@lru_cache(maxsize=8)
+def cell_grid(width: int, height: int, cell: int) -> CellGrid:
+    """The ``CellGrid`` of a detector (kept for the next view: its arrays are read-only): each
+    cell's centre is the mean of its pixels' (a partial cell's of those it holds)."""
+    u_first, v_first = (np.arange(0, size, cell) for size in (width, height))
+    u_count, v_count = (np.minimum(first + cell, size) - first for first, size in ((u_first, width), (v_first, height)))
+    u, v = u_first + 0.5 * (u_count - 1), v_first + 0.5 * (v_count - 1)
+    centres = np.stack([np.broadcast_to(u[None, :], (len(v), len(u))), np.broadcast_to(v[:, None], (len(v), len(u)))])
+    arrays = [np.outer(v_count, u_count).astype(np.float64), np.array(centres),
+              np.ascontiguousarray(_interpolation_weights(u, width).T), _interpolation_weights(v, height)]
+    for array in arrays:
+        array.flags.writeable = False
+    return CellGrid(width, height, cell, *arrays)
+
+
+def _interpolation_weights(centres: np.ndarray, size: int) -> np.ndarray:
+    """(size, len(centres)): pixel k's linear weights of the centres about it (``np.interp``'s rule:
+    the end values beyond the outer centres)."""
+    weights = np.zeros((size, len(centres)))
+    if len(centres) == 1:
+        weights[:, 0] = 1.0
+        return weights
+    lower, upper, f = bracket(centres, np.arange(size, dtype=np.float64))
+    rows = np.arange(size)
+    weights[rows, lower] = 1.0 - f
+    weights[rows, upper] += f
+    return weights
 
 
 def emitting_rays(paths: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each cell's emitting ray for (M, H, W) path lengths, cells as ``coarse_cells``: through its
+    """Each cell's emitting ray for (M, H, W) path lengths, cells of ``cell_grid``: through its
     pixels' centre of material (``T``-weighted; the cell's first pixel where it holds none), (P, 2)
     pixel coordinates (u, v); the thickness its material lies in, ``sum T^2 / sum T``; and
     the pixels' worth of photons crossing it, ``(sum T)^2 / sum T^2`` (their product is the cell's
     material). A cell at a silhouette, half of whose pixels miss, so emits the other half's photons
     from inside the body at their own thickness, not twice as many from its centre ray at half of it."""
-    _, height, width = paths.shape
-    hc, wc = -(-height // cell), -(-width // cell)
-    thick = np.zeros((hc * cell, wc * cell))
-    thick[:height, :width] = paths.sum(axis=0)
-    j, i = np.mgrid[0:hc * cell, 0:wc * cell].astype(np.float64)
-
-    def per_cell(a):
-        return a.reshape(hc, cell, wc, cell).sum(axis=(1, 3)).ravel()
-
-    material, squares = per_cell(thick), per_cell(thick**2)
+    grid = cell_grid(paths.shape[2], paths.shape[1], cell)
+    lines, columns = grid.shape
+    blocks = grid.padded(paths.sum(axis=0)).reshape(lines, cell, columns, cell)
+    # the centre's moments from each cell's column and row sums: no (H, W) index images
+    column_sums, row_sums = blocks.sum(axis=1), blocks.sum(axis=3)  # (Hc, Wc, cell), (Hc, cell, Wc)
+    material = column_sums.sum(axis=2).ravel()
+    squares = np.einsum("aibj,aibj->ab", blocks, blocks).ravel()
+    within = np.arange(cell, dtype=np.float64)
+    first = cell * np.stack(np.meshgrid(np.arange(columns), np.arange(lines)), axis=-1).reshape(-1, 2)
+    moments = np.stack([(column_sums @ within).ravel(), np.einsum("aib,i->ab", row_sums, within).ravel()], axis=1)
     held = material > 0
-    corner = np.stack([np.arange(wc * hc) % wc, np.arange(wc * hc) // wc], axis=1) * cell
     weight = np.where(held, material, 1.0)
-    centre = np.stack([per_cell(thick * i), per_cell(thick * j)], axis=1) / weight[:, None]
+    centre = first + moments / weight[:, None]
     seen = np.divide(squares, material, out=np.zeros_like(material), where=held)
     photons = np.divide(material**2, squares, out=np.zeros_like(material), where=held)
-    return np.where(held[:, None], centre, corner), seen, photons
-
-
-def upsample(coarse: np.ndarray, centres: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(Hc, Wc) values at cell centres -> (H, W), bilinear between centres, constant beyond."""
-    u, v = centres[0, 0], centres[1, :, 0]
-    rows = np.stack([np.interp(np.arange(width), u, row) for row in coarse])  # (Hc, W)
-    return np.stack([np.interp(np.arange(height), v, column) for column in rows.T], axis=1)
+    return np.where(held[:, None], centre, first), seen, photons
