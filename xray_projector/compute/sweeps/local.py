@@ -210,6 +210,7 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
             position = {v: k for k, v in enumerate(plan.views)}
             for view in plan.kept:
                 window.add(view, from_file(position[view]))
+
             def held_or_from_file(k: int) -> np.ndarray:
                 image = held.get(plan.views[k]) if held else None
                 return from_file(k) if image is None else image
