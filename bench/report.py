@@ -629,9 +629,10 @@ def scatter_cost_section() -> list[str]:
         "spectrum, noise-free; wall ms per view, medians after one warm-up, the four calls taking turns.",
         "The primary is a render with the spectrum (projector and energy loop); \"with scatter\" adds",
         "`\"scatter\": {}` (32×24 cells of 20 pixels), which includes building the xraylib tables on the host",
-        "(once per render call); \"device sum\" is `scatter_view` alone (the first order on the device and the",
-        "multiple scatter on the host); \"multiple sum\" is its part for the multiple scatter (`scatter_view` less",
-        "`scatter_view` with `\"multiple\": false`). Issue 18's goal: the scatter costs at most the primary on a GPU.",
+        "(once per render call); \"device sum\" is the per-view call alone (`scatter_view` before 56e333f: the first",
+        "order on the device, the multiple scatter on the host; `ScatterEstimate.view` since: both sums on the device,",
+        "the multiple scatter's profiles on the host); \"multiple sum\" is its part for the multiple scatter (the call",
+        "less the call with `\"multiple\": false`). Issue 18's goal: the scatter costs at most the primary on a GPU.",
         "",
         *table_head("device", "host", "load", "primary ms", "with scatter ms", "scatter (difference) ms",
                     "device sum alone ms", "multiple sum ms"),
@@ -671,6 +672,43 @@ def scatter_cells_section() -> list[str]:
         "added, timed alone (medians of 15): `emitting_rays` 3.5 ms and `ray_crossings` 4 ms against the",
         "centre rays' 2 ms, the device's work unchanged.",
     ])
+
+
+def scatter_host_section() -> list[str]:
+    """Issue 18: the scatter estimate's host work per view before and after it was cut (bench/scatter_cost.py in
+    both trees in turn, one BLAS thread; bench/results/scatter_cost_host-*.json)."""
+    records = load("scatter_cost_host")
+    lines = [
+        "### Scatter cost: the host's share",
+        "",
+        "`bench/scatter_cost.py` (medians of 5) run in two source trees in turn, twice, with one BLAS thread",
+        "(`OPENBLAS_NUM_THREADS=1`): dbba71a (the multiple scatter's pair sum in numpy, tables uploaded and cells",
+        "set up per view) and 56e333f (`ScatterEstimate`: what the views share made once per render, the pair",
+        "sum on the device, the first order's sum in 64 lanes per cell on a GPU). \"Sum alone\" is `scatter_view`",
+        "(dbba71a) or `ScatterEstimate.view` (56e333f), wall ms. The host's share is the main thread's CPU time",
+        "of that call (`time.thread_time`; PoCL sums on its own threads), ms per view: what a GPU host pays",
+        "besides the device's sums; for dbba71a timed by wrapping its functions (medians of 7, the multiple",
+        "scatter's part `cell_sum`), for 56e333f by the benchmark (the multiple scatter's part",
+        "`multiple_profiles`: its pair sum is on the device). Images of the two trees agree to 1.6e-6 relative.",
+        "",
+        *table_head("device", "host", "code", "load", "primary ms", "scatter (difference) ms", "sum alone ms",
+                    "host CPU ms", "multiple scatter's host CPU ms"),
+    ]
+    for r in records:
+        m = r["machine"]
+        for run in r["runs"]:
+            lines.append(f"| {device_label(m)} | {m['host_cpu']}, {m['host_cores']} cores | {run['code']} "
+                         f"| {run['load_average']:.1f} | {run['primary_ms']:.0f} | {run['scatter_ms']:.0f} "
+                         f"| {run['scatter_sum_ms']:.0f} | {run['host_cpu_ms']:.1f} | {run['multiple_host_cpu_ms']:.1f} |")
+    lines += unmeasured_gpu_row(records, "| GPU | - | - | - | unmeasured | unmeasured | unmeasured | unmeasured | unmeasured |")
+    for r in records:  # the two trees imported into one process, taking turns: the steadier comparison
+        same = r["same_process"]
+        cpu = {code: (same[f"{code}_all_orders_host_cpu_ms"], same[f"{code}_first_order_host_cpu_ms"])
+               for code in ("dbba71a", "56e333f")}
+        lines += ["", f"In one process (both trees imported, their calls with and without multiple scatter taking turns, "
+                      f"medians of {same['repeats']}, load {same['load_average']:.1f}), host CPU ms per view, all orders "
+                      "(first order alone): " + ", ".join(f"{code} {a:.1f} ({f:.1f})" for code, (a, f) in cpu.items()) + "."]
+    return lines
 
 
 def scatter_trees_section(name: str, heading: list[str]) -> list[str]:
@@ -921,7 +959,7 @@ def main():
     sections = [projector_section(), tessellation_section(), projection_section(), pareto_section(),
                 targets_section(), host_section(), sweep_wall_section(), reconstruction_section(), gradients_section(),
                 trajectories_section(), volume_section(), spectral_binning_section(), scatter_reference_section(), scatter_cost_section(),
-                scatter_placement_section(), scatter_cells_section(), grid_penetration_section(), focal_spot_section(), cylindrical_section()]
+                scatter_placement_section(), scatter_cells_section(), scatter_host_section(), grid_penetration_section(), focal_spot_section(), cylindrical_section()]
     text = HEADER + "\n\n".join("\n".join(s) for s in sections) + "\n"
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text(text)

@@ -335,11 +335,12 @@ class CellGrid:
         return self.padded(images).reshape(blocks).sum(axis=(-3, -1))
 
     def padded(self, images: np.ndarray) -> np.ndarray:
-        """(..., Hc cell, Wc cell): ``images`` with zeros beyond the detector (itself where the cells fit)."""
+        """(..., Hc cell, Wc cell) float64: ``images`` with zeros beyond the detector (itself where the
+        cells fit)."""
         lines, columns = self.shape
         full = (lines * self.cell, columns * self.cell)
         if images.shape[-2:] == full:
-            return images
+            return np.asarray(images, np.float64)
         padded = np.zeros(images.shape[:-2] + full)
         padded[..., :self.height, :self.width] = images
         return padded
