@@ -22,7 +22,8 @@ SPECTRUM = "sample_scenes/tube_120kvp_2.5mmAl.csv"
 # float64 volume integral (3 %, test_first_order_scatter_equals_the_volume_integral) plus two of the
 # Monte Carlo's standard errors (2.5 % at 60 keV, 6 % at 120 kVp, 5 % with the grid, 9 % for the slab);
 # the profile's 64 mm segments, noisier, to 12 % (the slab's, whose mirrored segments differ by 20 % in
-# the Monte Carlo, to 25 %). Measured (docs/physics.md's table): +1 %, +5 %, -4 % and +13 % (1.4 sigma).
+# the Monte Carlo, to 25 %). Measured (docs/physics.md's table): +1 %, +5 %, -4 %, +6 % (120 kVp behind the
+# grid) and +13 % (the slab, 1.4 sigma).
 MODEL_ERROR = 0.03
 TOLERANCE_PROFILE = 0.12
 SLAB_TOLERANCE_PROFILE = 0.25
@@ -117,7 +118,7 @@ def estimated_spr(setup: Setup, spectrum, scatter: dict):
     return spr_centre_and_profile(scatter_image, out["intensity"][0] - scatter_image)
 
 
-@pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID)])
+@pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID), ("120 kVp", GRID)])
 def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
     """SPR at the centre and along the central band against the Monte Carlo's first-order scatter
     (seeded, 3 runs of 600,000 photons, with the grid 10 of a million; the spread of the runs is its uncertainty, 2.5 % at 60 keV and
@@ -140,11 +141,14 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
 
 # All orders: the first-order estimate plus the multiple-scatter kernels (water-slab pencil beams,
 # physics/multiple_scatter.py, not fitted to these phantoms) against every order of the Monte
-# Carlo. Measured (docs/physics.md, "Multiple scatter"): +4 %, -1.5 %, -4.5 % and -17 % at the centre
-# (the slab with bone -10 %), profiles within 23 %, the Monte Carlo's standard error 1.5-5 %; the first
-# order alone is 33-61 % low.
-TOLERANCE_TOTAL_CENTRE = 0.2
-TOLERANCE_TOTAL_PROFILE = 0.25
+# Carlo, held to issue 18's 10 % at the centre and 20 % along the profile, the centre's plus the Monte
+# Carlo's noise (its 5 runs' spread understates it: 60 keV behind the grid gives 0.208 +- 0.003 here,
+# 0.230 +- 0.003 in 40 runs). Measured (docs/physics.md, "Multiple scatter"): +4.5 %, -1.5 %, +5 % and
+# -8.5 % at the centre (the slab with bone -10 %), profiles within 15 %; with the grid's shares relative
+# to the pencil (a parallel grid's) 120 kVp behind the grid was -17 % and 23 % along the profile; the
+# first order alone is 34-61 % low.
+TOLERANCE_TOTAL_CENTRE = 0.15
+TOLERANCE_TOTAL_PROFILE = 0.2
 
 
 @pytest.mark.parametrize("spectrum, grid", [(60.0, None), ("120 kVp", None), (60.0, GRID), ("120 kVp", GRID)])

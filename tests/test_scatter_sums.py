@@ -143,14 +143,16 @@ def test_the_first_order_summed_in_a_gpus_lanes_equals_one_work_item_per_cell(op
 
 @pytest.mark.parametrize("ratio", [0.0, 8.0])
 def test_the_kernels_behind_the_grid_are_the_tables_product(ratio):
-    """``grid_kernels`` (made once per render) holds radial x passing x detector weights per (b, t, g, l)."""
+    """``grid_kernels`` (made once per render and source distance) holds radial x passing x detector
+    weights per (b, t, g, l), passing at the grid's ratio and focal curvature (here nodes of the table)."""
     from test_scatter import cylinder_scene
 
     scene = load_scene(cylinder_scene(Setup(), 60.0, {}), base_dir=".")
     m = scatter_tables([scene.materials["water"].spec], scene.imaging.spectrum, scene.imaging.detector).multiple
-    kernels = m.grid_kernels(ratio)
+    focus = 3  # a grid focused at 1 / m.focal_curvatures[3] mm
+    kernels = m.grid_kernels(ratio, focal_curvature=m.focal_curvatures[focus])
     r = list(m.grid_ratios).index(ratio)
     for b, t, g, lateral in [(0, 0, 0, 0), (0, 5, 2, 7), (0, 9, 4, 3)]:
         for c in range(2):
-            product = m.radial[b, t, g, lateral] * m.passing[b, t, g, r] * m.weights[c, b, t]
+            product = m.radial[b, t, g, lateral] * m.passing[b, t, g, r, focus] * m.weights[c, b, t]
             np.testing.assert_allclose(kernels[b, t, g, lateral, c], product, rtol=1e-14)

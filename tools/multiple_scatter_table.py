@@ -10,8 +10,10 @@ a disc of water about the pencil is convex, so a history whose interaction point
 lie within the radius is the same in the disc as in the infinite slab, and any other leaves through the disc's side where its
 path first crosses the radius: scored where its straight line from there meets the detector
 plane (if it has interacted twice by then and heads towards the far face). For the infinite slab also
-the share passing an ideal focused grid, max(0, 1 - ratio |tan a|) (a: the angle to the pencil
-across the strips) for several ratios, and the energies as a fraction of the incident one.
+the share passing an ideal focused grid, max(0, 1 - ratio |tan a - c x|) (a: the angle to the pencil
+across the strips, x where the photon lands across them from the pencil, c = 1 / f the curvature of a grid
+focused at f, the source's distance: the focal direction turns with x) for several ratios and curvatures,
+and the energies as a fraction of the incident one.
 Nothing here is fitted to the validation phantoms of tests/test_scatter.py.
 
     python tools/multiple_scatter_table.py [--photons 200000] [--workers 2]
@@ -40,6 +42,8 @@ ENERGIES_KEV = np.array([20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 100.0, 120.0,
 THICKNESSES_MM = np.array([0.0, 10.0, 25.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 400.0])
 GAPS_MM = np.array([0.0, 100.0, 200.0, 400.0, 800.0])
 GRID_RATIOS = np.array([0.0, 4.0, 6.0, 8.0, 10.0, 12.0, 16.0])
+# 1 / the grid's focal distance, 1/mm: infinite (a parallel grid), 4000, 2000, 1333, 1000, 800, 667, 500 mm
+FOCAL_CURVATURES_PER_MM = np.array([0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0]) * 1e-3
 LATERAL_RADII_MM = np.array([25.0, 50.0, 100.0, 150.0, 200.0, 300.0, 500.0, 1000.0])
 RADIUS_EDGES_MM = np.concatenate([[0.0], np.geomspace(2.0, 1500.0, 32)])
 ENERGY_FRACTION_EDGES = np.linspace(0.0, 1.0, 21)
@@ -108,19 +112,18 @@ def slab_exits(energy: float, thickness: float, count: int, seed: int, water: Wa
 
 def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For one (energy, thickness, count, seed): (gaps, lateral radii, rings) photons per incident
-    photon per mm^2 on each plane; (gaps, grid ratios, rings) the infinite slab's share of them a
-    grid passes; (fractions,) the energy fractions' histogram per incident photon."""
+    photon per mm^2 on each plane; (gaps, grid ratios, focal curvatures, rings) the infinite slab's
+    share of them a grid passes; (fractions,) the energy fractions' histogram per incident photon."""
     energy, thickness, count, seed = job
     rings = len(RADIUS_EDGES_MM) - 1
     radial = np.zeros((len(GAPS_MM), len(LATERAL_RADII_MM), rings))
-    passing = np.zeros((len(GAPS_MM), len(GRID_RATIOS), rings))
+    passing = np.zeros((len(GAPS_MM), len(GRID_RATIOS), len(FOCAL_CURVATURES_PER_MM), rings))
     spectrum = np.zeros(len(ENERGY_FRACTION_EDGES) - 1)
     if thickness == 0:
         return radial, passing, spectrum
     (across, directions, energies, reach), sides = slab_exits(energy, thickness, count, seed, Water())
     ring_areas = np.pi * np.diff(RADIUS_EDGES_MM**2)
     tan_across = directions[:, 0] / directions[:, 1]  # the strips run along z (the detector's v)
-    passes = np.maximum(0.0, 1.0 - GRID_RATIOS[:, None] * np.abs(tan_across)[None, :])
     for g, gap in enumerate(GAPS_MM):
         hit = across + gap * directions[:, [0, 2]] / directions[:, 1:2]
         radius = np.hypot(hit[:, 0], hit[:, 1])
@@ -129,10 +132,14 @@ def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             side = np.hypot(*(side_across + gap * side_directions[:, [0, 2]] / side_directions[:, 1:2]).T)
             radial[g, k] = (np.histogram(radius[reach <= lateral], RADIUS_EDGES_MM)[0]
                             + np.histogram(side, RADIUS_EDGES_MM)[0]) / ring_areas / count
-        everything = np.histogram(radius, RADIUS_EDGES_MM)[0]
-        for k, weights in enumerate(passes):
-            passed = np.histogram(radius, RADIUS_EDGES_MM, weights=weights)[0]
-            passing[g, k] = passed / np.maximum(everything, 1)
+        everything = np.maximum(np.histogram(radius, RADIUS_EDGES_MM)[0], 1)
+        for c, curvature in enumerate(FOCAL_CURVATURES_PER_MM):
+            # where the photon lands, x from the pencil, a grid focused at 1 / curvature points
+            # curvature * x (in tan) away from the pencil's direction
+            off_focus = np.abs(tan_across - curvature * hit[:, 0])
+            for k, ratio in enumerate(GRID_RATIOS):
+                passed = np.histogram(radius, RADIUS_EDGES_MM, weights=np.maximum(0.0, 1.0 - ratio * off_focus))[0]
+                passing[g, k, c] = passed / everything
     spectrum = np.histogram(energies / energy, ENERGY_FRACTION_EDGES)[0] / count
     print(f"{energy:5.0f} keV {thickness:5.0f} mm: {len(energies) / count:.4f} multiply scattered per photon",
           flush=True)
@@ -156,7 +163,8 @@ def main(argv=None) -> int:
     handle, temporary = tempfile.mkstemp(dir=args.out.parent, suffix=".npz")
     os.close(handle)
     np.savez_compressed(temporary, energies_keV=ENERGIES_KEV, thicknesses_mm=THICKNESSES_MM, gaps_mm=GAPS_MM,
-                        grid_ratios=GRID_RATIOS, lateral_radii_mm=LATERAL_RADII_MM, radius_edges_mm=RADIUS_EDGES_MM,
+                        grid_ratios=GRID_RATIOS, focal_curvatures_per_mm=FOCAL_CURVATURES_PER_MM,
+                        lateral_radii_mm=LATERAL_RADII_MM, radius_edges_mm=RADIUS_EDGES_MM,
                         energy_fraction_edges=ENERGY_FRACTION_EDGES, radial=radial.astype(np.float32),
                         grid_passing=passing.astype(np.float32),
                         energy_fractions=spectra.astype(np.float32), photons=np.int64(args.photons), seeds=seeds)

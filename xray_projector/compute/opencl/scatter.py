@@ -73,7 +73,8 @@ class ViewCells:
 class ScatterEstimate:
     """The scatter estimate of a render's views of a ``width`` x ``height`` detector inside the
     objects' ``box`` ((2, 3) corners) on ``queue``: what every view shares is made once (the tables
-    on the device, the coarse cells, the multiple-scatter kernels behind the grid), ``view`` sums one."""
+    on the device, the coarse cells, the multiple-scatter kernels behind the grid focused at the
+    source's distance), ``view`` sums one."""
 
     def __init__(self, queue, tables: ScatterTables, settings: ScatterSettings, width: int, height: int, pixel_size,
                  box: np.ndarray, lanes: int | None = None):
@@ -94,8 +95,7 @@ class ScatterEstimate:
         self.sums = [new_buffer(queue.context, _flags().READ_WRITE, 4 * cells) for _ in range(2)]
         if settings.multiple:  # second and higher orders (physics/multiple_scatter.py)
             self.multiple = program_kernel(queue.context, KERNEL_FILES, "multiple_sum", options)
-            self.kernels = tables.multiple.grid_kernels(settings.grid.ratio if settings.grid else 0.0,
-                                                        settings.penetrable_grid)
+            self.kernels = (None, None)  # (sdd, the grid kernels focused there): made at the first view
             self.radii = self._upload(tables.multiple.radii)
 
     def _upload(self, array):
@@ -136,8 +136,18 @@ class ScatterEstimate:
         (``MultipleScatterTables.emitter_profiles``)."""
         frame = cells.frame
         gaps = frame["sdd"] - cells.spans[:, 1] * (cells.directions @ frame["normal"])  # from where each body ends
-        return self.tables.multiple.emitter_profiles(self.kernels, cells.mu_mix, cells.thickness, cells.photons,
-                                                     cells.points, gaps, frame["sdd"])
+        return self.tables.multiple.emitter_profiles(self._grid_kernels(frame["sdd"]), cells.mu_mix, cells.thickness,
+                                                     cells.photons, cells.points, gaps, frame["sdd"])
+
+    def _grid_kernels(self, sdd: float) -> np.ndarray:
+        """The multiple-scatter kernels behind the grid, which is focused at the view's source: made
+        again only for a view whose source distance differs from the last one's (by more than the
+        rounding of matrices that mean the same distance)."""
+        last = self.kernels[0]
+        if last is None or abs(last - sdd) > 1e-6 * sdd:
+            ratio = self.settings.grid.ratio if self.settings.grid else 0.0
+            self.kernels = (sdd, self.tables.multiple.grid_kernels(ratio, self.settings.penetrable_grid, 1.0 / sdd))
+        return self.kernels[1]
 
     def sum_first_order(self, cells: ViewCells, matrix: np.ndarray) -> None:
         """Enqueues the first order's sum of every emitting cell into each receiving cell's pixel."""

@@ -5,8 +5,8 @@ docs/physics.md, "Multiple scatter").
 Carlo of pencil beams entering water slabs normally) holds, per incident energy, slab thickness,
 air gap behind the slab and the slab's lateral radius (a disc about the pencil), the photons
 scattered two or more times that reach a detector plane, per incident photon and mm^2, in rings
-about the pencil's axis; the share of them an ideal grid passes per grid ratio; and their
-energies as fractions of the incident one.
+about the pencil's axis; the share of them an ideal grid passes per grid ratio and focal
+distance; and their energies as fractions of the incident one.
 
 At render time each coarse cell's primary ray is such a pencil: its photons (one per pixel of the
 cell) enter a water disc as thick as the cell's path lengths attenuate at each energy group
@@ -15,9 +15,9 @@ footprint, with the gap from where the cell's body ends to the detector, and its
 by the detector's response to the scattered energies, is summed onto every receiving cell by the
 distance between the two cells' points on the detector. The approximations (docs/physics.md): the
 ray is taken as normal to its slab, the body about it as that uniform disc; a grid's transmission
-is the infinite slab's, for directions relative to the pencil's (the focal direction where the
-pencil meets the detector) and averaged over the ring; the scattered energies' distribution does
-not depend on the radius.
+is the infinite slab's, for directions relative to the focal direction where each photon lands (the
+grid focused at the source), averaged over the ring and over the scattered energies; the scattered
+energies' distribution does not depend on the radius.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) 
 class MultipleScatterTables:
     """The kernels at a scene's energy groups ``b``: radial (B, T, G, L, r) photons per incident
     photon per mm^2 at thickness ``T``, gap ``G``, lateral radius ``L``, ring ``r``; passing
-    (B, T, G, R, r) their share an ideal grid of ratio ``R`` passes; weights (2, B, T) the
+    (B, T, G, R, C, r) their share an ideal grid of ratio ``R`` focused at 1 / ``C`` passes; weights (2, B, T) the
     detector's mean and variance weights of such a photon (as ScatterTables.response)."""
 
     radial: np.ndarray
@@ -92,15 +92,18 @@ class MultipleScatterTables:
     gaps: np.ndarray
     lateral_radii: np.ndarray
     grid_ratios: np.ndarray
+    focal_curvatures: np.ndarray  # (C,) 1 / the grid's focal distance, 1/mm
     radii: np.ndarray  # (r,) ring centres, mm
     energies: np.ndarray  # (B,) keV
     energy_fractions: np.ndarray  # (B, T, F) the scattered photons' energies as fractions of E_b, histogram
     fraction_centres: np.ndarray  # (F,)
 
-    def grid_kernels(self, grid_ratio: float, strips=None) -> np.ndarray:
-        """(B, T, G, L, 2, r): the kernels behind the grid (``_grid_shares``), weighted by the
-        detector's mean and variance weights: the same for every view of a render."""
-        kernels = self.radial * self._grid_shares(grid_ratio, strips)[:, :, :, None, :]  # (B, T, G, L, r)
+    def grid_kernels(self, grid_ratio: float, strips=None, focal_curvature: float = 0.0) -> np.ndarray:
+        """(B, T, G, L, 2, r): the kernels behind the grid (``_grid_shares``) focused at
+        1 / ``focal_curvature`` mm (the source's distance to the detector), weighted by the
+        detector's mean and variance weights: the same for every view of a render with one source distance."""
+        shares = self._grid_shares(grid_ratio, strips, focal_curvature)
+        kernels = self.radial * shares[:, :, :, None, :]  # (B, T, G, L, r)
         weights = self.weights.transpose(1, 2, 0)[:, :, None, None, :, None]  # (B, T, 1, 1, 2, 1)
         return np.ascontiguousarray(kernels[:, :, :, :, None, :] * weights)
 
@@ -119,14 +122,17 @@ class MultipleScatterTables:
                                   reach[emitting])
         return emitting, profiles * np.asarray(photons, np.float64)[emitting][None, :, None]
 
-    def _grid_shares(self, grid_ratio: float, strips) -> np.ndarray:
+    def _grid_shares(self, grid_ratio: float, strips, focal_curvature: float) -> np.ndarray:
         """(B, T, G, r) the share of the multiply scattered photons a grid passes: the table's ideal
-        grid's, interpolated in the ratio. Penetrable strips pass, at the scattered energies, what
-        they pass of photons at the one angle tan a = (1 - share) / ratio that the ideal grid passes
-        as much of as it passes of the ring (the table keeps no angles): the ideal share again
-        where the strips are thin and opaque."""
+        grid's, interpolated in the ratio and in the focal curvature (a photon landing x from the
+        pencil meets strips turned by x / f; beyond the table's largest curvature its value holds).
+        Penetrable strips pass, at the scattered energies, what they pass of photons at the one
+        angle tan a = (1 - share) / ratio that the ideal grid passes as much of as it passes of the
+        ring (the table keeps no angles): the ideal share again where the strips are thin and opaque."""
         r0, r1, fr = bracket(self.grid_ratios, grid_ratio)
-        ideal = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]
+        c0, c1, fc = bracket(self.focal_curvatures, focal_curvature)
+        at_ratio = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]  # (B, T, G, C, r)
+        ideal = (1 - fc) * at_ratio[:, :, :, c0] + fc * at_ratio[:, :, :, c1]
         if strips is None or grid_ratio <= 0:
             return ideal
         tan_across = (1.0 - ideal) / grid_ratio
@@ -176,5 +182,5 @@ def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleSc
     return MultipleScatterTables(at_energies(table["radial"]), at_energies(table["grid_passing"]), weights,
                                  np.asarray(photons, np.float64), np.asarray(water_mu, np.float64),
                                  table["thicknesses_mm"], table["gaps_mm"], table["lateral_radii_mm"],
-                                 table["grid_ratios"], 0.5 * (radii[1:] + radii[:-1]), np.asarray(energies, np.float64),
-                                 fractions, centres)
+                                 table["grid_ratios"], table["focal_curvatures_per_mm"], 0.5 * (radii[1:] + radii[:-1]),
+                                 np.asarray(energies, np.float64), fractions, centres)
