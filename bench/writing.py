@@ -65,7 +65,8 @@ STAGES = {
     "PNG encode": [("output.py", "png_bytes")],
     "fsync": [("~", "<built-in method posix.fsync>")],
     "temporary file + rename": [("files.py", "_temp_path"), ("files.py", "commit_file")],
-    "geometry.json": [("local.py", "write_sidecar")],
+    # A sweep makes geometry.json's bytes on a writer thread while the devices render, outside write_sidecar.
+    "geometry.json": [("local.py", "write_sidecar"), ("output.py", "sidecar_bytes")],
 }
 
 

@@ -682,6 +682,13 @@ def sidecar_extra(scene, channels) -> dict:
     }
 
 
+def sidecar_bytes(scene, views, channels) -> bytes:
+    """``geometry.json`` of a render of ``views`` with outputs ``channels``: their geometry, files
+    and ``sidecar_extra``."""
+    extra = sidecar_extra(scene, channels)
+    return json_bytes(geometry_document(scene.geometry, views, [exr_name(v) for v in views], extra))
+
+
 def _results_per_view(results: dict, count: int) -> dict[str, np.ndarray]:
     if not results:
         raise OutputError("there are no results to write")
@@ -758,8 +765,7 @@ def write_results(out_dir, scene, results: dict, views=None, overwrite: bool = F
             for position, index in enumerate(views):
                 data = png_bytes(arrays[shown][position], lo, hi)
                 stage(preview_name(index), bytes_writer(data))
-        document = geometry_document(scene.geometry, views, [exr_name(v) for v in views], sidecar_extra(scene, arrays))
-        stage("geometry.json", bytes_writer(json_bytes(document)))
+        stage("geometry.json", bytes_writer(sidecar_bytes(scene, views, arrays)))
     except BaseException:
         for temp, _ in staged:
             remove_quietly(temp)

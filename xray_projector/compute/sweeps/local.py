@@ -36,7 +36,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import SceneError
-from ..io.files import PendingSync, sync_folder
+from ..io.files import PendingSync, atomic_write, bytes_writer, sync_folder
 from ..io.folder import FolderPlan, plan_folder
 from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channel: part of the sweep API)
     PreviewWindow,
@@ -44,10 +44,9 @@ from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channe
     preview_channel,
     preview_name,
     read_exr,
-    sidecar_extra,
+    sidecar_bytes,
     view_header,
     write_exr,
-    write_geometry_sidecar,
     write_png_preview,
 )
 
@@ -172,16 +171,16 @@ def write_previews(out_dir, views, images, overwrite: bool = False, threads: int
         return list(pool.map(one, range(len(views))))
 
 
-def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False) -> Path:
-    """``geometry.json`` with the entries ``write_results`` adds (files, channels, i0, scene)."""
-    return write_geometry_sidecar(
-        Path(out_dir) / "geometry.json", scene.geometry, views, overwrite=overwrite,
-        files=[exr_name(v) for v in views], extra=sidecar_extra(scene, channels),
-    )
+def write_sidecar(out_dir, scene, views, channels, overwrite: bool = False, data: bytes | None = None) -> Path:
+    """``geometry.json`` with the entries ``write_results`` adds (files, channels, i0, scene);
+    ``data``: its bytes made before (``sidecar_bytes`` of the same views and channels)."""
+    data = sidecar_bytes(scene, views, channels) if data is None else data
+    return atomic_write(Path(out_dir) / "geometry.json", bytes_writer(data), overwrite)
 
 
 def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | None, arrays=None,
-                  threads: int = 1, pending: PendingSync | None = None, held: dict | None = None) -> list[Path]:
+                  threads: int = 1, pending: PendingSync | None = None, held: dict | None = None,
+                  sidecar: tuple[list, bytes] | None = None) -> list[Path]:
     """The last files of the sweep ``plan`` holds, once every view's EXR file is there: the
     previews (``window``: the sample of the views rendered by this run; None: no previews)
     over every view of the sweep, views an earlier run wrote included, then geometry.json.
@@ -193,6 +192,8 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
     (optional, view -> image: those ``_HeldPreviews`` kept) or is read back from its EXR file as its
     preview is written, so memory holds a few views more than ``held``, whatever their number.
     ``channels`` are the rendered outputs ([]: a resumed sweep's, or those of its first file).
+    ``sidecar`` (optional): (channels, geometry.json's bytes) made before, used if the channels
+    are these.
     """
     folder = plan.open()
     overwrite = plan.mode != "new"  # a new sweep's folder held no render: an existing file is another writer's
@@ -221,7 +222,8 @@ def finish_folder(plan: FolderPlan, scene, channels, window: PreviewWindow | Non
             for view in plan.kept:  # an earlier run's views too: it may have stopped before its own flush
                 pending.add(folder / exr_name(view))
             pending.flush(folder, syncs.map, started)
-    written.append(write_sidecar(folder, scene, plan.views, channels, overwrite))
+    data = sidecar[1] if sidecar is not None and sidecar[0] == channels else None
+    written.append(write_sidecar(folder, scene, plan.views, channels, overwrite, data))
     sync_folder(folder)  # geometry.json's name on the disk too: the folder is complete
     return written
 
@@ -431,10 +433,14 @@ class _ViewWriter:
         self.pool = ThreadPoolExecutor(max_workers=WRITER_THREADS, thread_name_prefix="xray-sweep-writer")
         self.writes: list = []
         self.failed = False
+        self.sidecar = None  # (channels, future of geometry.json's bytes), made while the devices render
 
     def write_chunk(self, chunk: list[int], result: dict[str, np.ndarray]) -> None:
         """Queue the chunk's files; wait while more than a few views wait to be written."""
         folder = self.plan.open()
+        if self.sidecar is None:  # the first chunk tells the channels: the rest of geometry.json is known
+            channels = list(result)
+            self.sidecar = (channels, self.pool.submit(sidecar_bytes, self.scene, self.plan.views, channels))
         for k, v in enumerate(chunk):
             self.writes.append(self.pool.submit(self._write_one, folder, v,
                                                 {name: array[k] for name, array in result.items()}))
@@ -468,8 +474,9 @@ class _ViewWriter:
 
     def finish(self, gathered: _Gathered) -> None:
         """Previews over the whole sweep (views an earlier run wrote included), then geometry.json."""
+        sidecar = None if self.sidecar is None else (self.sidecar[0], self.sidecar[1].result())
         finish_folder(self.plan, self.scene, gathered.channels, self.window, gathered.arrays, WRITER_THREADS,
-                      self.pending, self.held.images if self.held is not None else None)
+                      self.pending, self.held.images if self.held is not None else None, sidecar)
 
 
 def _gather(workers: _DeviceWorkers, gathered: _Gathered, writer: _ViewWriter | None, total: int,
