@@ -61,9 +61,10 @@ def test_upsampling_is_np_interp_along_each_axis():
 
 def multiple_scatter_loop(tables, cells, grid_ratio: float, pixel_area: float) -> np.ndarray:
     """(2, cells): docs/physics.md's multiple scatter, term by term in float64: each emitting cell's
-    kernels interpolated in (water thickness, gap, lateral radius) by scipy per energy group, weighted
-    and summed, at each receiving cell's distance (np.interp over the rings)."""
-    from scipy.interpolate import RegularGridInterpolator
+    kernels interpolated in (water thickness, gap, lateral radius) by scipy per energy group, the grid's
+    shares in its focal curvature 1 / sdd, weighted and summed, at each receiving cell's distance
+    (np.interp over the rings)."""
+    from scipy.interpolate import RegularGridInterpolator, interp1d
 
     m = tables.multiple
     ratio = list(m.grid_ratios).index(grid_ratio)
@@ -79,7 +80,8 @@ def multiple_scatter_loop(tables, cells, grid_ratio: float, pixel_area: float) -
         for b in range(len(m.photons)):
             at = [np.clip(x, axis[0], axis[-1]) for x, axis in
                   zip((cells.mu_mix[p, b] * thickness[p] / m.water_mu[b], gaps[p], reach), axes)]
-            kernel = m.radial[b] * m.passing[b, :, :, ratio][:, :, None, :]  # (T, G, L, r)
+            passing = interp1d(m.focal_curvatures, m.passing[b, :, :, ratio], axis=2)(1.0 / frame["sdd"])  # (T, G, r)
+            kernel = m.radial[b] * passing[:, :, None, :]  # (T, G, L, r)
             for c in range(2):
                 weighted = kernel * m.weights[c, b][:, None, None, None]
                 profile[c] += m.photons[b] * RegularGridInterpolator(axes, weighted)([at])[0]
