@@ -4,6 +4,8 @@ order is tests/test_scatter.py's test_all_orders_of_scatter_agree_with_the_monte
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from xray_projector.compute.physics.multiple_scatter import lateral_reach, pairwise_distances
@@ -37,3 +39,12 @@ def test_pairwise_distances_equal_the_differences_norms_on_a_detector_far_from_t
     distances = pairwise_distances(points[:100], points)
     np.testing.assert_allclose(distances, np.linalg.norm(points[:100, None] - points[None], axis=2), rtol=0, atol=1e-5)
     assert np.all(np.abs(distances[np.arange(100), np.arange(100)]) < 1e-4)
+
+
+def test_no_cell_reaches_anywhere_where_every_ray_misses_the_body():
+    """A view whose cells all miss the body (a blank view): every reach is 0, and no warning (an empty mean) is raised."""
+    points = np.stack([np.arange(12.0) * PITCH, np.zeros(12), np.zeros(12)], 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        reach = lateral_reach(points, np.zeros(12), np.full(12, 0.5))
+    np.testing.assert_array_equal(reach, np.zeros(12))

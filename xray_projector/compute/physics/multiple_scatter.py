@@ -67,12 +67,13 @@ def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) 
     times ``scale`` (P,), the demagnification to the body's middle; infinite where every cell's
     rays cross the body, 0 for the cells that miss it."""
     inside = thickness > 0
-    empty, cells = points[~inside], points[inside]
-    nearest = np.full(len(cells), np.inf)  # squared: one root per cell
-    for start in range(0, len(empty), EMPTY_BLOCK):
-        nearest = np.minimum(nearest, _squared_distances(cells, empty[start:start + EMPTY_BLOCK]).min(axis=1))
     reach = np.zeros(len(points))
-    reach[inside] = np.sqrt(np.maximum(nearest, 0.0))
+    if inside.any():  # a view whose rays all miss has no cell to reach from
+        empty, cells = points[~inside], points[inside]
+        nearest = np.full(len(cells), np.inf)  # squared: one root per cell
+        for start in range(0, len(empty), EMPTY_BLOCK):
+            nearest = np.minimum(nearest, _squared_distances(cells, empty[start:start + EMPTY_BLOCK]).min(axis=1))
+        reach[inside] = np.sqrt(np.maximum(nearest, 0.0))
     return reach * scale
 
 
