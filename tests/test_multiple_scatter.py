@@ -42,7 +42,8 @@ def test_pairwise_distances_equal_the_differences_norms_on_a_detector_far_from_t
 
 
 def test_no_cell_reaches_anywhere_where_every_ray_misses_the_body():
-    """A view whose cells all miss the body (a blank view): every reach is 0, and no warning (an empty mean) is raised."""
+    """A view whose cells all miss the body (a blank view): every reach is 0, and no warning (of an
+    empty mean) is raised."""
     points = np.stack([np.arange(12.0) * PITCH, np.zeros(12), np.zeros(12)], 1)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
