@@ -246,6 +246,35 @@ def test_png_levels_are_the_windowed_values_rounded_half_to_even(bits):
     np.testing.assert_array_equal(pixels.reshape(-1), expected)
 
 
+@pytest.mark.parametrize("lo,hi", [(0.0, 2.2), (-0.3, 1.7), (70.0, 71.0), (-1000.0, -999.0), (3e-6, 4e-6)])
+def test_eight_bit_png_of_float32_images_is_the_float64_definition(lo, hi):
+    """The 8-bit levels of float32 images (mostly worked in float32) against numpy's float64
+    clip-and-round, for windows near 0, far from it for their width (the float32 bound's
+    tightest use, and past it) and tiny: values around every level's rounding edge and at
+    random, across the window and beyond it, NaN and infinities."""
+    rng = np.random.default_rng(21)
+    edges = lo + (hi - lo) * (np.arange(256) + 0.5) / 255
+    near = np.concatenate([np.nextafter(edges.astype(np.float32), np.float32(side)) for side in (-np.inf, np.inf)])
+    spread = rng.uniform(lo - (hi - lo), hi + (hi - lo), 200_000)
+    image = np.concatenate([near, edges.astype(np.float32), spread.astype(np.float32),
+                            np.float32([np.nan, np.inf, -np.inf, 3e38, -3e38])])
+    image = np.resize(image, (400, 504)).astype(np.float32)
+    scaled = np.clip((image.astype(np.float64) - lo) / (hi - lo), 0.0, 1.0)
+    expected = np.rint(np.nan_to_num(scaled, nan=0.0) * 255)
+    pixels = decode_png_levels(png_bytes(image, lo, hi))
+    np.testing.assert_array_equal(pixels, expected)
+
+
+def decode_png_levels(data: bytes) -> np.ndarray:
+    """The levels of a filter-2 ("Up") 8-bit PNG as png_bytes writes it, undone with numpy (a
+    faster reader than decode_png for large images; test_png_is_valid... checks the format)."""
+    width, height = struct.unpack(">II", data[16:24])
+    body = data[33 + 8:-12]  # IHDR (8 + 13 + 4 bytes after the signature), IDAT's length and kind
+    raw = np.frombuffer(zlib.decompress(body), dtype=np.uint8).reshape(height, width + 1)
+    assert (raw[:, 0] == 2).all()
+    return np.cumsum(raw[:, 1:], axis=0, dtype=np.uint8)  # each row the sum of the differences above it
+
+
 def test_png_default_window_ignores_outliers():
     image = np.tile(np.linspace(0.0, 1.0, 200), (50, 1))
     image[10, 10] = 1e6

@@ -470,6 +470,36 @@ def _levels(image: np.ndarray, lo: float, hi: float, top: int) -> np.ndarray:
     return np.minimum(scaled, top, out=scaled)
 
 
+def _eight_bit_levels(image: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``_levels(image, lo, hi, 255)`` as uint8, the same values; for a float32 image mostly in
+    float32, half the bytes a pass.
+
+    ``a = (x - float32(lo)) * float32(255 / (hi - lo))`` in float32 is off the float64 value
+    ``S`` of ``_levels`` by at most 3 float32 roundings of ``|S| <= 257`` plus the rounding of
+    ``lo`` times the scale: below ``margin / 2``, ``margin = 2^-21 (257 + |lo| scale)``. So where
+    ``a`` lies in [-1, 256] at least ``margin`` from a half-integer, ``rint(a) = rint(S)``; where
+    it lies outside, both clip alike (0 or 255; NaN: 0); the pixels within ``margin`` of a
+    half-integer (a few in 10^4) take ``_levels`` itself. Windows far from 0 for their width
+    (``margin`` 0.01 or more) and other images take ``_levels`` throughout."""
+    top = 255
+    scale = top / (hi - lo) if hi > lo else 0.0
+    margin = 2.0**-21 * (top + 2 + abs(lo) * scale)
+    if image.dtype != np.float32 or not (abs(lo) < 1e30 and 1e-30 < scale < 1e30 and margin < 0.01):
+        return _levels(image, lo, hi, top).astype(np.uint8)
+    with np.errstate(over="ignore", invalid="ignore"):  # infinities clip like the values they stand for
+        scaled = np.subtract(image, np.float32(lo))
+        np.multiply(scaled, np.float32(scale), out=scaled)
+        rounded = np.rint(scaled)
+        np.subtract(scaled, rounded, out=scaled)  # an infinity less itself: NaN, which is no half-integer
+    np.abs(scaled, out=scaled)
+    near_half = np.flatnonzero(scaled > 0.5 - margin)  # NaN and infinities compare false
+    np.fmax(rounded, 0.0, out=rounded)  # below the window and NaN: 0
+    levels = np.minimum(rounded, top, out=rounded).astype(np.uint8)
+    if near_half.size:
+        levels.reshape(-1)[near_half] = _levels(image.reshape(-1)[near_half], lo, hi, top)
+    return levels
+
+
 def _up_filtered(levels: np.ndarray) -> np.ndarray:
     """PNG's scanlines of (H, W) levels (uint8 or big-endian uint16) in one buffer, each row
     led by its filter type 2 ("Up": each byte minus the byte above it, which compresses smooth
@@ -501,7 +531,8 @@ def png_bytes(image, lo=None, hi=None, bits: int = 8) -> bytes:
     if hi == lo:
         hi = lo + 1.0
     top = (1 << bits) - 1
-    scanlines = _up_filtered(_levels(image, lo, hi, top).astype(">u2" if bits == 16 else np.uint8))
+    levels = _eight_bit_levels(image, lo, hi) if bits == 8 else _levels(image, lo, hi, top).astype(">u2")
+    scanlines = _up_filtered(levels)
     height, width = image.shape
     header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # grayscale, no interlace
     return b"".join((
