@@ -319,11 +319,11 @@ class PreviewWindow:
 
     Each finite value gets a pseudo-random key from its view and pixel: the pixel's splitmix64
     hash plus the view's (``_view_offset``), modulo 2^64 (distinct for the pixels of a view; two
-    views' keys meet with a chance of about n^2 / 2^65 for n values offered). The window keeps the ``capacity`` values
-    of smallest key (a bottom-k sample: each view's sampled pixels are those whose hash lies in
-    an interval at a pseudo-random place, so the views do not share one set of pixels; the
-    sample is the same whatever order the views are added in) and the exact minimum and
-    maximum. With at most ``capacity`` finite values the window is exact: the percentiles of
+    views' keys meet with a chance of about n^2 / 2^65 for n values offered). The window keeps
+    the ``capacity`` values of smallest key (a bottom-k sample: each view's sampled pixels are
+    those whose hash lies in an interval at a pseudo-random place, so the views do not share
+    one set of pixels; the sample is the same whatever order the views are added in) and the
+    exact minimum and maximum. With at most ``capacity`` finite values the window is exact: the percentiles of
     all of them. With more, the rank of each window edge among all values is off its
     percentile by a standard deviation of about sqrt(p (1 - p) / capacity) (p = 0.005: 1.4e-4
     of the values at the default capacity); tests/test_preview_window.py holds it to six of them.
