@@ -11,7 +11,7 @@ sum's cost. Medians of ``--repeats`` after one warm-up, the four taking turns.
 
 The host's share, which is what a GPU host pays besides the device's sums: the main thread's CPU
 time (``time.thread_time``) of ``view`` and of its host steps (``cells``: the cells, their emitting
-rays and crossings; ``multiple_profiles``; ``upsampled``). On a CPU OpenCL device the sums run on
+rays and crossings; ``multiple_brackets``; ``upsampled``). On a CPU OpenCL device the sums run on
 the runtime's own threads, so the main thread's time is the host's work alone.
 
     python bench/scatter_cost.py [--device SPEC] [--repeats 5] [--out bench/results]
@@ -83,7 +83,7 @@ def host_steps(estimate, view) -> dict:
     estimate.sum_first_order(cells, view[1])
     mean, var = estimate.read()
     return {"view": lambda: estimate.view(*view), "cells": lambda: estimate.cells(*view),
-            "multiple_profiles": lambda: estimate.multiple_profiles(cells),
+            "multiple_brackets": lambda: estimate.multiple_brackets(cells),
             "upsampled": lambda: estimate.upsampled(mean, var)}
 
 

@@ -175,6 +175,39 @@ __kernel void scatter_sum(__global float *out_mean, __global float *out_var,
     }
 }
 
+// Multiple scatter's profiles: each emitting cell's photons per mm^2 at the rings, the kernels
+// (ENERGY, T, G, L, 2, rings; physics/multiple_scatter.py's grid_kernels) trilinear in its water
+// thickness (per group), gap and lateral radius (emitter_brackets: the lower indices and the upper's
+// weights), weighted by the photons it carries per group and summed over the groups. One work item
+// per (mean or variance and ring, emitter).
+__kernel void multiple_profiles(__global float *profiles,           // (2, P, rings)
+                                __global const float *kernels,      // (ENERGY, T, G, L, 2, rings)
+                                __global const int *thickness_at,   // (P, ENERGY) lower index along T
+                                __global const float *thickness_f,  // (P, ENERGY) the upper one's weight
+                                __global const int *gap_at, __global const float *gap_f,          // (P)
+                                __global const int *lateral_at, __global const float *lateral_f,  // (P)
+                                __global const float *weights,      // (P, ENERGY) photons per group
+                                const int gaps, const int laterals, const int thicknesses, const int rings)
+{
+    const uint k = get_global_id(0), p = get_global_id(1), emitters = get_global_size(1);
+    const int along_l = 2 * rings, along_g = laterals * along_l, along_t = gaps * along_g;
+    const float fg = gap_f[p], fl = lateral_f[p];
+    const int corner = gap_at[p] * along_g + lateral_at[p] * along_l + (int)k;
+    float sum = 0.0f;
+    for (int b = 0; b < ENERGY; ++b) {
+        const float ft = thickness_f[p * ENERGY + b];
+        __global const float *at = kernels + (b * thicknesses + thickness_at[p * ENERGY + b]) * along_t + corner;
+        float value[2];
+        for (int t = 0; t < 2; ++t) {
+            __global const float *c = at + t * along_t;
+            value[t] = (1.0f - fg) * ((1.0f - fl) * c[0] + fl * c[along_l])
+                       + fg * ((1.0f - fl) * c[along_g] + fl * c[along_g + along_l]);
+        }
+        sum += weights[p * ENERGY + b] * ((1.0f - ft) * value[0] + ft * value[1]);
+    }
+    profiles[((k / rings) * emitters + p) * rings + k % rings] = sum;
+}
+
 // Multiple scatter (compute/physics/multiple_scatter.py makes each emitting cell's profile at the
 // rings' radii): every receiving cell adds each emitter's profile, linear between the radii (the
 // end values beyond them), at its distance from the emitter's point on the detector.

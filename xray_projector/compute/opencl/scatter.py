@@ -95,12 +95,13 @@ class ScatterEstimate:
         self.sums = [new_buffer(queue.context, _flags().READ_WRITE, 4 * cells) for _ in range(2)]
         if settings.multiple:  # second and higher orders (physics/multiple_scatter.py)
             self.multiple = program_kernel(queue.context, KERNEL_FILES, "multiple_sum", options)
+            self.profile_sum = program_kernel(queue.context, KERNEL_FILES, "multiple_profiles", options)
             self.kernels = (None, None)  # (sdd, the grid kernels focused there): made at the first view
             self.radii = self._upload(tables.multiple.radii)
 
-    def _upload(self, array):
+    def _upload(self, array, dtype=np.float32):
         return new_buffer(self.queue.context, _flags().READ_ONLY | _flags().COPY_HOST_PTR,
-                          hostbuf=np.ascontiguousarray(array, dtype=np.float32).reshape(-1))
+                          hostbuf=np.ascontiguousarray(array, dtype=dtype).reshape(-1))
 
     def view(self, paths: np.ndarray, matrix: np.ndarray, trace) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variance) (H, W) of the scatter signal per incident photon per pixel, behind the
@@ -108,13 +109,13 @@ class ScatterEstimate:
         at its centre and emits along its ``emitting_rays`` ray, whose first and last crossings of
         the objects ``trace`` gives ((n, 2) pixel coordinates -> (n, 2) mm from the source, NaN where a
         ray crosses none: ``reference.ray_crossings``). The device sums the first order while the
-        host makes the multiple scatter's profiles (with one BLAS thread beside a CPU device's, as
-        the projector's host work: ``blas_threads``)."""
+        host finds where the multiple scatter's emitters read its kernels (with one BLAS thread beside
+        a CPU device's, as the projector's host work: ``blas_threads``)."""
         with one_blas_thread(not is_gpu(self.queue.device)):
             cells = self.cells(paths, matrix, trace)
             self.sum_first_order(cells, matrix)
             if self.settings.multiple:
-                self.sum_multiple(cells, *self.multiple_profiles(cells))
+                self.sum_multiple(cells, self.multiple_brackets(cells))
             return self.upsampled(*self.read())
 
     def cells(self, paths: np.ndarray, matrix: np.ndarray, trace) -> ViewCells:
@@ -131,22 +132,23 @@ class ScatterEstimate:
         spans = cell_spans(thickness, trace(positions), middle)
         return ViewCells(fractions, fractions @ self.tables.mu, points, directions, photons, thickness, spans, frame)
 
-    def multiple_profiles(self, cells: ViewCells) -> tuple[np.ndarray, np.ndarray]:
-        """The host's part of the multiple scatter: the emitting cells and their profiles
-        (``MultipleScatterTables.emitter_profiles``)."""
+    def multiple_brackets(self, cells: ViewCells) -> dict:
+        """The host's part of the multiple scatter: the emitting cells and where they read the kernels
+        (``MultipleScatterTables.emitter_brackets``)."""
         frame = cells.frame
         gaps = frame["sdd"] - cells.spans[:, 1] * (cells.directions @ frame["normal"])  # from where each body ends
-        return self.tables.multiple.emitter_profiles(self._grid_kernels(frame["sdd"]), cells.mu_mix, cells.thickness,
-                                                     cells.photons, cells.points, gaps, frame["sdd"])
+        return self.tables.multiple.emitter_brackets(cells.mu_mix, cells.thickness, cells.photons, cells.points, gaps,
+                                                     frame["sdd"])
 
-    def _grid_kernels(self, sdd: float) -> np.ndarray:
-        """The multiple-scatter kernels behind the grid, which is focused at the view's source: made
-        again only for a view whose source distance differs from the last one's (by more than the
-        rounding of matrices that mean the same distance)."""
+    def _grid_kernels(self, sdd: float):
+        """The multiple-scatter kernels behind the grid, which is focused at the view's source, on the
+        device: made again only for a view whose source distance differs from the last one's (by more
+        than the rounding of matrices that mean the same distance)."""
         last = self.kernels[0]
         if last is None or abs(last - sdd) > 1e-6 * sdd:
             ratio = self.settings.grid.ratio if self.settings.grid else 0.0
-            self.kernels = (sdd, self.tables.multiple.grid_kernels(ratio, self.settings.penetrable_grid, 1.0 / sdd))
+            kernels = self.tables.multiple.grid_kernels(ratio, self.settings.penetrable_grid, 1.0 / sdd)
+            self.kernels = (sdd, self._upload(kernels))
         return self.kernels[1]
 
     def sum_first_order(self, cells: ViewCells, matrix: np.ndarray) -> None:
@@ -166,17 +168,35 @@ class ScatterEstimate:
             np.float32(self.pixel_size[0] * self.pixel_size[1]), self.strips,
             np.uint32(emitters), np.uint32(cells.fractions.shape[1]))
 
-    def sum_multiple(self, cells: ViewCells, emitting: np.ndarray, profiles: np.ndarray) -> None:
-        """Adds the emitters' profiles at each receiving cell's distances onto the first order's sums."""
+    def sum_multiple(self, cells: ViewCells, brackets: dict) -> None:
+        """Enqueues the emitters' profiles (from ``multiple_brackets``) and their sum at each receiving
+        cell's distances onto the first order's sums."""
+        emitting = brackets["emitting"]
         if not len(emitting):
             return
+        profiles = self._profiles(cells, brackets)
         centre = cells.points.mean(axis=0)  # points about their middle: float32 keeps 1e-4 mm of their distances
         points = cells.points - centre
         self.multiple(self.queue, (len(points),), None, *self.sums,
                       self._upload(_float4(points, np.zeros(len(points)))),
-                      self._upload(_float4(points[emitting], np.zeros(len(emitting)))), self._upload(profiles),
-                      self.radii, np.uint32(len(points)), np.uint32(len(emitting)), np.int32(profiles.shape[2]),
-                      np.float32(self.pixel_size[0] * self.pixel_size[1]))
+                      self._upload(_float4(points[emitting], np.zeros(len(emitting)))), profiles,
+                      self.radii, np.uint32(len(points)), np.uint32(len(emitting)),
+                      np.int32(len(self.tables.multiple.radii)), np.float32(self.pixel_size[0] * self.pixel_size[1]))
+
+    def _profiles(self, cells: ViewCells, brackets: dict):
+        """A device buffer of the emitting cells' (2, P', rings) profiles (kernels/scatter.cl's
+        ``multiple_profiles``)."""
+        table, emitters = self.tables.multiple, len(brackets["emitting"])
+        rings = len(table.radii)
+        profiles = new_buffer(self.queue.context, _flags().READ_WRITE, 4 * 2 * emitters * rings)
+        read_at = []
+        for name in ("thickness", "gap", "lateral"):
+            lower, weight = brackets[name]
+            read_at += [self._upload(lower, np.int32), self._upload(weight)]
+        self.profile_sum(self.queue, (2 * rings, emitters), None, profiles, self._grid_kernels(cells.frame["sdd"]),
+                         *read_at, self._upload(brackets["weight"]), np.int32(len(table.gaps)),
+                         np.int32(len(table.lateral_radii)), np.int32(len(table.thicknesses)), np.int32(rings))
+        return profiles
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """The cells' (mean, variance) sums, once the device has them."""

@@ -108,20 +108,26 @@ class MultipleScatterTables:
         weights = self.weights.transpose(1, 2, 0)[:, :, None, None, :, None]  # (B, T, 1, 1, 2, 1)
         return np.ascontiguousarray(kernels[:, :, :, :, None, :] * weights)
 
-    def emitter_profiles(self, kernels, mu_mix, thickness, photons, points, gaps, sdd: float):
-        """The emitting cells (indices of those with ``photons``) and their (2, P', r) mean and
-        variance weighted photons per mm^2 at the rings' radii, from cells of mixed attenuation
-        ``mu_mix`` (P, B) 1/mm over ``thickness`` (P,) mm carrying ``photons`` (P,); ``points``
-        (P, 3) the cells' primary rays on the detector, ``gaps`` (P,) mm from each cell's body to it
-        along the principal axis, ``sdd`` the source's distance to the detector; ``kernels`` from
-        ``grid_kernels``. Each receiving cell gets every emitter's profile at its distance from the
-        emitter's point (opencl/scatter.py sums them on the device)."""
+    def emitter_brackets(self, mu_mix, thickness, photons, points, gaps, sdd: float) -> dict:
+        """Where the emitting cells read the kernels of ``grid_kernels``, for cells of mixed attenuation
+        ``mu_mix`` (P, B) 1/mm over ``thickness`` (P,) mm carrying ``photons`` (P,); ``points`` (P, 3)
+        the cells' primary rays on the detector, ``gaps`` (P,) mm from each cell's body to it along the
+        principal axis, ``sdd`` the source's distance to the detector. ``emitting``: the indices of the
+        cells with photons; ``thickness`` (P', B), per energy group, ``gap`` and ``lateral`` (P',): the
+        lower table index of the water-equivalent thickness, the gap and the lateral radius and the
+        upper's weight (``bracket``); ``weight`` (P', B) the photons each cell carries per group. A
+        cell's profile at the rings is the kernels trilinear there, weighted and summed over the
+        groups, and each receiving cell gets it at its distance from the emitter's point (both on the
+        device: kernels/scatter.cl's ``multiple_profiles`` and ``multiple_sum``)."""
         thickness = np.asarray(thickness, np.float64)
         reach = lateral_reach(points, thickness, (sdd - gaps - thickness / 2) / sdd)
         emitting = np.flatnonzero(np.asarray(photons) > 0)
-        profiles = self._profiles(kernels, np.asarray(mu_mix)[emitting], thickness[emitting], gaps[emitting],
-                                  reach[emitting])
-        return emitting, profiles * np.asarray(photons, np.float64)[emitting][None, :, None]
+        water = np.asarray(mu_mix)[emitting] * thickness[emitting, None] / self.water_mu[None, :]  # (P', B)
+        lower_and_weight = {name: bracket(axis, values)[::2] for name, axis, values in (
+            ("thickness", self.thicknesses, water), ("gap", self.gaps, gaps[emitting]),
+            ("lateral", self.lateral_radii, reach[emitting]))}
+        return {"emitting": emitting, **lower_and_weight,
+                "weight": np.asarray(photons, np.float64)[emitting, None] * self.photons[None, :]}
 
     def _grid_shares(self, grid_ratio: float, strips, focal_curvature: float) -> np.ndarray:
         """(B, T, G, r) the share of the multiply scattered photons a grid passes: the table's ideal
@@ -142,24 +148,6 @@ class MultipleScatterTables:
         weights = self.energy_fractions[:, :, None, None, :]
         totals = weights.sum(axis=-1)
         return np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
-
-    def _profiles(self, kernels, mu_mix, thickness, gaps, reach) -> np.ndarray:
-        """(2, P, r) mean and variance weighted photons per mm^2 per incident photon of each
-        emitting cell, the energy groups summed; ``kernels`` (B, T, G, L, 2, r) from ``grid_kernels``."""
-        water = np.asarray(mu_mix) * thickness[:, None] / self.water_mu[None, :]  # (P, B)
-        t0, t1, ft = bracket(self.thicknesses, water)
-        g0, g1, fg = (a[:, None] for a in bracket(self.gaps, gaps))
-        l0, l1, fl = (a[:, None] for a in bracket(self.lateral_radii, reach))
-        groups = np.arange(len(self.photons))[None, :]
-        rows = kernels.reshape(-1, kernels.shape[-2] * kernels.shape[-1])  # one row of (2, r) per (b, t, g, l)
-        profiles = np.zeros((len(water), rows.shape[1]))
-        for t, wt in ((t0, 1 - ft), (t1, ft)):
-            for g, wg in ((g0, 1 - fg), (g1, fg)):
-                for lateral, wl in ((l0, 1 - fl), (l1, fl)):
-                    share = self.photons[None, :] * wt * wg * wl  # (P, B)
-                    index = np.ravel_multi_index((groups, t, g, lateral), kernels.shape[:4])
-                    profiles += np.einsum("pb,pbk->pk", share, rows[index])
-        return profiles.reshape(len(water), 2, -1).transpose(1, 0, 2)
 
 
 def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleScatterTables:

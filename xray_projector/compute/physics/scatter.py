@@ -17,8 +17,8 @@ The model, per view (the device sum in kernels/scatter.cl, driven by compute/ope
   spans), attenuated at their new energy by the emitting cell's mixture, and
   are weighted by the detector's response at that energy.
 * Multiple scatter (second and higher orders, about as much again as the first order behind 200 mm
-  of water): pencil-beam kernels of water slabs, each emitting cell's profile made on the host
-  (physics/multiple_scatter.py) and summed over the cells on the device, unless ``multiple`` is false.
+  of water): pencil-beam kernels of water slabs (physics/multiple_scatter.py), each emitting cell's
+  profile and its sum over the cells made on the device, unless ``multiple`` is false.
 * An anti-scatter grid (focused, strips along the detector's v axis) passes the primary with
   ``primary_transmission`` and a photon arriving at angle ``alpha`` to the focal direction, in the
   plane across the strips, with ``primary_transmission * max(0, 1 - ratio * |tan(alpha)|)``; with
