@@ -701,13 +701,15 @@ def scatter_host_section() -> list[str]:
                          f"| {run['load_average']:.1f} | {run['primary_ms']:.0f} | {run['scatter_ms']:.0f} "
                          f"| {run['scatter_sum_ms']:.0f} | {run['host_cpu_ms']:.1f} | {run['multiple_host_cpu_ms']:.1f} |")
     lines += unmeasured_gpu_row(records, "| GPU | - | - | - | unmeasured | unmeasured | unmeasured | unmeasured | unmeasured |")
-    for r in records:  # the two trees imported into one process, taking turns: the steadier comparison
-        same = r["same_process"]
-        cpu = {code: (same[f"{code}_all_orders_host_cpu_ms"], same[f"{code}_first_order_host_cpu_ms"])
-               for code in ("dbba71a", "56e333f")}
-        lines += ["", f"In one process (both trees imported, their calls with and without multiple scatter taking turns, "
-                      f"medians of {same['repeats']}, load {same['load_average']:.1f}), host CPU ms per view, all orders "
-                      "(first order alone): " + ", ".join(f"{code} {a:.1f} ({f:.1f})" for code, (a, f) in cpu.items()) + "."]
+    for r in records:  # two trees imported into one process, taking turns: the steadier comparison
+        for same in r["same_process"]:
+            cpu = {code: (same[f"{code}_all_orders_host_cpu_ms"], same[f"{code}_first_order_host_cpu_ms"])
+                   for code in same["codes"]}
+            lines += ["", f"In one process (both trees imported, their calls with and without multiple scatter taking "
+                          f"turns, medians of {same['repeats']}, load {same['load_average']:.1f}), host CPU ms per view, "
+                          "all orders (first order alone): "
+                          + ", ".join(f"{code} {a:.1f} ({f:.1f})" for code, (a, f) in cpu.items())
+                          + (f"; {same['change']}" if "change" in same else "") + "."]
     return lines
 
 
