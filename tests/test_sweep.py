@@ -23,7 +23,10 @@ from xray_projector.compute.io.folder import RECORD_NAME
 from xray_projector.compute.io.output import read_exr, write_results
 from xray_projector.compute.shapes.primitives import box, icosphere
 from xray_projector.compute.sweeps.local import (
+    CHUNK_BYTES,
+    DEFAULT_CHUNK_VIEWS,
     ChunkTiming,
+    default_chunk_views,
     exr_name,
     plan_chunks,
     preview_name,
@@ -124,6 +127,21 @@ def test_plan_chunks_cap_size_and_balance_devices():
     assert plan_chunks([4, 9], 4, 8) == [[4], [9]]
     with pytest.raises(ValueError):
         plan_chunks(views, 2, 0)
+
+
+def test_automatic_chunks_hold_whole_batches_within_their_byte_bound():
+    """Four batches of small views to a chunk, fewer whole batches as the images grow, one batch
+    of a large detector (whose chunk alone is over the bound: a batch is the least a chunk holds)."""
+    cases = {(64, 48, ("line_integral",)): 32, (640, 480, ("line_integral",)): 32,
+             (1024, 1024, ("line_integral",)): 16, (1024, 1024, ("line_integral", "intensity")): 8,
+             (4096, 4096, ("line_integral",)): 8}
+    for (width, height, outputs), views in cases.items():
+        geometry = circular_geometry(views=4, detector=(width, height), pixel_size=(0.5, 0.5))
+        scene = load_scene(scene_dict([("ball", "water", 0, *icosphere((0.0, 0.0, 0.0), 20.0, 1))], {"water": 0.02},
+                                      geometry))
+        chunk = default_chunk_views(scene, outputs)
+        assert chunk == views and chunk % DEFAULT_CHUNK_VIEWS == 0, (width, height, outputs, chunk)
+        assert chunk == DEFAULT_CHUNK_VIEWS or chunk * width * height * 4 * len(outputs) <= CHUNK_BYTES
 
 
 # --------------------------------------------------------------------------- sweeps

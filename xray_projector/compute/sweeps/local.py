@@ -50,7 +50,13 @@ from ..io.output import (  # noqa: F401  (exr_name, preview_name, preview_channe
     write_png_preview,
 )
 
-DEFAULT_CHUNK_VIEWS = 8  # the projector's default batch: one chunk is one device batch
+DEFAULT_CHUNK_VIEWS = 8  # the projector's default batch: a chunk holds one batch at least
+# A render overlaps its batches (the device draws one while the host checks the last) only
+# within one call, so one-batch chunks left the device waiting between every two: a sweep's
+# chunks hold up to CHUNK_BATCHES batches, as long as their images stay within CHUNK_BYTES
+# (large detectors keep one-batch chunks and the memory they need).
+CHUNK_BATCHES = 4
+CHUNK_BYTES = 64 << 20
 # The writes release the GIL (OpenEXR's encoder, zlib, file I/O) and wait on the disk: about a
 # thread per core, two at least so that one encodes while another waits.
 WRITER_THREADS = max(2, min(8, os.cpu_count() or 2))
@@ -93,6 +99,17 @@ def plan_chunks(views, devices: int, chunk_views: int | None = DEFAULT_CHUNK_VIE
     parts = -(-len(views) // chunk_views)
     parts = -(-parts // devices) * devices
     return split_views(views, parts)
+
+
+def default_chunk_views(scene, outputs) -> int:
+    """Views per chunk when the caller names none (``chunk_views="auto"``): ``CHUNK_BATCHES``
+    batches of small views, whole batches down to one (``DEFAULT_CHUNK_VIEWS``) where their
+    images outgrow ``CHUNK_BYTES``."""
+    from ..rendering import channels_per_pixel
+
+    view_bytes = 4 * channels_per_pixel(scene, outputs) * scene.geometry.width * scene.geometry.height
+    batches = min(CHUNK_BATCHES, CHUNK_BYTES // (view_bytes * DEFAULT_CHUNK_VIEWS))
+    return max(1, batches) * DEFAULT_CHUNK_VIEWS
 
 
 def sweep_views(scene, views=None) -> list[int]:
@@ -529,7 +546,7 @@ def render_sweep(
     out_dir=None,
     outputs=("line_integral",),
     views=None,
-    chunk_views: int | None = DEFAULT_CHUNK_VIEWS,
+    chunk_views: int | str | None = "auto",
     strategy: str = "auto",
     overwrite: bool = False,
     previews: bool = True,
@@ -544,8 +561,9 @@ def render_sweep(
     ``compute.opencl.device.choose_device``), pyopencl devices, or ``Projector``
     objects to reuse; ``None`` is the one default device. An entry listed
     twice gets two contexts. ``views`` (default all) are cut into contiguous
-    chunks of at most ``chunk_views`` (``plan_chunks``), which the devices
-    take in view order as each becomes free.
+    chunks of at most ``chunk_views`` (``plan_chunks``; ``"auto"``: ``default_chunk_views``,
+    32 views of 640 x 480, 8 of a large detector), which the devices take in view order as
+    each becomes free.
 
     Returns ``{output: float32 array (len(views), H, W)}`` in view order,
     bit-for-bit what ``render(scene, outputs=outputs, views=views)`` returns.
@@ -583,6 +601,8 @@ def render_sweep(
     if plan is not None:
         views = plan.todo
     projectors = _make_projectors(devices, strategy, options) if views else []
+    if chunk_views == "auto":
+        chunk_views = default_chunk_views(scene, outputs)
     chunks = plan_chunks(views, len(projectors), chunk_views) if views else []
     # Without the arrays returned, the writers keep the previewed images for the previews instead.
     kept_images = previews and not return_arrays
