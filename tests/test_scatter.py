@@ -143,10 +143,10 @@ def test_first_order_scatter_agrees_with_the_monte_carlo(spectrum, grid):
 # physics/multiple_scatter.py, not fitted to these phantoms) against every order of the Monte
 # Carlo, held to issue 18's 10 % at the centre and 20 % along the profile, the centre's plus the Monte
 # Carlo's noise (its 5 runs' spread understates it: 60 keV behind the grid gives 0.208 +- 0.003 here,
-# 0.230 +- 0.003 in 40 runs). Measured (docs/physics.md, "Multiple scatter"): +4.5 %, -1.5 %, +5 % and
-# -8.5 % at the centre (the slab with bone -10 %), profiles within 15 %; with the grid's shares relative
-# to the pencil (a parallel grid's) 120 kVp behind the grid was -17 % and 23 % along the profile; the
-# first order alone is 34-61 % low.
+# 0.230 +- 0.003 in 40 runs). Measured (docs/physics.md, "Multiple scatter"): +4.5 %, -1.5 %, +10 % and
+# -4.4 % at the centre (the slab with bone -10 %), profiles within 11 %; with the infinite slab's grid
+# shares relative to the pencil (a parallel grid's) 120 kVp behind the grid was -17 % and 23 % along the
+# profile; the first order alone is 34-61 % low.
 TOLERANCE_TOTAL_CENTRE = 0.15
 TOLERANCE_TOTAL_PROFILE = 0.2
 

@@ -80,8 +80,8 @@ def multiple_scatter_loop(tables, cells, grid_ratio: float, pixel_area: float) -
         for b in range(len(m.photons)):
             at = [np.clip(x, axis[0], axis[-1]) for x, axis in
                   zip((cells.mu_mix[p, b] * thickness[p] / m.water_mu[b], gaps[p], reach), axes)]
-            passing = interp1d(m.focal_curvatures, m.passing[b, :, :, ratio], axis=2)(1.0 / frame["sdd"])  # (T, G, r)
-            kernel = m.radial[b] * passing[:, :, None, :]  # (T, G, L, r)
+            passing = interp1d(m.focal_curvatures, m.passing[b, :, :, :, ratio], axis=3)(1.0 / frame["sdd"])
+            kernel = m.radial[b] * passing  # (T, G, L, r)
             for c in range(2):
                 weighted = kernel * m.weights[c, b][:, None, None, None]
                 profile[c] += m.photons[b] * RegularGridInterpolator(axes, weighted)([at])[0]
@@ -156,5 +156,5 @@ def test_the_kernels_behind_the_grid_are_the_tables_product(ratio):
     r = list(m.grid_ratios).index(ratio)
     for b, t, g, lateral in [(0, 0, 0, 0), (0, 5, 2, 7), (0, 9, 4, 3)]:
         for c in range(2):
-            product = m.radial[b, t, g, lateral] * m.passing[b, t, g, r, focus] * m.weights[c, b, t]
+            product = m.radial[b, t, g, lateral] * m.passing[b, t, g, lateral, r, focus] * m.weights[c, b, t]
             np.testing.assert_allclose(kernels[b, t, g, lateral, c], product, rtol=1e-14)

@@ -9,7 +9,7 @@ incident photon and mm^2, in rings about the pencil's axis, for slabs of several
 a disc of water about the pencil is convex, so a history whose interaction points and exit all
 lie within the radius is the same in the disc as in the infinite slab, and any other leaves through the disc's side where its
 path first crosses the radius: scored where its straight line from there meets the detector
-plane (if it has interacted twice by then and heads towards the far face). For the infinite slab also
+plane (if it has interacted twice by then and heads towards the far face). For the same photons also
 the share passing an ideal focused grid, max(0, 1 - ratio |tan a - c x|) (a: the angle to the pencil
 across the strips, x where the photon lands across them from the pencil, c = 1 / f the curvature of a grid
 focused at f, the source's distance: the focal direction turns with x) for several ratios and curvatures,
@@ -110,36 +110,52 @@ def slab_exits(energy: float, thickness: float, count: int, seed: int, water: Wa
     return tuple(np.concatenate(parts) for parts in zip(*exits)), per_radius
 
 
+def disc_photons(across, directions, reach, side, lateral: float, gap: float):
+    """The photons of a disc of radius ``lateral``, those whose history stayed inside it and then its
+    side exits ``side`` (``side_exits``): where they land on the plane ``gap`` behind the far face
+    (m, 2) and their tan across the strips (m,)."""
+    side_across, side_directions, _ = side
+    inside = reach <= lateral
+    leaving = np.concatenate([across[inside], side_across])
+    heading = np.concatenate([directions[inside], side_directions])
+    return leaving + gap * heading[:, [0, 2]] / heading[:, 1:2], heading[:, 0] / heading[:, 1]
+
+
+def grid_shares(radius, landing_x, tan_across, counts) -> np.ndarray:
+    """(grid ratios, focal curvatures, rings): the share of the photons landing at ``radius`` (in
+    rings of ``counts`` photons) that an ideal grid passes. Where a photon lands, ``landing_x`` from
+    the pencil across the strips, a grid focused at 1 / curvature points curvature * x (in tan) away
+    from the pencil's direction."""
+    shares = np.zeros((len(GRID_RATIOS), len(FOCAL_CURVATURES_PER_MM), len(counts)))
+    for c, curvature in enumerate(FOCAL_CURVATURES_PER_MM):
+        off_focus = np.abs(tan_across - curvature * landing_x)
+        for k, ratio in enumerate(GRID_RATIOS):
+            passed = np.histogram(radius, RADIUS_EDGES_MM, weights=np.maximum(0.0, 1.0 - ratio * off_focus))[0]
+            shares[k, c] = passed / np.maximum(counts, 1)
+    return shares
+
+
 def kernels(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For one (energy, thickness, count, seed): (gaps, lateral radii, rings) photons per incident
-    photon per mm^2 on each plane; (gaps, grid ratios, focal curvatures, rings) the infinite slab's
+    photon per mm^2 on each plane; (gaps, lateral radii, grid ratios, focal curvatures, rings) the
     share of them a grid passes; (fractions,) the energy fractions' histogram per incident photon."""
     energy, thickness, count, seed = job
     rings = len(RADIUS_EDGES_MM) - 1
     radial = np.zeros((len(GAPS_MM), len(LATERAL_RADII_MM), rings))
-    passing = np.zeros((len(GAPS_MM), len(GRID_RATIOS), len(FOCAL_CURVATURES_PER_MM), rings))
+    passing = np.zeros((len(GAPS_MM), len(LATERAL_RADII_MM), len(GRID_RATIOS), len(FOCAL_CURVATURES_PER_MM), rings))
     spectrum = np.zeros(len(ENERGY_FRACTION_EDGES) - 1)
     if thickness == 0:
         return radial, passing, spectrum
     (across, directions, energies, reach), sides = slab_exits(energy, thickness, count, seed, Water())
     ring_areas = np.pi * np.diff(RADIUS_EDGES_MM**2)
-    tan_across = directions[:, 0] / directions[:, 1]  # the strips run along z (the detector's v)
     for g, gap in enumerate(GAPS_MM):
-        hit = across + gap * directions[:, [0, 2]] / directions[:, 1:2]
-        radius = np.hypot(hit[:, 0], hit[:, 1])
         for k, lateral in enumerate(LATERAL_RADII_MM):
-            side_across, side_directions, _ = sides[k]
-            side = np.hypot(*(side_across + gap * side_directions[:, [0, 2]] / side_directions[:, 1:2]).T)
-            radial[g, k] = (np.histogram(radius[reach <= lateral], RADIUS_EDGES_MM)[0]
-                            + np.histogram(side, RADIUS_EDGES_MM)[0]) / ring_areas / count
-        everything = np.maximum(np.histogram(radius, RADIUS_EDGES_MM)[0], 1)
-        for c, curvature in enumerate(FOCAL_CURVATURES_PER_MM):
-            # where the photon lands, x from the pencil, a grid focused at 1 / curvature points
-            # curvature * x (in tan) away from the pencil's direction
-            off_focus = np.abs(tan_across - curvature * hit[:, 0])
-            for k, ratio in enumerate(GRID_RATIOS):
-                passed = np.histogram(radius, RADIUS_EDGES_MM, weights=np.maximum(0.0, 1.0 - ratio * off_focus))[0]
-                passing[g, k, c] = passed / everything
+            # the strips run along z (the detector's v): x across them
+            landing, tan_across = disc_photons(across, directions, reach, sides[k], lateral, gap)
+            radius = np.hypot(landing[:, 0], landing[:, 1])
+            counts = np.histogram(radius, RADIUS_EDGES_MM)[0]
+            radial[g, k] = counts / ring_areas / count
+            passing[g, k] = grid_shares(radius, landing[:, 0], tan_across, counts)
     spectrum = np.histogram(energies / energy, ENERGY_FRACTION_EDGES)[0] / count
     print(f"{energy:5.0f} keV {thickness:5.0f} mm: {len(energies) / count:.4f} multiply scattered per photon",
           flush=True)
@@ -166,7 +182,7 @@ def main(argv=None) -> int:
                         grid_ratios=GRID_RATIOS, focal_curvatures_per_mm=FOCAL_CURVATURES_PER_MM,
                         lateral_radii_mm=LATERAL_RADII_MM, radius_edges_mm=RADIUS_EDGES_MM,
                         energy_fraction_edges=ENERGY_FRACTION_EDGES, radial=radial.astype(np.float32),
-                        grid_passing=passing.astype(np.float32),
+                        grid_passing=passing.astype(np.float16),  # shares in [0, 1]: 1e-3 of them is below the noise
                         energy_fractions=spectra.astype(np.float32), photons=np.int64(args.photons), seeds=seeds)
     os.chmod(temporary, 0o644)  # mkstemp's file is private; package data is read by everyone
     os.replace(temporary, args.out)  # atomically: a reader never sees half a table

@@ -6,7 +6,8 @@ Carlo of pencil beams entering water slabs normally) holds, per incident energy,
 air gap behind the slab and the slab's lateral radius (a disc about the pencil), the photons
 scattered two or more times that reach a detector plane, per incident photon and mm^2, in rings
 about the pencil's axis; the share of them an ideal grid passes per grid ratio and focal
-distance; and their energies as fractions of the incident one.
+distance (of the same photons: per lateral radius too); and their energies as fractions of the
+incident one.
 
 At render time each coarse cell's primary ray is such a pencil: its photons (one per pixel of the
 cell) enter a water disc as thick as the cell's path lengths attenuate at each energy group
@@ -15,8 +16,8 @@ footprint, with the gap from where the cell's body ends to the detector, and its
 by the detector's response to the scattered energies, is summed onto every receiving cell by the
 distance between the two cells' points on the detector. The approximations (docs/physics.md): the
 ray is taken as normal to its slab, the body about it as that uniform disc; a grid's transmission
-is the infinite slab's, for directions relative to the focal direction where each photon lands (the
-grid focused at the source), averaged over the ring and over the scattered energies; the scattered
+is the disc's, for directions relative to the focal direction where each photon lands (the grid
+focused at the source), averaged over the ring and over the scattered energies; the scattered
 energies' distribution does not depend on the radius.
 """
 
@@ -81,7 +82,7 @@ def lateral_reach(points: np.ndarray, thickness: np.ndarray, scale: np.ndarray) 
 class MultipleScatterTables:
     """The kernels at a scene's energy groups ``b``: radial (B, T, G, L, r) photons per incident
     photon per mm^2 at thickness ``T``, gap ``G``, lateral radius ``L``, ring ``r``; passing
-    (B, T, G, R, C, r) their share an ideal grid of ratio ``R`` focused at 1 / ``C`` passes; weights (2, B, T) the
+    (B, T, G, L, R, C, r) their share an ideal grid of ratio ``R`` focused at 1 / ``C`` passes; weights (2, B, T) the
     detector's mean and variance weights of such a photon (as ScatterTables.response)."""
 
     radial: np.ndarray
@@ -104,7 +105,7 @@ class MultipleScatterTables:
         1 / ``focal_curvature`` mm (the source's distance to the detector), weighted by the
         detector's mean and variance weights: the same for every view of a render with one source distance."""
         shares = self._grid_shares(grid_ratio, strips, focal_curvature)
-        kernels = self.radial * shares[:, :, :, None, :]  # (B, T, G, L, r)
+        kernels = self.radial * shares  # (B, T, G, L, r)
         weights = self.weights.transpose(1, 2, 0)[:, :, None, None, :, None]  # (B, T, 1, 1, 2, 1)
         return np.ascontiguousarray(kernels[:, :, :, :, None, :] * weights)
 
@@ -130,7 +131,7 @@ class MultipleScatterTables:
                 "weight": np.asarray(photons, np.float64)[emitting, None] * self.photons[None, :]}
 
     def _grid_shares(self, grid_ratio: float, strips, focal_curvature: float) -> np.ndarray:
-        """(B, T, G, r) the share of the multiply scattered photons a grid passes: the table's ideal
+        """(B, T, G, L, r) the share of the multiply scattered photons a grid passes: the table's ideal
         grid's, interpolated in the ratio and in the focal curvature (a photon landing x from the
         pencil meets strips turned by x / f; beyond the table's largest curvature its value holds).
         Penetrable strips pass, at the scattered energies, what they pass of photons at the one
@@ -138,14 +139,14 @@ class MultipleScatterTables:
         ring (the table keeps no angles): the ideal share again where the strips are thin and opaque."""
         r0, r1, fr = bracket(self.grid_ratios, grid_ratio)
         c0, c1, fc = bracket(self.focal_curvatures, focal_curvature)
-        at_ratio = (1 - fr) * self.passing[:, :, :, r0] + fr * self.passing[:, :, :, r1]  # (B, T, G, C, r)
-        ideal = (1 - fc) * at_ratio[:, :, :, c0] + fc * at_ratio[:, :, :, c1]
+        at_ratio = (1 - fr) * self.passing[:, :, :, :, r0] + fr * self.passing[:, :, :, :, r1]  # (B, T, G, L, C, r)
+        ideal = (1 - fc) * at_ratio[:, :, :, :, c0] + fc * at_ratio[:, :, :, :, c1]
         if strips is None or grid_ratio <= 0:
             return ideal
         tan_across = (1.0 - ideal) / grid_ratio
-        energies = self.energies[:, None] * self.fraction_centres[None, :]  # (B, F)
-        passed = strips.transmission(tan_across[..., None], energies[:, None, None, None, :])  # (B, T, G, r, F)
-        weights = self.energy_fractions[:, :, None, None, :]
+        energies = self.energies[:, None, None, None, None, None] * self.fraction_centres  # (B, 1, 1, 1, 1, F)
+        passed = strips.transmission(tan_across[..., None], energies)  # (B, T, G, L, r, F)
+        weights = self.energy_fractions[:, :, None, None, None, :]
         totals = weights.sum(axis=-1)
         return np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
 
