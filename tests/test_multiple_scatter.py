@@ -49,3 +49,32 @@ def test_no_cell_reaches_anywhere_where_every_ray_misses_the_body():
         warnings.simplefilter("error")
         reach = lateral_reach(points, np.zeros(12), np.full(12, 0.5))
     np.testing.assert_array_equal(reach, np.zeros(12))
+
+
+def test_penetrable_strips_shares_equal_each_rings_transmission_averaged_over_its_energies():
+    """The shares behind penetrable strips come from the strips' mean transmission tabulated in tan a;
+    against the closed form at every ring's own angle and each scattered energy (the cylinder's 120 kVp
+    groups, 30 um lead, ratio 8, one gap) they agree to 1e-5."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from scatter_reference import Setup
+    from test_scatter import SPECTRUM, cylinder_scene
+
+    from xray_projector.compute import load_scene
+    from xray_projector.compute.physics.scatter import scatter_tables
+
+    grid = {"ratio": 8, "lines_per_cm": 60, "strip_um": 30}
+    scene = load_scene(cylinder_scene(Setup(), {"csv": SPECTRUM}, {"grid": grid}), base_dir=".")
+    m = scatter_tables([scene.materials["water"].spec], scene.imaging.spectrum, scene.imaging.detector).multiple
+    strips = scene.imaging.scatter.grid
+    tabulated = m._grid_shares(8.0, strips, 1 / 1500)[:, :, 3]
+    ideal = m._grid_shares(8.0, None, 1 / 1500)[:, :, 3]
+    energies = m.energies[:, None, None, None, None] * m.fraction_centres  # (B, 1, 1, 1, F)
+    passed = strips.transmission(((1 - ideal) / 8.0)[..., None], energies)  # (B, T, L, r, F)
+    weights = m.energy_fractions[:, :, None, None, :]
+    totals = weights.sum(axis=-1)
+    direct = np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
+    assert direct.max() > 0.5 and np.abs(direct - ideal).max() > 0.05  # the strips matter here
+    np.testing.assert_allclose(tabulated, direct, rtol=0, atol=1e-5)

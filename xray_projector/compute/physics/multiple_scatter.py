@@ -31,6 +31,7 @@ import numpy as np
 
 TABLE_FILE = Path(__file__).resolve().parents[2] / "data" / "multiple_scatter.npz"
 EMPTY_BLOCK = 256  # cells outside the body taken at a time: bounds lateral_reach's (cells, empty) arrays
+TAN_SAMPLES = 513  # steps of tan a on which penetrable strips' mean transmission is tabulated
 
 
 @lru_cache(maxsize=1)
@@ -143,12 +144,22 @@ class MultipleScatterTables:
         ideal = (1 - fc) * at_ratio[:, :, :, :, c0] + fc * at_ratio[:, :, :, :, c1]
         if strips is None or grid_ratio <= 0:
             return ideal
-        tan_across = (1.0 - ideal) / grid_ratio
-        energies = self.energies[:, None, None, None, None, None] * self.fraction_centres  # (B, 1, 1, 1, 1, F)
-        passed = strips.transmission(tan_across[..., None], energies)  # (B, T, G, L, r, F)
-        weights = self.energy_fractions[:, :, None, None, None, :]
-        totals = weights.sum(axis=-1)
-        return np.where(totals > 0, (passed * weights).sum(axis=-1) / np.where(totals > 0, totals, 1.0), ideal)
+        return self._penetrable_shares((1.0 - ideal) / grid_ratio, grid_ratio, strips, ideal)
+
+    def _penetrable_shares(self, tan_across, grid_ratio: float, strips, ideal) -> np.ndarray:
+        """(B, T, G, L, r) what penetrable strips pass of photons at ``tan_across`` (in [0, 1 / ratio]),
+        averaged over the scattered energies of each group and thickness: that average tabulated on
+        ``TAN_SAMPLES`` steps of tan a and interpolated (one transmission per ring and energy, 4 million
+        for 16 groups, took 14 s a render on the 2-core host)."""
+        steps = np.linspace(0.0, 1.0 / grid_ratio, TAN_SAMPLES)
+        energies = self.energies[:, None, None] * self.fraction_centres[None, :, None]  # (B, F, 1)
+        passed = strips.transmission(steps[None, None, :], energies)  # (B, F, steps)
+        totals = self.energy_fractions.sum(axis=-1)  # (B, T)
+        curves = np.einsum("btf,bfn->btn", self.energy_fractions, passed) / np.where(totals > 0, totals, 1.0)[..., None]
+        shares = np.empty_like(tan_across)
+        for b, t in np.ndindex(totals.shape):
+            shares[b, t] = np.interp(tan_across[b, t], steps, curves[b, t])
+        return np.where((totals > 0)[:, :, None, None, None], shares, ideal)
 
 
 def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleScatterTables:
