@@ -169,9 +169,9 @@ def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleSc
     table = kernel_table()
     e0, e1, fe = bracket(table["energies_keV"], energies)
 
-    def at_energies(array):  # linear in energy between the table's energies
-        f = fe.reshape((-1,) + (1,) * (array.ndim - 1))
-        return (1 - f) * array[e0].astype(np.float64) + f * array[e1].astype(np.float64)
+    def at_energies(array, dtype=np.float64):  # linear in energy between the table's energies
+        f = fe.reshape((-1,) + (1,) * (array.ndim - 1)).astype(dtype)
+        return (1 - f) * array[e0].astype(dtype) + f * array[e1].astype(dtype)
 
     fractions = at_energies(table["energy_fractions"])  # (B, T, F)
     edges = table["energy_fraction_edges"]
@@ -180,7 +180,8 @@ def multiple_scatter_tables(energies, photons, water_mu, response) -> MultipleSc
     totals = fractions.sum(axis=2)  # (B, T)
     weights = np.einsum("btf,cbf->cbt", fractions, weights) / np.where(totals > 0, totals, 1.0)
     radii = table["radius_edges_mm"]
-    return MultipleScatterTables(at_energies(table["radial"]), at_energies(table["grid_passing"]), weights,
+    # the grid's shares in float32: 46 MB at 16 groups (float64 twice that), far finer than their noise
+    return MultipleScatterTables(at_energies(table["radial"]), at_energies(table["grid_passing"], np.float32), weights,
                                  np.asarray(photons, np.float64), np.asarray(water_mu, np.float64),
                                  table["thicknesses_mm"], table["gaps_mm"], table["lateral_radii_mm"],
                                  table["grid_ratios"], table["focal_curvatures_per_mm"], 0.5 * (radii[1:] + radii[:-1]),
