@@ -38,6 +38,7 @@ def side_by_side_and_alone(scene, views=None, per_launch=None, **options):
     results = {}
     for limit in (per_launch, 1):
         projector = LaunchCounting(**options)
+        projector.side_by_side = True  # the device rule draws views one by one on a CPU device
         projector.per_launch = limit
         images = projector.render(scene, views=views, outputs=OUTPUTS)
         results[limit] = (images, [v.fragments for v in projector.stats.views], projector.launches)

@@ -187,6 +187,17 @@ def large_triangle_pixels(device) -> int:
     return 32 if is_gpu(device) else 256
 
 
+def draws_views_side_by_side(device) -> bool:
+    """Whether a launch of the projector draws several views of a batch at once (the launch's last
+    dimension, compute/opencl/projector.py) or one. A GPU: side by side, a batch then costs four
+    launches and two fills instead of seven enqueues per view, which the host's Python spent
+    most of a small view's time on. A CPU device (PoCL): one, its launches cost little and the
+    views' separate buffers fall out of its caches: on the 2-core AMD EPYC (96 views, load below
+    1.6, alternated) side by side took the mesh scene from 15.5 to 16.4-16.9 ms per view and the
+    heart phantom from 18.6-19.8 to 19.7-19.9. The images are the same either way."""
+    return is_gpu(device)
+
+
 def uses_pinned_staging(device) -> bool:
     """Whether the projector copies its images, counters and uploads through host-pinned
     staging (opencl/staging.py) by default: on GPUs. On an NVIDIA H200 (360 views, batches of

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .blas_threads import one_blas_thread_on_cpu
-from .device import (build_program, choose_device, draws_row_spans, enqueue_copy, is_gpu, large_triangle_pixels,
-                     new_kernel, rasterize_strategy, uses_pinned_staging)
+from .device import (build_program, choose_device, draws_row_spans, draws_views_side_by_side, enqueue_copy, is_gpu,
+                     large_triangle_pixels, new_kernel, rasterize_strategy, uses_pinned_staging)
 from .volumes import VOLUME_BIT, VolumeTables, volume_numbers, volume_tables
 from ..errors import DeviceError, SceneError
 from ..geometry import box_corners, column_matrices, orientation_sign, point_box, reaching_behind
@@ -531,6 +531,9 @@ class Projector:
         # the attribute may be set before a render to compare both ways.
         self.pinned_staging = uses_pinned_staging(self.device)
         self._pinned = None
+        # Views drawn side by side in one launch per stage (the device rule); the attribute may be
+        # set before a render to compare both ways.
+        self.side_by_side = draws_views_side_by_side(self.device)
 
     # -- device memory -------------------------------------------------
 
@@ -862,7 +865,10 @@ class Projector:
         """How many of a batch's ``n`` views one launch draws side by side: each takes its own
         pools of ``sizes`` (fragments, scratch words) and its own projected vertices, list heads
         and large-triangle list, and together they stay within the memory budget (the append
-        buffer and the scratch pool) and one allocation (the others). At least one."""
+        buffer and the scratch pool) and one allocation (the others). At least one; one
+        without ``side_by_side`` (``device.draws_views_side_by_side``: CPU devices)."""
+        if not self.side_by_side:
+            return 1
         capacity, scratch_words = sizes
         budget = self.node_budget * self.fragment_bytes
         alloc = self.device.max_mem_alloc_size
